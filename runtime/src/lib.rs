@@ -1,0 +1,11 @@
+//! `matchgs`: the integration layer between the `no_std` matcher and the world.
+//!
+//! * Without `std`: the C ABI (see `capi`, a later milestone).
+//! * With `std` (default): file loading, image I/O, the `matchgs` CLI and the splat data
+//!   generator.
+#![cfg_attr(not(feature = "std"), no_std)]
+
+#[cfg(feature = "std")]
+pub mod cli;
+#[cfg(feature = "std")]
+pub mod npy;

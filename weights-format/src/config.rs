@@ -1,0 +1,510 @@
+//! The typed model-config section: the architecture and matching parameters that the inference code
+//! reads instead of hard-coding them.
+//!
+//! On disk the section is a list of 16-byte records `{key: u32, kind: u32, value: u64}` sorted by
+//! strictly ascending key (see FORMAT.md). Keys with bit 31 set are *required-to-understand*: a
+//! reader that meets one it does not know rejects the file. Keys without it are informational and
+//! skipped when unknown.
+
+use crate::error::Error;
+
+/// Most RepVGG stages a backbone may have (upstream: layer0..layer3).
+pub const BACKBONE_STAGES: usize = 4;
+/// Most coarse transformer layers a file may describe.
+pub const MAX_COARSE_LAYERS: usize = 64;
+/// Size of one config record in bytes.
+pub const RECORD_LEN: usize = 16;
+
+/// Value kinds of a config record.
+pub(crate) const KIND_U32: u32 = 1;
+pub(crate) const KIND_F32: u32 = 2;
+pub(crate) const KIND_U64: u32 = 3;
+
+const REQ: u32 = 0x8000_0000;
+
+/// The config keys of format 1.0. The names are what `matchgs inspect` prints.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[repr(u32)]
+pub enum Key {
+    Arch = REQ | 0x01,
+    BackboneBlocks0 = REQ | 0x10,
+    BackboneBlocks1 = REQ | 0x11,
+    BackboneBlocks2 = REQ | 0x12,
+    BackboneBlocks3 = REQ | 0x13,
+    BackboneWidth0 = REQ | 0x14,
+    BackboneWidth1 = REQ | 0x15,
+    BackboneWidth2 = REQ | 0x16,
+    BackboneWidth3 = REQ | 0x17,
+    DModel = REQ | 0x20,
+    NHead = REQ | 0x21,
+    LayerCount = REQ | 0x22,
+    LayerKinds = REQ | 0x23,
+    AggSize0 = REQ | 0x24,
+    AggSize1 = REQ | 0x25,
+    MlpHidden = REQ | 0x26,
+    Rope = REQ | 0x27,
+    Npe0 = REQ | 0x28,
+    Npe1 = REQ | 0x29,
+    Npe2 = REQ | 0x2a,
+    Npe3 = REQ | 0x2b,
+    FineWindow = REQ | 0x30,
+    RegressSliceDim = REQ | 0x31,
+    RegressTemperature = REQ | 0x32,
+    DsmaxTemperature = REQ | 0x40,
+    Threshold = REQ | 0x41,
+    BorderRm = REQ | 0x42,
+    OptThreshold = 0x43,
+    HeadPresent = REQ | 0x50,
+    HeadTransformedDim = REQ | 0x51,
+    HeadHiddenDim = REQ | 0x52,
+    HeadEmbedDim = REQ | 0x53,
+    HeadD2 = 0x54,
+}
+
+impl Key {
+    /// Every key of this format version, in ascending key order.
+    pub const ALL: [Key; 33] = [
+        Key::OptThreshold,
+        Key::HeadD2,
+        Key::Arch,
+        Key::BackboneBlocks0,
+        Key::BackboneBlocks1,
+        Key::BackboneBlocks2,
+        Key::BackboneBlocks3,
+        Key::BackboneWidth0,
+        Key::BackboneWidth1,
+        Key::BackboneWidth2,
+        Key::BackboneWidth3,
+        Key::DModel,
+        Key::NHead,
+        Key::LayerCount,
+        Key::LayerKinds,
+        Key::AggSize0,
+        Key::AggSize1,
+        Key::MlpHidden,
+        Key::Rope,
+        Key::Npe0,
+        Key::Npe1,
+        Key::Npe2,
+        Key::Npe3,
+        Key::FineWindow,
+        Key::RegressSliceDim,
+        Key::RegressTemperature,
+        Key::DsmaxTemperature,
+        Key::Threshold,
+        Key::BorderRm,
+        Key::HeadPresent,
+        Key::HeadTransformedDim,
+        Key::HeadHiddenDim,
+        Key::HeadEmbedDim,
+    ];
+
+    pub fn from_u32(raw: u32) -> Option<Key> {
+        Key::ALL.iter().copied().find(|k| *k as u32 == raw)
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Key::Arch => "arch",
+            Key::BackboneBlocks0 => "backbone.blocks.0",
+            Key::BackboneBlocks1 => "backbone.blocks.1",
+            Key::BackboneBlocks2 => "backbone.blocks.2",
+            Key::BackboneBlocks3 => "backbone.blocks.3",
+            Key::BackboneWidth0 => "backbone.width.0",
+            Key::BackboneWidth1 => "backbone.width.1",
+            Key::BackboneWidth2 => "backbone.width.2",
+            Key::BackboneWidth3 => "backbone.width.3",
+            Key::DModel => "coarse.d_model",
+            Key::NHead => "coarse.nhead",
+            Key::LayerCount => "coarse.layer_count",
+            Key::LayerKinds => "coarse.layer_kinds",
+            Key::AggSize0 => "coarse.agg_size0",
+            Key::AggSize1 => "coarse.agg_size1",
+            Key::MlpHidden => "coarse.mlp_hidden",
+            Key::Rope => "coarse.rope",
+            Key::Npe0 => "coarse.npe.0",
+            Key::Npe1 => "coarse.npe.1",
+            Key::Npe2 => "coarse.npe.2",
+            Key::Npe3 => "coarse.npe.3",
+            Key::FineWindow => "fine.window",
+            Key::RegressSliceDim => "fine.regress_slice_dim",
+            Key::RegressTemperature => "fine.regress_temperature",
+            Key::DsmaxTemperature => "match.dsmax_temperature",
+            Key::Threshold => "match.threshold",
+            Key::BorderRm => "match.border_rm",
+            Key::OptThreshold => "match.opt_threshold",
+            Key::HeadPresent => "head.present",
+            Key::HeadTransformedDim => "head.transformed_dim",
+            Key::HeadHiddenDim => "head.hidden_dim",
+            Key::HeadEmbedDim => "head.embed_dim",
+            Key::HeadD2 => "head.d2",
+        }
+    }
+
+    fn kind(self) -> u32 {
+        match self {
+            Key::LayerKinds => KIND_U64,
+            Key::RegressTemperature
+            | Key::DsmaxTemperature
+            | Key::Threshold
+            | Key::OptThreshold => KIND_F32,
+            _ => KIND_U32,
+        }
+    }
+}
+
+/// Network families a file can describe.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Arch {
+    /// EfficientLoFTR (RepVGG backbone, aggregated-attention coarse transformer, two-stage fine).
+    EfficientLoftr = 1,
+}
+
+/// Kind of one coarse transformer layer.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum LayerKind {
+    /// Each image attends to itself (RoPE applies here).
+    SelfAttention,
+    /// Image 0 attends to image 1, then image 1 to the *updated* image 0.
+    CrossAttention,
+}
+
+/// The MatchGS patch-embedding head (DESIGN.md §3).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct HeadConfig {
+    /// Channels of the transformed map F' (d2 + d3).
+    pub transformed_dim: u32,
+    /// Output channels of the head's 3x3 convolution.
+    pub hidden_dim: u32,
+    /// Dimension of the patch embedding q.
+    pub embed_dim: u32,
+    /// How many of the transformed channels are the "2D" part (informational; 0 when unknown).
+    pub d2: u32,
+}
+
+/// Everything the inference path needs to know about a network besides its tensors.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ModelConfig {
+    pub arch: Arch,
+    /// RepVGG blocks per stage (`backbone.layer0` .. `layer3`). Stage 0 has exactly one block.
+    pub backbone_blocks: [u32; BACKBONE_STAGES],
+    /// Output channels per stage. Stage 1 is the 1/2 map, stage 2 the 1/4 map, stage 3 the 1/8 map.
+    pub backbone_widths: [u32; BACKBONE_STAGES],
+    pub d_model: u32,
+    pub nhead: u32,
+    pub layer_count: u32,
+    /// Bit i set means layer i is a cross layer.
+    pub layer_kinds: u64,
+    /// Query aggregation (depthwise conv kernel and stride).
+    pub agg_size0: u32,
+    /// Key/value aggregation (max-pool kernel and stride).
+    pub agg_size1: u32,
+    /// Hidden width of the transformer MLP (upstream: 2 * d_model).
+    pub mlp_hidden: u32,
+    pub rope: bool,
+    /// RoPE rescaling `[train_h, train_w, test_h, test_w]`.
+    pub npe: [u32; 4],
+    /// Fine window side of image 0 (image 1 uses window + 2).
+    pub fine_window: u32,
+    /// Trailing fine channels used by the stage-2 regression.
+    pub regress_slice_dim: u32,
+    pub regress_temperature: f32,
+    pub dsmax_temperature: f32,
+    /// Default threshold of the "full" mode (dual-softmax confidence).
+    pub threshold: f32,
+    /// Default threshold of the "opt" mode (raw logit).
+    pub opt_threshold: f32,
+    /// Border cells removed before mutual-nearest matching.
+    pub border_rm: u32,
+    pub head: Option<HeadConfig>,
+}
+
+impl ModelConfig {
+    /// The released EfficientLoFTR architecture (`eloftr_outdoor.ckpt`) with its default thresholds.
+    pub const fn released_eloftr() -> ModelConfig {
+        ModelConfig {
+            arch: Arch::EfficientLoftr,
+            backbone_blocks: [1, 2, 4, 14],
+            backbone_widths: [64, 64, 128, 256],
+            d_model: 256,
+            nhead: 8,
+            layer_count: 8,
+            layer_kinds: 0b1010_1010,
+            agg_size0: 4,
+            agg_size1: 4,
+            mlp_hidden: 512,
+            rope: true,
+            npe: [832, 832, 832, 832],
+            fine_window: 8,
+            regress_slice_dim: 8,
+            regress_temperature: 10.0,
+            dsmax_temperature: 0.1,
+            threshold: 0.2,
+            opt_threshold: 25.0,
+            border_rm: 2,
+            head: None,
+        }
+    }
+
+    /// Kind of coarse layer `i` (layers past `layer_count` report self).
+    pub fn layer_kind(&self, i: usize) -> LayerKind {
+        if i < 64 && (self.layer_kinds >> i) & 1 == 1 {
+            LayerKind::CrossAttention
+        } else {
+            LayerKind::SelfAttention
+        }
+    }
+
+    /// Channels of the fine feature map (the 1/2-resolution backbone width).
+    pub fn fine_dim(&self) -> u32 {
+        self.backbone_widths[1]
+    }
+
+    /// Checks the relations the network relies on. Called by the reader; writers call it too.
+    pub fn validate(&self) -> Result<(), Error> {
+        let bad = |reason: &'static str| Err(Error::InvalidConfig { reason });
+        if self.backbone_blocks[0] != 1 {
+            return bad("backbone stage 0 must have exactly one block");
+        }
+        if self.backbone_blocks.iter().any(|&b| b == 0 || b > 256) {
+            return bad("backbone stages need 1..=256 blocks");
+        }
+        if self.backbone_widths.iter().any(|&w| w == 0 || w > 8192) {
+            return bad("backbone widths must be in 1..=8192");
+        }
+        if self.d_model != self.backbone_widths[3] {
+            return bad("coarse.d_model must equal the 1/8 backbone width");
+        }
+        if self.nhead == 0 || self.d_model % self.nhead != 0 {
+            return bad("coarse.nhead must divide coarse.d_model");
+        }
+        if self.layer_count == 0 || self.layer_count as usize > MAX_COARSE_LAYERS {
+            return bad("coarse.layer_count must be in 1..=64");
+        }
+        if self.layer_count < 64 && self.layer_kinds >> self.layer_count != 0 {
+            return bad("coarse.layer_kinds has bits set beyond coarse.layer_count");
+        }
+        if self.agg_size0 == 0 || self.agg_size1 == 0 || self.agg_size0 > 64 || self.agg_size1 > 64 {
+            return bad("aggregation sizes must be in 1..=64");
+        }
+        if self.agg_size0 != self.agg_size1 {
+            return bad("query and key aggregation sizes must be equal");
+        }
+        if self.mlp_hidden == 0 || self.mlp_hidden > 65536 {
+            return bad("coarse.mlp_hidden must be in 1..=65536");
+        }
+        if self.rope && (self.d_model / self.nhead) % 4 != 0 {
+            return bad("RoPE needs a head dimension divisible by 4");
+        }
+        if self.rope && self.d_model % 4 != 0 {
+            return bad("RoPE needs coarse.d_model divisible by 4");
+        }
+        if self.npe.iter().any(|&n| n == 0) {
+            return bad("coarse.npe entries must be positive");
+        }
+        if self.fine_window != 8 {
+            return bad("fine.window must be 8 (the 1/8 coarse grid at full resolution)");
+        }
+        if self.regress_slice_dim == 0 || self.regress_slice_dim >= self.fine_dim() {
+            return bad("fine.regress_slice_dim must be in 1..fine channels");
+        }
+        let positive = |v: f32| v.is_finite() && v > 0.0;
+        if !positive(self.regress_temperature) || !positive(self.dsmax_temperature) {
+            return bad("temperatures must be finite and positive");
+        }
+        if !self.threshold.is_finite() || !self.opt_threshold.is_finite() {
+            return bad("thresholds must be finite");
+        }
+        if self.border_rm > 1024 {
+            return bad("match.border_rm must be at most 1024");
+        }
+        if let Some(h) = self.head {
+            if h.transformed_dim == 0 || h.hidden_dim == 0 || h.embed_dim == 0 {
+                return bad("head dimensions must be positive");
+            }
+            if h.transformed_dim > 65536 || h.hidden_dim > 65536 || h.embed_dim > 65536 {
+                return bad("head dimensions must be at most 65536");
+            }
+            if h.d2 > h.transformed_dim {
+                return bad("head.d2 must not exceed head.transformed_dim");
+            }
+        }
+        Ok(())
+    }
+
+    /// The records of this config in on-disk order (ascending key). Returns how many were written.
+    pub fn to_records(&self, out: &mut [(u32, u32, u64); Key::ALL.len()]) -> usize {
+        let mut n = 0;
+        for key in Key::ALL {
+            let value = match self.value(key) {
+                Some(v) => v,
+                None => continue,
+            };
+            out[n] = (key as u32, key.kind(), value);
+            n += 1;
+        }
+        n
+    }
+
+    fn value(&self, key: Key) -> Option<u64> {
+        let u = |v: u32| Some(v as u64);
+        let f = |v: f32| Some(v.to_bits() as u64);
+        match key {
+            Key::Arch => u(self.arch as u32),
+            Key::BackboneBlocks0 => u(self.backbone_blocks[0]),
+            Key::BackboneBlocks1 => u(self.backbone_blocks[1]),
+            Key::BackboneBlocks2 => u(self.backbone_blocks[2]),
+            Key::BackboneBlocks3 => u(self.backbone_blocks[3]),
+            Key::BackboneWidth0 => u(self.backbone_widths[0]),
+            Key::BackboneWidth1 => u(self.backbone_widths[1]),
+            Key::BackboneWidth2 => u(self.backbone_widths[2]),
+            Key::BackboneWidth3 => u(self.backbone_widths[3]),
+            Key::DModel => u(self.d_model),
+            Key::NHead => u(self.nhead),
+            Key::LayerCount => u(self.layer_count),
+            Key::LayerKinds => Some(self.layer_kinds),
+            Key::AggSize0 => u(self.agg_size0),
+            Key::AggSize1 => u(self.agg_size1),
+            Key::MlpHidden => u(self.mlp_hidden),
+            Key::Rope => u(self.rope as u32),
+            Key::Npe0 => u(self.npe[0]),
+            Key::Npe1 => u(self.npe[1]),
+            Key::Npe2 => u(self.npe[2]),
+            Key::Npe3 => u(self.npe[3]),
+            Key::FineWindow => u(self.fine_window),
+            Key::RegressSliceDim => u(self.regress_slice_dim),
+            Key::RegressTemperature => f(self.regress_temperature),
+            Key::DsmaxTemperature => f(self.dsmax_temperature),
+            Key::Threshold => f(self.threshold),
+            Key::OptThreshold => f(self.opt_threshold),
+            Key::BorderRm => u(self.border_rm),
+            Key::HeadPresent => u(self.head.is_some() as u32),
+            Key::HeadTransformedDim => self.head.map(|h| h.transformed_dim as u64),
+            Key::HeadHiddenDim => self.head.map(|h| h.hidden_dim as u64),
+            Key::HeadEmbedDim => self.head.map(|h| h.embed_dim as u64),
+            Key::HeadD2 => self.head.map(|h| h.d2 as u64),
+        }
+    }
+
+    /// Decodes the config section (`count` records). Never panics.
+    pub(crate) fn parse(section: &[u8]) -> Result<ModelConfig, Error> {
+        let mut values: [Option<u64>; Key::ALL.len()] = [None; Key::ALL.len()];
+        let mut prev: Option<u32> = None;
+        for (index, rec) in section.chunks_exact(RECORD_LEN).enumerate() {
+            let index = index as u32;
+            let key = le_u32(rec, 0);
+            let kind = le_u32(rec, 4);
+            let value = le_u64(rec, 8);
+            if let Some(p) = prev {
+                if key == p {
+                    return Err(Error::ConfigDuplicateKey { key });
+                }
+                if key < p {
+                    return Err(Error::ConfigUnsorted { index });
+                }
+            }
+            prev = Some(key);
+            let Some(k) = Key::from_u32(key) else {
+                if key & REQ != 0 {
+                    return Err(Error::ConfigUnknownRequiredKey { key });
+                }
+                continue;
+            };
+            if kind != k.kind() {
+                return Err(Error::ConfigBadKind { key: k.name(), kind });
+            }
+            if kind != KIND_U64 && value >> 32 != 0 {
+                return Err(Error::ConfigBadValue { key: k.name() });
+            }
+            if kind == KIND_F32 && !f32::from_bits(value as u32).is_finite() {
+                return Err(Error::ConfigBadValue { key: k.name() });
+            }
+            if let Some(slot) = Key::ALL.iter().position(|x| *x == k).and_then(|i| values.get_mut(i)) {
+                *slot = Some(value);
+            }
+        }
+        let get = |k: Key| -> Result<u64, Error> {
+            Key::ALL
+                .iter()
+                .position(|x| *x == k)
+                .and_then(|i| values.get(i).copied().flatten())
+                .ok_or(Error::ConfigMissingKey { key: k.name() })
+        };
+        let get_u32 = |k: Key| get(k).map(|v| v as u32);
+        let get_f32 = |k: Key| get(k).map(|v| f32::from_bits(v as u32));
+        let get_bool = |k: Key| match get(k)? {
+            0 => Ok(false),
+            1 => Ok(true),
+            _ => Err(Error::ConfigBadValue { key: k.name() }),
+        };
+        let arch = match get_u32(Key::Arch)? {
+            1 => Arch::EfficientLoftr,
+            _ => return Err(Error::ConfigBadValue { key: Key::Arch.name() }),
+        };
+        let head = if get_bool(Key::HeadPresent)? {
+            Some(HeadConfig {
+                transformed_dim: get_u32(Key::HeadTransformedDim)?,
+                hidden_dim: get_u32(Key::HeadHiddenDim)?,
+                embed_dim: get_u32(Key::HeadEmbedDim)?,
+                d2: get_u32(Key::HeadD2).unwrap_or(0),
+            })
+        } else {
+            None
+        };
+        let config = ModelConfig {
+            arch,
+            backbone_blocks: [
+                get_u32(Key::BackboneBlocks0)?,
+                get_u32(Key::BackboneBlocks1)?,
+                get_u32(Key::BackboneBlocks2)?,
+                get_u32(Key::BackboneBlocks3)?,
+            ],
+            backbone_widths: [
+                get_u32(Key::BackboneWidth0)?,
+                get_u32(Key::BackboneWidth1)?,
+                get_u32(Key::BackboneWidth2)?,
+                get_u32(Key::BackboneWidth3)?,
+            ],
+            d_model: get_u32(Key::DModel)?,
+            nhead: get_u32(Key::NHead)?,
+            layer_count: get_u32(Key::LayerCount)?,
+            layer_kinds: get(Key::LayerKinds)?,
+            agg_size0: get_u32(Key::AggSize0)?,
+            agg_size1: get_u32(Key::AggSize1)?,
+            mlp_hidden: get_u32(Key::MlpHidden)?,
+            rope: get_bool(Key::Rope)?,
+            npe: [
+                get_u32(Key::Npe0)?,
+                get_u32(Key::Npe1)?,
+                get_u32(Key::Npe2)?,
+                get_u32(Key::Npe3)?,
+            ],
+            fine_window: get_u32(Key::FineWindow)?,
+            regress_slice_dim: get_u32(Key::RegressSliceDim)?,
+            regress_temperature: get_f32(Key::RegressTemperature)?,
+            dsmax_temperature: get_f32(Key::DsmaxTemperature)?,
+            threshold: get_f32(Key::Threshold)?,
+            opt_threshold: get_f32(Key::OptThreshold).unwrap_or(25.0),
+            border_rm: get_u32(Key::BorderRm)?,
+            head,
+        };
+        config.validate()?;
+        Ok(config)
+    }
+}
+
+pub(crate) fn le_u32(b: &[u8], at: usize) -> u32 {
+    let mut a = [0u8; 4];
+    if let Some(s) = b.get(at..at.saturating_add(4)) {
+        a.copy_from_slice(s);
+    }
+    u32::from_le_bytes(a)
+}
+
+pub(crate) fn le_u64(b: &[u8], at: usize) -> u64 {
+    let mut a = [0u8; 8];
+    if let Some(s) = b.get(at..at.saturating_add(8)) {
+        a.copy_from_slice(s);
+    }
+    u64::from_le_bytes(a)
+}

@@ -1,0 +1,80 @@
+//! Reads a safetensors file into an f32 state dict (std).
+
+use std::collections::BTreeMap;
+
+use safetensors::{Dtype as StDtype, SafeTensors};
+
+/// One imported tensor, widened to f32.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ImportedTensor {
+    pub shape: Vec<usize>,
+    pub values: Vec<f32>,
+}
+
+/// Tensor name -> tensor, in name order.
+pub type StateDict = BTreeMap<String, ImportedTensor>;
+
+/// Why a safetensors file could not be imported.
+#[derive(Debug, Clone, PartialEq)]
+pub enum ImportError {
+    /// The bytes are not a valid safetensors file.
+    Format(String),
+    /// A floating-point-model tensor has a dtype we do not convert.
+    UnsupportedDtype { name: String, dtype: String },
+}
+
+impl std::fmt::Display for ImportError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            ImportError::Format(e) => write!(f, "not a valid safetensors file: {e}"),
+            ImportError::UnsupportedDtype { name, dtype } => {
+                write!(f, "tensor {name:?} has dtype {dtype}; only F32, F16, BF16 and F64 are converted")
+            }
+        }
+    }
+}
+
+impl std::error::Error for ImportError {}
+
+/// Parses safetensors bytes. Float tensors are widened to f32 exactly (F16, BF16) or rounded (F64).
+/// Integer tensors named `*num_batches_tracked` are dropped; any other non-float tensor is an error.
+pub fn import(bytes: &[u8]) -> Result<StateDict, ImportError> {
+    let st = SafeTensors::deserialize(bytes).map_err(|e| ImportError::Format(e.to_string()))?;
+    let mut out = StateDict::new();
+    for (name, view) in st.tensors() {
+        let data = view.data();
+        let values: Vec<f32> = match view.dtype() {
+            StDtype::F32 => data.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect(),
+            StDtype::F16 => data
+                .chunks_exact(2)
+                .map(|c| half::f16::from_le_bytes([c[0], c[1]]).to_f32())
+                .collect(),
+            StDtype::BF16 => data
+                .chunks_exact(2)
+                .map(|c| half::bf16::from_le_bytes([c[0], c[1]]).to_f32())
+                .collect(),
+            StDtype::F64 => data
+                .chunks_exact(8)
+                .map(|c| f64::from_le_bytes(c.try_into().unwrap_or([0; 8])) as f32)
+                .collect(),
+            _ if name.ends_with("num_batches_tracked") => continue,
+            other => return Err(ImportError::UnsupportedDtype { name, dtype: format!("{other:?}") }),
+        };
+        out.insert(name, ImportedTensor { shape: view.shape().to_vec(), values });
+    }
+    Ok(out)
+}
+
+/// Serialises an f32 state dict as safetensors (used by tests and tools).
+pub fn export(dict: &StateDict) -> Vec<u8> {
+    let views: Vec<(String, safetensors::tensor::TensorView<'_>)> = dict
+        .iter()
+        .map(|(k, t)| {
+            let bytes: &[u8] = bytemuck::cast_slice(&t.values);
+            let view = safetensors::tensor::TensorView::new(StDtype::F32, t.shape.clone(), bytes)
+                .expect("shape and data of an ImportedTensor agree");
+            (k.clone(), view)
+        })
+        .collect();
+    safetensors::serialize(views, &None).expect("serialising valid views cannot fail")
+}
