@@ -1,0 +1,260 @@
+//! EfficientLoFTR conversion: architecture inference, fusion semantics, key diagnostics.
+
+use matchgs_weights::convert::{convert_eloftr, fuse_repvgg_block, to_mgw, ConvertError, ConvertOptions, Form, TargetDtype};
+use matchgs_weights::safetensors_import::{export, import, ImportedTensor, StateDict};
+use matchgs_weights::{AlignedVec, LayerKind, WeightsFile};
+
+struct Rng(u64);
+impl Rng {
+    fn next(&mut self) -> f32 {
+        self.0 = self.0.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        ((self.0 >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
+    }
+    fn vec(&mut self, n: usize, scale: f32, offset: f32) -> Vec<f32> {
+        (0..n).map(|_| offset + scale * self.next()).collect()
+    }
+}
+
+fn put(d: &mut StateDict, k: &str, shape: &[usize], rng: &mut Rng, scale: f32, offset: f32) {
+    let n = shape.iter().product();
+    d.insert(k.to_string(), ImportedTensor { shape: shape.to_vec(), values: rng.vec(n, scale, offset) });
+}
+
+fn bn(d: &mut StateDict, p: &str, c: usize, rng: &mut Rng) {
+    put(d, &format!("{p}.weight"), &[c], rng, 0.3, 1.0);
+    put(d, &format!("{p}.bias"), &[c], rng, 0.2, 0.0);
+    put(d, &format!("{p}.running_mean"), &[c], rng, 0.5, 0.0);
+    put(d, &format!("{p}.running_var"), &[c], rng, 0.4, 0.6);
+}
+
+/// A training-form state dict of a small architecture: blocks [1, 1, 2, 2], widths [16, 16, 24, 32].
+fn small_training_dict(prefix: &str) -> StateDict {
+    let mut rng = Rng(42);
+    let mut d = StateDict::new();
+    let widths = [16usize, 16, 24, 32];
+    let blocks = [1usize, 1, 2, 2];
+    let mut cin = 1;
+    for s in 0..4 {
+        for b in 0..blocks[s] {
+            let p = if s == 0 { format!("{prefix}backbone.layer0") } else { format!("{prefix}backbone.layer{s}.{b}") };
+            let ci = if b == 0 { cin } else { widths[s] };
+            let stride = if b == 0 && s != 1 { 2 } else { 1 };
+            put(&mut d, &format!("{p}.rbr_dense.conv.weight"), &[widths[s], ci, 3, 3], &mut rng, 0.3, 0.0);
+            bn(&mut d, &format!("{p}.rbr_dense.bn"), widths[s], &mut rng);
+            put(&mut d, &format!("{p}.rbr_1x1.conv.weight"), &[widths[s], ci, 1, 1], &mut rng, 0.3, 0.0);
+            bn(&mut d, &format!("{p}.rbr_1x1.bn"), widths[s], &mut rng);
+            if ci == widths[s] && stride == 1 {
+                bn(&mut d, &format!("{p}.rbr_identity"), widths[s], &mut rng);
+            }
+            d.insert(
+                format!("{p}.rbr_dense.bn.num_batches_tracked"),
+                ImportedTensor { shape: vec![], values: vec![3.0] },
+            );
+        }
+        cin = widths[s];
+    }
+    let dm = 32;
+    for i in 0..2 {
+        let p = format!("{prefix}loftr_coarse.layers.{i}");
+        put(&mut d, &format!("{p}.aggregate.weight"), &[dm, 1, 4, 4], &mut rng, 0.3, 0.0);
+        for m in ["q_proj", "k_proj", "v_proj", "merge"] {
+            put(&mut d, &format!("{p}.{m}.weight"), &[dm, dm], &mut rng, 0.2, 0.0);
+        }
+        put(&mut d, &format!("{p}.mlp.0.weight"), &[64, 64], &mut rng, 0.2, 0.0);
+        put(&mut d, &format!("{p}.mlp.2.weight"), &[dm, 64], &mut rng, 0.2, 0.0);
+        for n in ["norm1", "norm2"] {
+            put(&mut d, &format!("{p}.{n}.weight"), &[dm], &mut rng, 0.1, 1.0);
+            put(&mut d, &format!("{p}.{n}.bias"), &[dm], &mut rng, 0.1, 0.0);
+        }
+    }
+    let f = format!("{prefix}fine_preprocess");
+    put(&mut d, &format!("{f}.layer3_outconv.weight"), &[32, 32, 1, 1], &mut rng, 0.2, 0.0);
+    put(&mut d, &format!("{f}.layer2_outconv.weight"), &[32, 24, 1, 1], &mut rng, 0.2, 0.0);
+    put(&mut d, &format!("{f}.layer2_outconv2.0.weight"), &[32, 32, 3, 3], &mut rng, 0.2, 0.0);
+    bn(&mut d, &format!("{f}.layer2_outconv2.1"), 32, &mut rng);
+    put(&mut d, &format!("{f}.layer2_outconv2.3.weight"), &[24, 32, 3, 3], &mut rng, 0.2, 0.0);
+    put(&mut d, &format!("{f}.layer1_outconv.weight"), &[24, 16, 1, 1], &mut rng, 0.2, 0.0);
+    put(&mut d, &format!("{f}.layer1_outconv2.0.weight"), &[24, 24, 3, 3], &mut rng, 0.2, 0.0);
+    bn(&mut d, &format!("{f}.layer1_outconv2.1"), 24, &mut rng);
+    put(&mut d, &format!("{f}.layer1_outconv2.3.weight"), &[16, 24, 3, 3], &mut rng, 0.2, 0.0);
+    d
+}
+
+fn opts() -> ConvertOptions {
+    ConvertOptions { nhead: Some(4), ..ConvertOptions::default() }
+}
+
+#[test]
+fn infers_the_architecture_from_shapes() {
+    let conv = convert_eloftr(&small_training_dict("matcher."), &opts()).unwrap();
+    let c = conv.config;
+    assert_eq!(conv.form, Form::Training);
+    assert_eq!(c.backbone_blocks, [1, 1, 2, 2]);
+    assert_eq!(c.backbone_widths, [16, 16, 24, 32]);
+    assert_eq!((c.d_model, c.nhead, c.layer_count, c.mlp_hidden, c.agg_size0, c.agg_size1), (32, 4, 2, 64, 4, 4));
+    assert_eq!(c.layer_kind(0), LayerKind::SelfAttention);
+    assert_eq!(c.layer_kind(1), LayerKind::CrossAttention);
+    assert_eq!(conv.dropped.len(), 6);
+    // Deploy form: 6 blocks x (weight, bias) + 2 layers x 11 + 15 fine tensors (2 unfused BNs).
+    assert_eq!(conv.tensors.len(), 12 + 22 + 15);
+    assert!(conv.tensors.keys().all(|k| !k.contains("rbr_dense") && !k.starts_with("matcher.")));
+    // Default head count is d_model / 32.
+    let conv = convert_eloftr(&small_training_dict(""), &ConvertOptions::default()).unwrap();
+    assert_eq!(conv.config.nhead, 1);
+}
+
+/// Reference: the three training-form branches evaluated as convolutions with eval BatchNorm.
+fn branch_sum(d: &StateDict, p: &str, x: &[f32], cin: usize, h: usize, w: usize) -> Vec<f32> {
+    let k3 = &d[&format!("{p}.rbr_dense.conv.weight")];
+    let cout = k3.shape[0];
+    let bn = |name: &str, c: usize, v: f64| -> f64 {
+        let g = |s: &str| d[&format!("{p}.{name}.{s}")].values[c] as f64;
+        (v - g("running_mean")) / (g("running_var") + 1e-5).sqrt() * g("weight") + g("bias")
+    };
+    let k1 = &d[&format!("{p}.rbr_1x1.conv.weight")].values;
+    let identity = d.contains_key(&format!("{p}.rbr_identity.weight"));
+    let mut out = vec![0f32; cout * h * w];
+    for o in 0..cout {
+        for y in 0..h {
+            for xx in 0..w {
+                let (mut s3, mut s1) = (0f64, 0f64);
+                for i in 0..cin {
+                    for ky in 0..3 {
+                        for kx in 0..3 {
+                            let (yy, xs) = (y as isize + ky as isize - 1, xx as isize + kx as isize - 1);
+                            if yy >= 0 && xs >= 0 && (yy as usize) < h && (xs as usize) < w {
+                                let v = x[(i * h + yy as usize) * w + xs as usize] as f64;
+                                s3 += v * k3.values[((o * cin + i) * 3 + ky) * 3 + kx] as f64;
+                            }
+                        }
+                    }
+                    s1 += x[(i * h + y) * w + xx] as f64 * k1[o * cin + i] as f64;
+                }
+                let mut v = bn("rbr_dense.bn", o, s3) + bn("rbr_1x1.bn", o, s1);
+                if identity {
+                    v += bn("rbr_identity", o, x[(o * h + y) * w + xx] as f64);
+                }
+                out[(o * h + y) * w + xx] = v as f32;
+            }
+        }
+    }
+    out
+}
+
+#[test]
+fn fused_blocks_compute_the_same_function_as_their_branches() {
+    let d = small_training_dict("");
+    let (h, w) = (5usize, 6usize);
+    let p = "backbone.layer3.1"; // 32 -> 32 with identity
+    let (fw, fb) = fuse_repvgg_block(&d, p);
+    let mut rng = Rng(3);
+    for (p, cin) in [(p, 32usize), ("backbone.layer2.0", 16), ("backbone.layer2.1", 24)] {
+        let cout = d[&format!("{p}.rbr_dense.conv.weight")].shape[0];
+        let (fw2, fb2) = if p == "backbone.layer3.1" { (fw.clone(), fb.clone()) } else { fuse_repvgg_block(&d, p) };
+        let x = rng.vec(cin * h * w, 1.0, 0.0);
+        let want = branch_sum(&d, p, &x, cin, h, w);
+        let mut worst = 0f32;
+        for o in 0..cout {
+            for y in 0..h {
+                for xx in 0..w {
+                    let mut s = fb2[o] as f64;
+                    for i in 0..cin {
+                        for ky in 0..3 {
+                            for kx in 0..3 {
+                                let (yy, xs) = (y as isize + ky - 1, xx as isize + kx - 1);
+                                if yy >= 0 && xs >= 0 && (yy as usize) < h && (xs as usize) < w {
+                                    s += x[(i * h + yy as usize) * w + xs as usize] as f64
+                                        * fw2[((o * cin + i) * 3 + ky as usize) * 3 + kx as usize] as f64;
+                                }
+                            }
+                        }
+                    }
+                    worst = worst.max((s as f32 - want[(o * h + y) * w + xx]).abs());
+                }
+            }
+        }
+        assert!(worst < 1e-4, "{p}: fused differs from branches by {worst}");
+    }
+}
+
+#[test]
+fn deploy_form_passes_through_and_matches_the_fused_training_form() {
+    let train = convert_eloftr(&small_training_dict(""), &opts()).unwrap();
+    // Build a deploy-form dict from the converted tensors plus the unfused fine BNs.
+    let deploy: StateDict = train.tensors.clone();
+    let again = convert_eloftr(&deploy, &opts()).unwrap();
+    assert_eq!(again.form, Form::Deploy);
+    assert_eq!(again.config, train.config);
+    assert_eq!(again.tensors, train.tensors);
+}
+
+#[test]
+fn names_every_missing_unexpected_and_misshaped_key() {
+    let mut d = small_training_dict("");
+    d.remove("loftr_coarse.layers.1.merge.weight");
+    d.remove("backbone.layer2.1.rbr_identity.running_var");
+    d.insert("extra.thing".into(), ImportedTensor { shape: vec![1], values: vec![0.0] });
+    d.get_mut("fine_preprocess.layer1_outconv.weight").unwrap().shape = vec![24, 16, 3, 1];
+    let e = convert_eloftr(&d, &opts()).unwrap_err();
+    let ConvertError::Keys { missing, unexpected, wrong_shape } = &e else { panic!("{e}") };
+    assert_eq!(missing, &["backbone.layer2.1.rbr_identity.running_var", "loftr_coarse.layers.1.merge.weight"]);
+    assert_eq!(unexpected, &["extra.thing"]);
+    assert_eq!(wrong_shape.len(), 1);
+    let msg = e.to_string();
+    assert!(!msg.contains('\n'));
+    for k in ["extra.thing", "loftr_coarse.layers.1.merge.weight", "fine_preprocess.layer1_outconv.weight is [24, 16, 3, 1]"] {
+        assert!(msg.contains(k), "{msg}");
+    }
+}
+
+#[test]
+fn a_foreign_state_dict_lists_the_released_keys_as_missing() {
+    let mut d = StateDict::new();
+    d.insert("conv1.weight".into(), ImportedTensor { shape: vec![4, 3, 3, 3], values: vec![0.0; 108] });
+    let ConvertError::Keys { missing, unexpected, .. } = convert_eloftr(&d, &ConvertOptions::default()).unwrap_err() else {
+        panic!()
+    };
+    assert_eq!(unexpected, vec!["conv1.weight".to_string()]);
+    // The released architecture: 447 training-form keys minus 62 num_batches_tracked.
+    assert_eq!(missing.len(), 447 - 62);
+}
+
+#[test]
+fn rejects_inconsistent_options_and_non_finite_values() {
+    let d = small_training_dict("");
+    let o = ConvertOptions { layer_kinds: Some(vec![LayerKind::SelfAttention]), ..opts() };
+    assert!(matches!(convert_eloftr(&d, &o), Err(ConvertError::Invalid(_))));
+    let o = ConvertOptions { nhead: Some(3), ..opts() };
+    assert!(matches!(convert_eloftr(&d, &o), Err(ConvertError::Invalid(_))));
+    let mut d = d;
+    d.get_mut("loftr_coarse.layers.0.q_proj.weight").unwrap().values[5] = f32::NAN;
+    assert_eq!(
+        convert_eloftr(&d, &opts()).unwrap_err(),
+        ConvertError::NonFinite("loftr_coarse.layers.0.q_proj.weight".into())
+    );
+}
+
+#[test]
+fn writes_every_dtype_and_reads_back() {
+    let conv = convert_eloftr(&small_training_dict(""), &opts()).unwrap();
+    for dtype in [TargetDtype::F32, TargetDtype::F16, TargetDtype::Int8] {
+        let bytes = AlignedVec::from_bytes(&to_mgw(&conv, dtype).unwrap());
+        let f = WeightsFile::parse(&bytes).unwrap();
+        f.verify_checksums().unwrap();
+        assert_eq!(*f.config(), conv.config);
+        assert_eq!(f.tensor_count(), conv.tensors.len());
+        let bias = f.tensor("backbone.layer0.rbr_reparam.bias").unwrap();
+        assert_eq!(bias.f32().unwrap(), &conv.tensors["backbone.layer0.rbr_reparam.bias"].values[..]);
+        let w = f.tensor("loftr_coarse.layers.0.mlp.0.weight").unwrap();
+        assert_eq!(w.data.dtype().name(), match dtype { TargetDtype::F32 => "f32", TargetDtype::F16 => "f16", TargetDtype::Int8 => "int8" });
+    }
+}
+
+#[test]
+fn safetensors_round_trip() {
+    let d = small_training_dict("matcher.");
+    let bytes = export(&d);
+    assert_eq!(import(&bytes).unwrap(), d);
+    assert!(import(&bytes[..bytes.len() / 2]).is_err());
+    assert!(import(b"garbage").is_err());
+}
