@@ -232,10 +232,12 @@ impl<'a> WeightsFile<'a> {
     /// config) without allocating. Tensor data checksums are checked by [`Self::verify_checksums`].
     pub fn parse(bytes: &'a [u8]) -> Result<WeightsFile<'a>, Error> {
         let len = bytes.len() as u64;
-        let head = bytes.get(..HEADER_LEN).ok_or(Error::Truncated { needed: HEADER_LEN as u64, len })?;
-        if head.get(..8) != Some(&MAGIC[..]) {
+        // Foreign bytes say so even when they are short; a cut-off real file says truncated.
+        let prefix = bytes.len().min(MAGIC.len());
+        if bytes.get(..prefix) != MAGIC.get(..prefix) {
             return Err(Error::BadMagic);
         }
+        let head = bytes.get(..HEADER_LEN).ok_or(Error::Truncated { needed: HEADER_LEN as u64, len })?;
         let header = Header {
             major: le_u16(head, H_MAJOR),
             minor: le_u16(head, H_MINOR),

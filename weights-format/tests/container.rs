@@ -160,10 +160,7 @@ fn rejects_truncated_files() {
     let (bytes, _) = build("f32");
     for cut in [0, 7, 63, 64, 200, bytes.len() / 2, bytes.len() - 1] {
         let e = parse(&bytes[..cut]).unwrap_err();
-        assert!(matches!(e, Error::Truncated { .. } | Error::BadMagic), "cut {cut}: {e:?}");
-        if cut >= 8 {
-            assert!(matches!(e, Error::Truncated { .. }), "cut {cut}: {e:?}");
-        }
+        assert!(matches!(e, Error::Truncated { .. }), "cut {cut}: {e:?}");
     }
 }
 

@@ -258,3 +258,33 @@ fn safetensors_round_trip() {
     assert!(import(&bytes[..bytes.len() / 2]).is_err());
     assert!(import(b"garbage").is_err());
 }
+
+#[test]
+fn random_models_of_any_architecture_convert_back_to_their_config() {
+    use matchgs_weights::convert::random::{options_for, training_form};
+    use matchgs_weights::{HeadConfig, ModelConfig};
+    let released = ModelConfig::released_eloftr();
+    let d = training_form(&released, 1, "matcher.");
+    assert_eq!(d.len(), 447 - 62, "the released training form without num_batches_tracked");
+    let conv = convert_eloftr(&d, &options_for(&released)).unwrap();
+    assert_eq!(conv.config, released);
+    // Upstream deploy form has 147 keys, two of them the fine BNs' num_batches_tracked.
+    assert_eq!(conv.tensors.len(), 145);
+    let params: usize = conv.tensors.values().map(|t| t.values.len()).sum();
+    // Deploy backbone 8,557,312 (21 fused 3x3 blocks) + coarse 5,283,840 + fine 1,213,184
+    // learnable, plus 768 fine BN running statistics. (research/eloftr-reference.md §3 says
+    // 8,557,120 for the backbone, 192 short: layer0 alone is 64*9 + 64 = 640.)
+    assert_eq!(params, 8_557_312 + 5_283_840 + 1_213_184 + 768);
+
+    let mut small = released;
+    small.backbone_blocks = [1, 2, 1, 3];
+    small.backbone_widths = [16, 16, 32, 64];
+    small.d_model = 64;
+    small.nhead = 2;
+    small.mlp_hidden = 128;
+    small.layer_count = 3;
+    small.layer_kinds = 0b010;
+    small.head = Some(HeadConfig { transformed_dim: 24, hidden_dim: 16, embed_dim: 8, d2: 16 });
+    let conv = convert_eloftr(&training_form(&small, 2, ""), &options_for(&small)).unwrap();
+    assert_eq!(conv.config, small);
+}

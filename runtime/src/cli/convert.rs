@@ -1,9 +1,130 @@
-//! `matchgs convert`.
-use super::{CliError, CliResult};
+//! `matchgs convert IN.safetensors OUT.mgw`: upstream EfficientLoFTR state dict -> `.mgw`.
+
+use std::path::PathBuf;
+
+use matchgs_weights::convert::{convert_eloftr, to_mgw, ConvertOptions, Form, TargetDtype};
+use matchgs_weights::safetensors_import::import;
+use matchgs_weights::LayerKind;
+
+use super::CliResult;
+use crate::cli_err;
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum DtypeArg {
+    F32,
+    F16,
+    Int8,
+}
 
 #[derive(clap::Args)]
-pub struct ConvertArgs {}
+pub struct ConvertArgs {
+    /// Input state dict (safetensors; see python/export_state_dict.py for .ckpt/.pth files).
+    pub input: PathBuf,
+    /// Output weights file.
+    pub output: PathBuf,
+    /// Precision of weight matrices; vectors (biases, norms) stay f32.
+    #[arg(long, value_enum, default_value = "f32")]
+    pub dtype: DtypeArg,
+    /// Attention heads (not visible in shapes). Default: d_model / 32, as upstream.
+    #[arg(long)]
+    pub nhead: Option<u32>,
+    /// Coarse layer order, e.g. "self,cross,self,cross". Default: alternating, starting with self.
+    #[arg(long, value_delimiter = ',')]
+    pub layers: Option<Vec<String>>,
+    /// Key/value max-pool size. Default: the query aggregation size.
+    #[arg(long)]
+    pub agg_size1: Option<u32>,
+    /// RoPE rescaling "train_h,train_w,test_h,test_w" (upstream: 832,832,832,832).
+    #[arg(long, value_delimiter = ',', num_args = 4)]
+    pub npe: Option<Vec<u32>>,
+    /// Default coarse threshold of the "full" mode.
+    #[arg(long, default_value_t = 0.2)]
+    pub threshold: f32,
+    /// Default coarse threshold of the "opt" mode (raw logit).
+    #[arg(long, default_value_t = 25.0)]
+    pub opt_threshold: f32,
+    /// Border cells removed before mutual-nearest matching.
+    #[arg(long, default_value_t = 2)]
+    pub border: u32,
+    /// The "2D" share of the patch head's transformed channels (informational).
+    #[arg(long)]
+    pub head_d2: Option<u32>,
+}
 
-pub fn run(_args: ConvertArgs) -> CliResult {
-    Err(CliError::new("convert: being written"))
+pub fn run(args: ConvertArgs) -> CliResult {
+    let bytes = std::fs::read(&args.input).map_err(|e| cli_err!("cannot read {}: {e}", args.input.display()))?;
+    let dict = import(&bytes).map_err(|e| cli_err!("{}: {e}", args.input.display()))?;
+    let layer_kinds = match &args.layers {
+        None => None,
+        Some(names) => Some(
+            names
+                .iter()
+                .map(|n| match n.trim() {
+                    "self" => Ok(LayerKind::SelfAttention),
+                    "cross" => Ok(LayerKind::CrossAttention),
+                    other => Err(cli_err!("--layers: {other:?} is neither \"self\" nor \"cross\"")),
+                })
+                .collect::<Result<Vec<_>, _>>()?,
+        ),
+    };
+    let mut opts = ConvertOptions {
+        nhead: args.nhead,
+        layer_kinds,
+        agg_size1: args.agg_size1,
+        threshold: args.threshold,
+        opt_threshold: args.opt_threshold,
+        border_rm: args.border,
+        head_d2: args.head_d2,
+        ..ConvertOptions::default()
+    };
+    if let Some(npe) = &args.npe {
+        opts.npe = [npe[0], npe[1], npe[2], npe[3]];
+    }
+    let conv = convert_eloftr(&dict, &opts).map_err(|e| cli_err!("{}: {e}", args.input.display()))?;
+    let dtype = match args.dtype {
+        DtypeArg::F32 => TargetDtype::F32,
+        DtypeArg::F16 => TargetDtype::F16,
+        DtypeArg::Int8 => TargetDtype::Int8,
+    };
+    let out = to_mgw(&conv, dtype).map_err(|e| cli_err!("{e}"))?;
+    write_atomically(&args.output, &out)?;
+    let c = &conv.config;
+    let form = match conv.form {
+        Form::Training => "training form (RepVGG branches fused)",
+        Form::Deploy => "deploy form",
+        Form::Mixed => "mixed training/deploy form",
+    };
+    println!(
+        "converted {} ({form}, {} keys, {} num_batches_tracked dropped) -> {} ({} tensors, {} bytes, {:?})",
+        args.input.display(),
+        dict.len(),
+        conv.dropped.len(),
+        args.output.display(),
+        conv.tensors.len(),
+        out.len(),
+        args.dtype
+    );
+    println!(
+        "architecture: blocks {:?}, widths {:?}, d_model {}, {} heads, {} layers, agg {}/{}, mlp {}{}",
+        c.backbone_blocks,
+        c.backbone_widths,
+        c.d_model,
+        c.nhead,
+        c.layer_count,
+        c.agg_size0,
+        c.agg_size1,
+        c.mlp_hidden,
+        match c.head {
+            Some(h) => format!(", patch head {}->{}->{}", h.transformed_dim, h.hidden_dim, h.embed_dim),
+            None => String::new(),
+        }
+    );
+    Ok(())
+}
+
+/// Writes to a temporary sibling, then renames, so a failed run never leaves a partial file.
+pub fn write_atomically(path: &std::path::Path, bytes: &[u8]) -> CliResult {
+    let tmp = path.with_extension("tmp-partial");
+    std::fs::write(&tmp, bytes).map_err(|e| cli_err!("cannot write {}: {e}", tmp.display()))?;
+    std::fs::rename(&tmp, path).map_err(|e| cli_err!("cannot rename to {}: {e}", path.display()))
 }

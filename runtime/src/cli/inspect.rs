@@ -1,9 +1,99 @@
-//! `matchgs inspect`.
-use super::{CliError, CliResult};
+//! `matchgs inspect FILE`: header, config and tensor table of a `.mgw` file.
+
+use std::path::PathBuf;
+
+use matchgs_weights::config::Key;
+use matchgs_weights::{AlignedVec, LayerKind, WeightsFile};
+
+use super::CliResult;
+use crate::cli_err;
 
 #[derive(clap::Args)]
-pub struct InspectArgs {}
+pub struct InspectArgs {
+    /// The .mgw file.
+    pub file: PathBuf,
+    /// Skip the per-tensor CRC32C verification.
+    #[arg(long)]
+    pub no_verify: bool,
+}
 
-pub fn run(_args: InspectArgs) -> CliResult {
-    Err(CliError::new("inspect: being written"))
+pub fn run(args: InspectArgs) -> CliResult {
+    let buf = AlignedVec::read_file(&args.file).map_err(|e| cli_err!("cannot read {}: {e}", args.file.display()))?;
+    let file = WeightsFile::parse(&buf).map_err(|e| cli_err!("{}: {e}", args.file.display()))?;
+    let h = file.header();
+    println!("file            {}", args.file.display());
+    println!("format          {}.{}", h.major, h.minor);
+    println!("length          {} bytes", h.file_len);
+    println!("flags           required {:#x}, optional {:#x}", h.flags_required, h.flags_optional);
+    println!("tensors         {}", h.tensor_count);
+    println!("data offset     {}", h.data_offset);
+    println!("metadata crc32c {:#010x} (verified)", h.meta_crc);
+    let c = file.config();
+    println!("\nconfig");
+    let layers: Vec<&str> = (0..c.layer_count as usize)
+        .map(|i| match c.layer_kind(i) {
+            LayerKind::SelfAttention => "self",
+            LayerKind::CrossAttention => "cross",
+        })
+        .collect();
+    let rows: Vec<(&str, String)> = vec![
+        (Key::Arch.name(), format!("{:?}", c.arch)),
+        ("backbone.blocks", format!("{:?}", c.backbone_blocks)),
+        ("backbone.width", format!("{:?}", c.backbone_widths)),
+        (Key::DModel.name(), c.d_model.to_string()),
+        (Key::NHead.name(), c.nhead.to_string()),
+        ("coarse.layers", layers.join(",")),
+        (Key::AggSize0.name(), c.agg_size0.to_string()),
+        (Key::AggSize1.name(), c.agg_size1.to_string()),
+        (Key::MlpHidden.name(), c.mlp_hidden.to_string()),
+        (Key::Rope.name(), c.rope.to_string()),
+        ("coarse.npe", format!("{:?}", c.npe)),
+        (Key::FineWindow.name(), c.fine_window.to_string()),
+        (Key::RegressSliceDim.name(), c.regress_slice_dim.to_string()),
+        (Key::RegressTemperature.name(), c.regress_temperature.to_string()),
+        (Key::DsmaxTemperature.name(), c.dsmax_temperature.to_string()),
+        (Key::Threshold.name(), c.threshold.to_string()),
+        (Key::OptThreshold.name(), c.opt_threshold.to_string()),
+        (Key::BorderRm.name(), c.border_rm.to_string()),
+        (
+            "head",
+            match c.head {
+                Some(h) => format!(
+                    "transformed {} (d2 {}), hidden {}, embed {}",
+                    h.transformed_dim, h.d2, h.hidden_dim, h.embed_dim
+                ),
+                None => "none".into(),
+            },
+        ),
+    ];
+    for (k, v) in rows {
+        println!("  {k:<26} {v}");
+    }
+    println!("\n{:<52} {:<5} {:<18} {:>10}  crc32c", "tensor", "dtype", "shape", "bytes");
+    let mut bad = 0usize;
+    let mut total = 0usize;
+    for t in file.tensors() {
+        let t = t.map_err(|e| cli_err!("{}: {e}", args.file.display()))?;
+        let status = if args.no_verify {
+            "not checked"
+        } else if t.verify().is_ok() {
+            "ok"
+        } else {
+            bad += 1;
+            "MISMATCH"
+        };
+        total += t.byte_len();
+        println!(
+            "{:<52} {:<5} {:<18} {:>10}  {status}",
+            t.name,
+            t.data.dtype().name(),
+            format!("{:?}", t.shape.dims()),
+            t.byte_len()
+        );
+    }
+    println!("{} tensors, {total} bytes of data", file.tensor_count());
+    if bad > 0 {
+        return Err(cli_err!("{}: {bad} tensor(s) fail their CRC32C check", args.file.display()));
+    }
+    Ok(())
 }
