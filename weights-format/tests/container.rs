@@ -439,3 +439,28 @@ fn mutated_files_never_panic() {
     }
     assert!(rejected > 1000, "mutations should mostly be caught, got {rejected}");
 }
+
+/// The fuzz seed corpus is a set of valid files of every dtype; this keeps it parseable as the
+/// format evolves. `MATCHGS_WRITE_SEEDS=1 cargo test -p matchgs-weights fuzz_seeds` rewrites it.
+#[test]
+fn fuzz_seeds_parse() {
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../fuzz/corpus/weights_reader");
+    if std::env::var_os("MATCHGS_WRITE_SEEDS").is_some() {
+        std::fs::create_dir_all(&dir).unwrap();
+        for dtype in ["f32", "f16", "int8"] {
+            std::fs::write(dir.join(format!("seed-{dtype}.mgw")), build(dtype).0).unwrap();
+        }
+        let empty = Writer::new(ModelConfig::released_eloftr()).unwrap().to_bytes();
+        std::fs::write(dir.join("seed-empty.mgw"), empty).unwrap();
+    }
+    let mut n = 0;
+    for entry in std::fs::read_dir(&dir).unwrap() {
+        let path = entry.unwrap().path();
+        if path.file_name().unwrap().to_string_lossy().starts_with("seed-") {
+            let b = std::fs::read(&path).unwrap();
+            parse(&b).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+            n += 1;
+        }
+    }
+    assert!(n >= 4, "seed corpus missing in {}", dir.display());
+}
