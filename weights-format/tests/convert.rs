@@ -288,3 +288,57 @@ fn random_models_of_any_architecture_convert_back_to_their_config() {
     let conv = convert_eloftr(&training_form(&small, 2, ""), &options_for(&small)).unwrap();
     assert_eq!(conv.config, small);
 }
+
+/// Compares our fusion with upstream `reparameter()` outputs written by
+/// `python/make_fusion_fixtures.py`: `<dir>/<variant>_train.safetensors` (training form) and
+/// `<dir>/<variant>_deploy_ref.safetensors` (the fused `rbr_reparam` tensors). Returns the worst
+/// relative error, max |ours - ref| / max |ref| per tensor.
+fn fusion_error(dir: &std::path::Path, variant: &str) -> f64 {
+    let read = |suffix: &str| {
+        let p = dir.join(format!("{variant}_{suffix}.safetensors"));
+        import(&std::fs::read(&p).unwrap_or_else(|e| panic!("{}: {e}", p.display()))).unwrap()
+    };
+    let (train, reference) = (read("train"), read("deploy_ref"));
+    // The fixtures hold the backbone only: fuse each block the reference has.
+    let train: StateDict =
+        train.into_iter().map(|(k, v)| (k.strip_prefix("matcher.").unwrap_or(&k).to_string(), v)).collect();
+    let mut worst = 0f64;
+    let mut compared = 0;
+    for (k, r) in &reference {
+        let k = k.strip_prefix("matcher.").unwrap_or(k);
+        let (prefix, which) = k.rsplit_once(".rbr_reparam.").unwrap_or_else(|| panic!("unexpected reference key {k}"));
+        let (w, b) = fuse_repvgg_block(&train, prefix);
+        let ours = if which == "weight" { w } else { b };
+        assert_eq!(ours.len(), r.values.len(), "{k}");
+        let max_ref = r.values.iter().fold(0f64, |m, v| m.max(v.abs() as f64));
+        let max_err = ours.iter().zip(&r.values).fold(0f64, |m, (a, b)| m.max((*a as f64 - *b as f64).abs()));
+        worst = worst.max(max_err / max_ref.max(1e-30));
+        compared += 1;
+    }
+    let blocks = train.keys().filter(|k| k.ends_with("rbr_dense.conv.weight")).count();
+    assert!(blocks > 0);
+    assert_eq!(compared, 2 * blocks, "every fused block weight and bias compared");
+    worst
+}
+
+#[test]
+fn fusion_matches_upstream_reparameter_on_the_committed_fixture() {
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../fixtures/fusion");
+    for variant in ["small_a", "small_b"] {
+        let worst = fusion_error(&dir, variant);
+        println!("{variant}: worst relative fusion error {worst:e}");
+        assert!(worst <= 1e-6, "{variant}: relative fusion error {worst:e}");
+    }
+}
+
+/// Full-size check, outside CI: `python python/make_fusion_fixtures.py --variant released --out
+/// /tmp/fusion_full`, then `MATCHGS_FUSION_DIR=/tmp/fusion_full cargo test -p matchgs-weights
+/// --test convert full_size -- --ignored --nocapture`.
+#[test]
+#[ignore]
+fn full_size_fusion_matches_upstream_reparameter() {
+    let dir = std::env::var("MATCHGS_FUSION_DIR").unwrap_or_else(|_| "/tmp/fusion_full".into());
+    let worst = fusion_error(std::path::Path::new(&dir), "released");
+    println!("released architecture: worst relative fusion error {worst:e}");
+    assert!(worst <= 1e-6, "relative fusion error {worst:e}");
+}

@@ -18,6 +18,24 @@ pub struct InspectArgs {
 }
 
 pub fn run(args: InspectArgs) -> CliResult {
+    let mut out = String::new();
+    let result = report(&args, &mut out);
+    print_ignoring_closed_pipe(&out);
+    result
+}
+
+/// Prints `text`; a reader that closed the pipe early (`| head`) is not an error.
+pub fn print_ignoring_closed_pipe(text: &str) {
+    use std::io::Write;
+    let _ = std::io::stdout().lock().write_all(text.as_bytes());
+}
+
+fn report(args: &InspectArgs, out: &mut String) -> CliResult {
+    use std::fmt::Write as _;
+    // The report goes into `out` (writing to a String cannot fail).
+    macro_rules! println {
+        ($($t:tt)*) => { let _ = writeln!(out, $($t)*); };
+    }
     let buf = AlignedVec::read_file(&args.file).map_err(|e| cli_err!("cannot read {}: {e}", args.file.display()))?;
     let file = WeightsFile::parse(&buf).map_err(|e| cli_err!("{}: {e}", args.file.display()))?;
     let h = file.header();
