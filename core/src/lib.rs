@@ -1,2 +1,42 @@
-//! `matchgs-core`: frozen coarse-to-fine matching without heap.
+//! `matchgs-core`: EfficientLoFTR coarse-to-fine matching, with the optional MatchGS
+//! patch-embedding head, in `no_std` Rust without heap.
+//!
+//! ```text
+//! gray u8 images ─► backbone (RepVGG deploy convs) ─► 1/2, 1/4, 1/8 maps
+//!   1/8 tokens of both images ─► coarse transformer ─► [patch head] ─► tiled coarse matching
+//!   1/8 + 1/4 + 1/2 maps ─► fine FPN ─► windows at the matches ─► two-stage fine matching
+//! ```
+//!
+//! Usage: parse a `.mgw` file with [`matchgs_weights::WeightsFile::parse`], build a [`Model`]
+//! (every tensor is checked once), size a workspace with [`workspace_len`], then call
+//! [`Model::match_pair`] for each pair of frames. The numerics follow the upstream PyTorch
+//! reference (`efficientloftr-inference` 0.1.1, CPU fp32) operation by operation; see the module
+//! docs for the exact formulas.
+//!
+//! Module map: [`tensor`] (map views), [`kernels`] (one module per kernel family behind a backend
+//! switch), [`backbone`], [`transformer`] + [`rope`], [`head`], [`coarse_matching`],
+//! [`fine_preprocess`], [`fine_matching`], [`model`] (the entry point), [`workspace`] (sizing and
+//! carving the caller's buffer), [`error`].
 #![cfg_attr(not(feature = "std"), no_std)]
+#![forbid(unsafe_code)]
+
+pub mod backbone;
+pub mod coarse_matching;
+pub mod error;
+pub mod fine_matching;
+pub mod fine_preprocess;
+pub mod head;
+pub mod kernels;
+pub mod model;
+pub mod rope;
+pub mod tensor;
+pub mod transformer;
+pub(crate) mod weights;
+pub mod workspace;
+
+pub use error::{Error, ShapeBuf};
+pub use kernels::Backend;
+pub use model::{
+    CoarseMatch, GrayImage, Inspector, Match, MatchMode, MatchOptions, MatchStats, Model, NoInspector, Phase,
+};
+pub use workspace::{workspace_len, workspace_len_pair, Plan};

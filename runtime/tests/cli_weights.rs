@@ -127,3 +127,33 @@ fn truncated_and_foreign_files_give_one_line_errors() {
     let (ok, _, err) = run(&["inspect".as_ref(), dir.join("missing.mgw").as_os_str()]);
     assert_one_line_error(ok, &err, "cannot read");
 }
+
+#[test]
+fn convert_options_reach_the_config() {
+    let dir = tmpdir("opts");
+    let st = write_state_dict(&dir);
+    let out = dir.join("m.mgw");
+    let (ok, _, err) = run(&[
+        "convert".as_ref(),
+        st.as_os_str(),
+        out.as_os_str(),
+        "--npe".as_ref(),
+        "832,832,640,640".as_ref(),
+        "--nhead".as_ref(),
+        "4".as_ref(),
+        "--layers".as_ref(),
+        "cross,self".as_ref(),
+        "--threshold".as_ref(),
+        "0.3".as_ref(),
+    ]);
+    assert!(ok, "{err}");
+    let (ok, stdout, _) = run(&["inspect".as_ref(), out.as_os_str()]);
+    assert!(ok);
+    for want in ["coarse.npe                 [832, 832, 640, 640]", "coarse.nhead               4", "coarse.layers              cross,self", "match.threshold            0.3"] {
+        assert!(stdout.contains(want), "{want}\n{stdout}");
+    }
+    let (ok, _, err) = run(&["convert".as_ref(), st.as_os_str(), out.as_os_str(), "--npe".as_ref(), "832,640".as_ref()]);
+    assert_one_line_error(ok, &err, "--npe needs 4 values");
+    let (ok, _, err) = run(&["convert".as_ref(), st.as_os_str(), out.as_os_str(), "--layers".as_ref(), "self,bogus".as_ref()]);
+    assert_one_line_error(ok, &err, "\"bogus\" is neither");
+}

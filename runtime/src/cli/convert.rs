@@ -35,7 +35,7 @@ pub struct ConvertArgs {
     #[arg(long)]
     pub agg_size1: Option<u32>,
     /// RoPE rescaling "train_h,train_w,test_h,test_w" (upstream: 832,832,832,832).
-    #[arg(long, value_delimiter = ',', num_args = 4)]
+    #[arg(long, value_delimiter = ',')]
     pub npe: Option<Vec<u32>>,
     /// Default coarse threshold of the "full" mode.
     #[arg(long, default_value_t = 0.2)]
@@ -78,7 +78,10 @@ pub fn run(args: ConvertArgs) -> CliResult {
         ..ConvertOptions::default()
     };
     if let Some(npe) = &args.npe {
-        opts.npe = [npe[0], npe[1], npe[2], npe[3]];
+        let [a, b, c, d] = npe[..] else {
+            return Err(cli_err!("--npe needs 4 values train_h,train_w,test_h,test_w, got {}", npe.len()));
+        };
+        opts.npe = [a, b, c, d];
     }
     let conv = convert_eloftr(&dict, &opts).map_err(|e| cli_err!("{}: {e}", args.input.display()))?;
     let dtype = match args.dtype {

@@ -1,9 +1,321 @@
-//! `matchgs match` (owned by the inference work; placeholder until it lands).
-use super::{CliError, CliResult};
+//! `matchgs match IMG0 IMG1 --weights M.mgw`: semi-dense matching of two images.
+//!
+//! Images are read as 8-bit grayscale and resized to the network size (see [`crate::image_io`]);
+//! matches are reported in each original image's pixel coordinates (`x * W_orig / W_net`, as
+//! upstream scales its outputs), in the reference's "pixel index - 3.5" convention. `--dump`
+//! writes the network-frame intermediates the parity tests compare.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use matchgs_core::{CoarseMatch, GrayImage, Inspector, Match, MatchMode, MatchOptions, Model, Phase};
+use matchgs_weights::{AlignedVec, WeightsFile};
+
+use super::CliResult;
+use crate::cli_err;
+use crate::image_io::{self, Gray, Resize};
+use crate::npy;
+use crate::viz;
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum ModeArg {
+    /// Dual-softmax confidence (upstream "full" model).
+    Full,
+    /// Raw similarity logit (upstream "opt" model).
+    Opt,
+}
 
 #[derive(clap::Args)]
-pub struct MatchArgs {}
+pub struct MatchArgs {
+    /// First image (PNG or JPEG, any colour type; converted to grayscale).
+    pub img0: PathBuf,
+    /// Second image.
+    pub img1: PathBuf,
+    /// Weights file (.mgw, f32).
+    #[arg(long)]
+    pub weights: PathBuf,
+    /// Coarse confidence: dual softmax (full) or raw logit (opt).
+    #[arg(long, value_enum, default_value = "full")]
+    pub mode: ModeArg,
+    /// Coarse threshold (strictly greater). Default: the one stored in the weights for the mode.
+    /// 0 keeps every mutual nearest neighbour.
+    #[arg(long)]
+    pub threshold: Option<f32>,
+    /// Coarse border cells removed. Default: the one stored in the weights.
+    #[arg(long)]
+    pub border: Option<u32>,
+    /// Network input size: floor32 (default: floor each side to a multiple of 32), none (sides
+    /// must be multiples of 32), WxH, or long=N (longer side N, then floor32).
+    #[arg(long, default_value = "floor32")]
+    pub resize: String,
+    /// Write the matches and timings as JSON.
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+    /// Write a side-by-side PNG with match lines coloured by confidence.
+    #[arg(long)]
+    pub viz: Option<PathBuf>,
+    /// Write .npy intermediates (network-input frame) into this directory.
+    #[arg(long)]
+    pub dump: Option<PathBuf>,
+    /// With --dump, also write the L0 x L1 confidence matrix (conf_matrix.npy).
+    #[arg(long)]
+    pub dump_conf: bool,
+}
 
-pub fn run(_args: MatchArgs) -> CliResult {
-    Err(CliError::new("match: being written"))
+/// Records what `--dump`, `--json` and the summary need, and phase times.
+struct Recorder {
+    start: Instant,
+    last: Instant,
+    phases: Vec<(&'static str, f64)>,
+    feat: [Vec<f32>; 2],
+    l_c: [(usize, usize); 2],
+    coarse: Vec<CoarseMatch>,
+    w_c: (usize, usize),
+    conf: Option<Vec<f32>>,
+}
+
+impl Inspector for Recorder {
+    fn coarse_features(&mut self, image: usize, feat: &[f32], l: usize, c: usize) {
+        if let Some(slot) = self.feat.get_mut(image) {
+            *slot = feat.to_vec();
+            self.l_c[image] = (l, c);
+        }
+    }
+    fn wants_conf_matrix(&self) -> bool {
+        self.conf.is_some()
+    }
+    fn conf_rows(&mut self, _first_row: usize, rows: &[f32], _l1: usize) {
+        if let Some(c) = &mut self.conf {
+            c.extend_from_slice(rows);
+        }
+    }
+    fn coarse_matches(&mut self, m: &[CoarseMatch], w0c: usize, w1c: usize) {
+        self.coarse = m.to_vec();
+        self.w_c = (w0c, w1c);
+    }
+    fn phase_done(&mut self, phase: Phase) {
+        let now = Instant::now();
+        let name = match phase {
+            Phase::Backbone => "backbone",
+            Phase::Transformer => "transformer",
+            Phase::Head => "head",
+            Phase::CoarseMatching => "coarse_matching",
+            Phase::FineFpn => "fine_fpn",
+            Phase::FineMatching => "fine_matching",
+        };
+        self.phases.push((name, now.duration_since(self.last).as_secs_f64() * 1e3));
+        self.last = now;
+    }
+}
+
+struct Prepared {
+    path: PathBuf,
+    original: Gray,
+    net: Gray,
+}
+
+fn prepare(path: &Path, resize: Resize) -> Result<Prepared, super::CliError> {
+    let original = image_io::load_gray(path).map_err(|e| cli_err!("{e}"))?;
+    let (tw, th) = image_io::target_size(original.width, original.height, resize)
+        .map_err(|e| cli_err!("{}: {e}", path.display()))?;
+    let net = image_io::resize(&original, tw, th);
+    Ok(Prepared { path: path.to_path_buf(), original, net })
+}
+
+pub fn run(args: MatchArgs) -> CliResult {
+    let t_start = Instant::now();
+    let resize: Resize = args.resize.parse().map_err(|e: String| cli_err!("{e}"))?;
+    if args.dump_conf && args.dump.is_none() {
+        return Err(cli_err!("--dump-conf needs --dump DIR"));
+    }
+    let bytes = AlignedVec::read_file(&args.weights)
+        .map_err(|e| cli_err!("cannot read weights {}: {e}", args.weights.display()))?;
+    let file = WeightsFile::parse(&bytes)
+        .map_err(|e| cli_err!("{}: not a valid weights file: {e}", args.weights.display()))?;
+    let model = Model::from_weights(&file).map_err(|e| cli_err!("{}: {e}", args.weights.display()))?;
+    let cfg = *model.config();
+
+    let p0 = prepare(&args.img0, resize)?;
+    let p1 = prepare(&args.img1, resize)?;
+    let t_loaded = Instant::now();
+
+    let mode = match args.mode {
+        ModeArg::Full => MatchMode::Full,
+        ModeArg::Opt => MatchMode::Opt,
+    };
+    let mut opts = MatchOptions::from_config(&cfg, mode);
+    if let Some(t) = args.threshold {
+        if !t.is_finite() {
+            return Err(cli_err!("--threshold must be a finite number"));
+        }
+        opts.threshold = t;
+    }
+    if let Some(b) = args.border {
+        opts.border_rm = b;
+    }
+    let (n0, n1) = (&p0.net, &p1.net);
+    let ws_len = matchgs_core::workspace_len_pair(&cfg, (n0.height, n0.width), (n1.height, n1.width))
+        .map_err(|e| cli_err!("{e}"))?;
+    let mut workspace = vec![0u8; ws_len];
+    let capacity = (n0.height / 8) * (n0.width / 8);
+    let mut out = vec![Match { x0: 0.0, y0: 0.0, x1: 0.0, y1: 0.0, confidence: 0.0, i: 0, j: 0 }; capacity];
+    let now = Instant::now();
+    let mut rec = Recorder {
+        start: now,
+        last: now,
+        phases: Vec::new(),
+        feat: [Vec::new(), Vec::new()],
+        l_c: [(0, 0); 2],
+        coarse: Vec::new(),
+        w_c: (0, 0),
+        conf: if args.dump_conf { Some(Vec::new()) } else { None },
+    };
+    let g0 = GrayImage::new(&n0.pixels, n0.width, n0.height);
+    let g1 = GrayImage::new(&n1.pixels, n1.width, n1.height);
+    let stats = model
+        .match_pair_inspect(&g0, &g1, &opts, &mut workspace, &mut out, &mut rec)
+        .map_err(|e| cli_err!("matching failed: {e}"))?;
+    let match_ms = rec.start.elapsed().as_secs_f64() * 1e3;
+    out.truncate(stats.written);
+
+    // Original-image coordinates.
+    let sx0 = p0.original.width as f32 / n0.width as f32;
+    let sy0 = p0.original.height as f32 / n0.height as f32;
+    let sx1 = p1.original.width as f32 / n1.width as f32;
+    let sy1 = p1.original.height as f32 / n1.height as f32;
+    let orig: Vec<[f32; 4]> = out.iter().map(|m| [m.x0 * sx0, m.y0 * sy0, m.x1 * sx1, m.y1 * sy1]).collect();
+
+    if let Some(dir) = &args.dump {
+        dump(dir, &rec, &out)?;
+    }
+    if let Some(path) = &args.viz {
+        ensure_parent(path)?;
+        let conf: Vec<f32> = out.iter().map(|m| m.confidence).collect();
+        let values = viz::colour_values(&conf, mode == MatchMode::Opt);
+        let lines: Vec<viz::Line> = orig
+            .iter()
+            .zip(values)
+            .map(|(p, v)| viz::Line { x0: p[0], y0: p[1], x1: p[2], y1: p[3], value: v })
+            .collect();
+        viz::write_png(path, &p0.original, &p1.original, &lines).map_err(|e| cli_err!("{e}"))?;
+    }
+    let total_ms = t_start.elapsed().as_secs_f64() * 1e3;
+    if let Some(path) = &args.json {
+        let image_json = |p: &Prepared| {
+            serde_json::json!({
+                "path": p.path.display().to_string(),
+                "width": p.original.width, "height": p.original.height,
+                "network_width": p.net.width, "network_height": p.net.height,
+            })
+        };
+        let matches: Vec<serde_json::Value> = out
+            .iter()
+            .zip(&orig)
+            .map(|(m, p)| {
+                serde_json::json!({
+                    "x0": p[0], "y0": p[1], "x1": p[2], "y1": p[3],
+                    "confidence": m.confidence, "i": m.i, "j": m.j,
+                })
+            })
+            .collect();
+        let mut timings = serde_json::Map::new();
+        timings.insert("load".into(), ((t_loaded - t_start).as_secs_f64() * 1e3).into());
+        for (name, ms) in &rec.phases {
+            timings.insert((*name).into(), (*ms).into());
+        }
+        timings.insert("match".into(), match_ms.into());
+        timings.insert("total".into(), total_ms.into());
+        let doc = serde_json::json!({
+            "image0": image_json(&p0),
+            "image1": image_json(&p1),
+            "weights": args.weights.display().to_string(),
+            "mode": match mode { MatchMode::Full => "full", MatchMode::Opt => "opt" },
+            "threshold": opts.threshold,
+            "border": opts.border_rm,
+            "coordinates": "original image pixels, x * W_orig / W_net of the network-frame (pixel index - 3.5) output",
+            "num_matches": out.len(),
+            "matches": matches,
+            "workspace_bytes": ws_len,
+            "timings_ms": timings,
+        });
+        let text = serde_json::to_string_pretty(&doc).map_err(|e| cli_err!("json: {e}"))?;
+        ensure_parent(path)?;
+        super::convert::write_atomically(path, text.as_bytes())?;
+    }
+
+    let phase_list: Vec<String> = rec.phases.iter().map(|(n, ms)| format!("{n} {ms:.0}")).collect();
+    println!(
+        "{} ({}x{} -> {}x{}) <-> {} ({}x{} -> {}x{}): {} matches, mode {}, threshold {}, border {}",
+        p0.path.display(),
+        p0.original.width,
+        p0.original.height,
+        n0.width,
+        n0.height,
+        p1.path.display(),
+        p1.original.width,
+        p1.original.height,
+        n1.width,
+        n1.height,
+        out.len(),
+        match mode {
+            MatchMode::Full => "full",
+            MatchMode::Opt => "opt",
+        },
+        opts.threshold,
+        opts.border_rm
+    );
+    println!(
+        "time: match {match_ms:.0} ms ({}), total {total_ms:.0} ms; workspace {:.1} MB",
+        phase_list.join(", "),
+        ws_len as f64 / 1e6
+    );
+    if out.is_empty() {
+        eprintln!(
+            "warning: no matches above threshold {} (mode {:?}); try a lower --threshold or --border 0",
+            opts.threshold, args.mode
+        );
+    }
+    Ok(())
+}
+
+/// Creates the parent directory of an output file (so `--viz out/matches.png` works on a fresh tree).
+fn ensure_parent(path: &Path) -> CliResult {
+    match path.parent() {
+        Some(p) if !p.as_os_str().is_empty() => {
+            std::fs::create_dir_all(p).map_err(|e| cli_err!("cannot create {}: {e}", p.display()))
+        }
+        _ => Ok(()),
+    }
+}
+
+fn dump(dir: &Path, rec: &Recorder, out: &[Match]) -> CliResult {
+    std::fs::create_dir_all(dir).map_err(|e| cli_err!("cannot create {}: {e}", dir.display()))?;
+    let w =
+        |name: &str, r: std::io::Result<()>| r.map_err(|e| cli_err!("cannot write {}: {e}", dir.join(name).display()));
+    for k in 0..2 {
+        let (l, c) = rec.l_c[k];
+        let name = format!("feat_c{k}.npy");
+        w(&name, npy::write(&dir.join(&name), &rec.feat[k], &[l, c]))?;
+    }
+    let m = out.len();
+    let coarse = &rec.coarse[..m.min(rec.coarse.len())];
+    let p0: Vec<f32> = coarse.iter().flat_map(|cm| cm.points(rec.w_c.0, rec.w_c.1)[..2].to_vec()).collect();
+    let p1: Vec<f32> = coarse.iter().flat_map(|cm| cm.points(rec.w_c.0, rec.w_c.1)[2..].to_vec()).collect();
+    w("mkpts0_c.npy", npy::write(&dir.join("mkpts0_c.npy"), &p0, &[m, 2]))?;
+    w("mkpts1_c.npy", npy::write(&dir.join("mkpts1_c.npy"), &p1, &[m, 2]))?;
+    let f0: Vec<f32> = out.iter().flat_map(|p| [p.x0, p.y0]).collect();
+    let f1: Vec<f32> = out.iter().flat_map(|p| [p.x1, p.y1]).collect();
+    w("mkpts0_f.npy", npy::write(&dir.join("mkpts0_f.npy"), &f0, &[m, 2]))?;
+    w("mkpts1_f.npy", npy::write(&dir.join("mkpts1_f.npy"), &f1, &[m, 2]))?;
+    let conf: Vec<f32> = out.iter().map(|p| p.confidence).collect();
+    w("mconf.npy", npy::write(&dir.join("mconf.npy"), &conf, &[m]))?;
+    let ii: Vec<i64> = out.iter().map(|p| p.i as i64).collect();
+    let jj: Vec<i64> = out.iter().map(|p| p.j as i64).collect();
+    w("i_ids.npy", npy::write(&dir.join("i_ids.npy"), &ii, &[m]))?;
+    w("j_ids.npy", npy::write(&dir.join("j_ids.npy"), &jj, &[m]))?;
+    if let Some(c) = &rec.conf {
+        let (l0, l1) = (rec.l_c[0].0, rec.l_c[1].0);
+        w("conf_matrix.npy", npy::write(&dir.join("conf_matrix.npy"), c, &[l0, l1]))?;
+    }
+    Ok(())
 }

@@ -1,0 +1,233 @@
+//! The RepVGG backbone in deploy form: every block is `ReLU(conv3x3(x; W', b'))`.
+//!
+//! Stage 0 is one stride-2 block (1 -> c0 channels); stages 1, 2, 3 (`backbone.layer1..3`) have
+//! `config.backbone_blocks[s]` blocks, the first of stage 1 with stride 1 and the first of stages
+//! 2 and 3 with stride 2. Outputs: the 1/2 map (end of stage 1), the 1/4 map (end of stage 2) and
+//! the 1/8 map (end of stage 3), which becomes the coarse tokens `[L, C]`.
+//!
+//! Stride-1 blocks with equal input and output widths run in place, streamed in bands of
+//! [`BAND`] rows through a line buffer that keeps the two input rows the next band still needs
+//! (see [`conv3x3_in_place`]). Results are bit-identical to a separate output buffer.
+
+use matchgs_weights::{ModelConfig, WeightsFile};
+
+use crate::error::{internal, Error};
+use crate::kernels::activation::Act;
+use crate::kernels::conv3x3::{conv3x3_rows, Conv3x3};
+use crate::kernels::Backend;
+use crate::tensor::{Slab, SlabMut};
+use crate::weights::{get, name};
+use crate::workspace::{ImageDims, BAND};
+
+/// One backbone block.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct BlockSpec {
+    pub stage: usize,
+    pub index: usize,
+    pub cin: usize,
+    pub cout: usize,
+    pub stride: usize,
+}
+
+/// Blocks in execution order.
+pub fn blocks(config: &ModelConfig) -> impl Iterator<Item = BlockSpec> + '_ {
+    let wd = config.backbone_widths.map(|v| v as usize);
+    (0..4usize).flat_map(move |stage| {
+        let n = config.backbone_blocks[stage] as usize;
+        (0..n).map(move |index| {
+            let (cin, stride) = match (stage, index) {
+                (0, _) => (1, 2),
+                (1, 0) => (wd[0], 1),
+                (s, 0) => (wd[s - 1], 2),
+                (s, _) => (wd[s], 1),
+            };
+            BlockSpec { stage, index, cin, cout: wd[stage], stride }
+        })
+    })
+}
+
+/// Loads (and checks) the fused weights of one block.
+pub fn load_block<'a>(file: &WeightsFile<'a>, b: &BlockSpec) -> Result<Conv3x3<'a>, Error> {
+    let (wn, bn) = if b.stage == 0 {
+        (name!("backbone.layer0.rbr_reparam.weight"), name!("backbone.layer0.rbr_reparam.bias"))
+    } else {
+        (
+            name!("backbone.layer{}.{}.rbr_reparam.weight", b.stage, b.index),
+            name!("backbone.layer{}.{}.rbr_reparam.bias", b.stage, b.index),
+        )
+    };
+    let weight = get(file, &wn, &[b.cout, b.cin, 3, 3])?;
+    let bias = get(file, &bn, &[b.cout])?;
+    Ok(Conv3x3 { weight, bias: Some(bias), cin: b.cin, cout: b.cout, stride: b.stride })
+}
+
+/// Checks every backbone tensor.
+pub fn validate(file: &WeightsFile, config: &ModelConfig) -> Result<(), Error> {
+    for b in blocks(config) {
+        load_block(file, &b)?;
+    }
+    Ok(())
+}
+
+/// Buffers of one image's backbone pass.
+pub struct BackboneBuffers<'b> {
+    /// f32 input plane `h x w`.
+    pub image: &'b mut [f32],
+    /// Stage-0 output when its width differs from stage 1's (else unused).
+    pub stem: &'b mut [f32],
+    /// 1/2 map `c1 x h/2 x w/2` (output).
+    pub x1: &'b mut [f32],
+    /// 1/4 map `c2 x h/4 x w/4` (output).
+    pub x2: &'b mut [f32],
+    /// 1/8 map `c3 x h/8 x w/8`, channel-major.
+    pub c3: &'b mut [f32],
+    /// Line buffer for in-place blocks.
+    pub line: &'b mut [f32],
+    /// Coarse tokens `[h/8 * w/8][c3]` (output).
+    pub tokens: &'b mut [f32],
+}
+
+/// Runs the backbone on the input plane already in `buf.image`.
+pub fn run(
+    be: Backend,
+    file: &WeightsFile,
+    config: &ModelConfig,
+    dims: &ImageDims,
+    buf: BackboneBuffers,
+) -> Result<(), Error> {
+    let wd = config.backbone_widths.map(|v| v as usize);
+    let (c0, c1, c2, d) = (wd[0], wd[1], wd[2], wd[3]);
+    let BackboneBuffers { image, stem, x1, x2, c3, line, tokens } = buf;
+    for b in blocks(config) {
+        let conv = load_block(file, &b)?;
+        match (b.stage, b.index) {
+            (0, _) => {
+                let input = Slab::full(image, 1, dims.h, dims.w)?;
+                let dst: &mut [f32] = if c0 == c1 { &mut *x1 } else { &mut *stem };
+                let mut out = SlabMut::full(dst, c0, dims.h2, dims.w2)?;
+                conv3x3_rows(be, &conv, &input, &mut out, Act::Relu, 0, dims.h2)?;
+            }
+            (1, 0) if c0 != c1 => {
+                let input = Slab::full(stem, c0, dims.h2, dims.w2)?;
+                let mut out = SlabMut::full(x1, c1, dims.h2, dims.w2)?;
+                conv3x3_rows(be, &conv, &input, &mut out, Act::Relu, 0, dims.h2)?;
+            }
+            (1, _) => conv3x3_in_place(be, &conv, x1, c1, dims.h2, dims.w2, line, Act::Relu)?,
+            (2, 0) => {
+                let input = Slab::full(x1, c1, dims.h2, dims.w2)?;
+                let mut out = SlabMut::full(x2, c2, dims.h4, dims.w4)?;
+                conv3x3_rows(be, &conv, &input, &mut out, Act::Relu, 0, dims.h4)?;
+            }
+            (2, _) => conv3x3_in_place(be, &conv, x2, c2, dims.h4, dims.w4, line, Act::Relu)?,
+            (3, 0) => {
+                let input = Slab::full(x2, c2, dims.h4, dims.w4)?;
+                let mut out = SlabMut::full(c3, d, dims.hc, dims.wc)?;
+                conv3x3_rows(be, &conv, &input, &mut out, Act::Relu, 0, dims.hc)?;
+            }
+            (3, _) => conv3x3_in_place(be, &conv, c3, d, dims.hc, dims.wc, line, Act::Relu)?,
+            _ => return Err(internal("backbone stage")),
+        }
+    }
+    // [C][L] -> [L][C].
+    let l = dims.l;
+    let src = c3.get(..d * l).ok_or(internal("backbone c3"))?;
+    let dst = tokens.get_mut(..d * l).ok_or(internal("backbone tokens"))?;
+    for (p, tok) in dst.chunks_exact_mut(d).enumerate() {
+        for (ch, v) in tok.iter_mut().enumerate() {
+            *v = src.get(ch * l + p).copied().unwrap_or(0.0);
+        }
+    }
+    Ok(())
+}
+
+/// A `[c][cap][w]` row window over a map of height `h`, holding rows `[lo, hi)`.
+pub(crate) struct LineBuffer<'b> {
+    pub data: &'b mut [f32],
+    pub c: usize,
+    pub cap: usize,
+    pub h: usize,
+    pub w: usize,
+    pub lo: usize,
+    pub hi: usize,
+}
+
+impl<'b> LineBuffer<'b> {
+    pub(crate) fn new(data: &'b mut [f32], c: usize, cap: usize, h: usize, w: usize) -> Result<LineBuffer<'b>, Error> {
+        let need = c.checked_mul(cap).and_then(|v| v.checked_mul(w)).ok_or(Error::SizeOverflow)?;
+        let data = data.get_mut(..need).ok_or(internal("line buffer too small"))?;
+        Ok(LineBuffer { data, c, cap, h, w, lo: 0, hi: 0 })
+    }
+
+    /// Moves the window to start at `new_lo`, keeping held rows `>= new_lo`. Returns the first row
+    /// that is not held (the caller fills `[that, new_hi)`).
+    pub(crate) fn advance(&mut self, new_lo: usize, new_hi: usize) -> Result<usize, Error> {
+        if new_hi < new_lo || new_hi - new_lo > self.cap || new_lo < self.lo {
+            return Err(internal("line buffer window"));
+        }
+        let keep_from = new_lo.max(self.lo);
+        let keep_to = self.hi.max(keep_from);
+        let shift = new_lo - self.lo;
+        if shift > 0 && keep_to > keep_from {
+            let (a, b) = ((keep_from - self.lo) * self.w, (keep_to - self.lo) * self.w);
+            for plane in self.data.chunks_exact_mut(self.cap * self.w) {
+                plane.copy_within(a..b, a - shift * self.w);
+            }
+        }
+        self.lo = new_lo;
+        self.hi = keep_to.min(new_hi).max(new_lo);
+        let first_missing = self.hi;
+        self.hi = new_hi;
+        Ok(first_missing)
+    }
+
+    pub(crate) fn slab(&self) -> Slab<'_> {
+        Slab { data: self.data, c: self.c, h: self.h, w: self.w, row0: self.lo, rows: self.cap }
+    }
+
+    pub(crate) fn slab_mut(&mut self) -> SlabMut<'_> {
+        SlabMut { data: self.data, c: self.c, h: self.h, w: self.w, row0: self.lo, rows: self.cap }
+    }
+}
+
+/// A stride-1 convolution with `cin == cout` applied in place to the `c x h x w` map `x`.
+///
+/// Bands of output rows `[r0, r1)` are computed from a line buffer holding input rows
+/// `[r0 - 1, r1 + 1)`; the rows shared with the previous band are carried over (they were
+/// already overwritten in `x`), the others are copied from `x`, which still holds them.
+#[allow(clippy::too_many_arguments)]
+pub fn conv3x3_in_place(
+    be: Backend,
+    conv: &Conv3x3,
+    x: &mut [f32],
+    c: usize,
+    h: usize,
+    w: usize,
+    line: &mut [f32],
+    act: Act,
+) -> Result<(), Error> {
+    if conv.stride != 1 || conv.cin != c || conv.cout != c {
+        return Err(internal("in-place conv needs stride 1 and equal widths"));
+    }
+    let mut lb = LineBuffer::new(line, c, BAND + 2, h, w)?;
+    let mut r0 = 0;
+    while r0 < h {
+        let r1 = (r0 + BAND).min(h);
+        let (lo, hi) = (r0.saturating_sub(1), (r1 + 1).min(h));
+        let fresh = lb.advance(lo, hi)?;
+        {
+            let src = Slab::full(x, c, h, w)?;
+            let mut dst = lb.slab_mut();
+            for ch in 0..c {
+                for y in fresh..hi {
+                    let s = src.row(ch, y).ok_or(internal("in-place conv source row"))?;
+                    let d = dst.row_mut(ch, y).ok_or(internal("in-place conv line row"))?;
+                    d.copy_from_slice(s);
+                }
+            }
+        }
+        let mut out = SlabMut::full(x, c, h, w)?;
+        conv3x3_rows(be, conv, &lb.slab(), &mut out, act, r0, r1)?;
+        r0 = r1;
+    }
+    Ok(())
+}

@@ -1,0 +1,177 @@
+//! Two-stage fine matching (`FineMatching` upstream), one coarse match at a time.
+//!
+//! Windows on the full-resolution fine map (evaluated on demand from the 1/2-resolution FPN
+//! output, see [`fine_pixel`]): image 0 `W x W` pixels starting at `(8*yc, 8*xc)` (no padding),
+//! image 1 `(W+2) x (W+2)` pixels starting at `(8*yc - 1, 8*xc - 1)`, zero outside the image.
+//! With `C` fine channels and `s = regress_slice_dim`:
+//!
+//! 1. `f = F[:, :C-s] / sqrt(C)`, `Cf = f0 . f1` (`W^2 x (W+2)^2`),
+//!    `P = softmax(Cf, over image-0 pixels) * softmax(Cf, over image-1 pixels)`, the ring of the
+//!    image-1 window is dropped **after** normalisation, and the first argmax over
+//!    `(l, inner pixel q)` gives `l` and `q = (r, c)`;
+//! 2. `Cff[l][(rr, cc)] = F0[l, C-s:] . (F1[(rr, cc), C-s:] / sqrt(s))` at the 3x3 positions
+//!    `rr = r + dy`, `cc = c + dx` **in (W+2)x(W+2) coordinates** (one pixel up-left of the
+//!    stage-1 pixel, which sits at `(r+1, c+1)`), with index -1 wrapping to `W+1` like PyTorch's
+//!    negative indexing; `h = softmax(Cff / regress_temperature)` over the 9, and
+//!    `E = sum h * (dx, dy)`.
+//!
+//! Output in the "pixel index - 3.5" frame: `p0 = 8*(xc0, yc0) + (l%W, l/W) - W/2 + 0.5`,
+//! `p1 = 8*(xc1, yc1) + (c, r) - W/2 + 0.5 + E`.
+
+use crate::error::{internal, Error};
+use crate::fine_preprocess::fine_pixel;
+use crate::kernels::softmax::{exp, max};
+use crate::kernels::{dot, Backend};
+use crate::workspace::ImageDims;
+use crate::{CoarseMatch, Match};
+
+/// The two fine maps and settings.
+#[derive(Clone, Copy, Debug)]
+pub struct FineInputs<'a> {
+    /// 1/2-resolution FPN outputs (`c x h/2 x w/2`).
+    pub half0: &'a [f32],
+    pub half1: &'a [f32],
+    pub dims0: ImageDims,
+    pub dims1: ImageDims,
+    /// Fine channels.
+    pub c: usize,
+    pub slice: usize,
+    pub temperature: f32,
+    /// Image-0 window side (8).
+    pub window: usize,
+}
+
+/// Scratch of one match (see `workspace::FineScratch`).
+pub struct FineScratch<'b> {
+    pub win0: &'b mut [f32],
+    pub win1: &'b mut [f32],
+    pub sim: &'b mut [f32],
+    pub stats: &'b mut [f32],
+}
+
+/// Stage-1 result, also useful to tests: image-0 window pixel and image-1 inner pixel.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Stage1 {
+    pub l: usize,
+    pub q: usize,
+}
+
+/// Refines one coarse match.
+pub fn refine(be: Backend, inp: &FineInputs, m: &CoarseMatch, s: &mut FineScratch) -> Result<(Match, Stage1), Error> {
+    let (c, ww) = (inp.c, inp.window);
+    let w1 = ww + 2;
+    let (n0, n1) = (ww * ww, w1 * w1);
+    if inp.slice == 0 || inp.slice >= c {
+        return Err(internal("fine slice"));
+    }
+    let cf = c - inp.slice;
+    let win0 = s.win0.get_mut(..n0 * c).ok_or(internal("fine win0"))?;
+    let win1 = s.win1.get_mut(..n1 * c).ok_or(internal("fine win1"))?;
+    let (i, j) = (m.i as usize, m.j as usize);
+    let wc0 = inp.dims0.wc.max(1);
+    let wc1 = inp.dims1.wc.max(1);
+    let (yc0, xc0) = (i / wc0, i % wc0);
+    let (yc1, xc1) = (j / wc1, j % wc1);
+    let stride = 8usize;
+
+    // Windows.
+    for (k, px) in win0.chunks_exact_mut(c).enumerate() {
+        let (y, x) = (stride * yc0 + k / ww, stride * xc0 + k % ww);
+        if y >= inp.dims0.h || x >= inp.dims0.w {
+            return Err(internal("fine window 0 outside the image"));
+        }
+        fine_pixel(inp.half0, c, inp.dims0.h2, inp.dims0.w2, y, x, px)?;
+    }
+    for (k, px) in win1.chunks_exact_mut(c).enumerate() {
+        let y = (stride * yc1 + k / w1) as isize - 1;
+        let x = (stride * xc1 + k % w1) as isize - 1;
+        if y < 0 || x < 0 || y as usize >= inp.dims1.h || x as usize >= inp.dims1.w {
+            px.iter_mut().for_each(|v| *v = 0.0);
+        } else {
+            fine_pixel(inp.half1, c, inp.dims1.h2, inp.dims1.w2, y as usize, x as usize, px)?;
+        }
+    }
+
+    // Stage 1.
+    let sqrt_c = libm::sqrt(c as f64) as f32;
+    for px in win0.chunks_exact_mut(c).chain(win1.chunks_exact_mut(c)) {
+        px.iter_mut().take(cf).for_each(|v| *v /= sqrt_c);
+    }
+    let sim = s.sim.get_mut(..n0 * n1).ok_or(internal("fine sim"))?;
+    for (row, p0) in sim.chunks_exact_mut(n1).zip(win0.chunks_exact(c)) {
+        let a = p0.get(..cf).unwrap_or(&[]);
+        for (v, p1) in row.iter_mut().zip(win1.chunks_exact(c)) {
+            *v = dot(a, p1.get(..cf).unwrap_or(&[]));
+        }
+    }
+    let (cmax, csum) = s.stats.get_mut(..2 * n1).ok_or(internal("fine stats"))?.split_at_mut(n1);
+    cmax.iter_mut().for_each(|v| *v = f32::NEG_INFINITY);
+    csum.iter_mut().for_each(|v| *v = 0.0);
+    for row in sim.chunks_exact(n1) {
+        for (m, &v) in cmax.iter_mut().zip(row) {
+            if v > *m {
+                *m = v;
+            }
+        }
+    }
+    for row in sim.chunks_exact(n1) {
+        for ((sm, &m), &v) in csum.iter_mut().zip(cmax.iter()).zip(row) {
+            *sm += exp(be, v - m);
+        }
+    }
+    let mut best = f32::NEG_INFINITY;
+    let mut arg = Stage1 { l: 0, q: 0 };
+    for (l, row) in sim.chunks_exact(n1).enumerate() {
+        let rm = max(row);
+        let mut rs = 0.0f32;
+        for &v in row {
+            rs += exp(be, v - rm);
+        }
+        let rinv = 1.0 / rs;
+        for q in 0..n0 {
+            let r = (q / ww + 1) * w1 + (q % ww + 1);
+            let v = row.get(r).copied().unwrap_or(f32::NEG_INFINITY);
+            let p = (exp(be, v - cmax.get(r).copied().unwrap_or(0.0)) / csum.get(r).copied().unwrap_or(1.0))
+                * (exp(be, v - rm) * rinv);
+            if p > best {
+                best = p;
+                arg = Stage1 { l, q };
+            }
+        }
+    }
+
+    // Stage 2: scale the regression channels of window 1, then the 3x3 logits.
+    let sqrt_s = libm::sqrt(inp.slice as f64) as f32;
+    for px in win1.chunks_exact_mut(c) {
+        px.iter_mut().skip(cf).for_each(|v| *v /= sqrt_s);
+    }
+    let ff0 = win0.get(arg.l * c + cf..(arg.l + 1) * c).ok_or(internal("fine ff0"))?;
+    let (r, cc) = ((arg.q / ww) as isize, (arg.q % ww) as isize);
+    let wrap = |v: isize| if v < 0 { (v + w1 as isize) as usize } else { v as usize };
+    let mut logits = [0.0f32; 9];
+    for (k, lg) in logits.iter_mut().enumerate() {
+        let (dy, dx) = (k as isize / 3 - 1, k as isize % 3 - 1);
+        let p = wrap(r + dy) * w1 + wrap(cc + dx);
+        let ff1 = win1.get(p * c + cf..(p + 1) * c).ok_or(internal("fine ff1"))?;
+        *lg = dot(ff0, ff1) / inp.temperature;
+    }
+    let mx = max(&logits);
+    let mut sum = 0.0f32;
+    for v in logits.iter_mut() {
+        *v = exp(be, *v - mx);
+        sum += *v;
+    }
+    let inv = 1.0 / sum;
+    let (mut ex, mut ey) = (0.0f32, 0.0f32);
+    for (k, &v) in logits.iter().enumerate() {
+        let h = v * inv;
+        ex += ((k % 3) as f32 - 1.0) * h;
+        ey += ((k / 3) as f32 - 1.0) * h;
+    }
+    let half = (ww / 2) as f32;
+    let x0 = (xc0 as f32 * 8.0) + (((arg.l % ww) as f32 - half) + 0.5);
+    let y0 = (yc0 as f32 * 8.0) + (((arg.l / ww) as f32 - half) + 0.5);
+    let x1 = ((xc1 as f32 * 8.0) + (((arg.q % ww) as f32 - half) + 0.5)) + ex;
+    let y1 = ((yc1 as f32 * 8.0) + (((arg.q / ww) as f32 - half) + 0.5)) + ey;
+    Ok((Match { x0, y0, x1, y1, confidence: m.conf, i: m.i, j: m.j }, arg))
+}

@@ -1,0 +1,203 @@
+//! The fine feature-fusion FPN (`FinePreprocess.inter_fpn` upstream), per image:
+//!
+//! ```text
+//! c  = up2(layer3_outconv(F / sqrt(C)))                              1/4 res, d channels
+//! x2 = layer2_outconv2(layer2_outconv(x2) + c)                       conv3x3, BN, LeakyReLU, conv3x3 -> c2
+//! x1 = layer1_outconv2(layer1_outconv(x1) + up2(x2))                 conv3x3, BN, LeakyReLU, conv3x3 -> c1
+//! fine = up2(x1)                                                     full resolution, c1 channels
+//! ```
+//!
+//! All convolutions are bias-free, every `up2` is bilinear with `align_corners=False`, the
+//! BatchNorms are eval BatchNorms (not fused). The two levels are streamed in bands of [`BAND`]
+//! output rows: the level input (lateral 1x1 conv plus upsampled coarser map) and the first conv's
+//! output live in line buffers that carry the rows shared with the next band, and the level output
+//! overwrites the backbone map in place (`x2`, then `x1`), which is safe because a band only reads
+//! rows the output has not reached. The final `up2` to full resolution is never materialised:
+//! [`fine_pixel`] evaluates it at the window pixels fine matching needs, with the same formula.
+
+use matchgs_weights::{ModelConfig, WeightsFile};
+
+use crate::backbone::LineBuffer;
+use crate::error::{internal, Error};
+use crate::kernels::activation::{Act, LEAKY_SLOPE};
+use crate::kernels::batchnorm::{batchnorm_rows, BatchNorm};
+use crate::kernels::conv1x1::conv1x1_rows;
+use crate::kernels::conv3x3::{conv3x3_rows, Conv3x3};
+use crate::kernels::gemm::linear;
+use crate::kernels::upsample::{row_nested, taps, Taps};
+use crate::kernels::Backend;
+use crate::tensor::{Slab, SlabMut};
+use crate::weights::{get, name};
+use crate::workspace::{ImageDims, BAND};
+
+/// One FPN level: lateral 1x1 conv, then conv3x3 -> BN -> LeakyReLU -> conv3x3.
+#[derive(Clone, Copy, Debug)]
+pub struct Level<'a> {
+    pub lateral: &'a [f32],
+    pub conv_a: Conv3x3<'a>,
+    pub bn: BatchNorm<'a>,
+    pub conv_b: Conv3x3<'a>,
+}
+
+/// Weights of the FPN.
+#[derive(Clone, Copy, Debug)]
+pub struct FpnWeights<'a> {
+    pub layer3_outconv: &'a [f32],
+    pub level2: Level<'a>,
+    pub level1: Level<'a>,
+}
+
+fn load_level<'a>(file: &WeightsFile<'a>, k: usize, cskip: usize, cmid: usize) -> Result<Level<'a>, Error> {
+    let p = "fine_preprocess";
+    let bn = |field: &str| get(file, &name!("{p}.layer{k}_outconv2.1.{field}"), &[cmid]);
+    Ok(Level {
+        lateral: get(file, &name!("{p}.layer{k}_outconv.weight"), &[cmid, cskip, 1, 1])?,
+        conv_a: Conv3x3 {
+            weight: get(file, &name!("{p}.layer{k}_outconv2.0.weight"), &[cmid, cmid, 3, 3])?,
+            bias: None,
+            cin: cmid,
+            cout: cmid,
+            stride: 1,
+        },
+        bn: BatchNorm { weight: bn("weight")?, bias: bn("bias")?, mean: bn("running_mean")?, var: bn("running_var")? },
+        conv_b: Conv3x3 {
+            weight: get(file, &name!("{p}.layer{k}_outconv2.3.weight"), &[cskip, cmid, 3, 3])?,
+            bias: None,
+            cin: cmid,
+            cout: cskip,
+            stride: 1,
+        },
+    })
+}
+
+/// Loads (and checks) the FPN weights.
+pub fn load<'a>(file: &WeightsFile<'a>, config: &ModelConfig) -> Result<FpnWeights<'a>, Error> {
+    let wd = config.backbone_widths.map(|v| v as usize);
+    let (c1, c2, d) = (wd[1], wd[2], wd[3]);
+    Ok(FpnWeights {
+        layer3_outconv: get(file, &name!("fine_preprocess.layer3_outconv.weight"), &[d, d, 1, 1])?,
+        level2: load_level(file, 2, c2, d)?,
+        level1: load_level(file, 1, c1, c2)?,
+    })
+}
+
+/// Scratch of one image's FPN pass.
+pub struct FpnScratch<'b> {
+    /// `d x h/8 x w/8`.
+    pub lateral: &'b mut [f32],
+    pub line_in: &'b mut [f32],
+    pub line_mid: &'b mut [f32],
+}
+
+/// Runs the FPN of one image. `tokens` are the coarse tokens already divided by `sqrt(C)`;
+/// `x2` and `x1` (the backbone maps) are overwritten with the level outputs, `x1` ending as the
+/// 1/2-resolution map whose x2 upsampling is the fine feature map.
+#[allow(clippy::too_many_arguments)]
+pub fn run(
+    be: Backend,
+    fw: &FpnWeights,
+    config: &ModelConfig,
+    dims: &ImageDims,
+    tokens: &[f32],
+    x2: &mut [f32],
+    x1: &mut [f32],
+    s: FpnScratch,
+) -> Result<(), Error> {
+    let wd = config.backbone_widths.map(|v| v as usize);
+    let (c1, c2, d) = (wd[1], wd[2], wd[3]);
+    let l = dims.l;
+    // layer3_outconv on tokens, channel-major out: y[co][l] = dot(W[co], t_l).
+    let lat = s.lateral.get_mut(..d * l).ok_or(internal("fpn lateral"))?;
+    linear(be, fw.layer3_outconv, d, d, tokens, l, None, Act::None, lat, l)?;
+    let coarse = Slab::full(lat, d, dims.hc, dims.wc)?;
+    level(be, &fw.level2, &coarse, x2, c2, dims.h4, dims.w4, d, s.line_in, s.line_mid)?;
+    let coarse = Slab::full(x2, c2, dims.h4, dims.w4)?;
+    level(be, &fw.level1, &coarse, x1, c1, dims.h2, dims.w2, c2, s.line_in, s.line_mid)
+}
+
+/// One streamed level: `skip` (`cskip x h x w`) becomes
+/// `conv_b(LReLU(BN(conv_a(lateral(skip) + up2(coarse)))))`.
+#[allow(clippy::too_many_arguments)]
+fn level(
+    be: Backend,
+    lv: &Level,
+    coarse: &Slab,
+    skip: &mut [f32],
+    cskip: usize,
+    h: usize,
+    w: usize,
+    cmid: usize,
+    line_in: &mut [f32],
+    line_mid: &mut [f32],
+) -> Result<(), Error> {
+    if coarse.c != cmid || coarse.h * 2 != h || coarse.w * 2 != w {
+        return Err(internal("fpn level sizes"));
+    }
+    let mut lin = LineBuffer::new(line_in, cmid, BAND + 4, h, w)?;
+    let mut lmid = LineBuffer::new(line_mid, cmid, BAND + 2, h, w)?;
+    let mut r0 = 0;
+    while r0 < h {
+        let r1 = (r0 + BAND).min(h);
+        // Level input rows [r0 - 2, r1 + 2).
+        let (ilo, ihi) = (r0.saturating_sub(2), (r1 + 2).min(h));
+        let fresh = lin.advance(ilo, ihi)?;
+        if fresh < ihi {
+            let mut dst = lin.slab_mut();
+            for ch in 0..cmid {
+                let plane = coarse
+                    .data
+                    .get(ch * coarse.h * coarse.w..(ch + 1) * coarse.h * coarse.w)
+                    .ok_or(internal("fpn coarse plane"))?;
+                for y in fresh..ihi {
+                    let t: Taps = taps(y, coarse.h, 2);
+                    let a = plane.get(t.i0 * coarse.w..(t.i0 + 1) * coarse.w).ok_or(internal("fpn coarse row"))?;
+                    let b = plane.get(t.i1 * coarse.w..(t.i1 + 1) * coarse.w).ok_or(internal("fpn coarse row"))?;
+                    let out = dst.row_mut(ch, y).ok_or(internal("fpn line row"))?;
+                    row_nested(be, a, b, t.l0, t.l1, 2, out)?;
+                }
+            }
+            let src = Slab::full(skip, cskip, h, w)?;
+            conv1x1_rows(be, lv.lateral, &src, &mut dst, fresh, ihi, true)?;
+        }
+        // First conv, BN, LeakyReLU: rows [r0 - 1, r1 + 1).
+        let (mlo, mhi) = (r0.saturating_sub(1), (r1 + 1).min(h));
+        let fresh = lmid.advance(mlo, mhi)?;
+        if fresh < mhi {
+            let mut dst = lmid.slab_mut();
+            conv3x3_rows(be, &lv.conv_a, &lin.slab(), &mut dst, Act::None, fresh, mhi)?;
+            batchnorm_rows(be, &lv.bn, Act::LeakyRelu(LEAKY_SLOPE), &mut dst, fresh, mhi)?;
+        }
+        // Second conv into the level output, in place over rows [r0, r1).
+        let mut out = SlabMut::full(skip, cskip, h, w)?;
+        conv3x3_rows(be, &lv.conv_b, &lmid.slab(), &mut out, Act::None, r0, r1)?;
+        r0 = r1;
+    }
+    Ok(())
+}
+
+/// Taps of the x2 upsampling from the 1/2 map to full resolution along one axis.
+#[inline]
+pub fn fine_taps(full_index: usize, half_len: usize) -> Taps {
+    taps(full_index, half_len, 2)
+}
+
+/// The full-resolution fine feature at `(y, x)` (inside the image) for every channel, from the
+/// 1/2-resolution FPN output `half` (`c x hh x wh`), written to `out[..c]`.
+pub fn fine_pixel(
+    half: &[f32],
+    c: usize,
+    hh: usize,
+    wh: usize,
+    y: usize,
+    x: usize,
+    out: &mut [f32],
+) -> Result<(), Error> {
+    let ty = fine_taps(y, hh);
+    let tx = fine_taps(x, wh);
+    let plane_len = hh * wh;
+    for (ch, o) in out.iter_mut().take(c).enumerate() {
+        let plane = half.get(ch * plane_len..(ch + 1) * plane_len).ok_or(internal("fine plane"))?;
+        *o = crate::kernels::upsample::pixel_nested(plane, wh, ty, tx);
+    }
+    Ok(())
+}

@@ -1,0 +1,96 @@
+//! The MatchGS patch-embedding head (DESIGN.md §3; parity reference `python/patch_head.py`).
+//!
+//! On the coarse transformer output `F` (`[L, C]`, before any `1/sqrt(C)` scaling):
+//! `F' = F W_t^T + b_t` per cell, `E = LeakyReLU_0.01(conv3x3(F') + b_c)` with zero padding,
+//! `q = E W_p^T + b_p` per cell, then `q / max(||q||_2, 1e-12)` over channels. The joint
+//! similarity adds `lambda^2 * q0 . q1` to the feature similarity (see `coarse_matching`).
+
+use matchgs_weights::{HeadConfig, ModelConfig, WeightsFile};
+
+use crate::error::{internal, Error};
+use crate::kernels::activation::{Act, LEAKY_SLOPE};
+use crate::kernels::conv3x3::{conv3x3_rows, Conv3x3};
+use crate::kernels::gemm::linear;
+use crate::kernels::Backend;
+use crate::tensor::{Slab, SlabMut};
+use crate::weights::{get, name};
+
+/// Weights of the head.
+#[derive(Clone, Copy, Debug)]
+pub struct HeadWeights<'a> {
+    pub transform_w: &'a [f32],
+    pub transform_b: &'a [f32],
+    pub conv_w: &'a [f32],
+    pub conv_b: &'a [f32],
+    pub proj_w: &'a [f32],
+    pub proj_b: &'a [f32],
+    pub lambda: f32,
+}
+
+/// Loads (and checks) the head of a config that has one.
+pub fn load<'a>(file: &WeightsFile<'a>, config: &ModelConfig, hc: &HeadConfig) -> Result<HeadWeights<'a>, Error> {
+    let d = config.d_model as usize;
+    let (t, e, q) = (hc.transformed_dim as usize, hc.hidden_dim as usize, hc.embed_dim as usize);
+    let lambda = get(file, &name!("patch_head.lambda"), &[1])?;
+    Ok(HeadWeights {
+        transform_w: get(file, &name!("patch_head.transform.weight"), &[t, d])?,
+        transform_b: get(file, &name!("patch_head.transform.bias"), &[t])?,
+        conv_w: get(file, &name!("patch_head.conv.weight"), &[e, t, 3, 3])?,
+        conv_b: get(file, &name!("patch_head.conv.bias"), &[e])?,
+        proj_w: get(file, &name!("patch_head.proj.weight"), &[q, e])?,
+        proj_b: get(file, &name!("patch_head.proj.bias"), &[q])?,
+        lambda: lambda.first().copied().unwrap_or(0.0),
+    })
+}
+
+/// Scratch of one image's head pass.
+pub struct HeadScratch<'b> {
+    /// `F'` channel-major `[T][L]`.
+    pub transformed: &'b mut [f32],
+    /// Conv output channel-major `[E][L]`.
+    pub conv: &'b mut [f32],
+    /// Conv output as tokens `[L][E]`.
+    pub tokens: &'b mut [f32],
+}
+
+/// Computes `q` (`[L, Q]`, L2-normalised rows) of one image from its tokens `feat` (`[L, C]`).
+#[allow(clippy::too_many_arguments)]
+pub fn embed(
+    be: Backend,
+    hw: &HeadWeights,
+    hc: &HeadConfig,
+    d: usize,
+    feat: &[f32],
+    hcells: usize,
+    wcells: usize,
+    s: HeadScratch,
+    q: &mut [f32],
+) -> Result<(), Error> {
+    let l = hcells * wcells;
+    let (t, e, qd) = (hc.transformed_dim as usize, hc.hidden_dim as usize, hc.embed_dim as usize);
+    // F' channel-major: row o is dot(W_t[o], F_l) + b_t[o] over l.
+    let tr = s.transformed.get_mut(..t * l).ok_or(internal("head transformed"))?;
+    linear(be, hw.transform_w, t, d, feat, l, None, Act::None, tr, l)?;
+    for (row, &b) in tr.chunks_exact_mut(l).zip(hw.transform_b) {
+        row.iter_mut().for_each(|v| *v += b);
+    }
+    let conv = Conv3x3 { weight: hw.conv_w, bias: Some(hw.conv_b), cin: t, cout: e, stride: 1 };
+    let input = Slab::full(tr, t, hcells, wcells)?;
+    let cv = s.conv.get_mut(..e * l).ok_or(internal("head conv"))?;
+    let mut out = SlabMut::full(cv, e, hcells, wcells)?;
+    conv3x3_rows(be, &conv, &input, &mut out, Act::LeakyRelu(LEAKY_SLOPE), 0, hcells)?;
+    let tok = s.tokens.get_mut(..l * e).ok_or(internal("head tokens"))?;
+    for (p, row) in tok.chunks_exact_mut(e).enumerate() {
+        for (ch, v) in row.iter_mut().enumerate() {
+            *v = cv.get(ch * l + p).copied().unwrap_or(0.0);
+        }
+    }
+    let q = q.get_mut(..l * qd).ok_or(internal("head q"))?;
+    linear(be, tok, l, e, hw.proj_w, qd, Some(hw.proj_b), Act::None, q, qd)?;
+    for row in q.chunks_exact_mut(qd) {
+        let n = libm::sqrtf(row.iter().map(|v| v * v).sum::<f32>());
+        let n = if n > 1e-12 { n } else { 1e-12 };
+        row.iter_mut().for_each(|v| *v /= n);
+    }
+    Ok(())
+}

@@ -1,0 +1,209 @@
+//! 3x3 convolution, zero padding 1, stride 1 or 2, optional bias, fused activation.
+//!
+//! Works on row windows ([`Slab`]) so that callers can stream a map through a chain of
+//! convolutions with small line buffers. Output row `y` reads input rows `y*s - 1 ..= y*s + 1`;
+//! rows outside the map are zero. Every output value is
+//! `bias + sum over (ci, ky, kx) in that order of w[co][ci][ky][kx] * x[ci][y*s+ky-1][x*s+kx-1]`.
+
+use super::activation::Act;
+use super::Backend;
+use crate::error::{internal, Error};
+use crate::tensor::{Slab, SlabMut};
+
+/// Weights of one 3x3 convolution, PyTorch layout `[cout][cin][3][3]`.
+#[derive(Clone, Copy, Debug)]
+pub struct Conv3x3<'w> {
+    pub weight: &'w [f32],
+    pub bias: Option<&'w [f32]>,
+    pub cin: usize,
+    pub cout: usize,
+    pub stride: usize,
+}
+
+impl Conv3x3<'_> {
+    /// Output size along one axis of input size `n`.
+    pub fn out_size(&self, n: usize) -> usize {
+        if n == 0 {
+            0
+        } else {
+            (n - 1) / self.stride + 1
+        }
+    }
+
+    /// Input rows `[lo, hi)` (clipped to the map of height `h`) that output rows `[a, b)` read.
+    pub fn input_rows(&self, a: usize, b: usize, h: usize) -> (usize, usize) {
+        if a >= b {
+            return (0, 0);
+        }
+        let lo = (a * self.stride).saturating_sub(1);
+        let hi = ((b - 1) * self.stride + 2).min(h);
+        (lo, hi)
+    }
+}
+
+/// Computes output rows `[out.row0, out.row0 + out.rows)` of `conv` applied to `input`.
+pub fn conv3x3(be: Backend, conv: &Conv3x3, input: &Slab, out: &mut SlabMut, act: Act) -> Result<(), Error> {
+    let (a, b) = (out.row0, out.row0 + out.rows);
+    conv3x3_rows(be, conv, input, out, act, a, b)
+}
+
+/// Computes absolute output rows `[a, b)` (which `out` must hold).
+pub fn conv3x3_rows(
+    be: Backend,
+    conv: &Conv3x3,
+    input: &Slab,
+    out: &mut SlabMut,
+    act: Act,
+    a: usize,
+    b: usize,
+) -> Result<(), Error> {
+    if conv.stride != 1 && conv.stride != 2 {
+        return Err(internal("conv3x3 stride must be 1 or 2"));
+    }
+    if input.c != conv.cin || out.c != conv.cout {
+        return Err(internal("conv3x3 channel mismatch"));
+    }
+    if out.w != conv.out_size(input.w) || out.h != conv.out_size(input.h) {
+        return Err(internal("conv3x3 output size mismatch"));
+    }
+    if conv.weight.len() != conv.cout * conv.cin * 9 {
+        return Err(internal("conv3x3 weight length"));
+    }
+    if let Some(bias) = conv.bias {
+        if bias.len() != conv.cout {
+            return Err(internal("conv3x3 bias length"));
+        }
+    }
+    if a >= b {
+        return Ok(());
+    }
+    if a < out.row0 || b > out.row0 + out.rows || b > out.h {
+        return Err(internal("conv3x3 output rows outside the output slab"));
+    }
+    let (lo, hi) = conv.input_rows(a, b, input.h);
+    if !input.holds(lo as isize, hi as isize) {
+        return Err(internal("conv3x3 input rows outside the input slab"));
+    }
+    match be {
+        Backend::Scalar => scalar(conv, input, out, act, a, b),
+    }
+}
+
+/// Output channels computed together (interleaved accumulators).
+const NB: usize = 4;
+/// Output pixels per accumulator chunk.
+const CHUNK: usize = 64;
+
+fn scalar(conv: &Conv3x3, input: &Slab, out: &mut SlabMut, act: Act, a: usize, b: usize) -> Result<(), Error> {
+    let (cin, cout, s) = (conv.cin, conv.cout, conv.stride);
+    let (iw, ow, ih) = (input.w, out.w, input.h);
+    let mut acc = [0.0f32; NB * CHUNK];
+    for y in a..b {
+        let mut co0 = 0;
+        while co0 < cout {
+            let nb = NB.min(cout - co0);
+            let mut x0 = 0;
+            while x0 < ow {
+                let x1 = (x0 + CHUNK).min(ow);
+                let n = x1 - x0;
+                // Bias.
+                let mut b4 = [0.0f32; NB];
+                if let Some(bias) = conv.bias {
+                    for (k, v) in b4.iter_mut().enumerate().take(nb) {
+                        *v = bias.get(co0 + k).copied().unwrap_or(0.0);
+                    }
+                }
+                for px in acc.chunks_exact_mut(NB).take(n) {
+                    px.copy_from_slice(&b4);
+                }
+                for ci in 0..cin {
+                    for ky in 0..3usize {
+                        let iy = (y * s + ky) as isize - 1;
+                        if iy < 0 || iy as usize >= ih {
+                            continue;
+                        }
+                        let row = input.row(ci, iy as usize).ok_or(internal("conv3x3 input row"))?;
+                        for kx in 0..3usize {
+                            let mut w4 = [0.0f32; NB];
+                            for (k, v) in w4.iter_mut().enumerate().take(nb) {
+                                let idx = (((co0 + k) * cin + ci) * 3 + ky) * 3 + kx;
+                                *v = conv.weight.get(idx).copied().unwrap_or(0.0);
+                            }
+                            // Output x reads input x*s + kx - 1; keep it inside [0, iw).
+                            let xs = if kx == 0 { x0.max(1) } else { x0 };
+                            let mut xe = x1;
+                            while xe > xs && (xe - 1) * s + kx > iw {
+                                xe -= 1;
+                            }
+                            if xs >= xe {
+                                continue;
+                            }
+                            let start = xs * s + kx - 1;
+                            let accs = acc.chunks_exact_mut(NB).skip(xs - x0).take(xe - xs);
+                            if s == 1 {
+                                let src = row.get(start..start + (xe - xs)).ok_or(internal("conv3x3 row"))?;
+                                for (px, &v) in accs.zip(src) {
+                                    px[0] += w4[0] * v;
+                                    px[1] += w4[1] * v;
+                                    px[2] += w4[2] * v;
+                                    px[3] += w4[3] * v;
+                                }
+                            } else {
+                                let src = row.get(start..).ok_or(internal("conv3x3 row"))?;
+                                for (px, &v) in accs.zip(src.iter().step_by(2)) {
+                                    px[0] += w4[0] * v;
+                                    px[1] += w4[1] * v;
+                                    px[2] += w4[2] * v;
+                                    px[3] += w4[3] * v;
+                                }
+                            }
+                        }
+                    }
+                }
+                for k in 0..nb {
+                    let orow = out.row_mut(co0 + k, y).ok_or(internal("conv3x3 output row"))?;
+                    let dst = orow.get_mut(x0..x1).ok_or(internal("conv3x3 output row"))?;
+                    for (d, px) in dst.iter_mut().zip(acc.chunks_exact(NB)) {
+                        *d = act.apply(px[k]);
+                    }
+                }
+                x0 = x1;
+            }
+            co0 += nb;
+        }
+    }
+    Ok(())
+}
+
+/// Direct, unoptimised reference used by tests: whole map in, whole map out.
+pub fn reference(conv: &Conv3x3, input: &[f32], h: usize, w: usize, out: &mut [f32], act: Act) -> Result<(), Error> {
+    let (oh, ow) = (conv.out_size(h), conv.out_size(w));
+    if input.len() < conv.cin * h * w || out.len() < conv.cout * oh * ow {
+        return Err(internal("reference conv sizes"));
+    }
+    for co in 0..conv.cout {
+        for y in 0..oh {
+            for x in 0..ow {
+                let mut v = conv.bias.and_then(|b| b.get(co).copied()).unwrap_or(0.0);
+                for ci in 0..conv.cin {
+                    for ky in 0..3 {
+                        for kx in 0..3 {
+                            let iy = (y * conv.stride + ky) as isize - 1;
+                            let ix = (x * conv.stride + kx) as isize - 1;
+                            if iy < 0 || ix < 0 || iy as usize >= h || ix as usize >= w {
+                                continue;
+                            }
+                            let wv = conv.weight.get(((co * conv.cin + ci) * 3 + ky) * 3 + kx).copied().unwrap_or(0.0);
+                            let xv = input.get((ci * h + iy as usize) * w + ix as usize).copied().unwrap_or(0.0);
+                            v += wv * xv;
+                        }
+                    }
+                }
+                if let Some(o) = out.get_mut((co * oh + y) * ow + x) {
+                    *o = act.apply(v);
+                }
+            }
+        }
+    }
+    Ok(())
+}

@@ -1,0 +1,430 @@
+//! The matcher: building a [`Model`] from a weights file and running [`Model::match_pair`].
+
+use matchgs_weights::{ModelConfig, WeightsFile};
+
+use crate::coarse_matching::{self, MatchSetup, SimInputs};
+use crate::error::{internal, Error};
+use crate::fine_matching::{self, FineInputs, FineScratch};
+use crate::fine_preprocess::{self, FpnScratch};
+use crate::head::{self, HeadScratch};
+use crate::kernels::Backend;
+use crate::transformer::{self, Grid};
+use crate::workspace::{Arena, Plan};
+use crate::{backbone, rope};
+
+/// A grayscale 8-bit image: row `y` is `pixels[y * stride .. y * stride + width]`.
+/// The network input is `pixel / 255` in f32, with no other normalisation.
+#[derive(Clone, Copy, Debug)]
+pub struct GrayImage<'a> {
+    pub pixels: &'a [u8],
+    pub width: usize,
+    pub height: usize,
+    pub stride: usize,
+}
+
+impl<'a> GrayImage<'a> {
+    /// A tightly packed image (`stride == width`).
+    pub fn new(pixels: &'a [u8], width: usize, height: usize) -> GrayImage<'a> {
+        GrayImage { pixels, width, height, stride: width }
+    }
+}
+
+/// How coarse confidences are computed and thresholded.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum MatchMode {
+    /// Dual-softmax probability, `conf > threshold` (upstream "full" model, default 0.2).
+    Full,
+    /// Raw logit `S`, `S > threshold` (upstream "opt" model, default 25).
+    Opt,
+}
+
+/// Matching settings.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct MatchOptions {
+    pub mode: MatchMode,
+    /// Strict lower bound on the coarse confidence (`0` keeps every mutual nearest neighbour
+    /// whose confidence is positive).
+    pub threshold: f32,
+    /// Coarse cells removed at each border of both images before mutual-nearest matching.
+    pub border_rm: u32,
+}
+
+impl MatchOptions {
+    /// The defaults a weights file records for `mode`.
+    pub fn from_config(config: &ModelConfig, mode: MatchMode) -> MatchOptions {
+        let threshold = match mode {
+            MatchMode::Full => config.threshold,
+            MatchMode::Opt => config.opt_threshold,
+        };
+        MatchOptions { mode, threshold, border_rm: config.border_rm }
+    }
+}
+
+/// One correspondence, in the network-input pixel frame of the reference ("pixel index - 3.5":
+/// integer coordinates are pixel centres, shifted by the fine window's half size). To get
+/// coordinates of an image that was resized before matching, scale by `original / network`.
+/// `repr(C)`: the C ABI hands caller arrays of its identical `MatchgsMatch` to the core.
+#[derive(Clone, Copy, Debug, PartialEq)]
+#[repr(C)]
+pub struct Match {
+    pub x0: f32,
+    pub y0: f32,
+    pub x1: f32,
+    pub y1: f32,
+    /// Coarse confidence: the dual-softmax probability (full) or the logit (opt).
+    pub confidence: f32,
+    /// Coarse cell of image 0 (`y * w/8 + x`) and of image 1.
+    pub i: u32,
+    pub j: u32,
+}
+
+/// A coarse match before fine refinement. Its coarse points are `8 * (i % (w/8), i / (w/8))`.
+#[derive(Clone, Copy, Debug, PartialEq, bytemuck::Pod, bytemuck::Zeroable)]
+#[repr(C)]
+pub struct CoarseMatch {
+    pub i: u32,
+    pub j: u32,
+    pub conf: f32,
+}
+
+impl CoarseMatch {
+    /// The coarse points `(x0, y0, x1, y1)` (`mkpts0_c`, `mkpts1_c` upstream) for coarse grid
+    /// widths `w0c` and `w1c`: `8 * (i % w0c, i / w0c)` and `8 * (j % w1c, j / w1c)`.
+    pub fn points(&self, w0c: usize, w1c: usize) -> [f32; 4] {
+        let (w0, w1) = (w0c.max(1), w1c.max(1));
+        let (i, j) = (self.i as usize, self.j as usize);
+        [(i % w0) as f32 * 8.0, (i / w0) as f32 * 8.0, (j % w1) as f32 * 8.0, (j / w1) as f32 * 8.0]
+    }
+}
+
+/// What a call found.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct MatchStats {
+    /// Every match found (may exceed the output capacity).
+    pub total: usize,
+    /// Matches written (`min(total, out.len())`: the first ones in ascending `i`, refined).
+    pub written: usize,
+    /// Coarse grids `(rows, cols)` of both images.
+    pub grid0: (usize, usize),
+    pub grid1: (usize, usize),
+}
+
+/// Phases of one call, reported to [`Inspector::phase_done`].
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Phase {
+    Backbone,
+    Transformer,
+    Head,
+    CoarseMatching,
+    FineFpn,
+    FineMatching,
+}
+
+/// Observes intermediate results of [`Model::match_pair_inspect`]. Every method has a no-op
+/// default; implement only what you need (debug dumps, timing, visualisation).
+pub trait Inspector {
+    /// Coarse transformer output of `image` (0 or 1), `[l, c]` row-major, before any scaling.
+    fn coarse_features(&mut self, _image: usize, _feat: &[f32], _l: usize, _c: usize) {}
+    /// Patch embeddings of `image`, `[l, dim]` (models with a head only).
+    fn patch_embeddings(&mut self, _image: usize, _q: &[f32], _l: usize, _dim: usize) {}
+    /// Return `true` to receive the confidence matrix through [`Inspector::conf_rows`]
+    /// (the materialising debug path: the caller stores `L0 x L1` values).
+    fn wants_conf_matrix(&self) -> bool {
+        false
+    }
+    /// Rows `first_row ..` of the confidence matrix (`rows.len() / l1` rows of `l1` values), in
+    /// order; in "opt" mode these are the logits.
+    fn conf_rows(&mut self, _first_row: usize, _rows: &[f32], _l1: usize) {}
+    /// All coarse matches (ascending `i`) before fine refinement, with both coarse grid widths.
+    fn coarse_matches(&mut self, _matches: &[CoarseMatch], _w0c: usize, _w1c: usize) {}
+    /// Stage-1 fine indices of match `k`: image-0 window pixel `l`, image-1 inner pixel `q`.
+    fn fine_stage1(&mut self, _k: usize, _l: usize, _q: usize) {}
+    /// A phase finished.
+    fn phase_done(&mut self, _phase: Phase) {}
+}
+
+/// An inspector that observes nothing.
+pub struct NoInspector;
+impl Inspector for NoInspector {}
+
+/// A validated model borrowing its weights.
+#[derive(Clone, Copy, Debug)]
+pub struct Model<'a> {
+    file: WeightsFile<'a>,
+    config: ModelConfig,
+    backend: Backend,
+}
+
+/// Checks one image size against the model's size rules.
+pub(crate) fn check_size(config: &ModelConfig, image: u8, width: usize, height: usize) -> Result<(), Error> {
+    if width < 32 || height < 32 {
+        return Err(Error::ImageTooSmall { image, width, height });
+    }
+    let multiple = 8 * config.agg_size0.max(1) as usize;
+    if width % multiple != 0 || height % multiple != 0 {
+        return Err(Error::SizeNotMultipleOf32 { image, width, height });
+    }
+    if config.rope {
+        let max = rope::MAX_GRID * multiple;
+        if width > max || height > max {
+            return Err(Error::ImageTooLarge { image, width, height, max });
+        }
+    }
+    Ok(())
+}
+
+impl<'a> Model<'a> {
+    /// Checks every tensor the config implies (presence, f32 dtype, shape) and builds the model.
+    pub fn from_weights(file: &WeightsFile<'a>) -> Result<Model<'a>, Error> {
+        let config = *file.config();
+        if 8 * config.agg_size0 as usize != 32 {
+            return Err(Error::UnsupportedConfig {
+                reason: "the aggregation size must be 4 (images in multiples of 32)",
+            });
+        }
+        backbone::validate(file, &config)?;
+        transformer::validate(file, &config)?;
+        fine_preprocess::load(file, &config)?;
+        if let Some(hc) = config.head {
+            head::load(file, &config, &hc)?;
+        }
+        Ok(Model { file: *file, config, backend: Backend::detect() })
+    }
+
+    pub fn config(&self) -> &ModelConfig {
+        &self.config
+    }
+
+    /// Forces a kernel backend (tests compare variants on one host).
+    pub fn set_backend(&mut self, backend: Backend) {
+        self.backend = backend;
+    }
+
+    pub fn backend(&self) -> Backend {
+        self.backend
+    }
+
+    /// Matches two images. See [`Model::match_pair_inspect`].
+    pub fn match_pair(
+        &self,
+        img0: &GrayImage,
+        img1: &GrayImage,
+        opts: &MatchOptions,
+        workspace: &mut [u8],
+        out: &mut [Match],
+    ) -> Result<MatchStats, Error> {
+        self.match_pair_inspect(img0, img1, opts, workspace, out, &mut NoInspector)
+    }
+
+    /// Matches two grayscale images (sides multiples of 32, at least 32; sizes may differ).
+    ///
+    /// `workspace` must have at least [`workspace_len_pair`](crate::workspace_len_pair) bytes (any
+    /// alignment). Matches go to `out` in ascending `i`; when there are more than `out.len()`, the
+    /// first `out.len()` are refined and written, and [`MatchStats::total`] reports how many there
+    /// were. Nothing is allocated and nothing panics.
+    pub fn match_pair_inspect(
+        &self,
+        img0: &GrayImage,
+        img1: &GrayImage,
+        opts: &MatchOptions,
+        workspace: &mut [u8],
+        out: &mut [Match],
+        inspector: &mut dyn Inspector,
+    ) -> Result<MatchStats, Error> {
+        let be = self.backend;
+        let cfg = &self.config;
+        for (k, im) in [img0, img1].iter().enumerate() {
+            check_size(cfg, k as u8, im.width, im.height)?;
+            let needed = im
+                .stride
+                .checked_mul(im.height - 1)
+                .and_then(|v| v.checked_add(im.width))
+                .ok_or(Error::SizeOverflow)?;
+            if im.stride < im.width || im.pixels.len() < needed {
+                return Err(Error::BadImageBuffer { image: k as u8, needed, found: im.pixels.len() });
+            }
+        }
+        let plan = Plan::new(cfg, [(img0.height, img0.width), (img1.height, img1.width)])?;
+        let needed = plan.total_bytes()?;
+        if workspace.len() < needed {
+            return Err(Error::WorkspaceTooSmall { needed, found: workspace.len() });
+        }
+        let wd = cfg.backbone_widths.map(|v| v as usize);
+        let d = wd[3];
+        let dims = plan.dims;
+
+        let mut arena = Arena::new(workspace);
+        let x1_0 = arena.f32s(plan.x1[0])?;
+        let x1_1 = arena.f32s(plan.x1[1])?;
+        let x2_0 = arena.f32s(plan.x2[0])?;
+        let x2_1 = arena.f32s(plan.x2[1])?;
+        let feat0 = arena.f32s(plan.feat[0])?;
+        let feat1 = arena.f32s(plan.feat[1])?;
+        let coarse_list = arena.matches(plan.matches)?;
+        let scratch = arena.rest();
+
+        // 1. Backbone, one image after the other.
+        for (k, (im, x1, x2, feat)) in
+            [(img0, &mut *x1_0, &mut *x2_0, &mut *feat0), (img1, &mut *x1_1, &mut *x2_1, &mut *feat1)]
+                .into_iter()
+                .enumerate()
+        {
+            let mut a = Arena::new(&mut *scratch);
+            let b = &plan.backbone;
+            let image = a.f32s(b.image)?;
+            let c3 = a.f32s(b.c3)?;
+            let line = a.f32s(b.line)?;
+            let stem = a.f32s(b.stem)?;
+            let dk = dims.get(k).ok_or(internal("dims"))?;
+            for (y, row) in image.chunks_exact_mut(im.width).take(im.height).enumerate() {
+                let src = im.pixels.get(y * im.stride..y * im.stride + im.width).ok_or(internal("image row"))?;
+                for (d, &p) in row.iter_mut().zip(src) {
+                    *d = p as f32 / 255.0;
+                }
+            }
+            backbone::run(
+                be,
+                &self.file,
+                cfg,
+                dk,
+                backbone::BackboneBuffers { image, stem, x1, x2, c3, line, tokens: feat },
+            )?;
+        }
+        inspector.phase_done(Phase::Backbone);
+
+        // 2. Coarse transformer.
+        let g0 = Grid { h: dims[0].hc, w: dims[0].wc };
+        let g1 = Grid { h: dims[1].hc, w: dims[1].wc };
+        {
+            let mut a = Arena::new(&mut *scratch);
+            let t = &plan.transformer;
+            let mut s = transformer::Scratch {
+                qa: a.f32s(t.qa)?,
+                ka: a.f32s(t.ka)?,
+                q: a.f32s(t.q)?,
+                k: a.f32s(t.k)?,
+                v: a.f32s(t.v)?,
+                o: a.f32s(t.o)?,
+                scores: a.f32s(t.scores)?,
+                freqs: a.f32s(t.freqs)?,
+                cat: a.f32s(t.cat)?,
+                hidden: a.f32s(t.hidden)?,
+                out: a.f32s(t.out)?,
+            };
+            transformer::run(be, &self.file, cfg, feat0, g0, feat1, g1, &mut s)?;
+        }
+        inspector.coarse_features(0, feat0, dims[0].l, d);
+        inspector.coarse_features(1, feat1, dims[1].l, d);
+        inspector.phase_done(Phase::Transformer);
+
+        // 3. Patch head (q0, q1 stay at the start of the scratch through coarse matching).
+        let mut a = Arena::new(&mut *scratch);
+        let hs = &plan.head;
+        let q0 = a.f32s(hs.q[0])?;
+        let q1 = a.f32s(hs.q[1])?;
+        let after_q = a.rest();
+        let head_w = match cfg.head {
+            Some(hc) => {
+                let hw = head::load(&self.file, cfg, &hc)?;
+                for (k, (feat, q)) in [(&*feat0, &mut *q0), (&*feat1, &mut *q1)].into_iter().enumerate() {
+                    let mut b = Arena::new(&mut *after_q);
+                    let s = HeadScratch {
+                        transformed: b.f32s(hs.transformed)?,
+                        conv: b.f32s(hs.conv)?,
+                        tokens: b.f32s(hs.tokens)?,
+                    };
+                    let dk = dims.get(k).ok_or(internal("dims"))?;
+                    head::embed(be, &hw, &hc, d, feat, dk.hc, dk.wc, s, q)?;
+                    inspector.patch_embeddings(k, q, dk.l, hc.embed_dim as usize);
+                }
+                inspector.phase_done(Phase::Head);
+                Some((hw, hc))
+            }
+            None => None,
+        };
+
+        // 4. Scale the tokens once (coarse matching and the FPN use the same F / sqrt(C)).
+        let sqrt_c = libm::sqrt(d as f64) as f32;
+        feat0.iter_mut().chain(feat1.iter_mut()).for_each(|v| *v /= sqrt_c);
+
+        // 5. Coarse matching.
+        let total = {
+            let mut b = Arena::new(&mut *after_q);
+            let c = &plan.coarse;
+            let sc = coarse_matching::Scratch {
+                tile: b.f32s(c.tile)?,
+                rows: b.f32s(c.rows)?,
+                row_ids: b.u32s(c.row_ids)?,
+                cols: b.f32s(c.cols)?,
+            };
+            let q = head_w.map(|(hw, hc)| (&*q0, &*q1, hc.embed_dim as usize, hw.lambda * hw.lambda));
+            let inputs = SimInputs {
+                f0: feat0,
+                f1: feat1,
+                c: d,
+                l0: dims[0].l,
+                l1: dims[1].l,
+                q,
+                temperature: cfg.dsmax_temperature,
+            };
+            let setup = MatchSetup {
+                grid0: (dims[0].hc, dims[0].wc),
+                grid1: (dims[1].hc, dims[1].wc),
+                mode: opts.mode,
+                threshold: opts.threshold,
+                border: opts.border_rm as usize,
+            };
+            coarse_matching::find_matches(be, &inputs, &setup, sc, coarse_list, inspector)?
+        };
+        let coarse = coarse_list.get(..total).ok_or(internal("coarse list"))?;
+        inspector.coarse_matches(coarse, dims[0].wc, dims[1].wc);
+        inspector.phase_done(Phase::CoarseMatching);
+
+        let written = total.min(out.len());
+        let stats = MatchStats { total, written, grid0: (dims[0].hc, dims[0].wc), grid1: (dims[1].hc, dims[1].wc) };
+        if written == 0 {
+            return Ok(stats);
+        }
+
+        // 6. Fine FPN, one image after the other (x2 and x1 are overwritten in place).
+        let fpn_w = fine_preprocess::load(&self.file, cfg)?;
+        for (k, (feat, x2, x1)) in
+            [(&*feat0, &mut *x2_0, &mut *x1_0), (&*feat1, &mut *x2_1, &mut *x1_1)].into_iter().enumerate()
+        {
+            let mut a = Arena::new(&mut *scratch);
+            let f = &plan.fpn;
+            let s =
+                FpnScratch { lateral: a.f32s(f.lateral)?, line_in: a.f32s(f.line_in)?, line_mid: a.f32s(f.line_mid)? };
+            let dk = dims.get(k).ok_or(internal("dims"))?;
+            fine_preprocess::run(be, &fpn_w, cfg, dk, feat, x2, x1, s)?;
+        }
+        inspector.phase_done(Phase::FineFpn);
+
+        // 7. Fine matching of the first `written` coarse matches.
+        let mut a = Arena::new(&mut *scratch);
+        let fs = &plan.fine;
+        let mut s = FineScratch {
+            win0: a.f32s(fs.win0)?,
+            win1: a.f32s(fs.win1)?,
+            sim: a.f32s(fs.sim)?,
+            stats: a.f32s(fs.stats)?,
+        };
+        let inputs = FineInputs {
+            half0: x1_0,
+            half1: x1_1,
+            dims0: dims[0],
+            dims1: dims[1],
+            c: wd[1],
+            slice: cfg.regress_slice_dim as usize,
+            temperature: cfg.regress_temperature,
+            window: cfg.fine_window as usize,
+        };
+        for (k, (m, o)) in coarse.iter().zip(out.iter_mut()).enumerate() {
+            let (r, st) = fine_matching::refine(be, &inputs, m, &mut s)?;
+            *o = r;
+            inspector.fine_stage1(k, st.l, st.q);
+        }
+        inspector.phase_done(Phase::FineMatching);
+        Ok(stats)
+    }
+}

@@ -1,0 +1,246 @@
+//! The coarse transformer: `layer_count` aggregated-attention encoder layers
+//! (`AG_RoPE_EncoderLayer` upstream), self or cross, with RoPE in the self layers when
+//! `config.rope` is set.
+//!
+//! One update `x <- layer(x, source)` on token grids (`[H][W][C]`):
+//! 1. `qa = depthwise_agg(x)`, `ka = maxpool(source)` (both `a x a`, stride `a`), each normalised by
+//!    the same `norm1`;
+//! 2. `q = qa Wq^T`, `k = ka Wk^T`, `v = ka Wv^T`; RoPE on `q` and `k` in self layers;
+//! 3. per-head softmax attention with scale `1/sqrt(C/nhead)`, then `m = o Wmerge^T`;
+//! 4. per token: `m` bilinearly upsampled by `a` (channels-last order), `h = LeakyReLU([x, m] W1^T)`,
+//!    `x += norm2(h W2^T)`.
+//!
+//! A self layer updates both images with the same weights; a cross layer updates image 0 from
+//! image 1 and then image 1 from the **already updated** image 0 (the reference's sequential
+//! order). Updates run in place: everything a token's new value depends on besides the token
+//! itself is computed from the aggregated grids before any token changes.
+
+use matchgs_weights::{LayerKind, ModelConfig, WeightsFile};
+
+use crate::error::{internal, Error};
+use crate::kernels::activation::{Act, LEAKY_SLOPE};
+use crate::kernels::depthwise::aggregate;
+use crate::kernels::gemm::linear;
+use crate::kernels::layernorm::layernorm;
+use crate::kernels::maxpool::maxpool;
+use crate::kernels::softmax;
+use crate::kernels::upsample::{taps, token_channels_last};
+use crate::kernels::{dot, Backend};
+use crate::rope;
+use crate::weights::{get, name};
+use crate::workspace::MLP_TILE;
+
+/// Weights of one encoder layer.
+#[derive(Clone, Copy, Debug)]
+pub struct LayerWeights<'a> {
+    pub aggregate: &'a [f32],
+    pub q: &'a [f32],
+    pub k: &'a [f32],
+    pub v: &'a [f32],
+    pub merge: &'a [f32],
+    pub mlp0: &'a [f32],
+    pub mlp2: &'a [f32],
+    pub norm1_w: &'a [f32],
+    pub norm1_b: &'a [f32],
+    pub norm2_w: &'a [f32],
+    pub norm2_b: &'a [f32],
+}
+
+/// Loads (and checks) layer `i`.
+pub fn load_layer<'a>(file: &WeightsFile<'a>, config: &ModelConfig, i: usize) -> Result<LayerWeights<'a>, Error> {
+    let d = config.d_model as usize;
+    let a = config.agg_size0 as usize;
+    let hd = config.mlp_hidden as usize;
+    let p = "loftr_coarse.layers";
+    Ok(LayerWeights {
+        aggregate: get(file, &name!("{p}.{i}.aggregate.weight"), &[d, 1, a, a])?,
+        q: get(file, &name!("{p}.{i}.q_proj.weight"), &[d, d])?,
+        k: get(file, &name!("{p}.{i}.k_proj.weight"), &[d, d])?,
+        v: get(file, &name!("{p}.{i}.v_proj.weight"), &[d, d])?,
+        merge: get(file, &name!("{p}.{i}.merge.weight"), &[d, d])?,
+        mlp0: get(file, &name!("{p}.{i}.mlp.0.weight"), &[hd, 2 * d])?,
+        mlp2: get(file, &name!("{p}.{i}.mlp.2.weight"), &[d, hd])?,
+        norm1_w: get(file, &name!("{p}.{i}.norm1.weight"), &[d])?,
+        norm1_b: get(file, &name!("{p}.{i}.norm1.bias"), &[d])?,
+        norm2_w: get(file, &name!("{p}.{i}.norm2.weight"), &[d])?,
+        norm2_b: get(file, &name!("{p}.{i}.norm2.bias"), &[d])?,
+    })
+}
+
+/// Checks every transformer tensor.
+pub fn validate(file: &WeightsFile, config: &ModelConfig) -> Result<(), Error> {
+    if config.agg_size0 != config.agg_size1 {
+        return Err(Error::UnsupportedConfig { reason: "query and key aggregation sizes differ" });
+    }
+    for i in 0..config.layer_count as usize {
+        load_layer(file, config, i)?;
+    }
+    Ok(())
+}
+
+/// Scratch of one layer update (see `workspace::TransformerScratch`).
+pub struct Scratch<'b> {
+    pub qa: &'b mut [f32],
+    pub ka: &'b mut [f32],
+    pub q: &'b mut [f32],
+    pub k: &'b mut [f32],
+    pub v: &'b mut [f32],
+    pub o: &'b mut [f32],
+    pub scores: &'b mut [f32],
+    pub freqs: &'b mut [f32],
+    pub cat: &'b mut [f32],
+    pub hidden: &'b mut [f32],
+    pub out: &'b mut [f32],
+}
+
+/// A token grid.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Grid {
+    pub h: usize,
+    pub w: usize,
+}
+
+impl Grid {
+    pub fn len(&self) -> usize {
+        self.h * self.w
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+}
+
+/// Runs all layers on the two token grids in place.
+#[allow(clippy::too_many_arguments)]
+pub fn run(
+    be: Backend,
+    file: &WeightsFile,
+    config: &ModelConfig,
+    feat0: &mut [f32],
+    g0: Grid,
+    feat1: &mut [f32],
+    g1: Grid,
+    s: &mut Scratch,
+) -> Result<(), Error> {
+    for i in 0..config.layer_count as usize {
+        let lw = load_layer(file, config, i)?;
+        match config.layer_kind(i) {
+            LayerKind::SelfAttention => {
+                let rope = config.rope;
+                update(be, config, &lw, feat0, g0, None, rope, s)?;
+                update(be, config, &lw, feat1, g1, None, rope, s)?;
+            }
+            LayerKind::CrossAttention => {
+                update(be, config, &lw, feat0, g0, Some((&*feat1, g1)), false, s)?;
+                update(be, config, &lw, feat1, g1, Some((&*feat0, g0)), false, s)?;
+            }
+        }
+    }
+    Ok(())
+}
+
+/// `x <- layer(x, source)`; `source = None` means `x` itself.
+#[allow(clippy::too_many_arguments)]
+pub fn update(
+    be: Backend,
+    config: &ModelConfig,
+    lw: &LayerWeights,
+    x: &mut [f32],
+    gx: Grid,
+    source: Option<(&[f32], Grid)>,
+    rope_on: bool,
+    s: &mut Scratch,
+) -> Result<(), Error> {
+    let d = config.d_model as usize;
+    let a = config.agg_size0 as usize;
+    let nhead = config.nhead as usize;
+    let hd = config.mlp_hidden as usize;
+    if nhead == 0 || d % nhead != 0 || a == 0 {
+        return Err(internal("transformer dims"));
+    }
+    let dh = d / nhead;
+    let qg = Grid { h: gx.h / a, w: gx.w / a };
+    let lq = qg.len();
+    let lx = gx.len();
+
+    // 1. Aggregation and norm1.
+    {
+        let xs: &[f32] = x;
+        let (src, sg) = match source {
+            Some((sv, sg)) => (sv, sg),
+            None => (xs, gx),
+        };
+        let kg = Grid { h: sg.h / a, w: sg.w / a };
+        let lk = kg.len();
+        let qa = s.qa.get_mut(..lq * d).ok_or(internal("qa"))?;
+        let ka = s.ka.get_mut(..lk * d).ok_or(internal("ka"))?;
+        aggregate(be, xs, gx.h, gx.w, d, lw.aggregate, a, qa)?;
+        maxpool(be, src, sg.h, sg.w, d, a, ka)?;
+        layernorm(be, qa, d, lw.norm1_w, lw.norm1_b)?;
+        layernorm(be, ka, d, lw.norm1_w, lw.norm1_b)?;
+
+        // 2. Projections and RoPE.
+        let q = s.q.get_mut(..lq * d).ok_or(internal("q"))?;
+        let k = s.k.get_mut(..lk * d).ok_or(internal("k"))?;
+        let v = s.v.get_mut(..lk * d).ok_or(internal("v"))?;
+        linear(be, qa, lq, d, lw.q, d, None, Act::None, q, d)?;
+        linear(be, ka, lk, d, lw.k, d, None, Act::None, k, d)?;
+        linear(be, ka, lk, d, lw.v, d, None, Act::None, v, d)?;
+        if rope_on {
+            rope::apply(q, qg.h, qg.w, d, config.npe, s.freqs)?;
+            rope::apply(k, kg.h, kg.w, d, config.npe, s.freqs)?;
+        }
+
+        // 3. Attention per head, then merge (into qa, now free).
+        let o = s.o.get_mut(..lq * d).ok_or(internal("o"))?;
+        let scores = s.scores.get_mut(..lk).ok_or(internal("scores"))?;
+        let scale = 1.0 / libm::sqrtf(dh as f32);
+        for (qi, orow) in q.chunks_exact(d).zip(o.chunks_exact_mut(d)) {
+            for h in 0..nhead {
+                let qh = qi.get(h * dh..(h + 1) * dh).ok_or(internal("q head"))?;
+                for (sc, kj) in scores.iter_mut().zip(k.chunks_exact(d)) {
+                    let kh = kj.get(h * dh..(h + 1) * dh).unwrap_or(&[]);
+                    *sc = dot(qh, kh) * scale;
+                }
+                softmax::softmax_inplace(be, scores);
+                let oh = orow.get_mut(h * dh..(h + 1) * dh).ok_or(internal("o head"))?;
+                oh.iter_mut().for_each(|v| *v = 0.0);
+                for (&p, vj) in scores.iter().zip(v.chunks_exact(d)) {
+                    let vh = vj.get(h * dh..(h + 1) * dh).unwrap_or(&[]);
+                    for (ov, &vv) in oh.iter_mut().zip(vh) {
+                        *ov += p * vv;
+                    }
+                }
+            }
+        }
+        linear(be, o, lq, d, lw.merge, d, None, Act::None, qa, d)?;
+    }
+
+    // 4. Upsample, MLP, norm2, residual, in tiles of tokens.
+    let merged: &[f32] = s.qa.get(..lq * d).ok_or(internal("merged"))?;
+    let mut t0 = 0;
+    while t0 < lx {
+        let t1 = (t0 + MLP_TILE).min(lx);
+        let nt = t1 - t0;
+        let cat = s.cat.get_mut(..nt * 2 * d).ok_or(internal("cat"))?;
+        for (t, row) in (t0..t1).zip(cat.chunks_exact_mut(2 * d)) {
+            let (left, right) = row.split_at_mut(d);
+            left.copy_from_slice(x.get(t * d..(t + 1) * d).ok_or(internal("x token"))?);
+            let (yy, xx) = (t / gx.w, t % gx.w);
+            let ty = taps(yy, qg.h, a);
+            let tx = taps(xx, qg.w, a);
+            token_channels_last(be, merged, qg.w, d, ty, tx, right)?;
+        }
+        let hidden = s.hidden.get_mut(..nt * hd).ok_or(internal("hidden"))?;
+        linear(be, cat, nt, 2 * d, lw.mlp0, hd, None, Act::LeakyRelu(LEAKY_SLOPE), hidden, hd)?;
+        let out = s.out.get_mut(..nt * d).ok_or(internal("mlp out"))?;
+        linear(be, hidden, nt, hd, lw.mlp2, d, None, Act::None, out, d)?;
+        layernorm(be, out, d, lw.norm2_w, lw.norm2_b)?;
+        let xt = x.get_mut(t0 * d..t1 * d).ok_or(internal("x tile"))?;
+        for (xv, &ov) in xt.iter_mut().zip(out.iter()) {
+            *xv += ov;
+        }
+        t0 = t1;
+    }
+    Ok(())
+}

@@ -1,0 +1,369 @@
+//! Sizing and carving the caller's workspace.
+//!
+//! [`workspace_len`] (same-size pair) and [`workspace_len_pair`] return the exact number of bytes
+//! [`Model::match_pair`](crate::Model::match_pair) needs for a pair of image sizes; the matcher
+//! checks the length before doing any work and answers [`Error::WorkspaceTooSmall`] otherwise.
+//!
+//! Layout (every region starts 64-byte aligned; the first up-to-63 bytes of the caller's buffer
+//! are skipped to align it, which is why the length includes 64 bytes of slack):
+//!
+//! * **persistent** regions, alive for the whole call:
+//!   `x1[k]` (1/2-resolution backbone map of image k, later overwritten in place by its fine FPN
+//!   output), `x2[k]` (1/4 map, later the FPN's 1/4 output), `feat[k]` (coarse tokens `[L, C]`),
+//!   and the coarse match list;
+//! * one **scratch** region reused by the phases in turn: backbone (f32 input plane, the 1/8 map
+//!   before it becomes tokens, one line buffer for the in-place stride-1 convolutions, and a
+//!   1/2-resolution buffer only when `width0 != width1`), transformer (aggregated tokens,
+//!   projections, one MLP tile), patch head, tiled coarse matching (one block of similarity rows
+//!   plus per-row and per-column statistics), fine FPN (the 1/8 lateral map and two line buffers)
+//!   and fine matching (the windows of one match). The patch embeddings `q0`, `q1`, when the model
+//!   has a head, sit at the start of the scratch region from the head phase to the end of coarse
+//!   matching.
+
+use matchgs_weights::ModelConfig;
+
+use crate::error::{internal, Error};
+
+/// Output rows per band of the streamed (line-buffered) convolutions.
+pub const BAND: usize = 16;
+/// Rows of similarity computed per block in coarse matching.
+pub const SIM_ROWS: usize = 32;
+/// Tokens per MLP tile in the coarse transformer.
+pub const MLP_TILE: usize = 64;
+const ALIGN: usize = 64;
+
+/// Sizes derived from one image's height and width.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct ImageDims {
+    pub h: usize,
+    pub w: usize,
+    /// 1/2, 1/4, 1/8 resolution.
+    pub h2: usize,
+    pub w2: usize,
+    pub h4: usize,
+    pub w4: usize,
+    pub hc: usize,
+    pub wc: usize,
+    /// Coarse cells `hc * wc`.
+    pub l: usize,
+    /// Aggregated grid.
+    pub ha: usize,
+    pub wa: usize,
+}
+
+impl ImageDims {
+    pub fn new(h: usize, w: usize, agg: usize) -> ImageDims {
+        let agg = agg.max(1);
+        ImageDims {
+            h,
+            w,
+            h2: h / 2,
+            w2: w / 2,
+            h4: h / 4,
+            w4: w / 4,
+            hc: h / 8,
+            wc: w / 8,
+            l: (h / 8) * (w / 8),
+            ha: h / 8 / agg,
+            wa: w / 8 / agg,
+        }
+    }
+
+    pub fn la(&self) -> usize {
+        self.ha * self.wa
+    }
+}
+
+/// Element counts (f32 unless noted) of every region, for one pair of sizes.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Plan {
+    pub dims: [ImageDims; 2],
+    pub x1: [usize; 2],
+    pub x2: [usize; 2],
+    pub feat: [usize; 2],
+    /// Coarse match list capacity (entries of 12 bytes).
+    pub matches: usize,
+    pub backbone: BackboneScratch,
+    pub transformer: TransformerScratch,
+    pub head: HeadScratch,
+    pub coarse: CoarseScratch,
+    pub fpn: FpnScratch,
+    pub fine: FineScratch,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub struct BackboneScratch {
+    pub image: usize,
+    pub c3: usize,
+    pub line: usize,
+    pub stem: usize,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub struct TransformerScratch {
+    pub qa: usize,
+    pub ka: usize,
+    pub q: usize,
+    pub k: usize,
+    pub v: usize,
+    pub o: usize,
+    pub scores: usize,
+    pub freqs: usize,
+    pub cat: usize,
+    pub hidden: usize,
+    pub out: usize,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub struct HeadScratch {
+    /// `q0`, `q1` (kept through coarse matching).
+    pub q: [usize; 2],
+    pub transformed: usize,
+    pub conv: usize,
+    pub tokens: usize,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub struct CoarseScratch {
+    pub tile: usize,
+    /// Per-row statistics of image 0 (f32 each): max logit, 1/sum, best confidence.
+    pub rows: usize,
+    /// Per-row first argmax and tie flag (u32 each).
+    pub row_ids: usize,
+    /// Per-column statistics of image 1 (f32 each): max logit, sum, best confidence.
+    pub cols: usize,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub struct FpnScratch {
+    pub lateral: usize,
+    pub line_in: usize,
+    pub line_mid: usize,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub struct FineScratch {
+    pub win0: usize,
+    pub win1: usize,
+    pub sim: usize,
+    pub stats: usize,
+}
+
+fn mul(a: usize, b: usize) -> Result<usize, Error> {
+    a.checked_mul(b).ok_or(Error::SizeOverflow)
+}
+
+fn mul3(a: usize, b: usize, c: usize) -> Result<usize, Error> {
+    mul(mul(a, b)?, c)
+}
+
+/// Bytes of a region of `n` elements of `size` bytes, rounded up to the alignment.
+fn bytes(n: usize, size: usize) -> Result<usize, Error> {
+    let b = mul(n, size)?;
+    b.checked_add(ALIGN - 1).map(|v| v / ALIGN * ALIGN).ok_or(Error::SizeOverflow)
+}
+
+fn sum(parts: &[usize]) -> Result<usize, Error> {
+    parts.iter().try_fold(0usize, |acc, &p| acc.checked_add(p).ok_or(Error::SizeOverflow))
+}
+
+impl Plan {
+    /// The plan for images of sizes `(h0, w0)` and `(h1, w1)` (already validated).
+    pub fn new(config: &ModelConfig, sizes: [(usize, usize); 2]) -> Result<Plan, Error> {
+        let wd = config.backbone_widths.map(|v| v as usize);
+        let (c0, c1, c2, d) = (wd[0], wd[1], wd[2], wd[3]);
+        let agg = config.agg_size0 as usize;
+        let dims = [ImageDims::new(sizes[0].0, sizes[0].1, agg), ImageDims::new(sizes[1].0, sizes[1].1, agg)];
+        let hw2 = |k: usize| mul(dims[k].h2, dims[k].w2);
+        let hw4 = |k: usize| mul(dims[k].h4, dims[k].w4);
+        let x1 = [mul(c1, hw2(0)?)?, mul(c1, hw2(1)?)?];
+        let x2 = [mul(c2, hw4(0)?)?, mul(c2, hw4(1)?)?];
+        let feat = [mul(d, dims[0].l)?, mul(d, dims[1].l)?];
+        let matches = dims[0].l;
+        let maxd = |f: &dyn Fn(&ImageDims) -> usize| dims.iter().map(f).max().unwrap_or(0);
+
+        // Backbone: lines for the in-place stride-1 blocks of stages 1..3.
+        let mut line_row = 0usize;
+        for (s, &(c, w)) in [(c1, maxd(&|x| x.w2)), (c2, maxd(&|x| x.w4)), (d, maxd(&|x| x.wc))].iter().enumerate() {
+            let blocks = config.backbone_blocks[s + 1] as usize;
+            let first_in_place = s == 0 && c0 == c1;
+            if blocks > 1 || first_in_place {
+                line_row = line_row.max(mul(c, w)?);
+            }
+        }
+        let backbone = BackboneScratch {
+            image: maxd(&|x| x.h * x.w),
+            c3: mul(d, maxd(&|x| x.l))?,
+            line: mul(line_row, BAND + 2)?,
+            stem: if c0 != c1 { mul(c0, maxd(&|x| x.h2 * x.w2))? } else { 0 },
+        };
+
+        let la = maxd(&|x| x.la());
+        let lmax = maxd(&|x| x.l);
+        let hidden = config.mlp_hidden as usize;
+        let transformer = TransformerScratch {
+            qa: mul(la, d)?,
+            ka: mul(la, d)?,
+            q: mul(la, d)?,
+            k: mul(la, d)?,
+            v: mul(la, d)?,
+            o: mul(la, d)?,
+            scores: la,
+            freqs: d / 4 + 1,
+            cat: mul3(MLP_TILE, 2, d)?,
+            hidden: mul(MLP_TILE, hidden)?,
+            out: mul(MLP_TILE, d)?,
+        };
+
+        let head = match config.head {
+            Some(hc) => HeadScratch {
+                q: [mul(dims[0].l, hc.embed_dim as usize)?, mul(dims[1].l, hc.embed_dim as usize)?],
+                transformed: mul(lmax, hc.transformed_dim as usize)?,
+                conv: mul(lmax, hc.hidden_dim as usize)?,
+                tokens: mul(lmax, hc.hidden_dim as usize)?,
+            },
+            None => HeadScratch::default(),
+        };
+
+        let coarse = CoarseScratch {
+            tile: mul(SIM_ROWS.min(dims[0].l.max(1)) * (1 + config.head.is_some() as usize), dims[1].l)?,
+            rows: mul(3, dims[0].l)?,
+            row_ids: mul(2, dims[0].l)?,
+            cols: mul(3, dims[1].l)?,
+        };
+
+        // FPN: the 1/4 level mixes d channels at width w4, the 1/2 level c2 channels at width w2.
+        let mid_row = mul(d, maxd(&|x| x.w4))?.max(mul(c2, maxd(&|x| x.w2))?);
+        let fpn =
+            FpnScratch { lateral: mul(d, lmax)?, line_in: mul(mid_row, BAND + 4)?, line_mid: mul(mid_row, BAND + 2)? };
+
+        let fw = config.fine_window as usize;
+        let fine = FineScratch {
+            win0: mul3(fw, fw, c1)?,
+            win1: mul3(fw + 2, fw + 2, c1)?,
+            sim: mul3(fw, fw, (fw + 2) * (fw + 2))?,
+            stats: mul(2, (fw + 2) * (fw + 2))?,
+        };
+
+        Ok(Plan { dims, x1, x2, feat, matches, backbone, transformer, head, coarse, fpn, fine })
+    }
+
+    fn persistent_bytes(&self) -> Result<usize, Error> {
+        sum(&[
+            bytes(self.x1[0], 4)?,
+            bytes(self.x1[1], 4)?,
+            bytes(self.x2[0], 4)?,
+            bytes(self.x2[1], 4)?,
+            bytes(self.feat[0], 4)?,
+            bytes(self.feat[1], 4)?,
+            bytes(self.matches, 12)?,
+        ])
+    }
+
+    /// Bytes of each phase's scratch.
+    pub fn scratch_bytes(&self) -> Result<[(&'static str, usize); 6], Error> {
+        let b = &self.backbone;
+        let t = &self.transformer;
+        let h = &self.head;
+        let c = &self.coarse;
+        let f = &self.fpn;
+        let fi = &self.fine;
+        let q = sum(&[bytes(h.q[0], 4)?, bytes(h.q[1], 4)?])?;
+        Ok([
+            ("backbone", sum(&[bytes(b.image, 4)?, bytes(b.c3, 4)?, bytes(b.line, 4)?, bytes(b.stem, 4)?])?),
+            (
+                "transformer",
+                sum(&[
+                    bytes(t.qa, 4)?,
+                    bytes(t.ka, 4)?,
+                    bytes(t.q, 4)?,
+                    bytes(t.k, 4)?,
+                    bytes(t.v, 4)?,
+                    bytes(t.o, 4)?,
+                    bytes(t.scores, 4)?,
+                    bytes(t.freqs, 4)?,
+                    bytes(t.cat, 4)?,
+                    bytes(t.hidden, 4)?,
+                    bytes(t.out, 4)?,
+                ])?,
+            ),
+            ("head", sum(&[q, bytes(h.transformed, 4)?, bytes(h.conv, 4)?, bytes(h.tokens, 4)?])?),
+            (
+                "coarse matching",
+                sum(&[q, bytes(c.tile, 4)?, bytes(c.rows, 4)?, bytes(c.row_ids, 4)?, bytes(c.cols, 4)?])?,
+            ),
+            ("fine FPN", sum(&[bytes(f.lateral, 4)?, bytes(f.line_in, 4)?, bytes(f.line_mid, 4)?])?),
+            ("fine matching", sum(&[bytes(fi.win0, 4)?, bytes(fi.win1, 4)?, bytes(fi.sim, 4)?, bytes(fi.stats, 4)?])?),
+        ])
+    }
+
+    /// Total bytes, alignment slack included.
+    pub fn total_bytes(&self) -> Result<usize, Error> {
+        let scratch = self.scratch_bytes()?.iter().map(|p| p.1).max().unwrap_or(0);
+        sum(&[ALIGN, self.persistent_bytes()?, scratch])
+    }
+
+    /// Bytes of the persistent part and of each persistent region, for reports.
+    pub fn persistent_split(&self) -> Result<[(&'static str, usize); 4], Error> {
+        Ok([
+            ("1/2 maps (x1, then fine maps)", sum(&[bytes(self.x1[0], 4)?, bytes(self.x1[1], 4)?])?),
+            ("1/4 maps (x2, then FPN 1/4 output)", sum(&[bytes(self.x2[0], 4)?, bytes(self.x2[1], 4)?])?),
+            ("coarse tokens", sum(&[bytes(self.feat[0], 4)?, bytes(self.feat[1], 4)?])?),
+            ("coarse match list", bytes(self.matches, 12)?),
+        ])
+    }
+}
+
+/// Exact workspace bytes for matching two `h x w` images with `config`.
+pub fn workspace_len(config: &ModelConfig, h: usize, w: usize) -> Result<usize, Error> {
+    workspace_len_pair(config, (h, w), (h, w))
+}
+
+/// Exact workspace bytes for matching an `h0 x w0` image with an `h1 x w1` image.
+pub fn workspace_len_pair(config: &ModelConfig, size0: (usize, usize), size1: (usize, usize)) -> Result<usize, Error> {
+    crate::model::check_size(config, 0, size0.1, size0.0)?;
+    crate::model::check_size(config, 1, size1.1, size1.0)?;
+    Plan::new(config, [size0, size1])?.total_bytes()
+}
+
+/// Cuts 64-byte aligned typed regions off the front of a byte buffer.
+pub(crate) struct Arena<'a> {
+    rest: &'a mut [u8],
+}
+
+impl<'a> Arena<'a> {
+    /// Aligns the start of `buf`.
+    pub(crate) fn new(buf: &'a mut [u8]) -> Arena<'a> {
+        let skip = buf.as_ptr().align_offset(ALIGN).min(buf.len());
+        let (_, rest) = buf.split_at_mut(skip);
+        Arena { rest }
+    }
+
+    fn take_bytes(&mut self, n: usize, size: usize) -> Result<&'a mut [u8], Error> {
+        let len = bytes(n, size)?;
+        if self.rest.len() < len {
+            return Err(internal("workspace region does not fit"));
+        }
+        let (head, tail) = core::mem::take(&mut self.rest).split_at_mut(len);
+        self.rest = tail;
+        let used = mul(n, size)?;
+        head.get_mut(..used).ok_or(internal("workspace region"))
+    }
+
+    pub(crate) fn f32s(&mut self, n: usize) -> Result<&'a mut [f32], Error> {
+        bytemuck::try_cast_slice_mut(self.take_bytes(n, 4)?).map_err(|_| internal("workspace alignment"))
+    }
+
+    pub(crate) fn u32s(&mut self, n: usize) -> Result<&'a mut [u32], Error> {
+        bytemuck::try_cast_slice_mut(self.take_bytes(n, 4)?).map_err(|_| internal("workspace alignment"))
+    }
+
+    pub(crate) fn matches(&mut self, n: usize) -> Result<&'a mut [crate::CoarseMatch], Error> {
+        bytemuck::try_cast_slice_mut(self.take_bytes(n, 12)?).map_err(|_| internal("workspace alignment"))
+    }
+
+    /// Everything left.
+    pub(crate) fn rest(self) -> &'a mut [u8] {
+        self.rest
+    }
+}

@@ -1,0 +1,115 @@
+/* Loads a .mgw model and two binary PGM (P5) grayscale images, matches them through the MatchGS
+ * C API and prints the matches. Build (from the repository root):
+ *
+ *   cargo rustc --release -p matchgs --lib --crate-type staticlib
+ *   cc -O2 -Wall -Wextra -Iruntime/include examples/c/match_pair.c target/release/libmatchgs.a \
+ *      -lpthread -ldl -lm -o target/match_pair_c
+ *   target/match_pair_c examples/data/small_random.mgw examples/data/pair_a.pgm examples/data/pair_b.pgm
+ *
+ * The library never allocates: this program owns the weights buffer, the workspace and the
+ * output array, and frees them. */
+#include <stdint.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+
+#include "matchgs.h"
+
+/* Reads a whole file into a 64-byte aligned buffer (the weights must be at least 4-aligned). */
+static uint8_t *read_file(const char *path, size_t *len) {
+    FILE *f = fopen(path, "rb");
+    if (!f) return NULL;
+    if (fseek(f, 0, SEEK_END) != 0) { fclose(f); return NULL; }
+    long n = ftell(f);
+    if (n < 0 || fseek(f, 0, SEEK_SET) != 0) { fclose(f); return NULL; }
+    size_t cap = ((size_t)n + 63) / 64 * 64;
+    uint8_t *buf = aligned_alloc(64, cap ? cap : 64);
+    if (buf && fread(buf, 1, (size_t)n, f) != (size_t)n) { free(buf); buf = NULL; }
+    fclose(f);
+    *len = (size_t)n;
+    return buf;
+}
+
+/* Parses a binary 8-bit PGM ("P5 W H 255\n" + pixels). Returns the pixel pointer inside `file`. */
+static const uint8_t *parse_pgm(const uint8_t *file, size_t len, uint32_t *w, uint32_t *h) {
+    unsigned width = 0, height = 0, maxval = 0;
+    int consumed = 0;
+    char head[64] = {0};
+    memcpy(head, file, len < sizeof head - 1 ? len : sizeof head - 1);
+    if (sscanf(head, "P5 %u %u %u%n", &width, &height, &maxval, &consumed) != 3 || maxval != 255) return NULL;
+    size_t offset = (size_t)consumed + 1; /* one whitespace byte after maxval */
+    if (offset + (size_t)width * height > len) return NULL;
+    *w = width;
+    *h = height;
+    return file + offset;
+}
+
+static int fail(const char *what, MatchgsStatus s) {
+    fprintf(stderr, "match_pair: %s: %s\n", what, matchgs_error_message((int32_t)s));
+    return 1;
+}
+
+int main(int argc, char **argv) {
+    if (argc != 4) {
+        fprintf(stderr, "usage: %s MODEL.mgw IMAGE0.pgm IMAGE1.pgm\n", argv[0]);
+        return 2;
+    }
+    printf("matchgs %s\n", matchgs_version());
+    size_t wlen = 0, len0 = 0, len1 = 0;
+    uint8_t *weights = read_file(argv[1], &wlen);
+    uint8_t *file0 = read_file(argv[2], &len0);
+    uint8_t *file1 = read_file(argv[3], &len1);
+    int rc = 1;
+    void *workspace = NULL;
+    MatchgsMatch *matches = NULL;
+    if (!weights || !file0 || !file1) {
+        fprintf(stderr, "match_pair: cannot read an input file\n");
+        goto done;
+    }
+    MatchgsImage img0, img1;
+    img0.data = parse_pgm(file0, len0, &img0.width, &img0.height);
+    img1.data = parse_pgm(file1, len1, &img1.width, &img1.height);
+    if (!img0.data || !img1.data) {
+        fprintf(stderr, "match_pair: inputs must be binary 8-bit PGM (P5) files\n");
+        goto done;
+    }
+    img0.stride = img0.width;
+    img1.stride = img1.width;
+
+    MatchgsModel model;
+    MatchgsStatus s = matchgs_open(weights, wlen, 1, &model);
+    if (s != MATCHGS_STATUS_OK) { rc = fail("open", s); goto done; }
+    size_t ws_len = 0;
+    s = matchgs_workspace_size(&model, img0.width, img0.height, img1.width, img1.height, &ws_len);
+    if (s != MATCHGS_STATUS_OK) { rc = fail("workspace size", s); goto done; }
+    workspace = malloc(ws_len);
+    size_t capacity = 4096;
+    matches = calloc(capacity, sizeof *matches);
+    if (!workspace || !matches) { fprintf(stderr, "match_pair: out of memory\n"); goto done; }
+
+    size_t total = 0;
+    s = matchgs_match(&model, &img0, &img1, NULL, workspace, ws_len, matches, capacity, &total);
+    if (s != MATCHGS_STATUS_OK) { rc = fail("match", s); goto done; }
+    size_t shown = total < capacity ? total : capacity;
+    printf("workspace %zu bytes\n", ws_len);
+    printf("matches %zu\n", total);
+    for (size_t k = 0; k < shown && k < 10; k++) {
+        printf("  (%.3f, %.3f) -> (%.3f, %.3f)  conf %.4f\n", matches[k].x0, matches[k].y0, matches[k].x1,
+               matches[k].y1, matches[k].confidence);
+    }
+    /* Bad input gives an error code, never a crash. */
+    MatchgsImage tiny = img0;
+    tiny.width = 16;
+    s = matchgs_match(&model, &tiny, &img1, NULL, workspace, ws_len, matches, capacity, &total);
+    printf("16-px image: %s\n", matchgs_error_message((int32_t)s));
+    s = matchgs_match(&model, &img0, &img1, NULL, workspace, ws_len / 2, matches, capacity, &total);
+    printf("half workspace: %s\n", matchgs_error_message((int32_t)s));
+    rc = 0;
+done:
+    free(matches);
+    free(workspace);
+    free(weights);
+    free(file0);
+    free(file1);
+    return rc;
+}
