@@ -22,11 +22,29 @@ pub struct Gray {
     pub pixels: Vec<u8>,
 }
 
+/// Largest image side accepted by the decoder (a decompression-bomb guard).
+pub const MAX_DECODE_SIDE: u32 = 32_768;
+/// Most bytes the decoder may allocate for one image.
+pub const MAX_DECODE_BYTES: u64 = 1 << 30;
+
 /// Reads `path` as 8-bit grayscale (see the module docs). Errors are one-line messages.
 pub fn load_gray(path: &Path) -> Result<Gray, String> {
-    let reader = image::ImageReader::open(path).map_err(|e| format!("cannot open image {}: {e}", path.display()))?;
-    let reader = reader.with_guessed_format().map_err(|e| format!("cannot read image {}: {e}", path.display()))?;
-    let img = reader.decode().map_err(|e| format!("cannot decode image {}: {e}", path.display()))?;
+    let bytes = std::fs::read(path).map_err(|e| format!("cannot open image {}: {e}", path.display()))?;
+    decode_gray(&bytes).map_err(|e| format!("{}: {e}", path.display()))
+}
+
+/// Decodes PNG or JPEG bytes to 8-bit grayscale, refusing images over [`MAX_DECODE_SIDE`] or
+/// needing more than [`MAX_DECODE_BYTES`]. Never panics; errors are one-line messages.
+pub fn decode_gray(bytes: &[u8]) -> Result<Gray, String> {
+    let mut reader = image::ImageReader::new(std::io::Cursor::new(bytes))
+        .with_guessed_format()
+        .map_err(|e| format!("cannot read image: {e}"))?;
+    let mut limits = image::Limits::default();
+    limits.max_image_width = Some(MAX_DECODE_SIDE);
+    limits.max_image_height = Some(MAX_DECODE_SIDE);
+    limits.max_alloc = Some(MAX_DECODE_BYTES);
+    reader.limits(limits);
+    let img = reader.decode().map_err(|e| format!("cannot decode image: {e}"))?;
     Ok(to_gray(&img))
 }
 

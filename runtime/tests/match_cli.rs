@@ -261,3 +261,14 @@ fn opt_mode_and_options() {
     ]);
     assert_clean_failure(&o, "--dump-conf needs --dump");
 }
+
+#[test]
+fn decompression_bombs_are_refused_before_allocating() {
+    // A 74-byte PNG whose header claims 100000 x 100000 pixels (10 GB decoded).
+    let bomb = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/bomb_100000x100000.png");
+    let err = matchgs::image_io::load_gray(&bomb).unwrap_err();
+    assert!(err.contains("bomb_100000x100000.png") && err.contains("cannot decode image"), "{err}");
+    let weights = data("small_random.mgw");
+    let o = run(&[bomb.as_os_str(), data("pair_b.png").as_os_str(), "--weights".as_ref(), weights.as_os_str()]);
+    assert_clean_failure(&o, "bomb_100000x100000.png");
+}
