@@ -1,7 +1,6 @@
 //! Minimal NumPy `.npy` (format 1.0) writing and reading for f32, f64 and i64 arrays, little-endian,
 //! C order: what `--dump`, the data generator and the parity tests exchange with Python.
 
-use std::io::Write;
 use std::path::Path;
 
 /// Element types we exchange.
@@ -53,7 +52,7 @@ pub fn to_bytes<T: NpyElement>(data: &[T], shape: &[usize]) -> Vec<u8> {
     out
 }
 
-/// Writes a `.npy` file atomically (temporary name, then rename).
+/// Writes a `.npy` file atomically (see [`crate::atomic_file`]).
 pub fn write<T: NpyElement>(path: &Path, data: &[T], shape: &[usize]) -> std::io::Result<()> {
     let expected: usize = shape.iter().product();
     if expected != data.len() {
@@ -62,13 +61,7 @@ pub fn write<T: NpyElement>(path: &Path, data: &[T], shape: &[usize]) -> std::io
             format!("npy shape {shape:?} needs {expected} values, got {}", data.len()),
         ));
     }
-    let tmp = path.with_extension("npy.tmp");
-    {
-        let mut f = std::fs::File::create(&tmp)?;
-        f.write_all(&to_bytes(data, shape))?;
-        f.sync_all().ok();
-    }
-    std::fs::rename(tmp, path)
+    crate::atomic_file::write(path, &to_bytes(data, shape))
 }
 
 /// Reads a `.npy` array of element type `T` (little-endian, C order). Returns data and shape.

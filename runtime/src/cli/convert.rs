@@ -125,9 +125,7 @@ pub fn run(args: ConvertArgs) -> CliResult {
     Ok(())
 }
 
-/// Writes to a temporary sibling, then renames, so a failed run never leaves a partial file.
+/// Writes `bytes` atomically, so a failed run never leaves a partial file.
 pub fn write_atomically(path: &std::path::Path, bytes: &[u8]) -> CliResult {
-    let tmp = path.with_extension("tmp-partial");
-    std::fs::write(&tmp, bytes).map_err(|e| cli_err!("cannot write {}: {e}", tmp.display()))?;
-    std::fs::rename(&tmp, path).map_err(|e| cli_err!("cannot rename to {}: {e}", path.display()))
+    crate::atomic_file::write(path, bytes).map_err(|e| cli_err!("cannot write {}: {e}", path.display()))
 }

@@ -1,12 +1,492 @@
-//! `matchgs datagen` (owned by the splat data generator work; placeholder until it lands).
-use super::{CliError, CliResult};
+//! `matchgs datagen synth | render | run | eval`: the splat data generator (docs/datagen.md).
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use super::CliResult;
+use crate::cli_err;
+use crate::splat::camera::{self, to_cameras_json};
+use crate::splat::dataset::{self, DatasetConfig, RunOptions};
+use crate::splat::image_io::{write_atomic, Rgb8, Texture};
+use crate::splat::render::{DepthMode, RenderOptions, Renderer};
+use crate::splat::scene::Scene;
+use crate::splat::synth::{self, SynthConfig};
+use crate::splat::views::CheckReference;
+use crate::splat::{ply, SplatError};
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum DepthArg {
+    Alpha,
+    Dominant,
+    Plane,
+}
+
+impl From<DepthArg> for DepthMode {
+    fn from(d: DepthArg) -> DepthMode {
+        match d {
+            DepthArg::Alpha => DepthMode::Alpha,
+            DepthArg::Dominant => DepthMode::Dominant,
+            DepthArg::Plane => DepthMode::Plane,
+        }
+    }
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum ReferenceArg {
+    Train,
+    Candidates,
+}
 
 #[derive(clap::Subcommand)]
 pub enum DatagenCommand {
-    /// Placeholder.
-    Synth,
+    /// Write a procedural scene (Gaussians on textured planes, boxes and a sphere) with its cameras
+    /// and exact geometry: OUT/scene.ply, OUT/cameras.json, OUT/geometry.json.
+    Synth(SynthArgs),
+    /// Render one view: OUT/color.png, OUT/depth.npy, OUT/normal.npy, OUT/alpha.npy.
+    Render(RenderArgs),
+    /// Produce (or resume) a whole dataset.
+    Run(Box<RunArgs>),
+    /// Table I metrics of a dataset (and errors against exact geometry for procedural scenes).
+    Eval(EvalArgs),
 }
 
-pub fn run(_cmd: DatagenCommand) -> CliResult {
-    Err(CliError::new("datagen: being written"))
+#[derive(clap::Args)]
+pub struct SynthArgs {
+    /// Output folder.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Approximate number of Gaussians.
+    #[arg(long, default_value_t = 200_000)]
+    pub gaussians: usize,
+    /// Training cameras (a ring inside the room).
+    #[arg(long, default_value_t = 24)]
+    pub views: usize,
+    #[arg(long, default_value_t = 640)]
+    pub width: u32,
+    #[arg(long, default_value_t = 480)]
+    pub height: u32,
+    /// Focal length as a fraction of the width.
+    #[arg(long, default_value_t = 0.8)]
+    pub focal: f64,
+    #[arg(long, default_value_t = 3)]
+    pub sh_degree: u32,
+    /// Standard deviation of the (random) higher SH bands.
+    #[arg(long, default_value_t = 0.0)]
+    pub sh_noise: f64,
+    /// Tangential Gaussian scale in units of the point spacing.
+    #[arg(long, default_value_t = 1.25)]
+    pub overlap: f64,
+    /// Normal scale / tangential scale.
+    #[arg(long, default_value_t = 0.02)]
+    pub flatness: f64,
+    #[arg(long, default_value_t = 0.99)]
+    pub opacity: f64,
+    /// Texture photographs (repeatable); default: the bundled scikit-image photographs.
+    #[arg(long)]
+    pub texture: Vec<PathBuf>,
+    /// World size of one texture repeat.
+    #[arg(long, default_value_t = 4.0)]
+    pub texture_size: f64,
+    /// Leave out the sphere (planes and boxes only: plane depth is then exact).
+    #[arg(long)]
+    pub no_sphere: bool,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+}
+
+#[derive(clap::Args)]
+pub struct RenderArgs {
+    /// The 3DGS PLY.
+    #[arg(long)]
+    pub scene: PathBuf,
+    /// cameras.json, or a COLMAP model folder (cameras/images .bin or .txt).
+    #[arg(long)]
+    pub cameras: PathBuf,
+    /// Camera index (in file order for cameras.json, by image name for COLMAP).
+    #[arg(long, default_value_t = 0)]
+    pub view: usize,
+    #[arg(long)]
+    pub out: PathBuf,
+    #[arg(long, value_enum, default_value = "plane")]
+    pub depth: DepthArg,
+    /// τ of the dominant depth.
+    #[arg(long, default_value_t = 0.5)]
+    pub tau: f32,
+    /// Resolution factor.
+    #[arg(long, default_value_t = 1.0)]
+    pub scale: f64,
+    /// Background colour r,g,b in [0, 1].
+    #[arg(long, value_delimiter = ',', num_args = 3, default_values_t = [0.0, 0.0, 0.0])]
+    pub background: Vec<f32>,
+    /// Write the raw depth (no validity mask).
+    #[arg(long)]
+    pub raw_depth: bool,
+    #[arg(long)]
+    pub antialias: bool,
+    /// Worker threads (0: all).
+    #[arg(long, default_value_t = 0)]
+    pub threads: usize,
+}
+
+#[derive(clap::Args)]
+pub struct RunArgs {
+    #[arg(long)]
+    pub scene: PathBuf,
+    #[arg(long)]
+    pub cameras: PathBuf,
+    /// Dataset folder (created; re-running resumes).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Exact geometry of a procedural scene (geometry.json from `synth`), recorded for `eval`.
+    #[arg(long)]
+    pub geometry: Option<PathBuf>,
+    /// Resolution factor applied to the training cameras.
+    #[arg(long, default_value_t = 1.0)]
+    pub scale: f64,
+    /// Novel views per training view.
+    #[arg(long, default_value_t = 1)]
+    pub novel_per_view: usize,
+    /// Candidates tried per novel view.
+    #[arg(long, default_value_t = 8)]
+    pub max_tries: usize,
+    #[arg(long, default_value_t = 45.0)]
+    pub max_rotation: f64,
+    /// Maximum centre displacement as a fraction of the mean training translation.
+    #[arg(long, default_value_t = 0.3)]
+    pub translation_factor: f64,
+    #[arg(long, default_value_t = 0.85)]
+    pub focal_min: f64,
+    #[arg(long, default_value_t = 1.25)]
+    pub focal_max: f64,
+    /// Resolution factor of the pre-rendering check.
+    #[arg(long, default_value_t = 0.25)]
+    pub check_scale: f64,
+    /// Rejection threshold of the check, in standard deviations.
+    #[arg(long, default_value_t = 2.0)]
+    pub check_sigma: f64,
+    /// Population defining the check's mean and σ.
+    #[arg(long, value_enum, default_value = "train")]
+    pub check_reference: ReferenceArg,
+    /// τ_α of the check's valid-pixel fraction.
+    #[arg(long, default_value_t = 0.5)]
+    pub tau_alpha: f64,
+    /// τ_D of the check's near-pixel fraction, as a fraction of the scene extent.
+    #[arg(long, default_value_t = 0.05)]
+    pub tau_near: f64,
+    /// Depth stored in depths/.
+    #[arg(long, value_enum, default_value = "plane")]
+    pub depth: DepthArg,
+    /// τ of the dominant depth.
+    #[arg(long, default_value_t = 0.5)]
+    pub tau: f32,
+    /// Minimum alpha of a pixel with depth.
+    #[arg(long, default_value_t = 0.9)]
+    pub alpha_min: f64,
+    /// Minimum |Σ w n| / Σ w of a pixel with depth.
+    #[arg(long, default_value_t = 0.9)]
+    pub coherence_min: f64,
+    /// Maximum angle (degrees) between the normal and the viewing ray of a pixel with depth.
+    #[arg(long, default_value_t = 80.0)]
+    pub grazing_max: f64,
+    /// Relative depth-consistency ε of ground-truth matches.
+    #[arg(long, default_value_t = 0.05)]
+    pub gt_eps: f64,
+    #[arg(long, default_value_t = 0.05)]
+    pub covisibility_min: f64,
+    #[arg(long, default_value_t = 0.1)]
+    pub overlap_min: f64,
+    #[arg(long, default_value_t = 0.9)]
+    pub overlap_max: f64,
+    /// Pairs per view at most.
+    #[arg(long, default_value_t = 4)]
+    pub pairs_per_view: usize,
+    /// Skip the Gaussian feature export.
+    #[arg(long)]
+    pub no_features: bool,
+    /// Finest voxel size (default: 1/256 of the scene's largest side).
+    #[arg(long)]
+    pub voxel_size: Option<f64>,
+    /// Also store alpha-blended, dominant and plane depth (depths_<kind>/).
+    #[arg(long)]
+    pub all_depths: bool,
+    /// Also store normals/ and alpha/.
+    #[arg(long)]
+    pub extras: bool,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    #[arg(long, value_delimiter = ',', num_args = 3, default_values_t = [0.0, 0.0, 0.0])]
+    pub background: Vec<f32>,
+    #[arg(long)]
+    pub antialias: bool,
+    /// Worker threads (0: all).
+    #[arg(long, default_value_t = 0)]
+    pub threads: usize,
+    /// Render only the i-th of n blocks of views, e.g. 3/16 (then run once more without it).
+    #[arg(long)]
+    pub shard: Option<String>,
+    /// Render only views A..B (half-open).
+    #[arg(long)]
+    pub views: Option<String>,
+    /// Stop after rendering (no pairs stage).
+    #[arg(long)]
+    pub views_only: bool,
+    /// No progress bars.
+    #[arg(long)]
+    pub quiet: bool,
+}
+
+#[derive(clap::Args)]
+pub struct EvalArgs {
+    #[arg(long)]
+    pub dataset: PathBuf,
+    /// Exact geometry (default: the one recorded by `run --geometry`).
+    #[arg(long)]
+    pub geometry: Option<PathBuf>,
+    /// Pairs evaluated at most.
+    #[arg(long, default_value_t = 16)]
+    pub pairs: usize,
+    /// Pixel stride.
+    #[arg(long, default_value_t = 2)]
+    pub stride: usize,
+    /// Pixels this many Gaussian σ (projected) from an exact silhouette or crease are left out of the
+    /// comparison with exact geometry (the splats' soft edges extend past the analytic edges).
+    #[arg(long, default_value_t = 2.5)]
+    pub margin_sigma: f64,
+}
+
+pub fn run(cmd: DatagenCommand) -> CliResult {
+    match cmd {
+        DatagenCommand::Synth(a) => synth_cmd(a),
+        DatagenCommand::Render(a) => render_cmd(a),
+        DatagenCommand::Run(a) => run_cmd(*a),
+        DatagenCommand::Eval(a) => eval_cmd(a),
+    }
+}
+
+fn e(e: SplatError) -> super::CliError {
+    super::CliError(e.0)
+}
+
+fn mkdir(p: &Path) -> CliResult {
+    std::fs::create_dir_all(p).map_err(|er| cli_err!("cannot create {}: {er}", p.display()))
+}
+
+fn synth_cmd(a: SynthArgs) -> CliResult {
+    let cfg = SynthConfig {
+        gaussians: a.gaussians,
+        views: a.views,
+        width: a.width,
+        height: a.height,
+        focal: a.focal,
+        sh_degree: a.sh_degree,
+        sh_noise: a.sh_noise,
+        overlap: a.overlap,
+        flatness: a.flatness,
+        opacity: a.opacity,
+        texture_size: a.texture_size,
+        sphere: !a.no_sphere,
+        seed: a.seed,
+    };
+    let textures = if a.texture.is_empty() {
+        None
+    } else {
+        Some(a.texture.iter().map(|p| Texture::load(p)).collect::<Result<Vec<_>, _>>().map_err(e)?)
+    };
+    let t0 = Instant::now();
+    let s = synth::room(&cfg, textures).map_err(e)?;
+    mkdir(&a.out)?;
+    ply::write(&a.out.join("scene.ply"), &s.gaussians).map_err(e)?;
+    write_atomic(&a.out.join("cameras.json"), to_cameras_json(&s.cameras).as_bytes()).map_err(e)?;
+    let geo = serde_json::to_string_pretty(&s.geometry).map_err(|er| cli_err!("{er}"))?;
+    write_atomic(&a.out.join("geometry.json"), geo.as_bytes()).map_err(e)?;
+    println!(
+        "wrote {} Gaussians (SH degree {}) and {} cameras to {} in {:.1} s",
+        s.gaussians.len(),
+        s.gaussians.sh_degree,
+        s.cameras.len(),
+        a.out.display(),
+        t0.elapsed().as_secs_f64()
+    );
+    Ok(())
+}
+
+fn render_cmd(a: RenderArgs) -> CliResult {
+    let t0 = Instant::now();
+    let g = ply::read(&a.scene).map_err(e)?;
+    let n = g.len();
+    let scene = Scene::from_gaussians(g);
+    let cams = camera::load_cameras(&a.cameras).map_err(e)?;
+    let cam = cams
+        .get(a.view)
+        .ok_or_else(|| cli_err!("--view {} is out of range: {} has {} cameras", a.view, a.cameras.display(), cams.len()))?;
+    let cam = if a.scale != 1.0 { cam.resized(a.scale) } else { cam.clone() };
+    let load = t0.elapsed().as_secs_f64();
+    let opts = RenderOptions {
+        background: [a.background[0], a.background[1], a.background[2]],
+        tau_dominant: a.tau,
+        threads: a.threads,
+        antialias: a.antialias,
+        ..RenderOptions::default()
+    };
+    let mut r = Renderer::new();
+    let t1 = Instant::now();
+    let f = r.render(&scene, &cam, &opts, None);
+    let secs = t1.elapsed().as_secs_f64();
+    let (w, h) = (f.width, f.height);
+    let mode = DepthMode::from(a.depth);
+    let depth = if a.raw_depth {
+        f.depth(mode).to_vec()
+    } else {
+        let mask = dataset::valid_mask(f, &cam, &dataset::Validity::default());
+        dataset::masked_depth(f, mode, &mask)
+    };
+    mkdir(&a.out)?;
+    Rgb8::from_f32(w, h, &f.color).write_png(&a.out.join("color.png")).map_err(e)?;
+    let w_npy = |name: &str, d: &[f32], shape: &[usize]| {
+        crate::npy::write(&a.out.join(name), d, shape).map_err(|er| cli_err!("cannot write {name}: {er}"))
+    };
+    w_npy("depth.npy", &depth, &[h, w])?;
+    w_npy("normal.npy", &f.normals(), &[h, w, 3])?;
+    w_npy("alpha.npy", &f.alpha, &[h, w])?;
+    println!(
+        "{} ({}x{}): {} Gaussians, {} projected, {} contributing, {} blended pairs; load {:.2} s, render {:.3} s -> {}",
+        cam.name,
+        w,
+        h,
+        n,
+        f.stats.projected,
+        f.stats.contributing,
+        f.stats.blended,
+        load,
+        secs,
+        a.out.display()
+    );
+    Ok(())
+}
+
+fn parse_shard(s: &str) -> Result<(usize, usize), super::CliError> {
+    let (i, n) = s.split_once('/').ok_or_else(|| cli_err!("--shard {s:?}: expected I/N, e.g. 0/4"))?;
+    let i: usize = i.trim().parse().map_err(|_| cli_err!("--shard {s:?}: bad index"))?;
+    let n: usize = n.trim().parse().map_err(|_| cli_err!("--shard {s:?}: bad count"))?;
+    if n == 0 || i >= n {
+        return Err(cli_err!("--shard {s:?}: need 0 <= I < N"));
+    }
+    Ok((i, n))
+}
+
+fn parse_range(s: &str) -> Result<std::ops::Range<usize>, super::CliError> {
+    let (a, b) = s.split_once("..").ok_or_else(|| cli_err!("--views {s:?}: expected A..B"))?;
+    let a: usize = a.trim().parse().map_err(|_| cli_err!("--views {s:?}: bad start"))?;
+    let b: usize = b.trim().parse().map_err(|_| cli_err!("--views {s:?}: bad end"))?;
+    if b < a {
+        return Err(cli_err!("--views {s:?}: end before start"));
+    }
+    Ok(a..b)
+}
+
+fn run_cmd(a: RunArgs) -> CliResult {
+    let mut cfg = DatasetConfig::new(a.scene.clone(), a.cameras.clone());
+    cfg.image_scale = a.scale;
+    cfg.novel_per_view = a.novel_per_view;
+    cfg.max_tries = a.max_tries;
+    cfg.sampling.max_rotation_deg = a.max_rotation;
+    cfg.sampling.translation_factor = a.translation_factor;
+    cfg.sampling.focal_min = a.focal_min;
+    cfg.sampling.focal_max = a.focal_max;
+    cfg.check.check_scale = a.check_scale;
+    cfg.check.sigma = a.check_sigma;
+    cfg.check.reference = match a.check_reference {
+        ReferenceArg::Train => CheckReference::Train,
+        ReferenceArg::Candidates => CheckReference::Candidates,
+    };
+    cfg.check.tau_alpha = a.tau_alpha;
+    cfg.check.tau_near = a.tau_near;
+    cfg.depth = a.depth.into();
+    cfg.render.tau_dominant = a.tau;
+    cfg.render.background = [a.background[0], a.background[1], a.background[2]];
+    cfg.render.antialias = a.antialias;
+    cfg.validity.alpha_min = a.alpha_min;
+    cfg.validity.coherence_min = a.coherence_min;
+    cfg.validity.grazing_max_deg = a.grazing_max;
+    cfg.gt_eps = a.gt_eps;
+    cfg.pairs.covisibility_min = a.covisibility_min;
+    cfg.pairs.overlap_min = a.overlap_min;
+    cfg.pairs.overlap_max = a.overlap_max;
+    cfg.pairs.per_view = a.pairs_per_view;
+    cfg.features = !a.no_features;
+    cfg.voxel_size = a.voxel_size;
+    cfg.all_depths = a.all_depths;
+    cfg.extras = a.extras;
+    cfg.seed = a.seed;
+    cfg.geometry = a.geometry.clone();
+    if !(a.focal_min > 0.0 && a.focal_min <= a.focal_max) {
+        return Err(cli_err!("need 0 < --focal-min <= --focal-max"));
+    }
+    if !(a.scale > 0.0 && a.check_scale > 0.0) {
+        return Err(cli_err!("--scale and --check-scale must be positive"));
+    }
+    let ro = RunOptions {
+        views: a.views.as_deref().map(parse_range).transpose()?,
+        shard: a.shard.as_deref().map(parse_shard).transpose()?,
+        views_only: a.views_only,
+        progress: !a.quiet,
+        threads: a.threads,
+    };
+    let t0 = Instant::now();
+    let s = dataset::run(&cfg, &a.out, &ro).map_err(e)?;
+    println!(
+        "{}: {} views ({} rendered, {} already done){} in {:.1} s",
+        a.out.display(),
+        s.views_total,
+        s.views_rendered,
+        s.views_skipped,
+        s.pairs.map(|p| format!(", {p} pairs")).unwrap_or_default(),
+        t0.elapsed().as_secs_f64()
+    );
+    Ok(())
+}
+
+fn eval_cmd(a: EvalArgs) -> CliResult {
+    let geo_path = match &a.geometry {
+        Some(p) => Some(p.clone()),
+        None => {
+            let cfg: serde_json::Value = serde_json::from_slice(
+                &std::fs::read(a.dataset.join("config.json")).map_err(|er| cli_err!("{}: {er}", a.dataset.display()))?,
+            )
+            .map_err(|er| cli_err!("config.json: {er}"))?;
+            cfg.get("geometry").and_then(|g| g.as_str()).map(PathBuf::from)
+        }
+    };
+    let geometry = geo_path.as_deref().map(dataset::read_geometry).transpose().map_err(e)?;
+    let t0 = Instant::now();
+    let rep = dataset::evaluate(&a.dataset, geometry.as_ref(), a.pairs, a.stride, a.margin_sigma).map_err(e)?;
+    println!("Table I on {} pairs (both directions, stride {}):", rep.pairs, rep.stride);
+    println!(
+        "| depth | matches | Epi. (normalised) | Rel. | depth err. median vs exact | match err. median / p99 (px) | within 0.1 px: all / planar / curved |"
+    );
+    println!("|---|---|---|---|---|---|---|");
+    for r in &rep.rows {
+        let (dm, pm, w) = match &r.analytic {
+            Some(x) => (
+                format!("{:.4} %", 100.0 * x.depth_rel_median),
+                format!("{:.4} / {:.4}", x.match_px_median, x.match_px_p99),
+                format!(
+                    "{:.2} % / {:.2} % / {:.2} % (margin {} σ)",
+                    100.0 * x.within_0_1px,
+                    100.0 * x.planar_within_0_1px,
+                    100.0 * x.curved_within_0_1px,
+                    x.margin_sigma
+                ),
+            ),
+            None => ("-".into(), "-".into(), "-".into()),
+        };
+        println!(
+            "| {} | {} | {:.3e} | {:.4} | {dm} | {pm} | {w} |",
+            r.depth, r.table_i.matches, r.table_i.epipolar, r.table_i.relative
+        );
+    }
+    let json = serde_json::to_string_pretty(&rep).map_err(|er| cli_err!("{er}"))?;
+    write_atomic(&a.dataset.join("eval.json"), json.as_bytes()).map_err(e)?;
+    println!("wrote {} in {:.1} s", a.dataset.join("eval.json").display(), t0.elapsed().as_secs_f64());
+    Ok(())
 }

@@ -1,0 +1,184 @@
+//! Ground-truth correspondences (back-projection, reprojection, depth-consistency check) and the
+//! annotation-error metrics of paper Table I.
+//!
+//! Pixel `(x, y)` of view i (index coordinates, see the module docs of [`crate::splat`]) with depth
+//! `d = D_i[y, x] > 0` back-projects to `X_i = d K_i⁻¹ (x, y, 1)ᵀ`, moves to `X_j = R_ji X_i + t_ji`
+//! and reprojects to `p_j ~ K_j X_j`. It is a valid ground-truth match when `z_j > 0`, `p_j` rounds
+//! to a pixel inside image j, that pixel has depth `d' > 0`, and `|d' − z_j| < ε·d'` (relative depth
+//! consistency; LoFTR hard-codes ε = 0.2, we default to 0.05).
+
+use serde::{Deserialize, Serialize};
+
+use super::camera::Camera;
+use super::math::{self, M3, V3};
+
+/// A view with its depth map (H x W, 0 = invalid).
+#[derive(Clone, Copy)]
+pub struct DepthView<'a> {
+    pub cam: &'a Camera,
+    pub depth: &'a [f32],
+}
+
+/// Why a pixel has no match.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Miss {
+    NoDepth,
+    Behind,
+    OutOfView,
+    NoTargetDepth,
+    Inconsistent,
+}
+
+/// The warp of one pixel.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Warp {
+    /// Index coordinates in view j.
+    pub u: f64,
+    pub v: f64,
+    /// z of the point in camera j (the paper's d̂').
+    pub z: f64,
+    /// Depth of view j at the nearest pixel (d').
+    pub target_depth: f64,
+}
+
+/// Precomputed relative geometry i → j.
+pub struct Pair<'a> {
+    pub a: DepthView<'a>,
+    pub b: DepthView<'a>,
+    r: M3,
+    t: V3,
+}
+
+impl<'a> Pair<'a> {
+    pub fn new(a: DepthView<'a>, b: DepthView<'a>) -> Pair<'a> {
+        let (r, t) = a.cam.relative_to(b.cam);
+        Pair { a, b, r, t }
+    }
+
+    /// Warps pixel (x, y) of view a with depth `d` (no consistency check).
+    pub fn warp_with_depth(&self, x: f64, y: f64, d: f64) -> Result<Warp, Miss> {
+        if !(d > 0.0) {
+            return Err(Miss::NoDepth);
+        }
+        let xa = self.a.cam.unproject(x, y, d);
+        let xb = math::add(math::mat_vec(&self.r, xa), self.t);
+        if !(xb[2] > 1e-9) {
+            return Err(Miss::Behind);
+        }
+        let (u, v) = self.b.cam.project_cam(xb);
+        let (w, h) = (self.b.cam.width as f64, self.b.cam.height as f64);
+        if !(u >= -0.5 && u < w - 0.5 && v >= -0.5 && v < h - 0.5) {
+            return Err(Miss::OutOfView);
+        }
+        let (iu, iv) = ((u.round() as usize).min(w as usize - 1), (v.round() as usize).min(h as usize - 1));
+        let dt = self.b.depth[iv * self.b.cam.width as usize + iu] as f64;
+        if !(dt > 0.0) {
+            return Err(Miss::NoTargetDepth);
+        }
+        Ok(Warp { u, v, z: xb[2], target_depth: dt })
+    }
+
+    /// Warps pixel (x, y) of view a with its own depth, then applies the consistency check.
+    pub fn warp(&self, x: usize, y: usize, eps: f64) -> Result<Warp, Miss> {
+        let d = self.a.depth[y * self.a.cam.width as usize + x] as f64;
+        let w = self.warp_with_depth(x as f64, y as f64, d)?;
+        if (w.target_depth - w.z).abs() < eps * w.target_depth {
+            Ok(w)
+        } else {
+            Err(Miss::Inconsistent)
+        }
+    }
+
+    /// Fraction of valid-depth pixels of a (sampled every `stride` pixels) with a valid match in b.
+    pub fn overlap(&self, eps: f64, stride: usize) -> f64 {
+        let (w, h) = (self.a.cam.width as usize, self.a.cam.height as usize);
+        let stride = stride.max(1);
+        let (mut valid, mut matched) = (0usize, 0usize);
+        for y in (0..h).step_by(stride) {
+            for x in (0..w).step_by(stride) {
+                if self.a.depth[y * w + x] > 0.0 {
+                    valid += 1;
+                    if self.warp(x, y, eps).is_ok() {
+                        matched += 1;
+                    }
+                }
+            }
+        }
+        if valid == 0 {
+            0.0
+        } else {
+            matched as f64 / valid as f64
+        }
+    }
+
+    /// The essential matrix `E = [t]× R` of the pair (normalised coordinates, a → b).
+    pub fn essential(&self) -> M3 {
+        math::mat_mul(&math::skew(self.t), &self.r)
+    }
+}
+
+/// Symmetric epipolar error (paper Table I) of the match (pa in a, pb in b), in normalised image
+/// coordinates: ½(|x̃bᵀE x̃a| / ‖(E x̃a)₁,₂‖ + |x̃aᵀEᵀ x̃b| / ‖(Eᵀ x̃b)₁,₂‖).
+pub fn symmetric_epipolar(e: &M3, ka: &Camera, kb: &Camera, pa: (f64, f64), pb: (f64, f64)) -> f64 {
+    let xa = [(pa.0 - ka.cx) / ka.fx, (pa.1 - ka.cy) / ka.fy, 1.0];
+    let xb = [(pb.0 - kb.cx) / kb.fx, (pb.1 - kb.cy) / kb.fy, 1.0];
+    let l = math::mat_vec(e, xa);
+    let lt = math::mat_t_vec(e, xb);
+    let num = math::dot(xb, l).abs();
+    let n1 = (l[0] * l[0] + l[1] * l[1]).sqrt();
+    let n2 = (lt[0] * lt[0] + lt[1] * lt[1]).sqrt();
+    if n1 == 0.0 || n2 == 0.0 {
+        return 0.0;
+    }
+    0.5 * (num / n1 + num / n2)
+}
+
+/// Accumulated Table I metrics over many matches.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct TableI {
+    /// Matches evaluated.
+    pub matches: u64,
+    /// Mean symmetric epipolar error (normalised coordinates).
+    pub epipolar: f64,
+    /// Mean relative reprojection error |d̂' − d'| / d'.
+    pub relative: f64,
+}
+
+/// Sums for [`TableI`].
+#[derive(Clone, Copy, Debug, Default)]
+pub struct TableISum {
+    pub n: u64,
+    pub epi: f64,
+    pub rel: f64,
+}
+
+impl TableISum {
+    pub fn add(&mut self, o: TableISum) {
+        self.n += o.n;
+        self.epi += o.epi;
+        self.rel += o.rel;
+    }
+    pub fn finish(&self) -> TableI {
+        let n = self.n.max(1) as f64;
+        TableI { matches: self.n, epipolar: self.epi / n, relative: self.rel / n }
+    }
+}
+
+/// Table I sums of one pair: every `stride`-th pixel of a with depth whose warp lands on a pixel of b
+/// with depth and passes the (loose) consistency check `eps` (LoFTR's 0.2 by default, so occlusions
+/// are excluded but depth errors are measured rather than filtered).
+pub fn table_i_pair(pair: &Pair, eps: f64, stride: usize) -> TableISum {
+    let e = pair.essential();
+    let (w, h) = (pair.a.cam.width as usize, pair.a.cam.height as usize);
+    let mut s = TableISum::default();
+    for y in (0..h).step_by(stride.max(1)) {
+        for x in (0..w).step_by(stride.max(1)) {
+            if let Ok(m) = pair.warp(x, y, eps) {
+                s.n += 1;
+                s.epi += symmetric_epipolar(&e, pair.a.cam, pair.b.cam, (x as f64, y as f64), (m.u, m.v));
+                s.rel += (m.z - m.target_depth).abs() / m.target_depth;
+            }
+        }
+    }
+    s
+}

@@ -1,0 +1,217 @@
+//! Atomic file writes, PNG output of rendered frames, texture loading and the few drawing helpers the
+//! contact sheet needs.
+
+use std::path::Path;
+
+use super::{serr, Result};
+
+/// Writes `bytes` atomically (see [`crate::atomic_file`]).
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    crate::atomic_file::write(path, bytes).map_err(|e| serr!("cannot write {}: {e}", path.display()))
+}
+
+/// An 8-bit RGB image.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Rgb8 {
+    pub width: usize,
+    pub height: usize,
+    pub data: Vec<u8>,
+}
+
+impl Rgb8 {
+    pub fn new(width: usize, height: usize, fill: [u8; 3]) -> Rgb8 {
+        let mut data = Vec::with_capacity(width * height * 3);
+        for _ in 0..width * height {
+            data.extend_from_slice(&fill);
+        }
+        Rgb8 { width, height, data }
+    }
+
+    /// Quantises a float RGB image (H x W x 3) clamped to [0, 1].
+    pub fn from_f32(width: usize, height: usize, rgb: &[f32]) -> Rgb8 {
+        Rgb8 { width, height, data: rgb.iter().map(|&v| quantize(v)).collect() }
+    }
+
+    pub fn put(&mut self, x: i64, y: i64, c: [u8; 3]) {
+        if x >= 0 && y >= 0 && (x as usize) < self.width && (y as usize) < self.height {
+            let o = (y as usize * self.width + x as usize) * 3;
+            self.data[o..o + 3].copy_from_slice(&c);
+        }
+    }
+
+    pub fn get(&self, x: usize, y: usize) -> [u8; 3] {
+        let o = (y * self.width + x) * 3;
+        [self.data[o], self.data[o + 1], self.data[o + 2]]
+    }
+
+    /// Copies `src` with its top-left corner at (x0, y0), clipped.
+    pub fn blit(&mut self, src: &Rgb8, x0: usize, y0: usize) {
+        for y in 0..src.height {
+            for x in 0..src.width {
+                self.put((x0 + x) as i64, (y0 + y) as i64, src.get(x, y));
+            }
+        }
+    }
+
+    /// A straight line (Bresenham), clipped.
+    pub fn line(&mut self, p0: (f64, f64), p1: (f64, f64), c: [u8; 3]) {
+        let (mut x0, mut y0) = (p0.0.round() as i64, p0.1.round() as i64);
+        let (x1, y1) = (p1.0.round() as i64, p1.1.round() as i64);
+        let dx = (x1 - x0).abs();
+        let dy = -(y1 - y0).abs();
+        let sx = if x0 < x1 { 1 } else { -1 };
+        let sy = if y0 < y1 { 1 } else { -1 };
+        let mut err = dx + dy;
+        for _ in 0..100_000 {
+            self.put(x0, y0, c);
+            if x0 == x1 && y0 == y1 {
+                break;
+            }
+            let e2 = 2 * err;
+            if e2 >= dy {
+                err += dy;
+                x0 += sx;
+            }
+            if e2 <= dx {
+                err += dx;
+                y0 += sy;
+            }
+        }
+    }
+
+    /// A filled square dot of half-size `r`.
+    pub fn dot(&mut self, p: (f64, f64), r: i64, c: [u8; 3]) {
+        let (x, y) = (p.0.round() as i64, p.1.round() as i64);
+        for yy in y - r..=y + r {
+            for xx in x - r..=x + r {
+                self.put(xx, yy, c);
+            }
+        }
+    }
+
+    /// Nearest-neighbour resize.
+    pub fn resize(&self, width: usize, height: usize) -> Rgb8 {
+        let mut out = Rgb8::new(width, height, [0; 3]);
+        for y in 0..height {
+            for x in 0..width {
+                let sx = (x * self.width / width.max(1)).min(self.width.saturating_sub(1));
+                let sy = (y * self.height / height.max(1)).min(self.height.saturating_sub(1));
+                out.put(x as i64, y as i64, self.get(sx, sy));
+            }
+        }
+        out
+    }
+
+    pub fn png_bytes(&self) -> Result<Vec<u8>> {
+        let mut out = Vec::new();
+        let enc = image::codecs::png::PngEncoder::new(&mut out);
+        image::ImageEncoder::write_image(
+            enc,
+            &self.data,
+            self.width as u32,
+            self.height as u32,
+            image::ExtendedColorType::Rgb8,
+        )
+        .map_err(|e| serr!("PNG encoding failed: {e}"))?;
+        Ok(out)
+    }
+
+    /// Writes a PNG atomically.
+    pub fn write_png(&self, path: &Path) -> Result<()> {
+        write_atomic(path, &self.png_bytes()?)
+    }
+}
+
+pub fn quantize(v: f32) -> u8 {
+    (v.clamp(0.0, 1.0) * 255.0 + 0.5) as u8
+}
+
+/// A float RGB texture in [0, 1], sampled bilinearly with clamped borders.
+#[derive(Clone, Debug)]
+pub struct Texture {
+    pub width: usize,
+    pub height: usize,
+    pub data: Vec<f32>,
+}
+
+impl Texture {
+    pub fn from_bytes(bytes: &[u8], what: &str) -> Result<Texture> {
+        let img = image::load_from_memory(bytes).map_err(|e| serr!("cannot decode image {what}: {e}"))?.to_rgb8();
+        let (w, h) = img.dimensions();
+        if w == 0 || h == 0 {
+            return Err(serr!("image {what} is empty"));
+        }
+        Ok(Texture {
+            width: w as usize,
+            height: h as usize,
+            data: img.into_raw().into_iter().map(|v| v as f32 / 255.0).collect(),
+        })
+    }
+
+    pub fn load(path: &Path) -> Result<Texture> {
+        let bytes = std::fs::read(path).map_err(|e| serr!("cannot read {}: {e}", path.display()))?;
+        Texture::from_bytes(&bytes, &path.display().to_string())
+    }
+
+    /// Bilinear sample at (u, v) in [0, 1]² (u along the width), repeating.
+    pub fn sample(&self, u: f64, v: f64) -> [f32; 3] {
+        let fx = (u.rem_euclid(1.0)) * (self.width as f64 - 1.0);
+        let fy = (v.rem_euclid(1.0)) * (self.height as f64 - 1.0);
+        let x0 = fx.floor() as usize;
+        let y0 = fy.floor() as usize;
+        let x1 = (x0 + 1).min(self.width - 1);
+        let y1 = (y0 + 1).min(self.height - 1);
+        let ax = (fx - x0 as f64) as f32;
+        let ay = (fy - y0 as f64) as f32;
+        let px = |x: usize, y: usize, c: usize| self.data[(y * self.width + x) * 3 + c];
+        let mut out = [0f32; 3];
+        for (c, o) in out.iter_mut().enumerate() {
+            let top = px(x0, y0, c) * (1.0 - ax) + px(x1, y0, c) * ax;
+            let bot = px(x0, y1, c) * (1.0 - ax) + px(x1, y1, c) * ax;
+            *o = top * (1.0 - ay) + bot * ay;
+        }
+        out
+    }
+}
+
+/// The photographs bundled with the crate (scikit-image sample data, CC0; see `runtime/assets`).
+pub fn bundled_textures() -> Vec<Texture> {
+    let sources: [(&[u8], &str); 2] = [
+        (include_bytes!("../../assets/chelsea.jpg"), "chelsea.jpg"),
+        (include_bytes!("../../assets/coffee.jpg"), "coffee.jpg"),
+    ];
+    sources.iter().filter_map(|(b, n)| Texture::from_bytes(b, n).ok()).collect()
+}
+
+/// A "turbo"-like colour map for depth pictures: 0 (invalid) is black.
+pub fn colorize_depth(depth: &[f32], width: usize, height: usize) -> Rgb8 {
+    let mut valid: Vec<f32> = depth.iter().copied().filter(|&d| d > 0.0 && d.is_finite()).collect();
+    let mut img = Rgb8::new(width, height, [0; 3]);
+    if valid.is_empty() {
+        return img;
+    }
+    valid.sort_by(f32::total_cmp);
+    let lo = valid[valid.len() / 50];
+    let hi = valid[valid.len() - 1 - valid.len() / 50].max(lo + 1e-6);
+    for (i, &d) in depth.iter().enumerate() {
+        if d > 0.0 && d.is_finite() {
+            let t = ((d - lo) / (hi - lo)).clamp(0.0, 1.0);
+            let o = i * 3;
+            img.data[o..o + 3].copy_from_slice(&ramp(t));
+        }
+    }
+    img
+}
+
+fn ramp(t: f32) -> [u8; 3] {
+    // Piecewise-linear blue -> cyan -> green -> yellow -> red.
+    let stops: [[f32; 3]; 5] = [[0.19, 0.07, 0.23], [0.1, 0.6, 0.9], [0.2, 0.85, 0.4], [0.95, 0.8, 0.1], [0.8, 0.1, 0.05]];
+    let x = t * 4.0;
+    let i = (x.floor() as usize).min(3);
+    let a = x - i as f32;
+    let mut c = [0u8; 3];
+    for k in 0..3 {
+        c[k] = quantize(stops[i][k] * (1.0 - a) + stops[i + 1][k] * a);
+    }
+    c
+}

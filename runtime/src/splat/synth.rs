@@ -1,0 +1,434 @@
+//! Procedural scenes: flat Gaussians on analytic surfaces (rectangles, boxes, spheres) textured with
+//! photographs, plus their exact geometry (for analytic depth and correspondences), and random
+//! Gaussian clouds for renderer tests.
+//!
+//! Every Gaussian sits exactly on its surface with the surface normal as its smallest axis (scale
+//! `flatness` × the tangential scale), so the PGSR plane of a Gaussian on a plane *is* that plane.
+
+use serde::{Deserialize, Serialize};
+
+use super::camera::Camera;
+use super::image_io::Texture;
+use super::math::{self, M3, V3};
+use super::ply::{sh_coeffs, Gaussians, SH_C0};
+use super::rng::Rng;
+use super::{serr, Result};
+
+/// An analytic surface.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "lowercase")]
+pub enum Surface {
+    /// A rectangle `center + a·u + b·v`, |a| ≤ half[0], |b| ≤ half[1]; u ⟂ v unit vectors.
+    Rect { center: V3, u: V3, v: V3, half: [f64; 2], texture: usize },
+    Sphere { center: V3, radius: f64, texture: usize },
+}
+
+impl Surface {
+    fn area(&self) -> f64 {
+        match self {
+            Surface::Rect { half, .. } => 4.0 * half[0] * half[1],
+            Surface::Sphere { radius, .. } => 4.0 * std::f64::consts::PI * radius * radius,
+        }
+    }
+
+    /// Nearest hit `t > tmin` of the ray `o + t·d`.
+    fn intersect(&self, o: V3, d: V3, tmin: f64) -> Option<f64> {
+        match self {
+            Surface::Rect { center, u, v, half, .. } => {
+                let n = math::cross(*u, *v);
+                let den = math::dot(n, d);
+                if den.abs() < 1e-15 {
+                    return None;
+                }
+                let t = math::dot(n, math::sub(*center, o)) / den;
+                if t <= tmin {
+                    return None;
+                }
+                let p = math::sub(math::add(o, math::scale(d, t)), *center);
+                (math::dot(p, *u).abs() <= half[0] && math::dot(p, *v).abs() <= half[1]).then_some(t)
+            }
+            Surface::Sphere { center, radius, .. } => {
+                let oc = math::sub(o, *center);
+                let a = math::dot(d, d);
+                let b = math::dot(oc, d);
+                let c = math::dot(oc, oc) - radius * radius;
+                let disc = b * b - a * c;
+                if disc < 0.0 {
+                    return None;
+                }
+                let s = disc.sqrt();
+                let t0 = (-b - s) / a;
+                let t1 = (-b + s) / a;
+                if t0 > tmin {
+                    Some(t0)
+                } else if t1 > tmin {
+                    Some(t1)
+                } else {
+                    None
+                }
+            }
+        }
+    }
+}
+
+/// The exact geometry of a procedural scene.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct Geometry {
+    pub surfaces: Vec<Surface>,
+    /// Tangential standard deviation of the Gaussians placed on the surfaces (world units): their
+    /// soft edges extend about this far past the analytic silhouettes.
+    #[serde(default)]
+    pub sigma: Option<f64>,
+}
+
+impl Geometry {
+    /// Adds an oriented box as six rectangles: `rotation` columns are the box axes.
+    pub fn add_box(&mut self, center: V3, rotation: M3, half: V3, texture: usize) {
+        let axis = |k: usize| [rotation[0][k], rotation[1][k], rotation[2][k]];
+        for k in 0..3 {
+            let (a, b) = ((k + 1) % 3, (k + 2) % 3);
+            for sgn in [-1.0, 1.0] {
+                self.surfaces.push(Surface::Rect {
+                    center: math::add(center, math::scale(axis(k), sgn * half[k])),
+                    u: axis(a),
+                    v: axis(b),
+                    half: [half[a], half[b]],
+                    texture,
+                });
+            }
+        }
+    }
+
+    /// Distance along `d` (not necessarily unit) to the nearest surface.
+    pub fn raycast(&self, o: V3, d: V3) -> Option<f64> {
+        self.hit(o, d).map(|h| h.0)
+    }
+
+    /// Nearest hit: distance along `d` and the surface index.
+    pub fn hit(&self, o: V3, d: V3) -> Option<(f64, usize)> {
+        let mut best: Option<(f64, usize)> = None;
+        for (k, s) in self.surfaces.iter().enumerate() {
+            if let Some(t) = s.intersect(o, d, 1e-9) {
+                if best.is_none_or(|b| t < b.0) {
+                    best = Some((t, k));
+                }
+            }
+        }
+        best
+    }
+
+    /// Whether surface `k` is curved (a sphere), where plane Gaussians only approximate the surface.
+    pub fn is_curved(&self, k: usize) -> bool {
+        matches!(self.surfaces.get(k), Some(Surface::Sphere { .. }))
+    }
+
+    /// Surface index seen at index coordinates (u, v) of `cam`.
+    pub fn surface_at(&self, cam: &Camera, u: f64, v: f64) -> Option<usize> {
+        let dc = [(u - cam.cx) / cam.fx, (v - cam.cy) / cam.fy, 1.0];
+        self.hit(cam.center(), math::mat_t_vec(&cam.rotation, dc)).map(|h| h.1)
+    }
+
+    /// Exact z-depth at index coordinates (u, v) of `cam` (None: no surface).
+    pub fn depth_at(&self, cam: &Camera, u: f64, v: f64) -> Option<f64> {
+        let dc = [(u - cam.cx) / cam.fx, (v - cam.cy) / cam.fy, 1.0];
+        // With d = Rᵀ dc the ray parameter equals the camera z.
+        self.raycast(cam.center(), math::mat_t_vec(&cam.rotation, dc))
+    }
+
+    /// Exact z-depth map (H x W, 0 where the ray hits nothing).
+    pub fn depth_map(&self, cam: &Camera) -> Vec<f32> {
+        let (w, h) = (cam.width as usize, cam.height as usize);
+        let mut out = vec![0f32; w * h];
+        for i in 0..h {
+            for j in 0..w {
+                out[i * w + j] = self.depth_at(cam, j as f64, i as f64).unwrap_or(0.0) as f32;
+            }
+        }
+        out
+    }
+
+    /// Per pixel: true when the pixel sees a surface and is farther than `k_sigma` projected Gaussian
+    /// standard deviations (`k_sigma · sigma · fx / z`, at least 1 px) from every silhouette and
+    /// crease of the exact geometry: the splats' soft edges extend about that far past them.
+    pub fn interior_mask(&self, cam: &Camera, k_sigma: f64) -> Vec<bool> {
+        let (w, h) = (cam.width as usize, cam.height as usize);
+        let mut ids = vec![usize::MAX; w * h];
+        let mut z = vec![0f64; w * h];
+        for p in 0..w * h {
+            let (u, v) = ((p % w) as f64, (p / w) as f64);
+            let dc = [(u - cam.cx) / cam.fx, (v - cam.cy) / cam.fy, 1.0];
+            if let Some((t, k)) = self.hit(cam.center(), math::mat_t_vec(&cam.rotation, dc)) {
+                ids[p] = k;
+                z[p] = t;
+            }
+        }
+        // Every pixel whose 8-neighbourhood sees another surface (or nothing) clears a square of
+        // radius k·σ·fx / z around it, z the nearer of the depths involved (the occluder's skirt).
+        let sigma = self.sigma.unwrap_or(0.0);
+        let mut out: Vec<bool> = ids.iter().map(|&i| i != usize::MAX).collect();
+        for y in 0..h {
+            for x in 0..w {
+                let p = y * w + x;
+                let id = ids[p];
+                let mut edge = false;
+                let mut zmin = if id == usize::MAX { f64::INFINITY } else { z[p] };
+                for dy in -1i64..=1 {
+                    for dx in -1i64..=1 {
+                        let (xx, yy) = (x as i64 + dx, y as i64 + dy);
+                        if xx >= 0 && yy >= 0 && (xx as usize) < w && (yy as usize) < h {
+                            let q = yy as usize * w + xx as usize;
+                            if ids[q] != id {
+                                edge = true;
+                                if ids[q] != usize::MAX {
+                                    zmin = zmin.min(z[q]);
+                                }
+                            }
+                        }
+                    }
+                }
+                if !edge {
+                    continue;
+                }
+                let r = if zmin.is_finite() { (k_sigma * sigma * cam.fx / zmin).ceil().max(1.0) as i64 } else { 1 };
+                for yy in (y as i64 - r).max(0)..=(y as i64 + r).min(h as i64 - 1) {
+                    for xx in (x as i64 - r).max(0)..=(x as i64 + r).min(w as i64 - 1) {
+                        out[yy as usize * w + xx as usize] = false;
+                    }
+                }
+            }
+        }
+        out
+    }
+}
+
+/// Settings of the procedural scene generator.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct SynthConfig {
+    /// Approximate number of Gaussians.
+    pub gaussians: usize,
+    /// Number of training cameras (a ring around the scene).
+    pub views: usize,
+    pub width: u32,
+    pub height: u32,
+    /// Focal length as a fraction of the width.
+    pub focal: f64,
+    /// SH degree of the written PLY (higher bands are small seeded noise, `sh_noise`).
+    pub sh_degree: u32,
+    pub sh_noise: f64,
+    /// Tangential standard deviation in units of the point spacing.
+    pub overlap: f64,
+    /// Normal-axis scale / tangential scale.
+    pub flatness: f64,
+    pub opacity: f64,
+    /// World size of one texture repeat.
+    pub texture_size: f64,
+    /// Include the sphere (a curved surface: plane Gaussians only approximate it).
+    pub sphere: bool,
+    pub seed: u64,
+}
+
+impl Default for SynthConfig {
+    fn default() -> Self {
+        SynthConfig {
+            gaussians: 200_000,
+            views: 24,
+            width: 640,
+            height: 480,
+            focal: 0.8,
+            sh_degree: 3,
+            sh_noise: 0.0,
+            overlap: 1.25,
+            flatness: 0.02,
+            opacity: 0.99,
+            texture_size: 4.0,
+            sphere: true,
+            seed: 0,
+        }
+    }
+}
+
+/// A procedural scene: Gaussians, training cameras and the exact geometry.
+pub struct SynthScene {
+    pub gaussians: Gaussians,
+    pub cameras: Vec<Camera>,
+    pub geometry: Geometry,
+}
+
+/// The default "room": floor and four walls, two boxes and a sphere, cameras on a ring inside.
+pub fn room_geometry(with_sphere: bool) -> Geometry {
+    let mut g = Geometry::default();
+    let (hx, hy, hz) = (4.0, 4.0, 1.5);
+    g.surfaces.push(Surface::Rect { center: [0.0, 0.0, 0.0], u: [1.0, 0.0, 0.0], v: [0.0, 1.0, 0.0], half: [hx, hy], texture: 1 });
+    for (c, u) in [
+        ([hx, 0.0, hz], [0.0, 1.0, 0.0]),
+        ([-hx, 0.0, hz], [0.0, -1.0, 0.0]),
+        ([0.0, hy, hz], [-1.0, 0.0, 0.0]),
+        ([0.0, -hy, hz], [1.0, 0.0, 0.0]),
+    ] {
+        g.surfaces.push(Surface::Rect { center: c, u, v: [0.0, 0.0, 1.0], half: [hx, hz], texture: 0 });
+    }
+    let rz = |deg: f64| math::axis_angle([0.0, 0.0, 1.0], deg.to_radians());
+    g.add_box([-1.0, 0.6, 0.5], rz(30.0), [0.5, 0.5, 0.5], 1);
+    g.add_box([0.3, -1.2, 0.7], rz(-15.0), [0.3, 0.4, 0.7], 0);
+    if with_sphere {
+        g.surfaces.push(Surface::Sphere { center: [1.2, 0.6, 0.6], radius: 0.6, texture: 1 });
+    }
+    g
+}
+
+/// Training cameras: a ring at radius 2.6, alternating heights, looking at the scene centre.
+pub fn ring_cameras(cfg: &SynthConfig) -> Vec<Camera> {
+    let n = cfg.views.max(1);
+    (0..n)
+        .map(|i| {
+            let a = 2.0 * std::f64::consts::PI * i as f64 / n as f64;
+            let h = if i % 2 == 0 { 1.3 } else { 1.7 };
+            let r = 2.6 + 0.3 * ((i % 3) as f64 - 1.0);
+            let c = [r * a.cos(), r * a.sin(), h];
+            let target = [0.25 * a.cos(), 0.25 * a.sin(), 0.55];
+            Camera::look_at(
+                &format!("{i:06}.png"),
+                cfg.width,
+                cfg.height,
+                cfg.focal * cfg.width as f64,
+                c,
+                target,
+                [0.0, 0.0, -1.0],
+            )
+        })
+        .collect()
+}
+
+fn logit(p: f64) -> f32 {
+    (p / (1.0 - p)).ln() as f32
+}
+
+/// The tangential standard deviation `gaussians_on` uses.
+pub fn sigma_of(geometry: &Geometry, cfg: &SynthConfig) -> f64 {
+    let area: f64 = geometry.surfaces.iter().map(Surface::area).sum();
+    cfg.overlap * (area / cfg.gaussians.max(1) as f64).sqrt()
+}
+
+/// Scatters Gaussians over `geometry` and colours them from `textures` (a constant grey if none).
+pub fn gaussians_on(geometry: &Geometry, textures: &[Texture], cfg: &SynthConfig) -> Result<Gaussians> {
+    if cfg.sh_degree > 3 {
+        return Err(serr!("SH degree {} is not supported (0..=3)", cfg.sh_degree));
+    }
+    if !(cfg.opacity > 0.0 && cfg.opacity < 1.0) {
+        return Err(serr!("opacity must be in (0, 1), got {}", cfg.opacity));
+    }
+    let area: f64 = geometry.surfaces.iter().map(Surface::area).sum();
+    if !(area > 0.0) || cfg.gaussians == 0 {
+        return Err(serr!("empty procedural scene"));
+    }
+    let spacing = (area / cfg.gaussians as f64).sqrt();
+    let sigma_t = sigma_of(geometry, cfg);
+    let sigma_n = sigma_t * cfg.flatness;
+    let k = sh_coeffs(cfg.sh_degree);
+    let mut g = Gaussians { sh_degree: cfg.sh_degree, ..Default::default() };
+    let mut rng = Rng::derive(cfg.seed, 0x5157, 0);
+    let color_of = |tex: usize, u: f64, v: f64| -> [f32; 3] {
+        if textures.is_empty() {
+            [0.5; 3]
+        } else {
+            textures[tex % textures.len()].sample(u, v)
+        }
+    };
+    let push = |g: &mut Gaussians, rng: &mut Rng, p: V3, t1: V3, t2: V3, n: V3, rgb: [f32; 3]| {
+        g.positions.push([p[0] as f32, p[1] as f32, p[2] as f32]);
+        g.opacity_logits.push(logit(cfg.opacity));
+        g.log_scales.push([sigma_t.ln() as f32, sigma_t.ln() as f32, sigma_n.ln() as f32]);
+        let r = [[t1[0], t2[0], n[0]], [t1[1], t2[1], n[1]], [t1[2], t2[2], n[2]]];
+        let q = math::mat_to_quat(&r);
+        g.rotations.push([q[0] as f32, q[1] as f32, q[2] as f32, q[3] as f32]);
+        for c in rgb {
+            g.sh.push((c - 0.5) / SH_C0);
+        }
+        for _ in 1..k {
+            for _ in 0..3 {
+                g.sh.push((rng.normal() * cfg.sh_noise) as f32);
+            }
+        }
+    };
+    for s in &geometry.surfaces {
+        match s {
+            Surface::Rect { center, u, v, half, texture } => {
+                let nu = ((2.0 * half[0] / spacing).round() as usize).max(1);
+                let nv = ((2.0 * half[1] / spacing).round() as usize).max(1);
+                let (du, dv) = (2.0 * half[0] / nu as f64, 2.0 * half[1] / nv as f64);
+                let n = math::cross(*u, *v);
+                for a in 0..nu {
+                    for b in 0..nv {
+                        let ja = rng.range(-0.25, 0.25);
+                        let jb = rng.range(-0.25, 0.25);
+                        let x = -half[0] + (a as f64 + 0.5 + ja) * du;
+                        let y = -half[1] + (b as f64 + 0.5 + jb) * dv;
+                        let p = math::add(*center, math::add(math::scale(*u, x), math::scale(*v, y)));
+                        let tc = color_of(*texture, (x + half[0]) / cfg.texture_size, 1.0 - (y + half[1]) / cfg.texture_size);
+                        push(&mut g, &mut rng, p, *u, *v, n, tc);
+                    }
+                }
+            }
+            Surface::Sphere { center, radius, texture } => {
+                let count = ((s.area() / (spacing * spacing)).round() as usize).max(4);
+                let golden = std::f64::consts::PI * (3.0 - 5f64.sqrt());
+                for i in 0..count {
+                    let z = 1.0 - 2.0 * (i as f64 + 0.5) / count as f64;
+                    let r = (1.0 - z * z).sqrt();
+                    let phi = golden * i as f64;
+                    let n = [r * phi.cos(), r * phi.sin(), z];
+                    let p = math::add(*center, math::scale(n, *radius));
+                    let t1 = math::normalize(math::cross([0.0, 0.0, 1.0], n));
+                    let t1 = if math::norm(t1) < 0.5 { [1.0, 0.0, 0.0] } else { t1 };
+                    let t2 = math::cross(n, t1);
+                    let tu = (n[1].atan2(n[0]) / (2.0 * std::f64::consts::PI) + 0.5) * 2.0;
+                    let tv = z.acos() / std::f64::consts::PI;
+                    push(&mut g, &mut rng, p, t1, t2, n, color_of(*texture, tu, tv));
+                }
+            }
+        }
+    }
+    Ok(g)
+}
+
+/// The default procedural room with `cfg` (textures: the bundled photographs unless given).
+pub fn room(cfg: &SynthConfig, textures: Option<Vec<Texture>>) -> Result<SynthScene> {
+    let mut geometry = room_geometry(cfg.sphere);
+    let textures = textures.unwrap_or_else(super::image_io::bundled_textures);
+    let gaussians = gaussians_on(&geometry, &textures, cfg)?;
+    geometry.sigma = Some(sigma_of(&geometry, cfg));
+    Ok(SynthScene { gaussians, cameras: ring_cameras(cfg), geometry })
+}
+
+/// A random Gaussian cloud in front of `cam`-like views (for renderer tests): positions in the box
+/// `[-spread, spread]² × [2, 2 + 2·spread]`, random anisotropic scales, rotations, opacities and SH.
+pub fn random_gaussians(n: usize, degree: u32, spread: f64, seed: u64) -> Gaussians {
+    let mut rng = Rng::derive(seed, 0x7a11, 0);
+    let k = sh_coeffs(degree);
+    let mut g = Gaussians { sh_degree: degree, ..Default::default() };
+    for _ in 0..n {
+        g.positions.push([
+            rng.range(-spread, spread) as f32,
+            rng.range(-spread, spread) as f32,
+            rng.range(2.0, 2.0 + 2.0 * spread) as f32,
+        ]);
+        g.opacity_logits.push(rng.range(-4.0, 5.0) as f32);
+        let base = rng.range(-4.5, -1.5);
+        g.log_scales.push([
+            (base + rng.range(-1.0, 1.0)) as f32,
+            (base + rng.range(-1.0, 1.0)) as f32,
+            (base + rng.range(-2.5, 0.5)) as f32,
+        ]);
+        g.rotations.push([
+            rng.normal() as f32,
+            rng.normal() as f32,
+            rng.normal() as f32,
+            rng.normal() as f32,
+        ]);
+        for c in 0..k * 3 {
+            let s = if c < 3 { 1.2 } else { 0.3 };
+            g.sh.push((rng.normal() * s) as f32);
+        }
+    }
+    g
+}
