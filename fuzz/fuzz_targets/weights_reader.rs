@@ -34,6 +34,13 @@ fuzz_target!(|data: &[u8]| {
                 }
             }
             let _ = file.tensor("backbone.layer0.rbr_reparam.weight");
+            // The matcher's own validation of a parsed file (shapes against the config), and the
+            // workspace arithmetic for a few sizes, must not panic either.
+            if let Ok(model) = matchgs_core::Model::from_weights(&file) {
+                for (h, w) in [(32, 32), (480, 640), (8192, 8192), (usize::MAX / 2, 64)] {
+                    let _ = matchgs_core::workspace_len(model.config(), h, w);
+                }
+            }
         }
         Err(e) => {
             let _ = write!(Sink(0), "{e}");
