@@ -152,9 +152,23 @@ unsafe fn model_bytes<'a>(model: *const MatchgsModel) -> Result<&'a [u8], Matchg
     Ok(unsafe { core::slice::from_raw_parts(m.weights, m.len) })
 }
 
-fn build_model(bytes: &[u8]) -> Result<Model<'_>, MatchgsStatus> {
+/// The model of an opened handle (re-validated: parsing a checked file is O(tensor count)).
+///
+/// # Safety
+/// As [`model_bytes`].
+unsafe fn opened<'a>(model: *const MatchgsModel) -> Result<Model<'a>, MatchgsStatus> {
+    // SAFETY: forwarded contract on `model`.
+    let bytes = unsafe { model_bytes(model) }?;
     let file = WeightsFile::parse(bytes).map_err(|e| status_of_weights(&e))?;
     Model::from_weights(&file).map_err(|e| status_of(&e))
+}
+
+fn mode_of(mode: u32) -> Result<MatchMode, MatchgsStatus> {
+    match mode {
+        0 => Ok(MatchMode::Full),
+        1 => Ok(MatchMode::Opt),
+        _ => Err(MatchgsStatus::InvalidArgument),
+    }
 }
 
 /// Writes `value` through `out` if it is not null.
@@ -249,20 +263,14 @@ pub unsafe extern "C" fn matchgs_default_options(
         return MatchgsStatus::NullPointer;
     }
     // SAFETY: forwarded contract on `model`.
-    let bytes = match unsafe { model_bytes(model) } {
-        Ok(b) => b,
-        Err(s) => return s,
-    };
-    let model = match build_model(bytes) {
+    let model = match unsafe { opened(model) } {
         Ok(m) => m,
         Err(s) => return s,
     };
-    let mode_enum = match mode {
-        0 => MatchMode::Full,
-        1 => MatchMode::Opt,
-        _ => return MatchgsStatus::InvalidArgument,
+    let o = match mode_of(mode) {
+        Ok(m) => MatchOptions::from_config(model.config(), m),
+        Err(s) => return s,
     };
-    let o = MatchOptions::from_config(model.config(), mode_enum);
     // SAFETY: non-null; valid for a write by contract.
     unsafe { put(out, MatchgsOptions { mode, threshold: o.threshold, border: o.border_rm }) };
     MatchgsStatus::Ok
@@ -286,11 +294,7 @@ pub unsafe extern "C" fn matchgs_workspace_size(
         return MatchgsStatus::NullPointer;
     }
     // SAFETY: forwarded contract on `model`.
-    let bytes = match unsafe { model_bytes(model) } {
-        Ok(b) => b,
-        Err(s) => return s,
-    };
-    let model = match build_model(bytes) {
+    let model = match unsafe { opened(model) } {
         Ok(m) => m,
         Err(s) => return s,
     };
@@ -349,8 +353,8 @@ pub unsafe extern "C" fn matchgs_match(
     total: *mut usize,
 ) -> MatchgsStatus {
     // SAFETY: forwarded contracts.
-    let (bytes, img0, img1) = match unsafe { (model_bytes(model), image(image0), image(image1)) } {
-        (Ok(b), Ok(a), Ok(c)) => (b, a, c),
+    let (model, img0, img1) = match unsafe { (opened(model), image(image0), image(image1)) } {
+        (Ok(m), Ok(a), Ok(c)) => (m, a, c),
         (Err(s), _, _) | (_, Err(s), _) | (_, _, Err(s)) => return s,
     };
     if workspace.is_null() || (out.is_null() && capacity > 0) {
@@ -364,18 +368,13 @@ pub unsafe extern "C" fn matchgs_match(
     if !out.is_null() && out.align_offset(core::mem::align_of::<MatchgsMatch>()) != 0 {
         return MatchgsStatus::Misaligned;
     }
-    let model = match build_model(bytes) {
-        Ok(m) => m,
-        Err(s) => return s,
-    };
     // SAFETY: null-checked by `as_ref`; valid for reads by contract.
     let opts = match unsafe { options.as_ref() } {
         None => MatchOptions::from_config(model.config(), MatchMode::Full),
         Some(o) => {
-            let mode = match o.mode {
-                0 => MatchMode::Full,
-                1 => MatchMode::Opt,
-                _ => return MatchgsStatus::InvalidArgument,
+            let mode = match mode_of(o.mode) {
+                Ok(m) => m,
+                Err(s) => return s,
             };
             if !o.threshold.is_finite() || o.border > 1024 {
                 return MatchgsStatus::InvalidArgument;
