@@ -32,7 +32,7 @@ fn small_config() -> ModelConfig {
 
 fn write_state_dict(dir: &Path) -> PathBuf {
     let p = dir.join("model.safetensors");
-    std::fs::write(&p, export(&training_form(&small_config(), 5, "matcher."))).unwrap();
+    std::fs::write(&p, export(&training_form(&small_config(), 5, "matcher.")).unwrap()).unwrap();
     p
 }
 
@@ -112,7 +112,7 @@ fn truncated_and_foreign_files_give_one_line_errors() {
         "conv1.weight".into(),
         matchgs_weights::safetensors_import::ImportedTensor { shape: vec![2, 2], values: vec![0.0; 4] },
     );
-    std::fs::write(&other, export(&d)).unwrap();
+    std::fs::write(&other, export(&d).unwrap()).unwrap();
     let (ok, _, err) = run(&["convert".as_ref(), other.as_os_str(), out.as_os_str()]);
     assert_one_line_error(ok, &err, "unexpected key(s): conv1.weight");
 

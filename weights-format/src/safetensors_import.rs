@@ -65,16 +65,15 @@ pub fn import(bytes: &[u8]) -> Result<StateDict, ImportError> {
     Ok(out)
 }
 
-/// Serialises an f32 state dict as safetensors (used by tests and tools).
-pub fn export(dict: &StateDict) -> Vec<u8> {
-    let views: Vec<(String, safetensors::tensor::TensorView<'_>)> = dict
-        .iter()
-        .map(|(k, t)| {
-            let bytes: &[u8] = bytemuck::cast_slice(&t.values);
-            let view = safetensors::tensor::TensorView::new(StDtype::F32, t.shape.clone(), bytes)
-                .expect("shape and data of an ImportedTensor agree");
-            (k.clone(), view)
-        })
-        .collect();
-    safetensors::serialize(views, &None).expect("serialising valid views cannot fail")
+/// Serialises an f32 state dict as safetensors (used by tests and tools). Fails if a tensor's
+/// shape does not match its number of values.
+pub fn export(dict: &StateDict) -> Result<Vec<u8>, ImportError> {
+    let mut views = Vec::with_capacity(dict.len());
+    for (k, t) in dict {
+        let bytes: &[u8] = bytemuck::cast_slice(&t.values);
+        let view = safetensors::tensor::TensorView::new(StDtype::F32, t.shape.clone(), bytes)
+            .map_err(|e| ImportError::Format(format!("tensor {k:?}: {e}")))?;
+        views.push((k.clone(), view));
+    }
+    safetensors::serialize(views, &None).map_err(|e| ImportError::Format(e.to_string()))
 }

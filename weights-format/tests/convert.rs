@@ -253,7 +253,7 @@ fn writes_every_dtype_and_reads_back() {
 #[test]
 fn safetensors_round_trip() {
     let d = small_training_dict("matcher.");
-    let bytes = export(&d);
+    let bytes = export(&d).unwrap();
     assert_eq!(import(&bytes).unwrap(), d);
     assert!(import(&bytes[..bytes.len() / 2]).is_err());
     assert!(import(b"garbage").is_err());
