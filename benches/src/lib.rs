@@ -1,1 +1,403 @@
+//! Shared helpers of the MatchGS benches (`benches/benches/*.rs`) and the comparison script
+//! (`benches/compare/`): the core's FMA peak, the kernel backends to compare, the released model
+//! with seeded random weights, test images, and analytic FLOP counts of a pair.
+//!
+//! Everything that depends on the kernel API as it evolves (which [`Backend`]s exist, which
+//! weight precisions and thread counts the model runs) is confined here and at the top of each
+//! bench file, so that new variants are added by listing them.
 
+use std::time::Duration;
+
+use matchgs_core::Backend;
+use matchgs_weights::convert::random::{options_for, training_form};
+use matchgs_weights::convert::{convert_eloftr, to_mgw, ConvertOptions, TargetDtype};
+use matchgs_weights::{AlignedVec, ModelConfig};
+
+// ---------------------------------------------------------------------------------------------
+// Environment
+// ---------------------------------------------------------------------------------------------
+
+/// `name` parsed, or `default` when unset or unparsable.
+pub fn env_or<T: std::str::FromStr>(name: &str, default: T) -> T {
+    std::env::var(name).ok().and_then(|v| v.trim().parse().ok()).unwrap_or(default)
+}
+
+/// Parses `"WxH"` (e.g. `640x480`) into `(width, height)`.
+pub fn parse_size(s: &str) -> Option<(usize, usize)> {
+    let (w, h) = s.trim().to_ascii_lowercase().split_once('x').map(|(a, b)| (a.to_string(), b.to_string()))?;
+    Some((w.trim().parse().ok()?, h.trim().parse().ok()?))
+}
+
+/// The end-to-end image size: `MATCHGS_BENCH_SIZE=WxH` (default 640x480, the issue's size).
+/// Sides must be multiples of 32.
+pub fn bench_size() -> (usize, usize) {
+    let s = std::env::var("MATCHGS_BENCH_SIZE").unwrap_or_else(|_| "640x480".into());
+    match parse_size(&s) {
+        Some((w, h)) if w >= 32 && h >= 32 && w % 32 == 0 && h % 32 == 0 => (w, h),
+        _ => panic!("MATCHGS_BENCH_SIZE={s:?}: expected WxH with sides multiples of 32 (e.g. 320x240)"),
+    }
+}
+
+/// Seconds from an environment variable, as a [`Duration`].
+pub fn env_secs(name: &str, default: f64) -> Duration {
+    Duration::from_secs_f64(env_or(name, default).max(0.001))
+}
+
+// ---------------------------------------------------------------------------------------------
+// Backends
+// ---------------------------------------------------------------------------------------------
+
+/// Name of a backend as `MATCHGS_KERNELS` spells it (`scalar`, `avx2`, `avx512`, `neon`), as
+/// printed and as matched by `MATCHGS_BENCH_BACKENDS`.
+pub fn backend_name(be: Backend) -> String {
+    be.name().to_string()
+}
+
+/// The backends to bench side by side: every [`Backend`] this CPU supports, scalar first and best
+/// last, optionally filtered by `MATCHGS_BENCH_BACKENDS=scalar,avx512` (comma-separated names of
+/// [`backend_name`], case-insensitive).
+///
+/// ADAPT HERE if the `Backend` API changes (this is the only place that enumerates backends).
+pub fn backends() -> Vec<Backend> {
+    let mut v: Vec<Backend> = Backend::ALL.into_iter().filter(|b| b.is_supported()).collect();
+    if !v.contains(&Backend::Scalar) {
+        v.insert(0, Backend::Scalar);
+    }
+    if let Ok(filter) = std::env::var("MATCHGS_BENCH_BACKENDS") {
+        let want: Vec<String> =
+            filter.split(',').map(|s| s.trim().to_ascii_lowercase()).filter(|s| !s.is_empty()).collect();
+        v.retain(|&be| want.iter().any(|w| *w == backend_name(be)));
+    }
+    v
+}
+
+// ---------------------------------------------------------------------------------------------
+// FMA peak
+// ---------------------------------------------------------------------------------------------
+
+/// The single-core f32 FMA peak of this host.
+///
+/// `peak [GFLOP/s] = lanes x 2 (an FMA is two flops) x FMA ports x clock [GHz]`, with
+/// * `lanes`: f32 lanes of the widest FMA vector the core has (detected at run time):
+///   AVX-512F 16, AVX2+FMA 8, aarch64 NEON 4; 1 (scalar, one op per cycle) otherwise;
+/// * `ports`: FMA units of that width per core, `MATCHGS_FMA_PORTS` (default 2: Intel server
+///   cores since Skylake-SP Gold/Platinum, Ice Lake-SP and Sapphire Rapids issue two 512-bit
+///   FMAs per cycle, Haswell and later two 256-bit; a Xeon Silver/Bronze of the Skylake or
+///   Cascade Lake generation has one 512-bit unit, Zen 4 splits a 512-bit FMA over its two 256-bit
+///   units: set 1 there);
+/// * `clock`: `MATCHGS_CPU_MHZ`, else the largest `cpu MHz` of `/proc/cpuinfo` (on a VM the
+///   nominal clock; turbo can be higher, so fractions may be slightly optimistic), else
+///   `cpufreq/cpuinfo_max_freq`.
+#[derive(Clone, Debug)]
+pub struct Peak {
+    pub isa: &'static str,
+    pub lanes: u32,
+    pub ports: u32,
+    pub mhz: f64,
+    pub mhz_source: &'static str,
+    pub cpu_model: String,
+}
+
+impl Peak {
+    /// GFLOP/s of one core.
+    pub fn gflops(&self) -> f64 {
+        self.lanes as f64 * 2.0 * self.ports as f64 * self.mhz / 1000.0
+    }
+
+    /// One line describing the formula with this host's numbers.
+    pub fn describe(&self) -> String {
+        format!(
+            "core f32 FMA peak {:.1} GFLOP/s = {} lanes ({}) x 2 flops x {} FMA ports x {:.0} MHz ({}); CPU: {}",
+            self.gflops(),
+            self.lanes,
+            self.isa,
+            self.ports,
+            self.mhz,
+            self.mhz_source,
+            self.cpu_model
+        )
+    }
+}
+
+fn widest_fma() -> (&'static str, u32) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::is_x86_feature_detected!("avx512f") {
+            return ("AVX-512F", 16);
+        }
+        if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+            return ("AVX2+FMA", 8);
+        }
+        ("x86-64 without FMA", 1)
+    }
+    #[cfg(target_arch = "aarch64")]
+    {
+        ("NEON", 4)
+    }
+    #[cfg(not(any(target_arch = "x86_64", target_arch = "aarch64")))]
+    {
+        ("scalar", 1)
+    }
+}
+
+fn cpuinfo() -> String {
+    std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default()
+}
+
+/// `model name` (x86) or `CPU part`/`Hardware` (arm) of `/proc/cpuinfo`.
+pub fn cpu_model() -> String {
+    let info = cpuinfo();
+    for key in ["model name", "Hardware", "CPU part"] {
+        if let Some(v) =
+            info.lines().find(|l| l.starts_with(key)).and_then(|l| l.split_once(':')).map(|(_, v)| v.trim())
+        {
+            return v.to_string();
+        }
+    }
+    "unknown CPU".into()
+}
+
+/// Detects the core's peak (see [`Peak`]).
+pub fn core_peak() -> Peak {
+    let (isa, lanes) = widest_fma();
+    let ports = env_or("MATCHGS_FMA_PORTS", 2u32).max(1);
+    let (mhz, mhz_source) = if let Some(m) = std::env::var("MATCHGS_CPU_MHZ").ok().and_then(|v| v.parse::<f64>().ok()) {
+        (m, "MATCHGS_CPU_MHZ")
+    } else {
+        let max = cpuinfo()
+            .lines()
+            .filter(|l| l.starts_with("cpu MHz"))
+            .filter_map(|l| l.split_once(':').and_then(|(_, v)| v.trim().parse::<f64>().ok()))
+            .fold(0.0f64, f64::max);
+        if max > 0.0 {
+            (max, "/proc/cpuinfo cpu MHz")
+        } else {
+            let khz = std::fs::read_to_string("/sys/devices/system/cpu/cpu0/cpufreq/cpuinfo_max_freq")
+                .ok()
+                .and_then(|v| v.trim().parse::<f64>().ok())
+                .unwrap_or(0.0);
+            if khz > 0.0 {
+                (khz / 1000.0, "cpufreq cpuinfo_max_freq")
+            } else {
+                (1000.0, "unknown, 1000 assumed; set MATCHGS_CPU_MHZ")
+            }
+        }
+    };
+    Peak { isa, lanes, ports, mhz, mhz_source, cpu_model: cpu_model() }
+}
+
+/// Number of online CPUs.
+pub fn cores() -> usize {
+    std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1)
+}
+
+/// The 1-minute load average (the machine may be shared: timings depend on the neighbours).
+pub fn load_average() -> Option<f64> {
+    std::fs::read_to_string("/proc/loadavg").ok()?.split_whitespace().next()?.parse().ok()
+}
+
+// ---------------------------------------------------------------------------------------------
+// Models and images
+// ---------------------------------------------------------------------------------------------
+
+/// The released EfficientLoFTR architecture.
+pub fn released_config() -> ModelConfig {
+    ModelConfig::released_eloftr()
+}
+
+/// A `.mgw` of `config` with seeded random training-form weights (fused by the converter, like
+/// `matchgs convert` does for a real checkpoint), in `dtype`.
+pub fn random_model(config: &ModelConfig, seed: u64, dtype: TargetDtype) -> Result<AlignedVec, String> {
+    let dict = training_form(config, seed, "");
+    let conv = convert_eloftr(&dict, &options_for(config)).map_err(|e| format!("convert: {e:?}"))?;
+    let bytes = to_mgw(&conv, dtype).map_err(|e| format!("to_mgw: {e:?}"))?;
+    Ok(AlignedVec::from_bytes(&bytes))
+}
+
+/// The weights of the end-to-end bench in `dtype`, with a description of where they came from:
+/// `MATCHGS_BENCH_SAFETENSORS=weights.safetensors` (an upstream state dict, e.g. the seeded,
+/// BN-calibrated and conditioned reference model that `benches/compare/compare.py
+/// --prepare-only` writes), converted with the defaults of `matchgs convert`; otherwise
+/// [`random_model`] of the released architecture with `seed`.
+///
+/// The Rust seeded weights are not conditioned like the Python reference models: their coarse
+/// features are far less distinctive, which makes the coarse matching slower than on a real
+/// model (many rows take the tie path) and leaves few matches above the threshold.
+pub fn bench_model(seed: u64, dtype: TargetDtype) -> Result<(AlignedVec, String), String> {
+    match std::env::var("MATCHGS_BENCH_SAFETENSORS") {
+        Ok(path) => {
+            let bytes = std::fs::read(&path).map_err(|e| format!("{path}: {e}"))?;
+            let dict = matchgs_weights::safetensors_import::import(&bytes).map_err(|e| format!("{path}: {e}"))?;
+            let conv = convert_eloftr(&dict, &ConvertOptions::default()).map_err(|e| format!("{path}: {e:?}"))?;
+            let mgw = to_mgw(&conv, dtype).map_err(|e| format!("to_mgw: {e:?}"))?;
+            Ok((AlignedVec::from_bytes(&mgw), format!("{path} (converted like `matchgs convert`)")))
+        }
+        Err(_) => Ok((
+            random_model(&released_config(), seed, dtype)?,
+            format!("seeded random released architecture (matchgs_weights random::training_form, seed {seed})"),
+        )),
+    }
+}
+
+/// Short name of a weight precision.
+pub fn dtype_name(d: TargetDtype) -> &'static str {
+    match d {
+        TargetDtype::F32 => "f32",
+        TargetDtype::F16 => "f16",
+        TargetDtype::Int8 => "int8",
+    }
+}
+
+/// A textured grayscale image (smooth blobs and stripes); `shift` moves the content left by that
+/// many pixels, so `(image(w, h, 0), image(w, h, 8))` is a pair with a known translation.
+pub fn synthetic_image(w: usize, h: usize, shift: usize) -> Vec<u8> {
+    let mut v = vec![0u8; w * h];
+    for y in 0..h {
+        for x in 0..w {
+            let (fx, fy) = ((x + shift) as f32, y as f32);
+            let t = (fx * 0.21).sin() * (fy * 0.17).cos() + ((fx + 2.0 * fy) * 0.05).sin() + ((fx * fy) * 0.002).cos();
+            v[y * w + x] = ((t + 3.0) * 42.0).clamp(0.0, 255.0) as u8;
+        }
+    }
+    v
+}
+
+/// The image pair of the end-to-end bench, both `w x h`: `MATCHGS_BENCH_IMAGES=a.png,b.png`
+/// (decoded to grayscale and resized like `matchgs match` does), else [`synthetic_image`] with a
+/// shift of 8 pixels.
+pub fn bench_pair(w: usize, h: usize) -> Result<(Vec<u8>, Vec<u8>, String), String> {
+    match std::env::var("MATCHGS_BENCH_IMAGES") {
+        Ok(list) => {
+            let paths: Vec<&str> = list.split(',').map(str::trim).collect();
+            if paths.len() != 2 {
+                return Err(format!("MATCHGS_BENCH_IMAGES={list:?}: expected two comma-separated paths"));
+            }
+            let load = |p: &str| -> Result<Vec<u8>, String> {
+                let g = matchgs::image_io::load_gray(std::path::Path::new(p))?;
+                Ok(matchgs::image_io::resize(&g, w, h).pixels)
+            };
+            Ok((load(paths[0])?, load(paths[1])?, format!("{} / {}", paths[0], paths[1])))
+        }
+        Err(_) => Ok((synthetic_image(w, h, 0), synthetic_image(w, h, 8), "synthetic texture, shift 8 px".into())),
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Analytic work of a pair (research/eloftr-reference.md §4; MACs, FLOPs = 2 x MAC)
+// ---------------------------------------------------------------------------------------------
+
+/// FLOPs of each phase of one pair of `w x h` images (deploy form).
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct PairFlops {
+    pub backbone: f64,
+    pub transformer: f64,
+    pub coarse_matching: f64,
+    pub fine_fpn: f64,
+    /// Depends on the match count `M` given to [`pair_flops`].
+    pub fine_matching: f64,
+}
+
+impl PairFlops {
+    /// Everything except the fine matching (which depends on the match count).
+    pub fn dense(&self) -> f64 {
+        self.backbone + self.transformer + self.coarse_matching + self.fine_fpn
+    }
+    pub fn total(&self) -> f64 {
+        self.dense() + self.fine_matching
+    }
+}
+
+/// Analytic FLOPs of one pair of `w x h` images with `matches` fine matches. Counts the
+/// multiply-adds of convolutions and matrix products (the ~99 % that matters); norms, softmax,
+/// exp and elementwise work are not counted. At 640x480 with M = 3000 this gives the reference's
+/// ~436 GFLOP.
+pub fn pair_flops(cfg: &ModelConfig, w: usize, h: usize, matches: usize) -> PairFlops {
+    let wd = cfg.backbone_widths.map(|v| v as f64);
+    let blocks = cfg.backbone_blocks;
+    let (h, w) = (h as f64, w as f64);
+    // Output pixels of each stage: layer0 1/2, layer1 1/2, layer2 1/4, layer3 1/8.
+    let px = [h * w / 4.0, h * w / 4.0, h * w / 16.0, h * w / 64.0];
+    let mut bb = 0.0;
+    let mut cin = 1.0;
+    for s in 0..4 {
+        for b in 0..blocks[s] as usize {
+            let ci = if b == 0 { cin } else { wd[s] };
+            bb += 9.0 * ci * wd[s] * px[s];
+        }
+        cin = wd[s];
+    }
+    let d = cfg.d_model as f64;
+    let hid = cfg.mlp_hidden as f64;
+    let l = px[3];
+    let a = (cfg.agg_size0 as f64).powi(2);
+    let la = l / a;
+    // Per layer call: MLP (2d -> hidden -> d) on every token; q/k/v projections, QK^T, AV and
+    // merge on the aggregated tokens; the depthwise aggregation; the bilinear x4 upsample.
+    let call = l * (2.0 * d * hid + hid * d) + 3.0 * la * d * d + 2.0 * la * la * d + la * d * d + l * d + 4.0 * l * d;
+    let tr = call * cfg.layer_count as f64 * 2.0;
+    let cm = l * l * d;
+    let (c1, c2) = (wd[1], wd[2]);
+    let fpn = 9.0 * (d * d + d * c2) * px[2]
+        + 9.0 * (c2 * c2 + c2 * c1) * px[1]
+        + d * d * l
+        + c2 * d * px[2]
+        + c1 * c2 * px[1];
+    let ww = (cfg.fine_window as f64).powi(2);
+    let ww2 = (cfg.fine_window as f64 + 2.0).powi(2);
+    let fm = matches as f64 * (ww * ww2 * (c1 - cfg.regress_slice_dim as f64) + 72.0);
+    PairFlops {
+        backbone: 2.0 * 2.0 * bb,
+        transformer: 2.0 * tr,
+        coarse_matching: 2.0 * cm,
+        fine_fpn: 2.0 * 2.0 * fpn,
+        fine_matching: 2.0 * fm,
+    }
+}
+
+/// Median of `v` (NaN for an empty slice).
+pub fn median(v: &[f64]) -> f64 {
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    let mut s = v.to_vec();
+    s.sort_by(|a, b| a.partial_cmp(b).unwrap_or(std::cmp::Ordering::Equal));
+    let n = s.len();
+    if n % 2 == 1 {
+        s[n / 2]
+    } else {
+        0.5 * (s[n / 2 - 1] + s[n / 2])
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn released_640x480_is_about_436_gflop() {
+        let f = pair_flops(&released_config(), 640, 480, 3000);
+        // research/eloftr-reference.md §4: backbone 107.7, transformer 32.3, coarse 5.90, FPN 71.1,
+        // fine 1.08 GMAC (M = 3000); total ~218 GMAC.
+        let gmac = |x: f64| x / 2e9;
+        assert!((gmac(f.backbone) - 107.7).abs() < 0.2, "{}", gmac(f.backbone));
+        assert!((gmac(f.transformer) - 32.3).abs() < 0.2, "{}", gmac(f.transformer));
+        assert!((gmac(f.coarse_matching) - 5.90).abs() < 0.01, "{}", gmac(f.coarse_matching));
+        assert!((gmac(f.fine_fpn) - 71.1).abs() < 0.2, "{}", gmac(f.fine_fpn));
+        assert!((gmac(f.fine_matching) - 1.08).abs() < 0.01, "{}", gmac(f.fine_matching));
+        assert!((f.total() / 1e9 - 436.0).abs() < 2.0, "{}", f.total() / 1e9);
+    }
+
+    #[test]
+    fn sizes_parse() {
+        assert_eq!(parse_size("320x240"), Some((320, 240)));
+        assert_eq!(parse_size(" 640X480 "), Some((640, 480)));
+        assert_eq!(parse_size("640"), None);
+    }
+
+    #[test]
+    fn scalar_is_always_benched() {
+        if std::env::var("MATCHGS_BENCH_BACKENDS").is_err() {
+            assert!(backends().contains(&Backend::Scalar));
+        }
+    }
+}

@@ -13,7 +13,7 @@ use matchgs_weights::{ModelConfig, WeightsFile};
 
 use crate::error::{internal, Error};
 use crate::kernels::activation::Act;
-use crate::kernels::conv3x3::{conv3x3_rows, Conv3x3};
+use crate::kernels::conv3x3::{conv3x3_rows_with, Conv3x3};
 use crate::kernels::Backend;
 use crate::tensor::{Slab, SlabMut};
 use crate::weights::{get, name};
@@ -83,6 +83,8 @@ pub struct BackboneBuffers<'b> {
     pub c3: &'b mut [f32],
     /// Line buffer for in-place blocks.
     pub line: &'b mut [f32],
+    /// Scratch of the SIMD convolutions ([`conv3x3::scratch_len`](crate::kernels::conv3x3::scratch_len)).
+    pub conv: &'b mut [f32],
     /// Coarse tokens `[h/8 * w/8][c3]` (output).
     pub tokens: &'b mut [f32],
 }
@@ -97,7 +99,7 @@ pub fn run(
 ) -> Result<(), Error> {
     let wd = config.backbone_widths.map(|v| v as usize);
     let (c0, c1, c2, d) = (wd[0], wd[1], wd[2], wd[3]);
-    let BackboneBuffers { image, stem, x1, x2, c3, line, tokens } = buf;
+    let BackboneBuffers { image, stem, x1, x2, c3, line, conv: cs, tokens } = buf;
     for b in blocks(config) {
         let conv = load_block(file, &b)?;
         match (b.stage, b.index) {
@@ -105,26 +107,26 @@ pub fn run(
                 let input = Slab::full(image, 1, dims.h, dims.w)?;
                 let dst: &mut [f32] = if c0 == c1 { &mut *x1 } else { &mut *stem };
                 let mut out = SlabMut::full(dst, c0, dims.h2, dims.w2)?;
-                conv3x3_rows(be, &conv, &input, &mut out, Act::Relu, 0, dims.h2)?;
+                conv3x3_rows_with(be, &conv, &input, &mut out, Act::Relu, 0, dims.h2, cs)?;
             }
             (1, 0) if c0 != c1 => {
                 let input = Slab::full(stem, c0, dims.h2, dims.w2)?;
                 let mut out = SlabMut::full(x1, c1, dims.h2, dims.w2)?;
-                conv3x3_rows(be, &conv, &input, &mut out, Act::Relu, 0, dims.h2)?;
+                conv3x3_rows_with(be, &conv, &input, &mut out, Act::Relu, 0, dims.h2, cs)?;
             }
-            (1, _) => conv3x3_in_place(be, &conv, x1, c1, dims.h2, dims.w2, line, Act::Relu)?,
+            (1, _) => conv3x3_in_place_with(be, &conv, x1, c1, dims.h2, dims.w2, line, cs, Act::Relu)?,
             (2, 0) => {
                 let input = Slab::full(x1, c1, dims.h2, dims.w2)?;
                 let mut out = SlabMut::full(x2, c2, dims.h4, dims.w4)?;
-                conv3x3_rows(be, &conv, &input, &mut out, Act::Relu, 0, dims.h4)?;
+                conv3x3_rows_with(be, &conv, &input, &mut out, Act::Relu, 0, dims.h4, cs)?;
             }
-            (2, _) => conv3x3_in_place(be, &conv, x2, c2, dims.h4, dims.w4, line, Act::Relu)?,
+            (2, _) => conv3x3_in_place_with(be, &conv, x2, c2, dims.h4, dims.w4, line, cs, Act::Relu)?,
             (3, 0) => {
                 let input = Slab::full(x2, c2, dims.h4, dims.w4)?;
                 let mut out = SlabMut::full(c3, d, dims.hc, dims.wc)?;
-                conv3x3_rows(be, &conv, &input, &mut out, Act::Relu, 0, dims.hc)?;
+                conv3x3_rows_with(be, &conv, &input, &mut out, Act::Relu, 0, dims.hc, cs)?;
             }
-            (3, _) => conv3x3_in_place(be, &conv, c3, d, dims.hc, dims.wc, line, Act::Relu)?,
+            (3, _) => conv3x3_in_place_with(be, &conv, c3, d, dims.hc, dims.wc, line, cs, Act::Relu)?,
             _ => return Err(internal("backbone stage")),
         }
     }
@@ -194,6 +196,9 @@ impl<'b> LineBuffer<'b> {
 /// Bands of output rows `[r0, r1)` are computed from a line buffer holding input rows
 /// `[r0 - 1, r1 + 1)`; the rows shared with the previous band are carried over (they were
 /// already overwritten in `x`), the others are copied from `x`, which still holds them.
+///
+/// This entry point has no convolution scratch, so it runs the portable kernel whatever `be`;
+/// [`conv3x3_in_place_with`] runs the SIMD kernels.
 #[allow(clippy::too_many_arguments)]
 pub fn conv3x3_in_place(
     be: Backend,
@@ -203,6 +208,24 @@ pub fn conv3x3_in_place(
     h: usize,
     w: usize,
     line: &mut [f32],
+    act: Act,
+) -> Result<(), Error> {
+    let _ = be;
+    conv3x3_in_place_with(Backend::Scalar, conv, x, c, h, w, line, &mut [], act)
+}
+
+/// [`conv3x3_in_place`] with backend `be` and its convolution scratch (see
+/// [`conv3x3_rows_with`]).
+#[allow(clippy::too_many_arguments)]
+pub fn conv3x3_in_place_with(
+    be: Backend,
+    conv: &Conv3x3,
+    x: &mut [f32],
+    c: usize,
+    h: usize,
+    w: usize,
+    line: &mut [f32],
+    scratch: &mut [f32],
     act: Act,
 ) -> Result<(), Error> {
     if conv.stride != 1 || conv.cin != c || conv.cout != c {
@@ -226,7 +249,7 @@ pub fn conv3x3_in_place(
             }
         }
         let mut out = SlabMut::full(x, c, h, w)?;
-        conv3x3_rows(be, conv, &lb.slab(), &mut out, act, r0, r1)?;
+        conv3x3_rows_with(be, conv, &lb.slab(), &mut out, act, r0, r1, &mut *scratch)?;
         r0 = r1;
     }
     Ok(())

@@ -21,8 +21,8 @@
 
 use crate::error::{internal, Error};
 use crate::kernels::activation::Act;
-use crate::kernels::gemm::linear;
-use crate::kernels::softmax::exp;
+use crate::kernels::gemm::{linear, linear_with, scratch_len};
+use crate::kernels::softmax::{add_exp_cols, dual_softmax_row, max_into, sum_exp};
 use crate::kernels::Backend;
 use crate::workspace::SIM_ROWS;
 use crate::{CoarseMatch, Inspector, MatchMode};
@@ -53,7 +53,11 @@ pub struct MatchSetup {
 
 /// Scratch (see `workspace::CoarseScratch`).
 pub struct Scratch<'b> {
-    /// `SIM_ROWS x L1`, twice that with a head (second half: the q similarities).
+    /// `SIM_ROWS x L1`, twice that with a head (second half: the q similarities), optionally
+    /// followed by packing scratch for the SIMD products
+    /// ([`gemm::scratch_len`](crate::kernels::gemm::scratch_len)`(SIM_ROWS, max(C, Q))`, which
+    /// [`workspace_len`](crate::workspace_len) includes); without it the SIMD backends use their
+    /// unpacked product.
     pub tile: &'b mut [f32],
     /// `3 x L0`: row max of S, 1/sum, best confidence.
     pub rows: &'b mut [f32],
@@ -63,17 +67,44 @@ pub struct Scratch<'b> {
     pub cols: &'b mut [f32],
 }
 
+/// `y = a b^T` with the packed SIMD product when `pack` is large enough, else the unpacked one
+/// (the choice depends only on the scratch size, so it is the same in every pass).
+#[allow(clippy::too_many_arguments)]
+fn product(
+    be: Backend,
+    a: &[f32],
+    m: usize,
+    k: usize,
+    b: &[f32],
+    n: usize,
+    y: &mut [f32],
+    pack: &mut [f32],
+) -> Result<(), Error> {
+    if pack.len() >= scratch_len(SIM_ROWS, k) {
+        linear_with(be, a, m, k, b, n, None, Act::None, y, n, pack)
+    } else {
+        linear(be, a, m, k, b, n, None, Act::None, y, n)
+    }
+}
+
 /// Rows `[i0, i1)` of S into `tile` (`(i1 - i0) x L1`).
-fn sim_block(be: Backend, s: &SimInputs, i0: usize, i1: usize, tile: &mut [f32]) -> Result<(), Error> {
+fn sim_block(
+    be: Backend,
+    s: &SimInputs,
+    pack: &mut [f32],
+    i0: usize,
+    i1: usize,
+    tile: &mut [f32],
+) -> Result<(), Error> {
     let nb = i1 - i0;
     let (main, extra) = tile.split_at_mut(nb * s.l1);
     let f0 = s.f0.get(i0 * s.c..i1 * s.c).ok_or(internal("sim rows"))?;
-    linear(be, f0, nb, s.c, s.f1, s.l1, None, Act::None, main, s.l1)?;
+    product(be, f0, nb, s.c, s.f1, s.l1, main, pack)?;
     match s.q {
         Some((q0, q1, qd, lam2)) => {
             let qt = extra.get_mut(..nb * s.l1).ok_or(internal("sim q tile"))?;
             let q0 = q0.get(i0 * qd..i1 * qd).ok_or(internal("sim q rows"))?;
-            linear(be, q0, nb, qd, q1, s.l1, None, Act::None, qt, s.l1)?;
+            product(be, q0, nb, qd, q1, s.l1, qt, pack)?;
             for (v, &qv) in main.iter_mut().zip(qt.iter()) {
                 *v = (*v + lam2 * qv) / s.temperature;
             }
@@ -90,12 +121,6 @@ fn is_border(cell: usize, grid: (usize, usize), b: usize) -> bool {
     let (h, w) = grid;
     let (y, x) = (cell / w.max(1), cell % w.max(1));
     y < b || y + b >= h || x < b || x + b >= w
-}
-
-/// Full-mode confidence of one entry.
-#[inline(always)]
-fn conf_full(be: Backend, v: f32, rmax: f32, rinv: f32, cmax: f32, csum: f32) -> f32 {
-    (exp(be, v - cmax) / csum) * (exp(be, v - rmax) * rinv)
 }
 
 /// Finds the coarse matches. Writes them (ascending `i`) to `out` and returns how many there are;
@@ -118,7 +143,8 @@ pub fn find_matches(
     let (rarg, rtie) = sc.row_ids.split_at_mut(l0);
     let (cmax, rest) = sc.cols.split_at_mut(l1);
     let (csum, cbest) = rest.split_at_mut(l1);
-    let tile = &mut *sc.tile;
+    let tile_len = SIM_ROWS.min(l0.max(1)) * (1 + s.q.is_some() as usize) * l1;
+    let (tile, pack) = sc.tile.split_at_mut(tile_len.min(sc.tile.len()));
 
     // Row maximum, first argmax and tie flag of one row of confidences.
     fn row_best(row: &[f32]) -> (f32, u32, u32) {
@@ -140,7 +166,7 @@ pub fn find_matches(
             let mut i0 = 0;
             while i0 < l0 {
                 let i1 = (i0 + SIM_ROWS).min(l0);
-                sim_block(be, s, i0, i1, tile)?;
+                sim_block(be, s, pack, i0, i1, tile)?;
                 for (r, row) in tile.chunks_exact(l1).take(i1 - i0).enumerate() {
                     let (b, a, t) = row_best(row);
                     let i = i0 + r;
@@ -149,11 +175,7 @@ pub fn find_matches(
                         *y = a;
                         *z = t;
                     }
-                    for (c, &v) in cbest.iter_mut().zip(row) {
-                        if v > *c {
-                            *c = v;
-                        }
-                    }
+                    max_into(be, cbest, row)?;
                 }
                 if want_conf {
                     inspector.conf_rows(i0, tile.get(..(i1 - i0) * l1).unwrap_or(&[]), l1);
@@ -167,22 +189,15 @@ pub fn find_matches(
             let mut i0 = 0;
             while i0 < l0 {
                 let i1 = (i0 + SIM_ROWS).min(l0);
-                sim_block(be, s, i0, i1, tile)?;
+                sim_block(be, s, pack, i0, i1, tile)?;
                 for (r, row) in tile.chunks_exact(l1).take(i1 - i0).enumerate() {
                     let m = crate::kernels::softmax::max(row);
-                    let mut sum = 0.0f32;
-                    for &v in row {
-                        sum += exp(be, v - m);
-                    }
+                    let sum = sum_exp(be, row, m);
                     if let (Some(a), Some(b)) = (rmax.get_mut(i0 + r), rinv.get_mut(i0 + r)) {
                         *a = m;
                         *b = 1.0 / sum;
                     }
-                    for (c, &v) in cmax.iter_mut().zip(row) {
-                        if v > *c {
-                            *c = v;
-                        }
-                    }
+                    max_into(be, cmax, row)?;
                 }
                 i0 = i1;
             }
@@ -191,11 +206,9 @@ pub fn find_matches(
             let mut i0 = 0;
             while i0 < l0 {
                 let i1 = (i0 + SIM_ROWS).min(l0);
-                sim_block(be, s, i0, i1, tile)?;
+                sim_block(be, s, pack, i0, i1, tile)?;
                 for row in tile.chunks_exact(l1).take(i1 - i0) {
-                    for ((c, &m), &v) in csum.iter_mut().zip(cmax.iter()).zip(row) {
-                        *c += exp(be, v - m);
-                    }
+                    add_exp_cols(be, csum, row, cmax)?;
                 }
                 i0 = i1;
             }
@@ -204,24 +217,18 @@ pub fn find_matches(
             let mut i0 = 0;
             while i0 < l0 {
                 let i1 = (i0 + SIM_ROWS).min(l0);
-                sim_block(be, s, i0, i1, tile)?;
+                sim_block(be, s, pack, i0, i1, tile)?;
                 for (r, row) in tile.chunks_exact_mut(l1).take(i1 - i0).enumerate() {
                     let i = i0 + r;
                     let (m, inv) = (rmax.get(i).copied().unwrap_or(0.0), rinv.get(i).copied().unwrap_or(0.0));
-                    for ((v, &cm), &cs) in row.iter_mut().zip(cmax.iter()).zip(csum.iter()) {
-                        *v = conf_full(be, *v, m, inv, cm, cs);
-                    }
+                    dual_softmax_row(be, row, m, inv, cmax, csum)?;
                     let (b, a, t) = row_best(row);
                     if let (Some(x), Some(y), Some(z)) = (rbest.get_mut(i), rarg.get_mut(i), rtie.get_mut(i)) {
                         *x = b;
                         *y = a;
                         *z = t;
                     }
-                    for (c, &v) in cbest.iter_mut().zip(row.iter()) {
-                        if v > *c {
-                            *c = v;
-                        }
-                    }
+                    max_into(be, cbest, row)?;
                 }
                 if want_conf {
                     inspector.conf_rows(i0, tile.get(..(i1 - i0) * l1).unwrap_or(&[]), l1);
@@ -249,13 +256,11 @@ pub fn find_matches(
             ok.then_some(j)
         } else {
             // Recompute this row alone and take the first column meeting every condition.
-            sim_block(be, s, i, i + 1, tile)?;
+            sim_block(be, s, pack, i, i + 1, tile)?;
             let row = tile.get_mut(..l1).ok_or(internal("tie row"))?;
             if setup.mode == MatchMode::Full {
                 let (m, inv) = (rmax.get(i).copied().unwrap_or(0.0), rinv.get(i).copied().unwrap_or(0.0));
-                for ((v, &cm), &cs) in row.iter_mut().zip(cmax.iter()).zip(csum.iter()) {
-                    *v = conf_full(be, *v, m, inv, cm, cs);
-                }
+                dual_softmax_row(be, row, m, inv, cmax, csum)?;
             }
             row.iter()
                 .zip(cbest.iter())

@@ -20,7 +20,7 @@
 
 use crate::error::{internal, Error};
 use crate::fine_preprocess::fine_pixel;
-use crate::kernels::softmax::{exp, max};
+use crate::kernels::softmax::{self, exp, max};
 use crate::kernels::{dot, Backend};
 use crate::workspace::ImageDims;
 use crate::{CoarseMatch, Match};
@@ -108,25 +108,16 @@ pub fn refine(be: Backend, inp: &FineInputs, m: &CoarseMatch, s: &mut FineScratc
     cmax.iter_mut().for_each(|v| *v = f32::NEG_INFINITY);
     csum.iter_mut().for_each(|v| *v = 0.0);
     for row in sim.chunks_exact(n1) {
-        for (m, &v) in cmax.iter_mut().zip(row) {
-            if v > *m {
-                *m = v;
-            }
-        }
+        softmax::max_into(be, cmax, row)?;
     }
     for row in sim.chunks_exact(n1) {
-        for ((sm, &m), &v) in csum.iter_mut().zip(cmax.iter()).zip(row) {
-            *sm += exp(be, v - m);
-        }
+        softmax::add_exp_cols(be, csum, row, cmax)?;
     }
     let mut best = f32::NEG_INFINITY;
     let mut arg = Stage1 { l: 0, q: 0 };
     for (l, row) in sim.chunks_exact(n1).enumerate() {
         let rm = max(row);
-        let mut rs = 0.0f32;
-        for &v in row {
-            rs += exp(be, v - rm);
-        }
+        let rs = softmax::sum_exp(be, row, rm);
         let rinv = 1.0 / rs;
         for q in 0..n0 {
             let r = (q / ww + 1) * w1 + (q % ww + 1);

@@ -22,8 +22,8 @@ use crate::error::{internal, Error};
 use crate::kernels::activation::{Act, LEAKY_SLOPE};
 use crate::kernels::batchnorm::{batchnorm_rows, BatchNorm};
 use crate::kernels::conv1x1::conv1x1_rows;
-use crate::kernels::conv3x3::{conv3x3_rows, Conv3x3};
-use crate::kernels::gemm::linear;
+use crate::kernels::conv3x3::{conv3x3_rows_with, Conv3x3};
+use crate::kernels::gemm::linear_with;
 use crate::kernels::upsample::{row_nested, taps, Taps};
 use crate::kernels::Backend;
 use crate::tensor::{Slab, SlabMut};
@@ -87,6 +87,10 @@ pub struct FpnScratch<'b> {
     pub lateral: &'b mut [f32],
     pub line_in: &'b mut [f32],
     pub line_mid: &'b mut [f32],
+    /// Scratch of the SIMD convolutions.
+    pub conv: &'b mut [f32],
+    /// Packing scratch of the SIMD product of the lateral 1x1 convolution on the tokens.
+    pub pack: &'b mut [f32],
 }
 
 /// Runs the FPN of one image. `tokens` are the coarse tokens already divided by `sqrt(C)`;
@@ -108,11 +112,12 @@ pub fn run(
     let l = dims.l;
     // layer3_outconv on tokens, channel-major out: y[co][l] = dot(W[co], t_l).
     let lat = s.lateral.get_mut(..d * l).ok_or(internal("fpn lateral"))?;
-    linear(be, fw.layer3_outconv, d, d, tokens, l, None, Act::None, lat, l)?;
+    linear_with(be, fw.layer3_outconv, d, d, tokens, l, None, Act::None, lat, l, &mut *s.pack)?;
     let coarse = Slab::full(lat, d, dims.hc, dims.wc)?;
-    level(be, &fw.level2, &coarse, x2, c2, dims.h4, dims.w4, d, s.line_in, s.line_mid)?;
+    let lines = (&mut *s.line_in, &mut *s.line_mid, &mut *s.conv);
+    level(be, &fw.level2, &coarse, x2, c2, dims.h4, dims.w4, d, lines)?;
     let coarse = Slab::full(x2, c2, dims.h4, dims.w4)?;
-    level(be, &fw.level1, &coarse, x1, c1, dims.h2, dims.w2, c2, s.line_in, s.line_mid)
+    level(be, &fw.level1, &coarse, x1, c1, dims.h2, dims.w2, c2, (s.line_in, s.line_mid, s.conv))
 }
 
 /// One streamed level: `skip` (`cskip x h x w`) becomes
@@ -127,8 +132,7 @@ fn level(
     h: usize,
     w: usize,
     cmid: usize,
-    line_in: &mut [f32],
-    line_mid: &mut [f32],
+    (line_in, line_mid, scratch): (&mut [f32], &mut [f32], &mut [f32]),
 ) -> Result<(), Error> {
     if coarse.c != cmid || coarse.h * 2 != h || coarse.w * 2 != w {
         return Err(internal("fpn level sizes"));
@@ -164,12 +168,12 @@ fn level(
         let fresh = lmid.advance(mlo, mhi)?;
         if fresh < mhi {
             let mut dst = lmid.slab_mut();
-            conv3x3_rows(be, &lv.conv_a, &lin.slab(), &mut dst, Act::None, fresh, mhi)?;
+            conv3x3_rows_with(be, &lv.conv_a, &lin.slab(), &mut dst, Act::None, fresh, mhi, &mut *scratch)?;
             batchnorm_rows(be, &lv.bn, Act::LeakyRelu(LEAKY_SLOPE), &mut dst, fresh, mhi)?;
         }
         // Second conv into the level output, in place over rows [r0, r1).
         let mut out = SlabMut::full(skip, cskip, h, w)?;
-        conv3x3_rows(be, &lv.conv_b, &lmid.slab(), &mut out, Act::None, r0, r1)?;
+        conv3x3_rows_with(be, &lv.conv_b, &lmid.slab(), &mut out, Act::None, r0, r1, &mut *scratch)?;
         r0 = r1;
     }
     Ok(())

@@ -18,7 +18,7 @@
 //! [`fine_preprocess`], [`fine_matching`], [`model`] (the entry point), [`workspace`] (sizing and
 //! carving the caller's buffer), [`error`].
 #![cfg_attr(not(feature = "std"), no_std)]
-#![forbid(unsafe_code)]
+#![deny(unsafe_code)]
 
 pub mod backbone;
 pub mod coarse_matching;

@@ -195,7 +195,10 @@ impl<'a> Model<'a> {
         &self.config
     }
 
-    /// Forces a kernel backend (tests compare variants on one host).
+    /// Forces a kernel backend (tests compare variants on one host). A backend this CPU cannot
+    /// run executes the best supported one below it ([`Backend::resolve`]), never faulting;
+    /// [`Backend::force`] turns that case into an error value first. The default is
+    /// [`Backend::detect`] (with `std`, `MATCHGS_KERNELS=scalar|avx2|avx512|neon` overrides it).
     pub fn set_backend(&mut self, backend: Backend) {
         self.backend = backend;
     }
@@ -275,6 +278,7 @@ impl<'a> Model<'a> {
             let c3 = a.f32s(b.c3)?;
             let line = a.f32s(b.line)?;
             let stem = a.f32s(b.stem)?;
+            let conv = a.f32s(b.conv)?;
             let dk = dims.get(k).ok_or(internal("dims"))?;
             for (y, row) in image.chunks_exact_mut(im.width).take(im.height).enumerate() {
                 let src = im.pixels.get(y * im.stride..y * im.stride + im.width).ok_or(internal("image row"))?;
@@ -287,7 +291,7 @@ impl<'a> Model<'a> {
                 &self.file,
                 cfg,
                 dk,
-                backbone::BackboneBuffers { image, stem, x1, x2, c3, line, tokens: feat },
+                backbone::BackboneBuffers { image, stem, x1, x2, c3, line, conv, tokens: feat },
             )?;
         }
         inspector.phase_done(Phase::Backbone);
@@ -310,6 +314,7 @@ impl<'a> Model<'a> {
                 cat: a.f32s(t.cat)?,
                 hidden: a.f32s(t.hidden)?,
                 out: a.f32s(t.out)?,
+                pack: a.f32s(t.pack)?,
             };
             transformer::run(be, &self.file, cfg, feat0, g0, feat1, g1, &mut s)?;
         }
@@ -352,7 +357,7 @@ impl<'a> Model<'a> {
             let mut b = Arena::new(&mut *after_q);
             let c = &plan.coarse;
             let sc = coarse_matching::Scratch {
-                tile: b.f32s(c.tile)?,
+                tile: b.f32s(c.tile + c.pack)?,
                 rows: b.f32s(c.rows)?,
                 row_ids: b.u32s(c.row_ids)?,
                 cols: b.f32s(c.cols)?,
@@ -393,8 +398,13 @@ impl<'a> Model<'a> {
         {
             let mut a = Arena::new(&mut *scratch);
             let f = &plan.fpn;
-            let s =
-                FpnScratch { lateral: a.f32s(f.lateral)?, line_in: a.f32s(f.line_in)?, line_mid: a.f32s(f.line_mid)? };
+            let s = FpnScratch {
+                lateral: a.f32s(f.lateral)?,
+                line_in: a.f32s(f.line_in)?,
+                line_mid: a.f32s(f.line_mid)?,
+                conv: a.f32s(f.conv)?,
+                pack: a.f32s(f.pack)?,
+            };
             let dk = dims.get(k).ok_or(internal("dims"))?;
             fine_preprocess::run(be, &fpn_w, cfg, dk, feat, x2, x1, s)?;
         }

@@ -20,7 +20,7 @@ use matchgs_weights::{LayerKind, ModelConfig, WeightsFile};
 use crate::error::{internal, Error};
 use crate::kernels::activation::{Act, LEAKY_SLOPE};
 use crate::kernels::depthwise::aggregate;
-use crate::kernels::gemm::linear;
+use crate::kernels::gemm::linear_with;
 use crate::kernels::layernorm::layernorm;
 use crate::kernels::maxpool::maxpool;
 use crate::kernels::softmax;
@@ -91,6 +91,8 @@ pub struct Scratch<'b> {
     pub cat: &'b mut [f32],
     pub hidden: &'b mut [f32],
     pub out: &'b mut [f32],
+    /// Packing scratch of the SIMD products ([`gemm::scratch_len`](crate::kernels::gemm::scratch_len)).
+    pub pack: &'b mut [f32],
 }
 
 /// A token grid.
@@ -183,9 +185,9 @@ pub fn update(
         let q = s.q.get_mut(..lq * d).ok_or(internal("q"))?;
         let k = s.k.get_mut(..lk * d).ok_or(internal("k"))?;
         let v = s.v.get_mut(..lk * d).ok_or(internal("v"))?;
-        linear(be, qa, lq, d, lw.q, d, None, Act::None, q, d)?;
-        linear(be, ka, lk, d, lw.k, d, None, Act::None, k, d)?;
-        linear(be, ka, lk, d, lw.v, d, None, Act::None, v, d)?;
+        linear_with(be, qa, lq, d, lw.q, d, None, Act::None, q, d, s.pack)?;
+        linear_with(be, ka, lk, d, lw.k, d, None, Act::None, k, d, s.pack)?;
+        linear_with(be, ka, lk, d, lw.v, d, None, Act::None, v, d, s.pack)?;
         if rope_on {
             rope::apply(q, qg.h, qg.w, d, config.npe, s.freqs)?;
             rope::apply(k, kg.h, kg.w, d, config.npe, s.freqs)?;
@@ -213,7 +215,7 @@ pub fn update(
                 }
             }
         }
-        linear(be, o, lq, d, lw.merge, d, None, Act::None, qa, d)?;
+        linear_with(be, o, lq, d, lw.merge, d, None, Act::None, qa, d, s.pack)?;
     }
 
     // 4. Upsample, MLP, norm2, residual, in tiles of tokens.
@@ -232,9 +234,9 @@ pub fn update(
             token_channels_last(be, merged, qg.w, d, ty, tx, right)?;
         }
         let hidden = s.hidden.get_mut(..nt * hd).ok_or(internal("hidden"))?;
-        linear(be, cat, nt, 2 * d, lw.mlp0, hd, None, Act::LeakyRelu(LEAKY_SLOPE), hidden, hd)?;
+        linear_with(be, cat, nt, 2 * d, lw.mlp0, hd, None, Act::LeakyRelu(LEAKY_SLOPE), hidden, hd, s.pack)?;
         let out = s.out.get_mut(..nt * d).ok_or(internal("mlp out"))?;
-        linear(be, hidden, nt, hd, lw.mlp2, d, None, Act::None, out, d)?;
+        linear_with(be, hidden, nt, hd, lw.mlp2, d, None, Act::None, out, d, s.pack)?;
         layernorm(be, out, d, lw.norm2_w, lw.norm2_b)?;
         let xt = x.get_mut(t0 * d..t1 * d).ok_or(internal("x tile"))?;
         for (xv, &ov) in xt.iter_mut().zip(out.iter()) {

@@ -97,6 +97,9 @@ pub struct BackboneScratch {
     pub c3: usize,
     pub line: usize,
     pub stem: usize,
+    /// SIMD 3x3 convolution scratch (packed weights, staged rows): the largest block's
+    /// [`conv3x3::scratch_len`](crate::kernels::conv3x3::scratch_len).
+    pub conv: usize,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
@@ -112,6 +115,8 @@ pub struct TransformerScratch {
     pub cat: usize,
     pub hidden: usize,
     pub out: usize,
+    /// Packing scratch of the SIMD products (the largest `x` operand).
+    pub pack: usize,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
@@ -132,6 +137,9 @@ pub struct CoarseScratch {
     pub row_ids: usize,
     /// Per-column statistics of image 1 (f32 each): max logit, sum, best confidence.
     pub cols: usize,
+    /// Packing scratch of the SIMD similarity products (carved right after `tile`, in the same
+    /// region).
+    pub pack: usize,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
@@ -139,6 +147,10 @@ pub struct FpnScratch {
     pub lateral: usize,
     pub line_in: usize,
     pub line_mid: usize,
+    /// SIMD 3x3 convolution scratch of the largest FPN convolution.
+    pub conv: usize,
+    /// Packing scratch of the SIMD lateral product on the tokens.
+    pub pack: usize,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
@@ -191,13 +203,28 @@ impl Plan {
                 line_row = line_row.max(mul(c, w)?);
             }
         }
+        let cs = crate::kernels::conv3x3::scratch_len;
+        let bconv = crate::backbone::blocks(config)
+            .map(|b| {
+                let in_w = match (b.stage, b.index) {
+                    (0, _) => maxd(&|x| x.w),
+                    (1, _) | (2, 0) => maxd(&|x| x.w2),
+                    (2, _) | (3, 0) => maxd(&|x| x.w4),
+                    _ => maxd(&|x| x.wc),
+                };
+                cs(b.cin, b.cout, in_w, b.stride)
+            })
+            .max()
+            .unwrap_or(0);
         let backbone = BackboneScratch {
             image: maxd(&|x| x.h * x.w),
             c3: mul(d, maxd(&|x| x.l))?,
             line: mul(line_row, BAND + 2)?,
             stem: if c0 != c1 { mul(c0, maxd(&|x| x.h2 * x.w2))? } else { 0 },
+            conv: bconv,
         };
 
+        let gs = crate::kernels::gemm::scratch_len;
         let la = maxd(&|x| x.la());
         let lmax = maxd(&|x| x.l);
         let hidden = config.mlp_hidden as usize;
@@ -213,6 +240,7 @@ impl Plan {
             cat: mul3(MLP_TILE, 2, d)?,
             hidden: mul(MLP_TILE, hidden)?,
             out: mul(MLP_TILE, d)?,
+            pack: [gs(la, d), gs(MLP_TILE, 2 * d), gs(MLP_TILE, hidden)].into_iter().max().unwrap_or(0),
         };
 
         let head = match config.head {
@@ -230,12 +258,20 @@ impl Plan {
             rows: mul(3, dims[0].l)?,
             row_ids: mul(2, dims[0].l)?,
             cols: mul(3, dims[1].l)?,
+            pack: gs(SIM_ROWS, d.max(config.head.map_or(0, |h| h.embed_dim as usize))),
         };
 
         // FPN: the 1/4 level mixes d channels at width w4, the 1/2 level c2 channels at width w2.
         let mid_row = mul(d, maxd(&|x| x.w4))?.max(mul(c2, maxd(&|x| x.w2))?);
-        let fpn =
-            FpnScratch { lateral: mul(d, lmax)?, line_in: mul(mid_row, BAND + 4)?, line_mid: mul(mid_row, BAND + 2)? };
+        let (w4, w2) = (maxd(&|x| x.w4), maxd(&|x| x.w2));
+        let fconv = [cs(d, d, w4, 1), cs(d, c2, w4, 1), cs(c2, c2, w2, 1), cs(c2, c1, w2, 1)];
+        let fpn = FpnScratch {
+            lateral: mul(d, lmax)?,
+            line_in: mul(mid_row, BAND + 4)?,
+            line_mid: mul(mid_row, BAND + 2)?,
+            conv: fconv.into_iter().max().unwrap_or(0),
+            pack: gs(d, d),
+        };
 
         let fw = config.fine_window as usize;
         let fine = FineScratch {
@@ -270,7 +306,10 @@ impl Plan {
         let fi = &self.fine;
         let q = sum(&[bytes(h.q[0], 4)?, bytes(h.q[1], 4)?])?;
         Ok([
-            ("backbone", sum(&[bytes(b.image, 4)?, bytes(b.c3, 4)?, bytes(b.line, 4)?, bytes(b.stem, 4)?])?),
+            (
+                "backbone",
+                sum(&[bytes(b.image, 4)?, bytes(b.c3, 4)?, bytes(b.line, 4)?, bytes(b.stem, 4)?, bytes(b.conv, 4)?])?,
+            ),
             (
                 "transformer",
                 sum(&[
@@ -285,14 +324,24 @@ impl Plan {
                     bytes(t.cat, 4)?,
                     bytes(t.hidden, 4)?,
                     bytes(t.out, 4)?,
+                    bytes(t.pack, 4)?,
                 ])?,
             ),
             ("head", sum(&[q, bytes(h.transformed, 4)?, bytes(h.conv, 4)?, bytes(h.tokens, 4)?])?),
             (
                 "coarse matching",
-                sum(&[q, bytes(c.tile, 4)?, bytes(c.rows, 4)?, bytes(c.row_ids, 4)?, bytes(c.cols, 4)?])?,
+                sum(&[q, bytes(c.tile + c.pack, 4)?, bytes(c.rows, 4)?, bytes(c.row_ids, 4)?, bytes(c.cols, 4)?])?,
             ),
-            ("fine FPN", sum(&[bytes(f.lateral, 4)?, bytes(f.line_in, 4)?, bytes(f.line_mid, 4)?])?),
+            (
+                "fine FPN",
+                sum(&[
+                    bytes(f.lateral, 4)?,
+                    bytes(f.line_in, 4)?,
+                    bytes(f.line_mid, 4)?,
+                    bytes(f.conv, 4)?,
+                    bytes(f.pack, 4)?,
+                ])?,
+            ),
             ("fine matching", sum(&[bytes(fi.win0, 4)?, bytes(fi.win1, 4)?, bytes(fi.sim, 4)?, bytes(fi.stats, 4)?])?),
         ])
     }

@@ -40,7 +40,8 @@ pub const LEAKY_SLOPE: f32 = 0.01;
 /// Applies `act` in place.
 pub fn apply(be: Backend, act: Act, x: &mut [f32]) {
     match be {
-        Backend::Scalar => match act {
+        // No SIMD variant of this kernel: every backend runs the portable one.
+        Backend::Scalar | Backend::Avx2Fma | Backend::Avx512 | Backend::Neon => match act {
             Act::None => {}
             _ => x.iter_mut().for_each(|v| *v = act.apply(*v)),
         },

@@ -42,7 +42,8 @@ pub fn batchnorm_rows(
         return Err(internal("batchnorm parameters shorter than the channel count"));
     }
     match be {
-        Backend::Scalar => {
+        // No SIMD variant of this kernel: every backend runs the portable one.
+        Backend::Scalar | Backend::Avx2Fma | Backend::Avx512 | Backend::Neon => {
             for ch in 0..x.c {
                 let (alpha, beta) = bn.coefficients(ch);
                 for y in lo..hi {

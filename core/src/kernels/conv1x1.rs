@@ -1,6 +1,8 @@
 //! 1x1 convolution without bias on channel-major rows: `y[co][p] = sum over ci in order of
-//! w[co][ci] * x[ci][p]` (PyTorch weight layout `[cout][cin][1][1]`).
+//! w[co][ci] * x[ci][p]` (PyTorch weight layout `[cout][cin][1][1]`). SIMD variants: the same
+//! order with fused multiply-adds, a register tile of output channels by vectors of columns.
 
+use super::simd::{self, Conv1Row};
 use super::Backend;
 use crate::error::{internal, Error};
 use crate::tensor::{Slab, SlabMut};
@@ -31,8 +33,25 @@ pub fn conv1x1_rows(
     if a < input.row0 || b > input.row0 + input.rows || a < out.row0 || b > out.row0 + out.rows {
         return Err(internal("conv1x1 rows outside slabs"));
     }
-    match be {
+    match be.resolve() {
         Backend::Scalar => scalar(weight, input, out, a, b, accumulate),
+        be => {
+            let (ci, co, w) = (input.c, out.c, out.w);
+            for y in a..b {
+                let args = Conv1Row {
+                    weight,
+                    cin: ci,
+                    cout: co,
+                    w,
+                    inp: input.data,
+                    ibase: (y - input.row0) * w,
+                    ics: input.rows * w,
+                    accumulate,
+                };
+                simd::conv1x1_row(be, &args, out.data, (y - out.row0) * w, out.rows * w)?;
+            }
+            Ok(())
+        }
     }
 }
 

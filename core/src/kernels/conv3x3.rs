@@ -4,8 +4,18 @@
 //! convolutions with small line buffers. Output row `y` reads input rows `y*s - 1 ..= y*s + 1`;
 //! rows outside the map are zero. Every output value is
 //! `bias + sum over (ci, ky, kx) in that order of w[co][ci][ky][kx] * x[ci][y*s+ky-1][x*s+kx-1]`.
+//!
+//! SIMD backends compute the same sum with fused multiply-adds in the order bias, (ky, ci, kx)
+//! (kernel rows outermost), vectorised along output columns, from a register tile of output
+//! channels and columns (AVX-512: 8 channels x 3 vectors of 16; `kernels::simd`). They
+//! need caller scratch of [`scratch_len`] f32s ([`conv3x3_rows_with`]): the weights packed into
+//! panels of 8 output channels (`[cout/PK][cin][9][PK]`, once per call) and a ring of three
+//! staged input rows per channel, zero padded at both ends (stride 2: split into even and odd
+//! columns), so that every tap of every column reads contiguous, in-bounds lanes. Each output row
+//! is computed from its three input rows alone, so results do not depend on how rows are banded.
 
 use super::activation::Act;
+use super::simd::{self, Conv3Row, LANES_MAX, PK};
 use super::Backend;
 use crate::error::{internal, Error};
 use crate::tensor::{Slab, SlabMut};
@@ -41,13 +51,35 @@ impl Conv3x3<'_> {
     }
 }
 
-/// Computes output rows `[out.row0, out.row0 + out.rows)` of `conv` applied to `input`.
+/// Computes output rows `[out.row0, out.row0 + out.rows)` of `conv` applied to `input`, with the
+/// portable kernel (see [`conv3x3_rows`]).
 pub fn conv3x3(be: Backend, conv: &Conv3x3, input: &Slab, out: &mut SlabMut, act: Act) -> Result<(), Error> {
     let (a, b) = (out.row0, out.row0 + out.rows);
     conv3x3_rows(be, conv, input, out, act, a, b)
 }
 
-/// Computes absolute output rows `[a, b)` (which `out` must hold).
+/// f32 elements of scratch [`conv3x3_rows_with`] needs for a SIMD backend: `cin` input channels of
+/// width `in_w`, `cout` output channels, stride 1 or 2 (the same for every backend).
+pub fn scratch_len(cin: usize, cout: usize, in_w: usize, stride: usize) -> usize {
+    let packed = cout.div_ceil(PK) * PK * cin * 9;
+    packed + 3 * cin * stage_geometry(in_w, stride).0
+}
+
+/// Staged row length and the three tap offsets for input width `w`.
+fn stage_geometry(w: usize, stride: usize) -> (usize, [usize; 3]) {
+    let round = |n: usize| n.div_ceil(LANES_MAX) * LANES_MAX;
+    if stride == 2 {
+        // [even columns | odd columns shifted by one (column -1 first)].
+        let ne = round(w.div_ceil(2));
+        (2 * ne + LANES_MAX, [ne, 0, ne + 1])
+    } else {
+        // [0, row, 0...]: tap kx of column x is element x + kx.
+        (round(w) + LANES_MAX, [0, 1, 2])
+    }
+}
+
+/// Computes absolute output rows `[a, b)` (which `out` must hold) with the portable kernel: without
+/// scratch every backend gives the scalar result. [`conv3x3_rows_with`] runs the SIMD kernels.
 pub fn conv3x3_rows(
     be: Backend,
     conv: &Conv3x3,
@@ -56,6 +88,23 @@ pub fn conv3x3_rows(
     act: Act,
     a: usize,
     b: usize,
+) -> Result<(), Error> {
+    let _ = be;
+    conv3x3_rows_with(Backend::Scalar, conv, input, out, act, a, b, &mut [])
+}
+
+/// Computes absolute output rows `[a, b)` with backend `be`. SIMD backends need `scratch` of at
+/// least [`scratch_len`] elements (an error otherwise); the scalar one ignores it.
+#[allow(clippy::too_many_arguments)]
+pub fn conv3x3_rows_with(
+    be: Backend,
+    conv: &Conv3x3,
+    input: &Slab,
+    out: &mut SlabMut,
+    act: Act,
+    a: usize,
+    b: usize,
+    scratch: &mut [f32],
 ) -> Result<(), Error> {
     if conv.stride != 1 && conv.stride != 2 {
         return Err(internal("conv3x3 stride must be 1 or 2"));
@@ -84,8 +133,92 @@ pub fn conv3x3_rows(
     if !input.holds(lo as isize, hi as isize) {
         return Err(internal("conv3x3 input rows outside the input slab"));
     }
-    match be {
+    match be.resolve() {
         Backend::Scalar => scalar(conv, input, out, act, a, b),
+        be => simd_rows(be, conv, input, out, act, a, b, scratch),
+    }
+}
+
+/// The SIMD driver: packs the weights, then per output row stages the input rows it needs (each
+/// input row once, into a ring of three) and runs the register-tiled row kernel.
+#[allow(clippy::too_many_arguments)]
+fn simd_rows(
+    be: Backend,
+    conv: &Conv3x3,
+    input: &Slab,
+    out: &mut SlabMut,
+    act: Act,
+    a: usize,
+    b: usize,
+    scratch: &mut [f32],
+) -> Result<(), Error> {
+    let (cin, cout, s) = (conv.cin, conv.cout, conv.stride);
+    let (iw, ih, ow) = (input.w, input.h, out.w);
+    if scratch.len() < scratch_len(cin, cout, iw, s) {
+        return Err(internal("conv3x3 scratch smaller than scratch_len"));
+    }
+    let (rs, offs) = stage_geometry(iw, s);
+    let plen = cout.div_ceil(PK) * PK * cin * 9;
+    let (packed, rest) = scratch.split_at_mut(plen);
+    let stage = rest.get_mut(..3 * cin * rs).ok_or(internal("conv3x3 stage"))?;
+    // Panels [cb][ci][tap][m], zero past cout.
+    for (cb, panel) in packed.chunks_exact_mut(cin * 9 * PK).enumerate() {
+        for (ci, taps) in panel.chunks_exact_mut(9 * PK).enumerate() {
+            for (tap, lanes) in taps.chunks_exact_mut(PK).enumerate() {
+                for (m, v) in lanes.iter_mut().enumerate() {
+                    *v = conv.weight.get(((cb * PK + m) * cin + ci) * 9 + tap).copied().unwrap_or(0.0);
+                }
+            }
+        }
+    }
+    let mut held = [usize::MAX; 3];
+    let ocs = out.rows * ow;
+    for y in a..b {
+        let mut rows = [0usize; 3];
+        let (mut ky0, mut ky1) = (3, 0);
+        for (ky, row) in rows.iter_mut().enumerate() {
+            let iy = (y * s + ky) as isize - 1;
+            if iy < 0 || iy as usize >= ih {
+                continue;
+            }
+            let iy = iy as usize;
+            ky0 = ky0.min(ky);
+            ky1 = ky + 1;
+            let slot = iy % 3;
+            *row = slot * cin * rs;
+            if held[slot] != iy {
+                let dst = stage.get_mut(slot * cin * rs..(slot + 1) * cin * rs).ok_or(internal("conv3x3 slot"))?;
+                for (ci, d) in dst.chunks_exact_mut(rs).enumerate() {
+                    let src = input.row(ci, iy).ok_or(internal("conv3x3 input row"))?;
+                    stage_row(src, d, s, offs[0]);
+                }
+                held[slot] = iy;
+            }
+        }
+        if ky0 >= ky1 {
+            (ky0, ky1) = (0, 0);
+        }
+        let args = Conv3Row { packed, stage, cin, cout, ow, cs: rs, offs, rows, ky0, ky1, bias: conv.bias, act };
+        let obase = y.checked_sub(out.row0).ok_or(internal("conv3x3 output row"))? * ow;
+        simd::conv3x3_row(be, &args, out.data, obase, ocs)?;
+    }
+    Ok(())
+}
+
+/// Writes one staged row: stride 1 `[0, src..., 0...]`; stride 2 `[src[0], src[2], ..., 0... |
+/// 0, src[1], src[3], ..., 0...]` with the odd half starting at `odd`.
+fn stage_row(src: &[f32], d: &mut [f32], stride: usize, odd: usize) {
+    d.iter_mut().for_each(|v| *v = 0.0);
+    if stride == 2 {
+        let (even, rest) = d.split_at_mut(odd.min(d.len()));
+        for (e, &v) in even.iter_mut().zip(src.iter().step_by(2)) {
+            *e = v;
+        }
+        for (o, &v) in rest.iter_mut().skip(1).zip(src.iter().skip(1).step_by(2)) {
+            *o = v;
+        }
+    } else if let Some(dst) = d.get_mut(1..1 + src.len()) {
+        dst.copy_from_slice(src);
     }
 }
 

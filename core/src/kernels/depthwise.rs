@@ -1,6 +1,7 @@
 //! The query aggregation of the coarse transformer: a depthwise `a x a` convolution with stride
 //! `a`, no padding, no bias, on a token grid (`[H][W][C]`, channels contiguous):
 //! `y[i][j][c] = sum over (ky, kx) in row-major order of w[c][ky][kx] * x[a*i+ky][a*j+kx][c]`.
+//! SIMD variants vectorise over channels with the same unfused order (identical results).
 
 use super::Backend;
 use crate::error::{internal, Error};
@@ -26,7 +27,7 @@ pub fn aggregate(
     {
         return Err(internal("aggregate shapes"));
     }
-    match be {
+    match be.resolve() {
         Backend::Scalar => {
             let (oh, ow) = (h / a, w / a);
             for i in 0..oh {
@@ -47,5 +48,6 @@ pub fn aggregate(
             }
             Ok(())
         }
+        be => super::simd::aggregate(be, x, h, w, c, weight, a, y),
     }
 }

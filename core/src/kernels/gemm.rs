@@ -1,7 +1,18 @@
 //! Row-major matrix products in the `nn.Linear` layout: `y[m][n] = sum_k x[m][k] * w[n][k] (+ b[n])`.
 //!
-//! Every output is one dot product (8 interleaved partial sums, fixed tree, tail), so
-//! the result of an entry does not depend on blocking or on how rows are split across threads.
+//! Every output is computed in an order fixed by `k` alone, so the result of an entry does not
+//! depend on blocking or on how rows are split across threads (the tiled coarse matching
+//! recomputes blocks and single rows and compares them exactly):
+//!
+//! * scalar: one dot product, 8 interleaved partial sums, fixed tree, then the tail;
+//! * [`linear`] on a SIMD backend (no scratch): dot-product form on register tiles of rows of `x`
+//!   by rows of `w` (both contiguous along k), one FMA chain per vector lane with the k tail
+//!   zero-filled, then a fixed lane tree;
+//! * [`linear_with`] on a SIMD backend (packing scratch of [`scratch_len`]): outer-product form,
+//!   rows of `x` packed into panels so that vectors run along m and broadcasts along n (AVX-512
+//!   tile: 32 rows by 12 columns), one FMA chain over k in order per output; no horizontal sums.
+//!
+//! Then `+ b[n]` and the activation, in that order.
 
 use super::activation::Act;
 use super::{dot, Backend};
@@ -32,10 +43,50 @@ pub fn linear(
             return Err(internal("linear bias length"));
         }
     }
-    match be {
+    match be.resolve() {
         Backend::Scalar => {
             scalar(x, m, k, w, n, bias, act, y, ldy);
             Ok(())
+        }
+        _ if k == 0 => {
+            scalar(x, m, k, w, n, bias, act, y, ldy);
+            Ok(())
+        }
+        be => super::simd::linear(be, x, m, k, w, n, bias, act, y, ldy),
+    }
+}
+
+/// f32 elements of scratch [`linear_with`] needs for `m` rows of length `k` (every backend).
+pub fn scratch_len(m: usize, k: usize) -> usize {
+    m.div_ceil(super::simd::PACK_M) * super::simd::PACK_M * k
+}
+
+/// [`linear`] with packing scratch of at least [`scratch_len`] elements (an error otherwise, for a
+/// SIMD backend; the scalar one ignores it). SIMD backends then run the outer-product kernel over
+/// packed rows of `x`: each output is one FMA chain over `k` in order, `+ b`, then `act`, whatever
+/// the blocking (so rows computed alone or in any block give the same bits).
+#[allow(clippy::too_many_arguments)]
+pub fn linear_with(
+    be: Backend,
+    x: &[f32],
+    m: usize,
+    k: usize,
+    w: &[f32],
+    n: usize,
+    bias: Option<&[f32]>,
+    act: Act,
+    y: &mut [f32],
+    ldy: usize,
+    scratch: &mut [f32],
+) -> Result<(), Error> {
+    match be.resolve() {
+        Backend::Scalar => linear(Backend::Scalar, x, m, k, w, n, bias, act, y, ldy),
+        _ if k == 0 => linear(Backend::Scalar, x, m, k, w, n, bias, act, y, ldy),
+        be => {
+            if scratch.len() < scratch_len(m, k) {
+                return Err(internal("linear scratch smaller than scratch_len"));
+            }
+            super::simd::linear_packed(be, x, m, k, w, n, bias, act, y, ldy, scratch)
         }
     }
 }

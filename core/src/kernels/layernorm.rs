@@ -1,5 +1,7 @@
 //! LayerNorm over the last dimension (eps 1e-5, biased variance, affine), PyTorch CPU order:
 //! `rstd = 1 / sqrt(var + eps)`, `y = (x * rstd + (-rstd * mean)) * gamma + beta`.
+//! SIMD variants: the same formulas with lane-wise partial sums (one vector of lanes and a fixed
+//! reduction tree) for the two moments.
 
 use super::Backend;
 use crate::error::{internal, Error};
@@ -11,7 +13,7 @@ pub fn layernorm(be: Backend, x: &mut [f32], d: usize, gamma: &[f32], beta: &[f3
     if d == 0 || x.len() % d != 0 || gamma.len() != d || beta.len() != d {
         return Err(internal("layernorm shapes"));
     }
-    match be {
+    match be.resolve() {
         Backend::Scalar => {
             for row in x.chunks_exact_mut(d) {
                 // Two-pass moments, each with 8 interleaved partial sums.
@@ -46,5 +48,6 @@ pub fn layernorm(be: Backend, x: &mut [f32], d: usize, gamma: &[f32], beta: &[f3
             }
             Ok(())
         }
+        be => super::simd::layernorm(be, x, d, gamma, beta, LN_EPS),
     }
 }

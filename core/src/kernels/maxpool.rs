@@ -1,4 +1,5 @@
 //! `a x a` max pooling with stride `a` on a token grid (`[H][W][C]`), the key/value aggregation.
+//! SIMD variants vectorise over channels with the same order and NaN rule (identical results).
 
 use super::Backend;
 use crate::error::{internal, Error};
@@ -9,7 +10,7 @@ pub fn maxpool(be: Backend, x: &[f32], h: usize, w: usize, c: usize, a: usize, y
     if a == 0 || h % a != 0 || w % a != 0 || x.len() < h * w * c || y.len() < (h / a) * (w / a) * c {
         return Err(internal("maxpool shapes"));
     }
-    match be {
+    match be.resolve() {
         Backend::Scalar => {
             let (oh, ow) = (h / a, w / a);
             for i in 0..oh {
@@ -31,5 +32,6 @@ pub fn maxpool(be: Backend, x: &[f32], h: usize, w: usize, c: usize, a: usize, y
             }
             Ok(())
         }
+        be => super::simd::maxpool(be, x, h, w, c, a, y),
     }
 }

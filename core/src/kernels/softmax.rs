@@ -1,8 +1,18 @@
 //! Softmax pieces. PyTorch's CPU softmax over a contiguous (last) dimension is
 //! `e = exp(x - max)`, `s = sum e`, `y = e * (1 / s)`; over a strided dimension it divides,
 //! `y = e / s`. Both are provided so callers can follow the reference.
+//!
+//! The row functions ([`sum_exp`], [`add_exp_cols`], [`dual_softmax_row`], [`max_into`],
+//! [`exp_inplace`]) are the inner loops of the tiled coarse matching and of the fine matching.
+//! Scalar: `libm::expf` and sums in order. SIMD: the vector exponential [`exp_poly`] (within 2 ulp
+//! of `libm::expf`, identical on every SIMD backend) and, for [`sum_exp`], lane-wise partial sums
+//! with a fixed reduction tree. Every element's value depends only on its own inputs, never on
+//! its position in the row, so recomputing a row (or part of one) reproduces it bit for bit.
 
 use super::Backend;
+use crate::error::{internal, Error};
+
+pub use super::simd::exp_poly;
 
 /// Maximum of `x` (`-inf` for an empty slice; NaN propagates).
 #[inline]
@@ -20,18 +30,100 @@ pub fn max(x: &[f32]) -> f32 {
 #[inline(always)]
 pub fn exp(be: Backend, x: f32) -> f32 {
     match be {
-        Backend::Scalar => libm::expf(x),
+        // No SIMD variant of this kernel: every backend runs the portable one.
+        Backend::Scalar | Backend::Avx2Fma | Backend::Avx512 | Backend::Neon => libm::expf(x),
     }
 }
 
-/// In-place softmax over the whole slice, multiplying by the reciprocal of the sum.
+/// In-place softmax over the whole slice, multiplying by the reciprocal of the sum (SIMD: the
+/// vector exponential and lane-wise partial sums).
 pub fn softmax_inplace(be: Backend, x: &mut [f32]) {
     let m = max(x);
-    let mut s = 0.0f32;
-    for v in x.iter_mut() {
-        *v = exp(be, *v - m);
-        s += *v;
-    }
+    let s = match be.resolve() {
+        Backend::Scalar => {
+            let mut s = 0.0f32;
+            for v in x.iter_mut() {
+                *v = exp(be, *v - m);
+                s += *v;
+            }
+            s
+        }
+        be => super::simd::exp_shift_sum(be, x, m),
+    };
     let inv = 1.0 / s;
     x.iter_mut().for_each(|v| *v *= inv);
+}
+
+/// `sum_j exp(x[j] - m)`.
+pub fn sum_exp(be: Backend, x: &[f32], m: f32) -> f32 {
+    match be.resolve() {
+        Backend::Scalar => {
+            let mut s = 0.0f32;
+            for &v in x {
+                s += exp(be, v - m);
+            }
+            s
+        }
+        be => super::simd::sum_exp(be, x, m),
+    }
+}
+
+/// `acc[j] += exp(x[j] - shift[j])` (column sums of a softmax over rows).
+pub fn add_exp_cols(be: Backend, acc: &mut [f32], x: &[f32], shift: &[f32]) -> Result<(), Error> {
+    if acc.len() < x.len() || shift.len() < x.len() {
+        return Err(internal("add_exp_cols lengths"));
+    }
+    match be.resolve() {
+        Backend::Scalar => {
+            for ((c, &m), &v) in acc.iter_mut().zip(shift).zip(x) {
+                *c += exp(be, v - m);
+            }
+            Ok(())
+        }
+        be => super::simd::add_exp_cols(be, acc, x, shift),
+    }
+}
+
+/// The dual-softmax confidences of one row in place:
+/// `x[j] = (exp(x[j] - cmax[j]) / csum[j]) * (exp(x[j] - m) * inv)`, with the row's maximum `m`
+/// and reciprocal sum `inv` and the columns' maxima and sums.
+pub fn dual_softmax_row(be: Backend, x: &mut [f32], m: f32, inv: f32, cmax: &[f32], csum: &[f32]) -> Result<(), Error> {
+    if cmax.len() < x.len() || csum.len() < x.len() {
+        return Err(internal("dual softmax lengths"));
+    }
+    match be.resolve() {
+        Backend::Scalar => {
+            for ((v, &cm), &cs) in x.iter_mut().zip(cmax).zip(csum) {
+                *v = (exp(be, *v - cm) / cs) * (exp(be, *v - m) * inv);
+            }
+            Ok(())
+        }
+        be => super::simd::dual_softmax(be, x, m, inv, cmax, csum),
+    }
+}
+
+/// `acc[j] = x[j] > acc[j] ? x[j] : acc[j]` (running column maxima; a NaN never replaces).
+pub fn max_into(be: Backend, acc: &mut [f32], x: &[f32]) -> Result<(), Error> {
+    if acc.len() < x.len() {
+        return Err(internal("max_into lengths"));
+    }
+    match be.resolve() {
+        Backend::Scalar => {
+            for (c, &v) in acc.iter_mut().zip(x) {
+                if v > *c {
+                    *c = v;
+                }
+            }
+            Ok(())
+        }
+        be => super::simd::max_into(be, acc, x),
+    }
+}
+
+/// `x[j] = exp(x[j])` in place.
+pub fn exp_inplace(be: Backend, x: &mut [f32]) {
+    match be.resolve() {
+        Backend::Scalar => x.iter_mut().for_each(|v| *v = exp(be, *v)),
+        be => super::simd::exp_in_place(be, x),
+    }
 }

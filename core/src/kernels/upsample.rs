@@ -8,7 +8,11 @@
 //! PyTorch has two loop orders. A contiguous NCHW tensor (the fine FPN) takes the nested form
 //! `(a*w0 + b*w1)*h0 + (c*w0 + d*w1)*h1`; a channels-last tensor (the transformer's merged
 //! message, a permuted view) takes `a*(h0*w0) + b*(h0*w1) + c*(h1*w0) + d*(h1*w1)`.
+//!
+//! SIMD ([`row_nested`] at factor 2): the interior columns vectorised with the same unfused
+//! multiplications and additions in the same order, so every backend gives the scalar bits.
 
+use super::simd::Up2;
 use super::Backend;
 use crate::error::{internal, Error};
 
@@ -55,19 +59,31 @@ pub fn row_nested(
     if r1.len() != iw || out.len() != iw * factor {
         return Err(internal("upsample row lengths"));
     }
-    match be {
-        Backend::Scalar => {
-            for (x, o) in out.iter_mut().enumerate() {
-                let t = taps(x, iw, factor);
-                let a = r0.get(t.i0).copied().unwrap_or(0.0);
-                let b = r0.get(t.i1).copied().unwrap_or(0.0);
-                let c = r1.get(t.i0).copied().unwrap_or(0.0);
-                let d = r1.get(t.i1).copied().unwrap_or(0.0);
-                *o = (a * t.l0 + b * t.l1) * h0 + (c * t.l0 + d * t.l1) * h1;
+    let one = |x: usize| {
+        let t = taps(x, iw, factor);
+        let a = r0.get(t.i0).copied().unwrap_or(0.0);
+        let b = r0.get(t.i1).copied().unwrap_or(0.0);
+        let c = r1.get(t.i0).copied().unwrap_or(0.0);
+        let d = r1.get(t.i1).copied().unwrap_or(0.0);
+        (a * t.l0 + b * t.l1) * h0 + (c * t.l0 + d * t.l1) * h1
+    };
+    // SIMD: factor 2, where the interior columns follow one even and one odd pattern.
+    let (te, to) = (taps(2, iw, 2), taps(1, iw, 2));
+    if be.resolve() != Backend::Scalar && factor == 2 && iw >= 3 && (te.i0, te.i1, to.i0, to.i1) == (0, 1, 0, 1) {
+        let w = Up2 { le: (te.l0, te.l1), lo: (to.l0, to.l1), h: (h0, h1) };
+        let k = super::simd::up2_row(be, r0, r1, w, out);
+        // Columns 0 and 1, then 2k.. that the vectors did not cover.
+        for x in (0..2).chain(2 * k..2 * iw) {
+            if let Some(o) = out.get_mut(x) {
+                *o = one(x);
             }
-            Ok(())
         }
+        return Ok(());
     }
+    for (x, o) in out.iter_mut().enumerate() {
+        *o = one(x);
+    }
+    Ok(())
 }
 
 /// Value of one output pixel of a channel-major plane (`plane` is `h x w`), nested order.
@@ -98,7 +114,8 @@ pub fn token_channels_last(
     }
     let (w00, w01, w10, w11) = (ty.l0 * tx.l0, ty.l0 * tx.l1, ty.l1 * tx.l0, ty.l1 * tx.l1);
     match be {
-        Backend::Scalar => {
+        // No SIMD variant of this kernel: every backend runs the portable one.
+        Backend::Scalar | Backend::Avx2Fma | Backend::Avx512 | Backend::Neon => {
             for ((((o, &a), &b), &cc), &d) in out.iter_mut().zip(p00).zip(p01).zip(p10).zip(p11) {
                 *o = a * w00 + b * w01 + cc * w10 + d * w11;
             }

@@ -1,0 +1,460 @@
+//! Every SIMD kernel against its scalar twin, on every SIMD path this CPU supports (the others
+//! are reported and skipped; NEON runs under emulation, see `shared/tools/aarch64`). Shapes are
+//! awkward on purpose: odd channel counts, widths that are not multiples of any vector width,
+//! strides 1 and 2, one-pixel maps, row windows. Tolerance: max |simd - scalar| / max |scalar|
+//! <= 1e-5 (fused multiply-adds and lane-wise summation round differently from the scalar order).
+
+use matchgs_core::backbone::conv3x3_in_place_with;
+use matchgs_core::kernels::activation::Act;
+use matchgs_core::kernels::conv1x1::conv1x1_rows;
+use matchgs_core::kernels::conv3x3::{conv3x3_rows, conv3x3_rows_with, reference, scratch_len, Conv3x3};
+use matchgs_core::kernels::gemm::{linear, linear_with, scratch_len as gemm_scratch_len};
+use matchgs_core::kernels::Backend;
+use matchgs_core::tensor::{Slab, SlabMut};
+
+const TOL: f64 = 1e-5;
+
+struct Rng(u64);
+impl Rng {
+    fn f(&mut self) -> f32 {
+        self.0 = self.0.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        ((self.0 >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
+    }
+    fn vec(&mut self, n: usize) -> Vec<f32> {
+        (0..n).map(|_| self.f()).collect()
+    }
+}
+
+/// The SIMD paths this CPU runs (each is tested), after reporting the others.
+pub fn simd_paths() -> Vec<Backend> {
+    let mut v = Vec::new();
+    for be in [Backend::Avx2Fma, Backend::Avx512, Backend::Neon] {
+        if be.is_supported() {
+            v.push(be);
+        } else {
+            eprintln!("{}: not supported on this CPU, not tested here", be.name());
+        }
+    }
+    v
+}
+
+fn rel_err(got: &[f32], want: &[f32]) -> f64 {
+    assert_eq!(got.len(), want.len());
+    let max_ref = want.iter().fold(0.0f64, |m, &v| m.max(v.abs() as f64));
+    let max_err = got.iter().zip(want).fold(0.0f64, |m, (&a, &b)| m.max((a as f64 - b as f64).abs()));
+    assert!(got.iter().all(|v| v.is_finite()), "non-finite output");
+    max_err / max_ref.max(1e-30)
+}
+
+const ACTS: [Act; 3] = [Act::None, Act::Relu, Act::LeakyRelu(0.01)];
+
+#[test]
+fn conv3x3_simd_equals_scalar() {
+    let mut r = Rng(11);
+    let shapes: &[(usize, usize, usize, usize, usize)] = &[
+        (1, 5, 8, 10, 2),
+        (1, 64, 10, 64, 2),
+        (3, 4, 7, 9, 1),
+        (6, 7, 12, 70, 1),
+        (4, 9, 10, 130, 2),
+        (2, 3, 1, 1, 1),
+        (2, 3, 1, 1, 2),
+        (5, 17, 9, 33, 1),
+        (13, 11, 6, 47, 2),
+        (16, 16, 5, 16, 1),
+        (8, 24, 4, 48, 1),
+        (9, 8, 3, 17, 2),
+        (7, 3, 2, 2, 2),
+        (3, 1, 4, 95, 1),
+        (24, 40, 5, 81, 1),
+        (32, 16, 6, 66, 2),
+    ];
+    let paths = simd_paths();
+    for (n, &(cin, cout, h, w, stride)) in shapes.iter().enumerate() {
+        let x = r.vec(cin * h * w);
+        let wt = r.vec(cout * cin * 9);
+        let b = r.vec(cout);
+        let bias = if n % 3 == 2 { None } else { Some(&b[..]) };
+        let conv = Conv3x3 { weight: &wt, bias, cin, cout, stride };
+        let act = ACTS[n % 3];
+        let (oh, ow) = (conv.out_size(h), conv.out_size(w));
+        let input = Slab::full(&x, cin, h, w).unwrap();
+        let mut want = vec![0.0; cout * oh * ow];
+        conv3x3_rows(Backend::Scalar, &conv, &input, &mut SlabMut::full(&mut want, cout, oh, ow).unwrap(), act, 0, oh)
+            .unwrap();
+        let mut scratch = vec![f32::NAN; scratch_len(cin, cout, w, stride)];
+        for &be in &paths {
+            let mut got = vec![f32::NAN; cout * oh * ow];
+            let mut out = SlabMut::full(&mut got, cout, oh, ow).unwrap();
+            conv3x3_rows_with(be, &conv, &input, &mut out, act, 0, oh, &mut scratch).unwrap();
+            let e = rel_err(&got, &want);
+            assert!(e <= TOL, "{} cin {cin} cout {cout} {h}x{w} s{stride}: rel err {e:e}", be.name());
+            // Row by row (fresh packing and staging each call) gives the same bits.
+            let mut rows = vec![f32::NAN; cout * oh * ow];
+            let mut out = SlabMut::full(&mut rows, cout, oh, ow).unwrap();
+            for y in 0..oh {
+                conv3x3_rows_with(be, &conv, &input, &mut out, act, y, y + 1, &mut scratch).unwrap();
+            }
+            assert_eq!(rows, got, "{} row by row", be.name());
+        }
+    }
+}
+
+#[test]
+fn conv3x3_simd_row_windows_and_scratch_errors() {
+    let mut r = Rng(12);
+    let (c, h, w) = (5, 11, 37);
+    let x = r.vec(c * h * w);
+    let wt = r.vec(c * c * 9);
+    let conv = Conv3x3 { weight: &wt, bias: None, cin: c, cout: c, stride: 1 };
+    let mut full = vec![0.0; c * h * w];
+    reference(&conv, &x, h, w, &mut full, Act::None).unwrap();
+    // Input slab of rows [2, 7) computes output rows [3, 6).
+    let mut slab = vec![0.0; c * 5 * w];
+    for ch in 0..c {
+        for y in 2..7 {
+            slab[(ch * 5 + y - 2) * w..(ch * 5 + y - 1) * w]
+                .copy_from_slice(&x[(ch * h + y) * w..(ch * h + y + 1) * w]);
+        }
+    }
+    let input = Slab::rows(&slab, c, h, w, 2, 5).unwrap();
+    for be in simd_paths() {
+        let mut scratch = vec![0.0; scratch_len(c, c, w, 1)];
+        let mut o = vec![0.0; c * 3 * w];
+        let mut out = SlabMut::rows(&mut o, c, h, w, 3, 3).unwrap();
+        conv3x3_rows_with(be, &conv, &input, &mut out, Act::None, 3, 6, &mut scratch).unwrap();
+        for ch in 0..c {
+            for y in 3..6 {
+                let e = rel_err(
+                    &o[(ch * 3 + y - 3) * w..(ch * 3 + y - 2) * w],
+                    &full[(ch * h + y) * w..(ch * h + y + 1) * w],
+                );
+                assert!(e <= TOL, "{} ch {ch} row {y}: {e:e}", be.name());
+            }
+        }
+        // Missing input rows and short scratch are errors, not panics.
+        let mut o2 = vec![0.0; c * h * w];
+        let mut out2 = SlabMut::full(&mut o2, c, h, w).unwrap();
+        assert!(conv3x3_rows_with(be, &conv, &input, &mut out2, Act::None, 0, h, &mut scratch).is_err());
+        let mut short = vec![0.0; scratch.len() - 1];
+        let mut out = SlabMut::rows(&mut o, c, h, w, 3, 3).unwrap();
+        assert!(conv3x3_rows_with(be, &conv, &input, &mut out, Act::None, 3, 6, &mut short).is_err());
+    }
+}
+
+#[test]
+fn conv3x3_simd_in_place_equals_out_of_place_bit_for_bit() {
+    let mut r = Rng(13);
+    for &(c, h, w) in &[(4, 40, 13), (3, 17, 5), (2, 1, 3), (9, 16, 8), (16, 35, 33)] {
+        let x = r.vec(c * h * w);
+        let wt = r.vec(c * c * 9);
+        let b = r.vec(c);
+        let conv = Conv3x3 { weight: &wt, bias: Some(&b), cin: c, cout: c, stride: 1 };
+        let mut scratch = vec![0.0; scratch_len(c, c, w, 1)];
+        for be in simd_paths() {
+            let mut want = vec![0.0; c * h * w];
+            let input = Slab::full(&x, c, h, w).unwrap();
+            let mut out = SlabMut::full(&mut want, c, h, w).unwrap();
+            conv3x3_rows_with(be, &conv, &input, &mut out, Act::Relu, 0, h, &mut scratch).unwrap();
+            let mut y = x.clone();
+            let mut line = vec![0.0; c * (matchgs_core::workspace::BAND + 2) * w];
+            conv3x3_in_place_with(be, &conv, &mut y, c, h, w, &mut line, &mut scratch, Act::Relu).unwrap();
+            assert_eq!(y, want, "{} {c}x{h}x{w}", be.name());
+        }
+    }
+}
+
+#[test]
+fn conv1x1_simd_equals_scalar() {
+    let mut r = Rng(14);
+    for &(cin, cout, h, w) in
+        &[(5, 6, 3, 70), (1, 1, 1, 1), (7, 13, 2, 33), (16, 9, 4, 17), (33, 8, 2, 100), (4, 20, 1, 8)]
+    {
+        let x = r.vec(cin * h * w);
+        let wt = r.vec(cout * cin);
+        let base = r.vec(cout * h * w);
+        let input = Slab::full(&x, cin, h, w).unwrap();
+        for accumulate in [false, true] {
+            let mut want = base.clone();
+            conv1x1_rows(
+                Backend::Scalar,
+                &wt,
+                &input,
+                &mut SlabMut::full(&mut want, cout, h, w).unwrap(),
+                0,
+                h,
+                accumulate,
+            )
+            .unwrap();
+            for be in simd_paths() {
+                let mut got = base.clone();
+                let mut out = SlabMut::full(&mut got, cout, h, w).unwrap();
+                conv1x1_rows(be, &wt, &input, &mut out, 0, h, accumulate).unwrap();
+                let e = rel_err(&got, &want);
+                assert!(e <= TOL, "{} {cin}->{cout} {h}x{w} acc {accumulate}: {e:e}", be.name());
+            }
+        }
+    }
+    // A window of rows of a larger map.
+    let (cin, cout, h, w) = (6, 5, 9, 23);
+    let x = r.vec(cin * h * w);
+    let wt = r.vec(cout * cin);
+    let input = Slab::full(&x, cin, h, w).unwrap();
+    let mut want = vec![0.0; cout * 4 * w];
+    conv1x1_rows(Backend::Scalar, &wt, &input, &mut SlabMut::rows(&mut want, cout, h, w, 3, 4).unwrap(), 3, 7, false)
+        .unwrap();
+    for be in simd_paths() {
+        let mut got = vec![0.0; cout * 4 * w];
+        conv1x1_rows(be, &wt, &input, &mut SlabMut::rows(&mut got, cout, h, w, 3, 4).unwrap(), 3, 7, false).unwrap();
+        assert!(rel_err(&got, &want) <= TOL, "{} window", be.name());
+    }
+}
+
+#[test]
+fn linear_simd_equals_scalar_and_rows_are_independent() {
+    let mut r = Rng(15);
+    for (t, &(m, k, n)) in
+        [(7, 37, 70), (1, 1, 1), (5, 16, 6), (33, 256, 47), (4, 17, 13), (64, 512, 96), (3, 9, 25), (13, 100, 7)]
+            .iter()
+            .enumerate()
+    {
+        let x = r.vec(m * k);
+        let w = r.vec(n * k);
+        let b = r.vec(n);
+        let bias = if t % 2 == 0 { Some(&b[..]) } else { None };
+        let act = ACTS[t % 3];
+        let ldy = n + t % 3;
+        let mut want = vec![0.0; m * ldy];
+        linear(Backend::Scalar, &x, m, k, &w, n, bias, act, &mut want, ldy).unwrap();
+        for be in simd_paths() {
+            let mut got = vec![0.0; m * ldy];
+            linear(be, &x, m, k, &w, n, bias, act, &mut got, ldy).unwrap();
+            let e = rel_err(&got, &want);
+            assert!(e <= TOL, "{} {m}x{k}x{n}: {e:e}", be.name());
+            // Any row computed alone, or any block of rows, gives the same bits (the tiled coarse
+            // matching recomputes blocks and single rows and compares them exactly).
+            for i in [0, m / 2, m - 1] {
+                let mut one = vec![0.0; ldy];
+                linear(be, &x[i * k..(i + 1) * k], 1, k, &w, n, bias, act, &mut one, ldy).unwrap();
+                assert_eq!(&one[..n], &got[i * ldy..i * ldy + n], "{} row {i}", be.name());
+            }
+            if m > 2 {
+                let mut blk = vec![0.0; 2 * ldy];
+                linear(be, &x[k..3 * k], 2, k, &w, n, bias, act, &mut blk, ldy).unwrap();
+                assert_eq!(&blk[..], &got[ldy..3 * ldy], "{} rows 1..3", be.name());
+            }
+        }
+    }
+}
+
+#[test]
+fn packed_linear_simd_equals_scalar_and_rows_are_independent() {
+    let mut r = Rng(17);
+    for (t, &(m, k, n)) in
+        [(7, 37, 70), (1, 1, 1), (5, 16, 6), (33, 256, 47), (64, 512, 96), (3, 9, 25), (65, 100, 13), (300, 24, 31)]
+            .iter()
+            .enumerate()
+    {
+        let x = r.vec(m * k);
+        let w = r.vec(n * k);
+        let b = r.vec(n);
+        let bias = if t % 2 == 1 { Some(&b[..]) } else { None };
+        let act = ACTS[t % 3];
+        let ldy = n + t % 2;
+        let mut want = vec![0.0; m * ldy];
+        linear(Backend::Scalar, &x, m, k, &w, n, bias, act, &mut want, ldy).unwrap();
+        let mut scratch = vec![f32::NAN; gemm_scratch_len(m, k)];
+        for be in simd_paths() {
+            let mut got = vec![0.0; m * ldy];
+            linear_with(be, &x, m, k, &w, n, bias, act, &mut got, ldy, &mut scratch).unwrap();
+            let e = rel_err(&got, &want);
+            assert!(e <= TOL, "{} packed {m}x{k}x{n}: {e:e}", be.name());
+            for i in [0, m / 2, m - 1] {
+                let mut one = vec![0.0; ldy];
+                linear_with(be, &x[i * k..(i + 1) * k], 1, k, &w, n, bias, act, &mut one, ldy, &mut scratch).unwrap();
+                assert_eq!(&one[..n], &got[i * ldy..i * ldy + n], "{} packed row {i}", be.name());
+            }
+            let short = gemm_scratch_len(m, k) - 1;
+            assert!(linear_with(be, &x, m, k, &w, n, bias, act, &mut got, ldy, &mut scratch[..short]).is_err());
+        }
+    }
+}
+
+#[test]
+fn forcing_paths_never_faults() {
+    for be in Backend::ALL {
+        // An unsupported path resolves to a supported one; force() says so with an error value.
+        assert!(be.resolve().is_supported());
+        assert_eq!(be.force().is_ok(), be.is_supported());
+        assert_eq!(Backend::from_name(be.name()), Some(be));
+        let x = [1.0f32, 2.0, 3.0];
+        let w = [0.5f32, 0.25, 0.125];
+        let mut y = [0.0f32];
+        linear(be, &x, 1, 3, &w, 1, None, Act::None, &mut y, 1).unwrap();
+        assert_eq!(y[0], 1.375);
+    }
+    assert_eq!(Backend::from_name(" AVX512 "), Some(Backend::Avx512));
+    assert_eq!(Backend::from_name("sse"), None);
+    assert!(Backend::best().is_supported());
+}
+
+fn ulp_diff(a: f32, b: f32) -> u32 {
+    if a == b || (a.is_nan() && b.is_nan()) {
+        return 0;
+    }
+    let (ia, ib) = (a.to_bits() as i32, b.to_bits() as i32);
+    if (ia < 0) != (ib < 0) {
+        return u32::MAX;
+    }
+    (ia - ib).unsigned_abs()
+}
+
+#[test]
+fn vector_exp_is_exp_poly_and_within_2_ulp_of_libm() {
+    use matchgs_core::kernels::softmax::{exp_inplace, exp_poly};
+    let mut xs: Vec<f32> = (0..200_001).map(|i| -100.0 + i as f32 * 0.001).collect();
+    xs.extend([0.0, -0.0, 88.29, 88.5, 88.72, 89.0, 1e9, f32::INFINITY, f32::NEG_INFINITY, f32::NAN, -87.33, -87.34]);
+    xs.extend((0..1000).map(|i| -1e-3 * i as f32 * 1e-4));
+    let mut worst = 0;
+    for &x in &xs {
+        let p = exp_poly(x);
+        let l = libm::expf(x);
+        if (-87.33..=88.72).contains(&x) || x.is_nan() || x > 88.72 {
+            let d = ulp_diff(p, l);
+            assert!(d <= 2, "exp_poly({x}) = {p}, libm {l}: {d} ulp");
+            worst = worst.max(d);
+        } else {
+            assert!(p == 0.0 && l < 1.2e-38, "below the range: exp_poly({x}) = {p}, libm {l}");
+        }
+    }
+    eprintln!("exp_poly: worst {worst} ulp against libm::expf");
+    for be in simd_paths() {
+        for len in [1usize, 3, 16, 17, 100] {
+            for chunk in xs.chunks(len).step_by(7).take(4000) {
+                let mut v = chunk.to_vec();
+                exp_inplace(be, &mut v);
+                for (&x, &got) in chunk.iter().zip(&v) {
+                    let want = exp_poly(x);
+                    assert!(
+                        got.to_bits() == want.to_bits() || (got.is_nan() && want.is_nan()),
+                        "{} exp({x}) = {got}, exp_poly {want}",
+                        be.name()
+                    );
+                }
+            }
+        }
+    }
+}
+
+#[test]
+fn softmax_rows_simd_equal_scalar() {
+    use matchgs_core::kernels::softmax::{add_exp_cols, dual_softmax_row, max, max_into, sum_exp};
+    let mut r = Rng(16);
+    for n in [1usize, 5, 16, 31, 33, 100, 4801] {
+        let row: Vec<f32> = r.vec(n).iter().map(|v| v * 40.0).collect();
+        let shift: Vec<f32> = r.vec(n).iter().map(|v| v * 40.0 + 40.0).collect();
+        let base: Vec<f32> = r.vec(n).iter().map(|v| v.abs() + 0.5).collect();
+        let m = max(&row);
+        let want_sum = sum_exp(Backend::Scalar, &row, m);
+        let mut want_acc = base.clone();
+        add_exp_cols(Backend::Scalar, &mut want_acc, &row, &shift).unwrap();
+        let mut want_conf = row.clone();
+        dual_softmax_row(Backend::Scalar, &mut want_conf, m, 1.0 / want_sum, &shift, &base).unwrap();
+        let mut with_nan = row.clone();
+        with_nan[n / 2] = f32::NAN;
+        let mut want_max = shift.clone();
+        want_max[n - 1] = f32::NAN;
+        let mut wm = want_max.clone();
+        max_into(Backend::Scalar, &mut wm, &with_nan).unwrap();
+        for be in simd_paths() {
+            let s = sum_exp(be, &row, m);
+            assert!(((s - want_sum) / want_sum).abs() <= 1e-5_f32, "{} sum_exp n {n}: {s} vs {want_sum}", be.name());
+            let mut acc = base.clone();
+            add_exp_cols(be, &mut acc, &row, &shift).unwrap();
+            assert!(rel_err(&acc, &want_acc) <= TOL, "{} add_exp_cols n {n}", be.name());
+            let mut conf = row.clone();
+            dual_softmax_row(be, &mut conf, m, 1.0 / want_sum, &shift, &base).unwrap();
+            assert!(rel_err(&conf, &want_conf) <= TOL, "{} dual softmax n {n}", be.name());
+            // Any part of a row reproduces the same values (coarse matching recomputes rows).
+            let mut part = row[n / 3..].to_vec();
+            dual_softmax_row(be, &mut part, m, 1.0 / want_sum, &shift[n / 3..], &base[n / 3..]).unwrap();
+            assert_eq!(&part[..], &conf[n / 3..], "{} dual softmax of a suffix", be.name());
+            // The running maximum is exact, NaN handling included.
+            let mut got = want_max.clone();
+            max_into(be, &mut got, &with_nan).unwrap();
+            assert_eq!(format!("{got:?}"), format!("{wm:?}"), "{} max_into n {n}", be.name());
+        }
+    }
+}
+
+#[test]
+fn bilinear_rows_simd_equal_scalar_bit_for_bit() {
+    use matchgs_core::kernels::upsample::row_nested;
+    let mut r = Rng(18);
+    for iw in [1usize, 2, 3, 4, 5, 8, 15, 16, 17, 18, 31, 33, 40, 80, 160, 161] {
+        for factor in [2usize, 4] {
+            let (a, b) = (r.vec(iw), r.vec(iw));
+            let (h0, h1) = (0.25f32, 0.75f32);
+            let mut want = vec![0.0; iw * factor];
+            row_nested(Backend::Scalar, &a, &b, h0, h1, factor, &mut want).unwrap();
+            for be in simd_paths() {
+                let mut got = vec![f32::NAN; iw * factor];
+                row_nested(be, &a, &b, h0, h1, factor, &mut got).unwrap();
+                assert_eq!(got, want, "{} iw {iw} x{factor}", be.name());
+            }
+        }
+    }
+}
+
+#[test]
+fn layernorm_and_softmax_simd_equal_scalar() {
+    use matchgs_core::kernels::layernorm::layernorm;
+    use matchgs_core::kernels::softmax::softmax_inplace;
+    let mut r = Rng(19);
+    for d in [1usize, 3, 8, 17, 48, 256, 300] {
+        let rows = 5;
+        let x: Vec<f32> = r.vec(rows * d).iter().map(|v| v * 3.0 + 0.7).collect();
+        let (g, b) = (r.vec(d), r.vec(d));
+        let mut want = x.clone();
+        layernorm(Backend::Scalar, &mut want, d, &g, &b).unwrap();
+        let mut want_sm = x.clone();
+        for row in want_sm.chunks_mut(d) {
+            softmax_inplace(Backend::Scalar, row);
+        }
+        for be in simd_paths() {
+            let mut got = x.clone();
+            layernorm(be, &mut got, d, &g, &b).unwrap();
+            let e = rel_err(&got, &want);
+            assert!(e <= TOL, "{} layernorm d {d}: {e:e}", be.name());
+            let mut sm = x.clone();
+            for row in sm.chunks_mut(d) {
+                softmax_inplace(be, row);
+            }
+            let e = rel_err(&sm, &want_sm);
+            assert!(e <= TOL, "{} softmax d {d}: {e:e}", be.name());
+        }
+    }
+}
+
+#[test]
+fn maxpool_and_aggregation_simd_equal_scalar_bit_for_bit() {
+    use matchgs_core::kernels::depthwise::aggregate;
+    use matchgs_core::kernels::maxpool::maxpool;
+    let mut r = Rng(20);
+    for &(h, w, c, a) in &[(8, 12, 48, 4), (4, 4, 5, 2), (6, 9, 33, 3), (16, 8, 256, 4), (2, 2, 1, 1)] {
+        let mut x = r.vec(h * w * c);
+        x[c / 2] = f32::NAN;
+        let wt = r.vec(c * a * a);
+        let n = (h / a) * (w / a) * c;
+        let (mut want_p, mut want_a) = (vec![0.0; n], vec![0.0; n]);
+        maxpool(Backend::Scalar, &x, h, w, c, a, &mut want_p).unwrap();
+        aggregate(Backend::Scalar, &x, h, w, c, &wt, a, &mut want_a).unwrap();
+        for be in simd_paths() {
+            let (mut got_p, mut got_a) = (vec![0.0; n], vec![0.0; n]);
+            maxpool(be, &x, h, w, c, a, &mut got_p).unwrap();
+            aggregate(be, &x, h, w, c, &wt, a, &mut got_a).unwrap();
+            assert_eq!(format!("{got_p:?}"), format!("{want_p:?}"), "{} maxpool {h}x{w}x{c} a{a}", be.name());
+            assert_eq!(format!("{got_a:?}"), format!("{want_a:?}"), "{} aggregate {h}x{w}x{c} a{a}", be.name());
+        }
+    }
+}
