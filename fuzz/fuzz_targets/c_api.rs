@@ -28,7 +28,11 @@ fuzz_target!(|data: &[u8]| {
     let (w1, h1) = (dims(u32_at(data, 8)), dims(u32_at(data, 12)));
     let (s0, s1) = (w0 + u32_at(data, 16) % 8, w1 + u32_at(data, 20) % 8);
     let capacity = (u32_at(data, 24) % 64) as usize;
-    let opts = MatchgsOptions { mode: data[28] as u32 % 3, threshold: (data[29] as f32 - 20.0) / 10.0, border: data[30] as u32 % 5 };
+    let opts = MatchgsOptions {
+        mode: data[28] as u32 % 3,
+        threshold: (data[29] as f32 - 20.0) / 10.0,
+        border: data[30] as u32 % 5,
+    };
     let ws_frac = data[31];
     let pixels = &data[32..];
     // Each image's buffer is exactly what its stride and height claim, taken from the input.
@@ -50,7 +54,17 @@ fuzz_target!(|data: &[u8]| {
     let mut total = usize::MAX;
     // SAFETY: every pointer covers exactly the length passed with it.
     let st = unsafe {
-        matchgs_match(&model, &img0, &img1, &opts, ws.as_mut_ptr(), ws_len.max(1).min(ws.len()), out.as_mut_ptr(), capacity, &mut total)
+        matchgs_match(
+            &model,
+            &img0,
+            &img1,
+            &opts,
+            ws.as_mut_ptr(),
+            ws_len.max(1).min(ws.len()),
+            out.as_mut_ptr(),
+            capacity,
+            &mut total,
+        )
     };
     if st == MatchgsStatus::Ok {
         assert!(sized == MatchgsStatus::Ok && ws_len >= needed);

@@ -126,7 +126,9 @@ fn status_of_weights(e: &matchgs_weights::Error) -> MatchgsStatus {
 fn status_of(e: &matchgs_core::Error) -> MatchgsStatus {
     use matchgs_core::Error as E;
     match e {
-        E::ImageTooSmall { .. } | E::SizeNotMultipleOf32 { .. } | E::ImageTooLarge { .. } => MatchgsStatus::BadImageSize,
+        E::ImageTooSmall { .. } | E::SizeNotMultipleOf32 { .. } | E::ImageTooLarge { .. } => {
+            MatchgsStatus::BadImageSize
+        }
         E::BadImageBuffer { .. } | E::SizeOverflow => MatchgsStatus::InvalidArgument,
         E::WorkspaceTooSmall { .. } => MatchgsStatus::WorkspaceTooSmall,
         E::MissingTensor { .. } | E::WrongShape { .. } | E::UnsupportedDtype { .. } | E::UnsupportedConfig { .. } => {
@@ -360,9 +362,7 @@ pub unsafe extern "C" fn matchgs_match(
     if workspace.is_null() || (out.is_null() && capacity > 0) {
         return MatchgsStatus::NullPointer;
     }
-    if workspace_len > isize::MAX as usize
-        || capacity > isize::MAX as usize / core::mem::size_of::<MatchgsMatch>()
-    {
+    if workspace_len > isize::MAX as usize || capacity > isize::MAX as usize / core::mem::size_of::<MatchgsMatch>() {
         return MatchgsStatus::InvalidArgument;
     }
     if !out.is_null() && out.align_offset(core::mem::align_of::<MatchgsMatch>()) != 0 {

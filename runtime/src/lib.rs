@@ -5,16 +5,16 @@
 //!   generator.
 #![cfg_attr(not(feature = "std"), no_std)]
 
-pub mod capi;
 #[cfg(feature = "std")]
 pub mod atomic_file;
+pub mod capi;
 #[cfg(feature = "std")]
 pub mod cli;
+#[cfg(feature = "std")]
+pub mod image_io;
 #[cfg(feature = "std")]
 pub mod npy;
 #[cfg(feature = "std")]
 pub mod splat;
-#[cfg(feature = "std")]
-pub mod image_io;
 #[cfg(feature = "std")]
 pub mod viz;

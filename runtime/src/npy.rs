@@ -77,15 +77,11 @@ pub fn parse<T: NpyElement>(bytes: &[u8]) -> Result<(Vec<T>, Vec<usize>), String
     }
     let (hlen, start) = match bytes[6] {
         1 => (u16::from_le_bytes([bytes[8], bytes[9]]) as usize, 10),
-        2 | 3 if bytes.len() >= 12 => {
-            (u32::from_le_bytes([bytes[8], bytes[9], bytes[10], bytes[11]]) as usize, 12)
-        }
+        2 | 3 if bytes.len() >= 12 => (u32::from_le_bytes([bytes[8], bytes[9], bytes[10], bytes[11]]) as usize, 12),
         v => return Err(format!("unsupported .npy version {v}")),
     };
-    let header = bytes
-        .get(start..start + hlen)
-        .and_then(|h| std::str::from_utf8(h).ok())
-        .ok_or("truncated .npy header")?;
+    let header =
+        bytes.get(start..start + hlen).and_then(|h| std::str::from_utf8(h).ok()).ok_or("truncated .npy header")?;
     if !header.contains(&format!("'descr': '{}'", T::DESCR)) {
         return Err(format!("expected dtype {}, header is {header}", T::DESCR));
     }

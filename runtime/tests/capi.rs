@@ -166,7 +166,9 @@ fn rejects_bad_weights_handles_and_pointers() {
     let st = unsafe { matchgs_match(&opened, &a, &b, null(), ws.as_mut_ptr(), ws.len(), mis, 4, &mut total) };
     assert_eq!(st, MatchgsStatus::Misaligned);
     // Absurd capacity.
-    let st = unsafe { matchgs_match(&opened, &a, &b, null(), ws.as_mut_ptr(), ws.len(), out.as_mut_ptr(), usize::MAX, &mut total) };
+    let st = unsafe {
+        matchgs_match(&opened, &a, &b, null(), ws.as_mut_ptr(), ws.len(), out.as_mut_ptr(), usize::MAX, &mut total)
+    };
     assert_eq!(st, MatchgsStatus::InvalidArgument);
 }
 

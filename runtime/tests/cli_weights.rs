@@ -149,11 +149,18 @@ fn convert_options_reach_the_config() {
     assert!(ok, "{err}");
     let (ok, stdout, _) = run(&["inspect".as_ref(), out.as_os_str()]);
     assert!(ok);
-    for want in ["coarse.npe                 [832, 832, 640, 640]", "coarse.nhead               4", "coarse.layers              cross,self", "match.threshold            0.3"] {
+    for want in [
+        "coarse.npe                 [832, 832, 640, 640]",
+        "coarse.nhead               4",
+        "coarse.layers              cross,self",
+        "match.threshold            0.3",
+    ] {
         assert!(stdout.contains(want), "{want}\n{stdout}");
     }
-    let (ok, _, err) = run(&["convert".as_ref(), st.as_os_str(), out.as_os_str(), "--npe".as_ref(), "832,640".as_ref()]);
+    let (ok, _, err) =
+        run(&["convert".as_ref(), st.as_os_str(), out.as_os_str(), "--npe".as_ref(), "832,640".as_ref()]);
     assert_one_line_error(ok, &err, "--npe needs 4 values");
-    let (ok, _, err) = run(&["convert".as_ref(), st.as_os_str(), out.as_os_str(), "--layers".as_ref(), "self,bogus".as_ref()]);
+    let (ok, _, err) =
+        run(&["convert".as_ref(), st.as_os_str(), out.as_os_str(), "--layers".as_ref(), "self,bogus".as_ref()]);
     assert_one_line_error(ok, &err, "\"bogus\" is neither");
 }

@@ -31,8 +31,19 @@ fn tmp(name: &str) -> PathBuf {
 fn synth(dir: &Path) -> PathBuf {
     let out = dir.join("synth");
     cli(&[
-        "synth", "--out", out.to_str().unwrap(), "--gaussians", "60000", "--views", "6", "--width", "128", "--height", "96",
-        "--sh-degree", "1",
+        "synth",
+        "--out",
+        out.to_str().unwrap(),
+        "--gaussians",
+        "60000",
+        "--views",
+        "6",
+        "--width",
+        "128",
+        "--height",
+        "96",
+        "--sh-degree",
+        "1",
     ])
     .unwrap();
     out
@@ -154,7 +165,8 @@ fn dataset_layout_resume_shards_and_eval() {
     assert_eq!(files(&b), original, "sharded == single run, byte for byte");
 
     // eval: Table I and the comparison with exact geometry.
-    let rep = dataset::evaluate(&a, Some(&dataset::read_geometry(&s.join("geometry.json")).unwrap()), 16, 1, 2.5).unwrap();
+    let rep =
+        dataset::evaluate(&a, Some(&dataset::read_geometry(&s.join("geometry.json")).unwrap()), 16, 1, 2.5).unwrap();
     assert_eq!(rep.rows.len(), 3);
     let row = |name: &str| rep.rows.iter().find(|r| r.depth == name).unwrap().clone();
     let (al, pl) = (row("alpha"), row("plane"));
@@ -178,8 +190,19 @@ fn cli_render_and_eval_commands() {
     let cams = s.join("cameras.json");
     for depth in ["alpha", "dominant", "plane"] {
         cli(&[
-            "render", "--scene", scene.to_str().unwrap(), "--cameras", cams.to_str().unwrap(), "--view", "2", "--out",
-            out.to_str().unwrap(), "--depth", depth, "--threads", "2",
+            "render",
+            "--scene",
+            scene.to_str().unwrap(),
+            "--cameras",
+            cams.to_str().unwrap(),
+            "--view",
+            "2",
+            "--out",
+            out.to_str().unwrap(),
+            "--depth",
+            depth,
+            "--threads",
+            "2",
         ])
         .unwrap();
         let (d, shape) = npy::read::<f32>(&out.join("depth.npy")).unwrap();
@@ -189,13 +212,44 @@ fn cli_render_and_eval_commands() {
     assert_eq!(npy::read::<f32>(&out.join("normal.npy")).unwrap().1, vec![96, 128, 3]);
     assert_eq!(npy::read::<f32>(&out.join("alpha.npy")).unwrap().1, vec![96, 128]);
     assert!(out.join("color.png").exists());
-    let e = cli(&["render", "--scene", scene.to_str().unwrap(), "--cameras", cams.to_str().unwrap(), "--view", "99", "--out", out.to_str().unwrap()]).unwrap_err();
+    let e = cli(&[
+        "render",
+        "--scene",
+        scene.to_str().unwrap(),
+        "--cameras",
+        cams.to_str().unwrap(),
+        "--view",
+        "99",
+        "--out",
+        out.to_str().unwrap(),
+    ])
+    .unwrap_err();
     assert!(e.contains("out of range"), "{e}");
-    let e = cli(&["render", "--scene", "/nonexistent.ply", "--cameras", cams.to_str().unwrap(), "--out", out.to_str().unwrap()]).unwrap_err();
+    let e = cli(&[
+        "render",
+        "--scene",
+        "/nonexistent.ply",
+        "--cameras",
+        cams.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ])
+    .unwrap_err();
     assert!(e.contains("/nonexistent.ply"), "{e}");
     // run through the CLI with a shard, then the rest, then eval.
     let ds = root.join("ds");
-    let common = ["run", "--scene", scene.to_str().unwrap(), "--cameras", cams.to_str().unwrap(), "--out", ds.to_str().unwrap(), "--quiet", "--novel-per-view", "0"];
+    let common = [
+        "run",
+        "--scene",
+        scene.to_str().unwrap(),
+        "--cameras",
+        cams.to_str().unwrap(),
+        "--out",
+        ds.to_str().unwrap(),
+        "--quiet",
+        "--novel-per-view",
+        "0",
+    ];
     let mut a = common.to_vec();
     a.extend(["--shard", "1/2"]);
     cli(&a).unwrap();
@@ -205,7 +259,16 @@ fn cli_render_and_eval_commands() {
     let mut bad = common.to_vec();
     bad.extend(["--shard", "2/2"]);
     assert!(cli(&bad).unwrap_err().contains("shard"));
-    cli(&["eval", "--dataset", ds.to_str().unwrap(), "--geometry", s.join("geometry.json").to_str().unwrap(), "--pairs", "4"]).unwrap();
+    cli(&[
+        "eval",
+        "--dataset",
+        ds.to_str().unwrap(),
+        "--geometry",
+        s.join("geometry.json").to_str().unwrap(),
+        "--pairs",
+        "4",
+    ])
+    .unwrap();
     assert!(ds.join("eval.json").exists());
     std::fs::remove_dir_all(&root).ok();
 }

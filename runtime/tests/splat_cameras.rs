@@ -8,7 +8,15 @@ fn cams() -> Vec<Camera> {
     (0..5)
         .map(|i| {
             let a = i as f64 * 0.7;
-            Camera::look_at(&format!("img_{i:03}.jpg"), 640, 480, 500.0 + i as f64, [3.0 * a.cos(), 3.0 * a.sin(), 1.0], [0.0, 0.0, 0.3], [0.0, 0.0, -1.0])
+            Camera::look_at(
+                &format!("img_{i:03}.jpg"),
+                640,
+                480,
+                500.0 + i as f64,
+                [3.0 * a.cos(), 3.0 * a.sin(), 1.0],
+                [0.0, 0.0, 0.3],
+                [0.0, 0.0, -1.0],
+            )
         })
         .collect()
 }
@@ -62,7 +70,8 @@ fn cameras_json_errors() {
     assert!(e(bad_rot).contains("not a rotation"));
     let bad_f = r#"[{"width": 10, "height": 10, "position": [0,0,0], "rotation": [[1,0,0],[0,1,0],[0,0,1]], "fx": -5, "fy": 5}]"#;
     assert!(e(bad_f).contains("fx"));
-    let bad_size = r#"[{"width": 0, "height": 10, "position": [0,0,0], "rotation": [[1,0,0],[0,1,0],[0,0,1]], "fx": 5, "fy": 5}]"#;
+    let bad_size =
+        r#"[{"width": 0, "height": 10, "position": [0,0,0], "rotation": [[1,0,0],[0,1,0],[0,0,1]], "fx": 5, "fy": 5}]"#;
     assert!(e(bad_size).contains("out of range"));
 }
 
@@ -95,11 +104,19 @@ fn colmap_bin_and_txt_agree() {
     let (cs, is, expect) = colmap_model();
     let cb = camera::cameras_bin_bytes(&cs);
     let ib = camera::images_bin_bytes(&is, 3);
-    let from_bin = camera::colmap_to_cameras(&camera::parse_cameras_bin(&cb).unwrap(), &camera::parse_images_bin(&ib).unwrap()).unwrap();
+    let from_bin =
+        camera::colmap_to_cameras(&camera::parse_cameras_bin(&cb).unwrap(), &camera::parse_images_bin(&ib).unwrap())
+            .unwrap();
     let mut ct = String::from("# Camera list with one line of data per camera:\n");
     for c in &cs {
         let model = ["SIMPLE_PINHOLE", "PINHOLE"][c.model];
-        ct += &format!("{} {model} {} {} {}\n", c.id, c.width, c.height, c.params.iter().map(|p| format!("{p:.17}")).collect::<Vec<_>>().join(" "));
+        ct += &format!(
+            "{} {model} {} {} {}\n",
+            c.id,
+            c.width,
+            c.height,
+            c.params.iter().map(|p| format!("{p:.17}")).collect::<Vec<_>>().join(" ")
+        );
     }
     let mut it = String::from("# Image list with two lines of data per image:\n");
     for i in &is {
@@ -108,7 +125,9 @@ fn colmap_bin_and_txt_agree() {
             i.id, i.q[0], i.q[1], i.q[2], i.q[3], i.t[0], i.t[1], i.t[2], i.camera_id, i.name
         );
     }
-    let from_txt = camera::colmap_to_cameras(&camera::parse_cameras_txt(&ct).unwrap(), &camera::parse_images_txt(&it).unwrap()).unwrap();
+    let from_txt =
+        camera::colmap_to_cameras(&camera::parse_cameras_txt(&ct).unwrap(), &camera::parse_images_txt(&it).unwrap())
+            .unwrap();
     assert_eq!(from_bin.len(), expect.len());
     // Sorted by name, as 3DGS does.
     let mut expect = expect;

@@ -26,7 +26,11 @@ fn depths(s: &SynthScene, sc: &Scene, cams: &[Camera]) -> Vec<[Vec<f32>; 3]> {
             let f = r.render(sc, c, &RenderOptions::default(), None);
             let m = valid_mask(f, c, &Validity::default());
             let _ = s;
-            [masked_depth(f, DepthMode::Alpha, &m), masked_depth(f, DepthMode::Dominant, &m), masked_depth(f, DepthMode::Plane, &m)]
+            [
+                masked_depth(f, DepthMode::Alpha, &m),
+                masked_depth(f, DepthMode::Dominant, &m),
+                masked_depth(f, DepthMode::Plane, &m),
+            ]
         })
         .collect()
 }

@@ -13,7 +13,8 @@ fn header(props: &[(&str, &str)], n: usize) -> String {
 }
 
 fn inria_props(rest: usize) -> Vec<String> {
-    let mut v: Vec<String> = ["x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2"].iter().map(|s| s.to_string()).collect();
+    let mut v: Vec<String> =
+        ["x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2"].iter().map(|s| s.to_string()).collect();
     for i in 0..rest {
         v.push(format!("f_rest_{i}"));
     }
@@ -28,7 +29,10 @@ fn round_trip_every_sh_degree() {
     for degree in 0..=3 {
         let g = random_gaussians(37, degree, 1.0, degree as u64 + 10);
         let bytes = ply::to_bytes(&g).unwrap();
-        assert_eq!(bytes.len() - bytes.windows(11).position(|w| w == b"end_header\n").unwrap() - 11, 37 * 4 * (17 + 3 * ((degree as usize + 1).pow(2) - 1)));
+        assert_eq!(
+            bytes.len() - bytes.windows(11).position(|w| w == b"end_header\n").unwrap() - 11,
+            37 * 4 * (17 + 3 * ((degree as usize + 1).pow(2) - 1))
+        );
         let back = ply::parse(&bytes).unwrap();
         assert_eq!(back.sh_degree, degree);
         assert_eq!(back, g);
@@ -50,7 +54,7 @@ fn inria_layout_and_sh_interleaving() {
     assert_eq!(g.positions[0], [0.0, 1.0, 2.0]);
     let sh = g.sh_of(0);
     assert_eq!(&sh[0..3], &[6.0, 7.0, 8.0]); // f_dc
-    // Coefficient 1 of R, G, B = f_rest_0, f_rest_3, f_rest_6 (file indices 9, 12, 15).
+                                             // Coefficient 1 of R, G, B = f_rest_0, f_rest_3, f_rest_6 (file indices 9, 12, 15).
     assert_eq!(&sh[3..6], &[9.0, 12.0, 15.0]);
     assert_eq!(&sh[9..12], &[11.0, 14.0, 17.0]);
     assert_eq!(g.opacity_logits[0], 18.0);
@@ -91,7 +95,9 @@ fn other_orders_types_and_colours() {
     assert_eq!(g.rotations[1], [1.0, 2.0, 3.0, 5.0]);
     let c0 = ply::SH_C0;
     let sh = g.sh_of(0);
-    assert!((sh[0] - 0.5 / c0).abs() < 1e-5 && (sh[1] + 0.5 / c0).abs() < 1e-5 && (sh[2] - (0.2 - 0.5) / c0).abs() < 1e-5);
+    assert!(
+        (sh[0] - 0.5 / c0).abs() < 1e-5 && (sh[1] + 0.5 / c0).abs() < 1e-5 && (sh[2] - (0.2 - 0.5) / c0).abs() < 1e-5
+    );
 }
 
 fn err_of(b: &[u8]) -> String {
@@ -108,7 +114,9 @@ fn bad_inputs_give_precise_errors() {
     assert!(err_of(b"solid cube\n").contains("not a PLY"));
     assert!(err_of(b"ply\nformat ascii 1.0\nelement vertex 0\nend_header\n").contains("ascii is not supported"));
     assert!(err_of(b"ply\nformat binary_big_endian 1.0\nend_header\n").contains("binary_big_endian"));
-    assert!(err_of(b"ply\nformat binary_little_endian 1.0\nelement vertex 1\nproperty float x\n").contains("no end_header"));
+    assert!(
+        err_of(b"ply\nformat binary_little_endian 1.0\nelement vertex 1\nproperty float x\n").contains("no end_header")
+    );
     // Missing property, named.
     let props = inria_props(45);
     let without: Vec<(&str, &str)> = props.iter().filter(|p| *p != "scale_1").map(|p| ("float", p.as_str())).collect();
@@ -118,11 +126,17 @@ fn bad_inputs_give_precise_errors() {
     assert!(err_of(header(&gap, 0).as_bytes()).contains("f_rest_"));
     // A wrong f_rest count.
     let few: Vec<String> = inria_props(12);
-    assert!(err_of(header(&few.iter().map(|p| ("float", p.as_str())).collect::<Vec<_>>(), 0).as_bytes()).contains("12 f_rest_"));
+    assert!(err_of(header(&few.iter().map(|p| ("float", p.as_str())).collect::<Vec<_>>(), 0).as_bytes())
+        .contains("12 f_rest_"));
     // Unknown type, list property in vertex, duplicate.
-    assert!(err_of(b"ply\nformat binary_little_endian 1.0\nelement vertex 1\nproperty half x\nend_header\n").contains("unknown type"));
-    assert!(err_of(b"ply\nformat binary_little_endian 1.0\nelement vertex 1\nproperty list uchar int x\nend_header\n").contains("list property"));
-    assert!(err_of(b"ply\nformat binary_little_endian 1.0\nelement vertex 1\nproperty float x\nproperty float x\nend_header\n").contains("twice"));
+    assert!(err_of(b"ply\nformat binary_little_endian 1.0\nelement vertex 1\nproperty half x\nend_header\n")
+        .contains("unknown type"));
+    assert!(err_of(b"ply\nformat binary_little_endian 1.0\nelement vertex 1\nproperty list uchar int x\nend_header\n")
+        .contains("list property"));
+    assert!(err_of(
+        b"ply\nformat binary_little_endian 1.0\nelement vertex 1\nproperty float x\nproperty float x\nend_header\n"
+    )
+    .contains("twice"));
     // Truncated data: names the vertex and the byte.
     let cut = &good[..good.len() - 10];
     let e = err_of(cut);

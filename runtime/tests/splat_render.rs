@@ -34,7 +34,9 @@ fn compare(fast: &Frame, slow: &Frame) -> f32 {
 
 #[test]
 fn fast_renderer_equals_reference() {
-    for (seed, degree, n, w, h) in [(1u64, 0u32, 400usize, 61u32, 47u32), (2, 1, 900, 80, 64), (3, 2, 700, 97, 33), (4, 3, 1500, 128, 96)] {
+    for (seed, degree, n, w, h) in
+        [(1u64, 0u32, 400usize, 61u32, 47u32), (2, 1, 900, 80, 64), (3, 2, 700, 97, 33), (4, 3, 1500, 128, 96)]
+    {
         let scene = Scene::from_gaussians(random_gaussians(n, degree, 1.2, seed));
         let cam = test_camera(w, h);
         let fdim = 5;
@@ -47,7 +49,10 @@ fn fast_renderer_equals_reference() {
             let o = RenderOptions { scalar_kernel, ..opts.clone() };
             let fast = r.render(&scene, &cam, &o, f).clone();
             let d = compare(&fast, &slow);
-            eprintln!("seed {seed} scalar {scalar_kernel}: max |fast - reference| = {d:e}, blended {}", fast.stats.blended);
+            eprintln!(
+                "seed {seed} scalar {scalar_kernel}: max |fast - reference| = {d:e}, blended {}",
+                fast.stats.blended
+            );
             assert!(d <= 1e-4, "seed {seed}: max diff {d}");
             assert_eq!(fast.contributed, slow.contributed);
             assert_eq!(fast.stats, slow.stats);
@@ -177,7 +182,15 @@ fn saturation_stops_before_the_gaussian_that_would_cross_1e_4() {
 #[test]
 fn procedural_scene_fast_equals_reference() {
     use matchgs::splat::synth::{room, SynthConfig};
-    let cfg = SynthConfig { gaussians: 6000, views: 3, width: 72, height: 56, sh_degree: 2, sh_noise: 0.2, ..Default::default() };
+    let cfg = SynthConfig {
+        gaussians: 6000,
+        views: 3,
+        width: 72,
+        height: 56,
+        sh_degree: 2,
+        sh_noise: 0.2,
+        ..Default::default()
+    };
     let s = room(&cfg, None).unwrap();
     let scene = Scene::from_gaussians(s.gaussians);
     let opts = RenderOptions { threads: 2, ..Default::default() };

@@ -144,10 +144,7 @@ impl Key {
     fn kind(self) -> u32 {
         match self {
             Key::LayerKinds => KIND_U64,
-            Key::RegressTemperature
-            | Key::DsmaxTemperature
-            | Key::Threshold
-            | Key::OptThreshold => KIND_F32,
+            Key::RegressTemperature | Key::DsmaxTemperature | Key::Threshold | Key::OptThreshold => KIND_F32,
             _ => KIND_U32,
         }
     }
@@ -473,12 +470,7 @@ impl ModelConfig {
             agg_size1: get_u32(Key::AggSize1)?,
             mlp_hidden: get_u32(Key::MlpHidden)?,
             rope: get_bool(Key::Rope)?,
-            npe: [
-                get_u32(Key::Npe0)?,
-                get_u32(Key::Npe1)?,
-                get_u32(Key::Npe2)?,
-                get_u32(Key::Npe3)?,
-            ],
+            npe: [get_u32(Key::Npe0)?, get_u32(Key::Npe1)?, get_u32(Key::Npe2)?, get_u32(Key::Npe3)?],
             fine_window: get_u32(Key::FineWindow)?,
             regress_slice_dim: get_u32(Key::RegressSliceDim)?,
             regress_temperature: get_f32(Key::RegressTemperature)?,

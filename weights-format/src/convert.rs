@@ -98,7 +98,11 @@ pub struct Converted {
 #[derive(Clone, Debug, PartialEq)]
 pub enum ConvertError {
     /// The key set does not describe an EfficientLoFTR model; every offending key is named.
-    Keys { missing: Vec<String>, unexpected: Vec<String>, wrong_shape: Vec<(String, Vec<usize>, Vec<usize>)> },
+    Keys {
+        missing: Vec<String>,
+        unexpected: Vec<String>,
+        wrong_shape: Vec<(String, Vec<usize>, Vec<usize>)>,
+    },
     /// The same key appears with and without the `matcher.` prefix.
     DuplicateAfterPrefix(String),
     /// Inferred or given settings are inconsistent.
@@ -394,7 +398,8 @@ pub fn fuse_repvgg_block(dict: &StateDict, prefix: &str) -> (Vec<f32>, Vec<f32>)
     let (t3, b3) = bn_fuse(dict, &format!("{prefix}.rbr_dense.bn"));
     let (t1, b1) = bn_fuse(dict, &format!("{prefix}.rbr_1x1.bn"));
     let identity = dict.contains_key(&format!("{prefix}.rbr_identity.weight"));
-    let (tid, bid) = if identity { bn_fuse(dict, &format!("{prefix}.rbr_identity")) } else { (vec![0.0; cout], vec![0.0; cout]) };
+    let (tid, bid) =
+        if identity { bn_fuse(dict, &format!("{prefix}.rbr_identity")) } else { (vec![0.0; cout], vec![0.0; cout]) };
     let mut w = vec![0.0f32; cout * cin * 9];
     let mut bias = vec![0.0f32; cout];
     for o in 0..cout {
@@ -428,7 +433,10 @@ pub fn convert_eloftr(dict: &StateDict, opts: &ConvertOptions) -> Result<Convert
         for (b, &deploy) in forms.iter().enumerate() {
             let p = block_prefix(stage, b);
             let (w, bias) = if deploy {
-                (dict[&format!("{p}.rbr_reparam.weight")].values.clone(), dict[&format!("{p}.rbr_reparam.bias")].values.clone())
+                (
+                    dict[&format!("{p}.rbr_reparam.weight")].values.clone(),
+                    dict[&format!("{p}.rbr_reparam.bias")].values.clone(),
+                )
             } else {
                 fuse_repvgg_block(&dict, &p)
             };

@@ -49,71 +49,156 @@ pub enum TensorFault {
     QuantDtypeMismatch,
     RankTooLarge(u8),
     /// A used dimension is zero.
-    ZeroDim { axis: u8 },
+    ZeroDim {
+        axis: u8,
+    },
     /// A dimension past the rank is not zero.
-    UnusedDimNonZero { axis: u8 },
+    UnusedDimNonZero {
+        axis: u8,
+    },
     /// The product of the dimensions (or the byte count) overflows 64 bits.
     ShapeOverflow,
     /// The data length does not match dtype and shape.
-    LengthMismatch { expected: u64, found: u64 },
+    LengthMismatch {
+        expected: u64,
+        found: u64,
+    },
     /// The scales length does not match the first dimension.
-    ScalesLengthMismatch { expected: u64, found: u64 },
+    ScalesLengthMismatch {
+        expected: u64,
+        found: u64,
+    },
     /// The data or scales offset is not a multiple of the 64-byte alignment.
-    Misaligned { offset: u64 },
+    Misaligned {
+        offset: u64,
+    },
     /// The region starts before the previous region ends.
-    Overlap { offset: u64, previous_end: u64 },
+    Overlap {
+        offset: u64,
+        previous_end: u64,
+    },
     /// The region does not start at the next aligned position after the previous one (a hole).
-    Gap { offset: u64, expected: u64 },
+    Gap {
+        offset: u64,
+        expected: u64,
+    },
     /// The region extends past the end of the file.
-    OutOfBounds { end: u64, file_len: u64 },
+    OutOfBounds {
+        end: u64,
+        file_len: u64,
+    },
     /// Padding before the region holds a non-zero byte.
-    NonZeroPadding { offset: u64 },
+    NonZeroPadding {
+        offset: u64,
+    },
     /// A scale is zero, negative, or not finite.
-    BadScale { channel: u64 },
+    BadScale {
+        channel: u64,
+    },
     /// A reserved field is not zero.
     ReservedNonZero,
-    DataChecksum { stored: u32, computed: u32 },
-    ScalesChecksum { stored: u32, computed: u32 },
+    DataChecksum {
+        stored: u32,
+        computed: u32,
+    },
+    ScalesChecksum {
+        stored: u32,
+        computed: u32,
+    },
 }
 
 /// Why a weights file was rejected or a lookup failed.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub enum Error {
     /// The buffer ends before `needed` bytes (the header says or implies more).
-    Truncated { needed: u64, len: u64 },
+    Truncated {
+        needed: u64,
+        len: u64,
+    },
     BadMagic,
-    UnsupportedVersion { major: u16, minor: u16 },
-    BadHeaderLength { found: u32 },
-    UnknownRequiredFlags { bits: u64 },
+    UnsupportedVersion {
+        major: u16,
+        minor: u16,
+    },
+    BadHeaderLength {
+        found: u32,
+    },
+    UnknownRequiredFlags {
+        bits: u64,
+    },
     /// The header's `file_len` is not the buffer length.
-    FileLengthMismatch { header: u64, actual: u64 },
-    TooManyTensors { count: u32 },
-    TooManyConfigRecords { count: u32 },
+    FileLengthMismatch {
+        header: u64,
+        actual: u64,
+    },
+    TooManyTensors {
+        count: u32,
+    },
+    TooManyConfigRecords {
+        count: u32,
+    },
     /// `data_offset` is not where header, directory and config end (rounded up to 64).
-    BadDataOffset { expected: u64, found: u64 },
+    BadDataOffset {
+        expected: u64,
+        found: u64,
+    },
     /// The buffer does not start at an address aligned for f32 (4 bytes); see `AlignedBytes`.
-    MisalignedBuffer { address_mod_4: u8 },
+    MisalignedBuffer {
+        address_mod_4: u8,
+    },
     /// The header, directory or config bytes do not match their checksum.
-    MetadataChecksum { stored: u32, computed: u32 },
+    MetadataChecksum {
+        stored: u32,
+        computed: u32,
+    },
     /// A reserved header field or the padding before the data section is not zero.
     HeaderReservedNonZero,
     /// Bytes after the last tensor (up to `file_len`) are not zero or exceed the final padding.
-    TrailingBytes { offset: u64 },
+    TrailingBytes {
+        offset: u64,
+    },
     /// An offset does not fit this target's address space (32-bit targets).
-    TooLargeForTarget { value: u64 },
+    TooLargeForTarget {
+        value: u64,
+    },
     /// A directory entry is wrong.
-    Tensor { index: u32, name: NameBuf, fault: TensorFault },
-    ConfigUnsorted { index: u32 },
-    ConfigDuplicateKey { key: u32 },
-    ConfigUnknownRequiredKey { key: u32 },
-    ConfigBadKind { key: &'static str, kind: u32 },
-    ConfigBadValue { key: &'static str },
-    ConfigMissingKey { key: &'static str },
-    InvalidConfig { reason: &'static str },
+    Tensor {
+        index: u32,
+        name: NameBuf,
+        fault: TensorFault,
+    },
+    ConfigUnsorted {
+        index: u32,
+    },
+    ConfigDuplicateKey {
+        key: u32,
+    },
+    ConfigUnknownRequiredKey {
+        key: u32,
+    },
+    ConfigBadKind {
+        key: &'static str,
+        kind: u32,
+    },
+    ConfigBadValue {
+        key: &'static str,
+    },
+    ConfigMissingKey {
+        key: &'static str,
+    },
+    InvalidConfig {
+        reason: &'static str,
+    },
     /// A lookup asked for a tensor the file does not hold.
-    MissingTensor { name: NameBuf },
+    MissingTensor {
+        name: NameBuf,
+    },
     /// A lookup asked for a dtype the tensor does not have.
-    WrongDtype { name: NameBuf, expected: crate::Dtype, found: crate::Dtype },
+    WrongDtype {
+        name: NameBuf,
+        expected: crate::Dtype,
+        found: crate::Dtype,
+    },
 }
 
 impl fmt::Display for TensorFault {
@@ -192,10 +277,9 @@ impl fmt::Display for Error {
                 f,
                 "weights buffer is not 4-byte aligned (address % 4 = {address_mod_4}); load it into an AlignedBytes"
             ),
-            MetadataChecksum { stored, computed } => write!(
-                f,
-                "header/directory/config CRC32C is {computed:#010x}, the header says {stored:#010x}"
-            ),
+            MetadataChecksum { stored, computed } => {
+                write!(f, "header/directory/config CRC32C is {computed:#010x}, the header says {stored:#010x}")
+            }
             HeaderReservedNonZero => write!(f, "a reserved header field or padding byte is not zero"),
             TrailingBytes { offset } => write!(f, "unexpected bytes after the last tensor at offset {offset}"),
             TooLargeForTarget { value } => {
@@ -214,13 +298,9 @@ impl fmt::Display for Error {
             ConfigMissingKey { key } => write!(f, "config key {key} is missing"),
             InvalidConfig { reason } => write!(f, "invalid model config: {reason}"),
             MissingTensor { name } => write!(f, "tensor {:?} is not in the weights file", name.as_str()),
-            WrongDtype { name, expected, found } => write!(
-                f,
-                "tensor {:?} is {}, expected {}",
-                name.as_str(),
-                found.name(),
-                expected.name()
-            ),
+            WrongDtype { name, expected, found } => {
+                write!(f, "tensor {:?} is {}, expected {}", name.as_str(), found.name(), expected.name())
+            }
         }
     }
 }

@@ -50,7 +50,10 @@ pub enum TensorData<'a> {
     F32(&'a [f32]),
     F16(&'a [f16]),
     /// `value[i] = values[i] as f32 * scales[i / (numel / dims[0])]`.
-    I8 { values: &'a [i8], scales: &'a [f32] },
+    I8 {
+        values: &'a [i8],
+        scales: &'a [f32],
+    },
 }
 
 impl TensorData<'_> {
@@ -153,9 +156,7 @@ fn to_usize(v: u64) -> Result<usize, Error> {
 
 fn slice(bytes: &[u8], start: u64, len: u64) -> Result<&[u8], Error> {
     let end = start.checked_add(len).ok_or(Error::TooLargeForTarget { value: u64::MAX })?;
-    bytes
-        .get(to_usize(start)?..to_usize(end)?)
-        .ok_or(Error::Truncated { needed: end, len: bytes.len() as u64 })
+    bytes.get(to_usize(start)?..to_usize(end)?).ok_or(Error::Truncated { needed: end, len: bytes.len() as u64 })
 }
 
 fn le_u16(b: &[u8], at: usize) -> u16 {
@@ -358,7 +359,8 @@ impl<'a> WeightsFile<'a> {
                 return Err(fail(TensorFault::LengthMismatch { expected, found: e.data_len }));
             }
             // Both regions: data, then scales (int8 only).
-            let scales_expected = if dtype == Dtype::I8 { e.dims[0].checked_mul(4).ok_or(fail(TensorFault::ShapeOverflow))? } else { 0 };
+            let scales_expected =
+                if dtype == Dtype::I8 { e.dims[0].checked_mul(4).ok_or(fail(TensorFault::ShapeOverflow))? } else { 0 };
             if e.scales_len != scales_expected {
                 return Err(fail(TensorFault::ScalesLengthMismatch { expected: scales_expected, found: e.scales_len }));
             }

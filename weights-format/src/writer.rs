@@ -12,7 +12,10 @@ pub enum OwnedData {
     F32(Vec<f32>),
     F16(Vec<f16>),
     /// Symmetric per-output-channel int8: one scale per index of the first dimension.
-    I8 { values: Vec<i8>, scales: Vec<f32> },
+    I8 {
+        values: Vec<i8>,
+        scales: Vec<f32>,
+    },
 }
 
 impl OwnedData {
@@ -163,8 +166,7 @@ impl Writer {
             let e = HEADER_LEN + i * ENTRY_LEN;
             out[e..e + t.name.len()].copy_from_slice(t.name.as_bytes());
             out[e + E_DTYPE] = t.data.dtype() as u8;
-            out[e + E_QUANT] =
-                if t.data.dtype() == Dtype::I8 { QUANT_SYMMETRIC_PER_CHANNEL } else { QUANT_NONE };
+            out[e + E_QUANT] = if t.data.dtype() == Dtype::I8 { QUANT_SYMMETRIC_PER_CHANNEL } else { QUANT_NONE };
             out[e + E_RANK] = t.dims.len() as u8;
             let bytes = t.data.bytes();
             put32(&mut out, e + E_CRC, crc32c(bytes));

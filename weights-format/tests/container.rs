@@ -100,7 +100,10 @@ fn f16_round_trip_is_exact() {
     for (name, _, v) in &kept {
         let got = f.tensor(name).unwrap().f16().unwrap();
         let want = quantize::to_f16(v);
-        assert_eq!(got.iter().map(|h| h.to_bits()).collect::<Vec<_>>(), want.iter().map(|h| h.to_bits()).collect::<Vec<_>>());
+        assert_eq!(
+            got.iter().map(|h| h.to_bits()).collect::<Vec<_>>(),
+            want.iter().map(|h| h.to_bits()).collect::<Vec<_>>()
+        );
         // And f16 rounding itself is within half an f16 ulp.
         for (g, x) in got.iter().zip(v) {
             let rel = (g.to_f32() - x).abs() / x.abs().max(6.1e-5);
@@ -359,7 +362,10 @@ fn rejects_bad_config_sections() {
     let n = u32::from_le_bytes(bytes[44..48].try_into().unwrap()) as usize;
     // Records are sorted; find the d_model record (key 0x80000020).
     let find = |b: &[u8], key: u32| {
-        (0..n).map(|i| cfg_at + 16 * i).find(|&at| u32::from_le_bytes(b[at..at + 4].try_into().unwrap()) == key).unwrap()
+        (0..n)
+            .map(|i| cfg_at + 16 * i)
+            .find(|&at| u32::from_le_bytes(b[at..at + 4].try_into().unwrap()) == key)
+            .unwrap()
     };
     let mut b = bytes.clone();
     let at = find(&b, 0x8000_0020);

@@ -1,6 +1,8 @@
 //! EfficientLoFTR conversion: architecture inference, fusion semantics, key diagnostics.
 
-use matchgs_weights::convert::{convert_eloftr, fuse_repvgg_block, to_mgw, ConvertError, ConvertOptions, Form, TargetDtype};
+use matchgs_weights::convert::{
+    convert_eloftr, fuse_repvgg_block, to_mgw, ConvertError, ConvertOptions, Form, TargetDtype,
+};
 use matchgs_weights::safetensors_import::{export, import, ImportedTensor, StateDict};
 use matchgs_weights::{AlignedVec, LayerKind, WeightsFile};
 
@@ -202,7 +204,9 @@ fn names_every_missing_unexpected_and_misshaped_key() {
     assert_eq!(wrong_shape.len(), 1);
     let msg = e.to_string();
     assert!(!msg.contains('\n'));
-    for k in ["extra.thing", "loftr_coarse.layers.1.merge.weight", "fine_preprocess.layer1_outconv.weight is [24, 16, 3, 1]"] {
+    for k in
+        ["extra.thing", "loftr_coarse.layers.1.merge.weight", "fine_preprocess.layer1_outconv.weight is [24, 16, 3, 1]"]
+    {
         assert!(msg.contains(k), "{msg}");
     }
 }
@@ -211,7 +215,8 @@ fn names_every_missing_unexpected_and_misshaped_key() {
 fn a_foreign_state_dict_lists_the_released_keys_as_missing() {
     let mut d = StateDict::new();
     d.insert("conv1.weight".into(), ImportedTensor { shape: vec![4, 3, 3, 3], values: vec![0.0; 108] });
-    let ConvertError::Keys { missing, unexpected, .. } = convert_eloftr(&d, &ConvertOptions::default()).unwrap_err() else {
+    let ConvertError::Keys { missing, unexpected, .. } = convert_eloftr(&d, &ConvertOptions::default()).unwrap_err()
+    else {
         panic!()
     };
     assert_eq!(unexpected, vec!["conv1.weight".to_string()]);
@@ -246,7 +251,14 @@ fn writes_every_dtype_and_reads_back() {
         let bias = f.tensor("backbone.layer0.rbr_reparam.bias").unwrap();
         assert_eq!(bias.f32().unwrap(), &conv.tensors["backbone.layer0.rbr_reparam.bias"].values[..]);
         let w = f.tensor("loftr_coarse.layers.0.mlp.0.weight").unwrap();
-        assert_eq!(w.data.dtype().name(), match dtype { TargetDtype::F32 => "f32", TargetDtype::F16 => "f16", TargetDtype::Int8 => "int8" });
+        assert_eq!(
+            w.data.dtype().name(),
+            match dtype {
+                TargetDtype::F32 => "f32",
+                TargetDtype::F16 => "f16",
+                TargetDtype::Int8 => "int8",
+            }
+        );
     }
 }
 

@@ -23,7 +23,8 @@ static IMAGE1: &[u8] = include_bytes!("../../data/pair_b.pgm");
 /// Scratch memory for the pair, reserved at link time (the binary's .bss).
 const WORKSPACE_LEN: usize = 16 << 20;
 static mut WORKSPACE: [u8; WORKSPACE_LEN] = [0; WORKSPACE_LEN];
-static mut MATCHES: [MatchgsMatch; 2048] = [MatchgsMatch { x0: 0.0, y0: 0.0, x1: 0.0, y1: 0.0, confidence: 0.0, i: 0, j: 0 }; 2048];
+static mut MATCHES: [MatchgsMatch; 2048] =
+    [MatchgsMatch { x0: 0.0, y0: 0.0, x1: 0.0, y1: 0.0, confidence: 0.0, i: 0, j: 0 }; 2048];
 
 // The host C library: its start-up code calls `main`; `write` and `_exit` do the I/O.
 #[link(name = "c")]

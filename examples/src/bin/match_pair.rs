@@ -90,8 +90,8 @@ fn run() -> Result<(), String> {
         write_pgm(&dir.join("image0.pgm"), &g0)?;
         write_pgm(&dir.join("image1.pgm"), &g1)?;
     }
-    let ws_len = workspace_len_pair(model.config(), (g0.height, g0.width), (g1.height, g1.width))
-        .map_err(|e| e.to_string())?;
+    let ws_len =
+        workspace_len_pair(model.config(), (g0.height, g0.width), (g1.height, g1.width)).map_err(|e| e.to_string())?;
     let mut workspace = vec![0u8; ws_len];
     let mut out = vec![Match { x0: 0.0, y0: 0.0, x1: 0.0, y1: 0.0, confidence: 0.0, i: 0, j: 0 }; 4096];
     let opts = MatchOptions::from_config(model.config(), MatchMode::Full);

@@ -316,9 +316,9 @@ fn render_cmd(a: RenderArgs) -> CliResult {
     let n = g.len();
     let scene = Scene::from_gaussians(g);
     let cams = camera::load_cameras(&a.cameras).map_err(e)?;
-    let cam = cams
-        .get(a.view)
-        .ok_or_else(|| cli_err!("--view {} is out of range: {} has {} cameras", a.view, a.cameras.display(), cams.len()))?;
+    let cam = cams.get(a.view).ok_or_else(|| {
+        cli_err!("--view {} is out of range: {} has {} cameras", a.view, a.cameras.display(), cams.len())
+    })?;
     let cam = if a.scale != 1.0 { cam.resized(a.scale) } else { cam.clone() };
     let load = t0.elapsed().as_secs_f64();
     let opts = RenderOptions {
@@ -451,7 +451,8 @@ fn eval_cmd(a: EvalArgs) -> CliResult {
         Some(p) => Some(p.clone()),
         None => {
             let cfg: serde_json::Value = serde_json::from_slice(
-                &std::fs::read(a.dataset.join("config.json")).map_err(|er| cli_err!("{}: {er}", a.dataset.display()))?,
+                &std::fs::read(a.dataset.join("config.json"))
+                    .map_err(|er| cli_err!("{}: {er}", a.dataset.display()))?,
             )
             .map_err(|er| cli_err!("config.json: {er}"))?;
             cfg.get("geometry").and_then(|g| g.as_str()).map(PathBuf::from)

@@ -419,10 +419,9 @@ pub fn parse_images_txt(text: &str) -> Result<Vec<ColmapImage>> {
 pub fn colmap_to_cameras(cams: &[ColmapCamera], images: &[ColmapImage]) -> Result<Vec<Camera>> {
     let mut out = Vec::with_capacity(images.len());
     for im in images {
-        let cam = cams
-            .iter()
-            .find(|c| c.id == im.camera_id)
-            .ok_or_else(|| serr!("COLMAP image {} ({}) refers to camera {}, which does not exist", im.id, im.name, im.camera_id))?;
+        let cam = cams.iter().find(|c| c.id == im.camera_id).ok_or_else(|| {
+            serr!("COLMAP image {} ({}) refers to camera {}, which does not exist", im.id, im.name, im.camera_id)
+        })?;
         let (fx, fy, cx, cy) = match cam.model {
             0 => (cam.params[0], cam.params[0], cam.params[1], cam.params[2]),
             1 => (cam.params[0], cam.params[1], cam.params[2], cam.params[3]),

@@ -242,7 +242,14 @@ pub fn masked_depth(frame: &Frame, mode: DepthMode, mask: &[bool]) -> Vec<f32> {
     frame.depth(mode).iter().zip(mask).map(|(&d, &m)| if m && d > 0.0 && d.is_finite() { d } else { 0.0 }).collect()
 }
 
-fn check_render(r: &mut Renderer, scene: &Scene, cam: &Camera, cfg: &DatasetConfig, opts: &RenderOptions, extent: f64) -> CheckStats {
+fn check_render(
+    r: &mut Renderer,
+    scene: &Scene,
+    cam: &Camera,
+    cfg: &DatasetConfig,
+    opts: &RenderOptions,
+    extent: f64,
+) -> CheckStats {
     let small = cam.resized(cfg.check.check_scale);
     let f = r.render(scene, &small, opts, None);
     views::check_stats(f, cfg.depth, cfg.check.tau_alpha, cfg.check.tau_near * extent)
@@ -301,7 +308,14 @@ pub fn make_plan(scene: &Scene, train: &[Camera], cfg: &DatasetConfig, threads: 
     for (i, c) in train.iter().enumerate() {
         let mut cam = c.clone();
         cam.name = c.name.clone();
-        plan.views.push(ViewPlan { index: 0, source: "train".into(), base: i, camera: cam, check: train_stats[i], tries: 1 });
+        plan.views.push(ViewPlan {
+            index: 0,
+            source: "train".into(),
+            base: i,
+            camera: cam,
+            check: train_stats[i],
+            tries: 1,
+        });
     }
     for (si, slot) in cands.iter_mut().enumerate() {
         let base = si / cfg.novel_per_view.max(1);
@@ -423,7 +437,14 @@ pub fn view_done(out: &Path, i: usize, cfg: &DatasetConfig) -> bool {
     view_files(out, i, cfg).iter().all(|p| p.exists())
 }
 
-fn render_view(r: &mut Renderer, scene: &Scene, v: &ViewPlan, cfg: &DatasetConfig, opts: &RenderOptions, out: &Path) -> Result<()> {
+fn render_view(
+    r: &mut Renderer,
+    scene: &Scene,
+    v: &ViewPlan,
+    cfg: &DatasetConfig,
+    opts: &RenderOptions,
+    out: &Path,
+) -> Result<()> {
     let t0 = Instant::now();
     let cam = &v.camera;
     let frame = r.render(scene, cam, opts, None);
@@ -606,8 +627,9 @@ fn pairs_stage(scene: &Scene, plan: &Plan, cfg: &DatasetConfig, out: &Path, ro: 
         }
     }
     cand.sort_by(|a, b| b.0.total_cmp(&a.0).then(a.1.cmp(&b.1)).then(a.2.cmp(&b.2)));
-    let lows: Vec<(Camera, Vec<f32>)> =
-        (0..n).map(|i| load_depth(out, "depths", i).map(|d| low_res(&plan.views[i].camera, &d, 4))).collect::<Result<_>>()?;
+    let lows: Vec<(Camera, Vec<f32>)> = (0..n)
+        .map(|i| load_depth(out, "depths", i).map(|d| low_res(&plan.views[i].camera, &d, 4)))
+        .collect::<Result<_>>()?;
     let mut per_view = vec![0usize; n];
     let mut pairs: Vec<(usize, usize, f32)> = Vec::new();
     let bar = progress_bar(ro.progress, cand.len() as u64, "pairs");
@@ -738,7 +760,10 @@ fn contact_sheet(out: &Path, plan: &Plan, pairs: &[(usize, usize, f32)], cfg: &D
     let palette = [[255, 64, 64], [64, 255, 64], [64, 160, 255], [255, 220, 0], [255, 0, 255], [0, 255, 255]];
     for &(i, j) in &chosen {
         let (ci, cj) = (&plan.views[i].camera, &plan.views[j].camera);
-        let (ii, ij) = (load_image(&out.join("images").join(format!("{}.png", view_name(i))))?, load_image(&out.join("images").join(format!("{}.png", view_name(j))))?);
+        let (ii, ij) = (
+            load_image(&out.join("images").join(format!("{}.png", view_name(i))))?,
+            load_image(&out.join("images").join(format!("{}.png", view_name(j))))?,
+        );
         let (di, dj) = (load_depth(out, "depths", i)?, load_depth(out, "depths", j)?);
         let th = |c: &Camera| (tw as f64 * c.height as f64 / c.width as f64).round().max(1.0) as usize;
         let (hi, hj) = (th(ci), th(cj));
@@ -838,14 +863,21 @@ fn percentile(v: &mut [f64], q: f64) -> f64 {
 
 /// Table I (and, with `geometry`, errors against the exact geometry) for every depth kind stored in
 /// `dir`, over at most `max_pairs` pairs, every `stride`-th pixel, both directions of each pair.
-pub fn evaluate(dir: &Path, geometry: Option<&Geometry>, max_pairs: usize, stride: usize, margin_sigma: f64) -> Result<EvalReport> {
+pub fn evaluate(
+    dir: &Path,
+    geometry: Option<&Geometry>,
+    max_pairs: usize,
+    stride: usize,
+    margin_sigma: f64,
+) -> Result<EvalReport> {
     let cfg: DatasetConfig = read_json(&dir.join("config.json"))?;
     let plan: Plan = read_json(&dir.join("views.json"))?;
     let (pairs, shape) = npy::read::<i64>(&dir.join("pairs.npy")).map_err(SplatError)?;
     if shape.len() != 2 || shape[1] != 2 {
         return Err(serr!("pairs.npy has shape {shape:?}, expected [P, 2]"));
     }
-    let pairs: Vec<(usize, usize)> = pairs.chunks_exact(2).take(max_pairs).map(|p| (p[0] as usize, p[1] as usize)).collect();
+    let pairs: Vec<(usize, usize)> =
+        pairs.chunks_exact(2).take(max_pairs).map(|p| (p[0] as usize, p[1] as usize)).collect();
     if pairs.iter().any(|p| p.0 >= plan.views.len() || p.1 >= plan.views.len()) {
         return Err(serr!("pairs.npy refers to views that views.json does not have"));
     }
@@ -888,7 +920,8 @@ pub fn evaluate(dir: &Path, geometry: Option<&Geometry>, max_pairs: usize, strid
             }
             for (a, b) in [(i, j), (j, i)] {
                 let (ca, cb) = (&plan.views[a].camera, &plan.views[b].camera);
-                let pair = Pair::new(DepthView { cam: ca, depth: &cache[&a] }, DepthView { cam: cb, depth: &cache[&b] });
+                let pair =
+                    Pair::new(DepthView { cam: ca, depth: &cache[&a] }, DepthView { cam: cb, depth: &cache[&b] });
                 sum.add(corr::table_i_pair(&pair, 0.2, stride));
                 if let Some(g) = geometry {
                     let (ta, tb) = (&analytic_depth[&a], &analytic_depth[&b]);

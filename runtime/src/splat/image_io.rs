@@ -205,7 +205,8 @@ pub fn colorize_depth(depth: &[f32], width: usize, height: usize) -> Rgb8 {
 
 fn ramp(t: f32) -> [u8; 3] {
     // Piecewise-linear blue -> cyan -> green -> yellow -> red.
-    let stops: [[f32; 3]; 5] = [[0.19, 0.07, 0.23], [0.1, 0.6, 0.9], [0.2, 0.85, 0.4], [0.95, 0.8, 0.1], [0.8, 0.1, 0.05]];
+    let stops: [[f32; 3]; 5] =
+        [[0.19, 0.07, 0.23], [0.1, 0.6, 0.9], [0.2, 0.85, 0.4], [0.95, 0.8, 0.1], [0.8, 0.1, 0.05]];
     let x = t * 4.0;
     let i = (x.floor() as usize).min(3);
     let a = x - i as f32;

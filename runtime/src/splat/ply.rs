@@ -177,7 +177,8 @@ fn parse_header(bytes: &[u8]) -> Result<Header> {
                 serr!("PLY header: no end_header line (truncated file?)")
             }
         })?;
-    let text = std::str::from_utf8(&bytes[..end]).map_err(|e| serr!("PLY header is not text: byte {}", e.valid_up_to()))?;
+    let text =
+        std::str::from_utf8(&bytes[..end]).map_err(|e| serr!("PLY header is not text: byte {}", e.valid_up_to()))?;
     let mut format_seen = false;
     let mut elements: Vec<Element> = Vec::new();
     for (lineno, raw) in text.lines().enumerate().skip(1) {
@@ -191,7 +192,9 @@ fn parse_header(bytes: &[u8]) -> Result<Header> {
                 match words.first().copied() {
                     Some("binary_little_endian") => {}
                     Some(f @ ("ascii" | "binary_big_endian")) => {
-                        return Err(serr!("PLY format {f} is not supported: only binary_little_endian (as 3DGS writes it)"))
+                        return Err(serr!(
+                            "PLY format {f} is not supported: only binary_little_endian (as 3DGS writes it)"
+                        ))
                     }
                     _ => return Err(serr!("PLY header line {at}: bad format line {line:?}")),
                 }
@@ -229,7 +232,8 @@ fn parse_header(bytes: &[u8]) -> Result<Header> {
                 let (Some(ty), Some(name), None) = (words.first(), words.get(1), words.get(2)) else {
                     return Err(serr!("PLY header line {at}: bad property line {line:?}"));
                 };
-                let ty = Ty::parse(ty).ok_or_else(|| serr!("PLY header line {at}: unknown type {ty:?} of property `{name}`"))?;
+                let ty = Ty::parse(ty)
+                    .ok_or_else(|| serr!("PLY header line {at}: unknown type {ty:?} of property `{name}`"))?;
                 if el.props.iter().any(|p| p.name == *name) {
                     return Err(serr!("PLY header line {at}: property `{name}` appears twice in element {}", el.name));
                 }

@@ -57,7 +57,8 @@ impl Scene {
             let q = [q[0] / qn, q[1] / qn, q[2] / qn, q[3] / qn];
             let r = quat_rotation_f32(q);
             let s2 = [sc[0] * sc[0], sc[1] * sc[1], sc[2] * sc[2]];
-            let c = |a: usize, b: usize| r[a][0] * s2[0] * r[b][0] + r[a][1] * s2[1] * r[b][1] + r[a][2] * s2[2] * r[b][2];
+            let c =
+                |a: usize, b: usize| r[a][0] * s2[0] * r[b][0] + r[a][1] * s2[1] * r[b][1] + r[a][2] * s2[2] * r[b][2];
             s.cov3d.push([c(0, 0), c(0, 1), c(0, 2), c(1, 1), c(1, 2), c(2, 2)]);
             let k = if sc[0] <= sc[1] && sc[0] <= sc[2] {
                 0

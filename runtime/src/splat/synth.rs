@@ -19,8 +19,18 @@ use super::{serr, Result};
 #[serde(tag = "kind", rename_all = "lowercase")]
 pub enum Surface {
     /// A rectangle `center + a·u + b·v`, |a| ≤ half[0], |b| ≤ half[1]; u ⟂ v unit vectors.
-    Rect { center: V3, u: V3, v: V3, half: [f64; 2], texture: usize },
-    Sphere { center: V3, radius: f64, texture: usize },
+    Rect {
+        center: V3,
+        u: V3,
+        v: V3,
+        half: [f64; 2],
+        texture: usize,
+    },
+    Sphere {
+        center: V3,
+        radius: f64,
+        texture: usize,
+    },
 }
 
 impl Surface {
@@ -258,7 +268,13 @@ pub struct SynthScene {
 pub fn room_geometry(with_sphere: bool) -> Geometry {
     let mut g = Geometry::default();
     let (hx, hy, hz) = (4.0, 4.0, 1.5);
-    g.surfaces.push(Surface::Rect { center: [0.0, 0.0, 0.0], u: [1.0, 0.0, 0.0], v: [0.0, 1.0, 0.0], half: [hx, hy], texture: 1 });
+    g.surfaces.push(Surface::Rect {
+        center: [0.0, 0.0, 0.0],
+        u: [1.0, 0.0, 0.0],
+        v: [0.0, 1.0, 0.0],
+        half: [hx, hy],
+        texture: 1,
+    });
     for (c, u) in [
         ([hx, 0.0, hz], [0.0, 1.0, 0.0]),
         ([-hx, 0.0, hz], [0.0, -1.0, 0.0]),
@@ -364,7 +380,11 @@ pub fn gaussians_on(geometry: &Geometry, textures: &[Texture], cfg: &SynthConfig
                         let x = -half[0] + (a as f64 + 0.5 + ja) * du;
                         let y = -half[1] + (b as f64 + 0.5 + jb) * dv;
                         let p = math::add(*center, math::add(math::scale(*u, x), math::scale(*v, y)));
-                        let tc = color_of(*texture, (x + half[0]) / cfg.texture_size, 1.0 - (y + half[1]) / cfg.texture_size);
+                        let tc = color_of(
+                            *texture,
+                            (x + half[0]) / cfg.texture_size,
+                            1.0 - (y + half[1]) / cfg.texture_size,
+                        );
                         push(&mut g, &mut rng, p, *u, *v, n, tc);
                     }
                 }
@@ -419,12 +439,7 @@ pub fn random_gaussians(n: usize, degree: u32, spread: f64, seed: u64) -> Gaussi
             (base + rng.range(-1.0, 1.0)) as f32,
             (base + rng.range(-2.5, 0.5)) as f32,
         ]);
-        g.rotations.push([
-            rng.normal() as f32,
-            rng.normal() as f32,
-            rng.normal() as f32,
-            rng.normal() as f32,
-        ]);
+        g.rotations.push([rng.normal() as f32, rng.normal() as f32, rng.normal() as f32, rng.normal() as f32]);
         for c in 0..k * 3 {
             let s = if c < 3 { 1.2 } else { 0.3 };
             g.sh.push((rng.normal() * s) as f32);

@@ -292,7 +292,8 @@ impl View {
 const SH_C0: f32 = 0.282_094_8;
 const SH_C1: f32 = 0.488_602_52;
 const SH_C2: [f32; 5] = [1.092_548_4, -1.092_548_4, 0.315_391_57, -1.092_548_4, 0.546_274_2];
-const SH_C3: [f32; 7] = [-0.590_043_6, 2.890_611_4, -0.457_045_8, 0.373_176_33, -0.457_045_8, 1.445_305_7, -0.590_043_6];
+const SH_C3: [f32; 7] =
+    [-0.590_043_6, 2.890_611_4, -0.457_045_8, 0.373_176_33, -0.457_045_8, 1.445_305_7, -0.590_043_6];
 
 /// View-dependent colour from SH (INRIA `computeColorFromSH`), `sh[k*3 + c]`.
 pub fn eval_sh(degree: u32, sh: &[f32], dir: [f32; 3]) -> [f32; 3] {
@@ -422,10 +423,7 @@ pub fn project(scene: &Scene, i: usize, view: &View, opts: &RenderOptions) -> Op
     let k2 = 2.0 * (255.0 * opacity).max(1.0).ln();
     let ex = (k2 * a).sqrt() * 1.001 + 0.01;
     let ey = (k2 * c).sqrt() * 1.001 + 0.01;
-    Some((
-        Splat { mx, my, ca, cb, cc, opacity, z: pv[2], color, normal: n, dist: nd.abs(), ex, ey },
-        rect,
-    ))
+    Some((Splat { mx, my, ca, cb, cc, opacity, z: pv[2], color, normal: n, dist: nd.abs(), ex, ey }, rect))
 }
 
 /// One thread's scratch, reused across frames.
@@ -873,7 +871,8 @@ unsafe fn blend_block_avx2(
             p = _mm256_add_ps(_mm256_mul_ps(p, r), set(coef));
         }
         let yv = _mm256_add_ps(_mm256_add_ps(_mm256_mul_ps(p, _mm256_mul_ps(r, r)), r), one);
-        let bits = _mm256_slli_epi32::<23>(_mm256_add_epi32(_mm256_sub_epi32(_mm256_castps_si256(shifted), round_bits), bias));
+        let bits =
+            _mm256_slli_epi32::<23>(_mm256_add_epi32(_mm256_sub_epi32(_mm256_castps_si256(shifted), round_bits), bias));
         let e = _mm256_mul_ps(yv, _mm256_castsi256_ps(bits));
         let a = _mm256_min_ps(_mm256_mul_ps(set(s.opacity), e), set(0.99));
         let ok = _mm256_and_ps(
