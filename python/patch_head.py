@@ -97,7 +97,7 @@ class HeadCoarseMatching(CoarseMatching):
 
     def forward(self, feat_c0, feat_c1, data, mask_c0=None, mask_c1=None):
         if mask_c0 is not None or mask_c1 is not None:
-            raise NotImplementedError("masks are not supported with the patch head")
+            raise ValueError("padding masks are not supported with the patch head (match unpadded images)")
         head = self.head
         q0 = head(rearrange(feat_c0, "n (h w) c -> n c h w", h=data["hw0_c"][0], w=data["hw0_c"][1]))
         q1 = head(rearrange(feat_c1, "n (h w) c -> n c h w", h=data["hw1_c"][0], w=data["hw1_c"][1]))
