@@ -44,11 +44,8 @@ pub fn linear(
         }
     }
     match be.resolve() {
-        Backend::Scalar => {
-            scalar(x, m, k, w, n, bias, act, y, ldy);
-            Ok(())
-        }
-        _ if k == 0 => {
+        // An empty reduction (k = 0) is the bias alone: the scalar loop covers it.
+        be if be == Backend::Scalar || k == 0 => {
             scalar(x, m, k, w, n, bias, act, y, ldy);
             Ok(())
         }
@@ -80,8 +77,7 @@ pub fn linear_with(
     scratch: &mut [f32],
 ) -> Result<(), Error> {
     match be.resolve() {
-        Backend::Scalar => linear(Backend::Scalar, x, m, k, w, n, bias, act, y, ldy),
-        _ if k == 0 => linear(Backend::Scalar, x, m, k, w, n, bias, act, y, ldy),
+        be if be == Backend::Scalar || k == 0 => linear(Backend::Scalar, x, m, k, w, n, bias, act, y, ldy),
         be => {
             if scratch.len() < scratch_len(m, k) {
                 return Err(internal("linear scratch smaller than scratch_len"));
