@@ -58,6 +58,7 @@ use matchgs_core::kernels::maxpool::maxpool;
 use matchgs_core::kernels::softmax::softmax_inplace;
 use matchgs_core::kernels::upsample::{row_nested, taps, token_channels_last};
 use matchgs_core::kernels::Backend;
+use matchgs_core::Sequential;
 use matchgs_core::tensor::{Slab, SlabMut};
 use matchgs_core::workspace::SIM_ROWS;
 use matchgs_core::{CoarseMatch, MatchMode, NoInspector};
@@ -212,10 +213,10 @@ fn conv3x3_cases(b: &mut Bench) {
         let bytes = 4.0 * ((hi - lo) * iw * cin + rows * ow * cout + wt.len()) as f64;
         let input = Slab::full(&x, cin, ih, iw).expect("input slab");
         // Packed weights and staged rows of the SIMD kernels (sized once, like the model's workspace).
-        let mut scratch = vec![0.0f32; scratch_len(cin, cout, iw, stride)];
+        let mut scratch = vec![0.0f32; scratch_len(cin, cout, iw, stride, 1)];
         b.case("conv3x3", &label, flops, bytes, Bound::Compute, |be| {
             let mut out = SlabMut::rows(&mut y, cout, oh, ow, a, rows).expect("output slab");
-            ok(conv3x3_rows_with(be, &conv, &input, &mut out, act, a, e, &mut scratch));
+            ok(conv3x3_rows_with(be, &Sequential, &conv, &input, &mut out, act, a, e, &mut scratch));
         });
     }
 }
@@ -287,7 +288,8 @@ fn coarse_matching_cases(b: &mut Bench) {
     }
     f1.chunks_exact_mut(c).for_each(unit);
     let s = SimInputs { f0: &f0, f1: &f1, c, l0: L, l1: L, q: None, temperature: 0.1 };
-    let mut tile = vec![0.0f32; SIM_ROWS.min(L) * L];
+    let pack = matchgs_core::kernels::gemm::scratch_len(SIM_ROWS, c);
+    let mut tile = vec![0.0f32; matchgs_core::coarse_matching::task_len(L, L, 1, pack)];
     let mut rows = vec![0.0f32; 3 * L];
     let mut ids = vec![0u32; 2 * L];
     let mut cols = vec![0.0f32; 3 * L];
@@ -299,8 +301,8 @@ fn coarse_matching_cases(b: &mut Bench) {
         let label = format!("{name} {L}x{L}x{c}");
         let mut found = 0usize;
         b.case("coarse_matching", &label, flops, bytes, Bound::Compute, |be| {
-            let sc = Scratch { tile: &mut tile, rows: &mut rows, row_ids: &mut ids, cols: &mut cols };
-            found = find_matches(be, &s, &setup, sc, &mut out, &mut NoInspector).expect("find_matches");
+            let sc = Scratch { tasks: &mut tile, pack, rows: &mut rows, row_ids: &mut ids, cols: &mut cols };
+            found = find_matches(be, &Sequential, &s, &setup, sc, &mut out, &mut NoInspector).expect("find_matches");
         });
         eprintln!("coarse_matching {name}: {found} matches");
     }

@@ -13,8 +13,9 @@ use matchgs_weights::{ModelConfig, WeightsFile};
 
 use crate::error::{internal, Error};
 use crate::kernels::activation::Act;
-use crate::kernels::conv3x3::{conv3x3_rows_with, Conv3x3};
+use crate::kernels::conv3x3::{conv3x3_rows_packed, conv3x3_rows_with, pack, Conv3x3};
 use crate::kernels::Backend;
+use crate::parallel::{Parallel, Sequential};
 use crate::tensor::{Slab, SlabMut};
 use crate::weights::{get, name};
 use crate::workspace::{ImageDims, BAND};
@@ -92,6 +93,7 @@ pub struct BackboneBuffers<'b> {
 /// Runs the backbone on the input plane already in `buf.image`.
 pub fn run(
     be: Backend,
+    par: &dyn Parallel,
     file: &WeightsFile,
     config: &ModelConfig,
     dims: &ImageDims,
@@ -107,26 +109,26 @@ pub fn run(
                 let input = Slab::full(image, 1, dims.h, dims.w)?;
                 let dst: &mut [f32] = if c0 == c1 { &mut *x1 } else { &mut *stem };
                 let mut out = SlabMut::full(dst, c0, dims.h2, dims.w2)?;
-                conv3x3_rows_with(be, &conv, &input, &mut out, Act::Relu, 0, dims.h2, cs)?;
+                conv3x3_rows_with(be, par, &conv, &input, &mut out, Act::Relu, 0, dims.h2, cs)?;
             }
             (1, 0) if c0 != c1 => {
                 let input = Slab::full(stem, c0, dims.h2, dims.w2)?;
                 let mut out = SlabMut::full(x1, c1, dims.h2, dims.w2)?;
-                conv3x3_rows_with(be, &conv, &input, &mut out, Act::Relu, 0, dims.h2, cs)?;
+                conv3x3_rows_with(be, par, &conv, &input, &mut out, Act::Relu, 0, dims.h2, cs)?;
             }
-            (1, _) => conv3x3_in_place_with(be, &conv, x1, c1, dims.h2, dims.w2, line, cs, Act::Relu)?,
+            (1, _) => conv3x3_in_place_with(be, par, &conv, x1, c1, dims.h2, dims.w2, line, cs, Act::Relu)?,
             (2, 0) => {
                 let input = Slab::full(x1, c1, dims.h2, dims.w2)?;
                 let mut out = SlabMut::full(x2, c2, dims.h4, dims.w4)?;
-                conv3x3_rows_with(be, &conv, &input, &mut out, Act::Relu, 0, dims.h4, cs)?;
+                conv3x3_rows_with(be, par, &conv, &input, &mut out, Act::Relu, 0, dims.h4, cs)?;
             }
-            (2, _) => conv3x3_in_place_with(be, &conv, x2, c2, dims.h4, dims.w4, line, cs, Act::Relu)?,
+            (2, _) => conv3x3_in_place_with(be, par, &conv, x2, c2, dims.h4, dims.w4, line, cs, Act::Relu)?,
             (3, 0) => {
                 let input = Slab::full(x2, c2, dims.h4, dims.w4)?;
                 let mut out = SlabMut::full(c3, d, dims.hc, dims.wc)?;
-                conv3x3_rows_with(be, &conv, &input, &mut out, Act::Relu, 0, dims.hc, cs)?;
+                conv3x3_rows_with(be, par, &conv, &input, &mut out, Act::Relu, 0, dims.hc, cs)?;
             }
-            (3, _) => conv3x3_in_place_with(be, &conv, c3, d, dims.hc, dims.wc, line, cs, Act::Relu)?,
+            (3, _) => conv3x3_in_place_with(be, par, &conv, c3, d, dims.hc, dims.wc, line, cs, Act::Relu)?,
             _ => return Err(internal("backbone stage")),
         }
     }
@@ -211,14 +213,15 @@ pub fn conv3x3_in_place(
     act: Act,
 ) -> Result<(), Error> {
     let _ = be;
-    conv3x3_in_place_with(Backend::Scalar, conv, x, c, h, w, line, &mut [], act)
+    conv3x3_in_place_with(Backend::Scalar, &Sequential, conv, x, c, h, w, line, &mut [], act)
 }
 
-/// [`conv3x3_in_place`] with backend `be` and its convolution scratch (see
-/// [`conv3x3_rows_with`]).
+/// [`conv3x3_in_place`] with backend `be`, each band's rows split into tasks run by `par`, and
+/// the convolution scratch (see [`conv3x3_rows_with`]; the weights are packed once).
 #[allow(clippy::too_many_arguments)]
 pub fn conv3x3_in_place_with(
     be: Backend,
+    par: &dyn Parallel,
     conv: &Conv3x3,
     x: &mut [f32],
     c: usize,
@@ -231,6 +234,7 @@ pub fn conv3x3_in_place_with(
     if conv.stride != 1 || conv.cin != c || conv.cout != c {
         return Err(internal("in-place conv needs stride 1 and equal widths"));
     }
+    let (packed, scratch) = pack(be, conv, scratch)?;
     let mut lb = LineBuffer::new(line, c, BAND + 2, h, w)?;
     let mut r0 = 0;
     while r0 < h {
@@ -249,7 +253,7 @@ pub fn conv3x3_in_place_with(
             }
         }
         let mut out = SlabMut::full(x, c, h, w)?;
-        conv3x3_rows_with(be, conv, &lb.slab(), &mut out, act, r0, r1, &mut *scratch)?;
+        conv3x3_rows_packed(be, par, conv, packed, &lb.slab(), &mut out, act, r0, r1, &mut *scratch)?;
         r0 = r1;
     }
     Ok(())

@@ -24,6 +24,7 @@ use crate::kernels::activation::Act;
 use crate::kernels::gemm::{linear, linear_with, scratch_len};
 use crate::kernels::softmax::{add_exp_cols, dual_softmax_row, max_into, sum_exp};
 use crate::kernels::Backend;
+use crate::parallel::{run_chunks, run_chunks2, task_count, Parallel, MAX_TASKS};
 use crate::workspace::SIM_ROWS;
 use crate::{CoarseMatch, Inspector, MatchMode};
 
@@ -53,18 +54,26 @@ pub struct MatchSetup {
 
 /// Scratch (see `workspace::CoarseScratch`).
 pub struct Scratch<'b> {
-    /// `SIM_ROWS x L1`, twice that with a head (second half: the q similarities), optionally
-    /// followed by packing scratch for the SIMD products
-    /// ([`gemm::scratch_len`](crate::kernels::gemm::scratch_len)`(SIM_ROWS, max(C, Q))`, which
-    /// [`workspace_len`](crate::workspace_len) includes); without it the SIMD backends use their
+    /// Task scratch: up to [`MAX_TASKS`] chunks of [`task_len`]`(L0, L1, heads, pack)` (the
+    /// number of chunks that fit is the most tasks used).
+    pub tasks: &'b mut [f32],
+    /// Packing scratch per task for the SIMD products, at least
+    /// [`gemm::scratch_len`](crate::kernels::gemm::scratch_len)`(SIM_ROWS, max(C, Q))` (which
+    /// [`workspace_len`](crate::workspace_len) includes), or 0: the SIMD backends then use their
     /// unpacked product.
-    pub tile: &'b mut [f32],
-    /// `3 x L0`: row max of S, 1/sum, best confidence.
+    pub pack: usize,
+    /// `[L0][3]`: row max of S, 1/sum, best confidence.
     pub rows: &'b mut [f32],
-    /// `2 x L0`: first argmax of the confidence, tie flag.
+    /// `[L0][2]`: first argmax of the confidence, tie flag.
     pub row_ids: &'b mut [u32],
     /// `3 x L1`: column max of S, sum, best confidence.
     pub cols: &'b mut [f32],
+}
+
+/// f32 scratch of one task: a block of similarity rows (`heads` = 2 with the patch head), the
+/// packing scratch and one partial column statistic.
+pub fn task_len(l0: usize, l1: usize, heads: usize, pack: usize) -> usize {
+    SIM_ROWS.min(l0.max(1)) * heads * l1 + pack + l1
 }
 
 /// `y = a b^T` with the packed SIMD product when `pack` is large enough, else the unpacked one
@@ -96,15 +105,33 @@ fn sim_block(
     i1: usize,
     tile: &mut [f32],
 ) -> Result<(), Error> {
-    let nb = i1 - i0;
-    let (main, extra) = tile.split_at_mut(nb * s.l1);
+    sim_block_cols(be, s, pack, i0, i1, 0, s.l1, tile)
+}
+
+/// Columns `[j0, j1)` of rows `[i0, i1)` of S into `tile` (`(i1 - i0) x (j1 - j0)`): the same
+/// values as [`sim_block`] (every entry is one product in a fixed order).
+#[allow(clippy::too_many_arguments)]
+fn sim_block_cols(
+    be: Backend,
+    s: &SimInputs,
+    pack: &mut [f32],
+    i0: usize,
+    i1: usize,
+    j0: usize,
+    j1: usize,
+    tile: &mut [f32],
+) -> Result<(), Error> {
+    let (nb, nc) = (i1 - i0, j1 - j0);
+    let (main, extra) = tile.split_at_mut((nb * nc).min(tile.len()));
     let f0 = s.f0.get(i0 * s.c..i1 * s.c).ok_or(internal("sim rows"))?;
-    product(be, f0, nb, s.c, s.f1, s.l1, main, pack)?;
+    let f1 = s.f1.get(j0 * s.c..j1 * s.c).ok_or(internal("sim columns"))?;
+    product(be, f0, nb, s.c, f1, nc, main, pack)?;
     match s.q {
         Some((q0, q1, qd, lam2)) => {
-            let qt = extra.get_mut(..nb * s.l1).ok_or(internal("sim q tile"))?;
+            let qt = extra.get_mut(..nb * nc).ok_or(internal("sim q tile"))?;
             let q0 = q0.get(i0 * qd..i1 * qd).ok_or(internal("sim q rows"))?;
-            product(be, q0, nb, qd, q1, s.l1, qt, pack)?;
+            let q1 = q1.get(j0 * qd..j1 * qd).ok_or(internal("sim q columns"))?;
+            product(be, q0, nb, qd, q1, nc, qt, pack)?;
             for (v, &qv) in main.iter_mut().zip(qt.iter()) {
                 *v = (*v + lam2 * qv) / s.temperature;
             }
@@ -125,8 +152,14 @@ fn is_border(cell: usize, grid: (usize, usize), b: usize) -> bool {
 
 /// Finds the coarse matches. Writes them (ascending `i`) to `out` and returns how many there are;
 /// `out` must hold `L0` entries (at most one match per row).
+///
+/// Row passes split blocks of rows into tasks (each task keeps partial column maxima, merged in
+/// task order: a maximum does not depend on the order); the column-sum pass splits columns, each
+/// task summing its columns over all rows in order. So the result is the same for any task count.
+#[allow(clippy::too_many_arguments)]
 pub fn find_matches(
     be: Backend,
+    par: &dyn Parallel,
     s: &SimInputs,
     setup: &MatchSetup,
     sc: Scratch,
@@ -137,130 +170,150 @@ pub fn find_matches(
     if s.f0.len() < l0 * s.c || s.f1.len() < l1 * s.c || out.len() < l0 {
         return Err(internal("coarse matching sizes"));
     }
-    let want_conf = inspector.wants_conf_matrix();
-    let (rmax, rest) = sc.rows.split_at_mut(l0);
-    let (rinv, rbest) = rest.split_at_mut(l0);
-    let (rarg, rtie) = sc.row_ids.split_at_mut(l0);
-    let (cmax, rest) = sc.cols.split_at_mut(l1);
+    let rows = sc.rows.get_mut(..3 * l0).ok_or(internal("coarse row statistics"))?;
+    let ids = sc.row_ids.get_mut(..2 * l0).ok_or(internal("coarse row ids"))?;
+    let (cmax, rest) = sc.cols.get_mut(..3 * l1).ok_or(internal("coarse column statistics"))?.split_at_mut(l1);
     let (csum, cbest) = rest.split_at_mut(l1);
-    let tile_len = SIM_ROWS.min(l0.max(1)) * (1 + s.q.is_some() as usize) * l1;
-    let (tile, pack) = sc.tile.split_at_mut(tile_len.min(sc.tile.len()));
+    let heads = 1 + s.q.is_some() as usize;
+    let tile_len = SIM_ROWS.min(l0.max(1)) * heads * l1;
+    let slot = task_len(l0, l1, heads, sc.pack);
+    let fit = (sc.tasks.len() / slot).min(MAX_TASKS);
+    if fit == 0 {
+        return Err(internal("coarse task scratch"));
+    }
+    let nrow = task_count(par, l0.div_ceil(SIM_ROWS)).min(fit);
+    let mode = setup.mode;
 
-    // Row maximum, first argmax and tie flag of one row of confidences.
-    fn row_best(row: &[f32]) -> (f32, u32, u32) {
-        let mut best = f32::NEG_INFINITY;
-        let mut arg = 0u32;
-        for (j, &v) in row.iter().enumerate() {
-            if v > best {
-                best = v;
-                arg = j as u32;
+    // Row pass: `mode` Opt (S) or Full pass A / C (dual softmax), per-row statistics and partial
+    // column maxima (of S in pass A, of the confidence otherwise), merged into `into`.
+    #[derive(Clone, Copy, PartialEq)]
+    enum RowPass {
+        Opt,
+        Stats,
+        Conf,
+    }
+    let row_pass = |pass: RowPass,
+                    rows: &mut [f32],
+                    ids: &mut [u32],
+                    cols: (&[f32], &[f32]),
+                    into: &mut [f32],
+                    tasks: &mut [f32]|
+     -> Result<(), Error> {
+        let (cm, cs) = cols;
+        run_chunks2(par, nrow, rows, 3, ids, 2, l0, tasks, slot, &|first, rws, ids, slot| {
+            let (tile, rest) = slot.split_at_mut(tile_len);
+            let (pack, partial) = rest.split_at_mut(sc.pack);
+            partial.iter_mut().for_each(|v| *v = f32::NEG_INFINITY);
+            let end = first + ids.len() / 2;
+            let mut i0 = first;
+            while i0 < end {
+                let i1 = (i0 + SIM_ROWS).min(end);
+                sim_block(be, s, pack, i0, i1, tile)?;
+                for (i, row) in (i0..i1).zip(tile.chunks_exact_mut(l1)) {
+                    let k = i - first;
+                    let st = rws.get_mut(3 * k..3 * k + 3).ok_or(internal("coarse row slot"))?;
+                    let id = ids.get_mut(2 * k..2 * k + 2).ok_or(internal("coarse id slot"))?;
+                    if pass == RowPass::Stats {
+                        let m = crate::kernels::softmax::max(row);
+                        st[0] = m;
+                        st[1] = 1.0 / sum_exp(be, row, m);
+                    } else {
+                        if pass == RowPass::Conf {
+                            dual_softmax_row(be, row, st[0], st[1], cm, cs)?;
+                        }
+                        let (best, arg, tie) = row_best(row);
+                        st[2] = best;
+                        id[0] = arg;
+                        id[1] = tie;
+                    }
+                    max_into(be, partial, row)?;
+                }
+                i0 = i1;
             }
+            Ok(())
+        })?;
+        into.iter_mut().for_each(|v| *v = f32::NEG_INFINITY);
+        for t in 0..nrow {
+            let partial = tasks.get(t * slot + tile_len + sc.pack..(t + 1) * slot).ok_or(internal("partial"))?;
+            max_into(be, into, partial)?;
         }
-        let ties = row.iter().filter(|&&v| v == best).count();
-        (best, arg, (ties > 1) as u32)
+        Ok(())
+    };
+
+    match mode {
+        MatchMode::Opt => row_pass(RowPass::Opt, rows, ids, (&[], &[]), cbest, sc.tasks)?,
+        MatchMode::Full => {
+            // Pass A: row max and 1/sum, column max.
+            row_pass(RowPass::Stats, rows, ids, (&[], &[]), cmax, sc.tasks)?;
+            // Pass B: column sums, columns split into tasks, rows in order.
+            let ncol = task_count(par, l1.div_ceil(SIM_ROWS)).min(fit);
+            let cm: &[f32] = cmax;
+            csum.iter_mut().for_each(|v| *v = 0.0);
+            run_chunks(par, ncol, csum, l1, 1, sc.tasks, slot, &|j0, sums, slot| {
+                let (tile, rest) = slot.split_at_mut(tile_len);
+                let pack = rest.get_mut(..sc.pack).ok_or(internal("pack"))?;
+                let j1 = j0 + sums.len();
+                let shift = cm.get(j0..j1).ok_or(internal("column max"))?;
+                let mut i0 = 0;
+                while i0 < l0 {
+                    let i1 = (i0 + SIM_ROWS).min(l0);
+                    sim_block_cols(be, s, pack, i0, i1, j0, j1, tile)?;
+                    for row in tile.chunks_exact(j1 - j0).take(i1 - i0) {
+                        add_exp_cols(be, sums, row, shift)?;
+                    }
+                    i0 = i1;
+                }
+                Ok(())
+            })?;
+            // Pass C: confidences, their row best and column maxima.
+            row_pass(RowPass::Conf, rows, ids, (cmax, csum), cbest, sc.tasks)?;
+        }
     }
 
-    match setup.mode {
-        MatchMode::Opt => {
-            cbest.iter_mut().for_each(|v| *v = f32::NEG_INFINITY);
-            let mut i0 = 0;
-            while i0 < l0 {
-                let i1 = (i0 + SIM_ROWS).min(l0);
-                sim_block(be, s, pack, i0, i1, tile)?;
-                for (r, row) in tile.chunks_exact(l1).take(i1 - i0).enumerate() {
-                    let (b, a, t) = row_best(row);
-                    let i = i0 + r;
-                    if let (Some(x), Some(y), Some(z)) = (rbest.get_mut(i), rarg.get_mut(i), rtie.get_mut(i)) {
-                        *x = b;
-                        *y = a;
-                        *z = t;
-                    }
-                    max_into(be, cbest, row)?;
-                }
-                if want_conf {
-                    inspector.conf_rows(i0, tile.get(..(i1 - i0) * l1).unwrap_or(&[]), l1);
-                }
-                i0 = i1;
-            }
-        }
-        MatchMode::Full => {
-            // Pass A.
-            cmax.iter_mut().for_each(|v| *v = f32::NEG_INFINITY);
-            let mut i0 = 0;
-            while i0 < l0 {
-                let i1 = (i0 + SIM_ROWS).min(l0);
-                sim_block(be, s, pack, i0, i1, tile)?;
-                for (r, row) in tile.chunks_exact(l1).take(i1 - i0).enumerate() {
-                    let m = crate::kernels::softmax::max(row);
-                    let sum = sum_exp(be, row, m);
-                    if let (Some(a), Some(b)) = (rmax.get_mut(i0 + r), rinv.get_mut(i0 + r)) {
-                        *a = m;
-                        *b = 1.0 / sum;
-                    }
-                    max_into(be, cmax, row)?;
-                }
-                i0 = i1;
-            }
-            // Pass B.
-            csum.iter_mut().for_each(|v| *v = 0.0);
-            let mut i0 = 0;
-            while i0 < l0 {
-                let i1 = (i0 + SIM_ROWS).min(l0);
-                sim_block(be, s, pack, i0, i1, tile)?;
-                for row in tile.chunks_exact(l1).take(i1 - i0) {
-                    add_exp_cols(be, csum, row, cmax)?;
-                }
-                i0 = i1;
-            }
-            // Pass C.
-            cbest.iter_mut().for_each(|v| *v = f32::NEG_INFINITY);
-            let mut i0 = 0;
-            while i0 < l0 {
-                let i1 = (i0 + SIM_ROWS).min(l0);
-                sim_block(be, s, pack, i0, i1, tile)?;
+    // The debug path: the confidence rows, in order, to the inspector.
+    if inspector.wants_conf_matrix() {
+        let (tile, rest) = sc.tasks.split_at_mut(tile_len);
+        let pack = rest.get_mut(..sc.pack).ok_or(internal("pack"))?;
+        let mut i0 = 0;
+        while i0 < l0 {
+            let i1 = (i0 + SIM_ROWS).min(l0);
+            sim_block(be, s, pack, i0, i1, tile)?;
+            if mode == MatchMode::Full {
                 for (r, row) in tile.chunks_exact_mut(l1).take(i1 - i0).enumerate() {
-                    let i = i0 + r;
-                    let (m, inv) = (rmax.get(i).copied().unwrap_or(0.0), rinv.get(i).copied().unwrap_or(0.0));
-                    dual_softmax_row(be, row, m, inv, cmax, csum)?;
-                    let (b, a, t) = row_best(row);
-                    if let (Some(x), Some(y), Some(z)) = (rbest.get_mut(i), rarg.get_mut(i), rtie.get_mut(i)) {
-                        *x = b;
-                        *y = a;
-                        *z = t;
-                    }
-                    max_into(be, cbest, row)?;
+                    let st = rows.get(3 * (i0 + r)..3 * (i0 + r) + 2).ok_or(internal("row stats"))?;
+                    dual_softmax_row(be, row, st[0], st[1], cmax, csum)?;
                 }
-                if want_conf {
-                    inspector.conf_rows(i0, tile.get(..(i1 - i0) * l1).unwrap_or(&[]), l1);
-                }
-                i0 = i1;
             }
+            inspector.conf_rows(i0, tile.get(..(i1 - i0) * l1).unwrap_or(&[]), l1);
+            i0 = i1;
         }
     }
 
     // Decide, in ascending row order.
+    let (tile, rest) = sc.tasks.split_at_mut(tile_len);
+    let pack = rest.get_mut(..sc.pack).ok_or(internal("pack"))?;
     let mut n = 0usize;
     for i in 0..l0 {
         if is_border(i, setup.grid0, setup.border) {
             continue;
         }
-        let best = rbest.get(i).copied().unwrap_or(f32::NEG_INFINITY);
+        let st = rows.get(3 * i..3 * i + 3).ok_or(internal("row stats"))?;
+        let id = ids.get(2 * i..2 * i + 2).ok_or(internal("row ids"))?;
+        let best = st[2];
         // Strictly above (a NaN confidence is never above).
-        let above = best > setup.threshold;
-        if !above {
+        if !(best > setup.threshold) {
             continue;
         }
-        let found = if rtie.get(i).copied().unwrap_or(0) == 0 {
-            let j = rarg.get(i).copied().unwrap_or(0) as usize;
+        let found = if id[1] == 0 {
+            let j = id[0] as usize;
             let ok = !is_border(j, setup.grid1, setup.border) && cbest.get(j).is_some_and(|&c| c == best);
             ok.then_some(j)
         } else {
             // Recompute this row alone and take the first column meeting every condition.
             sim_block(be, s, pack, i, i + 1, tile)?;
             let row = tile.get_mut(..l1).ok_or(internal("tie row"))?;
-            if setup.mode == MatchMode::Full {
-                let (m, inv) = (rmax.get(i).copied().unwrap_or(0.0), rinv.get(i).copied().unwrap_or(0.0));
-                dual_softmax_row(be, row, m, inv, cmax, csum)?;
+            if mode == MatchMode::Full {
+                dual_softmax_row(be, row, st[0], st[1], cmax, csum)?;
             }
             row.iter()
                 .zip(cbest.iter())
@@ -274,4 +327,18 @@ pub fn find_matches(
         }
     }
     Ok(n)
+}
+
+/// Row maximum, first argmax and tie flag of one row of confidences.
+fn row_best(row: &[f32]) -> (f32, u32, u32) {
+    let mut best = f32::NEG_INFINITY;
+    let mut arg = 0u32;
+    for (j, &v) in row.iter().enumerate() {
+        if v > best {
+            best = v;
+            arg = j as u32;
+        }
+    }
+    let ties = row.iter().filter(|&&v| v == best).count();
+    (best, arg, (ties > 1) as u32)
 }

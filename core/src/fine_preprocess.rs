@@ -26,6 +26,7 @@ use crate::kernels::conv3x3::{conv3x3_rows_with, Conv3x3};
 use crate::kernels::gemm::linear_with;
 use crate::kernels::upsample::{row_nested, taps, Taps};
 use crate::kernels::Backend;
+use crate::parallel::Parallel;
 use crate::tensor::{Slab, SlabMut};
 use crate::weights::{get, name};
 use crate::workspace::{ImageDims, BAND};
@@ -99,6 +100,7 @@ pub struct FpnScratch<'b> {
 #[allow(clippy::too_many_arguments)]
 pub fn run(
     be: Backend,
+    par: &dyn Parallel,
     fw: &FpnWeights,
     config: &ModelConfig,
     dims: &ImageDims,
@@ -115,9 +117,9 @@ pub fn run(
     linear_with(be, fw.layer3_outconv, d, d, tokens, l, None, Act::None, lat, l, &mut *s.pack)?;
     let coarse = Slab::full(lat, d, dims.hc, dims.wc)?;
     let lines = (&mut *s.line_in, &mut *s.line_mid, &mut *s.conv);
-    level(be, &fw.level2, &coarse, x2, c2, dims.h4, dims.w4, d, lines)?;
+    level(be, par, &fw.level2, &coarse, x2, c2, dims.h4, dims.w4, d, lines)?;
     let coarse = Slab::full(x2, c2, dims.h4, dims.w4)?;
-    level(be, &fw.level1, &coarse, x1, c1, dims.h2, dims.w2, c2, (s.line_in, s.line_mid, s.conv))
+    level(be, par, &fw.level1, &coarse, x1, c1, dims.h2, dims.w2, c2, (s.line_in, s.line_mid, s.conv))
 }
 
 /// One streamed level: `skip` (`cskip x h x w`) becomes
@@ -125,6 +127,7 @@ pub fn run(
 #[allow(clippy::too_many_arguments)]
 fn level(
     be: Backend,
+    par: &dyn Parallel,
     lv: &Level,
     coarse: &Slab,
     skip: &mut [f32],
@@ -168,12 +171,12 @@ fn level(
         let fresh = lmid.advance(mlo, mhi)?;
         if fresh < mhi {
             let mut dst = lmid.slab_mut();
-            conv3x3_rows_with(be, &lv.conv_a, &lin.slab(), &mut dst, Act::None, fresh, mhi, &mut *scratch)?;
+            conv3x3_rows_with(be, par, &lv.conv_a, &lin.slab(), &mut dst, Act::None, fresh, mhi, &mut *scratch)?;
             batchnorm_rows(be, &lv.bn, Act::LeakyRelu(LEAKY_SLOPE), &mut dst, fresh, mhi)?;
         }
         // Second conv into the level output, in place over rows [r0, r1).
         let mut out = SlabMut::full(skip, cskip, h, w)?;
-        conv3x3_rows_with(be, &lv.conv_b, &lmid.slab(), &mut out, Act::None, r0, r1, &mut *scratch)?;
+        conv3x3_rows_with(be, par, &lv.conv_b, &lmid.slab(), &mut out, Act::None, r0, r1, &mut *scratch)?;
         r0 = r1;
     }
     Ok(())

@@ -28,6 +28,7 @@ pub mod fine_preprocess;
 pub mod head;
 pub mod kernels;
 pub mod model;
+pub mod parallel;
 pub mod rope;
 pub mod tensor;
 pub mod transformer;
@@ -39,4 +40,5 @@ pub use kernels::Backend;
 pub use model::{
     CoarseMatch, GrayImage, Inspector, Match, MatchMode, MatchOptions, MatchStats, Model, NoInspector, Phase,
 };
-pub use workspace::{workspace_len, workspace_len_pair, Plan};
+pub use parallel::{Parallel, Sequential};
+pub use workspace::{workspace_len, workspace_len_pair, workspace_len_tasks, Plan};

@@ -8,6 +8,7 @@ use crate::fine_matching::{self, FineInputs, FineScratch};
 use crate::fine_preprocess::{self, FpnScratch};
 use crate::head::{self, HeadScratch};
 use crate::kernels::Backend;
+use crate::parallel::{Parallel, Sequential};
 use crate::transformer::{self, Grid};
 use crate::workspace::{Arena, Plan};
 use crate::{backbone, rope};
@@ -234,6 +235,24 @@ impl<'a> Model<'a> {
         out: &mut [Match],
         inspector: &mut dyn Inspector,
     ) -> Result<MatchStats, Error> {
+        self.match_pair_with(img0, img1, opts, workspace, out, inspector, &Sequential)
+    }
+
+    /// [`Model::match_pair_inspect`] with the work cut into tasks that `par` runs (for example on
+    /// threads; see [`Parallel`]). `workspace` must have at least
+    /// [`workspace_len_tasks`](crate::workspace_len_tasks)`(.., par.tasks())` bytes. The results
+    /// are bit-identical whatever the executor and its task count.
+    #[allow(clippy::too_many_arguments)]
+    pub fn match_pair_with(
+        &self,
+        img0: &GrayImage,
+        img1: &GrayImage,
+        opts: &MatchOptions,
+        workspace: &mut [u8],
+        out: &mut [Match],
+        inspector: &mut dyn Inspector,
+        par: &dyn Parallel,
+    ) -> Result<MatchStats, Error> {
         let be = self.backend;
         let cfg = &self.config;
         for (k, im) in [img0, img1].iter().enumerate() {
@@ -247,7 +266,7 @@ impl<'a> Model<'a> {
                 return Err(Error::BadImageBuffer { image: k as u8, needed, found: im.pixels.len() });
             }
         }
-        let plan = Plan::new(cfg, [(img0.height, img0.width), (img1.height, img1.width)])?;
+        let plan = Plan::new(cfg, [(img0.height, img0.width), (img1.height, img1.width)], par.tasks())?;
         let needed = plan.total_bytes()?;
         if workspace.len() < needed {
             return Err(Error::WorkspaceTooSmall { needed, found: workspace.len() });
@@ -288,6 +307,7 @@ impl<'a> Model<'a> {
             }
             backbone::run(
                 be,
+                par,
                 &self.file,
                 cfg,
                 dk,
@@ -311,12 +331,10 @@ impl<'a> Model<'a> {
                 o: a.f32s(t.o)?,
                 scores: a.f32s(t.scores)?,
                 freqs: a.f32s(t.freqs)?,
-                cat: a.f32s(t.cat)?,
-                hidden: a.f32s(t.hidden)?,
-                out: a.f32s(t.out)?,
+                tiles: a.f32s(t.tiles)?,
                 pack: a.f32s(t.pack)?,
             };
-            transformer::run(be, &self.file, cfg, feat0, g0, feat1, g1, &mut s)?;
+            transformer::run(be, par, &self.file, cfg, feat0, g0, feat1, g1, &mut s)?;
         }
         inspector.coarse_features(0, feat0, dims[0].l, d);
         inspector.coarse_features(1, feat1, dims[1].l, d);
@@ -357,7 +375,8 @@ impl<'a> Model<'a> {
             let mut b = Arena::new(&mut *after_q);
             let c = &plan.coarse;
             let sc = coarse_matching::Scratch {
-                tile: b.f32s(c.tile + c.pack)?,
+                tasks: b.f32s(c.tasks)?,
+                pack: c.pack,
                 rows: b.f32s(c.rows)?,
                 row_ids: b.u32s(c.row_ids)?,
                 cols: b.f32s(c.cols)?,
@@ -379,7 +398,7 @@ impl<'a> Model<'a> {
                 threshold: opts.threshold,
                 border: opts.border_rm as usize,
             };
-            coarse_matching::find_matches(be, &inputs, &setup, sc, coarse_list, inspector)?
+            coarse_matching::find_matches(be, par, &inputs, &setup, sc, coarse_list, inspector)?
         };
         let coarse = coarse_list.get(..total).ok_or(internal("coarse list"))?;
         inspector.coarse_matches(coarse, dims[0].wc, dims[1].wc);
@@ -406,7 +425,7 @@ impl<'a> Model<'a> {
                 pack: a.f32s(f.pack)?,
             };
             let dk = dims.get(k).ok_or(internal("dims"))?;
-            fine_preprocess::run(be, &fpn_w, cfg, dk, feat, x2, x1, s)?;
+            fine_preprocess::run(be, par, &fpn_w, cfg, dk, feat, x2, x1, s)?;
         }
         inspector.phase_done(Phase::FineFpn);
 

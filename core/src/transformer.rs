@@ -26,6 +26,7 @@ use crate::kernels::maxpool::maxpool;
 use crate::kernels::softmax;
 use crate::kernels::upsample::{taps, token_channels_last};
 use crate::kernels::{dot, Backend};
+use crate::parallel::{run_chunks, task_count, Parallel};
 use crate::rope;
 use crate::weights::{get, name};
 use crate::workspace::MLP_TILE;
@@ -86,13 +87,20 @@ pub struct Scratch<'b> {
     pub k: &'b mut [f32],
     pub v: &'b mut [f32],
     pub o: &'b mut [f32],
+    /// Attention scores, `la` per task.
     pub scores: &'b mut [f32],
     pub freqs: &'b mut [f32],
-    pub cat: &'b mut [f32],
-    pub hidden: &'b mut [f32],
-    pub out: &'b mut [f32],
+    /// MLP tiles, [`tile_scratch_len`] per task.
+    pub tiles: &'b mut [f32],
     /// Packing scratch of the SIMD products ([`gemm::scratch_len`](crate::kernels::gemm::scratch_len)).
     pub pack: &'b mut [f32],
+}
+
+/// f32 scratch of one task's MLP tiles: the concatenated input, the hidden layer, the output and
+/// the packing scratch of the two products.
+pub fn tile_scratch_len(d: usize, hidden: usize) -> usize {
+    let gs = crate::kernels::gemm::scratch_len;
+    MLP_TILE * (2 * d + hidden + d) + gs(MLP_TILE, 2 * d).max(gs(MLP_TILE, hidden))
 }
 
 /// A token grid.
@@ -116,6 +124,7 @@ impl Grid {
 #[allow(clippy::too_many_arguments)]
 pub fn run(
     be: Backend,
+    par: &dyn Parallel,
     file: &WeightsFile,
     config: &ModelConfig,
     feat0: &mut [f32],
@@ -129,12 +138,12 @@ pub fn run(
         match config.layer_kind(i) {
             LayerKind::SelfAttention => {
                 let rope = config.rope;
-                update(be, config, &lw, feat0, g0, None, rope, s)?;
-                update(be, config, &lw, feat1, g1, None, rope, s)?;
+                update(be, par, config, &lw, feat0, g0, None, rope, s)?;
+                update(be, par, config, &lw, feat1, g1, None, rope, s)?;
             }
             LayerKind::CrossAttention => {
-                update(be, config, &lw, feat0, g0, Some((&*feat1, g1)), false, s)?;
-                update(be, config, &lw, feat1, g1, Some((&*feat0, g0)), false, s)?;
+                update(be, par, config, &lw, feat0, g0, Some((&*feat1, g1)), false, s)?;
+                update(be, par, config, &lw, feat1, g1, Some((&*feat0, g0)), false, s)?;
             }
         }
     }
@@ -145,6 +154,7 @@ pub fn run(
 #[allow(clippy::too_many_arguments)]
 pub fn update(
     be: Backend,
+    par: &dyn Parallel,
     config: &ModelConfig,
     lw: &LayerWeights,
     x: &mut [f32],
@@ -193,56 +203,64 @@ pub fn update(
             rope::apply(k, kg.h, kg.w, d, config.npe, s.freqs)?;
         }
 
-        // 3. Attention per head, then merge (into qa, now free).
+        // 3. Attention per head (query rows split into tasks), then merge (into qa, now free).
         let o = s.o.get_mut(..lq * d).ok_or(internal("o"))?;
-        let scores = s.scores.get_mut(..lk).ok_or(internal("scores"))?;
         let scale = 1.0 / libm::sqrtf(dh as f32);
-        for (qi, orow) in q.chunks_exact(d).zip(o.chunks_exact_mut(d)) {
-            for h in 0..nhead {
-                let qh = qi.get(h * dh..(h + 1) * dh).ok_or(internal("q head"))?;
-                for (sc, kj) in scores.iter_mut().zip(k.chunks_exact(d)) {
-                    let kh = kj.get(h * dh..(h + 1) * dh).unwrap_or(&[]);
-                    *sc = dot(qh, kh) * scale;
-                }
-                softmax::softmax_inplace(be, scores);
-                let oh = orow.get_mut(h * dh..(h + 1) * dh).ok_or(internal("o head"))?;
-                oh.iter_mut().for_each(|v| *v = 0.0);
-                for (&p, vj) in scores.iter().zip(v.chunks_exact(d)) {
-                    let vh = vj.get(h * dh..(h + 1) * dh).unwrap_or(&[]);
-                    for (ov, &vv) in oh.iter_mut().zip(vh) {
-                        *ov += p * vv;
+        let (q, k, v) = (&*q, &*k, &*v);
+        let n = task_count(par, lq);
+        run_chunks(par, n, o, lq, d, s.scores, lk, &|first, orows, scores| {
+            for (qi, orow) in q.chunks_exact(d).skip(first).zip(orows.chunks_exact_mut(d)) {
+                for h in 0..nhead {
+                    let qh = qi.get(h * dh..(h + 1) * dh).ok_or(internal("q head"))?;
+                    for (sc, kj) in scores.iter_mut().zip(k.chunks_exact(d)) {
+                        let kh = kj.get(h * dh..(h + 1) * dh).unwrap_or(&[]);
+                        *sc = dot(qh, kh) * scale;
+                    }
+                    softmax::softmax_inplace(be, scores);
+                    let oh = orow.get_mut(h * dh..(h + 1) * dh).ok_or(internal("o head"))?;
+                    oh.iter_mut().for_each(|v| *v = 0.0);
+                    for (&p, vj) in scores.iter().zip(v.chunks_exact(d)) {
+                        let vh = vj.get(h * dh..(h + 1) * dh).unwrap_or(&[]);
+                        for (ov, &vv) in oh.iter_mut().zip(vh) {
+                            *ov += p * vv;
+                        }
                     }
                 }
             }
-        }
+            Ok(())
+        })?;
         linear_with(be, o, lq, d, lw.merge, d, None, Act::None, qa, d, s.pack)?;
     }
 
-    // 4. Upsample, MLP, norm2, residual, in tiles of tokens.
+    // 4. Upsample, MLP, norm2, residual, in tiles of tokens (token ranges split into tasks).
     let merged: &[f32] = s.qa.get(..lq * d).ok_or(internal("merged"))?;
-    let mut t0 = 0;
-    while t0 < lx {
-        let t1 = (t0 + MLP_TILE).min(lx);
-        let nt = t1 - t0;
-        let cat = s.cat.get_mut(..nt * 2 * d).ok_or(internal("cat"))?;
-        for (t, row) in (t0..t1).zip(cat.chunks_exact_mut(2 * d)) {
-            let (left, right) = row.split_at_mut(d);
-            left.copy_from_slice(x.get(t * d..(t + 1) * d).ok_or(internal("x token"))?);
-            let (yy, xx) = (t / gx.w, t % gx.w);
-            let ty = taps(yy, qg.h, a);
-            let tx = taps(xx, qg.w, a);
-            token_channels_last(be, merged, qg.w, d, ty, tx, right)?;
+    let n = task_count(par, lx.div_ceil(MLP_TILE));
+    run_chunks(par, n, x, lx, d, s.tiles, tile_scratch_len(d, hd), &|first, xs, slot| {
+        let (cat, rest) = slot.split_at_mut(MLP_TILE * 2 * d);
+        let (hidden, rest) = rest.split_at_mut(MLP_TILE * hd);
+        let (out, pack) = rest.split_at_mut(MLP_TILE * d);
+        for (c, xt) in xs.chunks_mut(MLP_TILE * d).enumerate() {
+            let t0 = first + c * MLP_TILE;
+            let nt = xt.len() / d;
+            let cat = cat.get_mut(..nt * 2 * d).ok_or(internal("cat"))?;
+            for ((t, row), xv) in (t0..).zip(cat.chunks_exact_mut(2 * d)).zip(xt.chunks_exact(d)) {
+                let (left, right) = row.split_at_mut(d);
+                left.copy_from_slice(xv);
+                let (yy, xx) = (t / gx.w, t % gx.w);
+                let ty = taps(yy, qg.h, a);
+                let tx = taps(xx, qg.w, a);
+                token_channels_last(be, merged, qg.w, d, ty, tx, right)?;
+            }
+            let hidden = hidden.get_mut(..nt * hd).ok_or(internal("hidden"))?;
+            linear_with(be, cat, nt, 2 * d, lw.mlp0, hd, None, Act::LeakyRelu(LEAKY_SLOPE), hidden, hd, pack)?;
+            let out = out.get_mut(..nt * d).ok_or(internal("mlp out"))?;
+            linear_with(be, hidden, nt, hd, lw.mlp2, d, None, Act::None, out, d, pack)?;
+            layernorm(be, out, d, lw.norm2_w, lw.norm2_b)?;
+            for (xv, &ov) in xt.iter_mut().zip(out.iter()) {
+                *xv += ov;
+            }
         }
-        let hidden = s.hidden.get_mut(..nt * hd).ok_or(internal("hidden"))?;
-        linear_with(be, cat, nt, 2 * d, lw.mlp0, hd, None, Act::LeakyRelu(LEAKY_SLOPE), hidden, hd, s.pack)?;
-        let out = s.out.get_mut(..nt * d).ok_or(internal("mlp out"))?;
-        linear_with(be, hidden, nt, hd, lw.mlp2, d, None, Act::None, out, d, s.pack)?;
-        layernorm(be, out, d, lw.norm2_w, lw.norm2_b)?;
-        let xt = x.get_mut(t0 * d..t1 * d).ok_or(internal("x tile"))?;
-        for (xv, &ov) in xt.iter_mut().zip(out.iter()) {
-            *xv += ov;
-        }
-        t0 = t1;
-    }
+        Ok(())
+    })?;
     Ok(())
 }

@@ -78,6 +78,8 @@ impl ImageDims {
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct Plan {
     pub dims: [ImageDims; 2],
+    /// Parallel tasks the scratch is sized for (1 ..= [`MAX_TASKS`](crate::parallel::MAX_TASKS)).
+    pub tasks: usize,
     pub x1: [usize; 2],
     pub x2: [usize; 2],
     pub feat: [usize; 2],
@@ -110,12 +112,12 @@ pub struct TransformerScratch {
     pub k: usize,
     pub v: usize,
     pub o: usize,
+    /// Attention scores, one row per task.
     pub scores: usize,
     pub freqs: usize,
-    pub cat: usize,
-    pub hidden: usize,
-    pub out: usize,
-    /// Packing scratch of the SIMD products (the largest `x` operand).
+    /// MLP tiles, one [`tile_scratch_len`](crate::transformer::tile_scratch_len) per task.
+    pub tiles: usize,
+    /// Packing scratch of the SIMD projections.
     pub pack: usize,
 }
 
@@ -130,15 +132,16 @@ pub struct HeadScratch {
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
 pub struct CoarseScratch {
-    pub tile: usize,
+    /// Task scratch ([`coarse_matching::task_len`](crate::coarse_matching::task_len) per task):
+    /// one block of similarity rows, packing scratch, one partial column statistic.
+    pub tasks: usize,
     /// Per-row statistics of image 0 (f32 each): max logit, 1/sum, best confidence.
     pub rows: usize,
     /// Per-row first argmax and tie flag (u32 each).
     pub row_ids: usize,
     /// Per-column statistics of image 1 (f32 each): max logit, sum, best confidence.
     pub cols: usize,
-    /// Packing scratch of the SIMD similarity products (carved right after `tile`, in the same
-    /// region).
+    /// Packing scratch of the SIMD similarity products per task (inside `tasks`).
     pub pack: usize,
 }
 
@@ -180,8 +183,10 @@ fn sum(parts: &[usize]) -> Result<usize, Error> {
 }
 
 impl Plan {
-    /// The plan for images of sizes `(h0, w0)` and `(h1, w1)` (already validated).
-    pub fn new(config: &ModelConfig, sizes: [(usize, usize); 2]) -> Result<Plan, Error> {
+    /// The plan for images of sizes `(h0, w0)` and `(h1, w1)` (already validated) and up to
+    /// `tasks` parallel tasks per region (clamped to 1 ..= `MAX_TASKS`).
+    pub fn new(config: &ModelConfig, sizes: [(usize, usize); 2], tasks: usize) -> Result<Plan, Error> {
+        let tasks = tasks.clamp(1, crate::parallel::MAX_TASKS);
         let wd = config.backbone_widths.map(|v| v as usize);
         let (c0, c1, c2, d) = (wd[0], wd[1], wd[2], wd[3]);
         let agg = config.agg_size0 as usize;
@@ -203,7 +208,7 @@ impl Plan {
                 line_row = line_row.max(mul(c, w)?);
             }
         }
-        let cs = crate::kernels::conv3x3::scratch_len;
+        let cs = |cin, cout, in_w, stride| crate::kernels::conv3x3::scratch_len(cin, cout, in_w, stride, tasks);
         let bconv = crate::backbone::blocks(config)
             .map(|b| {
                 let in_w = match (b.stage, b.index) {
@@ -235,12 +240,10 @@ impl Plan {
             k: mul(la, d)?,
             v: mul(la, d)?,
             o: mul(la, d)?,
-            scores: la,
+            scores: mul(la, tasks)?,
             freqs: d / 4 + 1,
-            cat: mul3(MLP_TILE, 2, d)?,
-            hidden: mul(MLP_TILE, hidden)?,
-            out: mul(MLP_TILE, d)?,
-            pack: [gs(la, d), gs(MLP_TILE, 2 * d), gs(MLP_TILE, hidden)].into_iter().max().unwrap_or(0),
+            tiles: mul(crate::transformer::tile_scratch_len(d, hidden), tasks)?,
+            pack: gs(la, d),
         };
 
         let head = match config.head {
@@ -253,12 +256,14 @@ impl Plan {
             None => HeadScratch::default(),
         };
 
+        let heads = 1 + config.head.is_some() as usize;
+        let sim_pack = gs(SIM_ROWS, d.max(config.head.map_or(0, |h| h.embed_dim as usize)));
         let coarse = CoarseScratch {
-            tile: mul(SIM_ROWS.min(dims[0].l.max(1)) * (1 + config.head.is_some() as usize), dims[1].l)?,
+            tasks: mul(crate::coarse_matching::task_len(dims[0].l, dims[1].l, heads, sim_pack), tasks)?,
+            pack: sim_pack,
             rows: mul(3, dims[0].l)?,
             row_ids: mul(2, dims[0].l)?,
             cols: mul(3, dims[1].l)?,
-            pack: gs(SIM_ROWS, d.max(config.head.map_or(0, |h| h.embed_dim as usize))),
         };
 
         // FPN: the 1/4 level mixes d channels at width w4, the 1/2 level c2 channels at width w2.
@@ -281,7 +286,7 @@ impl Plan {
             stats: mul(2, (fw + 2) * (fw + 2))?,
         };
 
-        Ok(Plan { dims, x1, x2, feat, matches, backbone, transformer, head, coarse, fpn, fine })
+        Ok(Plan { dims, tasks, x1, x2, feat, matches, backbone, transformer, head, coarse, fpn, fine })
     }
 
     fn persistent_bytes(&self) -> Result<usize, Error> {
@@ -321,16 +326,14 @@ impl Plan {
                     bytes(t.o, 4)?,
                     bytes(t.scores, 4)?,
                     bytes(t.freqs, 4)?,
-                    bytes(t.cat, 4)?,
-                    bytes(t.hidden, 4)?,
-                    bytes(t.out, 4)?,
+                    bytes(t.tiles, 4)?,
                     bytes(t.pack, 4)?,
                 ])?,
             ),
             ("head", sum(&[q, bytes(h.transformed, 4)?, bytes(h.conv, 4)?, bytes(h.tokens, 4)?])?),
             (
                 "coarse matching",
-                sum(&[q, bytes(c.tile + c.pack, 4)?, bytes(c.rows, 4)?, bytes(c.row_ids, 4)?, bytes(c.cols, 4)?])?,
+                sum(&[q, bytes(c.tasks, 4)?, bytes(c.rows, 4)?, bytes(c.row_ids, 4)?, bytes(c.cols, 4)?])?,
             ),
             (
                 "fine FPN",
@@ -368,11 +371,24 @@ pub fn workspace_len(config: &ModelConfig, h: usize, w: usize) -> Result<usize, 
     workspace_len_pair(config, (h, w), (h, w))
 }
 
-/// Exact workspace bytes for matching an `h0 x w0` image with an `h1 x w1` image.
+/// Exact workspace bytes for matching an `h0 x w0` image with an `h1 x w1` image on one thread
+/// ([`Model::match_pair`](crate::Model::match_pair)).
 pub fn workspace_len_pair(config: &ModelConfig, size0: (usize, usize), size1: (usize, usize)) -> Result<usize, Error> {
+    workspace_len_tasks(config, size0, size1, 1)
+}
+
+/// Exact workspace bytes for [`Model::match_pair_with`](crate::Model::match_pair_with) with an
+/// executor whose [`Parallel::tasks`](crate::Parallel::tasks) is `tasks` (each task has its own
+/// small scratch: packed weights are shared, staged rows and MLP tiles are not).
+pub fn workspace_len_tasks(
+    config: &ModelConfig,
+    size0: (usize, usize),
+    size1: (usize, usize),
+    tasks: usize,
+) -> Result<usize, Error> {
     crate::model::check_size(config, 0, size0.1, size0.0)?;
     crate::model::check_size(config, 1, size1.1, size1.0)?;
-    Plan::new(config, [size0, size1])?.total_bytes()
+    Plan::new(config, [size0, size1], tasks)?.total_bytes()
 }
 
 /// Cuts 64-byte aligned typed regions off the front of a byte buffer.

@@ -2,13 +2,14 @@
 //! semantics.
 #![allow(clippy::needless_range_loop)]
 
-use matchgs_core::coarse_matching::{find_matches, MatchSetup, Scratch, SimInputs};
+use matchgs_core::coarse_matching::{find_matches, task_len, MatchSetup, Scratch, SimInputs};
 use matchgs_core::fine_matching::{refine, FineInputs, FineScratch};
 use matchgs_core::kernels::activation::Act;
 use matchgs_core::kernels::gemm::linear;
 use matchgs_core::kernels::upsample::{pixel_nested, taps};
 use matchgs_core::kernels::Backend;
-use matchgs_core::workspace::{ImageDims, SIM_ROWS};
+use matchgs_core::workspace::ImageDims;
+use matchgs_core::Sequential;
 use matchgs_core::{CoarseMatch, Inspector, MatchMode};
 
 const BE: Backend = Backend::Scalar;
@@ -108,14 +109,14 @@ fn reference(s: &SimInputs, setup: &MatchSetup) -> (Vec<CoarseMatch>, Vec<f32>) 
 fn run_tiled(s: &SimInputs, setup: &MatchSetup) -> (Vec<CoarseMatch>, Vec<f32>) {
     let (l0, l1) = (s.l0, s.l1);
     let heads = 1 + s.q.is_some() as usize;
-    let mut tile = vec![0.0f32; SIM_ROWS.min(l0) * heads * l1];
+    let mut tile = vec![0.0f32; task_len(l0, l1, heads, 0)];
     let mut rows = vec![0.0f32; 3 * l0];
     let mut ids = vec![0u32; 2 * l0];
     let mut cols = vec![0.0f32; 3 * l1];
     let mut out = vec![CoarseMatch { i: 0, j: 0, conf: 0.0 }; l0];
     let mut insp = ConfRows::default();
-    let sc = Scratch { tile: &mut tile, rows: &mut rows, row_ids: &mut ids, cols: &mut cols };
-    let n = find_matches(BE, s, setup, sc, &mut out, &mut insp).unwrap();
+    let sc = Scratch { tasks: &mut tile, pack: 0, rows: &mut rows, row_ids: &mut ids, cols: &mut cols };
+    let n = find_matches(BE, &Sequential, s, setup, sc, &mut out, &mut insp).unwrap();
     out.truncate(n);
     (out, insp.0)
 }

@@ -202,7 +202,7 @@ fn weights_of_another_architecture_are_rejected() {
 fn workspace_for_the_released_architecture_at_640x480() {
     let cfg = ModelConfig::released_eloftr();
     let len = workspace_len(&cfg, 480, 640).unwrap();
-    let plan = Plan::new(&cfg, [(480, 640), (480, 640)]).unwrap();
+    let plan = Plan::new(&cfg, [(480, 640), (480, 640)], 1).unwrap();
     println!("workspace for 640x480, released ELoFTR: {len} bytes ({:.1} MB)", len as f64 / 1e6);
     for (name, b) in plan.persistent_split().unwrap() {
         println!("  persistent {name}: {:.1} MB", b as f64 / 1e6);

@@ -11,6 +11,7 @@ use matchgs_core::kernels::conv3x3::{conv3x3_rows, conv3x3_rows_with, reference,
 use matchgs_core::kernels::gemm::{linear, linear_with, scratch_len as gemm_scratch_len};
 use matchgs_core::kernels::Backend;
 use matchgs_core::tensor::{Slab, SlabMut};
+use matchgs_core::Sequential;
 
 const TOL: f64 = 1e-5;
 
@@ -82,18 +83,18 @@ fn conv3x3_simd_equals_scalar() {
         let mut want = vec![0.0; cout * oh * ow];
         conv3x3_rows(Backend::Scalar, &conv, &input, &mut SlabMut::full(&mut want, cout, oh, ow).unwrap(), act, 0, oh)
             .unwrap();
-        let mut scratch = vec![f32::NAN; scratch_len(cin, cout, w, stride)];
+        let mut scratch = vec![f32::NAN; scratch_len(cin, cout, w, stride, 1)];
         for &be in &paths {
             let mut got = vec![f32::NAN; cout * oh * ow];
             let mut out = SlabMut::full(&mut got, cout, oh, ow).unwrap();
-            conv3x3_rows_with(be, &conv, &input, &mut out, act, 0, oh, &mut scratch).unwrap();
+            conv3x3_rows_with(be, &Sequential, &conv, &input, &mut out, act, 0, oh, &mut scratch).unwrap();
             let e = rel_err(&got, &want);
             assert!(e <= TOL, "{} cin {cin} cout {cout} {h}x{w} s{stride}: rel err {e:e}", be.name());
             // Row by row (fresh packing and staging each call) gives the same bits.
             let mut rows = vec![f32::NAN; cout * oh * ow];
             let mut out = SlabMut::full(&mut rows, cout, oh, ow).unwrap();
             for y in 0..oh {
-                conv3x3_rows_with(be, &conv, &input, &mut out, act, y, y + 1, &mut scratch).unwrap();
+                conv3x3_rows_with(be, &Sequential, &conv, &input, &mut out, act, y, y + 1, &mut scratch).unwrap();
             }
             assert_eq!(rows, got, "{} row by row", be.name());
         }
@@ -119,10 +120,10 @@ fn conv3x3_simd_row_windows_and_scratch_errors() {
     }
     let input = Slab::rows(&slab, c, h, w, 2, 5).unwrap();
     for be in simd_paths() {
-        let mut scratch = vec![0.0; scratch_len(c, c, w, 1)];
+        let mut scratch = vec![0.0; scratch_len(c, c, w, 1, 1)];
         let mut o = vec![0.0; c * 3 * w];
         let mut out = SlabMut::rows(&mut o, c, h, w, 3, 3).unwrap();
-        conv3x3_rows_with(be, &conv, &input, &mut out, Act::None, 3, 6, &mut scratch).unwrap();
+        conv3x3_rows_with(be, &Sequential, &conv, &input, &mut out, Act::None, 3, 6, &mut scratch).unwrap();
         for ch in 0..c {
             for y in 3..6 {
                 let e = rel_err(
@@ -135,10 +136,10 @@ fn conv3x3_simd_row_windows_and_scratch_errors() {
         // Missing input rows and short scratch are errors, not panics.
         let mut o2 = vec![0.0; c * h * w];
         let mut out2 = SlabMut::full(&mut o2, c, h, w).unwrap();
-        assert!(conv3x3_rows_with(be, &conv, &input, &mut out2, Act::None, 0, h, &mut scratch).is_err());
+        assert!(conv3x3_rows_with(be, &Sequential, &conv, &input, &mut out2, Act::None, 0, h, &mut scratch).is_err());
         let mut short = vec![0.0; scratch.len() - 1];
         let mut out = SlabMut::rows(&mut o, c, h, w, 3, 3).unwrap();
-        assert!(conv3x3_rows_with(be, &conv, &input, &mut out, Act::None, 3, 6, &mut short).is_err());
+        assert!(conv3x3_rows_with(be, &Sequential, &conv, &input, &mut out, Act::None, 3, 6, &mut short).is_err());
     }
 }
 
@@ -150,15 +151,15 @@ fn conv3x3_simd_in_place_equals_out_of_place_bit_for_bit() {
         let wt = r.vec(c * c * 9);
         let b = r.vec(c);
         let conv = Conv3x3 { weight: &wt, bias: Some(&b), cin: c, cout: c, stride: 1 };
-        let mut scratch = vec![0.0; scratch_len(c, c, w, 1)];
+        let mut scratch = vec![0.0; scratch_len(c, c, w, 1, 1)];
         for be in simd_paths() {
             let mut want = vec![0.0; c * h * w];
             let input = Slab::full(&x, c, h, w).unwrap();
             let mut out = SlabMut::full(&mut want, c, h, w).unwrap();
-            conv3x3_rows_with(be, &conv, &input, &mut out, Act::Relu, 0, h, &mut scratch).unwrap();
+            conv3x3_rows_with(be, &Sequential, &conv, &input, &mut out, Act::Relu, 0, h, &mut scratch).unwrap();
             let mut y = x.clone();
             let mut line = vec![0.0; c * (matchgs_core::workspace::BAND + 2) * w];
-            conv3x3_in_place_with(be, &conv, &mut y, c, h, w, &mut line, &mut scratch, Act::Relu).unwrap();
+            conv3x3_in_place_with(be, &Sequential, &conv, &mut y, c, h, w, &mut line, &mut scratch, Act::Relu).unwrap();
             assert_eq!(y, want, "{} {c}x{h}x{w}", be.name());
         }
     }

@@ -12,6 +12,7 @@
 
 use std::time::Instant;
 
+use matchgs_core::Sequential;
 use matchgs_core::{workspace_len, Backend, GrayImage, Inspector, Match, MatchMode, MatchOptions, Model, Phase};
 use matchgs_weights::convert::random::{options_for, training_form};
 use matchgs_weights::convert::{convert_eloftr, to_mgw, TargetDtype};
@@ -148,7 +149,7 @@ fn conv3x3_gflops_per_path() {
         let conv = Conv3x3 { weight: &wt, bias: None, cin, cout, stride: s };
         let (oh, ow) = (conv.out_size(h), conv.out_size(w));
         let mut y = vec![0.0f32; cout * oh * ow];
-        let mut scratch = vec![0.0f32; scratch_len(cin, cout, w, s)];
+        let mut scratch = vec![0.0f32; scratch_len(cin, cout, w, s, 1)];
         let flop = 2.0 * (cout * cin * 9 * oh * ow) as f64;
         for name in paths.split(',') {
             let Some(be) = Backend::from_name(name) else { continue };
@@ -162,7 +163,7 @@ fn conv3x3_gflops_per_path() {
             let (mut reps, t0) = (0usize, cpu_time());
             while reps == 0 || cpu_time() - t0 < 0.5 {
                 let mut out = SlabMut::full(&mut y, cout, oh, ow).unwrap();
-                conv3x3_rows_with(be, &conv, &input, &mut out, Act::Relu, 0, rows, &mut scratch).unwrap();
+                conv3x3_rows_with(be, &Sequential, &conv, &input, &mut out, Act::Relu, 0, rows, &mut scratch).unwrap();
                 reps += 1;
             }
             let best = (cpu_time() - t0) / reps as f64;

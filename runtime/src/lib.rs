@@ -17,4 +17,6 @@ pub mod npy;
 #[cfg(feature = "std")]
 pub mod splat;
 #[cfg(feature = "std")]
+pub mod threads;
+#[cfg(feature = "std")]
 pub mod viz;

@@ -18,6 +18,7 @@ use super::activation::Act;
 use super::simd::{self, Conv3Row, LANES_MAX, PK};
 use super::Backend;
 use crate::error::{internal, Error};
+use crate::parallel::{run_row_bands, task_count, Band, Parallel, Sequential, SharedRows, MAX_TASKS};
 use crate::tensor::{Slab, SlabMut};
 
 /// Weights of one 3x3 convolution, PyTorch layout `[cout][cin][3][3]`.
@@ -58,11 +59,21 @@ pub fn conv3x3(be: Backend, conv: &Conv3x3, input: &Slab, out: &mut SlabMut, act
     conv3x3_rows(be, conv, input, out, act, a, b)
 }
 
-/// f32 elements of scratch [`conv3x3_rows_with`] needs for a SIMD backend: `cin` input channels of
-/// width `in_w`, `cout` output channels, stride 1 or 2 (the same for every backend).
-pub fn scratch_len(cin: usize, cout: usize, in_w: usize, stride: usize) -> usize {
-    let packed = cout.div_ceil(PK) * PK * cin * 9;
-    packed + 3 * cin * stage_geometry(in_w, stride).0
+/// f32 elements of scratch [`conv3x3_rows_with`] needs for a SIMD backend and up to `tasks`
+/// parallel tasks: `cin` input channels of width `in_w`, `cout` output channels, stride 1 or 2
+/// (the same for every backend): the packed weights, then per task a ring of three staged input
+/// rows and one output row of every channel.
+pub fn scratch_len(cin: usize, cout: usize, in_w: usize, stride: usize, tasks: usize) -> usize {
+    packed_len(cin, cout) + tasks.clamp(1, MAX_TASKS) * task_len(cin, cout, in_w, stride)
+}
+
+fn packed_len(cin: usize, cout: usize) -> usize {
+    cout.div_ceil(PK) * PK * cin * 9
+}
+
+fn task_len(cin: usize, cout: usize, in_w: usize, stride: usize) -> usize {
+    let out_w = if in_w == 0 { 0 } else { (in_w - 1) / stride.max(1) + 1 };
+    3 * cin * stage_geometry(in_w, stride).0 + cout * out_w
 }
 
 /// Staged row length and the three tap offsets for input width `w`.
@@ -78,8 +89,9 @@ fn stage_geometry(w: usize, stride: usize) -> (usize, [usize; 3]) {
     }
 }
 
-/// Computes absolute output rows `[a, b)` (which `out` must hold) with the portable kernel: without
-/// scratch every backend gives the scalar result. [`conv3x3_rows_with`] runs the SIMD kernels.
+/// Computes absolute output rows `[a, b)` (which `out` must hold) with the portable kernel on the
+/// calling thread: without scratch every backend gives the scalar result. [`conv3x3_rows_with`]
+/// runs the SIMD kernels and tasks.
 pub fn conv3x3_rows(
     be: Backend,
     conv: &Conv3x3,
@@ -90,15 +102,68 @@ pub fn conv3x3_rows(
     b: usize,
 ) -> Result<(), Error> {
     let _ = be;
-    conv3x3_rows_with(Backend::Scalar, conv, input, out, act, a, b, &mut [])
+    conv3x3_rows_with(Backend::Scalar, &Sequential, conv, input, out, act, a, b, &mut [])
 }
 
-/// Computes absolute output rows `[a, b)` with backend `be`. SIMD backends need `scratch` of at
-/// least [`scratch_len`] elements (an error otherwise); the scalar one ignores it.
+/// Computes absolute output rows `[a, b)` with backend `be`, the rows split into tasks run by
+/// `par`. SIMD backends need `scratch` of at least [`scratch_len`] elements for `par.tasks()`
+/// tasks (an error otherwise); the scalar one ignores it.
 #[allow(clippy::too_many_arguments)]
 pub fn conv3x3_rows_with(
     be: Backend,
+    par: &dyn Parallel,
     conv: &Conv3x3,
+    input: &Slab,
+    out: &mut SlabMut,
+    act: Act,
+    a: usize,
+    b: usize,
+    scratch: &mut [f32],
+) -> Result<(), Error> {
+    let (packed, rest) = pack(be, conv, scratch)?;
+    conv3x3_rows_packed(be, par, conv, packed, input, out, act, a, b, rest)
+}
+
+/// Splits `scratch` into the weights packed for backend `be` (nothing for the scalar one) and the
+/// rest (the tasks' scratch), so that a caller running many row ranges of one convolution packs
+/// once.
+pub(crate) fn pack<'s>(
+    be: Backend,
+    conv: &Conv3x3,
+    scratch: &'s mut [f32],
+) -> Result<(&'s [f32], &'s mut [f32]), Error> {
+    if be.resolve() == Backend::Scalar {
+        return Ok((&[], scratch));
+    }
+    if conv.weight.len() != conv.cout * conv.cin * 9 {
+        return Err(internal("conv3x3 weight length"));
+    }
+    let plen = packed_len(conv.cin, conv.cout);
+    if scratch.len() < plen {
+        return Err(internal("conv3x3 scratch smaller than scratch_len"));
+    }
+    let (packed, rest) = scratch.split_at_mut(plen);
+    let cin = conv.cin;
+    // Panels [cb][ci][tap][m], zero past cout.
+    for (cb, panel) in packed.chunks_exact_mut(cin * 9 * PK).enumerate() {
+        for (ci, taps) in panel.chunks_exact_mut(9 * PK).enumerate() {
+            for (tap, lanes) in taps.chunks_exact_mut(PK).enumerate() {
+                for (m, v) in lanes.iter_mut().enumerate() {
+                    *v = conv.weight.get(((cb * PK + m) * cin + ci) * 9 + tap).copied().unwrap_or(0.0);
+                }
+            }
+        }
+    }
+    Ok((packed, rest))
+}
+
+/// [`conv3x3_rows_with`] with the weights already packed by [`pack`] and `scratch` its rest.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn conv3x3_rows_packed(
+    be: Backend,
+    par: &dyn Parallel,
+    conv: &Conv3x3,
+    packed: &[f32],
     input: &Slab,
     out: &mut SlabMut,
     act: Act,
@@ -133,50 +198,51 @@ pub fn conv3x3_rows_with(
     if !input.holds(lo as isize, hi as isize) {
         return Err(internal("conv3x3 input rows outside the input slab"));
     }
+    let n = task_count(par, b - a);
+    let shared = SharedRows::new(out);
     match be.resolve() {
-        Backend::Scalar => scalar(conv, input, out, act, a, b),
-        be => simd_rows(be, conv, input, out, act, a, b, scratch),
+        Backend::Scalar => run_row_bands(par, n, &shared, a, b, &mut [], 0, &|_, band| scalar(conv, input, band, act)),
+        be => {
+            if packed.len() < packed_len(conv.cin, conv.cout) {
+                return Err(internal("conv3x3 packed weights"));
+            }
+            let (rs, _) = stage_geometry(input.w, conv.stride);
+            let slot = task_len(conv.cin, conv.cout, input.w, conv.stride);
+            if scratch.len() < n * slot {
+                return Err(internal("conv3x3 scratch smaller than scratch_len"));
+            }
+            run_row_bands(par, n, &shared, a, b, scratch, slot, &|slot, band| {
+                let (stage, row) = slot.split_at_mut(3 * conv.cin * rs);
+                simd_rows(be, conv, packed, input, band, act, stage, row)
+            })
+        }
     }
 }
 
-/// The SIMD driver: packs the weights, then per output row stages the input rows it needs (each
-/// input row once, into a ring of three) and runs the register-tiled row kernel.
+/// The SIMD driver of one band: per output row, stages the input rows it needs (each input row
+/// once, into a ring of three), runs the register-tiled row kernel into `row` and copies it out.
 #[allow(clippy::too_many_arguments)]
 fn simd_rows(
     be: Backend,
     conv: &Conv3x3,
+    packed: &[f32],
     input: &Slab,
-    out: &mut SlabMut,
+    band: &mut Band,
     act: Act,
-    a: usize,
-    b: usize,
-    scratch: &mut [f32],
+    stage: &mut [f32],
+    row: &mut [f32],
 ) -> Result<(), Error> {
     let (cin, cout, s) = (conv.cin, conv.cout, conv.stride);
-    let (iw, ih, ow) = (input.w, input.h, out.w);
-    if scratch.len() < scratch_len(cin, cout, iw, s) {
-        return Err(internal("conv3x3 scratch smaller than scratch_len"));
-    }
+    let (iw, ih) = (input.w, input.h);
+    let ow = conv.out_size(iw);
     let (rs, offs) = stage_geometry(iw, s);
-    let plen = cout.div_ceil(PK) * PK * cin * 9;
-    let (packed, rest) = scratch.split_at_mut(plen);
-    let stage = rest.get_mut(..3 * cin * rs).ok_or(internal("conv3x3 stage"))?;
-    // Panels [cb][ci][tap][m], zero past cout.
-    for (cb, panel) in packed.chunks_exact_mut(cin * 9 * PK).enumerate() {
-        for (ci, taps) in panel.chunks_exact_mut(9 * PK).enumerate() {
-            for (tap, lanes) in taps.chunks_exact_mut(PK).enumerate() {
-                for (m, v) in lanes.iter_mut().enumerate() {
-                    *v = conv.weight.get(((cb * PK + m) * cin + ci) * 9 + tap).copied().unwrap_or(0.0);
-                }
-            }
-        }
-    }
+    let row = row.get_mut(..cout * ow).ok_or(internal("conv3x3 row buffer"))?;
     let mut held = [usize::MAX; 3];
-    let ocs = out.rows * ow;
-    for y in a..b {
+    let (y0, y1) = band.range();
+    for y in y0..y1 {
         let mut rows = [0usize; 3];
         let (mut ky0, mut ky1) = (3, 0);
-        for (ky, row) in rows.iter_mut().enumerate() {
+        for (ky, r) in rows.iter_mut().enumerate() {
             let iy = (y * s + ky) as isize - 1;
             if iy < 0 || iy as usize >= ih {
                 continue;
@@ -185,7 +251,7 @@ fn simd_rows(
             ky0 = ky0.min(ky);
             ky1 = ky + 1;
             let slot = iy % 3;
-            *row = slot * cin * rs;
+            *r = slot * cin * rs;
             if held[slot] != iy {
                 let dst = stage.get_mut(slot * cin * rs..(slot + 1) * cin * rs).ok_or(internal("conv3x3 slot"))?;
                 for (ci, d) in dst.chunks_exact_mut(rs).enumerate() {
@@ -199,8 +265,10 @@ fn simd_rows(
             (ky0, ky1) = (0, 0);
         }
         let args = Conv3Row { packed, stage, cin, cout, ow, cs: rs, offs, rows, ky0, ky1, bias: conv.bias, act };
-        let obase = y.checked_sub(out.row0).ok_or(internal("conv3x3 output row"))? * ow;
-        simd::conv3x3_row(be, &args, out.data, obase, ocs)?;
+        simd::conv3x3_row(be, &args, row, 0, ow)?;
+        for (co, src) in row.chunks_exact(ow.max(1)).enumerate().take(cout) {
+            band.row_mut(co, y).ok_or(internal("conv3x3 output row"))?.copy_from_slice(src);
+        }
     }
     Ok(())
 }
@@ -227,9 +295,10 @@ const NB: usize = 4;
 /// Output pixels per accumulator chunk.
 const CHUNK: usize = 64;
 
-fn scalar(conv: &Conv3x3, input: &Slab, out: &mut SlabMut, act: Act, a: usize, b: usize) -> Result<(), Error> {
+fn scalar(conv: &Conv3x3, input: &Slab, out: &mut Band, act: Act) -> Result<(), Error> {
     let (cin, cout, s) = (conv.cin, conv.cout, conv.stride);
-    let (iw, ow, ih) = (input.w, out.w, input.h);
+    let (iw, ow, ih) = (input.w, conv.out_size(input.w), input.h);
+    let (a, b) = out.range();
     let mut acc = [0.0f32; NB * CHUNK];
     for y in a..b {
         let mut co0 = 0;

@@ -8,13 +8,14 @@
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use matchgs_core::{CoarseMatch, GrayImage, Inspector, Match, MatchMode, MatchOptions, Model, Phase};
+use matchgs_core::{CoarseMatch, GrayImage, Inspector, Match, MatchMode, MatchOptions, Model, Parallel, Phase};
 use matchgs_weights::{AlignedVec, WeightsFile};
 
 use super::CliResult;
 use crate::cli_err;
 use crate::image_io::{self, Gray, Resize};
 use crate::npy;
+use crate::threads::ScopedThreads;
 use crate::viz;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
@@ -48,6 +49,9 @@ pub struct MatchArgs {
     /// must be multiples of 32), WxH, or long=N (longer side N, then floor32).
     #[arg(long, default_value = "floor32")]
     pub resize: String,
+    /// Threads (default: the number of cores). The matches are bit-identical for any count.
+    #[arg(long)]
+    pub threads: Option<usize>,
     /// Write the matches and timings as JSON.
     #[arg(long)]
     pub json: Option<PathBuf>,
@@ -154,8 +158,15 @@ pub fn run(args: MatchArgs) -> CliResult {
         opts.border_rm = b;
     }
     let (n0, n1) = (&p0.net, &p1.net);
-    let ws_len = matchgs_core::workspace_len_pair(&cfg, (n0.height, n0.width), (n1.height, n1.width))
-        .map_err(|e| cli_err!("{e}"))?;
+    let threads = match args.threads {
+        Some(0) => return Err(cli_err!("--threads must be at least 1")),
+        Some(n) => n,
+        None => ScopedThreads::available(),
+    };
+    let executor = ScopedThreads::new(threads);
+    let ws_len =
+        matchgs_core::workspace_len_tasks(&cfg, (n0.height, n0.width), (n1.height, n1.width), executor.tasks())
+            .map_err(|e| cli_err!("{e}"))?;
     let mut workspace = vec![0u8; ws_len];
     let capacity = (n0.height / 8) * (n0.width / 8);
     let mut out = vec![Match { x0: 0.0, y0: 0.0, x1: 0.0, y1: 0.0, confidence: 0.0, i: 0, j: 0 }; capacity];
@@ -173,7 +184,7 @@ pub fn run(args: MatchArgs) -> CliResult {
     let g0 = GrayImage::new(&n0.pixels, n0.width, n0.height);
     let g1 = GrayImage::new(&n1.pixels, n1.width, n1.height);
     let stats = model
-        .match_pair_inspect(&g0, &g1, &opts, &mut workspace, &mut out, &mut rec)
+        .match_pair_with(&g0, &g1, &opts, &mut workspace, &mut out, &mut rec, &executor)
         .map_err(|e| cli_err!("matching failed: {e}"))?;
     let match_ms = rec.start.elapsed().as_secs_f64() * 1e3;
     out.truncate(stats.written);
@@ -236,6 +247,7 @@ pub fn run(args: MatchArgs) -> CliResult {
             "num_matches": out.len(),
             "matches": matches,
             "workspace_bytes": ws_len,
+            "threads": threads,
             "timings_ms": timings,
         });
         let text = serde_json::to_string_pretty(&doc).map_err(|e| cli_err!("json: {e}"))?;

@@ -1,0 +1,133 @@
+//! The parallelism seam: matches are bit-identical for any executor, task count and task order,
+//! on every backend this CPU runs, and the workspace for `tasks` tasks is exact.
+
+use std::sync::atomic::{AtomicUsize, Ordering};
+
+use matchgs_core::{
+    workspace_len_tasks, Backend, Error, GrayImage, Inspector, Match, MatchMode, MatchOptions, Model, NoInspector,
+    Parallel, Sequential,
+};
+use matchgs_weights::convert::random::{options_for, training_form};
+use matchgs_weights::convert::{convert_eloftr, to_mgw, TargetDtype};
+use matchgs_weights::{AlignedVec, HeadConfig, ModelConfig, WeightsFile};
+
+/// Real threads claiming tasks from a counter (the runtime's executor, in test form).
+struct Threads(usize);
+// SAFETY: every index is claimed once from the counter; the scope joins all threads.
+unsafe impl Parallel for Threads {
+    fn tasks(&self) -> usize {
+        self.0
+    }
+    fn run(&self, n: usize, task: &(dyn Fn(usize) + Sync)) {
+        let next = AtomicUsize::new(0);
+        let work = || loop {
+            let i = next.fetch_add(1, Ordering::Relaxed);
+            if i >= n {
+                break;
+            }
+            task(i);
+        };
+        std::thread::scope(|s| {
+            for _ in 1..self.0 {
+                s.spawn(work);
+            }
+            work();
+        });
+    }
+}
+
+/// `tasks` tasks run last to first on the calling thread (a different order than any pool).
+struct Reversed(usize);
+// SAFETY: each index of 0..n once, before returning.
+unsafe impl Parallel for Reversed {
+    fn tasks(&self) -> usize {
+        self.0
+    }
+    fn run(&self, n: usize, task: &(dyn Fn(usize) + Sync)) {
+        (0..n).rev().for_each(task);
+    }
+}
+
+fn config(head: bool) -> ModelConfig {
+    let mut c = ModelConfig::released_eloftr();
+    c.backbone_blocks = [1, 2, 2, 3];
+    c.backbone_widths = [16, 24, 32, 48];
+    c.d_model = 48;
+    c.nhead = 4;
+    c.layer_count = 4;
+    c.layer_kinds = 0b1010;
+    c.mlp_hidden = 96;
+    c.head = head.then_some(HeadConfig { transformed_dim: 24, hidden_dim: 20, embed_dim: 12, d2: 16 });
+    c
+}
+
+fn image(w: usize, h: usize, shift: usize) -> Vec<u8> {
+    (0..w * h)
+        .map(|p| {
+            let (x, y) = ((p % w + shift) as f32, (p / w) as f32);
+            let t = (x * 0.21).sin() * (y * 0.17).cos() + ((x + 2.0 * y) * 0.05).sin() + ((x * y) * 0.002).cos();
+            ((t + 3.0) * 42.0).clamp(0.0, 255.0) as u8
+        })
+        .collect()
+}
+
+/// Records the bits of the coarse features (after the transformer) and the patch embeddings.
+#[derive(Default)]
+struct Features(Vec<u32>);
+impl Inspector for Features {
+    fn coarse_features(&mut self, _image: usize, feat: &[f32], _l: usize, _c: usize) {
+        self.0.extend(feat.iter().map(|v| v.to_bits()));
+    }
+    fn patch_embeddings(&mut self, _image: usize, q: &[f32], _l: usize, _c: usize) {
+        self.0.extend(q.iter().map(|v| v.to_bits()));
+    }
+}
+
+fn run(model: &Model, cfg: &ModelConfig, par: &dyn Parallel, sizes: [(usize, usize); 2]) -> (Vec<Match>, Vec<u32>) {
+    let [(w0, h0), (w1, h1)] = sizes;
+    let (a, b) = (image(w0, h0, 0), image(w1, h1, 4));
+    let (g0, g1) = (GrayImage::new(&a, w0, h0), GrayImage::new(&b, w1, h1));
+    let opts = MatchOptions { mode: MatchMode::Full, threshold: 0.0, border_rm: 1 };
+    let len = workspace_len_tasks(cfg, (h0, w0), (h1, w1), par.tasks()).unwrap();
+    let mut out = vec![Match { x0: 0.0, y0: 0.0, x1: 0.0, y1: 0.0, confidence: 0.0, i: 0, j: 0 }; 4096];
+    let mut short = vec![0u8; len - 1];
+    let err = model.match_pair_with(&g0, &g1, &opts, &mut short, &mut out, &mut NoInspector, par).unwrap_err();
+    assert!(matches!(err, Error::WorkspaceTooSmall { .. }), "{err:?}");
+    let mut ws = vec![0u8; len];
+    let mut feats = Features::default();
+    let st = model.match_pair_with(&g0, &g1, &opts, &mut ws, &mut out, &mut feats, par).unwrap();
+    out.truncate(st.written);
+    (out, feats.0)
+}
+
+fn bits(m: &[Match]) -> Vec<[u32; 7]> {
+    m.iter()
+        .map(|m| [m.x0.to_bits(), m.y0.to_bits(), m.x1.to_bits(), m.y1.to_bits(), m.confidence.to_bits(), m.i, m.j])
+        .collect()
+}
+
+#[test]
+fn any_executor_gives_the_same_bits() {
+    for head in [false, true] {
+        let cfg = config(head);
+        let dict = training_form(&cfg, 11, "");
+        let bytes = AlignedVec::from_bytes(
+            &to_mgw(&convert_eloftr(&dict, &options_for(&cfg)).unwrap(), TargetDtype::F32).unwrap(),
+        );
+        let file = WeightsFile::parse(&bytes).unwrap();
+        for be in Backend::ALL.into_iter().filter(|b| b.is_supported()) {
+            let mut model = Model::from_weights(&file).unwrap();
+            model.set_backend(be);
+            // Unequal sizes: row and column splits differ between the images.
+            let sizes = [(160, 96), (128, 128)];
+            let (matches, feats) = run(&model, &cfg, &Sequential, sizes);
+            let reference = bits(&matches);
+            assert!(!reference.is_empty() && !feats.is_empty(), "{be:?}: nothing to compare");
+            for par in [&Threads(2) as &dyn Parallel, &Threads(3), &Reversed(5), &Reversed(64), &Reversed(200)] {
+                let (m, f) = run(&model, &cfg, par, sizes);
+                assert!(f == feats, "{be:?} head {head}: features differ with {} tasks", par.tasks());
+                assert!(bits(&m) == reference, "{be:?} head {head}: matches differ with {} tasks", par.tasks());
+            }
+        }
+    }
+}
