@@ -65,19 +65,27 @@ fn plane_depth_matches_exact_geometry() {
 
 #[test]
 fn correspondences_match_the_analytic_ones() {
-    // Planes and boxes only: there plane Gaussians represent the surface exactly.
-    let (s, sc) = scene(150_000, false, 200, 150, 8);
+    // Planes, boxes and a sphere: plane Gaussians represent the planes exactly; on the sphere the
+    // synthesizer sizes them from the curvature so that PGSR's bias stays well below 0.1 px.
+    let (s, sc) = scene(200_000, true, 320, 240, 8);
+    let curved = s.geometry.surfaces.len() - 1;
+    assert!(s.geometry.is_curved(curved));
+    assert!(s.sizing.bias_px[curved] <= 0.05 + 1e-12 && !s.sizing.capped, "{:?}", s.sizing);
     let d = depths(&s, &sc, &s.cameras);
     let interior: Vec<Vec<bool>> = s.cameras.iter().map(|c| s.geometry.interior_mask(c, 2.5)).collect();
     let exact: Vec<Vec<f32>> = s.cameras.iter().map(|c| s.geometry.depth_map(c)).collect();
-    let mut errs = Vec::new();
+    // Per surface kind: [planar, curved].
+    let mut errs: [Vec<f64>; 2] = Default::default();
     let mut table = [corr::TableISum::default(); 3];
+    let mut table_no_eps = [corr::TableISum::default(); 3];
     for a in 0..s.cameras.len() {
         for b in [(a + 1) % 8, (a + 2) % 8] {
             let (ca, cb) = (&s.cameras[a], &s.cameras[b]);
             for m in 0..3 {
                 let pair = Pair::new(DepthView { cam: ca, depth: &d[a][m] }, DepthView { cam: cb, depth: &d[b][m] });
                 table[m].add(corr::table_i_pair(&pair, 0.2, 2));
+                let no_eps = corr::LoftrWarp::with_constants(&pair, 0.0, 0.2);
+                table_no_eps[m].add(corr::table_i_pair_with(&pair, 0.2, 2, &no_eps));
             }
             let pair = Pair::new(DepthView { cam: ca, depth: &d[a][2] }, DepthView { cam: cb, depth: &d[b][2] });
             let ex = Pair::new(DepthView { cam: ca, depth: &exact[a] }, DepthView { cam: cb, depth: &exact[b] });
@@ -91,24 +99,117 @@ fn correspondences_match_the_analytic_ones() {
                     let Ok(e) = ex.warp_with_depth(x as f64, y as f64, exact[a][y * w + x] as f64) else { continue };
                     let visible = s.geometry.depth_at(cb, e.u, e.v).is_some_and(|z| (z - e.z).abs() < 1e-4 * e.z);
                     if visible && interior[b][e.v.round() as usize * w + e.u.round() as usize] {
-                        errs.push(((m.u - e.u).powi(2) + (m.v - e.v).powi(2)).sqrt());
+                        let k = s.geometry.surface_at(ca, x as f64, y as f64).is_some_and(|k| k == curved);
+                        errs[k as usize].push(((m.u - e.u).powi(2) + (m.v - e.v).powi(2)).sqrt());
                     }
                 }
             }
         }
     }
-    let within = errs.iter().filter(|&&e| e <= 0.1).count() as f64 / errs.len() as f64;
-    eprintln!("{} matches, {:.3} % within 0.1 px, median {:.2e} px", errs.len(), 100.0 * within, median(errs.clone()));
-    assert!(errs.len() > 20_000);
-    assert!(within >= 0.99, "only {within} within 0.1 px");
+    let within = |v: &[f64]| v.iter().filter(|&&e| e <= 0.1).count() as f64 / v.len() as f64;
+    let all: Vec<f64> = errs.concat();
+    for (name, v) in [("all", &all), ("planar", &errs[0]), ("curved", &errs[1])] {
+        eprintln!(
+            "{name}: {} matches, {:.3} % within 0.1 px, median {:.2e} px",
+            v.len(),
+            100.0 * within(v),
+            median(v.to_vec())
+        );
+    }
+    assert!(errs[0].len() > 20_000 && errs[1].len() > 2_000, "{} planar, {} curved", errs[0].len(), errs[1].len());
+    for (name, v) in [("all", &all), ("planar", &errs[0]), ("curved", &errs[1])] {
+        assert!(within(v) >= 0.99, "{name}: only {} within 0.1 px", within(v));
+    }
     let t: Vec<_> = table.iter().map(|s| s.finish()).collect();
-    eprintln!("Table I: {t:?}");
-    for row in &t {
+    let t0: Vec<_> = table_no_eps.iter().map(|s| s.finish()).collect();
+    eprintln!("Table I: {t:?}\nwithout LoFTR's +1e-4: {t0:?}");
+    for (row, row0) in t.iter().zip(&t0) {
         // Exact poses: every ground-truth match lies on its epipolar line up to rounding.
         assert!(row.epipolar < 1e-12, "{row:?}");
-        assert!(row.matches > 10_000);
+        assert!(row.matches > 10_000 && row.loftr_matches > 10_000);
+        // LoFTR's f32 warp leaves them off the line by about 1e-4 / z (normalised): the division by
+        // z + 1e-4 shrinks the projection towards pixel (0, 0). f32 rounding alone is far below.
+        assert!(row.loftr_epipolar > 3e-6 && row.loftr_epipolar < 1e-4, "{row:?}");
+        assert!(row0.loftr_epipolar < 0.1 * row.loftr_epipolar, "{row0:?}");
     }
     assert!(t[2].relative < t[0].relative, "plane depth is more consistent across views than alpha-blending");
+}
+
+#[test]
+fn loftr_warp_follows_warp_kpts() {
+    // Two cameras side by side (baseline 1 along x), a fronto-parallel plane at z = 4.
+    let a = Camera::centered("a", 100, 80, 50.0, 50.0, math::identity(), [0.0; 3]);
+    let b = Camera::centered("b", 100, 80, 50.0, 50.0, math::identity(), [-1.0, 0.0, 0.0]);
+    let depth = vec![4.0f32; 100 * 80];
+    let pair = Pair::new(DepthView { cam: &a, depth: &depth }, DepthView { cam: &b, depth: &depth });
+    let e = pair.essential();
+    // Without the +1e-4 it is the exact warp up to f32 rounding, on the epipolar line.
+    let exact = corr::LoftrWarp::with_constants(&pair, 0.0, 0.2);
+    let (u, v) = pair.warp_loftr(&exact, 30.0, 20.0).unwrap();
+    assert!((u - 17.5).abs() < 1e-4 && (v - 20.0).abs() < 1e-4, "{u} {v}");
+    // With it, (u, v) shrinks by z / (z + 1e-4) towards pixel (0, 0): v moves off its row by
+    // 20 · 1e-4 / 4.0001 px, an epipolar error of that over fy (normalised).
+    let lw = corr::LoftrWarp::new(&pair);
+    let (u, v) = pair.warp_loftr(&lw, 30.0, 20.0).unwrap();
+    let s = 4.0 / 4.0001;
+    assert!((u as f64 - 17.5 * s).abs() < 2e-5 && (v as f64 - 20.0 * s).abs() < 2e-5, "{u} {v}");
+    let epi = corr::symmetric_epipolar(&e, &a, &b, (30.0, 20.0), (u as f64, v as f64));
+    let predicted = 20.0 * 1e-4 / 4.0001 / 50.0;
+    assert!((epi - predicted).abs() < 0.05 * predicted, "{epi} vs {predicted}");
+    // The same scene 10 times larger (depth and baseline): 10 times smaller error.
+    let far = vec![40.0f32; 100 * 80];
+    let b10 = Camera::centered("b", 100, 80, 50.0, 50.0, math::identity(), [-10.0, 0.0, 0.0]);
+    let p10 = Pair::new(DepthView { cam: &a, depth: &far }, DepthView { cam: &b10, depth: &far });
+    let (u, v) = p10.warp_loftr(&corr::LoftrWarp::new(&p10), 30.0, 20.0).unwrap();
+    let epi10 = corr::symmetric_epipolar(&p10.essential(), &a, &b10, (30.0, 20.0), (u as f64, v as f64));
+    assert!((epi10 * 10.0 - predicted).abs() < 0.1 * predicted, "{epi10}");
+    // The target depth is read at the truncated coordinates (17, not 17.5 rounded to 18) ...
+    let mut hole = depth.clone();
+    for y in 0..80 {
+        hole[y * 100 + 17] = 0.0;
+    }
+    let ph = Pair::new(DepthView { cam: &a, depth: &depth }, DepthView { cam: &b, depth: &hole });
+    assert_eq!(ph.warp_loftr(&lw, 30.0, 20.0), None);
+    assert!(ph.warp(30, 20, 0.2).is_ok(), "our warp rounds");
+    // ... consistency is relative to it (ε = 0.2), and keypoints must land strictly inside
+    // (0 < u < w − 1: u = 0 is out).
+    let near = vec![4.9f32; 100 * 80];
+    let pn = Pair::new(DepthView { cam: &a, depth: &depth }, DepthView { cam: &b, depth: &near });
+    assert!(pn.warp_loftr(&lw, 30.0, 20.0).is_some());
+    let nearer = vec![5.1f32; 100 * 80];
+    let pn = Pair::new(DepthView { cam: &a, depth: &depth }, DepthView { cam: &b, depth: &nearer });
+    assert_eq!(pn.warp_loftr(&lw, 30.0, 20.0), None);
+    let exact_edge = corr::LoftrWarp::with_constants(&pair, 0.0, 0.2);
+    assert_eq!(pair.warp_loftr(&exact_edge, 12.5, 20.0), None, "12.5 rounds to 12, u = 0");
+    assert!(pair.warp_loftr(&exact_edge, 13.0, 20.0).is_some());
+    assert_eq!(pair.warp_loftr(&lw, 200.0, 20.0), None, "outside view a");
+}
+
+#[test]
+fn curved_surfaces_get_gaussians_sized_from_their_curvature() {
+    use matchgs::splat::synth::{ring_cameras, room_geometry, sizing};
+    let cfg = SynthConfig { gaussians: 300_000, views: 12, ..Default::default() };
+    let g = room_geometry(true);
+    let cams = ring_cameras(&cfg);
+    let sz = sizing(&g, &cams, &cfg).unwrap();
+    let k = g.surfaces.len() - 1;
+    assert!(g.is_curved(k) && !sz.capped);
+    assert!((sz.bias_px[k] - 0.05).abs() < 1e-9, "{:?}", sz.bias_px);
+    assert!(sz.sigmas[k] < 0.5 * sz.sigmas[0], "{:?}", sz.sigmas);
+    assert!(sz.bias_px[..k].iter().all(|&b| b == 0.0));
+    // The budget is kept.
+    let s = room(&SynthConfig { sh_degree: 0, ..cfg.clone() }, None).unwrap();
+    let n = s.gaussians.len() as f64;
+    assert!((n / 300_000.0 - 1.0).abs() < 0.01, "{n}");
+    // With a small budget the curved share is capped, and says so.
+    let small = SynthConfig { gaussians: 50_000, ..cfg.clone() };
+    let sz2 = sizing(&g, &cams, &small).unwrap();
+    assert!(sz2.capped && sz2.bias_px[k] > 0.05);
+    // 0 switches it off (one size everywhere, as without curved surfaces); bad targets are refused.
+    let uniform = sizing(&g, &cams, &SynthConfig { curvature_bias_px: 0.0, ..cfg.clone() }).unwrap();
+    assert!(uniform.sigmas.iter().all(|&x| (x - uniform.sigmas[0]).abs() < 1e-12));
+    assert!(sizing(&g, &cams, &SynthConfig { curvature_bias_px: f64::NAN, ..cfg.clone() }).is_err());
+    assert!(sizing(&g, &cams, &SynthConfig { curvature_bias_px: -1.0, ..cfg }).is_err());
 }
 
 #[test]

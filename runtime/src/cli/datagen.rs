@@ -90,6 +90,10 @@ pub struct SynthArgs {
     /// Leave out the sphere (planes and boxes only: plane depth is then exact).
     #[arg(long)]
     pub no_sphere: bool,
+    /// Largest plane-depth curvature bias σ²κ on curved surfaces, in pixels seen from the nearest
+    /// camera: sizes their Gaussians (0: the same size everywhere).
+    #[arg(long, default_value_t = 0.05)]
+    pub curvature_bias_px: f64,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
 }
@@ -285,6 +289,7 @@ fn synth_cmd(a: SynthArgs) -> CliResult {
         opacity: a.opacity,
         texture_size: a.texture_size,
         sphere: !a.no_sphere,
+        curvature_bias_px: a.curvature_bias_px,
         seed: a.seed,
     };
     let textures = if a.texture.is_empty() {
@@ -307,6 +312,22 @@ fn synth_cmd(a: SynthArgs) -> CliResult {
         a.out.display(),
         t0.elapsed().as_secs_f64()
     );
+    let planar = (0..s.geometry.surfaces.len())
+        .filter(|&k| !s.geometry.is_curved(k))
+        .map(|k| s.sizing.sigmas[k])
+        .fold(0.0, f64::max);
+    println!("Gaussian σ on the planar surfaces: {planar:.4}");
+    for (k, surface) in s.geometry.surfaces.iter().enumerate() {
+        if s.geometry.is_curved(k) {
+            println!(
+                "surface {k} (curved, radius {:.3}): σ = {:.4}, curvature bias σ²κ·f/z = {:.3} px from the nearest camera{}",
+                1.0 / surface.curvature(),
+                s.sizing.sigmas[k],
+                s.sizing.bias_px[k],
+                if s.sizing.capped { " (Gaussian budget share reached: pass more --gaussians)" } else { "" }
+            );
+        }
+    }
     Ok(())
 }
 
@@ -463,9 +484,9 @@ fn eval_cmd(a: EvalArgs) -> CliResult {
     let rep = dataset::evaluate(&a.dataset, geometry.as_ref(), a.pairs, a.stride, a.margin_sigma).map_err(e)?;
     println!("Table I on {} pairs (both directions, stride {}):", rep.pairs, rep.stride);
     println!(
-        "| depth | matches | Epi. (normalised) | Rel. | depth err. median vs exact | match err. median / p99 (px) | within 0.1 px: all / planar / curved |"
+        "| depth | matches | Epi. exact f64 | Epi. LoFTR f32 warp (matches) | Rel. | depth err. median vs exact | match err. median / p99 (px) | within 0.1 px: all / planar / curved |"
     );
-    println!("|---|---|---|---|---|---|---|");
+    println!("|---|---|---|---|---|---|---|---|");
     for r in &rep.rows {
         let (dm, pm, w) = match &r.analytic {
             Some(x) => (
@@ -481,9 +502,10 @@ fn eval_cmd(a: EvalArgs) -> CliResult {
             ),
             None => ("-".into(), "-".into(), "-".into()),
         };
+        let t = &r.table_i;
         println!(
-            "| {} | {} | {:.3e} | {:.4} | {dm} | {pm} | {w} |",
-            r.depth, r.table_i.matches, r.table_i.epipolar, r.table_i.relative
+            "| {} | {} | {:.3e} | {:.3e} ({}) | {:.4} | {dm} | {pm} | {w} |",
+            r.depth, t.matches, t.epipolar, t.loftr_epipolar, t.loftr_matches, t.relative
         );
     }
     let json = serde_json::to_string_pretty(&rep).map_err(|er| cli_err!("{er}"))?;

@@ -115,6 +115,69 @@ impl<'a> Pair<'a> {
     pub fn essential(&self) -> M3 {
         math::mat_mul(&math::skew(self.t), &self.r)
     }
+
+    /// The trainer's warp of pixel (x, y) of view a: LoFTR / EfficientLoFTR `warp_kpts`, in f32 as the
+    /// trainer runs it (see [`LoftrWarp`]). Returns the warped index coordinates in view b, or None
+    /// where `warp_kpts` marks the keypoint invalid.
+    pub fn warp_loftr(&self, lw: &LoftrWarp, x: f32, y: f32) -> Option<(f32, f32)> {
+        let (wa, ha) = (self.a.cam.width as usize, self.a.cam.height as usize);
+        let (xr, yr) = (x.round_ties_even(), y.round_ties_even()); // torch.round
+        if !(xr >= 0.0 && yr >= 0.0 && (xr as usize) < wa && (yr as usize) < ha) {
+            return None;
+        }
+        let d = self.a.depth[yr as usize * wa + xr as usize];
+        if d == 0.0 {
+            return None;
+        }
+        // Unproject (K0⁻¹ · (x d, y d, d)), rigid transform, project with K1 and divide by z + 1e-4.
+        let xh = [x * d, y * d, d];
+        let x0 = mat_vec_f32(&lw.k0_inv, xh);
+        let rx = mat_vec_f32(&lw.r, x0);
+        let x1 = [rx[0] + lw.t[0], rx[1] + lw.t[1], rx[2] + lw.t[2]];
+        let p = mat_vec_f32(&lw.k1, x1);
+        let (u, v) = (p[0] / (p[2] + lw.z_eps), p[1] / (p[2] + lw.z_eps));
+        let (wb, hb) = (self.b.cam.width as f32, self.b.cam.height as f32);
+        if !(u > 0.0 && u < wb - 1.0 && v > 0.0 && v < hb - 1.0) {
+            return None;
+        }
+        // The target depth is read at the truncated coordinates (torch `.long()`), not the rounded ones.
+        let d1 = self.b.depth[v as usize * self.b.cam.width as usize + u as usize];
+        // d1 = 0 gives ±inf or NaN here: both fail, as in torch.
+        (((d1 - x1[2]) / d1).abs() < lw.eps).then_some((u, v))
+    }
+}
+
+/// The f32 quantities LoFTR's `warp_kpts` works with for one pair, built from our dataset files the
+/// way the LoFTR / EfficientLoFTR MegaDepth and ScanNet loaders build them: `T_0to1 = T1 · T0⁻¹` in
+/// f64 cast to f32, `K` cast to f32 and inverted in f32 (depth maps are stored in f32 already).
+pub struct LoftrWarp {
+    k0_inv: [[f32; 3]; 3],
+    k1: [[f32; 3]; 3],
+    r: [[f32; 3]; 3],
+    t: [f32; 3],
+    /// Added to the projected z before the division (LoFTR: 1e-4, "to avoid zero depth").
+    pub z_eps: f32,
+    /// Relative depth-consistency threshold (LoFTR hard-codes 0.2).
+    pub eps: f32,
+}
+
+impl LoftrWarp {
+    /// LoFTR's constants: `z_eps` = 1e-4, `eps` = 0.2.
+    pub fn new(pair: &Pair) -> LoftrWarp {
+        Self::with_constants(pair, 1e-4, 0.2)
+    }
+
+    pub fn with_constants(pair: &Pair, z_eps: f32, eps: f32) -> LoftrWarp {
+        let f = |m: &M3| m.map(|row| row.map(|v| v as f32));
+        let (a, b) = (pair.a.cam, pair.b.cam);
+        let (fx, fy, cx, cy) = (a.fx as f32, a.fy as f32, a.cx as f32, a.cy as f32);
+        let k0_inv = [[1.0 / fx, 0.0, -cx / fx], [0.0, 1.0 / fy, -cy / fy], [0.0, 0.0, 1.0]];
+        LoftrWarp { k0_inv, k1: f(&b.k()), r: f(&pair.r), t: pair.t.map(|v| v as f32), z_eps, eps }
+    }
+}
+
+fn mat_vec_f32(m: &[[f32; 3]; 3], v: [f32; 3]) -> [f32; 3] {
+    m.map(|row| row[0] * v[0] + row[1] * v[1] + row[2] * v[2])
 }
 
 /// Symmetric epipolar error (paper Table I) of the match (pa in a, pb in b), in normalised image
@@ -138,10 +201,16 @@ pub fn symmetric_epipolar(e: &M3, ka: &Camera, kb: &Camera, pa: (f64, f64), pb: 
 pub struct TableI {
     /// Matches evaluated.
     pub matches: u64,
-    /// Mean symmetric epipolar error (normalised coordinates).
+    /// Mean symmetric epipolar error (normalised coordinates) of our f64 ground-truth matches.
     pub epipolar: f64,
     /// Mean relative reprojection error |d̂' − d'| / d'.
     pub relative: f64,
+    /// Matches LoFTR's f32 `warp_kpts` keeps on the same pixels.
+    #[serde(default)]
+    pub loftr_matches: u64,
+    /// Mean symmetric epipolar error (f64, against the f64 essential matrix) of those matches.
+    #[serde(default)]
+    pub loftr_epipolar: f64,
 }
 
 /// Sums for [`TableI`].
@@ -150,6 +219,8 @@ pub struct TableISum {
     pub n: u64,
     pub epi: f64,
     pub rel: f64,
+    pub n_loftr: u64,
+    pub epi_loftr: f64,
 }
 
 impl TableISum {
@@ -157,26 +228,45 @@ impl TableISum {
         self.n += o.n;
         self.epi += o.epi;
         self.rel += o.rel;
+        self.n_loftr += o.n_loftr;
+        self.epi_loftr += o.epi_loftr;
     }
     pub fn finish(&self) -> TableI {
         let n = self.n.max(1) as f64;
-        TableI { matches: self.n, epipolar: self.epi / n, relative: self.rel / n }
+        TableI {
+            matches: self.n,
+            epipolar: self.epi / n,
+            relative: self.rel / n,
+            loftr_matches: self.n_loftr,
+            loftr_epipolar: self.epi_loftr / self.n_loftr.max(1) as f64,
+        }
     }
 }
 
 /// Table I sums of one pair: every `stride`-th pixel of a with depth whose warp lands on a pixel of b
 /// with depth and passes the (loose) consistency check `eps` (LoFTR's 0.2 by default, so occlusions
-/// are excluded but depth errors are measured rather than filtered).
+/// are excluded but depth errors are measured rather than filtered). On the same pixels, the
+/// epipolar error of the matches LoFTR's f32 `warp_kpts` computes from the same files (`loftr`).
 pub fn table_i_pair(pair: &Pair, eps: f64, stride: usize) -> TableISum {
+    table_i_pair_with(pair, eps, stride, &LoftrWarp::new(pair))
+}
+
+/// [`table_i_pair`] with other `warp_kpts` constants.
+pub fn table_i_pair_with(pair: &Pair, eps: f64, stride: usize, loftr: &LoftrWarp) -> TableISum {
     let e = pair.essential();
     let (w, h) = (pair.a.cam.width as usize, pair.a.cam.height as usize);
     let mut s = TableISum::default();
     for y in (0..h).step_by(stride.max(1)) {
         for x in (0..w).step_by(stride.max(1)) {
+            let pa = (x as f64, y as f64);
             if let Ok(m) = pair.warp(x, y, eps) {
                 s.n += 1;
-                s.epi += symmetric_epipolar(&e, pair.a.cam, pair.b.cam, (x as f64, y as f64), (m.u, m.v));
+                s.epi += symmetric_epipolar(&e, pair.a.cam, pair.b.cam, pa, (m.u, m.v));
                 s.rel += (m.z - m.target_depth).abs() / m.target_depth;
+            }
+            if let Some((u, v)) = pair.warp_loftr(loftr, x as f32, y as f32) {
+                s.n_loftr += 1;
+                s.epi_loftr += symmetric_epipolar(&e, pair.a.cam, pair.b.cam, pa, (u as f64, v as f64));
             }
         }
     }

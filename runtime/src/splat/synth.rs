@@ -4,6 +4,14 @@
 //!
 //! Every Gaussian sits exactly on its surface with the surface normal as its smallest axis (scale
 //! `flatness` × the tangential scale), so the PGSR plane of a Gaussian on a plane *is* that plane.
+//!
+//! On a curved surface the tangent planes only approximate it: a surface point at tangential
+//! distance r from a Gaussian's centre lies r²κ/2 behind that Gaussian's plane (κ = 1/R on a sphere),
+//! and blending the plane equations with footprint weights (E[r²] = 2σ² for a 2-D Gaussian
+//! footprint) moves PGSR's depth towards the camera by about δ = σ²κ. So curved surfaces get smaller
+//! Gaussians, sized from their curvature: σ² ≤ b·z / (f·κ) keeps δ, seen from the nearest training
+//! camera (distance z, focal f px), below b pixels ([`SynthConfig::curvature_bias_px`]). The planar
+//! surfaces share what is left of the Gaussian budget.
 
 use serde::{Deserialize, Serialize};
 
@@ -38,6 +46,27 @@ impl Surface {
         match self {
             Surface::Rect { half, .. } => 4.0 * half[0] * half[1],
             Surface::Sphere { radius, .. } => 4.0 * std::f64::consts::PI * radius * radius,
+        }
+    }
+
+    /// Largest principal curvature (0 on a plane).
+    pub fn curvature(&self) -> f64 {
+        match self {
+            Surface::Rect { .. } => 0.0,
+            Surface::Sphere { radius, .. } => 1.0 / radius,
+        }
+    }
+
+    /// Distance from `p` to the nearest point of the surface.
+    fn distance(&self, p: V3) -> f64 {
+        match self {
+            Surface::Rect { center, u, v, half, .. } => {
+                let d = math::sub(p, *center);
+                let a = math::dot(d, *u).clamp(-half[0], half[0]);
+                let b = math::dot(d, *v).clamp(-half[1], half[1]);
+                math::norm(math::sub(d, math::add(math::scale(*u, a), math::scale(*v, b))))
+            }
+            Surface::Sphere { center, radius, .. } => (math::norm(math::sub(p, *center)) - radius).abs(),
         }
     }
 
@@ -85,10 +114,13 @@ impl Surface {
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct Geometry {
     pub surfaces: Vec<Surface>,
-    /// Tangential standard deviation of the Gaussians placed on the surfaces (world units): their
-    /// soft edges extend about this far past the analytic silhouettes.
+    /// The largest tangential standard deviation of the Gaussians placed on the surfaces (world
+    /// units): their soft edges extend about this far past the analytic silhouettes.
     #[serde(default)]
     pub sigma: Option<f64>,
+    /// Per surface (same order as `surfaces`), when they differ (curved surfaces get smaller ones).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub sigmas: Vec<f64>,
 }
 
 impl Geometry {
@@ -132,6 +164,11 @@ impl Geometry {
         matches!(self.surfaces.get(k), Some(Surface::Sphere { .. }))
     }
 
+    /// Tangential σ of the Gaussians on surface `k` (0 if unknown).
+    pub fn sigma_of_surface(&self, k: usize) -> f64 {
+        self.sigmas.get(k).copied().or(self.sigma).unwrap_or(0.0)
+    }
+
     /// Surface index seen at index coordinates (u, v) of `cam`.
     pub fn surface_at(&self, cam: &Camera, u: f64, v: f64) -> Option<usize> {
         let dc = [(u - cam.cx) / cam.fx, (v - cam.cy) / cam.fy, 1.0];
@@ -173,14 +210,16 @@ impl Geometry {
             }
         }
         // Every pixel whose 8-neighbourhood sees another surface (or nothing) clears a square of
-        // radius k·σ·fx / z around it, z the nearer of the depths involved (the occluder's skirt).
-        let sigma = self.sigma.unwrap_or(0.0);
+        // radius k·σ·fx / z around it, z the nearer of the depths involved (the occluder's skirt) and
+        // σ the larger of the surfaces' σ.
+        let sigma_of = |id: usize| if id == usize::MAX { 0.0 } else { self.sigma_of_surface(id) };
         let mut out: Vec<bool> = ids.iter().map(|&i| i != usize::MAX).collect();
         for y in 0..h {
             for x in 0..w {
                 let p = y * w + x;
                 let id = ids[p];
                 let mut edge = false;
+                let mut sigma = sigma_of(id);
                 let mut zmin = if id == usize::MAX { f64::INFINITY } else { z[p] };
                 for dy in -1i64..=1 {
                     for dx in -1i64..=1 {
@@ -189,6 +228,7 @@ impl Geometry {
                             let q = yy as usize * w + xx as usize;
                             if ids[q] != id {
                                 edge = true;
+                                sigma = sigma.max(sigma_of(ids[q]));
                                 if ids[q] != usize::MAX {
                                     zmin = zmin.min(z[q]);
                                 }
@@ -234,6 +274,9 @@ pub struct SynthConfig {
     pub texture_size: f64,
     /// Include the sphere (a curved surface: plane Gaussians only approximate it).
     pub sphere: bool,
+    /// Largest plane-depth curvature bias σ²κ on curved surfaces, in pixels as seen from the nearest
+    /// training camera; sets the size of their Gaussians (0: the same size on every surface).
+    pub curvature_bias_px: f64,
     pub seed: u64,
 }
 
@@ -252,6 +295,7 @@ impl Default for SynthConfig {
             opacity: 0.99,
             texture_size: 4.0,
             sphere: true,
+            curvature_bias_px: 0.05,
             seed: 0,
         }
     }
@@ -262,6 +306,7 @@ pub struct SynthScene {
     pub gaussians: Gaussians,
     pub cameras: Vec<Camera>,
     pub geometry: Geometry,
+    pub sizing: Sizing,
 }
 
 /// The default "room": floor and four walls, two boxes and a sphere, cameras on a ring inside.
@@ -319,27 +364,101 @@ fn logit(p: f64) -> f32 {
     (p / (1.0 - p)).ln() as f32
 }
 
-/// The tangential standard deviation `gaussians_on` uses.
-pub fn sigma_of(geometry: &Geometry, cfg: &SynthConfig) -> f64 {
-    let area: f64 = geometry.surfaces.iter().map(Surface::area).sum();
-    cfg.overlap * (area / cfg.gaussians.max(1) as f64).sqrt()
+/// The renderer's near plane: no camera sees a surface closer than this.
+const NEAR: f64 = 0.2;
+
+/// Curved surfaces take at most this share of the Gaussian budget when there are planar ones.
+const CURVED_SHARE_MAX: f64 = 0.5;
+
+/// How `gaussians_on` sizes the Gaussians of each surface.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Sizing {
+    /// Tangential σ per surface (world units).
+    pub sigmas: Vec<f64>,
+    /// Per surface: the curvature bias σ²κ·f / z in pixels, z the distance of the nearest training
+    /// camera (0 on planes).
+    pub bias_px: Vec<f64>,
+    /// Whether the curved surfaces hit their budget share, so the bias is above the target.
+    pub capped: bool,
 }
 
-/// Scatters Gaussians over `geometry` and colours them from `textures` (a constant grey if none).
-pub fn gaussians_on(geometry: &Geometry, textures: &[Texture], cfg: &SynthConfig) -> Result<Gaussians> {
+/// Sizes the Gaussians: σ = `overlap` × spacing, with one spacing for the planar surfaces and, on
+/// each curved surface, the largest σ (at most the uniform one) that keeps its curvature bias below
+/// `cfg.curvature_bias_px` from the nearest of `cameras` (see the module docs). The total stays
+/// `cfg.gaussians`.
+pub fn sizing(geometry: &Geometry, cameras: &[Camera], cfg: &SynthConfig) -> Result<Sizing> {
+    let area: f64 = geometry.surfaces.iter().map(Surface::area).sum();
+    if !(area > 0.0) || cfg.gaussians == 0 {
+        return Err(serr!("empty procedural scene"));
+    }
+    let b = cfg.curvature_bias_px;
+    if !(b >= 0.0 && b.is_finite()) {
+        return Err(serr!("the curvature bias target must be a finite number >= 0 px, got {b}"));
+    }
+    if !(cfg.overlap > 0.0 && cfg.overlap.is_finite()) {
+        return Err(serr!("overlap must be a positive number of point spacings, got {}", cfg.overlap));
+    }
+    let n = cfg.gaussians as f64;
+    let uniform = cfg.overlap * (area / n).sqrt();
+    let focal = cfg.focal * cfg.width as f64;
+    // The largest σ that keeps σ²κ·f / z ≤ b, z the nearest training camera's distance.
+    let z_near = |s: &Surface| cameras.iter().map(|c| s.distance(c.center())).fold(f64::INFINITY, f64::min).max(NEAR);
+    let mut sigmas: Vec<f64> = geometry
+        .surfaces
+        .iter()
+        .map(|s| {
+            let k = s.curvature();
+            if k > 0.0 && b > 0.0 && !cameras.is_empty() && focal > 0.0 {
+                (b * z_near(s) / (focal * k)).sqrt().min(uniform)
+            } else {
+                uniform
+            }
+        })
+        .collect();
+    let curved = |k: usize| geometry.surfaces[k].curvature() > 0.0;
+    let count = |k: usize, sigma: f64| geometry.surfaces[k].area() * (cfg.overlap / sigma).powi(2);
+    let planar_area: f64 = (0..sigmas.len()).filter(|&k| !curved(k)).map(|k| geometry.surfaces[k].area()).sum();
+    let mut n_curved: f64 = (0..sigmas.len()).filter(|&k| curved(k)).map(|k| count(k, sigmas[k])).sum();
+    let share = if planar_area > 0.0 { CURVED_SHARE_MAX } else { 1.0 };
+    let capped = n_curved > share * n;
+    if capped {
+        // Scaling every curved σ by s divides their count by s².
+        let s = (n_curved / (share * n)).sqrt();
+        for k in (0..sigmas.len()).filter(|&k| curved(k)) {
+            sigmas[k] *= s;
+        }
+        n_curved = share * n;
+    }
+    if planar_area > 0.0 {
+        let planar = cfg.overlap * (planar_area / (n - n_curved)).sqrt();
+        for k in (0..sigmas.len()).filter(|&k| !curved(k)) {
+            sigmas[k] = planar;
+        }
+    }
+    let bias_px = geometry
+        .surfaces
+        .iter()
+        .zip(&sigmas)
+        .map(|(s, sg)| if cameras.is_empty() { 0.0 } else { sg * sg * s.curvature() * focal / z_near(s) })
+        .collect();
+    Ok(Sizing { sigmas, bias_px, capped })
+}
+
+/// Scatters Gaussians over `geometry` with the sizes of [`sizing`] (for `cameras`) and colours them
+/// from `textures` (a constant grey if none).
+pub fn gaussians_on(
+    geometry: &Geometry,
+    cameras: &[Camera],
+    textures: &[Texture],
+    cfg: &SynthConfig,
+) -> Result<(Gaussians, Sizing)> {
     if cfg.sh_degree > 3 {
         return Err(serr!("SH degree {} is not supported (0..=3)", cfg.sh_degree));
     }
     if !(cfg.opacity > 0.0 && cfg.opacity < 1.0) {
         return Err(serr!("opacity must be in (0, 1), got {}", cfg.opacity));
     }
-    let area: f64 = geometry.surfaces.iter().map(Surface::area).sum();
-    if !(area > 0.0) || cfg.gaussians == 0 {
-        return Err(serr!("empty procedural scene"));
-    }
-    let spacing = (area / cfg.gaussians as f64).sqrt();
-    let sigma_t = sigma_of(geometry, cfg);
-    let sigma_n = sigma_t * cfg.flatness;
+    let sizing = sizing(geometry, cameras, cfg)?;
     let k = sh_coeffs(cfg.sh_degree);
     let mut g = Gaussians { sh_degree: cfg.sh_degree, ..Default::default() };
     let mut rng = Rng::derive(cfg.seed, 0x5157, 0);
@@ -350,7 +469,9 @@ pub fn gaussians_on(geometry: &Geometry, textures: &[Texture], cfg: &SynthConfig
             textures[tex % textures.len()].sample(u, v)
         }
     };
-    let push = |g: &mut Gaussians, rng: &mut Rng, p: V3, t1: V3, t2: V3, n: V3, rgb: [f32; 3]| {
+    let push = |g: &mut Gaussians, rng: &mut Rng, sigma_t: f64, p: V3, t: [V3; 3], rgb: [f32; 3]| {
+        let [t1, t2, n] = t;
+        let sigma_n = sigma_t * cfg.flatness;
         g.positions.push([p[0] as f32, p[1] as f32, p[2] as f32]);
         g.opacity_logits.push(logit(cfg.opacity));
         g.log_scales.push([sigma_t.ln() as f32, sigma_t.ln() as f32, sigma_n.ln() as f32]);
@@ -366,7 +487,8 @@ pub fn gaussians_on(geometry: &Geometry, textures: &[Texture], cfg: &SynthConfig
             }
         }
     };
-    for s in &geometry.surfaces {
+    for (s, &sigma) in geometry.surfaces.iter().zip(&sizing.sigmas) {
+        let spacing = sigma / cfg.overlap;
         match s {
             Surface::Rect { center, u, v, half, texture } => {
                 let nu = ((2.0 * half[0] / spacing).round() as usize).max(1);
@@ -385,7 +507,7 @@ pub fn gaussians_on(geometry: &Geometry, textures: &[Texture], cfg: &SynthConfig
                             (x + half[0]) / cfg.texture_size,
                             1.0 - (y + half[1]) / cfg.texture_size,
                         );
-                        push(&mut g, &mut rng, p, *u, *v, n, tc);
+                        push(&mut g, &mut rng, sigma, p, [*u, *v, n], tc);
                     }
                 }
             }
@@ -403,21 +525,23 @@ pub fn gaussians_on(geometry: &Geometry, textures: &[Texture], cfg: &SynthConfig
                     let t2 = math::cross(n, t1);
                     let tu = (n[1].atan2(n[0]) / (2.0 * std::f64::consts::PI) + 0.5) * 2.0;
                     let tv = z.acos() / std::f64::consts::PI;
-                    push(&mut g, &mut rng, p, t1, t2, n, color_of(*texture, tu, tv));
+                    push(&mut g, &mut rng, sigma, p, [t1, t2, n], color_of(*texture, tu, tv));
                 }
             }
         }
     }
-    Ok(g)
+    Ok((g, sizing))
 }
 
 /// The default procedural room with `cfg` (textures: the bundled photographs unless given).
 pub fn room(cfg: &SynthConfig, textures: Option<Vec<Texture>>) -> Result<SynthScene> {
     let mut geometry = room_geometry(cfg.sphere);
     let textures = textures.unwrap_or_else(super::image_io::bundled_textures);
-    let gaussians = gaussians_on(&geometry, &textures, cfg)?;
-    geometry.sigma = Some(sigma_of(&geometry, cfg));
-    Ok(SynthScene { gaussians, cameras: ring_cameras(cfg), geometry })
+    let cameras = ring_cameras(cfg);
+    let (gaussians, sizing) = gaussians_on(&geometry, &cameras, &textures, cfg)?;
+    geometry.sigma = sizing.sigmas.iter().copied().reduce(f64::max);
+    geometry.sigmas = sizing.sigmas.clone();
+    Ok(SynthScene { gaussians, cameras, geometry, sizing })
 }
 
 /// A random Gaussian cloud in front of `cam`-like views (for renderer tests): positions in the box
