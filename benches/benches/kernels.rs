@@ -51,6 +51,9 @@ use matchgs_core::kernels::activation::{self, Act, LEAKY_SLOPE};
 use matchgs_core::kernels::batchnorm::{batchnorm_rows, BatchNorm};
 use matchgs_core::kernels::conv1x1::conv1x1_rows;
 use matchgs_core::kernels::conv3x3::{conv3x3_rows_with, scratch_len, Conv3x3};
+use matchgs_core::kernels::conv3x3_int8::{
+    conv3x3_int8_rows, scratch_len as int8_scratch_len, supported as int8_supported, QuantConv3x3,
+};
 use matchgs_core::kernels::depthwise::aggregate;
 use matchgs_core::kernels::gemm::linear;
 use matchgs_core::kernels::layernorm::layernorm;
@@ -58,10 +61,11 @@ use matchgs_core::kernels::maxpool::maxpool;
 use matchgs_core::kernels::softmax::softmax_inplace;
 use matchgs_core::kernels::upsample::{row_nested, taps, token_channels_last};
 use matchgs_core::kernels::Backend;
-use matchgs_core::Sequential;
 use matchgs_core::tensor::{Slab, SlabMut};
 use matchgs_core::workspace::SIM_ROWS;
+use matchgs_core::Sequential;
 use matchgs_core::{CoarseMatch, MatchMode, NoInspector};
+use matchgs_weights::quantize::to_i8_per_channel;
 
 // The released architecture at 640x480: 1/2 = 240x320, 1/4 = 120x160, 1/8 = 60x80 (L = 4800),
 // d_model 256, MLP hidden 512, aggregation 4 (300 aggregated tokens), 8 heads of 32.
@@ -123,6 +127,21 @@ impl Bench<'_> {
         flops: f64,
         bytes: f64,
         bound: Bound,
+        f: impl FnMut(Backend),
+    ) {
+        self.case_on(family, label, flops, bytes, bound, |_| true, f)
+    }
+
+    /// [`Bench::case`] on the backends `on` accepts.
+    #[allow(clippy::too_many_arguments)]
+    fn case_on(
+        &mut self,
+        family: &'static str,
+        label: &str,
+        flops: f64,
+        bytes: f64,
+        bound: Bound,
+        on: impl Fn(Backend) -> bool,
         mut f: impl FnMut(Backend),
     ) {
         let mut g = self.c.benchmark_group(family);
@@ -131,7 +150,7 @@ impl Bench<'_> {
             .measurement_time(self.time)
             .sampling_mode(SamplingMode::Auto)
             .throughput(Throughput::Elements(flops as u64));
-        for &be in &self.backends {
+        for &be in self.backends.iter().filter(|&&be| on(be)) {
             let mut per_call = Vec::new();
             g.bench_function(BenchmarkId::new(label, backend_name(be)), |b| {
                 b.iter_custom(|iters| {
@@ -217,6 +236,16 @@ fn conv3x3_cases(b: &mut Bench) {
         b.case("conv3x3", &label, flops, bytes, Bound::Compute, |be| {
             let mut out = SlabMut::rows(&mut y, cout, oh, ow, a, rows).expect("output slab");
             ok(conv3x3_rows_with(be, &Sequential, &conv, &input, &mut out, act, a, e, &mut scratch));
+        });
+        // The same convolution with int8 weights and dynamically quantized activations (only on
+        // backends with an integer kernel; the others run int8 files through the f32 kernel). The
+        // time includes quantizing the activations and packing the weights, as in the model.
+        let (values, scales) = to_i8_per_channel(&wt, cout, 127).expect("quantize");
+        let q = QuantConv3x3 { conv, values: &values, scales: &scales, diag: None };
+        let mut qscratch = vec![0.0f32; int8_scratch_len(cin, cout, iw, stride, 1)];
+        b.case_on("conv3x3_int8", &label, flops, bytes / 4.0, Bound::Compute, int8_supported, |be| {
+            let mut out = SlabMut::rows(&mut y, cout, oh, ow, a, rows).expect("output slab");
+            ok(conv3x3_int8_rows(be, &Sequential, &q, &input, &mut out, act, a, e, &mut qscratch));
         });
     }
 }

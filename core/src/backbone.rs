@@ -13,11 +13,12 @@ use matchgs_weights::{ModelConfig, WeightsFile};
 
 use crate::error::{internal, Error};
 use crate::kernels::activation::Act;
-use crate::kernels::conv3x3::{conv3x3_rows_packed, conv3x3_rows_with, pack, Conv3x3};
+use crate::kernels::conv3x3::{conv3x3_rows_packed, pack, Conv3x3};
+use crate::kernels::conv3x3_int8::{self as int8, conv3x3_any, quant_of, QuantConv3x3};
 use crate::kernels::Backend;
 use crate::parallel::{Parallel, Sequential};
 use crate::tensor::{Slab, SlabMut};
-use crate::weights::{get, name};
+use crate::weights::{name, Loader};
 use crate::workspace::{ImageDims, BAND};
 
 /// One backbone block.
@@ -48,7 +49,12 @@ pub fn blocks(config: &ModelConfig) -> impl Iterator<Item = BlockSpec> + '_ {
 }
 
 /// Loads (and checks) the fused weights of one block.
-pub fn load_block<'a>(file: &WeightsFile<'a>, b: &BlockSpec) -> Result<Conv3x3<'a>, Error> {
+/// Loads (and checks) one block: its convolution with f32 weights (widened when stored in
+/// reduced precision), and the int8 weights when stored as int8.
+pub(crate) fn load_block<'s>(
+    ld: &mut Loader<'s>,
+    b: &BlockSpec,
+) -> Result<(Conv3x3<'s>, Option<QuantConv3x3<'s>>), Error> {
     let (wn, bn) = if b.stage == 0 {
         (name!("backbone.layer0.rbr_reparam.weight"), name!("backbone.layer0.rbr_reparam.bias"))
     } else {
@@ -57,15 +63,16 @@ pub fn load_block<'a>(file: &WeightsFile<'a>, b: &BlockSpec) -> Result<Conv3x3<'
             name!("backbone.layer{}.{}.rbr_reparam.bias", b.stage, b.index),
         )
     };
-    let weight = get(file, &wn, &[b.cout, b.cin, 3, 3])?;
-    let bias = get(file, &bn, &[b.cout])?;
-    Ok(Conv3x3 { weight, bias: Some(bias), cin: b.cin, cout: b.cout, stride: b.stride })
+    let (weight, diag) = ld.conv3x3(&wn, &[b.cout, b.cin, 3, 3])?;
+    let bias = ld.get(&bn, &[b.cout])?;
+    let conv = Conv3x3 { weight, bias: Some(bias), cin: b.cin, cout: b.cout, stride: b.stride };
+    Ok((conv, quant_of(conv, ld.raw(&wn)?, diag)))
 }
 
 /// Checks every backbone tensor.
 pub fn validate(file: &WeightsFile, config: &ModelConfig) -> Result<(), Error> {
     for b in blocks(config) {
-        load_block(file, &b)?;
+        load_block(&mut Loader::check(file), &b)?;
     }
     Ok(())
 }
@@ -86,6 +93,8 @@ pub struct BackboneBuffers<'b> {
     pub line: &'b mut [f32],
     /// Scratch of the SIMD convolutions ([`conv3x3::scratch_len`](crate::kernels::conv3x3::scratch_len)).
     pub conv: &'b mut [f32],
+    /// Room for one block's weights widened to f32 (f16 and int8 files).
+    pub dequant: &'b mut [f32],
     /// Coarse tokens `[h/8 * w/8][c3]` (output).
     pub tokens: &'b mut [f32],
 }
@@ -101,34 +110,35 @@ pub fn run(
 ) -> Result<(), Error> {
     let wd = config.backbone_widths.map(|v| v as usize);
     let (c0, c1, c2, d) = (wd[0], wd[1], wd[2], wd[3]);
-    let BackboneBuffers { image, stem, x1, x2, c3, line, conv: cs, tokens } = buf;
+    let BackboneBuffers { image, stem, x1, x2, c3, line, conv: cs, dequant, tokens } = buf;
     for b in blocks(config) {
-        let conv = load_block(file, &b)?;
+        let (conv, q) = load_block(&mut Loader::new(file, &mut *dequant), &b)?;
+        let q = q.as_ref();
         match (b.stage, b.index) {
             (0, _) => {
                 let input = Slab::full(image, 1, dims.h, dims.w)?;
                 let dst: &mut [f32] = if c0 == c1 { &mut *x1 } else { &mut *stem };
                 let mut out = SlabMut::full(dst, c0, dims.h2, dims.w2)?;
-                conv3x3_rows_with(be, par, &conv, &input, &mut out, Act::Relu, 0, dims.h2, cs)?;
+                conv3x3_any(be, par, &conv, q, &input, &mut out, Act::Relu, 0, dims.h2, cs)?;
             }
             (1, 0) if c0 != c1 => {
                 let input = Slab::full(stem, c0, dims.h2, dims.w2)?;
                 let mut out = SlabMut::full(x1, c1, dims.h2, dims.w2)?;
-                conv3x3_rows_with(be, par, &conv, &input, &mut out, Act::Relu, 0, dims.h2, cs)?;
+                conv3x3_any(be, par, &conv, q, &input, &mut out, Act::Relu, 0, dims.h2, cs)?;
             }
-            (1, _) => conv3x3_in_place_with(be, par, &conv, x1, c1, dims.h2, dims.w2, line, cs, Act::Relu)?,
+            (1, _) => in_place(be, par, &conv, q, x1, c1, dims.h2, dims.w2, line, cs, Act::Relu)?,
             (2, 0) => {
                 let input = Slab::full(x1, c1, dims.h2, dims.w2)?;
                 let mut out = SlabMut::full(x2, c2, dims.h4, dims.w4)?;
-                conv3x3_rows_with(be, par, &conv, &input, &mut out, Act::Relu, 0, dims.h4, cs)?;
+                conv3x3_any(be, par, &conv, q, &input, &mut out, Act::Relu, 0, dims.h4, cs)?;
             }
-            (2, _) => conv3x3_in_place_with(be, par, &conv, x2, c2, dims.h4, dims.w4, line, cs, Act::Relu)?,
+            (2, _) => in_place(be, par, &conv, q, x2, c2, dims.h4, dims.w4, line, cs, Act::Relu)?,
             (3, 0) => {
                 let input = Slab::full(x2, c2, dims.h4, dims.w4)?;
                 let mut out = SlabMut::full(c3, d, dims.hc, dims.wc)?;
-                conv3x3_rows_with(be, par, &conv, &input, &mut out, Act::Relu, 0, dims.hc, cs)?;
+                conv3x3_any(be, par, &conv, q, &input, &mut out, Act::Relu, 0, dims.hc, cs)?;
             }
-            (3, _) => conv3x3_in_place_with(be, par, &conv, c3, d, dims.hc, dims.wc, line, cs, Act::Relu)?,
+            (3, _) => in_place(be, par, &conv, q, c3, d, dims.hc, dims.wc, line, cs, Act::Relu)?,
             _ => return Err(internal("backbone stage")),
         }
     }
@@ -231,10 +241,56 @@ pub fn conv3x3_in_place_with(
     scratch: &mut [f32],
     act: Act,
 ) -> Result<(), Error> {
+    let (packed, scratch) = pack(be, conv, scratch)?;
+    bands_in_place(conv, x, c, h, w, line, &mut |input, out, r0, r1| {
+        conv3x3_rows_packed(be, par, conv, packed, input, out, act, r0, r1, &mut *scratch)
+    })
+}
+
+/// [`conv3x3_in_place_with`] with the int8 weights `q` when given (and `be` has an integer
+/// kernel; each band's activations are quantized from the band's input rows).
+#[allow(clippy::too_many_arguments)]
+fn in_place(
+    be: Backend,
+    par: &dyn Parallel,
+    conv: &Conv3x3,
+    q: Option<&QuantConv3x3>,
+    x: &mut [f32],
+    c: usize,
+    h: usize,
+    w: usize,
+    line: &mut [f32],
+    scratch: &mut [f32],
+    act: Act,
+) -> Result<(), Error> {
+    match q {
+        Some(q) if int8::supported(be) => {
+            let (packed, scratch) = int8::pack(q, scratch)?;
+            bands_in_place(conv, x, c, h, w, line, &mut |input, out, r0, r1| {
+                int8::conv3x3_int8_rows_packed(be, par, q, &packed, input, out, act, r0, r1, &mut *scratch)
+            })
+        }
+        _ => conv3x3_in_place_with(be, par, conv, x, c, h, w, line, scratch, act),
+    }
+}
+
+/// Computes output rows `[r0, r1)` (last two arguments) from the input rows a line buffer holds.
+type BandRows<'a> = dyn FnMut(&Slab, &mut SlabMut, usize, usize) -> Result<(), Error> + 'a;
+
+/// The band loop of the in-place convolutions: `rows(input, out, r0, r1)` computes output rows
+/// `[r0, r1)` from the line buffer.
+fn bands_in_place(
+    conv: &Conv3x3,
+    x: &mut [f32],
+    c: usize,
+    h: usize,
+    w: usize,
+    line: &mut [f32],
+    rows: &mut BandRows,
+) -> Result<(), Error> {
     if conv.stride != 1 || conv.cin != c || conv.cout != c {
         return Err(internal("in-place conv needs stride 1 and equal widths"));
     }
-    let (packed, scratch) = pack(be, conv, scratch)?;
     let mut lb = LineBuffer::new(line, c, BAND + 2, h, w)?;
     let mut r0 = 0;
     while r0 < h {
@@ -253,7 +309,7 @@ pub fn conv3x3_in_place_with(
             }
         }
         let mut out = SlabMut::full(x, c, h, w)?;
-        conv3x3_rows_packed(be, par, conv, packed, &lb.slab(), &mut out, act, r0, r1, &mut *scratch)?;
+        rows(&lb.slab(), &mut out, r0, r1)?;
         r0 = r1;
     }
     Ok(())

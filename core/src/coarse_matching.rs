@@ -301,6 +301,7 @@ pub fn find_matches(
         let id = ids.get(2 * i..2 * i + 2).ok_or(internal("row ids"))?;
         let best = st[2];
         // Strictly above (a NaN confidence is never above).
+        #[allow(clippy::neg_cmp_op_on_partial_ord)]
         if !(best > setup.threshold) {
             continue;
         }

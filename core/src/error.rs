@@ -3,7 +3,7 @@
 
 use core::fmt;
 
-use matchgs_weights::{Dtype, NameBuf};
+use matchgs_weights::NameBuf;
 
 /// A tensor shape small enough to carry in an error value (rank <= 6; dimensions saturate at
 /// `u32::MAX`).
@@ -67,8 +67,6 @@ pub enum Error {
     MissingTensor { name: NameBuf },
     /// A tensor has the wrong shape: the weights are for another architecture.
     WrongShape { name: NameBuf, expected: ShapeBuf, found: ShapeBuf },
-    /// f16 or int8 weights: reduced precision inference is not supported yet.
-    UnsupportedDtype { name: NameBuf, dtype: Dtype },
     /// A configuration this implementation does not run (with the reason).
     UnsupportedConfig { reason: &'static str },
     /// The weights file itself is invalid.
@@ -112,12 +110,6 @@ impl fmt::Display for Error {
                 f,
                 "weights for another architecture: tensor {:?} has shape {found}, the config needs {expected}",
                 name.as_str()
-            ),
-            Error::UnsupportedDtype { name, dtype } => write!(
-                f,
-                "tensor {:?} is {}: reduced precision inference is not supported yet (convert with --dtype f32)",
-                name.as_str(),
-                dtype.name()
             ),
             Error::UnsupportedConfig { reason } => write!(f, "unsupported model configuration: {reason}"),
             Error::Weights(e) => write!(f, "{e}"),

@@ -15,20 +15,21 @@
 //! rows the output has not reached. The final `up2` to full resolution is never materialised:
 //! [`fine_pixel`] evaluates it at the window pixels fine matching needs, with the same formula.
 
-use matchgs_weights::{ModelConfig, WeightsFile};
+use matchgs_weights::ModelConfig;
 
 use crate::backbone::LineBuffer;
 use crate::error::{internal, Error};
 use crate::kernels::activation::{Act, LEAKY_SLOPE};
 use crate::kernels::batchnorm::{batchnorm_rows, BatchNorm};
 use crate::kernels::conv1x1::conv1x1_rows;
-use crate::kernels::conv3x3::{conv3x3_rows_with, Conv3x3};
+use crate::kernels::conv3x3::Conv3x3;
+use crate::kernels::conv3x3_int8::{conv3x3_any, quant_of, QuantConv3x3};
 use crate::kernels::gemm::linear_with;
 use crate::kernels::upsample::{row_nested, taps, Taps};
 use crate::kernels::Backend;
 use crate::parallel::Parallel;
 use crate::tensor::{Slab, SlabMut};
-use crate::weights::{get, name};
+use crate::weights::{name, Loader};
 use crate::workspace::{ImageDims, BAND};
 
 /// One FPN level: lateral 1x1 conv, then conv3x3 -> BN -> LeakyReLU -> conv3x3.
@@ -36,8 +37,11 @@ use crate::workspace::{ImageDims, BAND};
 pub struct Level<'a> {
     pub lateral: &'a [f32],
     pub conv_a: Conv3x3<'a>,
+    /// `conv_a` as stored when int8 (run by the integer kernel where the backend has one).
+    pub conv_a_q: Option<QuantConv3x3<'a>>,
     pub bn: BatchNorm<'a>,
     pub conv_b: Conv3x3<'a>,
+    pub conv_b_q: Option<QuantConv3x3<'a>>,
 }
 
 /// Weights of the FPN.
@@ -48,37 +52,33 @@ pub struct FpnWeights<'a> {
     pub level1: Level<'a>,
 }
 
-fn load_level<'a>(file: &WeightsFile<'a>, k: usize, cskip: usize, cmid: usize) -> Result<Level<'a>, Error> {
+fn load_level<'s>(ld: &mut Loader<'s>, k: usize, cskip: usize, cmid: usize) -> Result<Level<'s>, Error> {
     let p = "fine_preprocess";
-    let bn = |field: &str| get(file, &name!("{p}.layer{k}_outconv2.1.{field}"), &[cmid]);
+    let lateral = ld.get(&name!("{p}.layer{k}_outconv.weight"), &[cmid, cskip, 1, 1])?;
+    let (wa, diag_a) = ld.conv3x3(&name!("{p}.layer{k}_outconv2.0.weight"), &[cmid, cmid, 3, 3])?;
+    let mut bn = |field: &str| ld.get(&name!("{p}.layer{k}_outconv2.1.{field}"), &[cmid]);
+    let bn = BatchNorm { weight: bn("weight")?, bias: bn("bias")?, mean: bn("running_mean")?, var: bn("running_var")? };
+    let (wb, diag_b) = ld.conv3x3(&name!("{p}.layer{k}_outconv2.3.weight"), &[cskip, cmid, 3, 3])?;
+    let conv_a = Conv3x3 { weight: wa, bias: None, cin: cmid, cout: cmid, stride: 1 };
+    let conv_b = Conv3x3 { weight: wb, bias: None, cin: cmid, cout: cskip, stride: 1 };
     Ok(Level {
-        lateral: get(file, &name!("{p}.layer{k}_outconv.weight"), &[cmid, cskip, 1, 1])?,
-        conv_a: Conv3x3 {
-            weight: get(file, &name!("{p}.layer{k}_outconv2.0.weight"), &[cmid, cmid, 3, 3])?,
-            bias: None,
-            cin: cmid,
-            cout: cmid,
-            stride: 1,
-        },
-        bn: BatchNorm { weight: bn("weight")?, bias: bn("bias")?, mean: bn("running_mean")?, var: bn("running_var")? },
-        conv_b: Conv3x3 {
-            weight: get(file, &name!("{p}.layer{k}_outconv2.3.weight"), &[cskip, cmid, 3, 3])?,
-            bias: None,
-            cin: cmid,
-            cout: cskip,
-            stride: 1,
-        },
+        lateral,
+        conv_a,
+        conv_a_q: quant_of(conv_a, ld.raw(&name!("{p}.layer{k}_outconv2.0.weight"))?, diag_a),
+        bn,
+        conv_b,
+        conv_b_q: quant_of(conv_b, ld.raw(&name!("{p}.layer{k}_outconv2.3.weight"))?, diag_b),
     })
 }
 
 /// Loads (and checks) the FPN weights.
-pub fn load<'a>(file: &WeightsFile<'a>, config: &ModelConfig) -> Result<FpnWeights<'a>, Error> {
+pub(crate) fn load<'s>(ld: &mut Loader<'s>, config: &ModelConfig) -> Result<FpnWeights<'s>, Error> {
     let wd = config.backbone_widths.map(|v| v as usize);
     let (c1, c2, d) = (wd[1], wd[2], wd[3]);
     Ok(FpnWeights {
-        layer3_outconv: get(file, &name!("fine_preprocess.layer3_outconv.weight"), &[d, d, 1, 1])?,
-        level2: load_level(file, 2, c2, d)?,
-        level1: load_level(file, 1, c1, c2)?,
+        layer3_outconv: ld.get(&name!("fine_preprocess.layer3_outconv.weight"), &[d, d, 1, 1])?,
+        level2: load_level(ld, 2, c2, d)?,
+        level1: load_level(ld, 1, c1, c2)?,
     })
 }
 
@@ -171,12 +171,34 @@ fn level(
         let fresh = lmid.advance(mlo, mhi)?;
         if fresh < mhi {
             let mut dst = lmid.slab_mut();
-            conv3x3_rows_with(be, par, &lv.conv_a, &lin.slab(), &mut dst, Act::None, fresh, mhi, &mut *scratch)?;
+            conv3x3_any(
+                be,
+                par,
+                &lv.conv_a,
+                lv.conv_a_q.as_ref(),
+                &lin.slab(),
+                &mut dst,
+                Act::None,
+                fresh,
+                mhi,
+                &mut *scratch,
+            )?;
             batchnorm_rows(be, &lv.bn, Act::LeakyRelu(LEAKY_SLOPE), &mut dst, fresh, mhi)?;
         }
         // Second conv into the level output, in place over rows [r0, r1).
         let mut out = SlabMut::full(skip, cskip, h, w)?;
-        conv3x3_rows_with(be, par, &lv.conv_b, &lmid.slab(), &mut out, Act::None, r0, r1, &mut *scratch)?;
+        conv3x3_any(
+            be,
+            par,
+            &lv.conv_b,
+            lv.conv_b_q.as_ref(),
+            &lmid.slab(),
+            &mut out,
+            Act::None,
+            r0,
+            r1,
+            &mut *scratch,
+        )?;
         r0 = r1;
     }
     Ok(())

@@ -5,7 +5,7 @@
 //! `q = E W_p^T + b_p` per cell, then `q / max(||q||_2, 1e-12)` over channels. The joint
 //! similarity adds `lambda^2 * q0 . q1` to the feature similarity (see `coarse_matching`).
 
-use matchgs_weights::{HeadConfig, ModelConfig, WeightsFile};
+use matchgs_weights::{HeadConfig, ModelConfig};
 
 use crate::error::{internal, Error};
 use crate::kernels::activation::{Act, LEAKY_SLOPE};
@@ -13,7 +13,7 @@ use crate::kernels::conv3x3::{conv3x3_rows, Conv3x3};
 use crate::kernels::gemm::linear;
 use crate::kernels::Backend;
 use crate::tensor::{Slab, SlabMut};
-use crate::weights::{get, name};
+use crate::weights::{name, Loader};
 
 /// Weights of the head.
 #[derive(Clone, Copy, Debug)]
@@ -28,17 +28,17 @@ pub struct HeadWeights<'a> {
 }
 
 /// Loads (and checks) the head of a config that has one.
-pub fn load<'a>(file: &WeightsFile<'a>, config: &ModelConfig, hc: &HeadConfig) -> Result<HeadWeights<'a>, Error> {
+pub(crate) fn load<'s>(ld: &mut Loader<'s>, config: &ModelConfig, hc: &HeadConfig) -> Result<HeadWeights<'s>, Error> {
     let d = config.d_model as usize;
     let (t, e, q) = (hc.transformed_dim as usize, hc.hidden_dim as usize, hc.embed_dim as usize);
-    let lambda = get(file, &name!("patch_head.lambda"), &[1])?;
+    let lambda = ld.get(&name!("patch_head.lambda"), &[1])?;
     Ok(HeadWeights {
-        transform_w: get(file, &name!("patch_head.transform.weight"), &[t, d])?,
-        transform_b: get(file, &name!("patch_head.transform.bias"), &[t])?,
-        conv_w: get(file, &name!("patch_head.conv.weight"), &[e, t, 3, 3])?,
-        conv_b: get(file, &name!("patch_head.conv.bias"), &[e])?,
-        proj_w: get(file, &name!("patch_head.proj.weight"), &[q, e])?,
-        proj_b: get(file, &name!("patch_head.proj.bias"), &[q])?,
+        transform_w: ld.get(&name!("patch_head.transform.weight"), &[t, d])?,
+        transform_b: ld.get(&name!("patch_head.transform.bias"), &[t])?,
+        conv_w: ld.conv3x3(&name!("patch_head.conv.weight"), &[e, t, 3, 3])?.0,
+        conv_b: ld.get(&name!("patch_head.conv.bias"), &[e])?,
+        proj_w: ld.get(&name!("patch_head.proj.weight"), &[q, e])?,
+        proj_b: ld.get(&name!("patch_head.proj.bias"), &[q])?,
         lambda: lambda.first().copied().unwrap_or(0.0),
     })
 }

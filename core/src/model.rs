@@ -10,6 +10,7 @@ use crate::head::{self, HeadScratch};
 use crate::kernels::Backend;
 use crate::parallel::{Parallel, Sequential};
 use crate::transformer::{self, Grid};
+use crate::weights::Loader;
 use crate::workspace::{Arena, Plan};
 use crate::{backbone, rope};
 
@@ -185,9 +186,9 @@ impl<'a> Model<'a> {
         }
         backbone::validate(file, &config)?;
         transformer::validate(file, &config)?;
-        fine_preprocess::load(file, &config)?;
+        fine_preprocess::load(&mut Loader::check(file), &config)?;
         if let Some(hc) = config.head {
-            head::load(file, &config, &hc)?;
+            head::load(&mut Loader::check(file), &config, &hc)?;
         }
         Ok(Model { file: *file, config, backend: Backend::detect() })
     }
@@ -283,6 +284,7 @@ impl<'a> Model<'a> {
         let feat0 = arena.f32s(plan.feat[0])?;
         let feat1 = arena.f32s(plan.feat[1])?;
         let coarse_list = arena.matches(plan.matches)?;
+        let dequant = arena.f32s(plan.dequant)?;
         let scratch = arena.rest();
 
         // 1. Backbone, one image after the other.
@@ -311,7 +313,7 @@ impl<'a> Model<'a> {
                 &self.file,
                 cfg,
                 dk,
-                backbone::BackboneBuffers { image, stem, x1, x2, c3, line, conv, tokens: feat },
+                backbone::BackboneBuffers { image, stem, x1, x2, c3, line, conv, dequant: &mut *dequant, tokens: feat },
             )?;
         }
         inspector.phase_done(Phase::Backbone);
@@ -334,7 +336,7 @@ impl<'a> Model<'a> {
                 tiles: a.f32s(t.tiles)?,
                 pack: a.f32s(t.pack)?,
             };
-            transformer::run(be, par, &self.file, cfg, feat0, g0, feat1, g1, &mut s)?;
+            transformer::run(be, par, &self.file, cfg, feat0, g0, feat1, g1, &mut s, &mut *dequant)?;
         }
         inspector.coarse_features(0, feat0, dims[0].l, d);
         inspector.coarse_features(1, feat1, dims[1].l, d);
@@ -348,7 +350,7 @@ impl<'a> Model<'a> {
         let after_q = a.rest();
         let head_w = match cfg.head {
             Some(hc) => {
-                let hw = head::load(&self.file, cfg, &hc)?;
+                let hw = head::load(&mut Loader::new(&self.file, &mut *dequant), cfg, &hc)?;
                 for (k, (feat, q)) in [(&*feat0, &mut *q0), (&*feat1, &mut *q1)].into_iter().enumerate() {
                     let mut b = Arena::new(&mut *after_q);
                     let s = HeadScratch {
@@ -411,7 +413,7 @@ impl<'a> Model<'a> {
         }
 
         // 6. Fine FPN, one image after the other (x2 and x1 are overwritten in place).
-        let fpn_w = fine_preprocess::load(&self.file, cfg)?;
+        let fpn_w = fine_preprocess::load(&mut Loader::new(&self.file, &mut *dequant), cfg)?;
         for (k, (feat, x2, x1)) in
             [(&*feat0, &mut *x2_0, &mut *x1_0), (&*feat1, &mut *x2_1, &mut *x1_1)].into_iter().enumerate()
         {

@@ -28,7 +28,7 @@ use crate::kernels::upsample::{taps, token_channels_last};
 use crate::kernels::{dot, Backend};
 use crate::parallel::{run_chunks, task_count, Parallel};
 use crate::rope;
-use crate::weights::{get, name};
+use crate::weights::{name, Loader};
 use crate::workspace::MLP_TILE;
 
 /// Weights of one encoder layer.
@@ -48,23 +48,23 @@ pub struct LayerWeights<'a> {
 }
 
 /// Loads (and checks) layer `i`.
-pub fn load_layer<'a>(file: &WeightsFile<'a>, config: &ModelConfig, i: usize) -> Result<LayerWeights<'a>, Error> {
+pub(crate) fn load_layer<'s>(ld: &mut Loader<'s>, config: &ModelConfig, i: usize) -> Result<LayerWeights<'s>, Error> {
     let d = config.d_model as usize;
     let a = config.agg_size0 as usize;
     let hd = config.mlp_hidden as usize;
     let p = "loftr_coarse.layers";
     Ok(LayerWeights {
-        aggregate: get(file, &name!("{p}.{i}.aggregate.weight"), &[d, 1, a, a])?,
-        q: get(file, &name!("{p}.{i}.q_proj.weight"), &[d, d])?,
-        k: get(file, &name!("{p}.{i}.k_proj.weight"), &[d, d])?,
-        v: get(file, &name!("{p}.{i}.v_proj.weight"), &[d, d])?,
-        merge: get(file, &name!("{p}.{i}.merge.weight"), &[d, d])?,
-        mlp0: get(file, &name!("{p}.{i}.mlp.0.weight"), &[hd, 2 * d])?,
-        mlp2: get(file, &name!("{p}.{i}.mlp.2.weight"), &[d, hd])?,
-        norm1_w: get(file, &name!("{p}.{i}.norm1.weight"), &[d])?,
-        norm1_b: get(file, &name!("{p}.{i}.norm1.bias"), &[d])?,
-        norm2_w: get(file, &name!("{p}.{i}.norm2.weight"), &[d])?,
-        norm2_b: get(file, &name!("{p}.{i}.norm2.bias"), &[d])?,
+        aggregate: ld.get(&name!("{p}.{i}.aggregate.weight"), &[d, 1, a, a])?,
+        q: ld.get(&name!("{p}.{i}.q_proj.weight"), &[d, d])?,
+        k: ld.get(&name!("{p}.{i}.k_proj.weight"), &[d, d])?,
+        v: ld.get(&name!("{p}.{i}.v_proj.weight"), &[d, d])?,
+        merge: ld.get(&name!("{p}.{i}.merge.weight"), &[d, d])?,
+        mlp0: ld.get(&name!("{p}.{i}.mlp.0.weight"), &[hd, 2 * d])?,
+        mlp2: ld.get(&name!("{p}.{i}.mlp.2.weight"), &[d, hd])?,
+        norm1_w: ld.get(&name!("{p}.{i}.norm1.weight"), &[d])?,
+        norm1_b: ld.get(&name!("{p}.{i}.norm1.bias"), &[d])?,
+        norm2_w: ld.get(&name!("{p}.{i}.norm2.weight"), &[d])?,
+        norm2_b: ld.get(&name!("{p}.{i}.norm2.bias"), &[d])?,
     })
 }
 
@@ -74,7 +74,7 @@ pub fn validate(file: &WeightsFile, config: &ModelConfig) -> Result<(), Error> {
         return Err(Error::UnsupportedConfig { reason: "query and key aggregation sizes differ" });
     }
     for i in 0..config.layer_count as usize {
-        load_layer(file, config, i)?;
+        load_layer(&mut Loader::check(file), config, i)?;
     }
     Ok(())
 }
@@ -132,9 +132,10 @@ pub fn run(
     feat1: &mut [f32],
     g1: Grid,
     s: &mut Scratch,
+    dequant: &mut [f32],
 ) -> Result<(), Error> {
     for i in 0..config.layer_count as usize {
-        let lw = load_layer(file, config, i)?;
+        let lw = load_layer(&mut Loader::new(file, &mut *dequant), config, i)?;
         match config.layer_kind(i) {
             LayerKind::SelfAttention => {
                 let rope = config.rope;

@@ -85,6 +85,10 @@ pub struct Plan {
     pub feat: [usize; 2],
     /// Coarse match list capacity (entries of 12 bytes).
     pub matches: usize,
+    /// f16 and int8 weights widened to f32, one phase's at a time (the largest phase: a backbone
+    /// block, a transformer layer, the patch head or the FPN); reserved for f32 files too, since
+    /// the size depends on the config alone.
+    pub dequant: usize,
     pub backbone: BackboneScratch,
     pub transformer: TransformerScratch,
     pub head: HeadScratch,
@@ -208,7 +212,11 @@ impl Plan {
                 line_row = line_row.max(mul(c, w)?);
             }
         }
-        let cs = |cin, cout, in_w, stride| crate::kernels::conv3x3::scratch_len(cin, cout, in_w, stride, tasks);
+        // Either kernel may run a convolution (int8 files on backends with an integer kernel).
+        let cs = |cin, cout, in_w, stride| {
+            crate::kernels::conv3x3::scratch_len(cin, cout, in_w, stride, tasks)
+                .max(crate::kernels::conv3x3_int8::scratch_len(cin, cout, in_w, stride, tasks))
+        };
         let bconv = crate::backbone::blocks(config)
             .map(|b| {
                 let in_w = match (b.stage, b.index) {
@@ -278,6 +286,20 @@ impl Plan {
             pack: gs(d, d),
         };
 
+        // Weights of the largest phase, as f32.
+        let (t, e, qd) = config
+            .head
+            .map_or((0, 0, 0), |h| (h.transformed_dim as usize, h.hidden_dim as usize, h.embed_dim as usize));
+        let dequant = [
+            crate::backbone::blocks(config).map(|b| b.cout * b.cin * 9).max().unwrap_or(0),
+            d * agg * agg + 4 * d * d + 3 * hidden * d,
+            t * d + e * t * 9 + qd * e,
+            d * d + (d * c2 + d * d * 9 + c2 * d * 9) + (c2 * c1 + c2 * c2 * 9 + c1 * c2 * 9),
+        ]
+        .into_iter()
+        .max()
+        .unwrap_or(0);
+
         let fw = config.fine_window as usize;
         let fine = FineScratch {
             win0: mul3(fw, fw, c1)?,
@@ -286,7 +308,7 @@ impl Plan {
             stats: mul(2, (fw + 2) * (fw + 2))?,
         };
 
-        Ok(Plan { dims, tasks, x1, x2, feat, matches, backbone, transformer, head, coarse, fpn, fine })
+        Ok(Plan { dims, tasks, x1, x2, feat, matches, dequant, backbone, transformer, head, coarse, fpn, fine })
     }
 
     fn persistent_bytes(&self) -> Result<usize, Error> {
@@ -298,6 +320,7 @@ impl Plan {
             bytes(self.feat[0], 4)?,
             bytes(self.feat[1], 4)?,
             bytes(self.matches, 12)?,
+            bytes(self.dequant, 4)?,
         ])
     }
 
@@ -356,12 +379,13 @@ impl Plan {
     }
 
     /// Bytes of the persistent part and of each persistent region, for reports.
-    pub fn persistent_split(&self) -> Result<[(&'static str, usize); 4], Error> {
+    pub fn persistent_split(&self) -> Result<[(&'static str, usize); 5], Error> {
         Ok([
             ("1/2 maps (x1, then fine maps)", sum(&[bytes(self.x1[0], 4)?, bytes(self.x1[1], 4)?])?),
             ("1/4 maps (x2, then FPN 1/4 output)", sum(&[bytes(self.x2[0], 4)?, bytes(self.x2[1], 4)?])?),
             ("coarse tokens", sum(&[bytes(self.feat[0], 4)?, bytes(self.feat[1], 4)?])?),
             ("coarse match list", bytes(self.matches, 12)?),
+            ("weights widened to f32 (f16, int8 files)", bytes(self.dequant, 4)?),
         ])
     }
 }

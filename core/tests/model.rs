@@ -1,11 +1,15 @@
 //! Model-level behaviour: building from weights, input and workspace checks, capacity, and
 //! independence from workspace alignment. Models are seeded random ones of small architectures.
 
-use matchgs_core::{workspace_len, workspace_len_pair, Error, GrayImage, Match, MatchMode, MatchOptions, Model, Plan};
+use matchgs_core::kernels::conv3x3_int8::supported as int8_supported;
+use matchgs_core::{
+    workspace_len, workspace_len_pair, Backend, Error, GrayImage, Match, MatchMode, MatchOptions, Model, Plan,
+};
 use matchgs_weights::convert::random::{options_for, training_form};
 use matchgs_weights::convert::{convert_eloftr, to_mgw, TargetDtype};
+use matchgs_weights::quantize::dequantize_i8;
 use matchgs_weights::writer::{OwnedData, Writer};
-use matchgs_weights::{AlignedVec, HeadConfig, ModelConfig, WeightsFile};
+use matchgs_weights::{AlignedVec, HeadConfig, ModelConfig, TensorData, WeightsFile};
 
 fn small_config(head: bool) -> ModelConfig {
     let mut c = ModelConfig::released_eloftr();
@@ -191,11 +195,62 @@ fn weights_of_another_architecture_are_rejected() {
     let err = Model::from_weights(&WeightsFile::parse(&missing).unwrap()).unwrap_err();
     assert!(matches!(err, Error::MissingTensor { .. }), "{err:?}");
     assert!(err.to_string().contains("loftr_coarse.layers.4"), "{err}");
-    // f16 weights: not supported yet, with a clear message.
-    let half = model_bytes(&cfg, TargetDtype::F16);
-    let err = Model::from_weights(&WeightsFile::parse(&half).unwrap()).unwrap_err();
-    assert!(matches!(err, Error::UnsupportedDtype { .. }), "{err:?}");
-    assert!(err.to_string().contains("reduced precision inference is not supported yet"), "{err}");
+}
+
+/// The f32 file holding exactly the values a reduced-precision file stands for.
+fn widened(file: &WeightsFile) -> AlignedVec {
+    let mut w = Writer::new(*file.config()).unwrap();
+    for t in file.tensors() {
+        let t = t.unwrap();
+        let values = match t.data {
+            TensorData::F32(v) => v.to_vec(),
+            TensorData::F16(v) => v.iter().map(|h| h.to_f32()).collect(),
+            TensorData::I8 { values, scales } => dequantize_i8(values, scales),
+        };
+        w.add(t.name, t.shape.dims(), OwnedData::F32(values)).unwrap();
+    }
+    AlignedVec::from_bytes(&w.to_bytes())
+}
+
+#[test]
+fn reduced_precision_runs_the_values_it_stores() {
+    // f16 files, and int8 files on backends without an integer kernel, match exactly like the f32
+    // file of their widened values: the weights are widened in the workspace and the f32 kernels
+    // run on them.
+    let cfg = small_config(true);
+    let (w, h) = (96, 64);
+    let (a, b) = (image(w, h, 0), image(w, h, 5));
+    let (g0, g1) = (GrayImage::new(&a, w, h), GrayImage::new(&b, w, h));
+    let opts = MatchOptions { mode: MatchMode::Full, threshold: 0.0, border_rm: 1 };
+    let mut ws = vec![0u8; workspace_len(&cfg, h, w).unwrap()];
+    for dtype in [TargetDtype::F16, TargetDtype::Int8] {
+        let bytes = model_bytes(&cfg, dtype);
+        let file = WeightsFile::parse(&bytes).unwrap();
+        let wide = widened(&file);
+        let wide_file = WeightsFile::parse(&wide).unwrap();
+        for be in Backend::ALL.into_iter().filter(|b| b.is_supported()) {
+            let mut run = |f: &WeightsFile| {
+                let mut m = Model::from_weights(f).unwrap();
+                m.set_backend(be);
+                let mut out = empty_matches(96);
+                let st = m.match_pair(&g0, &g1, &opts, &mut ws, &mut out).unwrap();
+                out.truncate(st.written);
+                out.iter().map(|m| [m.x0, m.y0, m.x1, m.y1, m.confidence].map(f32::to_bits)).collect::<Vec<_>>()
+            };
+            let (got, want) = (run(&file), run(&wide_file));
+            if dtype == TargetDtype::Int8 && int8_supported(be) {
+                // The integer kernels quantize the activations too: no longer the f32 result.
+                assert!(!got.is_empty() && got != want, "{dtype:?} on {be:?}: the integer path did not run");
+            } else {
+                assert!(
+                    !want.is_empty() && got == want,
+                    "{dtype:?} on {be:?}: {} vs {} matches",
+                    got.len(),
+                    want.len()
+                );
+            }
+        }
+    }
 }
 
 #[test]

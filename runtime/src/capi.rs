@@ -131,7 +131,7 @@ fn status_of(e: &matchgs_core::Error) -> MatchgsStatus {
         }
         E::BadImageBuffer { .. } | E::SizeOverflow => MatchgsStatus::InvalidArgument,
         E::WorkspaceTooSmall { .. } => MatchgsStatus::WorkspaceTooSmall,
-        E::MissingTensor { .. } | E::WrongShape { .. } | E::UnsupportedDtype { .. } | E::UnsupportedConfig { .. } => {
+        E::MissingTensor { .. } | E::WrongShape { .. } | E::UnsupportedConfig { .. } => {
             MatchgsStatus::UnsupportedWeights
         }
         E::Weights(w) => status_of_weights(w),

@@ -83,7 +83,7 @@ fn load_gray(path: &Path) -> (Vec<u8>, usize, usize) {
 }
 
 /// Converts the case's training-form safetensors with the architecture recorded in meta.json.
-fn load_model_bytes(dir: &Path, meta: &Value) -> AlignedVec {
+fn load_model_bytes(dir: &Path, meta: &Value, dtype: TargetDtype) -> AlignedVec {
     let bytes = std::fs::read(dir.join("weights.safetensors")).expect("weights.safetensors");
     let dict = import(&bytes).expect("import");
     let arch = &meta["architecture"];
@@ -111,7 +111,7 @@ fn load_model_bytes(dir: &Path, meta: &Value) -> AlignedVec {
         head_d2: meta["head"].get("d2").and_then(|v| v.as_u64()).map(|v| v as u32),
     };
     let conv = convert_eloftr(&dict, &opts).expect("convert");
-    AlignedVec::from_bytes(&to_mgw(&conv, TargetDtype::F32).expect("to_mgw"))
+    AlignedVec::from_bytes(&to_mgw(&conv, dtype).expect("to_mgw"))
 }
 
 /// Reads a little-endian float16 `.npy` (version 1) widened to f32; `None` if absent or not f16.
@@ -145,7 +145,7 @@ fn check_case(dir: &Path, reports: &mut Vec<ModeReport>, feat_reports: &mut Vec<
     let case = dir.file_name().and_then(|s| s.to_str()).unwrap_or("?").to_string();
     let meta: Value =
         serde_json::from_str(&std::fs::read_to_string(dir.join("meta.json")).expect("meta")).expect("json");
-    let weights = load_model_bytes(dir, &meta);
+    let weights = load_model_bytes(dir, &meta, TargetDtype::F32);
     let file = WeightsFile::parse(&weights).expect("parse mgw");
     let model = Model::from_weights(&file).expect("model");
     let (p0, w0, h0) = load_gray(&dir.join("image0.png"));
@@ -318,4 +318,71 @@ fn parity_with_pytorch_reference() {
         }
     }
     assert!(failures.is_empty(), "parity failures:\n{}", failures.join("\n"));
+}
+
+/// Reduced precision against f32 (issue 4, must show 3): for every case, the f16 and int8
+/// conversions of its weights, on the default backend, in full mode: coarse match Jaccard against
+/// the f32 model's matches and the displacement of the fine coordinates of the common matches.
+///
+/// The fixture models have seeded random weights, which amplify any perturbation about 30x (on
+/// the released architecture f16 weights, 5e-4 relative error, move the coarse features by 1.7 %;
+/// int8, ~1.2 %, by 32 %), so their match sets are fragile and the Jaccard is printed, not
+/// asserted for int8. Asserted: f16 Jaccard >= 0.90 and median displacement <= 0.01 px; int8
+/// median displacement of the common matches <= 0.25 px.
+#[test]
+fn reduced_precision_against_f32() {
+    let mut failures = Vec::new();
+    for dir in case_dirs() {
+        let case = dir.file_name().and_then(|s| s.to_str()).unwrap_or("?").to_string();
+        let meta: Value =
+            serde_json::from_str(&std::fs::read_to_string(dir.join("meta.json")).expect("meta")).expect("json");
+        let full = &meta["modes"]["full"];
+        let opts = MatchOptions {
+            mode: MatchMode::Full,
+            threshold: full["thr"].as_f64().expect("thr") as f32,
+            border_rm: full["border_rm"].as_u64().expect("border") as u32,
+        };
+        let (p0, w0, h0) = load_gray(&dir.join("image0.png"));
+        let (p1, w1, h1) = load_gray(&dir.join("image1.png"));
+        let (img0, img1) = (GrayImage::new(&p0, w0, h0), GrayImage::new(&p1, w1, h1));
+        let run = |dtype: TargetDtype| -> Vec<Match> {
+            let bytes = load_model_bytes(&dir, &meta, dtype);
+            let file = WeightsFile::parse(&bytes).expect("parse mgw");
+            let model = Model::from_weights(&file).expect("model");
+            let mut ws = vec![0u8; matchgs_core::workspace_len_pair(model.config(), (h0, w0), (h1, w1)).expect("ws")];
+            let mut out =
+                vec![Match { x0: 0.0, y0: 0.0, x1: 0.0, y1: 0.0, confidence: 0.0, i: 0, j: 0 }; (h0 / 8) * (w0 / 8)];
+            let st = model.match_pair(&img0, &img1, &opts, &mut ws, &mut out).expect("match");
+            out.truncate(st.written);
+            out
+        };
+        let reference = run(TargetDtype::F32);
+        let by_ij: BTreeMap<(u32, u32), &Match> = reference.iter().map(|m| ((m.i, m.j), m)).collect();
+        for (dtype, min_jaccard, max_median) in [(TargetDtype::F16, 0.90, 0.01), (TargetDtype::Int8, 0.0, 0.25)] {
+            let ours = run(dtype);
+            let mut disp: Vec<f32> = Vec::new();
+            for m in &ours {
+                if let Some(r) = by_ij.get(&(m.i, m.j)) {
+                    disp.push((m.x0 - r.x0).hypot(m.y0 - r.y0).max((m.x1 - r.x1).hypot(m.y1 - r.y1)));
+                }
+            }
+            let union = reference.len() + ours.len() - disp.len();
+            let jaccard = if union == 0 { 1.0 } else { disp.len() as f64 / union as f64 };
+            disp.sort_by(f32::total_cmp);
+            let median = disp.get(disp.len() / 2).copied().unwrap_or(0.0);
+            let p90 = disp.get(disp.len() * 9 / 10).copied().unwrap_or(0.0);
+            println!(
+                "{case:45} {dtype:?}: f32 {} ours {} jaccard {jaccard:.4} fine displacement median {median:.4} px p90 {p90:.4} px",
+                reference.len(),
+                ours.len()
+            );
+            if !(jaccard >= min_jaccard) {
+                failures.push(format!("{case} {dtype:?}: Jaccard {jaccard:.4} < {min_jaccard}"));
+            }
+            if !(median <= max_median) {
+                failures.push(format!("{case} {dtype:?}: median fine displacement {median:.3} px > {max_median}"));
+            }
+        }
+    }
+    assert!(failures.is_empty(), "reduced precision failures:\n{}", failures.join("\n"));
 }

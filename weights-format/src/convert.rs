@@ -465,9 +465,32 @@ pub fn convert_eloftr(dict: &StateDict, opts: &ConvertOptions) -> Result<Convert
 }
 
 /// Serialises a converted model; matrices (rank >= 2) are stored in `dtype`, vectors in f32.
+///
+/// int8: a square 3x3 convolution `X.weight` (`[c, c, 3, 3]`) is stored as its weights with the
+/// diagonal centre taps `W[co][co][1][1]` set to 0, quantized, plus those taps in f32 as `X.diag`
+/// (`[c]`); the matcher adds `diag[co] * x[co]` at the centre. A fused RepVGG block's identity
+/// branch lives in those taps, ~15x larger than the others, and would otherwise set every
+/// channel's scale and wipe out the small weights (5-7 % weight error instead of ~1 %).
 pub fn to_mgw(conv: &Converted, dtype: TargetDtype) -> Result<Vec<u8>, ConvertError> {
     let mut w = Writer::new(conv.config).map_err(ConvertError::Write)?;
     for (name, t) in &conv.tensors {
+        let square3x3 = matches!(t.shape[..], [a, b, 3, 3] if a == b);
+        if dtype == TargetDtype::Int8 && square3x3 && name.ends_with(".weight") {
+            let c = t.shape[0];
+            let mut values = t.values.clone();
+            let mut diag = vec![0.0f32; c];
+            for (co, d) in diag.iter_mut().enumerate() {
+                let at = (co * c + co) * 9 + 4;
+                *d = values[at];
+                values[at] = 0.0;
+            }
+            let (q, scales) =
+                quantize::to_i8_per_channel(&values, c, 127).ok_or_else(|| ConvertError::NonFinite(name.clone()))?;
+            w.add(name, &t.shape, OwnedData::I8 { values: q, scales }).map_err(ConvertError::Write)?;
+            let diag_name = format!("{}.diag", name.trim_end_matches(".weight"));
+            w.add(&diag_name, &[c], OwnedData::F32(diag)).map_err(ConvertError::Write)?;
+            continue;
+        }
         let data = match dtype {
             _ if t.shape.len() < 2 => OwnedData::F32(t.values.clone()),
             TargetDtype::F32 => OwnedData::F32(t.values.clone()),

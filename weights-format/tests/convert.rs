@@ -4,7 +4,7 @@ use matchgs_weights::convert::{
     convert_eloftr, fuse_repvgg_block, to_mgw, ConvertError, ConvertOptions, Form, TargetDtype,
 };
 use matchgs_weights::safetensors_import::{export, import, ImportedTensor, StateDict};
-use matchgs_weights::{AlignedVec, LayerKind, WeightsFile};
+use matchgs_weights::{AlignedVec, LayerKind, TensorData, WeightsFile};
 
 struct Rng(u64);
 impl Rng {
@@ -247,7 +247,32 @@ fn writes_every_dtype_and_reads_back() {
         let f = WeightsFile::parse(&bytes).unwrap();
         f.verify_checksums().unwrap();
         assert_eq!(*f.config(), conv.config);
-        assert_eq!(f.tensor_count(), conv.tensors.len());
+        // int8: every square 3x3 convolution gains its diagonal centre taps as `X.diag`.
+        let square = conv.tensors.values().filter(|t| matches!(t.shape[..], [a, b, 3, 3] if a == b)).count();
+        let extra = if dtype == TargetDtype::Int8 { square } else { 0 };
+        assert!(square > 0);
+        assert_eq!(f.tensor_count(), conv.tensors.len() + extra);
+        if dtype == TargetDtype::Int8 {
+            for (name, t) in conv.tensors.iter().filter(|(_, t)| matches!(t.shape[..], [a, b, 3, 3] if a == b)) {
+                let c = t.shape[0];
+                let diag = f.tensor(&format!("{}.diag", name.trim_end_matches(".weight"))).unwrap();
+                let diag = diag.f32().unwrap();
+                let TensorData::I8 { values, scales } = f.tensor(name).unwrap().data else { panic!("{name} not int8") };
+                for co in 0..c {
+                    let at = (co * c + co) * 9 + 4;
+                    assert_eq!(diag[co], t.values[at], "{name} diag {co}");
+                    assert_eq!(values[at], 0, "{name}: the diagonal centre is kept out of the int8 weights");
+                    // The other weights are within half a step of their channel's scale.
+                    for k in 0..c * 9 {
+                        if k != co * 9 + 4 {
+                            let v = t.values[co * c * 9 + k];
+                            let err = (values[co * c * 9 + k] as f32 * scales[co] - v).abs();
+                            assert!(err <= 0.5 * scales[co] * (1.0 + 1e-6), "{name}[{co}][{k}]: {err}");
+                        }
+                    }
+                }
+            }
+        }
         let bias = f.tensor("backbone.layer0.rbr_reparam.bias").unwrap();
         assert_eq!(bias.f32().unwrap(), &conv.tensors["backbone.layer0.rbr_reparam.bias"].values[..]);
         let w = f.tensor("loftr_coarse.layers.0.mlp.0.weight").unwrap();

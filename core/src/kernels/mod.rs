@@ -18,6 +18,7 @@ pub mod activation;
 pub mod batchnorm;
 pub mod conv1x1;
 pub mod conv3x3;
+pub mod conv3x3_int8;
 pub mod depthwise;
 pub mod gemm;
 pub mod layernorm;

@@ -235,6 +235,86 @@ pub(crate) fn conv3x3_row(be: Backend, a: &Conv3Row, out: &mut [f32], obase: usi
     Ok(())
 }
 
+/// One output row of the int8 3x3 convolution (`kernels::conv3x3_int8`): byte offsets into
+/// `stage`, every output channel's row of `owp` (a multiple of 16) values into `out`.
+pub(crate) struct Conv3RowI8<'a> {
+    /// Weight panels `[ceil(cout/PK)][9][cq][PK][4]`.
+    pub packed: &'a [i8],
+    /// Staged rows, `[cq][column][4]` bytes each.
+    pub stage: &'a [u8],
+    /// Input channel quads.
+    pub cq: usize,
+    pub cout: usize,
+    /// Output columns computed (a multiple of 16).
+    pub owp: usize,
+    /// Bytes between the staged rows of consecutive channel quads.
+    pub cs: usize,
+    /// Tap `kx` of output column `x` reads column group `offs[kx] + x`.
+    pub offs: [usize; 3],
+    /// Byte offset of the staged row of kernel row `ky` (only `ky0..ky1` are used).
+    pub rows: [usize; 3],
+    pub ky0: usize,
+    pub ky1: usize,
+    /// Activation zero point.
+    pub z: i32,
+    /// `[padded cout][3]`: the sum of every weight of kernel row `ky`.
+    pub wsum: &'a [i32],
+    /// `s_x * s_w[co]`, padded to whole panels.
+    pub cscale: &'a [f32],
+    pub bias: Option<&'a [f32]>,
+}
+
+/// Whether the CPU runs the AVX-512 VNNI integer kernels.
+pub(crate) fn has_avx512_vnni() -> bool {
+    #[cfg(all(target_arch = "x86_64", feature = "std"))]
+    {
+        Backend::Avx512.is_supported()
+            && std::is_x86_feature_detected!("avx512bw")
+            && std::is_x86_feature_detected!("avx512vnni")
+    }
+    #[cfg(all(target_arch = "x86_64", not(feature = "std")))]
+    {
+        Backend::Avx512.is_supported() && cfg!(all(target_feature = "avx512bw", target_feature = "avx512vnni"))
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+/// Runs the integer row kernel of backend `be` after checking every access it makes.
+pub(crate) fn conv3x3_row_i8(be: Backend, a: &Conv3RowI8, out: &mut [f32]) -> Result<(), Error> {
+    let bad = || internal("int8 conv simd bounds");
+    if a.cout == 0 || a.owp == 0 {
+        return Ok(());
+    }
+    let blocks = a.cout.div_ceil(PK);
+    if a.owp % 16 != 0 || a.ky0 > a.ky1 || a.ky1 > 3 || a.cq == 0 {
+        return Err(bad());
+    }
+    if a.packed.len() < blocks * 9 * a.cq * PK * 4 || a.wsum.len() < blocks * PK * 3 || a.cscale.len() < blocks * PK {
+        return Err(bad());
+    }
+    if a.bias.is_some_and(|b| b.len() < a.cout) || out.len() < a.cout * a.owp {
+        return Err(bad());
+    }
+    // The last byte any load of any used row touches.
+    let reach = (a.cq - 1) * a.cs + (a.offs.iter().copied().max().unwrap_or(0) + a.owp) * 4;
+    for ky in a.ky0..a.ky1 {
+        if a.rows[ky].checked_add(reach).is_none_or(|end| end > a.stage.len()) {
+            return Err(bad());
+        }
+    }
+    match be.resolve() {
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: has_avx512_vnni() confirmed AVX-512F/BW/VNNI; every staged byte, weight and output
+        // element the body touches was bounds-checked above.
+        Backend::Avx512 if has_avx512_vnni() => unsafe { x86::conv3x3_row_i8_avx512(a, out.as_mut_ptr()) },
+        _ => return Err(internal("int8 conv simd without an integer kernel")),
+    }
+    Ok(())
+}
+
 /// Vectors per tile for `rem` remaining vectors and tiles of at most `max` (2 or more): full tiles,
 /// the last two balanced so that no tile is much narrower than the others.
 #[inline(always)]

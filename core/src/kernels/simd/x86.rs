@@ -8,8 +8,8 @@
 use core::arch::x86_64::*;
 
 use super::{
-    Conv1Row, Conv3Row, Gemm, LnArgs, Packed, PoolArgs, RowOp, Rows, Simd, Up2Row, EXP_C, EXP_HI, EXP_LN2_HI,
-    EXP_LN2_LO, EXP_LO,
+    Conv1Row, Conv3Row, Conv3RowI8, Gemm, LnArgs, Packed, PoolArgs, RowOp, Rows, Simd, Up2Row, EXP_C, EXP_HI,
+    EXP_LN2_HI, EXP_LN2_LO, EXP_LO,
 };
 
 #[derive(Clone, Copy)]
@@ -353,4 +353,74 @@ pub(crate) unsafe fn pool_avx512(p: &PoolArgs, depthwise: bool) {
 #[target_feature(enable = "avx2,fma")]
 pub(crate) unsafe fn pool_avx2(p: &PoolArgs, depthwise: bool) {
     super::pool_body::<Avx2>(p, depthwise)
+}
+
+/// The int8 3x3 row kernel: tiles of 8 output channels x 3 vectors of 16 columns (24 zmm i32
+/// accumulators), `vpdpbusd` of 64 staged bytes (16 columns x 4 channels) by one broadcast
+/// 4-byte weight group per channel, over (ky, kx, channel quad); then the float epilogue.
+///
+/// # Safety
+///
+/// AVX-512F/BW/VNNI present; `a` satisfies the bounds `conv3x3_row_i8` checks; `out` holds
+/// `cout * owp` floats.
+#[target_feature(enable = "avx512f,avx512bw,avx512vnni,avx2,fma")]
+pub(crate) unsafe fn conv3x3_row_i8_avx512(a: &Conv3RowI8, out: *mut f32) {
+    let nvec = a.owp / 16;
+    for cb in 0..a.cout.div_ceil(super::PK) {
+        let mut v0 = 0;
+        while v0 < nvec {
+            match nvec - v0 {
+                1 => tile_i8::<1>(a, out, cb, v0),
+                2 => tile_i8::<2>(a, out, cb, v0),
+                _ => tile_i8::<3>(a, out, cb, v0),
+            }
+            v0 += (nvec - v0).min(3);
+        }
+    }
+}
+
+/// One register tile: channels `cb * 8 ..`, column vectors `v0 .. v0 + NV`.
+#[inline(always)]
+unsafe fn tile_i8<const NV: usize>(a: &Conv3RowI8, out: *mut f32, cb: usize, v0: usize) {
+    const PK: usize = super::PK;
+    let (stage, packed) = (a.stage.as_ptr(), a.packed.as_ptr());
+    let mut acc = [[_mm512_setzero_si512(); NV]; PK];
+    for ky in a.ky0..a.ky1 {
+        for kx in 0..3 {
+            let srow = stage.add(a.rows[ky] + (a.offs[kx] + v0 * 16) * 4);
+            let wrow = packed.add((cb * 9 + ky * 3 + kx) * a.cq * PK * 4);
+            for g in 0..a.cq {
+                let sp = srow.add(g * a.cs);
+                let wp = wrow.add(g * PK * 4) as *const i32;
+                let mut x = [_mm512_setzero_si512(); NV];
+                for (v, xv) in x.iter_mut().enumerate() {
+                    *xv = _mm512_loadu_si512(sp.add(v * 64) as *const __m512i);
+                }
+                for (m, accm) in acc.iter_mut().enumerate() {
+                    let w = _mm512_set1_epi32(wp.add(m).read_unaligned());
+                    for (av, &xv) in accm.iter_mut().zip(x.iter()) {
+                        *av = _mm512_dpbusd_epi32(*av, xv, w);
+                    }
+                }
+            }
+        }
+    }
+    for (m, accm) in acc.iter().enumerate() {
+        let co = cb * PK + m;
+        if co >= a.cout {
+            break;
+        }
+        let mut zw = 0i32;
+        for ky in a.ky0..a.ky1 {
+            zw += a.z * *a.wsum.get_unchecked(co * 3 + ky);
+        }
+        let zw = _mm512_set1_epi32(zw);
+        let cs = _mm512_set1_ps(*a.cscale.get_unchecked(co));
+        let b = _mm512_set1_ps(a.bias.map_or(0.0, |b| *b.get_unchecked(co)));
+        for (v, &acc_v) in accm.iter().enumerate() {
+            let f = _mm512_cvtepi32_ps(_mm512_sub_epi32(acc_v, zw));
+            let y = _mm512_add_ps(_mm512_mul_ps(f, cs), b);
+            _mm512_storeu_ps(out.add(co * a.owp + (v0 + v) * 16), y);
+        }
+    }
 }
