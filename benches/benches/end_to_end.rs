@@ -35,11 +35,11 @@
 //! `Inspector::phase_done` callbacks of the same runs; the table gives each phase's median, its
 //! GFLOP/s and the fraction of the cores' FMA peak (peak x threads; see `matchgs_benches::Peak`).
 //!
-//! ADDING VARIANTS: list them in [`VARIANTS`]. A precision the model cannot run yet is skipped
-//! with the reason `Model::from_weights` gives (today f16 and int8 weights are refused, so only
-//! f32 is benched); a thread count is benched once [`run_pair`] knows how to use it (today only
-//! 1: there is no threaded executor yet; when `runtime` gets one, call it in `run_pair` and list
-//! `threads: 2`).
+//! VARIANTS: f32, f16 and int8 weights (converted from the same seeded weights), each at 1 and 2
+//! threads (`matchgs::threads::ScopedThreads`, the executor of `matchgs match --threads`). int8
+//! runs its 3x3 convolutions on the integer kernel where the backend has one (AVX-512 VNNI, and
+//! the scalar twin), else through the f32 kernels with widened weights. A precision the model
+//! refuses is skipped with the reason `Model::from_weights` gives.
 
 use std::time::{Duration, Instant};
 
@@ -49,8 +49,9 @@ use matchgs_benches::{
     load_average, median, pair_flops, PairFlops, Peak,
 };
 use matchgs_core::{
-    workspace_len_pair, GrayImage, Inspector, Match, MatchMode, MatchOptions, MatchStats, Model, Phase,
+    workspace_len_tasks, GrayImage, Inspector, Match, MatchMode, MatchOptions, MatchStats, Model, Phase,
 };
+use matchgs::threads::ScopedThreads;
 use matchgs_weights::convert::TargetDtype;
 use matchgs_weights::WeightsFile;
 
@@ -61,13 +62,14 @@ struct Variant {
     threads: usize,
 }
 
-/// Every variant the issue asks for that can be expressed today. f16 and int8 are listed: they
-/// are skipped (with the model's reason) until `core` runs them. Thread counts above 1 are added
-/// here once `run_pair` supports them, e.g. `Variant { dtype: TargetDtype::F32, threads: 2 }`.
+/// Every variant the issue asks for: three precisions at 1 and 2 threads.
 const VARIANTS: &[Variant] = &[
     Variant { dtype: TargetDtype::F32, threads: 1 },
+    Variant { dtype: TargetDtype::F32, threads: 2 },
     Variant { dtype: TargetDtype::F16, threads: 1 },
+    Variant { dtype: TargetDtype::F16, threads: 2 },
     Variant { dtype: TargetDtype::Int8, threads: 1 },
+    Variant { dtype: TargetDtype::Int8, threads: 2 },
 ];
 
 /// Seed of the random weights (the same for every variant, so precisions compare like for like).
@@ -107,27 +109,16 @@ struct Setup<'m> {
     out: Vec<Match>,
 }
 
-/// Why a variant cannot run (yet), or `None`.
-fn unsupported(v: &Variant) -> Option<String> {
-    if v.threads != 1 {
-        return Some(format!("{} threads: no threaded executor yet (see run_pair)", v.threads));
-    }
-    None
-}
-
-/// One timed pair: `(wall seconds, per-phase seconds, stats)`.
-///
-/// ADAPT HERE for threads: when `runtime` offers a scoped-thread executor behind the parallelism
-/// seam (DESIGN.md §4), run `match_pair_inspect` through it with `v.threads`.
+/// One timed pair on `v.threads` threads: `(wall seconds, per-phase seconds, stats)`.
 fn run_pair(s: &mut Setup, v: &Variant) -> (f64, [f64; 6], MatchStats) {
-    debug_assert_eq!(v.threads, 1);
+    let par = ScopedThreads::new(v.threads);
     let g0 = GrayImage::new(&s.img[0].0, s.img[0].1, s.img[0].2);
     let g1 = GrayImage::new(&s.img[1].0, s.img[1].1, s.img[1].2);
     let t = Instant::now();
     let mut clock = PhaseClock { last: t, secs: [0.0; 6] };
     let stats = s
         .model
-        .match_pair_inspect(&g0, &g1, &s.opts, &mut s.workspace, &mut s.out, &mut clock)
+        .match_pair_with(&g0, &g1, &s.opts, &mut s.workspace, &mut s.out, &mut clock, &par)
         .unwrap_or_else(|e| panic!("match_pair failed: {e}"));
     (t.elapsed().as_secs_f64(), clock.secs, stats)
 }
@@ -214,10 +205,6 @@ fn main() {
     let mut records = Vec::new();
     for v in VARIANTS {
         let name = format!("{}x{}_{}_t{}", w, h, dtype_name(v.dtype), v.threads);
-        if let Some(why) = unsupported(v) {
-            eprintln!("skipped {name}: {why}");
-            continue;
-        }
         let bytes = match bench_model(SEED, v.dtype) {
             Ok((b, what)) => {
                 eprintln!("{name}: weights {what}");
@@ -245,7 +232,8 @@ fn main() {
         let cfg = *model.config();
         let threshold = env_or("MATCHGS_BENCH_THRESHOLD", cfg.threshold);
         eprintln!("{name}: coarse threshold {threshold} (MATCHGS_BENCH_THRESHOLD)");
-        let ws_len = workspace_len_pair(&cfg, (h, w), (h, w)).unwrap_or_else(|e| panic!("workspace: {e}"));
+        let ws_len =
+            workspace_len_tasks(&cfg, (h, w), (h, w), v.threads).unwrap_or_else(|e| panic!("workspace: {e}"));
         let dense = pair_flops(&cfg, w, h, 0);
         for be in backends() {
             let mut m = model;

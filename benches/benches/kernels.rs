@@ -55,7 +55,7 @@ use matchgs_core::kernels::conv3x3_int8::{
     conv3x3_int8_rows, scratch_len as int8_scratch_len, supported as int8_supported, QuantConv3x3,
 };
 use matchgs_core::kernels::depthwise::aggregate;
-use matchgs_core::kernels::gemm::linear;
+use matchgs_core::kernels::gemm::{linear, linear_with, scratch_len as gemm_scratch_len};
 use matchgs_core::kernels::layernorm::layernorm;
 use matchgs_core::kernels::maxpool::maxpool;
 use matchgs_core::kernels::softmax::softmax_inplace;
@@ -271,6 +271,12 @@ fn gemm_cases(b: &mut Bench) {
         b.case("gemm", &label, flops, bytes, Bound::Compute, |be| {
             ok(linear(be, &x, m, kk, &w, n, None, act, &mut y, n));
         });
+        // The packed product the model runs (transformer MLP tiles, similarity blocks).
+        let mut scratch = vec![0.0f32; gemm_scratch_len(m, kk)];
+        b.case("gemm_packed", &label, flops, bytes, Bound::Compute, |be| {
+            ok(linear_with(be, &x, m, kk, &w, n, None, act, &mut y, n, &mut scratch));
+        });
+
     }
 }
 

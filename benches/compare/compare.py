@@ -480,15 +480,11 @@ def build_ours(args, log):
 class Ours:
     """matchgs convert once, then one `matchgs match --json` process per run."""
 
-    def __init__(self, args, log, binary):
-        self.args, self.log, self.binary = args, log, binary
+    def __init__(self, args, log, binary, dtype="f32"):
+        self.args, self.log, self.binary, self.dtype = args, log, binary, dtype
         weights = os.path.join(args.workdir, "weights.safetensors")
-        self.mgw = os.path.join(args.workdir, "model.mgw")
-        if args.matchgs:
-            conv = [binary, "convert", weights, self.mgw]
-        else:
-            conv = ["cargo", "run", "--release", "-q", "-p", "matchgs", "--bin", "matchgs", "--", "convert",
-                    weights, self.mgw]
+        self.mgw = os.path.join(args.workdir, "model.mgw" if dtype == "f32" else f"model_{dtype}.mgw")
+        conv = [binary, "convert", weights, self.mgw, "--dtype", dtype]
         print("[compare] " + " ".join(conv[:4]) + " ... convert", flush=True)
         rc, _, _ = run_measured(conv, log)
         if rc != 0:
@@ -504,7 +500,7 @@ class Ours:
         self.k = 0
 
     def run(self, timed=True):
-        js = os.path.join(self.args.workdir, f"ours_{self.k}.json")
+        js = os.path.join(self.args.workdir, f"ours_{self.dtype}_{self.k}.json")
         self.k += 1
         rc, wall, rss = run_measured(self.base + ["--json", js], self.log)
         if rc != 0 or not os.path.exists(js):
@@ -525,6 +521,7 @@ class Ours:
             "peak_rss_mb": max(r["rss"] for r in runs),
             "threads": self.args.threads if self.has_threads else 1,
             "threads_note": "" if self.has_threads else "no --threads in matchgs match yet: single-threaded",
+            "dtype": self.dtype,
             "i": [m["i"] for m in last["matches"]],
             "j": [m["j"] for m in last["matches"]],
             "xy": [[m["x0"], m["y0"], m["x1"], m["y1"]] for m in last["matches"]],
@@ -635,7 +632,7 @@ def report(args, R, started, finished):
                  f"full mode, threshold 0.2, border 2")
     lines.append(f"- Runs: {args.warmup} warm-up + {args.repeats} timed rounds, every engine once per round in a "
                  f"rotating order (PyTorch and ONNX Runtime in long-lived processes; ours "
-                 f"{len(R['ours']['times_s']) if R.get('ours') else 0} timed `matchgs match` process(es), one pair "
+                 f"{len(R['ours-f32']['times_s']) if R.get('ours-f32') else 0} timed `matchgs match` process(es) per precision, one pair "
                  f"each); medians")
     lines.append("")
     lines.append("| engine | work | threads | median ms | min ms | vs PyTorch (same work) | peak RSS MB |")
@@ -651,12 +648,12 @@ def report(args, R, started, finished):
     if o:
         rows.append(("ONNX Runtime", "dense part" if o["part"] == "dense" else "whole pipeline", o["threads"],
                      o["times_s"], med(o["times_s"]), o["peak_rss_mb"]))
-    u = R.get("ours")
-    if u:
-        rows.append(("MatchGS-rs (ours)", "whole pipeline", u["threads"], u["times_s"], med(u["times_s"]),
-                     u["peak_rss_mb"]))
-        rows.append(("MatchGS-rs (ours)", "dense part (phases)", u["threads"], u["dense_s"], med(u["dense_s"]),
-                     u["peak_rss_mb"]))
+    ours_keys = [k for k in R if k.startswith("ours-") and isinstance(R[k], dict) and "times_s" in R[k]]
+    for key in ours_keys:
+        u = R[key]
+        name = f"MatchGS-rs (ours, {u['dtype']})"
+        rows.append((name, "whole pipeline", u["threads"], u["times_s"], med(u["times_s"]), u["peak_rss_mb"]))
+        rows.append((name, "dense part (phases)", u["threads"], u["dense_s"], med(u["dense_s"]), u["peak_rss_mb"]))
     for name, work, thr, times, t, rss in rows:
         ref = tf if work == "whole pipeline" else td
         if ref and not (name == "PyTorch"):
@@ -682,10 +679,11 @@ def report(args, R, started, finished):
                          f"{e['onnx_mb']:.0f} MB, opset {e['opset']}, {e['exporter']}.")
         else:
             lines.append(f"- ONNX: whole graph exported ({e['onnx_mb']:.0f} MB, opset {e['opset']}).")
-    if u:
+    for key in ours_keys:
+        u = R[key]
         ph = u["phases_ms"]
         order = [k for k in ("backbone", "transformer", "head", "coarse_matching", "fine_fpn", "fine_matching") if k in ph]
-        lines.append("- Ours per phase (median ms): " + ", ".join(f"{k} {ph[k]:.0f}" for k in order)
+        lines.append(f"- Ours ({u['dtype']}) per phase (median ms): " + ", ".join(f"{k} {ph[k]:.0f}" for k in order)
                      + f"; workspace {u['workspace_mb']:.0f} MB, weights file {u['mgw_mb']:.0f} MB; kernels: "
                      f"{u['kernels']}" + (f"; {u['threads_note']}" if u["threads_note"] else ""))
         lines.append(f"- Ours: `{u['command']}` (time = JSON `timings_ms.match`; dense part = backbone + transformer "
@@ -694,15 +692,16 @@ def report(args, R, started, finished):
     lines.append("")
     lines.append("Same work (coarse matches as (i, j) sets):")
     lines.append("")
-    for key, label in (("ours_vs_torch", "ours vs PyTorch"), ("ort_vs_torch", "ONNX Runtime vs PyTorch"),
-                       ("dense_vs_torch", "PyTorch dense module vs PyTorch pipeline")):
+    pairs = [(f"{k}_vs_torch", f"ours ({R[k]['dtype']}) vs PyTorch") for k in ours_keys]
+    for key, label in pairs + [("ort_vs_torch", "ONNX Runtime vs PyTorch"),
+                       ("dense_vs_torch", "PyTorch dense module vs PyTorch pipeline")]:
         c = R.get(key)
         if c:
             lines.append(f"- {label}: {c['n_other']} vs {c['n_ref']} matches, {c['common']} in common, "
                          f"Jaccard {c['jaccard']:.4f}")
     fd = R.get("fine_diff")
     if fd:
-        lines.append(f"- fine coordinates, ours vs PyTorch on the {fd['n']} common matches: median "
+        lines.append(f"- fine coordinates, ours (f32) vs PyTorch on the {fd['n']} common matches: median "
                      f"{fd['median_px']:.2e} px, max {fd['max_px']:.2e} px")
     for note in R.get("notes", []):
         lines.append(f"- {note}")
@@ -744,7 +743,8 @@ def parent(args):
             print(f"[compare] loading {name} ...", flush=True)
             e.ready()
         if not args.skip_ours:
-            engines.append(("ours", Ours(args, log, binary)))
+            for dt in args.ours_dtypes.split(","):
+                engines.append((f"ours-{dt}", Ours(args, log, binary, dt)))
         ours_n = args.ours_repeats if args.ours_repeats is not None else args.repeats
         rounds = args.warmup + max(args.repeats, ours_n if not args.skip_ours else 0)
         for r in range(rounds):
@@ -754,7 +754,7 @@ def parent(args):
             done = []
             for name, e in order:
                 n_timed = r - args.warmup + 1
-                limit = ours_n if name == "ours" else args.repeats
+                limit = ours_n if name.startswith("ours") else args.repeats
                 if timed and n_timed > limit:
                     continue
                 t = e.run(timed=timed)
@@ -773,9 +773,11 @@ def parent(args):
             if p is not None and p.poll() is None and p.returncode is None:
                 p.kill()
     R["load_after"] = loadavg()
-    if R.get("torch") and R.get("ours"):
-        R["ours_vs_torch"] = compare_sets(R["torch"], R["ours"])
-        R["fine_diff"] = fine_diff(R["torch"], R["ours"])
+    for k in [k for k in R if k.startswith("ours-")]:
+        if R.get("torch"):
+            R[f"{k}_vs_torch"] = compare_sets(R["torch"], R[k])
+    if R.get("torch") and R.get("ours-f32"):
+        R["fine_diff"] = fine_diff(R["torch"], R["ours-f32"])
     if R.get("torch") and R.get("ort"):
         R["ort_vs_torch"] = compare_sets(R["torch"], R["ort"])
     if R.get("torch") and R.get("torch-dense"):
@@ -817,6 +819,8 @@ def main():
     ap.add_argument("--skip-torch", action="store_true")
     ap.add_argument("--skip-onnx", action="store_true")
     ap.add_argument("--skip-ours", action="store_true")
+    ap.add_argument("--ours-dtypes", default="f32,f16,int8",
+                    help="weight precisions of ours, each converted from the same weights (default f32,f16,int8)")
     ap.add_argument("--worker", choices=sorted(WORKERS), help=argparse.SUPPRESS)
     ap.add_argument("--out", help=argparse.SUPPRESS)
     args = ap.parse_args()

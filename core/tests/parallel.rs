@@ -1,5 +1,6 @@
 //! The parallelism seam: matches are bit-identical for any executor, task count and task order,
-//! on every backend this CPU runs, and the workspace for `tasks` tasks is exact.
+//! on every backend this CPU runs, for f32 and int8 weights, and the workspace for `tasks` tasks
+//! is exact.
 
 use std::sync::atomic::{AtomicUsize, Ordering};
 
@@ -108,12 +109,11 @@ fn bits(m: &[Match]) -> Vec<[u32; 7]> {
 
 #[test]
 fn any_executor_gives_the_same_bits() {
-    for head in [false, true] {
+    for (head, dtype) in [(false, TargetDtype::F32), (true, TargetDtype::F32), (true, TargetDtype::Int8)] {
         let cfg = config(head);
         let dict = training_form(&cfg, 11, "");
-        let bytes = AlignedVec::from_bytes(
-            &to_mgw(&convert_eloftr(&dict, &options_for(&cfg)).unwrap(), TargetDtype::F32).unwrap(),
-        );
+        let bytes =
+            AlignedVec::from_bytes(&to_mgw(&convert_eloftr(&dict, &options_for(&cfg)).unwrap(), dtype).unwrap());
         let file = WeightsFile::parse(&bytes).unwrap();
         for be in Backend::ALL.into_iter().filter(|b| b.is_supported()) {
             let mut model = Model::from_weights(&file).unwrap();
@@ -125,8 +125,12 @@ fn any_executor_gives_the_same_bits() {
             assert!(!reference.is_empty() && !feats.is_empty(), "{be:?}: nothing to compare");
             for par in [&Threads(2) as &dyn Parallel, &Threads(3), &Reversed(5), &Reversed(64), &Reversed(200)] {
                 let (m, f) = run(&model, &cfg, par, sizes);
-                assert!(f == feats, "{be:?} head {head}: features differ with {} tasks", par.tasks());
-                assert!(bits(&m) == reference, "{be:?} head {head}: matches differ with {} tasks", par.tasks());
+                assert!(f == feats, "{be:?} {dtype:?} head {head}: features differ with {} tasks", par.tasks());
+                assert!(
+                    bits(&m) == reference,
+                    "{be:?} {dtype:?} head {head}: matches differ with {} tasks",
+                    par.tasks()
+                );
             }
         }
     }

@@ -9,10 +9,12 @@
 //! (kernel rows outermost), vectorised along output columns, from a register tile of output
 //! channels and columns (AVX-512: 8 channels x 3 vectors of 16; `kernels::simd`). They
 //! need caller scratch of [`scratch_len`] f32s ([`conv3x3_rows_with`]): the weights packed into
-//! panels of 8 output channels (`[cout/PK][cin][9][PK]`, once per call) and a ring of three
-//! staged input rows per channel, zero padded at both ends (stride 2: split into even and odd
-//! columns), so that every tap of every column reads contiguous, in-bounds lanes. Each output row
-//! is computed from its three input rows alone, so results do not depend on how rows are banded.
+//! panels of 8 output channels (`[cout/PK][cin][9][PK]`, once per call, shared by the tasks) and,
+//! per task, a ring of three staged input rows per channel, zero padded at both ends (stride 2:
+//! split into even and odd columns), so that every tap of every column reads contiguous, in-bounds
+//! lanes, plus one output row of every channel. Each output row is computed from its three input
+//! rows alone, so results do not depend on how rows are banded or split into tasks
+//! ([`crate::parallel`]). `kernels::conv3x3_int8` is the int8 variant.
 
 use super::activation::Act;
 use super::simd::{self, Conv3Row, LANES_MAX, PK};

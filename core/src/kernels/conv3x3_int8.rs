@@ -25,7 +25,7 @@ use super::conv3x3::Conv3x3;
 use super::simd::{self, Conv3RowI8, LANES_MAX, PK};
 use super::Backend;
 use crate::error::{internal, Error};
-use crate::parallel::{run_row_bands, task_count, Band, Parallel, SharedRows, MAX_TASKS};
+use crate::parallel::{run_row_bands, run_tasks, split, task_count, Band, Parallel, SharedRows, MAX_TASKS};
 use crate::tensor::{Slab, SlabMut};
 
 /// A 3x3 convolution with int8 weights `[cout][cin][3][3]` and per-output-channel scales.
@@ -118,11 +118,11 @@ pub fn scratch_len(cin: usize, cout: usize, in_w: usize, stride: usize, tasks: u
     shared_len(cin, cout) + tasks.clamp(1, MAX_TASKS) * task_len(cin, cout, in_w, stride)
 }
 
-/// Zero point and scale of the activations in `input` rows `[lo, hi)`.
-fn activation_quant(input: &Slab, lo: usize, hi: usize) -> Result<(u8, f32), Error> {
+/// Minimum and maximum (both starting at 0) of channels `[c0, c1)` of `input` rows `[lo, hi)`.
+fn min_max(input: &Slab, c0: usize, c1: usize, lo: usize, hi: usize) -> Result<(f32, f32), Error> {
     // 16 running minima and maxima (vectorisable; the order does not matter for min and max).
     let (mut mins, mut maxs) = ([0.0f32; 16], [0.0f32; 16]);
-    for ch in 0..input.c {
+    for ch in c0..c1 {
         for y in lo..hi {
             let row = input.row(ch, y).ok_or(internal("int8 conv input row"))?;
             let chunks = row.chunks_exact(16);
@@ -140,6 +140,36 @@ fn activation_quant(input: &Slab, lo: usize, hi: usize) -> Result<(u8, f32), Err
     }
     let min = mins.iter().fold(0.0f32, |m, &v| if v < m { v } else { m });
     let max = maxs.iter().fold(0.0f32, |m, &v| if v > m { v } else { m });
+    Ok((min, max))
+}
+
+/// Zero point and scale of the activations in `input` rows `[lo, hi)`, the channels split into
+/// `n` tasks (each leaves its minimum and maximum at the start of its scratch slot; merged in
+/// task order, which cannot change a minimum or a maximum).
+fn activation_quant(
+    par: &dyn Parallel,
+    n: usize,
+    input: &Slab,
+    lo: usize,
+    hi: usize,
+    scratch: &mut [f32],
+    slot: usize,
+) -> Result<(u8, f32), Error> {
+    if slot < 2 {
+        return Err(internal("int8 conv slot"));
+    }
+    run_tasks(par, n, scratch, slot, &|i, s| {
+        let (c0, c1) = split(input.c, n, i);
+        let (mn, mx) = min_max(input, c0, c1, lo, hi)?;
+        s[0] = mn;
+        s[1] = mx;
+        Ok(())
+    })?;
+    let (mut min, mut max) = (0.0f32, 0.0f32);
+    for s in scratch.chunks_exact(slot).take(n) {
+        min = if s[0] < min { s[0] } else { min };
+        max = if s[1] > max { s[1] } else { max };
+    }
     let (z, s) = if min >= 0.0 { (0u8, max / 255.0) } else { (128u8, max.max(-min) / 127.0) };
     let s = if s > 0.0 && s.is_finite() { s } else { 1.0 };
     Ok((z, s))
@@ -258,7 +288,7 @@ pub(crate) fn conv3x3_int8_rows_packed(
     if scratch.len() < n * slot {
         return Err(internal("int8 conv scratch smaller than scratch_len"));
     }
-    let (z, sx) = activation_quant(input, lo, hi)?;
+    let (z, sx) = activation_quant(par, n, input, lo, hi, scratch, slot)?;
     let cq = cin.div_ceil(4);
     let (rs, offs) = stage_geometry(input.w, s);
     let out_rows = SharedRows::new(out);
@@ -348,8 +378,14 @@ fn band_rows(be: Backend, c: &Rows, band: &mut Band, act: Act, stage: &mut [u8],
                     // The diagonal centre tap, in f32: input (co, y*s, x*s).
                     let d = diag.get(co).copied().ok_or(internal("int8 conv diag"))?;
                     let x = c.input.row(co, y * s).ok_or(internal("int8 conv centre row"))?;
-                    for ((o, &v), &xv) in dst.iter_mut().zip(src).zip(x.iter().step_by(s)) {
-                        *o = act.apply(v + d * xv);
+                    if s == 1 {
+                        for ((o, &v), &xv) in dst.iter_mut().zip(src).zip(x) {
+                            *o = act.apply(v + d * xv);
+                        }
+                    } else {
+                        for ((o, &v), &xv) in dst.iter_mut().zip(src).zip(x.iter().step_by(s)) {
+                            *o = act.apply(v + d * xv);
+                        }
                     }
                 }
                 None => {
