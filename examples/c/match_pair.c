@@ -8,12 +8,39 @@
  *
  * The library never allocates: this program owns the weights buffer, the workspace and the
  * output array, and frees them. */
+#include <pthread.h>
+#include <stdatomic.h>
 #include <stdint.h>
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
 
 #include "matchgs.h"
+
+/* A minimal executor for matchgs_match_parallel: per region, one extra POSIX thread and the
+ * calling thread claim task indices from an atomic counter (an RTOS would use its own threads). */
+typedef struct {
+    atomic_size_t next;
+    size_t n;
+    void (*task)(void *, size_t);
+    void *task_context;
+} Region;
+
+static void *worker(void *arg) {
+    Region *r = arg;
+    for (size_t i; (i = atomic_fetch_add(&r->next, 1)) < r->n;) r->task(r->task_context, i);
+    return NULL;
+}
+
+static void run_two_threads(void *context, size_t n, void (*task)(void *, size_t), void *task_context) {
+    (void)context;
+    Region r = {.n = n, .task = task, .task_context = task_context};
+    atomic_init(&r.next, 0);
+    pthread_t t;
+    int spawned = pthread_create(&t, NULL, worker, &r) == 0;
+    worker(&r); /* if the thread could not start, the calling thread does everything */
+    if (spawned) pthread_join(t, NULL);
+}
 
 /* Reads a whole file into a 64-byte aligned buffer (the weights must be at least 4-aligned). */
 static uint8_t *read_file(const char *path, size_t *len) {
@@ -97,6 +124,21 @@ int main(int argc, char **argv) {
         printf("  (%.3f, %.3f) -> (%.3f, %.3f)  conf %.4f\n", matches[k].x0, matches[k].y0, matches[k].x1,
                matches[k].y1, matches[k].confidence);
     }
+    /* The same pair on two threads: bit-identical matches. */
+    MatchgsExecutor exec = {.tasks = 2, .context = NULL, .run = run_two_threads};
+    size_t ws2_len = 0;
+    s = matchgs_workspace_size_parallel(&model, img0.width, img0.height, img1.width, img1.height, exec.tasks, &ws2_len);
+    if (s != MATCHGS_STATUS_OK) { rc = fail("workspace size (2 tasks)", s); goto done; }
+    uint8_t *ws2 = malloc(ws2_len);
+    MatchgsMatch *m2 = malloc(capacity * sizeof *m2);
+    size_t total2 = 0;
+    s = (ws2 && m2) ? matchgs_match_parallel(&model, &img0, &img1, NULL, ws2, ws2_len, m2, capacity, &total2, &exec)
+                    : MATCHGS_STATUS_INVALID_ARGUMENT;
+    int same = s == MATCHGS_STATUS_OK && total2 == total && memcmp(m2, matches, shown * sizeof *m2) == 0;
+    printf("two threads: %s\n", same ? "identical matches" : "DIFFERENT");
+    free(ws2);
+    free(m2);
+    if (!same) { rc = 1; goto done; }
     /* Bad input gives an error code, never a crash. */
     MatchgsImage tiny = img0;
     tiny.width = 16;

@@ -79,6 +79,23 @@ typedef struct {
   uint32_t j;
 } MatchgsMatch;
 
+// Runs the tasks of one parallel region for [`matchgs_match_parallel`] (threads of an RTOS, a
+// thread pool...).
+typedef struct {
+  // Tasks per region: usually the number of threads (0 counts as 1). Size the workspace with
+  // [`matchgs_workspace_size_parallel`] for this number.
+  size_t tasks;
+  // Passed back to `run`.
+  void *context;
+  // `run(context, n, task, task_context)` must call `task(task_context, i)` exactly once for
+  // every `i` in `0 .. n`, in any order and on any threads (also concurrently), and return only
+  // when every call has returned. Null runs everything on the calling thread.
+  void (*run)(void *context,
+              size_t n,
+              void (*task)(void *task_context, size_t i),
+              void *task_context);
+} MatchgsExecutor;
+
 #ifdef __cplusplus
 extern "C" {
 #endif // __cplusplus
@@ -120,6 +137,19 @@ MatchgsStatus matchgs_workspace_size(const MatchgsModel *model,
                                      uint32_t height1,
                                      size_t *out);
 
+// [`matchgs_workspace_size`] for [`matchgs_match_parallel`] with an executor of `tasks` tasks
+// (every task has a little scratch of its own; 0 counts as 1).
+//
+// # Safety
+// As [`matchgs_workspace_size`].
+MatchgsStatus matchgs_workspace_size_parallel(const MatchgsModel *model,
+                                              uint32_t width0,
+                                              uint32_t height0,
+                                              uint32_t width1,
+                                              uint32_t height1,
+                                              size_t tasks,
+                                              size_t *out);
+
 // Matches two images. `options` may be null for the model's "full" defaults. The first
 // `min(total, capacity)` matches (ascending coarse cell of image 0) are written to `out`, and
 // `*total` (if not null) receives how many were found. `out` may be null when `capacity` is 0.
@@ -138,6 +168,24 @@ MatchgsStatus matchgs_match(const MatchgsModel *model,
                             MatchgsMatch *out,
                             size_t capacity,
                             size_t *total);
+
+// [`matchgs_match`] with the work cut into tasks that `executor` runs (null: the calling thread
+// alone, as `matchgs_match`). The matches are bit-identical whatever the executor. The workspace
+// comes from [`matchgs_workspace_size_parallel`] with `executor->tasks`.
+//
+// # Safety
+// As [`matchgs_match`]; `executor` null or valid for reads during the call, its `run` honouring
+// the contract of [`MatchgsExecutor`].
+MatchgsStatus matchgs_match_parallel(const MatchgsModel *model,
+                                     const MatchgsImage *image0,
+                                     const MatchgsImage *image1,
+                                     const MatchgsOptions *options,
+                                     uint8_t *workspace,
+                                     size_t workspace_len,
+                                     MatchgsMatch *out,
+                                     size_t capacity,
+                                     size_t *total,
+                                     const MatchgsExecutor *executor);
 
 #ifdef __cplusplus
 }  // extern "C"

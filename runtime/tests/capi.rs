@@ -212,3 +212,89 @@ fn rejects_bad_sizes_strides_and_workspaces_without_touching_outputs() {
     assert_eq!(run(&m, &ap, &b, null(), &mut ws, &mut o2, &mut t2), MatchgsStatus::Ok);
     assert_eq!((t1, &o1[..t1]), (t2, &o2[..t2]));
 }
+
+/// A C-style executor on two OS threads: each claims task indices from a shared counter.
+unsafe extern "C" fn run_on_threads(
+    context: *mut std::ffi::c_void,
+    n: usize,
+    task: unsafe extern "C" fn(*mut std::ffi::c_void, usize),
+    task_context: *mut std::ffi::c_void,
+) {
+    use std::sync::atomic::{AtomicUsize, Ordering};
+    // `context` counts the regions run, to check the executor was used.
+    let regions = unsafe { &*(context as *const AtomicUsize) };
+    regions.fetch_add(1, Ordering::Relaxed);
+    struct Ctx(*mut std::ffi::c_void);
+    // SAFETY (test): the task context is shared by design (the tasks are Sync).
+    unsafe impl Sync for Ctx {}
+    impl Ctx {
+        fn get(&self) -> *mut std::ffi::c_void {
+            self.0
+        }
+    }
+    let (ctx, next) = (Ctx(task_context), AtomicUsize::new(0));
+    let work = || loop {
+        let i = next.fetch_add(1, Ordering::Relaxed);
+        if i >= n {
+            break;
+        }
+        unsafe { task(ctx.get(), i) };
+    };
+    std::thread::scope(|s| {
+        s.spawn(work);
+        work();
+    });
+}
+
+#[test]
+fn a_c_executor_gives_the_same_matches() {
+    let s = setup();
+    let m = open(&s);
+    let (a, b) = (image(&s.img[0]), image(&s.img[1]));
+    let mut ws = vec![0u8; ws_len(&m, &a, &b)];
+    let mut want = vec![MatchgsMatch::default(); 512];
+    let mut total = 0usize;
+    assert_eq!(run(&m, &a, &b, null(), &mut ws, &mut want, &mut total), MatchgsStatus::Ok);
+    assert!(total > 10);
+
+    let regions = std::sync::atomic::AtomicUsize::new(0);
+    let exec =
+        MatchgsExecutor { tasks: 3, context: &regions as *const _ as *mut std::ffi::c_void, run: Some(run_on_threads) };
+    let mut n = 0usize;
+    let st = unsafe { matchgs_workspace_size_parallel(&m, a.width, a.height, b.width, b.height, 3, &mut n) };
+    assert_eq!(st, MatchgsStatus::Ok);
+    assert!(n > ws.len(), "three tasks need more scratch than one");
+    let call = |ws: &mut [u8], out: &mut [MatchgsMatch], total: &mut usize| unsafe {
+        matchgs_match_parallel(&m, &a, &b, null(), ws.as_mut_ptr(), ws.len(), out.as_mut_ptr(), out.len(), total, &exec)
+    };
+    // One byte short of the three-task size is refused.
+    let mut short = vec![0u8; n - 1];
+    let mut got = vec![MatchgsMatch::default(); 512];
+    let mut t2 = 0usize;
+    assert_eq!(call(&mut short, &mut got, &mut t2), MatchgsStatus::WorkspaceTooSmall);
+    let mut ws3 = vec![0u8; n];
+    assert_eq!(call(&mut ws3, &mut got, &mut t2), MatchgsStatus::Ok);
+    assert!(regions.load(std::sync::atomic::Ordering::Relaxed) > 10, "the executor was not used");
+    assert_eq!(t2, total);
+    let bits = |v: &[MatchgsMatch]| {
+        v.iter().map(|m| [m.x0, m.y0, m.x1, m.y1, m.confidence].map(f32::to_bits)).collect::<Vec<_>>()
+    };
+    assert_eq!(bits(&got[..total]), bits(&want[..total]));
+    // A null executor (or a null `run`) is the calling thread alone.
+    let mut t3 = 0usize;
+    let st = unsafe {
+        matchgs_match_parallel(
+            &m,
+            &a,
+            &b,
+            null(),
+            ws.as_mut_ptr(),
+            ws.len(),
+            got.as_mut_ptr(),
+            got.len(),
+            &mut t3,
+            null(),
+        )
+    };
+    assert_eq!((st, t3), (MatchgsStatus::Ok, total));
+}
