@@ -8,7 +8,7 @@ use crate::fine_matching::{self, FineInputs, FineScratch};
 use crate::fine_preprocess::{self, FpnScratch};
 use crate::head::{self, HeadScratch};
 use crate::kernels::Backend;
-use crate::parallel::{Parallel, Sequential};
+use crate::parallel::{run_tasks, Parallel, Sequential};
 use crate::transformer::{self, Grid};
 use crate::weights::Loader;
 use crate::workspace::{Arena, Plan};
@@ -143,6 +143,15 @@ pub trait Inspector {
     fn fine_stage1(&mut self, _k: usize, _l: usize, _q: usize) {}
     /// A phase finished.
     fn phase_done(&mut self, _phase: Phase) {}
+}
+
+/// One image's buffers in a phase that can run the two images side by side.
+struct ImageJob<'j, 'p> {
+    image: &'j GrayImage<'p>,
+    x1: &'j mut [f32],
+    x2: &'j mut [f32],
+    feat: &'j mut [f32],
+    scratch: &'j mut [u8],
 }
 
 /// An inspector that observes nothing.
@@ -287,34 +296,63 @@ impl<'a> Model<'a> {
         let dequant = arena.f32s(plan.dequant)?;
         let scratch = arena.rest();
 
-        // 1. Backbone, one image after the other.
-        for (k, (im, x1, x2, feat)) in
-            [(img0, &mut *x1_0, &mut *x2_0, &mut *feat0), (img1, &mut *x1_1, &mut *x2_1, &mut *feat1)]
-                .into_iter()
-                .enumerate()
-        {
-            let mut a = Arena::new(&mut *scratch);
+        // 1. Backbone: with exactly two tasks the two images run side by side, each on one task
+        // (no synchronisation inside); otherwise one after the other, their rows split into tasks.
+        let backbone_one = |k: usize, job: &mut ImageJob, par: &dyn Parallel| -> Result<(), Error> {
+            let mut a = Arena::new(&mut *job.scratch);
             let b = &plan.backbone;
             let image = a.f32s(b.image)?;
             let c3 = a.f32s(b.c3)?;
             let line = a.f32s(b.line)?;
             let stem = a.f32s(b.stem)?;
             let conv = a.f32s(b.conv)?;
+            let dequant = a.f32s(b.dequant)?;
             let dk = dims.get(k).ok_or(internal("dims"))?;
+            let im = job.image;
             for (y, row) in image.chunks_exact_mut(im.width).take(im.height).enumerate() {
                 let src = im.pixels.get(y * im.stride..y * im.stride + im.width).ok_or(internal("image row"))?;
                 for (d, &p) in row.iter_mut().zip(src) {
                     *d = p as f32 / 255.0;
                 }
             }
-            backbone::run(
-                be,
-                par,
-                &self.file,
-                cfg,
-                dk,
-                backbone::BackboneBuffers { image, stem, x1, x2, c3, line, conv, dequant: &mut *dequant, tokens: feat },
-            )?;
+            let (x1, x2, tokens) = (&mut *job.x1, &mut *job.x2, &mut *job.feat);
+            let buffers = backbone::BackboneBuffers { image, stem, x1, x2, c3, line, conv, dequant, tokens };
+            backbone::run(be, par, &self.file, cfg, dk, buffers)
+        };
+        {
+            let per_image = plan.side_by_side.then(|| plan.backbone_image_bytes()).transpose()?;
+            match per_image {
+                Some(n) => {
+                    let (s0, rest) = scratch.split_at_mut(n.min(scratch.len()));
+                    let s1 = rest.get_mut(..n).ok_or(internal("side-by-side backbone scratch"))?;
+                    let mut js = [
+                        ImageJob { image: img0, x1: &mut *x1_0, x2: &mut *x2_0, feat: &mut *feat0, scratch: s0 },
+                        ImageJob { image: img1, x1: &mut *x1_1, x2: &mut *x2_1, feat: &mut *feat1, scratch: s1 },
+                    ];
+                    run_tasks(par, 2, &mut js, 1, &|k, job| match job.first_mut() {
+                        Some(job) => backbone_one(k, job, &Sequential),
+                        None => Err(internal("image job")),
+                    })?;
+                }
+                None => {
+                    let mut j0 = ImageJob {
+                        image: img0,
+                        x1: &mut *x1_0,
+                        x2: &mut *x2_0,
+                        feat: &mut *feat0,
+                        scratch: &mut *scratch,
+                    };
+                    backbone_one(0, &mut j0, par)?;
+                    let mut j1 = ImageJob {
+                        image: img1,
+                        x1: &mut *x1_1,
+                        x2: &mut *x2_1,
+                        feat: &mut *feat1,
+                        scratch: &mut *scratch,
+                    };
+                    backbone_one(1, &mut j1, par)?;
+                }
+            }
         }
         inspector.phase_done(Phase::Backbone);
 
@@ -412,12 +450,11 @@ impl<'a> Model<'a> {
             return Ok(stats);
         }
 
-        // 6. Fine FPN, one image after the other (x2 and x1 are overwritten in place).
+        // 6. Fine FPN (x2 and x1 are overwritten in place), the images side by side or one after
+        // the other as the backbone.
         let fpn_w = fine_preprocess::load(&mut Loader::new(&self.file, &mut *dequant), cfg)?;
-        for (k, (feat, x2, x1)) in
-            [(&*feat0, &mut *x2_0, &mut *x1_0), (&*feat1, &mut *x2_1, &mut *x1_1)].into_iter().enumerate()
-        {
-            let mut a = Arena::new(&mut *scratch);
+        let fpn_one = |k: usize, job: &mut ImageJob, par: &dyn Parallel| -> Result<(), Error> {
+            let mut a = Arena::new(&mut *job.scratch);
             let f = &plan.fpn;
             let s = FpnScratch {
                 lateral: a.f32s(f.lateral)?,
@@ -427,7 +464,29 @@ impl<'a> Model<'a> {
                 pack: a.f32s(f.pack)?,
             };
             let dk = dims.get(k).ok_or(internal("dims"))?;
-            fine_preprocess::run(be, par, &fpn_w, cfg, dk, feat, x2, x1, s)?;
+            fine_preprocess::run(be, par, &fpn_w, cfg, dk, job.feat, job.x2, job.x1, s)
+        };
+        match plan.side_by_side.then(|| plan.fpn_image_bytes()).transpose()? {
+            Some(n) => {
+                let (s0, rest) = scratch.split_at_mut(n.min(scratch.len()));
+                let s1 = rest.get_mut(..n).ok_or(internal("side-by-side FPN scratch"))?;
+                let mut js = [
+                    ImageJob { image: img0, x1: &mut *x1_0, x2: &mut *x2_0, feat: &mut *feat0, scratch: s0 },
+                    ImageJob { image: img1, x1: &mut *x1_1, x2: &mut *x2_1, feat: &mut *feat1, scratch: s1 },
+                ];
+                run_tasks(par, 2, &mut js, 1, &|k, job| match job.first_mut() {
+                    Some(job) => fpn_one(k, job, &Sequential),
+                    None => Err(internal("image job")),
+                })?;
+            }
+            None => {
+                let mut j0 =
+                    ImageJob { image: img0, x1: &mut *x1_0, x2: &mut *x2_0, feat: &mut *feat0, scratch: &mut *scratch };
+                fpn_one(0, &mut j0, par)?;
+                let mut j1 =
+                    ImageJob { image: img1, x1: &mut *x1_1, x2: &mut *x2_1, feat: &mut *feat1, scratch: &mut *scratch };
+                fpn_one(1, &mut j1, par)?;
+            }
         }
         inspector.phase_done(Phase::FineFpn);
 

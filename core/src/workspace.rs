@@ -80,6 +80,9 @@ pub struct Plan {
     pub dims: [ImageDims; 2],
     /// Parallel tasks the scratch is sized for (1 ..= [`MAX_TASKS`](crate::parallel::MAX_TASKS)).
     pub tasks: usize,
+    /// With exactly two tasks, the backbone and the FPN run the two images side by side (one
+    /// task each, no synchronisation inside), each with its own scratch.
+    pub side_by_side: bool,
     pub x1: [usize; 2],
     pub x2: [usize; 2],
     pub feat: [usize; 2],
@@ -106,6 +109,8 @@ pub struct BackboneScratch {
     /// SIMD 3x3 convolution scratch (packed weights, staged rows): the largest block's
     /// [`conv3x3::scratch_len`](crate::kernels::conv3x3::scratch_len).
     pub conv: usize,
+    /// One block's weights widened to f32 (f16 and int8 files).
+    pub dequant: usize,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
@@ -235,6 +240,7 @@ impl Plan {
             line: mul(line_row, BAND + 2)?,
             stem: if c0 != c1 { mul(c0, maxd(&|x| x.h2 * x.w2))? } else { 0 },
             conv: bconv,
+            dequant: crate::backbone::blocks(config).map(|b| b.cout * b.cin * 9).max().unwrap_or(0),
         };
 
         let gs = crate::kernels::gemm::scratch_len;
@@ -286,12 +292,11 @@ impl Plan {
             pack: gs(d, d),
         };
 
-        // Weights of the largest phase, as f32.
+        // Weights of the largest phase after the backbone (which has its own), as f32.
         let (t, e, qd) = config
             .head
             .map_or((0, 0, 0), |h| (h.transformed_dim as usize, h.hidden_dim as usize, h.embed_dim as usize));
         let dequant = [
-            crate::backbone::blocks(config).map(|b| b.cout * b.cin * 9).max().unwrap_or(0),
             d * agg * agg + 4 * d * d + 3 * hidden * d,
             t * d + e * t * 9 + qd * e,
             d * d + (d * c2 + d * d * 9 + c2 * d * 9) + (c2 * c1 + c2 * c2 * 9 + c1 * c2 * 9),
@@ -308,7 +313,22 @@ impl Plan {
             stats: mul(2, (fw + 2) * (fw + 2))?,
         };
 
-        Ok(Plan { dims, tasks, x1, x2, feat, matches, dequant, backbone, transformer, head, coarse, fpn, fine })
+        Ok(Plan {
+            dims,
+            tasks,
+            side_by_side: tasks == 2,
+            x1,
+            x2,
+            feat,
+            matches,
+            dequant,
+            backbone,
+            transformer,
+            head,
+            coarse,
+            fpn,
+            fine,
+        })
     }
 
     fn persistent_bytes(&self) -> Result<usize, Error> {
@@ -324,20 +344,35 @@ impl Plan {
         ])
     }
 
+    /// Bytes of one image's backbone scratch.
+    pub fn backbone_image_bytes(&self) -> Result<usize, Error> {
+        let b = &self.backbone;
+        sum(&[
+            bytes(b.image, 4)?,
+            bytes(b.c3, 4)?,
+            bytes(b.line, 4)?,
+            bytes(b.stem, 4)?,
+            bytes(b.conv, 4)?,
+            bytes(b.dequant, 4)?,
+        ])
+    }
+
+    /// Bytes of one image's FPN scratch.
+    pub fn fpn_image_bytes(&self) -> Result<usize, Error> {
+        let f = &self.fpn;
+        sum(&[bytes(f.lateral, 4)?, bytes(f.line_in, 4)?, bytes(f.line_mid, 4)?, bytes(f.conv, 4)?, bytes(f.pack, 4)?])
+    }
+
     /// Bytes of each phase's scratch.
     pub fn scratch_bytes(&self) -> Result<[(&'static str, usize); 6], Error> {
-        let b = &self.backbone;
+        let images = if self.side_by_side { 2 } else { 1 };
         let t = &self.transformer;
         let h = &self.head;
         let c = &self.coarse;
-        let f = &self.fpn;
         let fi = &self.fine;
         let q = sum(&[bytes(h.q[0], 4)?, bytes(h.q[1], 4)?])?;
         Ok([
-            (
-                "backbone",
-                sum(&[bytes(b.image, 4)?, bytes(b.c3, 4)?, bytes(b.line, 4)?, bytes(b.stem, 4)?, bytes(b.conv, 4)?])?,
-            ),
+            ("backbone", mul(self.backbone_image_bytes()?, images)?),
             (
                 "transformer",
                 sum(&[
@@ -358,16 +393,7 @@ impl Plan {
                 "coarse matching",
                 sum(&[q, bytes(c.tasks, 4)?, bytes(c.rows, 4)?, bytes(c.row_ids, 4)?, bytes(c.cols, 4)?])?,
             ),
-            (
-                "fine FPN",
-                sum(&[
-                    bytes(f.lateral, 4)?,
-                    bytes(f.line_in, 4)?,
-                    bytes(f.line_mid, 4)?,
-                    bytes(f.conv, 4)?,
-                    bytes(f.pack, 4)?,
-                ])?,
-            ),
+            ("fine FPN", mul(self.fpn_image_bytes()?, images)?),
             ("fine matching", sum(&[bytes(fi.win0, 4)?, bytes(fi.win1, 4)?, bytes(fi.sim, 4)?, bytes(fi.stats, 4)?])?),
         ])
     }
