@@ -151,7 +151,38 @@ struct ImageJob<'j, 'p> {
     x1: &'j mut [f32],
     x2: &'j mut [f32],
     feat: &'j mut [f32],
-    scratch: &'j mut [u8],
+}
+
+/// One image's part of a phase: `(image index, its buffers, scratch, executor)`.
+type OneImage<'f> = dyn Fn(usize, &mut ImageJob, &mut [u8], &dyn Parallel) -> Result<(), Error> + Sync + 'f;
+
+/// Runs `one` for both images: side by side, one task each with [`Sequential`] inside, when
+/// `per_image` (the scratch bytes of one image) is given; else one after the other on `par`.
+fn both_images(
+    par: &dyn Parallel,
+    per_image: Option<usize>,
+    scratch: &mut [u8],
+    jobs: &mut [ImageJob; 2],
+    one: &OneImage,
+) -> Result<(), Error> {
+    match per_image {
+        Some(n) => {
+            let (s0, rest) = scratch.split_at_mut(n.min(scratch.len()));
+            let s1 = rest.get_mut(..n).ok_or(internal("side-by-side scratch"))?;
+            let [j0, j1] = jobs;
+            let mut tasks = [(0usize, j0, s0), (1, j1, s1)];
+            run_tasks(par, 2, &mut tasks, 1, &|_, t| match t.first_mut() {
+                Some((k, job, s)) => one(*k, job, s, &Sequential),
+                None => Err(internal("image task")),
+            })
+        }
+        None => {
+            for (k, job) in jobs.iter_mut().enumerate() {
+                one(k, job, &mut *scratch, par)?;
+            }
+            Ok(())
+        }
+    }
 }
 
 /// An inspector that observes nothing.
@@ -298,8 +329,8 @@ impl<'a> Model<'a> {
 
         // 1. Backbone: with exactly two tasks the two images run side by side, each on one task
         // (no synchronisation inside); otherwise one after the other, their rows split into tasks.
-        let backbone_one = |k: usize, job: &mut ImageJob, par: &dyn Parallel| -> Result<(), Error> {
-            let mut a = Arena::new(&mut *job.scratch);
+        let backbone_one = |k: usize, job: &mut ImageJob, scratch: &mut [u8], par: &dyn Parallel| {
+            let mut a = Arena::new(scratch);
             let b = &plan.backbone;
             let image = a.f32s(b.image)?;
             let c3 = a.f32s(b.c3)?;
@@ -319,41 +350,12 @@ impl<'a> Model<'a> {
             let buffers = backbone::BackboneBuffers { image, stem, x1, x2, c3, line, conv, dequant, tokens };
             backbone::run(be, par, &self.file, cfg, dk, buffers)
         };
-        {
-            let per_image = plan.side_by_side.then(|| plan.backbone_image_bytes()).transpose()?;
-            match per_image {
-                Some(n) => {
-                    let (s0, rest) = scratch.split_at_mut(n.min(scratch.len()));
-                    let s1 = rest.get_mut(..n).ok_or(internal("side-by-side backbone scratch"))?;
-                    let mut js = [
-                        ImageJob { image: img0, x1: &mut *x1_0, x2: &mut *x2_0, feat: &mut *feat0, scratch: s0 },
-                        ImageJob { image: img1, x1: &mut *x1_1, x2: &mut *x2_1, feat: &mut *feat1, scratch: s1 },
-                    ];
-                    run_tasks(par, 2, &mut js, 1, &|k, job| match job.first_mut() {
-                        Some(job) => backbone_one(k, job, &Sequential),
-                        None => Err(internal("image job")),
-                    })?;
-                }
-                None => {
-                    let mut j0 = ImageJob {
-                        image: img0,
-                        x1: &mut *x1_0,
-                        x2: &mut *x2_0,
-                        feat: &mut *feat0,
-                        scratch: &mut *scratch,
-                    };
-                    backbone_one(0, &mut j0, par)?;
-                    let mut j1 = ImageJob {
-                        image: img1,
-                        x1: &mut *x1_1,
-                        x2: &mut *x2_1,
-                        feat: &mut *feat1,
-                        scratch: &mut *scratch,
-                    };
-                    backbone_one(1, &mut j1, par)?;
-                }
-            }
-        }
+        let mut jobs = [
+            ImageJob { image: img0, x1: &mut *x1_0, x2: &mut *x2_0, feat: &mut *feat0 },
+            ImageJob { image: img1, x1: &mut *x1_1, x2: &mut *x2_1, feat: &mut *feat1 },
+        ];
+        let per_image = plan.side_by_side.then(|| plan.backbone_image_bytes()).transpose()?;
+        both_images(par, per_image, &mut *scratch, &mut jobs, &backbone_one)?;
         inspector.phase_done(Phase::Backbone);
 
         // 2. Coarse transformer.
@@ -453,8 +455,8 @@ impl<'a> Model<'a> {
         // 6. Fine FPN (x2 and x1 are overwritten in place), the images side by side or one after
         // the other as the backbone.
         let fpn_w = fine_preprocess::load(&mut Loader::new(&self.file, &mut *dequant), cfg)?;
-        let fpn_one = |k: usize, job: &mut ImageJob, par: &dyn Parallel| -> Result<(), Error> {
-            let mut a = Arena::new(&mut *job.scratch);
+        let fpn_one = |k: usize, job: &mut ImageJob, scratch: &mut [u8], par: &dyn Parallel| {
+            let mut a = Arena::new(scratch);
             let f = &plan.fpn;
             let s = FpnScratch {
                 lateral: a.f32s(f.lateral)?,
@@ -466,28 +468,12 @@ impl<'a> Model<'a> {
             let dk = dims.get(k).ok_or(internal("dims"))?;
             fine_preprocess::run(be, par, &fpn_w, cfg, dk, job.feat, job.x2, job.x1, s)
         };
-        match plan.side_by_side.then(|| plan.fpn_image_bytes()).transpose()? {
-            Some(n) => {
-                let (s0, rest) = scratch.split_at_mut(n.min(scratch.len()));
-                let s1 = rest.get_mut(..n).ok_or(internal("side-by-side FPN scratch"))?;
-                let mut js = [
-                    ImageJob { image: img0, x1: &mut *x1_0, x2: &mut *x2_0, feat: &mut *feat0, scratch: s0 },
-                    ImageJob { image: img1, x1: &mut *x1_1, x2: &mut *x2_1, feat: &mut *feat1, scratch: s1 },
-                ];
-                run_tasks(par, 2, &mut js, 1, &|k, job| match job.first_mut() {
-                    Some(job) => fpn_one(k, job, &Sequential),
-                    None => Err(internal("image job")),
-                })?;
-            }
-            None => {
-                let mut j0 =
-                    ImageJob { image: img0, x1: &mut *x1_0, x2: &mut *x2_0, feat: &mut *feat0, scratch: &mut *scratch };
-                fpn_one(0, &mut j0, par)?;
-                let mut j1 =
-                    ImageJob { image: img1, x1: &mut *x1_1, x2: &mut *x2_1, feat: &mut *feat1, scratch: &mut *scratch };
-                fpn_one(1, &mut j1, par)?;
-            }
-        }
+        let mut jobs = [
+            ImageJob { image: img0, x1: &mut *x1_0, x2: &mut *x2_0, feat: &mut *feat0 },
+            ImageJob { image: img1, x1: &mut *x1_1, x2: &mut *x2_1, feat: &mut *feat1 },
+        ];
+        let per_image = plan.side_by_side.then(|| plan.fpn_image_bytes()).transpose()?;
+        both_images(par, per_image, &mut *scratch, &mut jobs, &fpn_one)?;
         inspector.phase_done(Phase::FineFpn);
 
         // 7. Fine matching of the first `written` coarse matches.

@@ -173,32 +173,11 @@ pub(crate) fn conv3x3_rows_packed(
     b: usize,
     scratch: &mut [f32],
 ) -> Result<(), Error> {
-    if conv.stride != 1 && conv.stride != 2 {
-        return Err(internal("conv3x3 stride must be 1 or 2"));
-    }
-    if input.c != conv.cin || out.c != conv.cout {
-        return Err(internal("conv3x3 channel mismatch"));
-    }
-    if out.w != conv.out_size(input.w) || out.h != conv.out_size(input.h) {
-        return Err(internal("conv3x3 output size mismatch"));
-    }
     if conv.weight.len() != conv.cout * conv.cin * 9 {
         return Err(internal("conv3x3 weight length"));
     }
-    if let Some(bias) = conv.bias {
-        if bias.len() != conv.cout {
-            return Err(internal("conv3x3 bias length"));
-        }
-    }
-    if a >= b {
+    if !check_rows(conv, input, out, a, b)? {
         return Ok(());
-    }
-    if a < out.row0 || b > out.row0 + out.rows || b > out.h {
-        return Err(internal("conv3x3 output rows outside the output slab"));
-    }
-    let (lo, hi) = conv.input_rows(a, b, input.h);
-    if !input.holds(lo as isize, hi as isize) {
-        return Err(internal("conv3x3 input rows outside the input slab"));
     }
     let n = task_count(par, b - a);
     let shared = SharedRows::new(out);
@@ -239,9 +218,49 @@ fn simd_rows(
     let ow = conv.out_size(iw);
     let (rs, offs) = stage_geometry(iw, s);
     let row = row.get_mut(..cout * ow).ok_or(internal("conv3x3 row buffer"))?;
-    let mut held = [usize::MAX; 3];
+    let mut ring = StageRing::new();
     let (y0, y1) = band.range();
+    let slot_len = cin * rs;
     for y in y0..y1 {
+        let (rows, ky0, ky1) = ring.rows(y, s, ih, slot_len, &mut |slot, iy| {
+            let dst = stage.get_mut(slot * slot_len..(slot + 1) * slot_len).ok_or(internal("conv3x3 slot"))?;
+            for (ci, d) in dst.chunks_exact_mut(rs).enumerate() {
+                let src = input.row(ci, iy).ok_or(internal("conv3x3 input row"))?;
+                stage_row(src, d, s, offs[0]);
+            }
+            Ok(())
+        })?;
+        let args = Conv3Row { packed, stage, cin, cout, ow, cs: rs, offs, rows, ky0, ky1, bias: conv.bias, act };
+        simd::conv3x3_row(be, &args, row, 0, ow)?;
+        for (co, src) in row.chunks_exact(ow.max(1)).enumerate().take(cout) {
+            band.row_mut(co, y).ok_or(internal("conv3x3 output row"))?.copy_from_slice(src);
+        }
+    }
+    Ok(())
+}
+
+/// The ring of three staged input rows of the SIMD drivers (f32 and int8).
+pub(crate) struct StageRing {
+    held: [usize; 3],
+}
+
+impl StageRing {
+    pub(crate) fn new() -> StageRing {
+        StageRing { held: [usize::MAX; 3] }
+    }
+
+    /// For output row `y` of a stride-`s` convolution over `ih` input rows: stages every input
+    /// row it reads that the ring does not hold yet (`stage(slot, iy)`, slot = iy mod 3), and
+    /// returns the slot offsets (`slot * slot_len`) per kernel row and the used kernel rows
+    /// `[ky0, ky1)` (those inside the map).
+    pub(crate) fn rows(
+        &mut self,
+        y: usize,
+        s: usize,
+        ih: usize,
+        slot_len: usize,
+        stage: &mut dyn FnMut(usize, usize) -> Result<(), Error>,
+    ) -> Result<([usize; 3], usize, usize), Error> {
         let mut rows = [0usize; 3];
         let (mut ky0, mut ky1) = (3, 0);
         for (ky, r) in rows.iter_mut().enumerate() {
@@ -253,26 +272,45 @@ fn simd_rows(
             ky0 = ky0.min(ky);
             ky1 = ky + 1;
             let slot = iy % 3;
-            *r = slot * cin * rs;
-            if held[slot] != iy {
-                let dst = stage.get_mut(slot * cin * rs..(slot + 1) * cin * rs).ok_or(internal("conv3x3 slot"))?;
-                for (ci, d) in dst.chunks_exact_mut(rs).enumerate() {
-                    let src = input.row(ci, iy).ok_or(internal("conv3x3 input row"))?;
-                    stage_row(src, d, s, offs[0]);
-                }
-                held[slot] = iy;
+            *r = slot * slot_len;
+            if self.held[slot] != iy {
+                stage(slot, iy)?;
+                self.held[slot] = iy;
             }
         }
         if ky0 >= ky1 {
             (ky0, ky1) = (0, 0);
         }
-        let args = Conv3Row { packed, stage, cin, cout, ow, cs: rs, offs, rows, ky0, ky1, bias: conv.bias, act };
-        simd::conv3x3_row(be, &args, row, 0, ow)?;
-        for (co, src) in row.chunks_exact(ow.max(1)).enumerate().take(cout) {
-            band.row_mut(co, y).ok_or(internal("conv3x3 output row"))?.copy_from_slice(src);
-        }
+        Ok((rows, ky0, ky1))
     }
-    Ok(())
+}
+
+/// The checks every 3x3 driver makes: stride, shapes, bias, output rows `[a, b)` inside `out`
+/// and the input rows they read inside `input`. `Ok(false)` when there is nothing to compute.
+pub(crate) fn check_rows(conv: &Conv3x3, input: &Slab, out: &SlabMut, a: usize, b: usize) -> Result<bool, Error> {
+    if conv.stride != 1 && conv.stride != 2 {
+        return Err(internal("conv3x3 stride must be 1 or 2"));
+    }
+    if input.c != conv.cin || out.c != conv.cout {
+        return Err(internal("conv3x3 channel mismatch"));
+    }
+    if out.w != conv.out_size(input.w) || out.h != conv.out_size(input.h) {
+        return Err(internal("conv3x3 output size mismatch"));
+    }
+    if conv.bias.is_some_and(|bias| bias.len() != conv.cout) {
+        return Err(internal("conv3x3 bias length"));
+    }
+    if a >= b {
+        return Ok(false);
+    }
+    if a < out.row0 || b > out.row0 + out.rows || b > out.h {
+        return Err(internal("conv3x3 output rows outside the output slab"));
+    }
+    let (lo, hi) = conv.input_rows(a, b, input.h);
+    if !input.holds(lo as isize, hi as isize) {
+        return Err(internal("conv3x3 input rows outside the input slab"));
+    }
+    Ok(true)
 }
 
 /// Writes one staged row: stride 1 `[0, src..., 0...]`; stride 2 `[src[0], src[2], ..., 0... |

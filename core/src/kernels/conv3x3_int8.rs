@@ -21,7 +21,7 @@
 //! runs such files with their weights widened to f32 ([`supported`]).
 
 use super::activation::Act;
-use super::conv3x3::Conv3x3;
+use super::conv3x3::{check_rows, Conv3x3, StageRing};
 use super::simd::{self, Conv3RowI8, LANES_MAX, PK};
 use super::Backend;
 use crate::error::{internal, Error};
@@ -264,25 +264,10 @@ pub(crate) fn conv3x3_int8_rows_packed(
     if !supported(be) {
         return Err(internal("int8 conv on a backend without an integer kernel"));
     }
-    if s != 1 && s != 2 {
-        return Err(internal("conv3x3 stride must be 1 or 2"));
-    }
-    if input.c != cin || out.c != cout || out.w != conv.out_size(input.w) || out.h != conv.out_size(input.h) {
-        return Err(internal("int8 conv shapes"));
-    }
-    if conv.bias.is_some_and(|b| b.len() != cout) {
-        return Err(internal("int8 conv bias"));
-    }
-    if a >= b {
+    if !check_rows(conv, input, out, a, b)? {
         return Ok(());
     }
-    if a < out.row0 || b > out.row0 + out.rows || b > out.h {
-        return Err(internal("conv3x3 output rows outside the output slab"));
-    }
     let (lo, hi) = conv.input_rows(a, b, input.h);
-    if !input.holds(lo as isize, hi as isize) {
-        return Err(internal("conv3x3 input rows outside the input slab"));
-    }
     let n = task_count(par, b - a);
     let slot = task_len(cin, cout, input.w, s);
     if scratch.len() < n * slot {
@@ -327,30 +312,13 @@ fn band_rows(be: Backend, c: &Rows, band: &mut Band, act: Act, stage: &mut [u8],
     let cq = cin.div_ceil(4);
     let rlen = cq * c.rs * 4;
     let row = row.get_mut(..cout * owp).ok_or(internal("int8 conv row buffer"))?;
-    let mut held = [usize::MAX; 3];
+    let mut ring = StageRing::new();
     let (y0, y1) = band.range();
     for y in y0..y1 {
-        let mut rows = [0usize; 3];
-        let (mut ky0, mut ky1) = (3, 0);
-        for (ky, r) in rows.iter_mut().enumerate() {
-            let iy = (y * s + ky) as isize - 1;
-            if iy < 0 || iy as usize >= ih {
-                continue;
-            }
-            let iy = iy as usize;
-            ky0 = ky0.min(ky);
-            ky1 = ky + 1;
-            let slot = iy % 3;
-            *r = slot * rlen;
-            if held[slot] != iy {
-                let dst = stage.get_mut(slot * rlen..(slot + 1) * rlen).ok_or(internal("int8 conv stage"))?;
-                stage_row(c, iy, dst)?;
-                held[slot] = iy;
-            }
-        }
-        if ky0 >= ky1 {
-            (ky0, ky1) = (0, 0);
-        }
+        let (rows, ky0, ky1) = ring.rows(y, s, ih, rlen, &mut |slot, iy| {
+            let dst = stage.get_mut(slot * rlen..(slot + 1) * rlen).ok_or(internal("int8 conv stage"))?;
+            stage_row(c, iy, dst)
+        })?;
         let args = Conv3RowI8 {
             packed: c.packed.wq,
             stage,
