@@ -11,14 +11,15 @@
 //! and `out = act((acc - z * sum_{used ky, kx, ci} q) as f32 * (s_x * s_w[co]) + bias[co])`
 //! (multiply, then add, unfused). The integer sums are exact (|acc| < 2^31 for cin <= 1024), so
 //! every backend gives the same bits: the scalar twin here, AVX-512 VNNI (`vpdpbusd`, 64
-//! multiply-adds per instruction; `kernels::simd`).
+//! multiply-adds per instruction) and AVX-VNNI (the 256-bit form) in `kernels::simd`.
 //!
 //! The input rows are staged per channel quad, `[ci / 4][column][ci % 4]` bytes, in the column
 //! geometry of the f32 kernel (stride 2: even and odd columns apart), so a vector of 16 columns x
 //! 4 channels is 64 contiguous bytes and one broadcast 32-bit weight group multiplies it.
 //!
-//! A backend without an integer kernel (AVX2 without VNNI, NEON) does not come here: the model
-//! runs such files with their weights widened to f32 ([`supported`]).
+//! A backend without an integer kernel (AVX2 without AVX-VNNI, NEON) does not come here: the
+//! model runs such files with their weights widened to f32 ([`supported`]). (Not yet written:
+//! AVX2 `vpmaddubsw` with 7-bit weights, NEON `sdot`.)
 
 use super::activation::Act;
 use super::conv3x3::{check_rows, Conv3x3, StageRing};
@@ -79,6 +80,7 @@ pub fn supported(be: Backend) -> bool {
     match be.resolve() {
         Backend::Scalar => true,
         Backend::Avx512 => simd::has_avx512_vnni(),
+        Backend::Avx2Fma => simd::has_avx_vnni(),
         _ => false,
     }
 }

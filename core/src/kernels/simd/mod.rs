@@ -282,6 +282,22 @@ pub(crate) fn has_avx512_vnni() -> bool {
     }
 }
 
+/// Whether the CPU runs the AVX-VNNI (256-bit) integer kernels.
+pub(crate) fn has_avx_vnni() -> bool {
+    #[cfg(all(target_arch = "x86_64", feature = "std"))]
+    {
+        Backend::Avx2Fma.is_supported() && std::is_x86_feature_detected!("avxvnni")
+    }
+    #[cfg(all(target_arch = "x86_64", not(feature = "std")))]
+    {
+        Backend::Avx2Fma.is_supported() && cfg!(target_feature = "avxvnni")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
 /// Runs the integer row kernel of backend `be` after checking every access it makes.
 pub(crate) fn conv3x3_row_i8(be: Backend, a: &Conv3RowI8, out: &mut [f32]) -> Result<(), Error> {
     let bad = || internal("int8 conv simd bounds");
@@ -310,6 +326,9 @@ pub(crate) fn conv3x3_row_i8(be: Backend, a: &Conv3RowI8, out: &mut [f32]) -> Re
         // SAFETY: has_avx512_vnni() confirmed AVX-512F/BW/VNNI; every staged byte, weight and output
         // element the body touches was bounds-checked above.
         Backend::Avx512 if has_avx512_vnni() => unsafe { x86::conv3x3_row_i8_avx512(a, out.as_mut_ptr()) },
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: has_avx_vnni() confirmed AVX2, FMA and AVX-VNNI; the same checked bounds.
+        Backend::Avx2Fma if has_avx_vnni() => unsafe { x86::conv3x3_row_i8_avxvnni(a, out.as_mut_ptr()) },
         _ => return Err(internal("int8 conv simd without an integer kernel")),
     }
     Ok(())

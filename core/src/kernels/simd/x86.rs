@@ -424,3 +424,74 @@ unsafe fn tile_i8<const NV: usize>(a: &Conv3RowI8, out: *mut f32, cb: usize, v0:
         }
     }
 }
+
+/// The int8 3x3 row kernel on AVX-VNNI (256-bit `vpdpbusd`): tiles of 4 output channels x 3
+/// vectors of 8 columns (12 ymm i32 accumulators); the same integer sums and float epilogue as
+/// the AVX-512 kernel and the scalar twin.
+///
+/// # Safety
+///
+/// AVX2 and AVX-VNNI present; `a` satisfies the bounds `conv3x3_row_i8` checks; `out` holds
+/// `cout * owp` floats.
+#[target_feature(enable = "avx2,fma,avxvnni")]
+pub(crate) unsafe fn conv3x3_row_i8_avxvnni(a: &Conv3RowI8, out: *mut f32) {
+    let nvec = a.owp / 8;
+    for c4 in 0..a.cout.div_ceil(4) {
+        let mut v0 = 0;
+        while v0 < nvec {
+            match nvec - v0 {
+                1 => tile_i8_avx2::<1>(a, out, c4, v0),
+                2 => tile_i8_avx2::<2>(a, out, c4, v0),
+                _ => tile_i8_avx2::<3>(a, out, c4, v0),
+            }
+            v0 += (nvec - v0).min(3);
+        }
+    }
+}
+
+/// One register tile: channels `c4 * 4 ..` (half of a weight panel), column vectors `v0 ..`.
+#[inline(always)]
+unsafe fn tile_i8_avx2<const NV: usize>(a: &Conv3RowI8, out: *mut f32, c4: usize, v0: usize) {
+    const PK: usize = super::PK;
+    let (cb, m0) = (c4 * 4 / PK, c4 * 4 % PK);
+    let (stage, packed) = (a.stage.as_ptr(), a.packed.as_ptr());
+    let mut acc = [[_mm256_setzero_si256(); NV]; 4];
+    for ky in a.ky0..a.ky1 {
+        for kx in 0..3 {
+            let srow = stage.add(a.rows[ky] + (a.offs[kx] + v0 * 8) * 4);
+            let wrow = packed.add((cb * 9 + ky * 3 + kx) * a.cq * PK * 4);
+            for g in 0..a.cq {
+                let sp = srow.add(g * a.cs);
+                let wp = wrow.add(g * PK * 4 + m0 * 4) as *const i32;
+                let mut x = [_mm256_setzero_si256(); NV];
+                for (v, xv) in x.iter_mut().enumerate() {
+                    *xv = _mm256_loadu_si256(sp.add(v * 32) as *const __m256i);
+                }
+                for (m, accm) in acc.iter_mut().enumerate() {
+                    let w = _mm256_set1_epi32(wp.add(m).read_unaligned());
+                    for (av, &xv) in accm.iter_mut().zip(x.iter()) {
+                        *av = _mm256_dpbusd_avx_epi32(*av, xv, w);
+                    }
+                }
+            }
+        }
+    }
+    for (m, accm) in acc.iter().enumerate() {
+        let co = c4 * 4 + m;
+        if co >= a.cout {
+            break;
+        }
+        let mut zw = 0i32;
+        for ky in a.ky0..a.ky1 {
+            zw += a.z * *a.wsum.get_unchecked(co * 3 + ky);
+        }
+        let zw = _mm256_set1_epi32(zw);
+        let cs = _mm256_set1_ps(*a.cscale.get_unchecked(co));
+        let b = _mm256_set1_ps(a.bias.map_or(0.0, |b| *b.get_unchecked(co)));
+        for (v, &acc_v) in accm.iter().enumerate() {
+            let f = _mm256_cvtepi32_ps(_mm256_sub_epi32(acc_v, zw));
+            let y = _mm256_add_ps(_mm256_mul_ps(f, cs), b);
+            _mm256_storeu_ps(out.add(co * a.owp + (v0 + v) * 8), y);
+        }
+    }
+}
