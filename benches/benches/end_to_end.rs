@@ -44,6 +44,7 @@
 use std::time::{Duration, Instant};
 
 use criterion::{BenchmarkId, Criterion, SamplingMode, Throughput};
+use matchgs::threads::ScopedThreads;
 use matchgs_benches::{
     backend_name, backends, bench_model, bench_pair, bench_size, core_peak, cores, dtype_name, env_or, env_secs,
     load_average, median, pair_flops, PairFlops, Peak,
@@ -51,7 +52,6 @@ use matchgs_benches::{
 use matchgs_core::{
     workspace_len_tasks, GrayImage, Inspector, Match, MatchMode, MatchOptions, MatchStats, Model, Phase,
 };
-use matchgs::threads::ScopedThreads;
 use matchgs_weights::convert::TargetDtype;
 use matchgs_weights::WeightsFile;
 
@@ -232,8 +232,7 @@ fn main() {
         let cfg = *model.config();
         let threshold = env_or("MATCHGS_BENCH_THRESHOLD", cfg.threshold);
         eprintln!("{name}: coarse threshold {threshold} (MATCHGS_BENCH_THRESHOLD)");
-        let ws_len =
-            workspace_len_tasks(&cfg, (h, w), (h, w), v.threads).unwrap_or_else(|e| panic!("workspace: {e}"));
+        let ws_len = workspace_len_tasks(&cfg, (h, w), (h, w), v.threads).unwrap_or_else(|e| panic!("workspace: {e}"));
         let dense = pair_flops(&cfg, w, h, 0);
         for be in backends() {
             let mut m = model;

@@ -276,7 +276,6 @@ fn gemm_cases(b: &mut Bench) {
         b.case("gemm_packed", &label, flops, bytes, Bound::Compute, |be| {
             ok(linear_with(be, &x, m, kk, &w, n, None, act, &mut y, n, &mut scratch));
         });
-
     }
 }
 
