@@ -92,8 +92,6 @@ pub struct Scratch<'b> {
     pub freqs: &'b mut [f32],
     /// MLP tiles, [`tile_scratch_len`] per task.
     pub tiles: &'b mut [f32],
-    /// Packing scratch of the SIMD products ([`gemm::scratch_len`](crate::kernels::gemm::scratch_len)).
-    pub pack: &'b mut [f32],
 }
 
 /// f32 scratch of one task's MLP tiles: the concatenated input, the hidden layer, the output and
@@ -101,6 +99,33 @@ pub struct Scratch<'b> {
 pub fn tile_scratch_len(d: usize, hidden: usize) -> usize {
     let gs = crate::kernels::gemm::scratch_len;
     MLP_TILE * (2 * d + hidden + d) + gs(MLP_TILE, 2 * d).max(gs(MLP_TILE, hidden))
+}
+
+/// `y[m][d] = x[m][k] w^T` (bias-free), rows split into tasks, each computing its rows in blocks
+/// of [`MLP_TILE`] with a task slot of `slots` as packing scratch (every entry is one product in
+/// a fixed order, so the split does not change any bit).
+#[allow(clippy::too_many_arguments)]
+fn linear_rows(
+    be: Backend,
+    par: &dyn Parallel,
+    x: &[f32],
+    m: usize,
+    k: usize,
+    w: &[f32],
+    y: &mut [f32],
+    slots: &mut [f32],
+    slot_len: usize,
+) -> Result<(), Error> {
+    let n = w.len() / k.max(1);
+    let tasks = task_count(par, m.div_ceil(MLP_TILE));
+    run_chunks(par, tasks, y, m, n, slots, slot_len, &|r0, ys, slot| {
+        for (c, yc) in ys.chunks_mut(MLP_TILE * n.max(1)).enumerate() {
+            let (i0, rows) = (r0 + c * MLP_TILE, yc.len() / n.max(1));
+            let xr = x.get(i0 * k..(i0 + rows) * k).ok_or(internal("linear rows"))?;
+            linear_with(be, xr, rows, k, w, n, None, Act::None, yc, n, slot)?;
+        }
+        Ok(())
+    })
 }
 
 /// A token grid.
@@ -187,8 +212,19 @@ pub fn update(
         let lk = kg.len();
         let qa = s.qa.get_mut(..lq * d).ok_or(internal("qa"))?;
         let ka = s.ka.get_mut(..lk * d).ok_or(internal("ka"))?;
-        aggregate(be, xs, gx.h, gx.w, d, lw.aggregate, a, qa)?;
-        maxpool(be, src, sg.h, sg.w, d, a, ka)?;
+        // Strips of aggregated rows, one per task (each output row reads `a` input rows only).
+        let n = task_count(par, qg.h);
+        run_chunks(par, n, qa, qg.h, qg.w * d, &mut [], 0, &|r0, out, _| {
+            let rows = out.len() / (qg.w * d).max(1);
+            let x = xs.get(r0 * a * gx.w * d..(r0 + rows) * a * gx.w * d).ok_or(internal("aggregate strip"))?;
+            aggregate(be, x, rows * a, gx.w, d, lw.aggregate, a, out)
+        })?;
+        let n = task_count(par, kg.h);
+        run_chunks(par, n, ka, kg.h, kg.w * d, &mut [], 0, &|r0, out, _| {
+            let rows = out.len() / (kg.w * d).max(1);
+            let x = src.get(r0 * a * sg.w * d..(r0 + rows) * a * sg.w * d).ok_or(internal("maxpool strip"))?;
+            maxpool(be, x, rows * a, sg.w, d, a, out)
+        })?;
         layernorm(be, qa, d, lw.norm1_w, lw.norm1_b)?;
         layernorm(be, ka, d, lw.norm1_w, lw.norm1_b)?;
 
@@ -196,9 +232,10 @@ pub fn update(
         let q = s.q.get_mut(..lq * d).ok_or(internal("q"))?;
         let k = s.k.get_mut(..lk * d).ok_or(internal("k"))?;
         let v = s.v.get_mut(..lk * d).ok_or(internal("v"))?;
-        linear_with(be, qa, lq, d, lw.q, d, None, Act::None, q, d, s.pack)?;
-        linear_with(be, ka, lk, d, lw.k, d, None, Act::None, k, d, s.pack)?;
-        linear_with(be, ka, lk, d, lw.v, d, None, Act::None, v, d, s.pack)?;
+        let tl = tile_scratch_len(d, hd);
+        linear_rows(be, par, qa, lq, d, lw.q, q, &mut *s.tiles, tl)?;
+        linear_rows(be, par, ka, lk, d, lw.k, k, &mut *s.tiles, tl)?;
+        linear_rows(be, par, ka, lk, d, lw.v, v, &mut *s.tiles, tl)?;
         if rope_on {
             rope::apply(q, qg.h, qg.w, d, config.npe, s.freqs)?;
             rope::apply(k, kg.h, kg.w, d, config.npe, s.freqs)?;
@@ -230,7 +267,7 @@ pub fn update(
             }
             Ok(())
         })?;
-        linear_with(be, o, lq, d, lw.merge, d, None, Act::None, qa, d, s.pack)?;
+        linear_rows(be, par, o, lq, d, lw.merge, qa, &mut *s.tiles, tile_scratch_len(d, hd))?;
     }
 
     // 4. Upsample, MLP, norm2, residual, in tiles of tokens (token ranges split into tasks).

@@ -124,10 +124,9 @@ pub struct TransformerScratch {
     /// Attention scores, one row per task.
     pub scores: usize,
     pub freqs: usize,
-    /// MLP tiles, one [`tile_scratch_len`](crate::transformer::tile_scratch_len) per task.
+    /// MLP tiles (and the projections' packing scratch), one
+    /// [`tile_scratch_len`](crate::transformer::tile_scratch_len) per task.
     pub tiles: usize,
-    /// Packing scratch of the SIMD projections.
-    pub pack: usize,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
@@ -257,7 +256,6 @@ impl Plan {
             scores: mul(la, tasks)?,
             freqs: d / 4 + 1,
             tiles: mul(crate::transformer::tile_scratch_len(d, hidden), tasks)?,
-            pack: gs(la, d),
         };
 
         let head = match config.head {
@@ -385,7 +383,6 @@ impl Plan {
                     bytes(t.scores, 4)?,
                     bytes(t.freqs, 4)?,
                     bytes(t.tiles, 4)?,
-                    bytes(t.pack, 4)?,
                 ])?,
             ),
             ("head", sum(&[q, bytes(h.transformed, 4)?, bytes(h.conv, 4)?, bytes(h.tokens, 4)?])?),
