@@ -227,7 +227,7 @@ pub fn conv3x3_in_place(
 }
 
 /// [`conv3x3_in_place`] with backend `be`, each band's rows split into tasks run by `par`, and
-/// the convolution scratch (see [`conv3x3_rows_with`]; the weights are packed once).
+/// the convolution scratch (see [`conv3x3_rows_with`](crate::kernels::conv3x3::conv3x3_rows_with); the weights are packed once).
 #[allow(clippy::too_many_arguments)]
 pub fn conv3x3_in_place_with(
     be: Backend,

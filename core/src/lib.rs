@@ -9,14 +9,16 @@
 //!
 //! Usage: parse a `.mgw` file with [`matchgs_weights::WeightsFile::parse`], build a [`Model`]
 //! (every tensor is checked once), size a workspace with [`workspace_len`], then call
-//! [`Model::match_pair`] for each pair of frames. The numerics follow the upstream PyTorch
+//! [`Model::match_pair`] for each pair of frames; to use several cores, give
+//! [`Model::match_pair_with`] an executor ([`Parallel`]) and size the workspace with
+//! [`workspace_len_tasks`]. f32, f16 and int8 weight files all run. The numerics follow the upstream PyTorch
 //! reference (`efficientloftr-inference` 0.1.1, CPU fp32) operation by operation; see the module
 //! docs for the exact formulas.
 //!
 //! Module map: [`tensor`] (map views), [`kernels`] (one module per kernel family behind a backend
 //! switch), [`backbone`], [`transformer`] + [`rope`], [`head`], [`coarse_matching`],
 //! [`fine_preprocess`], [`fine_matching`], [`model`] (the entry point), [`workspace`] (sizing and
-//! carving the caller's buffer), [`error`].
+//! carving the caller's buffer), [`parallel`] (the seam to the caller's threads), [`error`].
 #![cfg_attr(not(feature = "std"), no_std)]
 #![deny(unsafe_code)]
 

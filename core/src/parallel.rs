@@ -7,7 +7,7 @@
 //! arithmetic order whichever task or thread runs it, so results are bit-identical for any
 //! executor and any task count.
 //!
-//! The only `unsafe` outside the SIMD kernels lives here: [`Disjoint`] hands every task its own
+//! The only `unsafe` outside the SIMD kernels lives here: `Disjoint` hands every task its own
 //! part of a shared output, which is sound because an executor must run each task exactly once
 //! (the contract of the `unsafe` trait [`Parallel`]) and the parts of different tasks never
 //! overlap (checked where they are made).
