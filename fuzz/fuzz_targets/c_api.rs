@@ -12,6 +12,19 @@ fn u32_at(d: &[u8], at: usize) -> u32 {
     d.get(at..at + 4).map(|b| u32::from_le_bytes([b[0], b[1], b[2], b[3]])).unwrap_or(0)
 }
 
+/// A C-style executor that runs the tasks last to first on the calling thread.
+unsafe extern "C" fn run_reversed(
+    _context: *mut core::ffi::c_void,
+    n: usize,
+    task: unsafe extern "C" fn(*mut core::ffi::c_void, usize),
+    task_context: *mut core::ffi::c_void,
+) {
+    for i in (0..n).rev() {
+        // SAFETY: the library's task with its own context, each index once.
+        unsafe { task(task_context, i) };
+    }
+}
+
 fuzz_target!(|data: &[u8]| {
     if data.len() < 32 {
         return;
@@ -34,6 +47,9 @@ fuzz_target!(|data: &[u8]| {
         border: data[30] as u32 % 5,
     };
     let ws_frac = data[31];
+    // 1 task: `matchgs_match`; 2..=4: `matchgs_match_parallel` with a reversed-order executor.
+    let tasks = 1 + (data[30] as usize / 5) % 4;
+    let exec = MatchgsExecutor { tasks, context: core::ptr::null_mut(), run: Some(run_reversed) };
     let pixels = &data[32..];
     // Each image's buffer is exactly what its stride and height claim, taken from the input.
     let need = |w: u32, h: u32, s: u32| (s as usize) * (h as usize - 1) + w as usize;
@@ -47,24 +63,19 @@ fuzz_target!(|data: &[u8]| {
     let img1 = MatchgsImage { data: buf1.as_ptr(), width: w1, height: h1, stride: s1 };
     let mut needed = 0usize;
     // SAFETY: valid handle and out-pointer.
-    let sized = unsafe { matchgs_workspace_size(&model, w0, h0, w1, h1, &mut needed) };
+    let sized = unsafe { matchgs_workspace_size_parallel(&model, w0, h0, w1, h1, tasks, &mut needed) };
     let ws_len = if sized == MatchgsStatus::Ok { needed * ws_frac as usize / 200 } else { 4096 };
     let mut ws = vec![0u8; ws_len.max(1)];
     let mut out = vec![MatchgsMatch::default(); capacity];
     let mut total = usize::MAX;
     // SAFETY: every pointer covers exactly the length passed with it.
+    let (wp, wl, op) = (ws.as_mut_ptr(), ws_len.max(1).min(ws.len()), out.as_mut_ptr());
     let st = unsafe {
-        matchgs_match(
-            &model,
-            &img0,
-            &img1,
-            &opts,
-            ws.as_mut_ptr(),
-            ws_len.max(1).min(ws.len()),
-            out.as_mut_ptr(),
-            capacity,
-            &mut total,
-        )
+        if tasks == 1 {
+            matchgs_match(&model, &img0, &img1, &opts, wp, wl, op, capacity, &mut total)
+        } else {
+            matchgs_match_parallel(&model, &img0, &img1, &opts, wp, wl, op, capacity, &mut total, &exec)
+        }
     };
     if st == MatchgsStatus::Ok {
         assert!(sized == MatchgsStatus::Ok && ws_len >= needed);
