@@ -210,7 +210,7 @@ pub struct RunArgs {
     /// Finest voxel size (default: 1/256 of the scene's largest side).
     #[arg(long)]
     pub voxel_size: Option<f64>,
-    /// Also store alpha-blended, dominant and plane depth (depths_<kind>/).
+    /// Also store alpha-blended, dominant and plane depth (`depths_<kind>/`).
     #[arg(long)]
     pub all_depths: bool,
     /// Also store normals/ and alpha/.

@@ -7,7 +7,7 @@
 //!
 //! On a curved surface the tangent planes only approximate it: a surface point at tangential
 //! distance r from a Gaussian's centre lies r²κ/2 behind that Gaussian's plane (κ = 1/R on a sphere),
-//! and blending the plane equations with footprint weights (E[r²] = 2σ² for a 2-D Gaussian
+//! and blending the plane equations with footprint weights (`E[r²] = 2σ²` for a 2-D Gaussian
 //! footprint) moves PGSR's depth towards the camera by about δ = σ²κ. So curved surfaces get smaller
 //! Gaussians, sized from their curvature: σ² ≤ b·z / (f·κ) keeps δ, seen from the nearest training
 //! camera (distance z, focal f px), below b pixels ([`SynthConfig::curvature_bias_px`]). The planar
@@ -26,7 +26,7 @@ use super::{serr, Result};
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "kind", rename_all = "lowercase")]
 pub enum Surface {
-    /// A rectangle `center + a·u + b·v`, |a| ≤ half[0], |b| ≤ half[1]; u ⟂ v unit vectors.
+    /// A rectangle `center + a·u + b·v`, `|a| ≤ half[0]`, `|b| ≤ half[1]`; u ⟂ v unit vectors.
     Rect {
         center: V3,
         u: V3,
