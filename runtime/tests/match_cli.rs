@@ -272,3 +272,22 @@ fn decompression_bombs_are_refused_before_allocating() {
     let o = run(&[bomb.as_os_str(), data("pair_b.png").as_os_str(), "--weights".as_ref(), weights.as_os_str()]);
     assert_clean_failure(&o, "bomb_100000x100000.png");
 }
+
+#[test]
+fn a_closed_stdout_ends_quietly() {
+    // `matchgs match ... | head -0`: the reader is gone before the summary line is written.
+    let mut child = bin()
+        .arg("match")
+        .args([data("pair_a.png"), data("pair_b.png")])
+        .arg("--weights")
+        .arg(data("small_random.mgw"))
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("run matchgs");
+    drop(child.stdout.take());
+    let out = child.wait_with_output().expect("wait");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!err.contains("panicked"), "panic on a closed pipe: {err}");
+    assert_eq!(out.status.code(), Some(0), "stderr {err}");
+}

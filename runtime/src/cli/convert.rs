@@ -97,7 +97,7 @@ pub fn run(args: ConvertArgs) -> CliResult {
         Form::Deploy => "deploy form",
         Form::Mixed => "mixed training/deploy form",
     };
-    println!(
+    crate::outln!(
         "converted {} ({form}, {} keys, {} num_batches_tracked dropped) -> {} ({} tensors, {} bytes, {:?})",
         args.input.display(),
         dict.len(),
@@ -107,7 +107,7 @@ pub fn run(args: ConvertArgs) -> CliResult {
         out.len(),
         args.dtype
     );
-    println!(
+    crate::outln!(
         "architecture: blocks {:?}, widths {:?}, d_model {}, {} heads, {} layers, agg {}/{}, mlp {}{}",
         c.backbone_blocks,
         c.backbone_widths,

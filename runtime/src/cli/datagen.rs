@@ -304,7 +304,7 @@ fn synth_cmd(a: SynthArgs) -> CliResult {
     write_atomic(&a.out.join("cameras.json"), to_cameras_json(&s.cameras).as_bytes()).map_err(e)?;
     let geo = serde_json::to_string_pretty(&s.geometry).map_err(|er| cli_err!("{er}"))?;
     write_atomic(&a.out.join("geometry.json"), geo.as_bytes()).map_err(e)?;
-    println!(
+    crate::outln!(
         "wrote {} Gaussians (SH degree {}) and {} cameras to {} in {:.1} s",
         s.gaussians.len(),
         s.gaussians.sh_degree,
@@ -316,10 +316,10 @@ fn synth_cmd(a: SynthArgs) -> CliResult {
         .filter(|&k| !s.geometry.is_curved(k))
         .map(|k| s.sizing.sigmas[k])
         .fold(0.0, f64::max);
-    println!("Gaussian σ on the planar surfaces: {planar:.4}");
+    crate::outln!("Gaussian σ on the planar surfaces: {planar:.4}");
     for (k, surface) in s.geometry.surfaces.iter().enumerate() {
         if s.geometry.is_curved(k) {
-            println!(
+            crate::outln!(
                 "surface {k} (curved, radius {:.3}): σ = {:.4}, curvature bias σ²κ·f/z = {:.3} px from the nearest camera{}",
                 1.0 / surface.curvature(),
                 s.sizing.sigmas[k],
@@ -369,7 +369,7 @@ fn render_cmd(a: RenderArgs) -> CliResult {
     w_npy("depth.npy", &depth, &[h, w])?;
     w_npy("normal.npy", &f.normals(), &[h, w, 3])?;
     w_npy("alpha.npy", &f.alpha, &[h, w])?;
-    println!(
+    crate::outln!(
         "{} ({}x{}): {} Gaussians, {} projected, {} contributing, {} blended pairs; load {:.2} s, render {:.3} s -> {}",
         cam.name,
         w,
@@ -455,7 +455,7 @@ fn run_cmd(a: RunArgs) -> CliResult {
     };
     let t0 = Instant::now();
     let s = dataset::run(&cfg, &a.out, &ro).map_err(e)?;
-    println!(
+    crate::outln!(
         "{}: {} views ({} rendered, {} already done){} in {:.1} s",
         a.out.display(),
         s.views_total,
@@ -482,11 +482,11 @@ fn eval_cmd(a: EvalArgs) -> CliResult {
     let geometry = geo_path.as_deref().map(dataset::read_geometry).transpose().map_err(e)?;
     let t0 = Instant::now();
     let rep = dataset::evaluate(&a.dataset, geometry.as_ref(), a.pairs, a.stride, a.margin_sigma).map_err(e)?;
-    println!("Table I on {} pairs (both directions, stride {}):", rep.pairs, rep.stride);
-    println!(
+    crate::outln!("Table I on {} pairs (both directions, stride {}):", rep.pairs, rep.stride);
+    crate::outln!(
         "| depth | matches | Epi. exact f64 | Epi. LoFTR f32 warp (matches) | Rel. | depth err. median vs exact | match err. median / p99 (px) | within 0.1 px: all / planar / curved |"
     );
-    println!("|---|---|---|---|---|---|---|---|");
+    crate::outln!("|---|---|---|---|---|---|---|---|");
     for r in &rep.rows {
         let (dm, pm, w) = match &r.analytic {
             Some(x) => (
@@ -503,13 +503,18 @@ fn eval_cmd(a: EvalArgs) -> CliResult {
             None => ("-".into(), "-".into(), "-".into()),
         };
         let t = &r.table_i;
-        println!(
+        crate::outln!(
             "| {} | {} | {:.3e} | {:.3e} ({}) | {:.4} | {dm} | {pm} | {w} |",
-            r.depth, t.matches, t.epipolar, t.loftr_epipolar, t.loftr_matches, t.relative
+            r.depth,
+            t.matches,
+            t.epipolar,
+            t.loftr_epipolar,
+            t.loftr_matches,
+            t.relative
         );
     }
     let json = serde_json::to_string_pretty(&rep).map_err(|er| cli_err!("{er}"))?;
     write_atomic(&a.dataset.join("eval.json"), json.as_bytes()).map_err(e)?;
-    println!("wrote {} in {:.1} s", a.dataset.join("eval.json").display(), t0.elapsed().as_secs_f64());
+    crate::outln!("wrote {} in {:.1} s", a.dataset.join("eval.json").display(), t0.elapsed().as_secs_f64());
     Ok(())
 }

@@ -256,7 +256,7 @@ pub fn run(args: MatchArgs) -> CliResult {
     }
 
     let phase_list: Vec<String> = rec.phases.iter().map(|(n, ms)| format!("{n} {ms:.0}")).collect();
-    println!(
+    crate::outln!(
         "{} ({}x{} -> {}x{}) <-> {} ({}x{} -> {}x{}): {} matches, mode {}, threshold {}, border {}",
         p0.path.display(),
         p0.original.width,
@@ -276,7 +276,7 @@ pub fn run(args: MatchArgs) -> CliResult {
         opts.threshold,
         opts.border_rm
     );
-    println!(
+    crate::outln!(
         "time: match {match_ms:.0} ms ({}), total {total_ms:.0} ms; workspace {:.1} MB",
         phase_list.join(", "),
         ws_len as f64 / 1e6

@@ -30,3 +30,24 @@ macro_rules! cli_err {
 }
 
 pub type CliResult = Result<(), CliError>;
+
+/// Writes one line to stdout. A closed pipe (`matchgs inspect M.mgw | head`) ends the program
+/// quietly with status 0, as Unix tools do, instead of a panic; other write errors are reported.
+pub fn print_line(args: std::fmt::Arguments) {
+    use std::io::Write;
+    let mut out = std::io::stdout().lock();
+    if let Err(e) = out.write_fmt(args).and_then(|_| out.write_all(b"\n")) {
+        if e.kind() == std::io::ErrorKind::BrokenPipe {
+            std::process::exit(0);
+        }
+        eprintln!("error: cannot write to stdout: {e}");
+        std::process::exit(1);
+    }
+}
+
+/// `println!` for the CLI: see [`print_line`].
+#[macro_export]
+macro_rules! outln {
+    () => { $crate::cli::print_line(format_args!("")) };
+    ($($t:tt)*) => { $crate::cli::print_line(format_args!($($t)*)) };
+}
