@@ -270,10 +270,12 @@ pub fn find_matches(
         }
     }
 
+    // The first task slot serves the sequential steps below.
+    let (tile, rest) = sc.tasks.split_at_mut(tile_len);
+    let pack = rest.get_mut(..sc.pack).ok_or(internal("pack"))?;
+
     // The debug path: the confidence rows, in order, to the inspector.
     if inspector.wants_conf_matrix() {
-        let (tile, rest) = sc.tasks.split_at_mut(tile_len);
-        let pack = rest.get_mut(..sc.pack).ok_or(internal("pack"))?;
         let mut i0 = 0;
         while i0 < l0 {
             let i1 = (i0 + SIM_ROWS).min(l0);
@@ -290,8 +292,6 @@ pub fn find_matches(
     }
 
     // Decide, in ascending row order.
-    let (tile, rest) = sc.tasks.split_at_mut(tile_len);
-    let pack = rest.get_mut(..sc.pack).ok_or(internal("pack"))?;
     let mut n = 0usize;
     for i in 0..l0 {
         if is_border(i, setup.grid0, setup.border) {

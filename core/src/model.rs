@@ -354,7 +354,7 @@ impl<'a> Model<'a> {
             ImageJob { image: img0, x1: &mut *x1_0, x2: &mut *x2_0, feat: &mut *feat0 },
             ImageJob { image: img1, x1: &mut *x1_1, x2: &mut *x2_1, feat: &mut *feat1 },
         ];
-        let per_image = plan.side_by_side.then(|| plan.backbone_image_bytes()).transpose()?;
+        let per_image = plan.side_by_side().then(|| plan.backbone_image_bytes()).transpose()?;
         both_images(par, per_image, &mut *scratch, &mut jobs, &backbone_one)?;
         inspector.phase_done(Phase::Backbone);
 
@@ -471,7 +471,7 @@ impl<'a> Model<'a> {
             ImageJob { image: img0, x1: &mut *x1_0, x2: &mut *x2_0, feat: &mut *feat0 },
             ImageJob { image: img1, x1: &mut *x1_1, x2: &mut *x2_1, feat: &mut *feat1 },
         ];
-        let per_image = plan.side_by_side.then(|| plan.fpn_image_bytes()).transpose()?;
+        let per_image = plan.side_by_side().then(|| plan.fpn_image_bytes()).transpose()?;
         both_images(par, per_image, &mut *scratch, &mut jobs, &fpn_one)?;
         inspector.phase_done(Phase::FineFpn);
 

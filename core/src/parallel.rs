@@ -236,14 +236,8 @@ pub(crate) fn run_chunks(
     slot_len: usize,
     f: &(dyn Fn(usize, &mut [f32], &mut [f32]) -> Result<(), Error> + Sync),
 ) -> Result<(), Error> {
-    let need = items.checked_mul(item_len).ok_or(Error::SizeOverflow)?;
-    let data = data.get_mut(..need).ok_or(internal("task data shorter than items x item_len"))?;
-    let shared = Disjoint::new(data);
-    run_tasks(par, n, slots, slot_len, &|i, slot| {
-        let (lo, hi) = split(items, n, i);
-        // SAFETY: `split` gives the n tasks disjoint item ranges, and each task index runs once.
-        let chunk = unsafe { shared.part(lo * item_len, hi * item_len) }.ok_or(internal("task chunk"))?;
-        f(lo, chunk, slot)
+    run_chunks2(par, n, data, item_len, &mut [], 0, items, slots, slot_len, &|first, chunk, _, slot| {
+        f(first, chunk, slot)
     })
 }
 

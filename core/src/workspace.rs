@@ -80,9 +80,6 @@ pub struct Plan {
     pub dims: [ImageDims; 2],
     /// Parallel tasks the scratch is sized for (1 ..= [`MAX_TASKS`](crate::parallel::MAX_TASKS)).
     pub tasks: usize,
-    /// With exactly two tasks, the backbone and the FPN run the two images side by side (one
-    /// task each, no synchronisation inside), each with its own scratch.
-    pub side_by_side: bool,
     pub x1: [usize; 2],
     pub x2: [usize; 2],
     pub feat: [usize; 2],
@@ -311,22 +308,7 @@ impl Plan {
             stats: mul(2, (fw + 2) * (fw + 2))?,
         };
 
-        Ok(Plan {
-            dims,
-            tasks,
-            side_by_side: tasks == 2,
-            x1,
-            x2,
-            feat,
-            matches,
-            dequant,
-            backbone,
-            transformer,
-            head,
-            coarse,
-            fpn,
-            fine,
-        })
+        Ok(Plan { dims, tasks, x1, x2, feat, matches, dequant, backbone, transformer, head, coarse, fpn, fine })
     }
 
     fn persistent_bytes(&self) -> Result<usize, Error> {
@@ -340,6 +322,12 @@ impl Plan {
             bytes(self.matches, 12)?,
             bytes(self.dequant, 4)?,
         ])
+    }
+
+    /// With exactly two tasks, the backbone and the FPN run the two images side by side (one
+    /// task each, no synchronisation inside), each with its own scratch.
+    pub fn side_by_side(&self) -> bool {
+        self.tasks == 2
     }
 
     /// Bytes of one image's backbone scratch.
@@ -363,7 +351,7 @@ impl Plan {
 
     /// Bytes of each phase's scratch.
     pub fn scratch_bytes(&self) -> Result<[(&'static str, usize); 6], Error> {
-        let images = if self.side_by_side { 2 } else { 1 };
+        let images = if self.side_by_side() { 2 } else { 1 };
         let t = &self.transformer;
         let h = &self.head;
         let c = &self.coarse;

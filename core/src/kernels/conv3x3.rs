@@ -78,8 +78,9 @@ fn task_len(cin: usize, cout: usize, in_w: usize, stride: usize) -> usize {
     3 * cin * stage_geometry(in_w, stride).0 + cout * out_w
 }
 
-/// Staged row length and the three tap offsets for input width `w`.
-fn stage_geometry(w: usize, stride: usize) -> (usize, [usize; 3]) {
+/// Staged row length and the three tap offsets for input width `w` (in elements: f32 here,
+/// 4-byte channel quads in the int8 kernel).
+pub(crate) fn stage_geometry(w: usize, stride: usize) -> (usize, [usize; 3]) {
     let round = |n: usize| n.div_ceil(LANES_MAX) * LANES_MAX;
     if stride == 2 {
         // [even columns | odd columns shifted by one (column -1 first)].

@@ -22,7 +22,7 @@
 //! AVX2 `vpmaddubsw` with 7-bit weights, NEON `sdot`.)
 
 use super::activation::Act;
-use super::conv3x3::{check_rows, Conv3x3, StageRing};
+use super::conv3x3::{check_rows, stage_geometry, Conv3x3, StageRing};
 use super::simd::{self, Conv3RowI8, LANES_MAX, PK};
 use super::Backend;
 use crate::error::{internal, Error};
@@ -88,17 +88,6 @@ pub fn supported(be: Backend) -> bool {
 /// Output columns per row buffer, rounded up so that the vector kernels store whole vectors.
 fn padded_width(ow: usize) -> usize {
     ow.div_ceil(LANES_MAX) * LANES_MAX
-}
-
-/// Staged row length in 4-byte groups, and the tap offsets (as the f32 kernel's).
-fn stage_geometry(w: usize, stride: usize) -> (usize, [usize; 3]) {
-    let round = |n: usize| n.div_ceil(LANES_MAX) * LANES_MAX;
-    if stride == 2 {
-        let ne = round(w.div_ceil(2));
-        (2 * ne + LANES_MAX, [ne, 0, ne + 1])
-    } else {
-        (round(w) + LANES_MAX, [0, 1, 2])
-    }
 }
 
 fn shared_len(cin: usize, cout: usize) -> usize {

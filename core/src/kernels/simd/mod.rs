@@ -630,16 +630,7 @@ pub(crate) fn linear(
     if m == 0 || n == 0 {
         return Ok(());
     }
-    let fits = |len: usize, a: usize, b: usize, c: usize| {
-        a.checked_mul(b).and_then(|v| v.checked_add(c)).is_some_and(|v| v <= len)
-    };
-    let ok = k > 0
-        && ldy >= n
-        && fits(x.len(), m, k, 0)
-        && fits(w.len(), n, k, 0)
-        && fits(y.len(), m - 1, ldy, n)
-        && bias.is_none_or(|b| b.len() >= n);
-    if !ok {
+    if !linear_operands_fit(x, m, k, w, n, bias, y, ldy) {
         return Err(internal("linear simd bounds"));
     }
     let g = Gemm { x: x.as_ptr(), m, k, w: w.as_ptr(), n, bias, act, y: y.as_mut_ptr(), ldy };
@@ -659,6 +650,31 @@ pub(crate) fn linear(
     Ok(())
 }
 
+/// The operand extents both products need (`m, n > 0`): `x` holds `m * k`, `w` `n * k`, `y`
+/// `(m - 1) * ldy + n`, `bias` `n`, with `k > 0` and `ldy >= n`, all without overflow.
+#[allow(clippy::too_many_arguments)]
+fn linear_operands_fit(
+    x: &[f32],
+    m: usize,
+    k: usize,
+    w: &[f32],
+    n: usize,
+    bias: Option<&[f32]>,
+    y: &[f32],
+    ldy: usize,
+) -> bool {
+    let fits = |len: usize, a: usize, b: usize, c: usize| {
+        a.checked_mul(b).and_then(|v| v.checked_add(c)).is_some_and(|v| v <= len)
+    };
+    k > 0
+        && ldy >= n
+        && fits(x.len(), m, k, 0)
+        && fits(w.len(), n, k, 0)
+        && fits(y.len(), m - 1, ldy, n)
+        && bias.is_none_or(|b| b.len() >= n)
+}
+
+/// The operands of one product (`x` is the packed panels in the packed form).
 pub(crate) struct Gemm<'a> {
     x: *const f32,
     m: usize,
@@ -787,19 +803,10 @@ pub(crate) fn linear_packed(
     if m == 0 || n == 0 {
         return Ok(());
     }
-    let fits = |len: usize, a: usize, b: usize, c: usize| {
-        a.checked_mul(b).and_then(|v| v.checked_add(c)).is_some_and(|v| v <= len)
-    };
     let mb = pack_rows(be);
     let blocks = m.div_ceil(mb);
-    let ok = k > 0
-        && ldy >= n
-        && fits(x.len(), m, k, 0)
-        && fits(w.len(), n, k, 0)
-        && fits(y.len(), m - 1, ldy, n)
-        && fits(packed.len(), blocks * mb, k, 0)
-        && bias.is_none_or(|b| b.len() >= n);
-    if !ok {
+    let packed_fits = blocks.checked_mul(mb).and_then(|v| v.checked_mul(k)).is_some_and(|v| v <= packed.len());
+    if !linear_operands_fit(x, m, k, w, n, bias, y, ldy) || !packed_fits {
         return Err(internal("linear packed bounds"));
     }
     // Pack: block b, step kk, lane i holds x[b*mb + i][kk] (zero past m).
@@ -814,7 +821,7 @@ pub(crate) fn linear_packed(
             tail.iter_mut().for_each(|d| *d = 0.0);
         }
     }
-    let g = Packed { xp: packed.as_ptr(), m, k, w: w.as_ptr(), n, bias, act, y: y.as_mut_ptr(), ldy };
+    let g = Gemm { x: packed.as_ptr(), m, k, w: w.as_ptr(), n, bias, act, y: y.as_mut_ptr(), ldy };
     match be.resolve() {
         #[cfg(target_arch = "x86_64")]
         // SAFETY: AVX-512F/AVX2/FMA detected (resolve); x was packed into `blocks * 32 * k`
@@ -831,29 +838,17 @@ pub(crate) fn linear_packed(
     Ok(())
 }
 
-pub(crate) struct Packed<'a> {
-    xp: *const f32,
-    m: usize,
-    k: usize,
-    w: *const f32,
-    n: usize,
-    bias: Option<&'a [f32]>,
-    act: Act,
-    y: *mut f32,
-    ldy: usize,
-}
-
 /// `MRV` vectors of rows (`MB = MRV * LANES` rows per packed block) by `NR` columns.
 ///
 /// # Safety
 /// `S` available; `g` satisfies the checks of [`linear_packed`] with `MB == pack_rows(be)`.
 #[inline(always)]
-pub(crate) unsafe fn linear_packed_body<S: Simd, const MRV: usize, const NR: usize, const MB: usize>(g: &Packed) {
+pub(crate) unsafe fn linear_packed_body<S: Simd, const MRV: usize, const NR: usize, const MB: usize>(g: &Gemm) {
     let l = S::LANES;
     let blocks = g.m.div_ceil(MB);
     let mut tbuf = [[0.0f32; MB]; NR];
     for b in 0..blocks {
-        let xp = g.xp.add(b * g.k * MB);
+        let xp = g.x.add(b * g.k * MB);
         let mvalid = MB.min(g.m - b * MB);
         let mut n0 = 0;
         while n0 < g.n {

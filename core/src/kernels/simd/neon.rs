@@ -5,8 +5,8 @@
 use core::arch::aarch64::*;
 
 use super::{
-    Conv1Row, Conv3Row, Gemm, LnArgs, Packed, PoolArgs, RowOp, Rows, Simd, Up2Row, EXP_C, EXP_HI, EXP_LN2_HI,
-    EXP_LN2_LO, EXP_LO,
+    Conv1Row, Conv3Row, Gemm, LnArgs, PoolArgs, RowOp, Rows, Simd, Up2Row, EXP_C, EXP_HI, EXP_LN2_HI, EXP_LN2_LO,
+    EXP_LO,
 };
 
 #[derive(Clone, Copy)]
@@ -161,7 +161,7 @@ pub(crate) unsafe fn row_op_neon(op: RowOp, r: &Rows) -> f32 {
 }
 
 #[target_feature(enable = "neon")]
-pub(crate) unsafe fn linear_packed_neon(g: &Packed) {
+pub(crate) unsafe fn linear_packed_neon(g: &Gemm) {
     super::linear_packed_body::<Neon, 4, 6, 16>(g)
 }
 

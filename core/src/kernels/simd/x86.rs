@@ -8,8 +8,8 @@
 use core::arch::x86_64::*;
 
 use super::{
-    Conv1Row, Conv3Row, Conv3RowI8, Gemm, LnArgs, Packed, PoolArgs, RowOp, Rows, Simd, Up2Row, EXP_C, EXP_HI,
-    EXP_LN2_HI, EXP_LN2_LO, EXP_LO,
+    Conv1Row, Conv3Row, Conv3RowI8, Gemm, LnArgs, PoolArgs, RowOp, Rows, Simd, Up2Row, EXP_C, EXP_HI, EXP_LN2_HI,
+    EXP_LN2_LO, EXP_LO,
 };
 
 #[derive(Clone, Copy)]
@@ -316,12 +316,12 @@ pub(crate) unsafe fn row_op_avx2(op: RowOp, r: &Rows) -> f32 {
 }
 
 #[target_feature(enable = "avx512f,avx2,fma")]
-pub(crate) unsafe fn linear_packed_avx512(g: &Packed) {
+pub(crate) unsafe fn linear_packed_avx512(g: &Gemm) {
     super::linear_packed_body::<Avx512, 2, 12, 32>(g)
 }
 
 #[target_feature(enable = "avx2,fma")]
-pub(crate) unsafe fn linear_packed_avx2(g: &Packed) {
+pub(crate) unsafe fn linear_packed_avx2(g: &Gemm) {
     super::linear_packed_body::<Avx2, 2, 6, 16>(g)
 }
 
