@@ -90,6 +90,8 @@ impl<'a, T> Disjoint<'a, T> {
     /// # Safety
     ///
     /// No two parts alive at the same time may overlap.
+    // `&self` on purpose: tasks share the `Disjoint`; exclusivity is the caller's contract above.
+    #[allow(clippy::mut_from_ref)]
     pub(crate) unsafe fn part(&self, lo: usize, hi: usize) -> Option<&mut [T]> {
         if lo > hi || hi > self.len {
             return None;
