@@ -1,0 +1,1 @@
+"""MatchGS training and evaluation (python/README.md)."""

@@ -1,0 +1,178 @@
+"""The matcher we train: upstream EfficientLoFTR modules (``efficientloftr_inference``, unmodified)
+in a small architecture, with the MatchGS patch-embedding head (``python/patch_head.py``).
+
+The architecture is a plain dict (stored in every checkpoint), so a user can train any size the
+Rust side reads (DESIGN.md section 3): RepVGG blocks per stage, widths, heads, layer order.
+"""
+from __future__ import annotations
+
+import copy
+import os
+import sys
+from typing import Dict
+
+import torch
+import torch.nn as nn
+
+_PY = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+if _PY not in sys.path:  # matchgs_ref and patch_head live next to this package
+    sys.path.insert(0, _PY)
+
+from efficientloftr_inference import LoFTR, full_config, reparameter  # noqa: E402
+from matchgs_ref.model import _backbone_builder  # noqa: E402
+from patch_head import PatchEmbeddingHead, attach_head  # noqa: E402
+
+# The default model ("robot"): 32/64/128 widths, 1+1+2+3 RepVGG blocks, d_model 128 with 4 heads
+# of 32, two self/cross pairs. 1.45 M matcher parameters (+0.2 M head), ~30 GFLOP at 640x480.
+ROBOT = dict(num_blocks=[1, 2, 3], block_dims=[32, 64, 128], nhead=4,
+             layer_names=["self", "cross"] * 2, npe=[832, 832, 832, 832],
+             head=dict(d2=128, d3=64, embed_dim=128, out_dim=128, lam=0.5))
+
+
+def make_config(arch: dict) -> dict:
+    cfg = full_config()
+    cfg["backbone"]["block_dims"] = list(arch["block_dims"])
+    cfg["coarse"]["d_model"] = arch["block_dims"][2]
+    cfg["coarse"]["d_ffn"] = arch["block_dims"][2]
+    cfg["coarse"]["nhead"] = arch["nhead"]
+    cfg["coarse"]["layer_names"] = list(arch["layer_names"])
+    cfg["coarse"]["npe"] = list(arch["npe"])
+    return cfg
+
+
+class Matcher(nn.Module):
+    """An upstream ``LoFTR`` (training form) plus the optional patch head, as one module so that
+    one state dict, one optimizer and one checkpoint hold everything."""
+
+    def __init__(self, arch: dict):
+        super().__init__()
+        self.arch = copy.deepcopy(arch)
+        with _backbone_builder(arch["num_blocks"], arch["block_dims"]):
+            self.loftr = LoFTR(config=make_config(arch))
+        h = arch.get("head")
+        self.head = (PatchEmbeddingHead(arch["block_dims"][2], h["d2"], h["d3"], h["embed_dim"],
+                                        h["out_dim"], h["lam"]) if h else None)
+        cfg = self.loftr.config
+        self.temperature = cfg["match_coarse"]["dsmax_temperature"]
+        self.local_temperature = cfg["match_fine"]["local_regress_temperature"]
+        self.slicedim = cfg["match_fine"]["local_regress_slicedim"]
+        self.W = cfg["fine_window_size"]
+
+    # ----------------------------------------------------------------------------------------
+    def coarse(self, image0: torch.Tensor, image1: torch.Tensor) -> dict:
+        """Backbone + coarse transformer (+ head) of a batch of same-size pairs [B,1,H,W]:
+        ``f0, f1`` [B, L, C] transformer features; ``q0, q1`` [B, L, Q] patch embeddings (or
+        None); ``sim`` [B, L, L] the (joint) similarity / temperature, exactly as the inference
+        path computes it; the fine-FPN inputs."""
+        B = image0.shape[0]
+        m = self.loftr
+        out = m.backbone(torch.cat([image0, image1], 0))
+        feat_c = out["feats_c"]
+        hc, wc = feat_c.shape[2:]
+        c0, c1 = feat_c.split(B)
+        c0, c1 = m.loftr_coarse(c0, c1, None, None)
+        C = c0.shape[1]
+        f0 = c0.flatten(2).transpose(1, 2)
+        f1 = c1.flatten(2).transpose(1, 2)
+        q0 = q1 = None
+        if self.head is not None:
+            q0 = self.head(c0).flatten(2).transpose(1, 2)
+            q1 = self.head(c1).flatten(2).transpose(1, 2)
+        with torch.autocast(device_type=f0.device.type, enabled=False):  # logits in f32
+            f0, f1 = f0.float(), f1.float()
+            sim = torch.einsum("nlc,nsc->nls", f0 / C ** .5, f1 / C ** .5)
+            if self.head is not None:
+                q0, q1 = q0.float(), q1.float()
+                lam = self.head.lam.float()
+                sim = sim + (lam * lam) * torch.einsum("nlq,nsq->nls", q0, q1)
+            sim = sim / self.temperature
+        return dict(f0=f0, f1=f1, q0=q0, q1=q1, sim=sim, hw_c=(hc, wc), feats_x2=out["feats_x2"],
+                    feats_x1=out["feats_x1"], B=B)
+
+    def fine_windows(self, co: dict, b_ids: torch.Tensor, i_ids: torch.Tensor,
+                     j_ids: torch.Tensor):
+        """Fine features of the windows at coarse matches (b, i, j), as upstream
+        ``FinePreprocess.forward`` crops them: [M, W*W, Cf] and [M, (W+2)^2, Cf]."""
+        m = self.loftr
+        hc, wc = co["hw_c"]
+        C = co["f0"].shape[-1]
+        feat_c = torch.cat([co["f0"], co["f1"]], 0) / C ** .5
+        feat_c = feat_c.transpose(1, 2).reshape(-1, C, hc, wc)
+        x1 = m.fine_preprocess.inter_fpn(feat_c, co["feats_x2"], co["feats_x1"], 8)
+        ff0, ff1 = torch.chunk(x1, 2, dim=0)
+        W = self.W
+        u0 = nn.functional.unfold(ff0, kernel_size=(W, W), stride=8, padding=0)
+        u0 = u0.reshape(ff0.shape[0], -1, W * W, u0.shape[-1]).permute(0, 3, 2, 1)
+        u1 = nn.functional.unfold(ff1, kernel_size=(W + 2, W + 2), stride=8, padding=1)
+        u1 = u1.reshape(ff1.shape[0], -1, (W + 2) ** 2, u1.shape[-1]).permute(0, 3, 2, 1)
+        return u0[b_ids, i_ids], u1[b_ids, j_ids]
+
+    def fine_scores(self, w0: torch.Tensor, w1: torch.Tensor):
+        """Upstream ``FineMatching`` maths: stage-1 log dual-softmax [M, WW, W+2, W+2] and the
+        stage-2 similarity [M, WW, W+2, W+2]."""
+        M, WW, Cf = w0.shape
+        W = self.W
+        s = self.slicedim
+        with torch.autocast(device_type=w0.device.type, enabled=False):
+            w0, w1 = w0.float(), w1.float()
+            a0, a1 = w0[..., :-s] / Cf ** .5, w1[..., :-s] / Cf ** .5
+            conf = torch.einsum("mlc,mrc->mlr", a0, a1)
+            logp = conf.log_softmax(1) + conf.log_softmax(2)
+            ff = torch.einsum("mlc,mrc->mlr", w0[..., -s:], w1[..., -s:] / s ** .5)
+        return logp.reshape(M, WW, W + 2, W + 2), ff.reshape(M, WW, W + 2, W + 2)
+
+    def expectation(self, ff: torch.Tensor, m: torch.Tensor, l: torch.Tensor, r: torch.Tensor,
+                    c: torch.Tensor):
+        """Stage-2 3x3 soft-argmax E (x, y) of match m at window-0 pixel l and inner window-1
+        pixel (r, c),
+        with upstream's indexing (the 3x3 sits at 10x10 position (r, c), one pixel up-left of
+        the inner pixel, and -1 wraps to the far edge)."""
+        M = m.shape[0]
+        d = torch.tensor([-1, 0, 1], device=ff.device)
+        rr = (r[:, None, None] + d[None, :, None]).expand(-1, 3, 3)
+        cc = (c[:, None, None] + d[None, None, :]).expand(-1, 3, 3)
+        mm = m[:, None, None].expand(-1, 3, 3)
+        ll = l[:, None, None].expand(-1, 3, 3)
+        patch = ff[mm, ll, rr, cc].reshape(M, 9)
+        h = (patch / self.local_temperature).softmax(-1).reshape(M, 3, 3)
+        ex = (h * d[None, None, :].to(h.dtype)).sum((1, 2))
+        ey = (h * d[None, :, None].to(h.dtype)).sum((1, 2))
+        return torch.stack([ex, ey], -1)
+
+    # ----------------------------------------------------------------------------------------
+    def inference_model(self) -> nn.Module:
+        """A deploy-form upstream LoFTR with the head attached: what ``matchgs convert`` fuses
+        and what ``LoFTR.forward`` runs (eval mode, f32)."""
+        m = copy.deepcopy(self.loftr).float().eval()
+        reparameter(m)
+        if self.head is not None:
+            attach_head(m, copy.deepcopy(self.head).float().eval())
+        return m.eval()
+
+    def export_state_dict(self) -> Dict[str, torch.Tensor]:
+        """Training-form upstream keys plus ``patch_head.*`` (what ``matchgs convert`` reads)."""
+        out = {}
+        for k, t in self.loftr.state_dict().items():
+            if not k.endswith("num_batches_tracked"):
+                out[k] = t.detach().float().contiguous().clone()
+        if self.head is not None:
+            for k, t in self.head.state_dict().items():
+                out["patch_head." + k] = t.detach().float().contiguous().clone()
+        return out
+
+
+def count_parameters(module: nn.Module) -> int:
+    return sum(p.numel() for p in module.parameters())
+
+
+def load_matcher(path: str) -> Matcher:
+    """The ``Matcher`` stored in a trainer checkpoint (``train.py``) or an exported ``.pt``."""
+    ck = torch.load(path, map_location="cpu", weights_only=False)
+    m = Matcher(ck["arch"])
+    m.load_state_dict(ck["model"])
+    return m.eval()
+
+
+def load_for_inference(path: str) -> nn.Module:
+    """Upstream LoFTR (deploy form, eval, head attached) from a trainer checkpoint."""
+    return load_matcher(path).inference_model()

@@ -1,0 +1,48 @@
+"""The matching losses (LoFTR / EfficientLoFTR style, computed in log space).
+
+* coarse: focal loss on the dual-softmax confidence, alpha 0.25, gamma 2, at the ground-truth
+  matches plus the focal negative term over every other entry (weights ``pos_w``, ``neg_w``);
+* fine stage 1: focal loss on the 8x8 -> inner 8x8 window dual softmax at the ground-truth pixels;
+* fine stage 2: L2 between the 3x3 soft-argmax expectation and the sub-pixel ground truth.
+"""
+from __future__ import annotations
+
+import torch
+
+ALPHA, GAMMA = 0.25, 2.0
+
+
+def focal_pos(logp: torch.Tensor) -> torch.Tensor:
+    p = logp.exp()
+    return -(ALPHA * (1 - p).pow(GAMMA) * logp)
+
+
+def coarse_loss(sim: torch.Tensor, b: torch.Tensor, i: torch.Tensor, j: torch.Tensor,
+                neg_w: float = 1.0):
+    """sim [B, L, S] (similarity / temperature); ground truth (b, i, j). Returns the loss and the
+    share of ground-truth rows whose dual-softmax argmax is the ground-truth column."""
+    sim = sim.float()
+    logp = sim.log_softmax(2) + sim.log_softmax(1)
+    pos = focal_pos(logp[b, i, j]).mean()
+    p = logp.exp()
+    neg_all = -(ALPHA * p.pow(GAMMA) * torch.log1p(-p.clamp(max=1 - 1e-6)))
+    neg = (neg_all.sum() - neg_all[b, i, j].sum()) / max(neg_all.numel() - len(b), 1)
+    with torch.no_grad():
+        acc = (logp[b, i].argmax(-1) == j).float().mean()
+    return pos + neg_w * neg, acc
+
+
+def fine_losses(logp_f: torch.Tensor, expec: torch.Tensor, row: torch.Tensor, col: torch.Tensor,
+                resid: torch.Tensor, valid: torch.Tensor, m_sel: torch.Tensor, l_sel: torch.Tensor):
+    """logp_f [M, 64, 10, 10] stage-1 log dual softmax; (row, col, resid, valid) [M, 64] ground
+    truth per window-0 pixel; ``expec`` [K, 2] the stage-2 expectation at the ground-truth pixels
+    (m_sel, l_sel) (the valid ones). Returns (stage-1 loss, stage-2 loss, stage-1 accuracy)."""
+    M = logp_f.shape[0]
+    inner = logp_f[:, :, 1:-1, 1:-1].reshape(M, 64, 64)
+    target = row * 8 + col
+    m, l = torch.nonzero(valid, as_tuple=True)
+    s1 = focal_pos(inner[m, l, target[m, l]]).mean()
+    with torch.no_grad():
+        acc = (inner[m, l].argmax(-1) == target[m, l]).float().mean()
+    s2 = ((expec - resid[m_sel, l_sel]) ** 2).sum(-1).mean()
+    return s1, s2, acc

@@ -1,0 +1,385 @@
+"""Train a matcher: ``python -m matchgs_train.train --out RUN [options]`` (python/README.md).
+
+Seeded and resumable: the data of step k depends only on (seed, k, rank), a checkpoint holds the
+model, optimizer, step and wall time, and re-running the same command continues from the last
+checkpoint (``--steps`` may be raised to train longer; other options must not change). Logs:
+``RUN/log.csv`` (one row per step), ``RUN/loss.png``; ``RUN/final.pt`` and
+``RUN/model.safetensors`` (for ``matchgs convert``) at the end.
+
+Schedule: ``--coarse-steps`` without the fine losses (about twice the throughput; the coarse
+stage needs the most steps), then coarse + fine; the alignment runs throughout. AdamW, linear warm-up, cosine decay over
+``--steps``. CPU by default, bf16 autocast where the CPU has it; ``--device cuda`` and
+``torchrun --nproc_per_node N -m matchgs_train.train ...`` (data-parallel, gradients averaged
+over ranks) when several GPUs are available.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import os
+import sys
+import time
+
+import numpy as np
+import torch
+import torch.distributed as dist
+
+from . import arch as arch_mod
+from .data import HomographyPhotos, SplatScenes, coarse_gt, fine_gt, splat_roots, world_points
+from .losses import coarse_loss, fine_losses
+from .voxel import VoxelEncoder, info_nce, query_voxels, select_gaussians
+
+# Options that define the run (a resume with other values is refused).
+FIXED = ("arch", "size", "data", "homography_share", "batch", "lr", "weight_decay", "warmup",
+         "coarse_steps", "align", "tau", "lambda_v", "lambda_q", "seed", "fine_matches",
+         "align_matches", "gaussian_cap", "fine_w", "fine2_w", "neg_w")
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(prog="python -m matchgs_train.train", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", required=True, help="run folder (checkpoints, logs, exported model)")
+    p.add_argument("--data", action="append", default=[],
+                   help="splat dataset folder(s) or glob(s) (matchgs datagen run output); repeatable")
+    p.add_argument("--homography-share", type=float, default=0.5,
+                   help="share of pairs from photo homographies (1.0 without --data)")
+    p.add_argument("--arch", default="robot", help="robot, robot-nohead, or a JSON architecture file")
+    p.add_argument("--size", default="320x256", help="training size WxH (multiples of 32)")
+    p.add_argument("--steps", type=int, default=3000)
+    p.add_argument("--coarse-steps", type=int, default=1000, help="first steps with the coarse loss only")
+    p.add_argument("--batch", type=int, default=2)
+    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--weight-decay", type=float, default=0.01)
+    p.add_argument("--warmup", type=int, default=100)
+    p.add_argument("--align", choices=["none", "intra", "cross"], default="intra",
+                   help="patch-voxel InfoNCE: off, intra-scene negatives (paper default), cross-scene")
+    p.add_argument("--tau", type=float, default=0.1, help="InfoNCE temperature")
+    p.add_argument("--lambda-v", type=float, default=0.25, help="weight of L_voxel")
+    p.add_argument("--lambda-q", type=float, default=0.25, help="weight of L_patch")
+    p.add_argument("--fine-w", type=float, default=1.0, help="weight of the stage-1 fine loss")
+    p.add_argument("--fine2-w", type=float, default=1.0, help="weight of the stage-2 (sub-pixel) loss")
+    p.add_argument("--neg-w", type=float, default=1.0, help="weight of the coarse negative term")
+    p.add_argument("--fine-matches", type=int, default=96, help="ground-truth windows per pair for the fine losses")
+    p.add_argument("--align-matches", type=int, default=128, help="correspondences per pair for the alignment")
+    p.add_argument("--gaussian-cap", type=int, default=30000, help="Gaussians per pair fed to the voxel encoder")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: all cores)")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--no-bf16", action="store_true", help="train in f32 (bf16 autocast is the default)")
+    p.add_argument("--ckpt-every", type=int, default=100, help="checkpoint every N steps")
+    p.add_argument("--max-minutes", type=float, default=0, help="stop (resumable) after this wall time")
+    p.add_argument("--quiet", action="store_true")
+    return p.parse_args(argv)
+
+
+def resolve_arch(name: str) -> dict:
+    if name == "robot":
+        return dict(arch_mod.ROBOT)
+    if name == "robot-nohead":
+        a = dict(arch_mod.ROBOT)
+        a["head"] = None
+        return a
+    with open(name) as f:
+        return json.load(f)
+
+
+def lr_at(step: int, a) -> float:
+    if step < a.warmup:
+        return a.lr * (step + 1) / a.warmup
+    t = (step - a.warmup) / max(1, a.steps - a.warmup)
+    return a.lr * 0.5 * (1 + math.cos(math.pi * min(t, 1.0)))
+
+
+class Trainer:
+    def __init__(self, a):
+        self.a = a
+        self.rank = int(os.environ.get("RANK", 0))
+        self.world = int(os.environ.get("WORLD_SIZE", 1))
+        if self.world > 1:
+            dist.init_process_group("nccl" if a.device.startswith("cuda") else "gloo")
+        self.dev = torch.device(a.device if not a.device.startswith("cuda") or self.world == 1
+                                else f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}")
+        W, H = (int(v) for v in a.size.lower().split("x"))
+        if W % 32 or H % 32:
+            sys.exit(f"train: --size {a.size}: both sides must be multiples of 32")
+        self.size = (W, H)
+        self.arch = resolve_arch(a.arch)
+        if a.align != "none" and not self.arch.get("head"):
+            sys.exit("train: --align needs an architecture with the patch head (use --align none)")
+        roots = splat_roots(a.data)
+        if a.data and not roots:
+            sys.exit(f"train: no dataset folder matches {a.data}")
+        self.splat = SplatScenes(roots, self.size) if roots else None
+        self.photos = HomographyPhotos(size=self.size)
+        self.share = a.homography_share if self.splat else 1.0
+        torch.manual_seed(a.seed)
+        self.model = arch_mod.Matcher(self.arch).to(self.dev)
+        self.voxel = VoxelEncoder().to(self.dev) if a.align != "none" else None
+        params = list(self.model.parameters()) + (list(self.voxel.parameters()) if self.voxel else [])
+        self.opt = torch.optim.AdamW(params, lr=a.lr, weight_decay=a.weight_decay)
+        self.params = params
+        self.step, self.wall = 0, 0.0
+        self.bf16 = not a.no_bf16 and (self.dev.type == "cuda" or _cpu_has_bf16())
+        if self.world > 1:  # same start on every rank; gradients averaged by hand (see train_step)
+            for p in params:
+                dist.broadcast(p.data, 0)
+
+    # --------------------------------------------------------------------------------------
+    def config(self) -> dict:
+        return {k: getattr(self.a, k) for k in FIXED}
+
+    def ckpt_path(self):
+        return os.path.join(self.a.out, "checkpoint.pt")
+
+    def save(self):
+        if self.rank:
+            return
+        ck = dict(arch=self.arch, model=self.model.state_dict(), opt=self.opt.state_dict(),
+                  voxel=self.voxel.state_dict() if self.voxel else None, step=self.step,
+                  wall=self.wall, config=self.config(), steps=self.a.steps)
+        tmp = self.ckpt_path() + ".tmp"
+        torch.save(ck, tmp)
+        os.replace(tmp, self.ckpt_path())
+        plot_log(self.a.out)
+
+    def load(self):
+        if not os.path.exists(self.ckpt_path()):
+            return
+        ck = torch.load(self.ckpt_path(), map_location=self.dev, weights_only=False)
+        diff = {k: (ck["config"].get(k), v) for k, v in self.config().items() if ck["config"].get(k) != v}
+        if diff:
+            sys.exit(f"train: {self.a.out} holds a run with other options {diff} "
+                     "(use another --out, or the same options to resume)")
+        self.model.load_state_dict(ck["model"])
+        if self.voxel:
+            self.voxel.load_state_dict(ck["voxel"])
+        self.opt.load_state_dict(ck["opt"])
+        self.step, self.wall = ck["step"], ck["wall"]
+        if not self.a.quiet and not self.rank:
+            print(f"resuming {self.a.out} at step {self.step} ({self.wall / 60:.1f} min trained)", flush=True)
+
+    # --------------------------------------------------------------------------------------
+    def batch(self, rng):
+        samples = []
+        while len(samples) < self.a.batch:
+            src = self.photos if (self.splat is None or rng.random() < self.share) else self.splat
+            s = src.sample(rng)
+            i, j = coarse_gt(s)
+            if len(i) >= 16:
+                samples.append((s, i, j))
+        return samples
+
+    def train_step(self, rng):
+        a, dev = self.a, self.dev
+        samples = self.batch(rng)
+        W, H = self.size
+        wc = W // 8
+        im0 = torch.from_numpy(np.stack([s.image0 for s, _, _ in samples]))[:, None].to(dev)
+        im1 = torch.from_numpy(np.stack([s.image1 for s, _, _ in samples]))[:, None].to(dev)
+        b = torch.cat([torch.full((len(i),), k, dtype=torch.long) for k, (_, i, _) in enumerate(samples)]).to(dev)
+        gi = torch.from_numpy(np.concatenate([i for _, i, _ in samples])).to(dev)
+        gj = torch.from_numpy(np.concatenate([j for _, _, j in samples])).to(dev)
+        full = self.step >= a.coarse_steps
+        logs = {}
+        with torch.autocast(device_type=dev.type, dtype=torch.bfloat16, enabled=self.bf16):
+            model = self.model
+            co = model.coarse(im0, im1)
+            lc, acc = coarse_loss(co["sim"], b, gi, gj, a.neg_w)
+            loss = lc
+            logs.update(coarse=lc.item(), coarse_acc=acc.item())
+            if full:
+                fb, fi, fj, rows, cols, res, val = [], [], [], [], [], [], []
+                for k, (s, i, j) in enumerate(samples):
+                    pick = rng.choice(len(i), min(a.fine_matches, len(i)), replace=False)
+                    row, col, resid, valid = fine_gt(s, i[pick], j[pick], wc)
+                    fb.append(np.full(len(pick), k)); fi.append(i[pick]); fj.append(j[pick])  # noqa: E702
+                    rows.append(row); cols.append(col); res.append(resid); val.append(valid)  # noqa: E702
+                t = lambda x: torch.from_numpy(np.concatenate(x)).to(dev)  # noqa: E731
+                fb, fi, fj, row, col, resid, valid = (t(x) for x in (fb, fi, fj, rows, cols, res, val))
+                w0, w1 = model.fine_windows(co, fb, fi, fj)
+                logp_f, ff = model.fine_scores(w0, w1)
+                m_sel, l_sel = torch.nonzero(valid, as_tuple=True)
+                expec = model.expectation(ff, m_sel, l_sel, row[m_sel, l_sel], col[m_sel, l_sel])
+                l1, l2, facc = fine_losses(logp_f, expec, row, col, resid, valid, m_sel, l_sel)
+                loss = loss + a.fine_w * l1 + a.fine2_w * l2
+                logs.update(fine1=l1.item(), fine2=l2.item(), fine_acc=facc.item())
+            if self.voxel is not None:
+                al = self.alignment(samples, co, rng, wc)
+                if al is not None:
+                    lv, lq = al
+                    loss = loss + a.lambda_v * lv + a.lambda_q * lq
+                    logs.update(nce_v=lv.item(), nce_q=lq.item())
+        self.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        if self.world > 1:  # data-parallel: every rank saw its own batch (seeded by rank)
+            for p in self.params:
+                if p.grad is None:
+                    p.grad = torch.zeros_like(p)
+                dist.all_reduce(p.grad)
+                p.grad /= self.world
+        torch.nn.utils.clip_grad_norm_(self.params, 1.0)
+        for g in self.opt.param_groups:
+            g["lr"] = lr_at(self.step, a)
+        self.opt.step()
+        logs.update(loss=loss.item(), lr=lr_at(self.step, a),
+                    splat=sum(s.source == "splat" for s, _, _ in samples))
+        return logs
+
+    def alignment(self, samples, co, rng, wc):
+        """InfoNCE between voxel embeddings and the patch embeddings at ground-truth matches."""
+        vs, qa, qb, groups = [], [], [], []
+        for k, (s, i, j) in enumerate(samples):
+            if s.source != "splat" or s.gaussians is None:
+                continue
+            pick = rng.choice(len(i), min(self.a.align_matches, len(i)), replace=False)
+            ii, jj = i[pick], j[pick]
+            g = s.gaussians
+            q = query_voxels(world_points(s, ii, wc), g["origin"], g["voxel_size"])
+            feats, vox = select_gaussians(g, q, self.a.gaussian_cap, rng)
+            if len(feats) == 0:
+                continue
+            v = self.voxel(torch.from_numpy(feats).to(self.dev), torch.from_numpy(vox).to(self.dev),
+                           torch.from_numpy(q).to(self.dev))
+            vs.append(v)
+            qa.append(co["q0"][k, torch.from_numpy(ii).to(self.dev)])
+            qb.append(co["q1"][k, torch.from_numpy(jj).to(self.dev)])
+            groups.append(torch.full((len(ii),), s.scene if self.a.align == "intra" else 0, dtype=torch.long))
+        if not vs:
+            return None
+        return info_nce(torch.cat(vs), torch.cat(qa), torch.cat(qb), torch.cat(groups).to(self.dev), self.a.tau)
+
+    # --------------------------------------------------------------------------------------
+    def run(self):
+        a = self.a
+        os.makedirs(a.out, exist_ok=True)
+        self.load()
+        if not self.rank:
+            with open(os.path.join(a.out, "config.json"), "w") as f:
+                json.dump(dict(self.config(), steps=a.steps, arch_resolved=self.arch,
+                               parameters=arch_mod.count_parameters(self.model)), f, indent=1)
+        log_path = os.path.join(a.out, "log.csv")
+        fields = ["step", "wall_s", "loss", "coarse", "coarse_acc", "fine1", "fine_acc", "fine2", "nce_v",
+                  "nce_q", "lr", "splat", "step_s"]
+        if self.step == 0 and not self.rank:
+            with open(log_path, "w", newline="") as f:
+                csv.writer(f).writerow(fields)
+        start = time.time()
+        session_start_wall = self.wall
+        bar = _Progress(a.steps, self.step, quiet=a.quiet or self.rank > 0)
+        self.model.train()
+        while self.step < a.steps:
+            t0 = time.time()
+            rng = np.random.default_rng([a.seed, self.step, self.rank])
+            logs = self.train_step(rng)
+            dt = time.time() - t0
+            self.wall = session_start_wall + (time.time() - start)
+            logs.update(step=self.step, wall_s=round(self.wall, 2), step_s=round(dt, 3))
+            if not self.rank:
+                with open(log_path, "a", newline="") as f:
+                    csv.writer(f).writerow([_fmt(logs.get(k, "")) for k in fields])
+            self.step += 1
+            bar.update(self.step, logs)
+            out_of_time = a.max_minutes and (time.time() - start) / 60 >= a.max_minutes
+            if self.step % a.ckpt_every == 0 or self.step == a.steps or out_of_time:
+                self.save()
+            if out_of_time:
+                print(f"\nstopped after --max-minutes {a.max_minutes} at step {self.step}; "
+                      "run the same command to resume", flush=True)
+                return False
+        bar.close()
+        if not self.rank:
+            self.model.eval()
+            torch.save(dict(arch=self.arch, model=self.model.state_dict(), step=self.step, wall=self.wall),
+                       os.path.join(a.out, "final.pt"))
+            from safetensors.torch import save_file
+            save_file(self.model.export_state_dict(), os.path.join(a.out, "model.safetensors"))
+            plot_log(a.out)
+            print(f"done: {self.step} steps, {self.wall / 60:.1f} min; {a.out}/final.pt, "
+                  f"{a.out}/model.safetensors (matchgs convert it)", flush=True)
+        return True
+
+
+def _cpu_has_bf16() -> bool:
+    try:
+        flags = open("/proc/cpuinfo").read()
+        return "avx512_bf16" in flags or "amx_bf16" in flags
+    except OSError:
+        return False
+
+
+def _fmt(v):
+    return f"{v:.5g}" if isinstance(v, float) else v
+
+
+class _Progress:
+    """One status line (tqdm-like, no dependency): step, rate, ETA, running losses."""
+
+    def __init__(self, total, done, quiet):
+        self.total, self.quiet, self.t0, self.done0 = total, quiet, time.time(), done
+        self.ema = {}
+
+    def update(self, step, logs):
+        for k in ("loss", "coarse_acc", "fine_acc"):
+            if k in logs:
+                self.ema[k] = logs[k] if k not in self.ema else 0.95 * self.ema[k] + 0.05 * logs[k]
+        if self.quiet:
+            return
+        rate = (step - self.done0) / max(time.time() - self.t0, 1e-9)
+        eta = (self.total - step) / max(rate, 1e-9)
+        s = " ".join(f"{k} {v:.3f}" for k, v in self.ema.items())
+        sys.stderr.write(f"\rstep {step}/{self.total} {rate:.2f} it/s ETA {eta / 60:.1f} min | {s}   ")
+        sys.stderr.flush()
+
+    def close(self):
+        if not self.quiet:
+            sys.stderr.write("\n")
+
+
+def plot_log(run: str):
+    """RUN/loss.png: the running mean of each logged loss and accuracy against the step."""
+    path = os.path.join(run, "log.csv")
+    if not os.path.exists(path):
+        return
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    rows = list(csv.DictReader(open(path)))
+    if not rows:
+        return
+    step = np.array([int(r["step"]) for r in rows])
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    for ax, keys in ((axes[0], ("loss", "coarse", "fine1", "fine2", "nce_v", "nce_q")),
+                     (axes[1], ("coarse_acc", "fine_acc"))):
+        for k in keys:
+            y = np.array([float(r[k]) if r.get(k) not in (None, "") else np.nan for r in rows])
+            ok = ~np.isnan(y)
+            if ok.sum() < 2:
+                continue
+            n = max(1, min(50, ok.sum() // 10))
+            sm = np.convolve(y[ok], np.ones(n) / n, mode="valid")
+            ax.plot(step[ok][n - 1:], sm, label=k)
+        ax.set_xlabel("step")
+        ax.legend()
+        ax.grid(alpha=0.3)
+    axes[0].set_yscale("log")
+    axes[0].set_title("losses (running mean)")
+    axes[1].set_title("training accuracy (argmax = ground truth)")
+    fig.tight_layout()
+    fig.savefig(os.path.join(run, "loss.png"), dpi=90)
+    plt.close(fig)
+
+
+def main(argv=None):
+    a = parse_args(argv)
+    if a.threads:
+        torch.set_num_threads(a.threads)
+    done = Trainer(a).run()
+    if dist.is_initialized():
+        dist.destroy_process_group()
+    sys.exit(0 if done else 3)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,246 @@
+"""Tests of python/matchgs_train/metrics.py and of the evaluation protocols' conventions.
+
+Run: ``~/.venvs/ref/bin/python -m pytest python/tests/test_metrics.py -q`` (a few seconds; the
+Rust CLI comparison is skipped when target/release/matchgs is missing).
+"""
+from __future__ import annotations
+
+import math
+import os
+import sys
+
+import cv2
+import numpy as np
+import pytest
+
+_PY = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+if _PY not in sys.path:
+    sys.path.insert(0, _PY)
+cv2.setNumThreads(1)
+
+from matchgs_train import evaluate as E  # noqa: E402
+from matchgs_train import metrics as M  # noqa: E402
+from matchgs_train.matchers import MgwMatcher, SiftMatcher, TorchMatcher  # noqa: E402
+
+_REPO = os.path.dirname(_PY)
+_BINARY = os.path.join(_REPO, "target", "release", "matchgs")
+_MGW = os.path.join(_REPO, "examples", "data", "small_random.mgw")
+
+
+# ----------------------------------------------------------------------------------------------
+# AUC
+# ----------------------------------------------------------------------------------------------
+def _loftr_auc(errors, thresholds):
+    """The upstream formula, written with lists as upstream does."""
+    errors = [0] + sorted(list(errors))
+    recall = list(np.linspace(0, 1, len(errors)))
+    out = []
+    for thr in thresholds:
+        last = np.searchsorted(errors, thr)
+        y = recall[:last] + [recall[last - 1]]
+        x = errors[:last] + [thr]
+        out.append(np.trapezoid(y, x) / thr)
+    return out
+
+
+def test_auc_known_values():
+    a = M.error_auc([1.0, 2.0, 3.0, math.inf], [2, 5])
+    assert a["auc@2"] == pytest.approx(0.1875)
+    assert a["auc@5"] == pytest.approx(0.525)
+
+
+def test_auc_edge_cases():
+    assert M.error_auc([0.0, 0.0], [5])["auc@5"] == pytest.approx(1.0)
+    assert M.error_auc([math.inf] * 3, [5])["auc@5"] == 0.0
+    assert M.error_auc([], [5, 10]) == {"auc@5": 0.0, "auc@10": 0.0}
+    # nan counts as a failure (inf); failures stay in the denominator
+    assert M.error_auc([1.0, math.nan], [10])["auc@10"] == pytest.approx(M.error_auc([1.0, math.inf], [10])["auc@10"])
+    assert M.error_auc([1.0, math.inf], [10])["auc@10"] == pytest.approx(0.5 * M.error_auc([1.0], [10])["auc@10"])
+
+
+def test_auc_matches_upstream_formula():
+    rng = np.random.default_rng(3)
+    e = list(rng.exponential(6.0, 57)) + [math.inf] * 5
+    ours = M.error_auc(e, [5, 10, 20])
+    ref = _loftr_auc(e, [5, 10, 20])
+    assert [ours["auc@5"], ours["auc@10"], ours["auc@20"]] == pytest.approx(ref)
+
+
+# ----------------------------------------------------------------------------------------------
+# Relative pose
+# ----------------------------------------------------------------------------------------------
+def _scene(rng, n=120):
+    """Noise-free points seen by two cameras with different K; returns k0, k1, K0, K1, T_0to1."""
+    X0 = np.concatenate([rng.uniform(-2, 2, (n, 2)), rng.uniform(4, 8, (n, 1))], 1)  # camera-0 frame
+    R, _ = cv2.Rodrigues(np.array([0.05, -0.12, 0.03]))
+    t = np.array([-0.8, 0.1, 0.2])
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, t
+    X1 = X0 @ R.T + t
+    K0 = np.array([[580.0, 0, 319.5], [0, 575.0, 239.5], [0, 0, 1]])
+    K1 = np.array([[620.0, 0, 330.2], [0, 618.0, 250.7], [0, 0, 1]])
+    k0 = (X0 @ K0.T)[:, :2] / X0[:, 2:]
+    k1 = (X1 @ K1.T)[:, :2] / X1[:, 2:]
+    return k0, k1, K0, K1, T
+
+
+def test_pose_exact_correspondences():
+    k0, k1, K0, K1, T = _scene(np.random.default_rng(0))
+    r = M.pose_error(k0, k1, K0, K1, T)
+    assert r["R_err"] < 1e-3 and r["t_err"] < 1e-3 and r["err"] == max(r["R_err"], r["t_err"])
+    assert r["inliers"] == len(k0)
+    R, t, mask = M.estimate_pose(k0, k1, K0, K1)
+    assert np.allclose(R, T[:3, :3], atol=1e-5)
+    assert np.allclose(t, T[:3, 3] / np.linalg.norm(T[:3, 3]), atol=1e-5) or \
+        np.allclose(-t, T[:3, 3] / np.linalg.norm(T[:3, 3]), atol=1e-5)
+
+
+def test_pose_failures_and_sign():
+    k0, k1, K0, K1, T = _scene(np.random.default_rng(1))
+    assert M.estimate_pose(k0[:4], k1[:4], K0, K1) is None
+    r = M.pose_error(k0[:4], k1[:4], K0, K1, T)
+    assert math.isinf(r["err"]) and r["inliers"] == 0
+    # t's sign is folded: min(a, 180 - a)
+    t_err, R_err = M.relative_pose_error(T, T[:3, :3], -T[:3, 3])
+    assert t_err == pytest.approx(0.0, abs=1e-6) and R_err == pytest.approx(0.0, abs=1e-6)
+    # a known rotation error
+    R5, _ = cv2.Rodrigues(np.array([0.0, 0.0, math.radians(5.0)]))
+    t_err, R_err = M.relative_pose_error(T, R5 @ T[:3, :3], T[:3, 3])
+    assert R_err == pytest.approx(5.0, abs=1e-6)
+
+
+def test_epipolar_distance():
+    k0, k1, K0, K1, T = _scene(np.random.default_rng(2))
+    d = M.symmetric_epipolar_distance(k0, k1, T, K0, K1)
+    assert np.all(d < 1e-12)
+    assert M.epipolar_precision(k0, k1, T, K0, K1) == 1.0
+    # scale of t does not matter
+    T2 = T.copy()
+    T2[:3, 3] *= 7.0
+    k1b = k1 + np.array([0.0, 15.0])  # 15 px off
+    assert np.allclose(M.symmetric_epipolar_distance(k0, k1b, T, K0, K1),
+                       M.symmetric_epipolar_distance(k0, k1b, T2, K0, K1))
+    assert M.epipolar_precision(k0[:0], k1[:0], T, K0, K1) == 0.0
+
+
+# ----------------------------------------------------------------------------------------------
+# Homography
+# ----------------------------------------------------------------------------------------------
+def test_homography_corner_error():
+    H = E.random_homography(640, 480, np.random.default_rng(5))
+    assert M.homography_corner_error(H, H, 640, 480) == pytest.approx(0.0, abs=1e-9)
+    assert M.homography_corner_error(None, H, 640, 480) == math.inf
+    Tr = np.array([[1.0, 0, 3], [0, 1, 4], [0, 0, 1]])
+    assert M.homography_corner_error(Tr @ H, H, 640, 480) == pytest.approx(5.0)
+    # exact correspondences through the RANSAC solver
+    rng = np.random.default_rng(6)
+    k0 = rng.uniform([0, 0], [639, 479], (200, 2))
+    k1 = cv2.perspectiveTransform(k0[None], H)[0]
+    assert np.all(M.homography_reprojection_error(k0, k1, H) < 1e-6)
+    H_est = M.estimate_homography(k0, k1, rng.uniform(size=200), max_matches=50)
+    assert M.homography_corner_error(H_est, H, 640, 480) < 1e-3
+    assert M.estimate_homography(k0[:3], k1[:3]) is None
+
+
+def test_homography_pair_convention_and_determinism():
+    rng = np.random.default_rng(11)
+    img0 = np.zeros((480, 640), np.uint8)
+    img0[200, 300] = 255  # an impulse at (x, y) = (300, 200)
+    H = E.random_homography(640, 480, rng)
+    w = cv2.warpPerspective(img0.astype(np.float32), H, (640, 480), flags=cv2.INTER_LINEAR)
+    ys, xs = np.nonzero(w > 0)
+    centroid = np.array([np.average(xs, weights=w[ys, xs]), np.average(ys, weights=w[ys, xs])])
+    expect = cv2.perspectiveTransform(np.array([[[300.0, 200.0]]]), H)[0, 0]
+    assert np.linalg.norm(centroid - expect) < 0.35  # H maps image-0 to image-1 pixel indices
+    a = E.homography_pair("coffee", E.pair_rng(1, "coffee", 0))
+    b = E.homography_pair("coffee", E.pair_rng(1, "coffee", 0))
+    assert a[0].shape == (480, 640) and a[0].dtype == np.uint8 and a[1].dtype == np.uint8
+    assert np.array_equal(a[1], b[1]) and np.array_equal(a[2], b[2])
+    c = E.homography_pair("coffee", E.pair_rng(1, "coffee", 1))
+    assert not np.array_equal(a[2], c[2])
+
+
+# ----------------------------------------------------------------------------------------------
+# Stereo
+# ----------------------------------------------------------------------------------------------
+def test_stereo_correct():
+    disp = np.full((40, 60), 10.0)
+    disp[5, 5] = np.inf
+    disp[6, 6] = np.nan
+    disp[7, 7] = 0.0
+    k0 = np.array([[20.0, 10.0], [20.4, 10.4], [5.0, 5.0], [6.2, 5.8], [7.0, 7.0], [30.0, 12.0],
+                   [-3.0, 1.0], [59.6, 3.0], [25.0, 20.0]])
+    k1 = k0 - np.array([10.0, 0.0])
+    k1[5] += [2.5, 0.0]   # 2.5 px off in x
+    k1[8] += [0.0, -1.5]  # 1.5 px off in y
+    valid, correct = M.stereo_correct(k0, k1, disp, 1.0)
+    # (6.2, 5.8) rounds to the nan pixel (row 6, col 6); (59.6, 3) rounds outside the image
+    assert valid.tolist() == [True, True, False, False, False, True, False, False, True]
+    assert correct.tolist() == [True, True, False, False, False, False, False, False, False]
+    _, c3 = M.stereo_correct(k0, k1, disp, 3.0)
+    assert c3.tolist() == [True, True, False, False, False, True, False, False, True]
+    v, dx, dy = M.stereo_errors(k0, k1, disp)
+    assert dx[5] == pytest.approx(2.5) and dy[8] == pytest.approx(-1.5) and np.isnan(dy[2])
+    # half-up rounding: x = 20.5 samples column 21
+    disp2 = np.full((40, 60), 10.0)
+    disp2[10, 21] = 12.0
+    _, dx2, _ = M.stereo_errors(np.array([[20.5, 10.0]]), np.array([[8.5, 10.0]]), disp2)
+    assert dx2[0] == pytest.approx(0.0)
+
+
+# ----------------------------------------------------------------------------------------------
+# Frame conventions of the protocols
+# ----------------------------------------------------------------------------------------------
+def test_pixel_centre_rescale_consistency():
+    K = np.array([[500.0, 0, 319.5], [0, 505.0, 239.5], [0, 0, 1]])
+    X = np.array([[0.3, -0.2, 2.0], [-1.0, 0.5, 4.0]])
+    k = (X @ K.T)[:, :2] / X[:, 2:]
+    Ks = E.scale_intrinsics(K, 320 / 640, 256 / 480)
+    ks = (X @ Ks.T)[:, :2] / X[:, 2:]
+    assert np.allclose(E.to_original(ks, (320, 256), (640, 480)), k)
+    # the image centre stays the image centre
+    assert Ks[0, 2] == pytest.approx((320 - 1) / 2) and Ks[1, 2] == pytest.approx((256 - 1) / 2)
+
+
+def test_motorcycle_gt_geometry():
+    K0, K1 = E.motorcycle_K()
+    T = E.motorcycle_T_0to1()
+    c = E.MOTORCYCLE_CALIB
+    # a left pixel with disparity d at depth Z = f B / (d + doffs) lands at x - d in the right image
+    x, y, d = 400.0, 200.0, 30.0
+    Z = c["f"] * (c["baseline_mm"] / 1000.0) / (d + c["doffs"])
+    X0 = np.linalg.inv(K0) @ np.array([x, y, 1.0]) * Z
+    X1 = T[:3, :3] @ X0 + T[:3, 3]
+    p1 = K1 @ X1
+    assert p1[0] / p1[2] == pytest.approx(x - d) and p1[1] / p1[2] == pytest.approx(y)
+
+
+# ----------------------------------------------------------------------------------------------
+# Protocol sanity with SIFT (known-good numbers) and the learned matchers' conventions
+# ----------------------------------------------------------------------------------------------
+def test_sift_protocol_sanity():
+    m = SiftMatcher()
+    mot = E.eval_motorcycle([m], verbose=False)["methods"]["sift"]
+    assert mot["pck@3"] > 0.85 and mot["median_epe"] < 0.6 and mot["err"] < 3.0
+    hom = E.eval_homography([m], pairs_per_photo=1, verbose=False)["methods"]["sift"]
+    assert hom["median_corner_err"] < 1.0 and hom["prec@3"] > 0.7 and hom["failures"] == 0
+
+
+@pytest.mark.skipif(not (os.path.isfile(_BINARY) and os.path.isfile(_MGW)), reason="no matchgs binary / example mgw")
+def test_torch_and_mgw_agree():
+    torch = pytest.importorskip("torch")
+    torch.set_num_threads(1)
+    import matchgs_ref
+
+    t = TorchMatcher(matchgs_ref.build_model("small_a"))  # = examples/data/small_random.mgw
+    g = MgwMatcher(_MGW, binary=_BINARY, threads=1)
+    img0, img1, _ = E.homography_pair("rocket", E.pair_rng(0, "rocket", 0), (320, 256))
+    a, b = t.match(img0, img1), g.match(img0, img1)
+    assert len(a[0]) == len(b[0]) > 0
+    order_a = np.lexsort((a[0][:, 0], a[0][:, 1]))
+    order_b = np.lexsort((b[0][:, 0], b[0][:, 1]))
+    assert np.allclose(a[0][order_a], b[0][order_b], atol=1e-3)
+    assert np.allclose(a[1][order_a], b[1][order_b], atol=1e-2)
+    assert np.allclose(a[2][order_a], b[2][order_b], atol=1e-3)
+    with pytest.raises(ValueError):
+        t.match(img0[:250], img1)

@@ -1,0 +1,131 @@
+"""Trainer checks (development only; CI never runs Python): ground truth, the InfoNCE loss,
+the voxel encoder, and that a resumed run is the same run."""
+import json
+import os
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+
+from matchgs_train import data as D  # noqa: E402
+from matchgs_train.voxel import VoxelEncoder, info_nce, voxel_keys  # noqa: E402
+
+TINY = dict(num_blocks=[1, 1, 1], block_dims=[16, 16, 32], nhead=2, layer_names=["self", "cross"],
+            npe=[832, 832, 832, 832], head=dict(d2=16, d3=8, embed_dim=16, out_dim=16, lam=0.5))
+
+
+def homography_sample(H, size=(128, 96)):
+    img = np.random.default_rng(0).random((size[1], size[0])).astype(np.float32)
+    return D.Sample(img, img, "homography", H=H)
+
+
+def test_identity_homography_gives_every_cell_to_itself():
+    s = homography_sample(np.eye(3))
+    i, j = D.coarse_gt(s)
+    assert len(i) == (96 // 8) * (128 // 8)
+    assert (i == j).all()
+    row, col, resid, valid = D.fine_gt(s, i, j, 128 // 8)
+    assert valid.all() and (np.abs(resid) < 1e-9).all()
+    l = np.arange(64)
+    assert (row == l // 8).all() and (col == l % 8).all()
+
+
+def test_translation_by_whole_and_half_pixels():
+    H = np.array([[1, 0, 8.0], [0, 1, 3.5], [0, 0, 1]])
+    s = homography_sample(H)
+    i, j = D.coarse_gt(s)
+    wc = 128 // 8
+    # cell (x, y) -> pixel (8x+4+8, 8y+4+3.5) rounds to (8x+12, 8y+8): cell (x+1, y+1)
+    assert ((j % wc) == (i % wc) + 1).all() and ((j // wc) == (i // wc) + 1).all()
+    row, col, resid, valid = D.fine_gt(s, i, j, wc)
+    assert np.allclose(resid[valid][:, 0], 0) and np.allclose(np.abs(resid[valid][:, 1]), 0.5)
+
+
+def test_coarse_ground_truth_is_one_to_one_under_zoom_out():
+    H = np.array([[0.6, 0, 20], [0, 0.6, 10], [0, 0, 1]])
+    i, j = D.coarse_gt(homography_sample(H))
+    assert len(np.unique(j)) == len(j) and len(np.unique(i)) == len(i)
+
+
+def test_depth_warp_round_trip():
+    rng = np.random.default_rng(1)
+    K = np.array([[100.0, 0, 63.5], [0, 100.0, 47.5], [0, 0, 1]])
+    depth = np.full((96, 128), 2.0, np.float32)  # fronto-parallel plane z = 2
+    ang = 0.05
+    T = np.eye(4)
+    T[:3, :3] = [[np.cos(ang), 0, np.sin(ang)], [0, 1, 0], [-np.sin(ang), 0, np.cos(ang)]]
+    T[:3, 3] = [0.1, 0, 0]
+    # depth of view 1 from the plane: z1 of the world plane seen by camera 1
+    yy, xx = np.mgrid[0:96, 0:128]
+    ray = np.stack([xx, yy, np.ones_like(xx)], -1).reshape(-1, 3) @ np.linalg.inv(K).T
+    n1 = T[:3, :3] @ np.array([0, 0, 1.0])
+    d1 = (n1 @ (T[:3, :3] @ np.array([0, 0, 2.0]) + T[:3, 3]))
+    z1 = (d1 / (ray @ n1)).reshape(96, 128).astype(np.float32)
+    s = D.Sample(np.zeros((96, 128), np.float32), np.zeros((96, 128), np.float32), "splat",
+                 depth0=depth, depth1=z1, K0=K, K1=K, T01=T, T0=np.eye(4))
+    pts = np.stack([rng.integers(20, 100, 50), rng.integers(20, 76, 50)], 1)
+    p1, v = D.warp(s, pts, True)
+    assert v.all()
+    back, vb = D.warp(s, np.floor(p1 + 0.5).astype(np.int64), False)
+    assert vb.all() and np.abs(back - pts).max() < 1.0  # within the rounding of p1
+    # an occluder in view 1 (much nearer) fails the depth-consistency check
+    s.depth1 = np.full_like(z1, 0.5)
+    assert not D.warp(s, pts, True)[1].any()
+
+
+def test_info_nce_prefers_aligned_embeddings():
+    g = torch.Generator().manual_seed(0)
+    v = torch.nn.functional.normalize(torch.randn(32, 16, generator=g), dim=1)
+    noise = lambda: 0.1 * torch.randn(32, 16, generator=g)  # noqa: E731
+    qa = torch.nn.functional.normalize(v + noise(), dim=1)
+    qb = torch.nn.functional.normalize(v + noise(), dim=1)
+    group = torch.zeros(32, dtype=torch.long)
+    lv, lq = info_nce(v, qa, qb, group, 0.1)
+    lv_bad, lq_bad = info_nce(v, qa[torch.randperm(32, generator=g)], qb, group, 0.1)
+    assert lv < lv_bad and lq < lq_bad
+    # with one correspondence per group there is no negative: the loss is exactly log(2)/log(2) = 0
+    lv1, lq1 = info_nce(v, qa, qb, torch.arange(32), 0.1)
+    assert abs(lv1.item()) < 1e-5 and abs(lq1.item()) < 1e-5
+
+
+def test_voxel_encoder_reads_the_right_voxels():
+    enc = VoxelEncoder(in_dim=4, width=8, out_dim=8)
+    vox = torch.tensor([[[0, 0, 0], [0, 0, 0], [0, 0, 0], [0, 0, 0]],
+                        [[5, 5, 5], [2, 2, 2], [1, 1, 1], [0, 0, 0]]])
+    feats = torch.randn(2, 4)
+    q = torch.cat([vox, torch.tensor([[[9, 9, 9], [9, 9, 9], [9, 9, 9], [9, 9, 9]]])])
+    out = enc(feats, vox, q)
+    assert out.shape == (3, 8) and torch.allclose(out.norm(dim=1), torch.ones(3), atol=1e-5)
+    assert voxel_keys(torch.tensor([[-1, 0, 0]])) < voxel_keys(torch.tensor([[0, 0, 0]]))
+
+
+def _train(out, steps, tmp_path):
+    from matchgs_train import train
+    arch = tmp_path / "tiny.json"
+    arch.write_text(json.dumps(TINY))
+    a = train.parse_args(["--out", str(out), "--arch", str(arch), "--size", "128x96", "--steps", str(steps),
+                          "--coarse-steps", "2", "--align", "none", "--ckpt-every", "2", "--quiet",
+                          "--threads", "1", "--no-bf16", "--warmup", "2"])
+    torch.set_num_threads(1)
+    return train.Trainer(a).run()
+
+
+def test_a_resumed_run_is_the_same_run(tmp_path):
+    _train(tmp_path / "straight", 4, tmp_path)
+    _train(tmp_path / "resumed", 2, tmp_path)
+    _train(tmp_path / "resumed", 4, tmp_path)  # continues from the step-2 checkpoint
+    a = torch.load(tmp_path / "straight" / "final.pt", weights_only=False)["model"]
+    b = torch.load(tmp_path / "resumed" / "final.pt", weights_only=False)["model"]
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+
+
+def test_resume_with_other_options_is_refused(tmp_path):
+    _train(tmp_path / "r", 2, tmp_path)
+    from matchgs_train import train
+    a = train.parse_args(["--out", str(tmp_path / "r"), "--arch", "robot", "--steps", "4", "--quiet"])
+    with pytest.raises(SystemExit):
+        train.Trainer(a).run()
