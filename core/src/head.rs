@@ -9,9 +9,10 @@ use matchgs_weights::{HeadConfig, ModelConfig};
 
 use crate::error::{internal, Error};
 use crate::kernels::activation::{Act, LEAKY_SLOPE};
-use crate::kernels::conv3x3::{conv3x3_rows, Conv3x3};
+use crate::kernels::conv3x3::{conv3x3_rows_with, Conv3x3};
 use crate::kernels::gemm::linear;
 use crate::kernels::Backend;
+use crate::parallel::Parallel;
 use crate::tensor::{Slab, SlabMut};
 use crate::weights::{name, Loader};
 
@@ -51,12 +52,15 @@ pub struct HeadScratch<'b> {
     pub conv: &'b mut [f32],
     /// Conv output as tokens `[L][E]`.
     pub tokens: &'b mut [f32],
+    /// The convolution's packed weights and per-task staging.
+    pub conv_scratch: &'b mut [f32],
 }
 
 /// Computes `q` (`[L, Q]`, L2-normalised rows) of one image from its tokens `feat` (`[L, C]`).
 #[allow(clippy::too_many_arguments)]
 pub fn embed(
     be: Backend,
+    par: &dyn Parallel,
     hw: &HeadWeights,
     hc: &HeadConfig,
     d: usize,
@@ -78,7 +82,8 @@ pub fn embed(
     let input = Slab::full(tr, t, hcells, wcells)?;
     let cv = s.conv.get_mut(..e * l).ok_or(internal("head conv"))?;
     let mut out = SlabMut::full(cv, e, hcells, wcells)?;
-    conv3x3_rows(be, &conv, &input, &mut out, Act::LeakyRelu(LEAKY_SLOPE), 0, hcells)?;
+    let act = Act::LeakyRelu(LEAKY_SLOPE);
+    conv3x3_rows_with(be, par, &conv, &input, &mut out, act, 0, hcells, s.conv_scratch)?;
     let tok = s.tokens.get_mut(..l * e).ok_or(internal("head tokens"))?;
     for (p, row) in tok.chunks_exact_mut(e).enumerate() {
         for (ch, v) in row.iter_mut().enumerate() {

@@ -396,9 +396,10 @@ impl<'a> Model<'a> {
                         transformed: b.f32s(hs.transformed)?,
                         conv: b.f32s(hs.conv)?,
                         tokens: b.f32s(hs.tokens)?,
+                        conv_scratch: b.f32s(hs.conv_scratch)?,
                     };
                     let dk = dims.get(k).ok_or(internal("dims"))?;
-                    head::embed(be, &hw, &hc, d, feat, dk.hc, dk.wc, s, q)?;
+                    head::embed(be, par, &hw, &hc, d, feat, dk.hc, dk.wc, s, q)?;
                     inspector.patch_embeddings(k, q, dk.l, hc.embed_dim as usize);
                 }
                 inspector.phase_done(Phase::Head);

@@ -133,6 +133,8 @@ pub struct HeadScratch {
     pub transformed: usize,
     pub conv: usize,
     pub tokens: usize,
+    /// The 3x3 convolution's packed weights and per-task staging.
+    pub conv_scratch: usize,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
@@ -261,6 +263,13 @@ impl Plan {
                 transformed: mul(lmax, hc.transformed_dim as usize)?,
                 conv: mul(lmax, hc.hidden_dim as usize)?,
                 tokens: mul(lmax, hc.hidden_dim as usize)?,
+                conv_scratch: crate::kernels::conv3x3::scratch_len(
+                    hc.transformed_dim as usize,
+                    hc.hidden_dim as usize,
+                    maxd(&|x| x.wc),
+                    1,
+                    tasks,
+                ),
             },
             None => HeadScratch::default(),
         };
@@ -373,7 +382,16 @@ impl Plan {
                     bytes(t.tiles, 4)?,
                 ])?,
             ),
-            ("head", sum(&[q, bytes(h.transformed, 4)?, bytes(h.conv, 4)?, bytes(h.tokens, 4)?])?),
+            (
+                "head",
+                sum(&[
+                    q,
+                    bytes(h.transformed, 4)?,
+                    bytes(h.conv, 4)?,
+                    bytes(h.tokens, 4)?,
+                    bytes(h.conv_scratch, 4)?,
+                ])?,
+            ),
             (
                 "coarse matching",
                 sum(&[q, bytes(c.tasks, 4)?, bytes(c.rows, 4)?, bytes(c.row_ids, 4)?, bytes(c.cols, 4)?])?,
