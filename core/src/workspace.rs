@@ -384,13 +384,7 @@ impl Plan {
             ),
             (
                 "head",
-                sum(&[
-                    q,
-                    bytes(h.transformed, 4)?,
-                    bytes(h.conv, 4)?,
-                    bytes(h.tokens, 4)?,
-                    bytes(h.conv_scratch, 4)?,
-                ])?,
+                sum(&[q, bytes(h.transformed, 4)?, bytes(h.conv, 4)?, bytes(h.tokens, 4)?, bytes(h.conv_scratch, 4)?])?,
             ),
             (
                 "coarse matching",
