@@ -116,7 +116,8 @@ class Trainer:
         self.share = a.homography_share if self.splat else 1.0
         torch.manual_seed(a.seed)
         self.model = arch_mod.Matcher(self.arch).to(self.dev)
-        self.voxel = VoxelEncoder().to(self.dev) if a.align != "none" else None
+        self.voxel = (VoxelEncoder(out_dim=self.arch["head"]["out_dim"]).to(self.dev)
+                      if a.align != "none" else None)
         params = list(self.model.parameters()) + (list(self.voxel.parameters()) if self.voxel else [])
         self.opt = torch.optim.AdamW(params, lr=a.lr, weight_decay=a.weight_decay)
         self.params = params
