@@ -29,7 +29,7 @@ import torch.distributed as dist
 from . import arch as arch_mod
 from .data import HomographyPhotos, SplatScenes, coarse_gt, fine_gt, splat_roots, world_points
 from .losses import coarse_loss, fine_losses
-from .voxel import VoxelEncoder, info_nce, query_voxels, select_gaussians
+from .voxel import VoxelEncoder, info_nce, select_gaussians, snap_to_gaussians
 
 # Options that define the run (a resume with other values is refused).
 FIXED = ("arch", "size", "data", "homography_share", "batch", "lr", "weight_decay", "warmup",
@@ -237,7 +237,7 @@ class Trainer:
             pick = rng.choice(len(i), min(self.a.align_matches, len(i)), replace=False)
             ii, jj = i[pick], j[pick]
             g = s.gaussians
-            q = query_voxels(world_points(s, ii, wc), g["origin"], g["voxel_size"])
+            q = snap_to_gaussians(g, world_points(s, ii, wc))
             feats, vox = select_gaussians(g, q, self.a.gaussian_cap, rng)
             if len(feats) == 0:
                 continue

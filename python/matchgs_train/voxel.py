@@ -66,6 +66,17 @@ def query_voxels(points: np.ndarray, origin: np.ndarray, v: float) -> np.ndarray
     return np.stack([np.floor(rel / (1 << s)) for s in range(SCALES)], 1).astype(np.int64)
 
 
+def snap_to_gaussians(g: dict, points: np.ndarray) -> np.ndarray:
+    """Voxel indices [N, 4, 3] of the pair's Gaussian nearest to each world point: the voxel a
+    patch projects to. (Voxelising the back-projected point itself misses its surface's voxel
+    whenever the point falls just across a voxel face, e.g. below a floor at the scene's lower
+    bound, where every Gaussian sits exactly on the face.)"""
+    idx = np.asarray(g["index"], np.int64)
+    pos = torch.from_numpy(np.asarray(g["features"][idx, 0:3], np.float64))
+    nearest = torch.cdist(torch.from_numpy(points), pos).argmin(1).numpy()
+    return np.asarray(g["voxels"][idx[nearest]], np.int64)
+
+
 def select_gaussians(g: dict, queries: np.ndarray, cap: int, rng: np.random.Generator):
     """The pair's Gaussians inside the coarsest voxels of the queries (so every finer voxel a
     query reads is complete), at most ``cap`` of them (random subset)."""
@@ -88,8 +99,9 @@ def info_nce(v: torch.Tensor, qa: torch.Tensor, qb: torch.Tensor, group: torch.T
     embedding of the same ``group`` (the scene for intra-scene negatives, one group for the batch
     for cross-scene negatives) except itself. Returns (L_voxel, L_patch)."""
     N = v.shape[0]
-    E = torch.cat([v, qa, qb], 0).float()
-    sim = E @ E.t() / tau
+    with torch.autocast(device_type=v.device.type, enabled=False):  # similarities in f32
+        E = torch.cat([v, qa, qb], 0).float()
+        sim = E @ E.t() / tau
     g = group.repeat(3)
     allowed = (g[:, None] == g[None, :]) & ~torch.eye(3 * N, dtype=torch.bool, device=E.device)
     ids = torch.arange(N, device=E.device).repeat(3)
