@@ -4,7 +4,7 @@
  *   cargo rustc --release -p matchgs --lib --crate-type staticlib
  *   cc -O2 -Wall -Wextra -Iruntime/include examples/c/match_pair.c target/release/libmatchgs.a \
  *      -lpthread -ldl -lm -o target/match_pair_c
- *   target/match_pair_c examples/data/small_random.mgw examples/data/pair_a.pgm examples/data/pair_b.pgm
+ *   target/match_pair_c models/matchgs_default.mgw examples/data/pair_a.pgm examples/data/pair_b.pgm
  *
  * The library never allocates: this program owns the weights buffer, the workspace and the
  * output array, and frees them. */

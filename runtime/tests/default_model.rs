@@ -1,0 +1,133 @@
+//! The shipped default model (`models/matchgs_default.mgw`, trained by `python/matchgs_train`)
+//! against the PyTorch model it was converted from, on the pairs of `fixtures/default_model/`
+//! (written by `python -m matchgs_train.export`, which also records the model's fingerprint):
+//! coarse match sets (i, j) Jaccard >= 0.99 and fine points within 1e-3 px on >= 99 % of the
+//! common matches; and the int8 file against the f32 one: Jaccard >= 0.90, median fine
+//! displacement <= 0.25 px (issue 4's reduced-precision thresholds, on trained weights).
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use matchgs::npy;
+use matchgs_core::{GrayImage, Match, MatchMode, MatchOptions, Model};
+use matchgs_weights::{AlignedVec, WeightsFile};
+use serde_json::Value;
+
+fn repo() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
+}
+
+fn fnv1a64(bytes: &[u8]) -> String {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for &b in bytes {
+        h = (h ^ b as u64).wrapping_mul(0x0000_0100_0000_01b3);
+    }
+    format!("{h:016x}")
+}
+
+fn load_gray(path: &Path) -> (Vec<u8>, usize, usize) {
+    let img = image::open(path).expect("image").to_luma8();
+    let (w, h) = img.dimensions();
+    (img.into_raw(), w as usize, h as usize)
+}
+
+fn run(model_bytes: &AlignedVec, dir: &Path, opts: &MatchOptions) -> Vec<Match> {
+    let file = WeightsFile::parse(model_bytes).expect("parse mgw");
+    let model = Model::from_weights(&file).expect("model");
+    let (p0, w0, h0) = load_gray(&dir.join("image0.png"));
+    let (p1, w1, h1) = load_gray(&dir.join("image1.png"));
+    let (img0, img1) = (GrayImage::new(&p0, w0, h0), GrayImage::new(&p1, w1, h1));
+    let mut ws = vec![0u8; matchgs_core::workspace_len_pair(model.config(), (h0, w0), (h1, w1)).expect("ws")];
+    let mut out = vec![Match { x0: 0.0, y0: 0.0, x1: 0.0, y1: 0.0, confidence: 0.0, i: 0, j: 0 }; (h0 / 8) * (w0 / 8)];
+    let st = model.match_pair(&img0, &img1, opts, &mut ws, &mut out).expect("match");
+    out.truncate(st.written);
+    out
+}
+
+/// (Jaccard of the (i, j) sets, share of common matches within 1e-3 px, median displacement).
+fn compare(reference: &[Match], ours: &[Match]) -> (f64, f64, f32) {
+    let by_ij: BTreeMap<(u32, u32), &Match> = reference.iter().map(|m| ((m.i, m.j), m)).collect();
+    let mut disp = Vec::new();
+    let mut close = 0usize;
+    for m in ours {
+        if let Some(r) = by_ij.get(&(m.i, m.j)) {
+            let e = [(m.x0 - r.x0).abs(), (m.y0 - r.y0).abs(), (m.x1 - r.x1).abs(), (m.y1 - r.y1).abs()];
+            if e.iter().all(|&v| v <= 1e-3) {
+                close += 1;
+            }
+            disp.push((m.x0 - r.x0).hypot(m.y0 - r.y0).max((m.x1 - r.x1).hypot(m.y1 - r.y1)));
+        }
+    }
+    let union = reference.len() + ours.len() - disp.len();
+    let jaccard = if union == 0 { 1.0 } else { disp.len() as f64 / union as f64 };
+    let within = if disp.is_empty() { 1.0 } else { close as f64 / disp.len() as f64 };
+    disp.sort_by(f32::total_cmp);
+    (jaccard, within, disp.get(disp.len() / 2).copied().unwrap_or(0.0))
+}
+
+#[test]
+fn default_model_matches_its_pytorch_reference() {
+    let f32_bytes = std::fs::read(repo().join("models/matchgs_default.mgw")).expect("models/matchgs_default.mgw");
+    let int8_bytes =
+        std::fs::read(repo().join("models/matchgs_default_int8.mgw")).expect("models/matchgs_default_int8.mgw");
+    let fingerprint = fnv1a64(&f32_bytes);
+    let (f32_model, int8_model) = (AlignedVec::from_bytes(&f32_bytes), AlignedVec::from_bytes(&int8_bytes));
+    let mut cases: Vec<PathBuf> = std::fs::read_dir(repo().join("fixtures/default_model"))
+        .expect("fixtures/default_model")
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.join("meta.json").exists())
+        .collect();
+    cases.sort();
+    assert!(!cases.is_empty(), "no cases under fixtures/default_model");
+    let mut failures = Vec::new();
+    for dir in &cases {
+        let name = dir.file_name().and_then(|s| s.to_str()).unwrap_or("?").to_string();
+        let meta: Value =
+            serde_json::from_str(&std::fs::read_to_string(dir.join("meta.json")).expect("meta")).expect("json");
+        assert_eq!(
+            meta["fnv1a64"].as_str(),
+            Some(fingerprint.as_str()),
+            "{name}: the fixture was made for another models/matchgs_default.mgw; regenerate both with \
+             `python -m matchgs_train.export` (python/README.md)"
+        );
+        let opts = MatchOptions {
+            mode: MatchMode::Full,
+            threshold: meta["threshold"].as_f64().expect("threshold") as f32,
+            border_rm: meta["border_rm"].as_u64().expect("border_rm") as u32,
+        };
+        let (ri, _) = npy::read::<i64>(&dir.join("full/i_ids.npy")).expect("i_ids");
+        let (rj, _) = npy::read::<i64>(&dir.join("full/j_ids.npy")).expect("j_ids");
+        let (k0, _) = npy::read::<f32>(&dir.join("full/mkpts0_f.npy")).expect("mkpts0_f");
+        let (k1, _) = npy::read::<f32>(&dir.join("full/mkpts1_f.npy")).expect("mkpts1_f");
+        let (conf, _) = npy::read::<f32>(&dir.join("full/mconf.npy")).expect("mconf");
+        let reference: Vec<Match> = (0..ri.len())
+            .map(|k| Match {
+                x0: k0[2 * k],
+                y0: k0[2 * k + 1],
+                x1: k1[2 * k],
+                y1: k1[2 * k + 1],
+                confidence: conf[k],
+                i: ri[k] as u32,
+                j: rj[k] as u32,
+            })
+            .collect();
+        assert!(reference.len() >= 50, "{name}: only {} reference matches: not a trained model?", reference.len());
+        let ours = run(&f32_model, dir, &opts);
+        let (jaccard, within, _) = compare(&reference, &ours);
+        let int8 = run(&int8_model, dir, &opts);
+        let (j8, _, median8) = compare(&ours, &int8);
+        println!(
+            "{name:30} PyTorch {} ours f32 {} Jaccard {jaccard:.4} within 1e-3 px {within:.4} | int8 {} Jaccard vs f32 {j8:.4} median displacement {median8:.4} px",
+            reference.len(),
+            ours.len(),
+            int8.len()
+        );
+        if !(jaccard >= 0.99 && within >= 0.99) {
+            failures.push(format!("{name}: f32 Jaccard {jaccard:.4}, within 1e-3 px {within:.4}"));
+        }
+        if !(j8 >= 0.90 && median8 <= 0.25) {
+            failures.push(format!("{name}: int8 Jaccard {j8:.4}, median displacement {median8:.4} px"));
+        }
+    }
+    assert!(failures.is_empty(), "default model parity failures:\n{}", failures.join("\n"));
+}
