@@ -20,7 +20,9 @@
 //!   conditioned like the Python reference models, so their coarse features are poorly separated
 //!   and the coarse matching takes its slow tie path: for representative phase times use the
 //!   reference model and the Motorcycle pair that `benches/compare/compare.py --prepare-only
-//!   --workdir DIR` writes (`DIR/weights.safetensors`, `DIR/image0.png,DIR/image1.png`).
+//!   --workdir DIR` writes (`DIR/weights.safetensors`, `DIR/image0.png,DIR/image1.png`). The
+//!   default model: `runs/default/model.safetensors` of the training recipe (python/README.md;
+//!   give absolute paths: cargo runs benches in `benches/`).
 //! * `MATCHGS_BENCH_THRESHOLD`: coarse threshold (default: the weights' 0.2). The seeded random
 //!   weights are not trained, so few coarse matches pass 0.2 and the fine matching (~1 GFLOP at
 //!   M = 3000 of ~436) is nearly free; `0` keeps every mutual nearest neighbour for a heavier
@@ -160,7 +162,7 @@ fn report(r: &Record, flops: &PairFlops, peak: &Peak, size: (usize, usize)) {
         r.model_bytes as f64 / 1e6
     );
     let per_phase =
-        [flops.backbone, flops.transformer, 0.0, flops.coarse_matching, flops.fine_fpn, flops.fine_matching];
+        [flops.backbone, flops.transformer, flops.head, flops.coarse_matching, flops.fine_fpn, flops.fine_matching];
     println!("{:<16} {:>11} {:>7} {:>9} {:>9} {:>8}", "phase", "median ms", "share", "GFLOP", "GFLOP/s", "% peak");
     for (k, (_, name)) in PHASES.iter().enumerate() {
         let t = median(&r.phases.iter().map(|p| p[k]).collect::<Vec<_>>());
@@ -196,7 +198,12 @@ fn main() {
     let peak = core_peak();
     let quick: usize = env_or("MATCHGS_BENCH_QUICK", 0usize);
     let (p0, p1, what) = bench_pair(w, h).unwrap_or_else(|e| panic!("{e}"));
-    eprintln!("end to end {w}x{h}, released architecture, images: {what}");
+    let arch = if std::env::var_os("MATCHGS_BENCH_SAFETENSORS").is_some() {
+        "MATCHGS_BENCH_SAFETENSORS weights"
+    } else {
+        "released architecture"
+    };
+    eprintln!("end to end {w}x{h}, {arch}, images: {what}");
     eprintln!("{}", peak.describe());
     if let Some(l) = load_average() {
         eprintln!("1-min load average {l:.2} on {} CPUs", cores());

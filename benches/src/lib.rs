@@ -291,6 +291,8 @@ pub fn bench_pair(w: usize, h: usize) -> Result<(Vec<u8>, Vec<u8>, String), Stri
 pub struct PairFlops {
     pub backbone: f64,
     pub transformer: f64,
+    /// The MatchGS patch head (0 without one).
+    pub head: f64,
     pub coarse_matching: f64,
     pub fine_fpn: f64,
     /// Depends on the match count `M` given to [`pair_flops`].
@@ -300,7 +302,7 @@ pub struct PairFlops {
 impl PairFlops {
     /// Everything except the fine matching (which depends on the match count).
     pub fn dense(&self) -> f64 {
-        self.backbone + self.transformer + self.coarse_matching + self.fine_fpn
+        self.backbone + self.transformer + self.head + self.coarse_matching + self.fine_fpn
     }
     pub fn total(&self) -> f64 {
         self.dense() + self.fine_matching
@@ -335,7 +337,13 @@ pub fn pair_flops(cfg: &ModelConfig, w: usize, h: usize, matches: usize) -> Pair
     // merge on the aggregated tokens; the depthwise aggregation; the bilinear x4 upsample.
     let call = l * (2.0 * d * hid + hid * d) + 3.0 * la * d * d + 2.0 * la * la * d + la * d * d + l * d + 4.0 * l * d;
     let tr = call * cfg.layer_count as f64 * 2.0;
-    let cm = l * l * d;
+    // Head per image: transform d -> t, 3x3 conv t -> e, projection e -> q; the joint
+    // similarity adds a q-dimensional product to the d-dimensional one.
+    let (hd, hq) = cfg.head.map_or((0.0, 0.0), |hc| {
+        let (t, e, q) = (hc.transformed_dim as f64, hc.hidden_dim as f64, hc.embed_dim as f64);
+        (l * (d * t + 9.0 * t * e + e * q), q)
+    });
+    let cm = l * l * (d + hq);
     let (c1, c2) = (wd[1], wd[2]);
     let fpn = 9.0 * (d * d + d * c2) * px[2]
         + 9.0 * (c2 * c2 + c2 * c1) * px[1]
@@ -348,6 +356,7 @@ pub fn pair_flops(cfg: &ModelConfig, w: usize, h: usize, matches: usize) -> Pair
     PairFlops {
         backbone: 2.0 * 2.0 * bb,
         transformer: 2.0 * tr,
+        head: 2.0 * 2.0 * hd,
         coarse_matching: 2.0 * cm,
         fine_fpn: 2.0 * 2.0 * fpn,
         fine_matching: 2.0 * fm,
@@ -385,6 +394,19 @@ mod tests {
         assert!((gmac(f.fine_fpn) - 71.1).abs() < 0.2, "{}", gmac(f.fine_fpn));
         assert!((gmac(f.fine_matching) - 1.08).abs() < 0.01, "{}", gmac(f.fine_matching));
         assert!((f.total() / 1e9 - 436.0).abs() < 2.0, "{}", f.total() / 1e9);
+    }
+
+    #[test]
+    fn patch_head_flops_match_the_torch_count() {
+        // The default model's head (192 -> 3x3 128 -> 128 on d_model 128): torch's FlopCounter
+        // gives 5.03 GFLOP for the head of a 640x480 pair (models/README.md).
+        let mut cfg = released_config();
+        cfg.d_model = 128;
+        cfg.head = Some(matchgs_weights::HeadConfig { transformed_dim: 192, hidden_dim: 128, embed_dim: 128, d2: 128 });
+        let f = pair_flops(&cfg, 640, 480, 0);
+        assert!((f.head / 1e9 - 5.03).abs() < 0.01, "{}", f.head / 1e9);
+        cfg.head = None;
+        assert_eq!(pair_flops(&cfg, 640, 480, 0).head, 0.0);
     }
 
     #[test]
