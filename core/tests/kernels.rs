@@ -44,7 +44,7 @@ fn conv3x3_matches_reference_bit_for_bit() {
         let mut got = vec![0.0; cout * oh * ow];
         let input = Slab::full(&x, cin, h, w).unwrap();
         let mut out = SlabMut::full(&mut got, cout, oh, ow).unwrap();
-        conv3x3(BE, &conv, &input, &mut out, Act::Relu).unwrap();
+        conv3x3(&conv, &input, &mut out, Act::Relu).unwrap();
         assert_eq!(got, want, "cin {cin} cout {cout} {h}x{w} stride {stride}");
     }
 }
@@ -69,7 +69,7 @@ fn conv3x3_row_windows_and_missing_rows() {
     let input = Slab::rows(&slab, c, h, w, 2, 5).unwrap();
     let mut o = vec![0.0; c * 3 * w];
     let mut out = SlabMut::rows(&mut o, c, h, w, 3, 3).unwrap();
-    conv3x3(BE, &conv, &input, &mut out, Act::None).unwrap();
+    conv3x3(&conv, &input, &mut out, Act::None).unwrap();
     for ch in 0..c {
         for y in 3..6 {
             assert_eq!(&o[(ch * 3 + y - 3) * w..(ch * 3 + y - 2) * w], &full[(ch * h + y) * w..(ch * h + y + 1) * w]);
@@ -78,7 +78,7 @@ fn conv3x3_row_windows_and_missing_rows() {
     // Asking for an output row whose input is not held is an error, not a panic.
     let mut o2 = vec![0.0; c * h * w];
     let mut out2 = SlabMut::full(&mut o2, c, h, w).unwrap();
-    assert!(conv3x3(BE, &conv, &input, &mut out2, Act::None).is_err());
+    assert!(conv3x3(&conv, &input, &mut out2, Act::None).is_err());
 }
 
 #[test]

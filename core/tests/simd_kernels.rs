@@ -81,8 +81,7 @@ fn conv3x3_simd_equals_scalar() {
         let (oh, ow) = (conv.out_size(h), conv.out_size(w));
         let input = Slab::full(&x, cin, h, w).unwrap();
         let mut want = vec![0.0; cout * oh * ow];
-        conv3x3_rows(Backend::Scalar, &conv, &input, &mut SlabMut::full(&mut want, cout, oh, ow).unwrap(), act, 0, oh)
-            .unwrap();
+        conv3x3_rows(&conv, &input, &mut SlabMut::full(&mut want, cout, oh, ow).unwrap(), act, 0, oh).unwrap();
         let mut scratch = vec![f32::NAN; scratch_len(cin, cout, w, stride, 1)];
         for &be in &paths {
             let mut got = vec![f32::NAN; cout * oh * ow];

@@ -60,12 +60,6 @@ class VoxelEncoder(nn.Module):
         return F.normalize(self.head(torch.cat(parts, 1)), dim=1)
 
 
-def query_voxels(points: np.ndarray, origin: np.ndarray, v: float) -> np.ndarray:
-    """Voxel indices [N, 4, 3] of world points at scales 1, 1/2, 1/4, 1/8 (the generator's rule)."""
-    rel = (points - origin[None]) / v
-    return np.stack([np.floor(rel / (1 << s)) for s in range(SCALES)], 1).astype(np.int64)
-
-
 def snap_to_gaussians(g: dict, points: np.ndarray) -> np.ndarray:
     """Voxel indices [N, 4, 3] of the pair's Gaussian nearest to each world point: the voxel a
     patch projects to. (Voxelising the back-projected point itself misses its surface's voxel

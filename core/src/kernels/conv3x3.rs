@@ -56,9 +56,9 @@ impl Conv3x3<'_> {
 
 /// Computes output rows `[out.row0, out.row0 + out.rows)` of `conv` applied to `input`, with the
 /// portable kernel (see [`conv3x3_rows`]).
-pub fn conv3x3(be: Backend, conv: &Conv3x3, input: &Slab, out: &mut SlabMut, act: Act) -> Result<(), Error> {
+pub fn conv3x3(conv: &Conv3x3, input: &Slab, out: &mut SlabMut, act: Act) -> Result<(), Error> {
     let (a, b) = (out.row0, out.row0 + out.rows);
-    conv3x3_rows(be, conv, input, out, act, a, b)
+    conv3x3_rows(conv, input, out, act, a, b)
 }
 
 /// f32 elements of scratch [`conv3x3_rows_with`] needs for a SIMD backend and up to `tasks`
@@ -92,11 +92,9 @@ pub(crate) fn stage_geometry(w: usize, stride: usize) -> (usize, [usize; 3]) {
     }
 }
 
-/// Computes absolute output rows `[a, b)` (which `out` must hold) with the portable kernel on the
-/// calling thread: without scratch every backend gives the scalar result. [`conv3x3_rows_with`]
-/// runs the SIMD kernels and tasks.
+/// Computes absolute output rows `[a, b)` (which `out` must hold) with the portable (scalar)
+/// kernel on the calling thread. [`conv3x3_rows_with`] runs the SIMD kernels and tasks.
 pub fn conv3x3_rows(
-    be: Backend,
     conv: &Conv3x3,
     input: &Slab,
     out: &mut SlabMut,
@@ -104,7 +102,6 @@ pub fn conv3x3_rows(
     a: usize,
     b: usize,
 ) -> Result<(), Error> {
-    let _ = be;
     conv3x3_rows_with(Backend::Scalar, &Sequential, conv, input, out, act, a, b, &mut [])
 }
 
