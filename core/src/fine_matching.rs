@@ -13,7 +13,10 @@
 //!    `rr = r + dy`, `cc = c + dx` **in (W+2)x(W+2) coordinates** (one pixel up-left of the
 //!    stage-1 pixel, which sits at `(r+1, c+1)`), with index -1 wrapping to `W+1` like PyTorch's
 //!    negative indexing; `h = softmax(Cff / regress_temperature)` over the 9, and
-//!    `E = sum h * (dx, dy)`.
+//!    `E = sum h * (dx, dy)`. Upstream's own supervision regresses `E` to the sub-pixel residual
+//!    about the stage-1 pixel, which this window cannot express (the features are shared by both
+//!    images), so its stage 2 barely learns; models whose config sets `fine.centred_window` use
+//!    `rr = r + 1 + dy`, `cc = c + 1 + dx` instead, the 3x3 around the stage-1 pixel.
 //!
 //! Output in the "pixel index - 3.5" frame: `p0 = 8*(xc0, yc0) + (l%W, l/W) - W/2 + 0.5`,
 //! `p1 = 8*(xc1, yc1) + (c, r) - W/2 + 0.5 + E`.
@@ -39,6 +42,8 @@ pub struct FineInputs<'a> {
     pub temperature: f32,
     /// Image-0 window side (8).
     pub window: usize,
+    /// Stage-2 window centred on the stage-1 pixel (`fine.centred_window`), else upstream's.
+    pub centred: bool,
 }
 
 /// Scratch of one match (see `workspace::FineScratch`).
@@ -137,7 +142,8 @@ pub fn refine(be: Backend, inp: &FineInputs, m: &CoarseMatch, s: &mut FineScratc
         px.iter_mut().skip(cf).for_each(|v| *v /= sqrt_s);
     }
     let ff0 = win0.get(arg.l * c + cf..(arg.l + 1) * c).ok_or(internal("fine ff0"))?;
-    let (r, cc) = ((arg.q / ww) as isize, (arg.q % ww) as isize);
+    let centre = inp.centred as isize;
+    let (r, cc) = ((arg.q / ww) as isize + centre, (arg.q % ww) as isize + centre);
     let wrap = |v: isize| if v < 0 { (v + w1 as isize) as usize } else { v as usize };
     let mut logits = [0.0f32; 9];
     for (k, lg) in logits.iter_mut().enumerate() {

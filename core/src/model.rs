@@ -494,6 +494,7 @@ impl<'a> Model<'a> {
             slice: cfg.regress_slice_dim as usize,
             temperature: cfg.regress_temperature,
             window: cfg.fine_window as usize,
+            centred: cfg.fine_centred_window,
         };
         for (k, (m, o)) in coarse.iter().zip(out.iter_mut()).enumerate() {
             let (r, st) = fine_matching::refine(be, &inputs, m, &mut s)?;

@@ -185,7 +185,18 @@ fn identical_features_tie_like_upstream() {
 /// Naive fine matching: materialise the full-resolution maps, unfold, full Cf/Cff, PyTorch
 /// negative indexing for the stage-2 gather (`wrap = false` clamps instead, to show the test
 /// tells the two apart).
-fn naive_fine(half: [&[f32]; 2], dims: [ImageDims; 2], c: usize, s: usize, m: &CoarseMatch, wrap: bool) -> [f32; 4] {
+/// Stage-2 window of [`naive_fine`].
+#[derive(Clone, Copy, PartialEq)]
+enum Stage2 {
+    /// Upstream: the 3x3 at (W+2)-window position (r, c), -1 wrapping to 9.
+    Upstream,
+    /// Upstream's window with -1 clamped to 0 (to show the wrap matters).
+    UpstreamClamped,
+    /// The 3x3 around the stage-1 pixel, (W+2)-window position (r + 1, c + 1).
+    Centred,
+}
+
+fn naive_fine(half: [&[f32]; 2], dims: [ImageDims; 2], c: usize, s: usize, m: &CoarseMatch, mode: Stage2) -> [f32; 4] {
     let full = |k: usize| -> Vec<f32> {
         let d = dims[k];
         let mut out = vec![0.0f32; c * d.h * d.w];
@@ -264,10 +275,11 @@ fn naive_fine(half: [&[f32]; 2], dims: [ImageDims; 2], c: usize, s: usize, m: &C
     }
     let ss = (s as f64).sqrt() as f32;
     let ff1: Vec<Vec<f32>> = w1.iter().map(|p| p[cf..].iter().map(|v| v / ss).collect()).collect();
-    let (r, cc) = ((bq / 8) as isize, (bq % 8) as isize);
+    let off = (mode == Stage2::Centred) as isize;
+    let (r, cc) = ((bq / 8) as isize + off, (bq % 8) as isize + off);
     let idx = |v: isize| -> usize {
         if v < 0 {
-            if wrap {
+            if mode == Stage2::Upstream {
                 (v + 10) as usize
             } else {
                 0
@@ -329,21 +341,58 @@ fn fine_matching_equals_naive_unfold_with_wrap() {
         slice: s,
         temperature: 10.0,
         window: 8,
+        centred: false,
     };
     let (mut wraps, mut wrap_differs) = (0, 0);
     for k in 0..60u32 {
         let m = CoarseMatch { i: (k * 7) % dims[0].l as u32, j: (k * 13 + 3) % dims[1].l as u32, conf: 0.5 };
         let mut sc = FineScratch { win0: &mut win0, win1: &mut win1, sim: &mut sim, stats: &mut stats };
         let (got, st) = refine(BE, &inputs, &m, &mut sc).unwrap();
-        let want = naive_fine([&half[0], &half[1]], dims, c, s, &m, true);
+        let want = naive_fine([&half[0], &half[1]], dims, c, s, &m, Stage2::Upstream);
         assert_eq!([got.x0, got.y0, got.x1, got.y1], want, "match {k}");
         if st.q / 8 == 0 || st.q % 8 == 0 {
             wraps += 1;
-            let clamped = naive_fine([&half[0], &half[1]], dims, c, s, &m, false);
+            let clamped = naive_fine([&half[0], &half[1]], dims, c, s, &m, Stage2::UpstreamClamped);
             if clamped != want {
                 wrap_differs += 1;
             }
         }
     }
     assert!(wraps > 0 && wrap_differs > 0, "the test must exercise the -1 -> 9 wrap ({wraps}, {wrap_differs})");
+}
+
+#[test]
+fn centred_stage2_window_equals_naive_and_differs_from_upstream() {
+    let mut r = Rng(22);
+    let (c, s) = (16usize, 8usize);
+    let dims = [ImageDims::new(64, 96, 4), ImageDims::new(96, 64, 4)];
+    let half: Vec<Vec<f32>> = dims.iter().map(|d| (0..c * d.h2 * d.w2).map(|_| r.f()).collect()).collect();
+    let (mut win0, mut win1, mut sim, mut stats) =
+        (vec![0.0; 64 * c], vec![0.0; 100 * c], vec![0.0; 6400], vec![0.0; 200]);
+    let upstream = FineInputs {
+        half0: &half[0],
+        half1: &half[1],
+        dims0: dims[0],
+        dims1: dims[1],
+        c,
+        slice: s,
+        temperature: 10.0,
+        window: 8,
+        centred: false,
+    };
+    let centred = FineInputs { centred: true, ..upstream };
+    let mut differs = 0;
+    for k in 0..60u32 {
+        let m = CoarseMatch { i: (k * 7) % dims[0].l as u32, j: (k * 13 + 3) % dims[1].l as u32, conf: 0.5 };
+        let mut sc = FineScratch { win0: &mut win0, win1: &mut win1, sim: &mut sim, stats: &mut stats };
+        let (got, st) = refine(BE, &centred, &m, &mut sc).unwrap();
+        let want = naive_fine([&half[0], &half[1]], dims, c, s, &m, Stage2::Centred);
+        assert_eq!([got.x0, got.y0, got.x1, got.y1], want, "match {k}");
+        let mut sc = FineScratch { win0: &mut win0, win1: &mut win1, sim: &mut sim, stats: &mut stats };
+        let (up, up_st) = refine(BE, &upstream, &m, &mut sc).unwrap();
+        assert_eq!(st, up_st, "stage 1 does not depend on the stage-2 window");
+        assert_eq!([got.x0, got.y0], [up.x0, up.y0]);
+        differs += ([got.x1, got.y1] != [up.x1, up.y1]) as usize;
+    }
+    assert!(differs > 50, "the centred window must change stage 2 ({differs} of 60 differ)");
 }

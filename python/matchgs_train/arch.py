@@ -23,10 +23,13 @@ from matchgs_ref.model import _backbone_builder  # noqa: E402
 from patch_head import PatchEmbeddingHead, attach_head  # noqa: E402
 
 # The default model ("robot"): 32/64/128 widths, 1+1+2+3 RepVGG blocks, d_model 128 with 4 heads
-# of 32, two self/cross pairs. 1.45 M matcher parameters (+0.2 M head), ~30 GFLOP at 640x480.
+# of 32, two self/cross pairs. 1.45 M matcher parameters (+0.2 M head), 75 GFLOP at 640x480.
+# ``fine_centred``: the stage-2 3x3 window is centred on the stage-1 pixel (the ``.mgw`` key
+# ``fine.centred_window``). Upstream's window sits one pixel up-left of it, where the shared
+# features cannot express the sub-pixel target, so its stage 2 does not learn (models/README.md).
 ROBOT = dict(num_blocks=[1, 2, 3], block_dims=[32, 64, 128], nhead=4,
              layer_names=["self", "cross"] * 2, npe=[832, 832, 832, 832],
-             head=dict(d2=128, d3=64, embed_dim=128, out_dim=128, lam=0.5))
+             head=dict(d2=128, d3=64, embed_dim=128, out_dim=128, lam=0.5), fine_centred=True)
 
 
 def make_config(arch: dict) -> dict:
@@ -57,6 +60,7 @@ class Matcher(nn.Module):
         self.local_temperature = cfg["match_fine"]["local_regress_temperature"]
         self.slicedim = cfg["match_fine"]["local_regress_slicedim"]
         self.W = cfg["fine_window_size"]
+        self.centred = bool(arch.get("fine_centred", False))
 
     # ----------------------------------------------------------------------------------------
     def coarse(self, image0: torch.Tensor, image1: torch.Tensor) -> dict:
@@ -124,10 +128,12 @@ class Matcher(nn.Module):
     def expectation(self, ff: torch.Tensor, m: torch.Tensor, l: torch.Tensor, r: torch.Tensor,
                     c: torch.Tensor):
         """Stage-2 3x3 soft-argmax E (x, y) of match m at window-0 pixel l and inner window-1
-        pixel (r, c),
-        with upstream's indexing (the 3x3 sits at 10x10 position (r, c), one pixel up-left of
-        the inner pixel, and -1 wraps to the far edge)."""
+        pixel (r, c). Upstream's indexing puts the 3x3 at 10x10 position (r, c), one pixel up-left
+        of the inner pixel, with -1 wrapping to the far edge; a ``fine_centred`` model puts it at
+        (r + 1, c + 1), around the inner pixel."""
         M = m.shape[0]
+        if self.centred:
+            r, c = r + 1, c + 1
         d = torch.tensor([-1, 0, 1], device=ff.device)
         rr = (r[:, None, None] + d[None, :, None]).expand(-1, 3, 3)
         cc = (c[:, None, None] + d[None, None, :]).expand(-1, 3, 3)
@@ -145,6 +151,8 @@ class Matcher(nn.Module):
         and what ``LoFTR.forward`` runs (eval mode, f32)."""
         m = copy.deepcopy(self.loftr).float().eval()
         reparameter(m)
+        if self.centred:
+            m.fine_matching = CentredFineMatching(m.fine_matching)
         if self.head is not None:
             attach_head(m, copy.deepcopy(self.head).float().eval())
         return m.eval()
@@ -159,6 +167,23 @@ class Matcher(nn.Module):
             for k, t in self.head.state_dict().items():
                 out["patch_head." + k] = t.detach().float().contiguous().clone()
         return out
+
+
+class CentredFineMatching(nn.Module):
+    """Upstream ``FineMatching`` with the stage-2 3x3 centred on the stage-1 pixel. Upstream reads
+    the 10x10 window of image 1 at (r + d, c + d) for inner pixel (r, c); rolling the regression
+    channels by one pixel up-left (new[a] = old[(a + 1) mod 10]) makes that read (r + 1 + d,
+    c + 1 + d), the wrapped -1 included. Stage 1 uses the other channels and is unchanged."""
+
+    def __init__(self, inner: nn.Module):
+        super().__init__()
+        self.inner = inner
+
+    def forward(self, feat_0, feat_1, data):
+        M, N, C = feat_1.shape
+        side, s = int(round(N ** 0.5)), self.inner.local_regress_slicedim
+        ff = feat_1[..., -s:].reshape(M, side, side, s).roll((-1, -1), (1, 2)).reshape(M, N, s)
+        return self.inner(feat_0, torch.cat([feat_1[..., :-s], ff], -1), data)
 
 
 def count_parameters(module: nn.Module) -> int:

@@ -120,7 +120,8 @@ def main(argv=None):
         st = os.path.join(d, "model.safetensors")
         save_file(matcher.export_state_dict(), st)
         for dtype, path in outs.items():
-            subprocess.run([a.binary, "convert", st, path, "--dtype", dtype], check=True)
+            centred = ["--fine-centred-window"] if matcher.centred else []
+            subprocess.run([a.binary, "convert", st, path, "--dtype", dtype] + centred, check=True)
     report = {"model": outs["f32"], "fnv1a64": fnv1a64(outs["f32"]), "bytes": os.path.getsize(outs["f32"]), "pairs": {}}
     pairs = fixture_pairs()
     for name, im0, im1 in pairs + full_pairs():

@@ -298,7 +298,8 @@ class Trainer:
             save_file(self.model.export_state_dict(), os.path.join(a.out, "model.safetensors"))
             plot_log(a.out)
             print(f"done: {self.step} steps, {self.wall / 60:.1f} min; {a.out}/final.pt, "
-                  f"{a.out}/model.safetensors (matchgs convert it)", flush=True)
+                  f"{a.out}/model.safetensors (matchgs convert it"
+                  + (", with --fine-centred-window)" if self.model.centred else ")"), flush=True)
         return True
 
 

@@ -129,3 +129,31 @@ def test_resume_with_other_options_is_refused(tmp_path):
     a = train.parse_args(["--out", str(tmp_path / "r"), "--arch", "robot", "--steps", "4", "--quiet"])
     with pytest.raises(SystemExit):
         train.Trainer(a).run()
+
+
+@pytest.mark.parametrize("centred", [False, True])
+def test_inference_stage2_equals_training_expectation(centred):
+    """The deploy model's fine matching (upstream FineMatching, rolled when centred) computes the
+    stage-2 expectation the trainer supervises, at the stage-1 pixel it picks."""
+    from matchgs_train.arch import Matcher
+    torch.manual_seed(0)
+    model = Matcher(dict(TINY, fine_centred=centred))
+    fm = model.inference_model().fine_matching
+    M, C = 40, TINY["block_dims"][1]
+    w0, w1 = torch.randn(M, 64, C), torch.randn(M, 100, C)
+    data = dict(hw0_i=(64, 64), hw0_f=(64, 64), bs=1, mconf=torch.ones(M),
+                mkpts0_c=torch.zeros(M, 2), mkpts1_c=torch.zeros(M, 2), b_ids=torch.zeros(M, dtype=torch.long))
+    with torch.no_grad():
+        fm(w0, w1, data)
+        _, ff = model.fine_scores(w0, w1)
+        l, q = data["idx_l"][:, 0], data["idx_r"][:, 0]
+        want = model.expectation(ff, torch.arange(M), l, q // 8, q % 8)
+    got = data["mkpts1_f"] - data["mkpts1_c"]
+    assert torch.allclose(got, want, atol=1e-5)
+    # The two windows really differ.
+    other = Matcher(dict(TINY, fine_centred=not centred))
+    other.load_state_dict(model.state_dict())
+    with torch.no_grad():
+        _, ff = other.fine_scores(w0, w1)
+        alt = other.expectation(ff, torch.arange(M), l, q // 8, q % 8)
+    assert (alt - want).abs().max() > 1e-2

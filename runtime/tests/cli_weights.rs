@@ -63,6 +63,7 @@ fn convert_then_inspect_every_dtype() {
         assert!(ok, "{stderr}");
         assert!(stdout.contains("backbone.layer3.1.rbr_reparam.weight"), "{stdout}");
         assert!(stdout.contains("coarse.layers              self,cross"), "{stdout}");
+        assert!(stdout.contains("fine.centred_window        false"), "{stdout}");
         let mlp = stdout.lines().find(|l| l.starts_with("loftr_coarse.layers.0.mlp.0.weight")).unwrap();
         assert!(mlp.contains(dtype) && mlp.contains("[128, 128]") && mlp.ends_with("ok"), "{mlp}");
         assert!(!stdout.contains("MISMATCH"));
@@ -145,11 +146,13 @@ fn convert_options_reach_the_config() {
         "cross,self".as_ref(),
         "--threshold".as_ref(),
         "0.3".as_ref(),
+        "--fine-centred-window".as_ref(),
     ]);
     assert!(ok, "{err}");
     let (ok, stdout, _) = run(&["inspect".as_ref(), out.as_os_str()]);
     assert!(ok);
     for want in [
+        "fine.centred_window        true",
         "coarse.npe                 [832, 832, 640, 640]",
         "coarse.nhead               4",
         "coarse.layers              cross,self",

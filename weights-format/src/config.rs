@@ -50,6 +50,7 @@ pub enum Key {
     FineWindow = REQ | 0x30,
     RegressSliceDim = REQ | 0x31,
     RegressTemperature = REQ | 0x32,
+    FineCentredWindow = REQ | 0x33,
     DsmaxTemperature = REQ | 0x40,
     Threshold = REQ | 0x41,
     BorderRm = REQ | 0x42,
@@ -63,7 +64,7 @@ pub enum Key {
 
 impl Key {
     /// Every key of this format version, in ascending key order.
-    pub const ALL: [Key; 33] = [
+    pub const ALL: [Key; 34] = [
         Key::OptThreshold,
         Key::HeadD2,
         Key::Arch,
@@ -90,6 +91,7 @@ impl Key {
         Key::FineWindow,
         Key::RegressSliceDim,
         Key::RegressTemperature,
+        Key::FineCentredWindow,
         Key::DsmaxTemperature,
         Key::Threshold,
         Key::BorderRm,
@@ -129,6 +131,7 @@ impl Key {
             Key::FineWindow => "fine.window",
             Key::RegressSliceDim => "fine.regress_slice_dim",
             Key::RegressTemperature => "fine.regress_temperature",
+            Key::FineCentredWindow => "fine.centred_window",
             Key::DsmaxTemperature => "match.dsmax_temperature",
             Key::Threshold => "match.threshold",
             Key::BorderRm => "match.border_rm",
@@ -206,6 +209,11 @@ pub struct ModelConfig {
     /// Trailing fine channels used by the stage-2 regression.
     pub regress_slice_dim: u32,
     pub regress_temperature: f32,
+    /// Stage-2 3x3 window centred on the stage-1 pixel (models trained by `python/matchgs_train`).
+    /// `false` is upstream's window, which sits one pixel up-left of it (see `fine_matching`).
+    /// Written only when true, so upstream files stay readable by readers that predate the key;
+    /// it is required-to-understand because such a reader would refine wrongly.
+    pub fine_centred_window: bool,
     pub dsmax_temperature: f32,
     /// Default threshold of the "full" mode (dual-softmax confidence).
     pub threshold: f32,
@@ -235,6 +243,7 @@ impl ModelConfig {
             fine_window: 8,
             regress_slice_dim: 8,
             regress_temperature: 10.0,
+            fine_centred_window: false,
             dsmax_temperature: 0.1,
             threshold: 0.2,
             opt_threshold: 25.0,
@@ -371,6 +380,7 @@ impl ModelConfig {
             Key::FineWindow => u(self.fine_window),
             Key::RegressSliceDim => u(self.regress_slice_dim),
             Key::RegressTemperature => f(self.regress_temperature),
+            Key::FineCentredWindow => self.fine_centred_window.then_some(1),
             Key::DsmaxTemperature => f(self.dsmax_temperature),
             Key::Threshold => f(self.threshold),
             Key::OptThreshold => f(self.opt_threshold),
@@ -474,6 +484,10 @@ impl ModelConfig {
             fine_window: get_u32(Key::FineWindow)?,
             regress_slice_dim: get_u32(Key::RegressSliceDim)?,
             regress_temperature: get_f32(Key::RegressTemperature)?,
+            fine_centred_window: match get(Key::FineCentredWindow) {
+                Err(_) => false,
+                Ok(_) => get_bool(Key::FineCentredWindow)?,
+            },
             dsmax_temperature: get_f32(Key::DsmaxTemperature)?,
             threshold: get_f32(Key::Threshold)?,
             opt_threshold: get_f32(Key::OptThreshold).unwrap_or(25.0),

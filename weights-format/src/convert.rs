@@ -51,6 +51,8 @@ pub struct ConvertOptions {
     pub dsmax_temperature: f32,
     pub regress_temperature: f32,
     pub regress_slice_dim: u32,
+    /// Stage-2 window centred on the stage-1 pixel (see `ModelConfig::fine_centred_window`).
+    pub fine_centred_window: bool,
     /// Informational split of the head's transformed channels (DESIGN.md §3 default 128).
     pub head_d2: Option<u32>,
 }
@@ -70,6 +72,7 @@ impl Default for ConvertOptions {
             dsmax_temperature: r.dsmax_temperature,
             regress_temperature: r.regress_temperature,
             regress_slice_dim: r.regress_slice_dim,
+            fine_centred_window: r.fine_centred_window,
             head_d2: None,
         }
     }
@@ -286,6 +289,7 @@ fn infer(dict: &StateDict, opts: &ConvertOptions) -> Result<(ModelConfig, Vec<Ve
     cfg.dsmax_temperature = opts.dsmax_temperature;
     cfg.regress_temperature = opts.regress_temperature;
     cfg.regress_slice_dim = opts.regress_slice_dim;
+    cfg.fine_centred_window = opts.fine_centred_window;
 
     // Optional patch-embedding head.
     if keys.iter().any(|k| k.starts_with("patch_head.")) {
@@ -616,6 +620,7 @@ pub mod random {
             dsmax_temperature: config.dsmax_temperature,
             regress_temperature: config.regress_temperature,
             regress_slice_dim: config.regress_slice_dim,
+            fine_centred_window: config.fine_centred_window,
             head_d2: config.head.map(|h| h.d2),
         }
     }

@@ -148,6 +148,28 @@ fn head_config_and_empty_file_round_trip() {
 }
 
 #[test]
+fn centred_window_is_written_only_when_set() {
+    let upstream = Writer::new(ModelConfig::released_eloftr()).unwrap().to_bytes();
+    let mut cfg = ModelConfig::released_eloftr();
+    cfg.fine_centred_window = true;
+    let centred = Writer::new(cfg).unwrap().to_bytes();
+    // One more 16-byte record (files are padded to 64 bytes, so compare the record counts).
+    let records = |b: &[u8]| b.windows(4).filter(|w| *w == 0x8000_0033u32.to_le_bytes()).count();
+    assert_eq!(records(&upstream), 0);
+    assert_eq!(records(&centred), 1);
+    let buf = AlignedVec::from_bytes(&centred);
+    assert_eq!(*WeightsFile::parse(&buf).unwrap().config(), cfg);
+    let buf = AlignedVec::from_bytes(&upstream);
+    assert!(!WeightsFile::parse(&buf).unwrap().config().fine_centred_window);
+    // A value other than 0 or 1 is refused by name.
+    let mut b = centred.clone();
+    let at = b.windows(4).position(|w| w == 0x8000_0033u32.to_le_bytes()).unwrap();
+    b[at + 8] = 2;
+    reseal(&mut b);
+    assert_eq!(parse(&b), Err(Error::ConfigBadValue { key: "fine.centred_window" }));
+}
+
+#[test]
 fn lookups_report_missing_and_wrong_dtype() {
     let (bytes, _) = build("f32");
     let buf = AlignedVec::from_bytes(&bytes);

@@ -49,6 +49,10 @@ pub struct ConvertArgs {
     /// The "2D" share of the patch head's transformed channels (informational).
     #[arg(long)]
     pub head_d2: Option<u32>,
+    /// The model was trained with the stage-2 window centred on the stage-1 pixel
+    /// (`python/matchgs_train` models; upstream checkpoints: leave it off).
+    #[arg(long)]
+    pub fine_centred_window: bool,
 }
 
 pub fn run(args: ConvertArgs) -> CliResult {
@@ -75,6 +79,7 @@ pub fn run(args: ConvertArgs) -> CliResult {
         opt_threshold: args.opt_threshold,
         border_rm: args.border,
         head_d2: args.head_d2,
+        fine_centred_window: args.fine_centred_window,
         ..ConvertOptions::default()
     };
     if let Some(npe) = &args.npe {
