@@ -55,14 +55,16 @@ use matchgs_core::kernels::conv3x3_int8::{
     conv3x3_int8_rows, scratch_len as int8_scratch_len, supported as int8_supported, QuantConv3x3,
 };
 use matchgs_core::kernels::depthwise::aggregate;
-use matchgs_core::kernels::gemm::{linear, linear_with, scratch_len as gemm_scratch_len};
+use matchgs_core::kernels::gemm::{
+    linear, linear_prepacked, linear_with, pack_weights, packed_weights_len, scratch_len as gemm_scratch_len,
+};
 use matchgs_core::kernels::layernorm::layernorm;
 use matchgs_core::kernels::maxpool::maxpool;
 use matchgs_core::kernels::softmax::softmax_inplace;
 use matchgs_core::kernels::upsample::{row_nested, taps, token_channels_last};
 use matchgs_core::kernels::Backend;
 use matchgs_core::tensor::{Slab, SlabMut};
-use matchgs_core::workspace::SIM_ROWS;
+use matchgs_core::workspace::{MLP_TILE, SIM_ROWS};
 use matchgs_core::Sequential;
 use matchgs_core::{CoarseMatch, MatchMode, NoInspector};
 use matchgs_weights::quantize::to_i8_per_channel;
@@ -271,10 +273,20 @@ fn gemm_cases(b: &mut Bench) {
         b.case("gemm", &label, flops, bytes, Bound::Compute, |be| {
             ok(linear(be, &x, m, kk, &w, n, None, act, &mut y, n));
         });
-        // The packed product the model runs (transformer MLP tiles, similarity blocks).
-        let mut scratch = vec![0.0f32; gemm_scratch_len(m, kk)];
+        // The packed product as the transformer runs it: tiles of MLP_TILE rows, each packed.
+        let mut scratch = vec![0.0f32; gemm_scratch_len(MLP_TILE, kk)];
         b.case("gemm_packed", &label, flops, bytes, Bound::Compute, |be| {
-            ok(linear_with(be, &x, m, kk, &w, n, None, act, &mut y, n, &mut scratch));
+            for (xt, yt) in x.chunks(MLP_TILE * kk).zip(y.chunks_mut(MLP_TILE * n)) {
+                ok(linear_with(be, xt, xt.len() / kk, kk, &w, n, None, act, yt, n, &mut scratch));
+            }
+        });
+        // The same with `w` packed once into column panels (the transformer MLP since 2026-12-15).
+        let mut wp = vec![0.0f32; packed_weights_len(n, kk)];
+        b.case("gemm_prepacked", &label, flops, bytes, Bound::Compute, |be| {
+            ok(pack_weights(be, &w, n, kk, &mut wp));
+            for (xt, yt) in x.chunks(MLP_TILE * kk).zip(y.chunks_mut(MLP_TILE * n)) {
+                ok(linear_prepacked(be, xt, xt.len() / kk, kk, &wp, n, None, act, yt, n, &mut scratch));
+            }
         });
     }
 }
@@ -326,7 +338,7 @@ fn coarse_matching_cases(b: &mut Bench) {
     let mut tile = vec![0.0f32; matchgs_core::coarse_matching::task_len(L, L, 1, pack)];
     let mut rows = vec![0.0f32; 3 * L];
     let mut ids = vec![0u32; 2 * L];
-    let mut cols = vec![0.0f32; 3 * L];
+    let mut cols = vec![0.0f32; 4 * L];
     let mut out = vec![CoarseMatch { i: 0, j: 0, conf: 0.0 }; L];
     let flops = 2.0 * (L * L * c) as f64;
     let bytes = 4.0 * (2 * L * c) as f64;

@@ -13,7 +13,10 @@
 //!
 //! * full mode, pass A: row max and `1/sum exp` (rows are complete inside a block), column max;
 //!   pass B: column `sum exp`; pass C: the confidences, their row maximum with its first index and
-//!   a tie flag, and the column maxima;
+//!   a tie flag, and the column maxima. Pass C skips the exponentials where a confidence cannot
+//!   exceed a non-negative threshold (both softmax factors are at most 1, so each must exceed it:
+//!   [`floor`]) and writes 0 there; a skipped value lies at or below the threshold, so it can
+//!   neither be a match nor hide one, and every value above the threshold is exact;
 //! * opt mode: one pass for the row and column maxima of `S`.
 //!
 //! A row whose maximum is not tied has only one candidate column; a tied row (rare: duplicated
@@ -22,7 +25,7 @@
 use crate::error::{internal, Error};
 use crate::kernels::activation::Act;
 use crate::kernels::gemm::{linear, linear_with, scratch_len};
-use crate::kernels::softmax::{add_exp_cols, dual_softmax_row, max_into, sum_exp};
+use crate::kernels::softmax::{add_exp_cols, dual_softmax_row, dual_softmax_row_above, max_into, row_max, sum_exp};
 use crate::kernels::Backend;
 use crate::parallel::{run_chunks, run_chunks2, task_count, Parallel, MAX_TASKS};
 use crate::workspace::SIM_ROWS;
@@ -66,7 +69,7 @@ pub struct Scratch<'b> {
     pub rows: &'b mut [f32],
     /// `[L0][2]`: first argmax of the confidence, tie flag.
     pub row_ids: &'b mut [u32],
-    /// `3 x L1`: column max of S, sum, best confidence.
+    /// `4 x L1`: column max of S, sum, best confidence, floor.
     pub cols: &'b mut [f32],
 }
 
@@ -141,6 +144,22 @@ fn sim_block_cols(
     Ok(())
 }
 
+/// The logit below which the softmax factor `exp(S - max) / sum` is certainly at most
+/// `threshold`, so the dual-softmax confidence is too: `max + ln(threshold * sum)` minus a margin
+/// far above the rounding of the f32 arithmetic (including [`exp_poly`]'s 2 ulp). `-inf` (skip
+/// nothing) unless the threshold is positive and finite; NaN statistics give NaN, which skips
+/// everything (their confidences are NaN or 0, never above the threshold).
+///
+/// [`exp_poly`]: crate::kernels::softmax::exp_poly
+pub fn floor(max: f32, sum: f32, threshold: f32) -> f32 {
+    if !(threshold > 0.0 && threshold.is_finite()) {
+        return f32::NEG_INFINITY;
+    }
+    let (m, s) = (max as f64, sum as f64);
+    let margin = 1e-2 + 1e-5 * m.abs();
+    (m + libm::log(threshold as f64 * s) - margin) as f32
+}
+
 fn is_border(cell: usize, grid: (usize, usize), b: usize) -> bool {
     if b == 0 {
         return false;
@@ -172,8 +191,10 @@ pub fn find_matches(
     }
     let rows = sc.rows.get_mut(..3 * l0).ok_or(internal("coarse row statistics"))?;
     let ids = sc.row_ids.get_mut(..2 * l0).ok_or(internal("coarse row ids"))?;
-    let (cmax, rest) = sc.cols.get_mut(..3 * l1).ok_or(internal("coarse column statistics"))?.split_at_mut(l1);
-    let (csum, cbest) = rest.split_at_mut(l1);
+    let (cmax, rest) = sc.cols.get_mut(..4 * l1).ok_or(internal("coarse column statistics"))?.split_at_mut(l1);
+    let (csum, rest) = rest.split_at_mut(l1);
+    let (cbest, cfloor) = rest.split_at_mut(l1);
+    let threshold = setup.threshold;
     let heads = 1 + s.q.is_some() as usize;
     let tile_len = SIM_ROWS.min(l0.max(1)) * heads * l1;
     let slot = task_len(l0, l1, heads, sc.pack);
@@ -195,11 +216,11 @@ pub fn find_matches(
     let row_pass = |pass: RowPass,
                     rows: &mut [f32],
                     ids: &mut [u32],
-                    cols: (&[f32], &[f32]),
+                    cols: (&[f32], &[f32], &[f32]),
                     into: &mut [f32],
                     tasks: &mut [f32]|
      -> Result<(), Error> {
-        let (cm, cs) = cols;
+        let (cm, cs, cf) = cols;
         run_chunks2(par, nrow, rows, 3, ids, 2, l0, tasks, slot, &|first, rws, ids, slot| {
             let (tile, rest) = slot.split_at_mut(tile_len);
             let (pack, partial) = rest.split_at_mut(sc.pack);
@@ -214,14 +235,15 @@ pub fn find_matches(
                     let st = rws.get_mut(3 * k..3 * k + 3).ok_or(internal("coarse row slot"))?;
                     let id = ids.get_mut(2 * k..2 * k + 2).ok_or(internal("coarse id slot"))?;
                     if pass == RowPass::Stats {
-                        let m = crate::kernels::softmax::max(row);
+                        let m = row_max(be, row, true);
                         st[0] = m;
                         st[1] = 1.0 / sum_exp(be, row, m);
                     } else {
                         if pass == RowPass::Conf {
-                            dual_softmax_row(be, row, st[0], st[1], cm, cs)?;
+                            let floor_row = floor(st[0], 1.0 / st[1], threshold);
+                            dual_softmax_row_above(be, row, st[0], st[1], cm, cs, cf, floor_row)?;
                         }
-                        let (best, arg, tie) = row_best(row);
+                        let (best, arg, tie) = row_best(be, row, threshold);
                         st[2] = best;
                         id[0] = arg;
                         id[1] = tie;
@@ -241,10 +263,10 @@ pub fn find_matches(
     };
 
     match mode {
-        MatchMode::Opt => row_pass(RowPass::Opt, rows, ids, (&[], &[]), cbest, sc.tasks)?,
+        MatchMode::Opt => row_pass(RowPass::Opt, rows, ids, (&[], &[], &[]), cbest, sc.tasks)?,
         MatchMode::Full => {
             // Pass A: row max and 1/sum, column max.
-            row_pass(RowPass::Stats, rows, ids, (&[], &[]), cmax, sc.tasks)?;
+            row_pass(RowPass::Stats, rows, ids, (&[], &[], &[]), cmax, sc.tasks)?;
             // Pass B: column sums, columns split into tasks, rows in order.
             let ncol = task_count(par, l1.div_ceil(SIM_ROWS)).min(fit);
             let cm: &[f32] = cmax;
@@ -266,7 +288,10 @@ pub fn find_matches(
                 Ok(())
             })?;
             // Pass C: confidences, their row best and column maxima.
-            row_pass(RowPass::Conf, rows, ids, (cmax, csum), cbest, sc.tasks)?;
+            for ((f, &m), &s) in cfloor.iter_mut().zip(cmax.iter()).zip(csum.iter()) {
+                *f = floor(m, s, threshold);
+            }
+            row_pass(RowPass::Conf, rows, ids, (cmax, csum, cfloor), cbest, sc.tasks)?;
         }
     }
 
@@ -330,16 +355,16 @@ pub fn find_matches(
     Ok(n)
 }
 
-/// Row maximum, first argmax and tie flag of one row of confidences.
-fn row_best(row: &[f32]) -> (f32, u32, u32) {
-    let mut best = f32::NEG_INFINITY;
-    let mut arg = 0u32;
-    for (j, &v) in row.iter().enumerate() {
-        if v > best {
-            best = v;
-            arg = j as u32;
-        }
+/// Row maximum (NaN never replacing), and where it is above `threshold` (only such rows can
+/// match) its first index and whether it occurs again; `(best, 0, 0)` otherwise.
+fn row_best(be: Backend, row: &[f32], threshold: f32) -> (f32, u32, u32) {
+    let best = row_max(be, row, false);
+    // Strictly above (a NaN threshold admits nothing).
+    #[allow(clippy::neg_cmp_op_on_partial_ord)]
+    if !(best > threshold) {
+        return (best, 0, 0);
     }
-    let ties = row.iter().filter(|&&v| v == best).count();
-    (best, arg, (ties > 1) as u32)
+    let arg = row.iter().position(|&v| v == best).unwrap_or(0);
+    let tie = row.get(arg + 1..).is_some_and(|rest| rest.contains(&best));
+    (best, arg as u32, tie as u32)
 }

@@ -374,6 +374,7 @@ impl<'a> Model<'a> {
                 scores: a.f32s(t.scores)?,
                 freqs: a.f32s(t.freqs)?,
                 tiles: a.f32s(t.tiles)?,
+                wpack: a.f32s(t.wpack)?,
             };
             transformer::run(be, par, &self.file, cfg, feat0, g0, feat1, g1, &mut s, &mut *dequant)?;
         }

@@ -20,7 +20,7 @@ use matchgs_weights::{LayerKind, ModelConfig, WeightsFile};
 use crate::error::{internal, Error};
 use crate::kernels::activation::{Act, LEAKY_SLOPE};
 use crate::kernels::depthwise::aggregate;
-use crate::kernels::gemm::linear_with;
+use crate::kernels::gemm::{linear_prepacked, linear_with, pack_weights, packed_weights_len};
 use crate::kernels::layernorm::layernorm;
 use crate::kernels::maxpool::maxpool;
 use crate::kernels::softmax;
@@ -92,6 +92,13 @@ pub struct Scratch<'b> {
     pub freqs: &'b mut [f32],
     /// MLP tiles, [`tile_scratch_len`] per task.
     pub tiles: &'b mut [f32],
+    /// [`wpack_len`]: the layer's two MLP matrices packed once for all tiles.
+    pub wpack: &'b mut [f32],
+}
+
+/// f32 scratch of the packed MLP matrices (`hidden x 2d` and `d x hidden`).
+pub fn wpack_len(d: usize, hidden: usize) -> usize {
+    packed_weights_len(hidden, 2 * d) + packed_weights_len(d, hidden)
 }
 
 /// f32 scratch of one task's MLP tiles: the concatenated input, the hidden layer, the output and
@@ -272,6 +279,10 @@ pub fn update(
 
     // 4. Upsample, MLP, norm2, residual, in tiles of tokens (token ranges split into tasks).
     let merged: &[f32] = s.qa.get(..lq * d).ok_or(internal("merged"))?;
+    let (w0p, w2p) = s.wpack.split_at_mut(packed_weights_len(hd, 2 * d).min(s.wpack.len()));
+    pack_weights(be, lw.mlp0, hd, 2 * d, w0p)?;
+    pack_weights(be, lw.mlp2, d, hd, w2p)?;
+    let (w0p, w2p) = (&*w0p, &*w2p);
     let n = task_count(par, lx.div_ceil(MLP_TILE));
     run_chunks(par, n, x, lx, d, s.tiles, tile_scratch_len(d, hd), &|first, xs, slot| {
         let (cat, rest) = slot.split_at_mut(MLP_TILE * 2 * d);
@@ -290,9 +301,9 @@ pub fn update(
                 token_channels_last(be, merged, qg.w, d, ty, tx, right)?;
             }
             let hidden = hidden.get_mut(..nt * hd).ok_or(internal("hidden"))?;
-            linear_with(be, cat, nt, 2 * d, lw.mlp0, hd, None, Act::LeakyRelu(LEAKY_SLOPE), hidden, hd, pack)?;
+            linear_prepacked(be, cat, nt, 2 * d, w0p, hd, None, Act::LeakyRelu(LEAKY_SLOPE), hidden, hd, pack)?;
             let out = out.get_mut(..nt * d).ok_or(internal("mlp out"))?;
-            linear_with(be, hidden, nt, hd, lw.mlp2, d, None, Act::None, out, d, pack)?;
+            linear_prepacked(be, hidden, nt, hd, w2p, d, None, Act::None, out, d, pack)?;
             layernorm(be, out, d, lw.norm2_w, lw.norm2_b)?;
             for (xv, &ov) in xt.iter_mut().zip(out.iter()) {
                 *xv += ov;

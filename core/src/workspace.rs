@@ -124,6 +124,8 @@ pub struct TransformerScratch {
     /// MLP tiles (and the projections' packing scratch), one
     /// [`tile_scratch_len`](crate::transformer::tile_scratch_len) per task.
     pub tiles: usize,
+    /// The two MLP matrices of the current layer, packed for the product (shared by the tasks).
+    pub wpack: usize,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
@@ -146,7 +148,7 @@ pub struct CoarseScratch {
     pub rows: usize,
     /// Per-row first argmax and tie flag (u32 each).
     pub row_ids: usize,
-    /// Per-column statistics of image 1 (f32 each): max logit, sum, best confidence.
+    /// Per-column statistics of image 1 (f32 each): max logit, sum, best confidence, floor.
     pub cols: usize,
     /// Packing scratch of the SIMD similarity products per task (inside `tasks`).
     pub pack: usize,
@@ -255,6 +257,7 @@ impl Plan {
             scores: mul(la, tasks)?,
             freqs: d / 4 + 1,
             tiles: mul(crate::transformer::tile_scratch_len(d, hidden), tasks)?,
+            wpack: crate::transformer::wpack_len(d, hidden),
         };
 
         let head = match config.head {
@@ -281,7 +284,7 @@ impl Plan {
             pack: sim_pack,
             rows: mul(3, dims[0].l)?,
             row_ids: mul(2, dims[0].l)?,
-            cols: mul(3, dims[1].l)?,
+            cols: mul(4, dims[1].l)?,
         };
 
         // FPN: the 1/4 level mixes d channels at width w4, the 1/2 level c2 channels at width w2.
@@ -380,6 +383,7 @@ impl Plan {
                     bytes(t.scores, 4)?,
                     bytes(t.freqs, 4)?,
                     bytes(t.tiles, 4)?,
+                    bytes(t.wpack, 4)?,
                 ])?,
             ),
             (

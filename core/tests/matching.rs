@@ -112,7 +112,7 @@ fn run_tiled(s: &SimInputs, setup: &MatchSetup) -> (Vec<CoarseMatch>, Vec<f32>) 
     let mut tile = vec![0.0f32; task_len(l0, l1, heads, 0)];
     let mut rows = vec![0.0f32; 3 * l0];
     let mut ids = vec![0u32; 2 * l0];
-    let mut cols = vec![0.0f32; 3 * l1];
+    let mut cols = vec![0.0f32; 4 * l1];
     let mut out = vec![CoarseMatch { i: 0, j: 0, conf: 0.0 }; l0];
     let mut insp = ConfRows::default();
     let sc = Scratch { tasks: &mut tile, pack: 0, rows: &mut rows, row_ids: &mut ids, cols: &mut cols };
@@ -148,9 +148,13 @@ fn tiled_coarse_matching_equals_materialised() {
             q: with_head.then_some((&q0[..], &q1[..], 8, 0.7f32 * 0.7)),
             temperature: 0.1,
         };
-        for (mode, thr) in
-            [(MatchMode::Full, 0.2f32), (MatchMode::Full, 0.0), (MatchMode::Opt, 5.0), (MatchMode::Opt, -1e9)]
-        {
+        for (mode, thr) in [
+            (MatchMode::Full, 0.2f32),
+            (MatchMode::Full, 0.02),
+            (MatchMode::Full, 0.0),
+            (MatchMode::Opt, 5.0),
+            (MatchMode::Opt, -1e9),
+        ] {
             for border in [0usize, 1, 2] {
                 let setup = MatchSetup { grid0: g0, grid1: g1, mode, threshold: thr, border };
                 let (want, conf) = reference(&s, &setup);

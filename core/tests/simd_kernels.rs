@@ -8,7 +8,9 @@ use matchgs_core::backbone::conv3x3_in_place_with;
 use matchgs_core::kernels::activation::Act;
 use matchgs_core::kernels::conv1x1::conv1x1_rows;
 use matchgs_core::kernels::conv3x3::{conv3x3_rows, conv3x3_rows_with, reference, scratch_len, Conv3x3};
-use matchgs_core::kernels::gemm::{linear, linear_with, scratch_len as gemm_scratch_len};
+use matchgs_core::kernels::gemm::{
+    linear, linear_prepacked, linear_with, pack_weights, packed_weights_len, scratch_len as gemm_scratch_len,
+};
 use matchgs_core::kernels::Backend;
 use matchgs_core::tensor::{Slab, SlabMut};
 use matchgs_core::Sequential;
@@ -277,6 +279,21 @@ fn packed_linear_simd_equals_scalar_and_rows_are_independent() {
             let short = gemm_scratch_len(m, k) - 1;
             assert!(linear_with(be, &x, m, k, &w, n, bias, act, &mut got, ldy, &mut scratch[..short]).is_err());
         }
+        // Prepacked weights give the same bits as linear_with on every path, scalar included.
+        for be in [Backend::Scalar].into_iter().chain(simd_paths()) {
+            let mut want = vec![0.0; m * ldy];
+            linear_with(be, &x, m, k, &w, n, bias, act, &mut want, ldy, &mut scratch).unwrap();
+            let mut wp = vec![f32::NAN; packed_weights_len(n, k)];
+            pack_weights(be, &w, n, k, &mut wp).unwrap();
+            let mut got = vec![0.0; m * ldy];
+            linear_prepacked(be, &x, m, k, &wp, n, bias, act, &mut got, ldy, &mut scratch).unwrap();
+            assert!(
+                got.iter().zip(&want).all(|(a, b)| a.to_bits() == b.to_bits()),
+                "{} prepacked {m}x{k}x{n} differs from linear_with",
+                be.name()
+            );
+            assert!(pack_weights(be, &w, n, k, &mut wp[..n * k - 1]).is_err(), "{} short packing output", be.name());
+        }
     }
 }
 
@@ -383,6 +400,72 @@ fn softmax_rows_simd_equal_scalar() {
             let mut got = want_max.clone();
             max_into(be, &mut got, &with_nan).unwrap();
             assert_eq!(format!("{got:?}"), format!("{wm:?}"), "{} max_into n {n}", be.name());
+        }
+    }
+}
+
+#[test]
+fn row_max_simd_equals_scalar_nan_handling_included() {
+    use matchgs_core::kernels::softmax::row_max;
+    let mut r = Rng(19);
+    for n in [0usize, 1, 7, 16, 17, 33, 100, 4801] {
+        let row = r.vec(n);
+        let mut nan_in_body = row.clone();
+        let mut nan_in_tail = row.clone();
+        if n > 0 {
+            nan_in_body[0] = f32::NAN;
+            nan_in_tail[n - 1] = f32::NAN;
+        }
+        let all_nan = vec![f32::NAN; n];
+        for x in [&row, &nan_in_body, &nan_in_tail, &all_nan] {
+            for nan in [false, true] {
+                let want = row_max(Backend::Scalar, x, nan);
+                for be in simd_paths() {
+                    let got = row_max(be, x, nan);
+                    assert_eq!(got.to_bits(), want.to_bits(), "{} n {n} nan {nan}: {got} vs {want}", be.name());
+                }
+            }
+        }
+    }
+}
+
+#[test]
+fn dual_softmax_above_is_exact_or_zero_and_exact_above_the_threshold() {
+    use matchgs_core::coarse_matching::floor;
+    use matchgs_core::kernels::softmax::{dual_softmax_row, dual_softmax_row_above, max, sum_exp};
+    let mut r = Rng(17);
+    for n in [1usize, 7, 16, 33, 100, 4801] {
+        // Peaked rows (a few large logits), as trained similarities are.
+        let row: Vec<f32> =
+            r.vec(n).iter().enumerate().map(|(j, v)| v * 30.0 + if j % 37 == 5 { 60.0 } else { 0.0 }).collect();
+        let cmax: Vec<f32> = row.iter().map(|v| v.max(0.0) + 1.0).collect();
+        let csum: Vec<f32> = r.vec(n).iter().map(|v| 1.0 + v.abs() * 3.0).collect();
+        let m = max(&row);
+        for be in [Backend::Scalar].into_iter().chain(simd_paths()) {
+            let inv = 1.0 / sum_exp(be, &row, m);
+            let mut full = row.clone();
+            dual_softmax_row(be, &mut full, m, inv, &cmax, &csum).unwrap();
+            for thr in [0.0f32, 1e-4, 0.2] {
+                let cfloor: Vec<f32> = cmax.iter().zip(&csum).map(|(&a, &b)| floor(a, b, thr)).collect();
+                let rfloor = floor(m, 1.0 / inv, thr);
+                let mut got = row.clone();
+                dual_softmax_row_above(be, &mut got, m, inv, &cmax, &csum, &cfloor, rfloor).unwrap();
+                let mut skipped = 0;
+                for j in 0..n {
+                    let exact = got[j].to_bits() == full[j].to_bits();
+                    assert!(exact || got[j] == 0.0, "{} n {n} thr {thr} j {j}: {} vs {}", be.name(), got[j], full[j]);
+                    if full[j] > thr || (row[j] >= cfloor[j] && row[j] >= rfloor) {
+                        assert!(exact, "{} n {n} thr {thr} j {j}: above the floor or the threshold", be.name());
+                    }
+                    skipped += !exact as usize;
+                }
+                if thr == 0.0 {
+                    assert_eq!(skipped, 0, "a zero threshold skips nothing");
+                } else if n >= 100 {
+                    let want = if thr >= 0.2 { n / 2 } else { 0 };
+                    assert!(skipped > want, "{} n {n} thr {thr}: only {skipped} skipped", be.name());
+                }
+            }
         }
     }
 }

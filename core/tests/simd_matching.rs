@@ -34,7 +34,7 @@ fn run(be: Backend, s: &SimInputs, setup: &MatchSetup, packed: bool) -> (Vec<Coa
     let heads = 1 + s.q.is_some() as usize;
     let pack = if packed { scratch_len(SIM_ROWS, s.c.max(s.q.map_or(0, |q| q.2))) } else { 0 };
     let mut tile = vec![0.0f32; task_len(l0, l1, heads, pack)];
-    let (mut rows, mut ids, mut cols) = (vec![0.0f32; 3 * l0], vec![0u32; 2 * l0], vec![0.0f32; 3 * l1]);
+    let (mut rows, mut ids, mut cols) = (vec![0.0f32; 3 * l0], vec![0u32; 2 * l0], vec![0.0f32; 4 * l1]);
     let mut out = vec![CoarseMatch { i: 0, j: 0, conf: 0.0 }; l0];
     let mut insp = ConfRows::default();
     let sc = Scratch { tasks: &mut tile, pack, rows: &mut rows, row_ids: &mut ids, cols: &mut cols };
@@ -108,8 +108,7 @@ fn tiled_coarse_matching_on_simd_paths() {
             q: head.then_some((&q0[..], &q1[..], qd, 0.25)),
             temperature: 0.1,
         };
-        for mode in [MatchMode::Full, MatchMode::Opt] {
-            let threshold = if mode == MatchMode::Full { 0.01 } else { 0.5 };
+        for (mode, threshold) in [(MatchMode::Full, 0.01), (MatchMode::Full, 0.2), (MatchMode::Opt, 0.5)] {
             let setup = MatchSetup { grid0: g0, grid1: g1, mode, threshold, border: 1 };
             let (want, _) = run(Backend::Scalar, &s, &setup, false);
             for &be in &paths {

@@ -82,7 +82,52 @@ pub fn linear_with(
             if scratch.len() < scratch_len(m, k) {
                 return Err(internal("linear scratch smaller than scratch_len"));
             }
-            super::simd::linear_packed(be, x, m, k, w, n, bias, act, y, ldy, scratch)
+            super::simd::linear_packed(be, x, m, k, w, false, n, bias, act, y, ldy, scratch)
+        }
+    }
+}
+
+/// f32 elements [`pack_weights`] writes for an `n x k` matrix (every backend).
+pub fn packed_weights_len(n: usize, k: usize) -> usize {
+    n.div_ceil(super::simd::PANEL_N) * super::simd::PANEL_N * k
+}
+
+/// `w` (`n x k`) in the layout [`linear_prepacked`] reads on backend `be` (SIMD: column panels
+/// read as one stream; scalar: `w` as is). Pack once, multiply many row blocks by it.
+pub fn pack_weights(be: Backend, w: &[f32], n: usize, k: usize, out: &mut [f32]) -> Result<(), Error> {
+    match be.resolve() {
+        Backend::Scalar => {
+            let dst = out.get_mut(..n * k).ok_or(internal("pack_weights output"))?;
+            dst.copy_from_slice(w.get(..n * k).ok_or(internal("pack_weights input"))?);
+            Ok(())
+        }
+        be => super::simd::pack_w(be, w, n, k, out),
+    }
+}
+
+/// [`linear_with`] with `w` packed by [`pack_weights`] for the same backend: the same bits as
+/// [`linear_with`] on the unpacked `w` (each output is the same FMA chain).
+#[allow(clippy::too_many_arguments)]
+pub fn linear_prepacked(
+    be: Backend,
+    x: &[f32],
+    m: usize,
+    k: usize,
+    w_packed: &[f32],
+    n: usize,
+    bias: Option<&[f32]>,
+    act: Act,
+    y: &mut [f32],
+    ldy: usize,
+    scratch: &mut [f32],
+) -> Result<(), Error> {
+    match be.resolve() {
+        be if be == Backend::Scalar || k == 0 => linear(Backend::Scalar, x, m, k, w_packed, n, bias, act, y, ldy),
+        be => {
+            if scratch.len() < scratch_len(m, k) {
+                return Err(internal("linear scratch smaller than scratch_len"));
+            }
+            super::simd::linear_packed(be, x, m, k, w_packed, true, n, bias, act, y, ldy, scratch)
         }
     }
 }

@@ -26,6 +26,16 @@ pub fn max(x: &[f32]) -> f32 {
     m
 }
 
+/// [`max`] on the backend (`nan`: a NaN propagates, as [`max`]; else a NaN never replaces, and
+/// an all-NaN row gives `-inf`). Exact, so every backend returns the same value.
+pub fn row_max(be: Backend, x: &[f32], nan: bool) -> f32 {
+    match be.resolve() {
+        Backend::Scalar if nan => max(x),
+        Backend::Scalar => x.iter().fold(f32::NEG_INFINITY, |m, &v| if v > m { v } else { m }),
+        be => super::simd::row_max(be, x, nan),
+    }
+}
+
 /// `exp(x)` of the backend.
 #[inline(always)]
 pub fn exp(be: Backend, x: f32) -> f32 {
@@ -99,6 +109,36 @@ pub fn dual_softmax_row(be: Backend, x: &mut [f32], m: f32, inv: f32, cmax: &[f3
             Ok(())
         }
         be => super::simd::dual_softmax(be, x, m, inv, cmax, csum),
+    }
+}
+
+/// [`dual_softmax_row`] that may skip the work where the confidence cannot exceed a threshold:
+/// every element becomes either its exact [`dual_softmax_row`] value or `0.0`, and it is exact
+/// wherever `x[j] >= max(floor[j], floor_row)` (callers derive the floors from the threshold, see
+/// `coarse_matching::floor`). Scalar: each element below its floor is 0; SIMD: each vector
+/// (counted from the row's start) whose lanes all lie below their floors is 0.
+#[allow(clippy::too_many_arguments)]
+pub fn dual_softmax_row_above(
+    be: Backend,
+    x: &mut [f32],
+    m: f32,
+    inv: f32,
+    cmax: &[f32],
+    csum: &[f32],
+    floor: &[f32],
+    floor_row: f32,
+) -> Result<(), Error> {
+    if cmax.len() < x.len() || csum.len() < x.len() || floor.len() < x.len() {
+        return Err(internal("dual softmax lengths"));
+    }
+    match be.resolve() {
+        Backend::Scalar => {
+            for (((v, &cm), &cs), &f) in x.iter_mut().zip(cmax).zip(csum).zip(floor) {
+                *v = if *v >= f && *v >= floor_row { (exp(be, *v - cm) / cs) * (exp(be, *v - m) * inv) } else { 0.0 };
+            }
+            Ok(())
+        }
+        be => super::simd::dual_softmax_above(be, x, m, inv, cmax, csum, floor, floor_row),
     }
 }
 

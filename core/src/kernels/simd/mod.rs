@@ -72,6 +72,8 @@ pub(crate) trait Simd: Copy {
     unsafe fn keep(v: Self::V, n: usize) -> Self::V;
     /// `v > c ? v : c` lane-wise (a NaN `v` keeps `c`, like the scalar `if v > c { c = v }`).
     unsafe fn max_keep(c: Self::V, v: Self::V) -> Self::V;
+    /// Whether some lane has `a >= b` (ordered: NaN lanes do not count).
+    unsafe fn any_ge(a: Self::V, b: Self::V) -> bool;
     /// `e^x` lane-wise, see [`exp_poly`] (the same function on every backend up to FMA
     /// contraction, which every backend has).
     unsafe fn exp(x: Self::V) -> Self::V;
@@ -633,7 +635,7 @@ pub(crate) fn linear(
     if !linear_operands_fit(x, m, k, w, n, bias, y, ldy) {
         return Err(internal("linear simd bounds"));
     }
-    let g = Gemm { x: x.as_ptr(), m, k, w: w.as_ptr(), n, bias, act, y: y.as_mut_ptr(), ldy };
+    let g = Gemm { x: x.as_ptr(), m, k, w: w.as_ptr(), w_panels: false, n, bias, act, y: y.as_mut_ptr(), ldy };
     match be.resolve() {
         #[cfg(target_arch = "x86_64")]
         // SAFETY: AVX-512F/AVX2/FMA detected (resolve); the operand extents were checked above and
@@ -674,12 +676,14 @@ fn linear_operands_fit(
         && bias.is_none_or(|b| b.len() >= n)
 }
 
-/// The operands of one product (`x` is the packed panels in the packed form).
+/// The operands of one product (`x` is the packed panels in the packed form; `w` is in column
+/// panels, see [`pack_w`], when `w_panels`).
 pub(crate) struct Gemm<'a> {
     x: *const f32,
     m: usize,
     k: usize,
     w: *const f32,
+    w_panels: bool,
     n: usize,
     bias: Option<&'a [f32]>,
     act: Act,
@@ -785,14 +789,46 @@ pub(crate) fn pack_rows(be: Backend) -> usize {
 /// Alignment of the packed row count: `round_up(m, PACK_M) * k` floats cover every backend.
 pub(crate) const PACK_M: usize = 32;
 
+/// Columns of `w` per panel for each backend (all divide [`PANEL_N`]).
+pub(crate) fn panel_cols(be: Backend) -> usize {
+    match be.resolve() {
+        Backend::Avx512 => 12,
+        _ => 6,
+    }
+}
+
+/// Alignment of the paneled column count: `round_up(n, PANEL_N) * k` floats cover every backend.
+pub(crate) const PANEL_N: usize = 12;
+
+/// `w` (`n x k`, rows contiguous) into column panels of [`panel_cols`]: panel `p`, step `kk`,
+/// lane `j` holds `w[min(p*nr + j, n - 1)][kk]`, so the packed product reads `w` as one stream.
+pub(crate) fn pack_w(be: Backend, w: &[f32], n: usize, k: usize, out: &mut [f32]) -> Result<(), Error> {
+    let nr = panel_cols(be);
+    let panels = n.div_ceil(nr);
+    if w.len() < n * k || out.len() < panels * nr * k {
+        return Err(internal("pack_w bounds"));
+    }
+    for (p, panel) in out.chunks_exact_mut(k * nr).take(panels).enumerate() {
+        for (kk, lanes) in panel.chunks_exact_mut(nr).enumerate() {
+            for (j, d) in lanes.iter_mut().enumerate() {
+                let row = (p * nr + j).min(n - 1);
+                *d = w.get(row * k + kk).copied().unwrap_or(0.0);
+            }
+        }
+    }
+    Ok(())
+}
+
 /// Checked by the caller (`gemm::linear_with`): as [`linear`], and `packed` holds
-/// `round_up(m, PACK_M) * k`.
+/// `round_up(m, PACK_M) * k`. With `w_panels`, `w` is [`pack_w`]'s output for this backend.
+#[allow(clippy::too_many_arguments)]
 pub(crate) fn linear_packed(
     be: Backend,
     x: &[f32],
     m: usize,
     k: usize,
     w: &[f32],
+    w_panels: bool,
     n: usize,
     bias: Option<&[f32]>,
     act: Act,
@@ -806,7 +842,16 @@ pub(crate) fn linear_packed(
     let mb = pack_rows(be);
     let blocks = m.div_ceil(mb);
     let packed_fits = blocks.checked_mul(mb).and_then(|v| v.checked_mul(k)).is_some_and(|v| v <= packed.len());
-    if !linear_operands_fit(x, m, k, w, n, bias, y, ldy) || !packed_fits {
+    let w_fits = if w_panels {
+        x.len() >= m * k
+            && w.len() >= n.div_ceil(panel_cols(be)) * panel_cols(be) * k
+            && y.len() >= (m - 1) * ldy + n
+            && ldy >= n
+            && bias.is_none_or(|b| b.len() >= n)
+    } else {
+        linear_operands_fit(x, m, k, w, n, bias, y, ldy)
+    };
+    if !w_fits || !packed_fits {
         return Err(internal("linear packed bounds"));
     }
     // Pack: block b, step kk, lane i holds x[b*mb + i][kk] (zero past m).
@@ -821,11 +866,11 @@ pub(crate) fn linear_packed(
             tail.iter_mut().for_each(|d| *d = 0.0);
         }
     }
-    let g = Gemm { x: packed.as_ptr(), m, k, w: w.as_ptr(), n, bias, act, y: y.as_mut_ptr(), ldy };
+    let g = Gemm { x: packed.as_ptr(), m, k, w: w.as_ptr(), w_panels, n, bias, act, y: y.as_mut_ptr(), ldy };
     match be.resolve() {
         #[cfg(target_arch = "x86_64")]
         // SAFETY: AVX-512F/AVX2/FMA detected (resolve); x was packed into `blocks * 32 * k`
-        // checked elements, w, y and bias extents were checked above.
+        // checked elements, w (rows or panels of 12), y and bias extents were checked above.
         Backend::Avx512 => unsafe { x86::linear_packed_avx512(&g) },
         #[cfg(target_arch = "x86_64")]
         // SAFETY: as above (blocks of 16 rows), with AVX2 and FMA detected.
@@ -843,20 +888,27 @@ pub(crate) fn linear_packed(
 /// # Safety
 /// `S` available; `g` satisfies the checks of [`linear_packed`] with `MB == pack_rows(be)`.
 #[inline(always)]
-pub(crate) unsafe fn linear_packed_body<S: Simd, const MRV: usize, const NR: usize, const MB: usize>(g: &Gemm) {
+pub(crate) unsafe fn linear_packed_body<S: Simd, const MRV: usize, const NR: usize, const MB: usize, const WP: bool>(
+    g: &Gemm,
+) {
     let l = S::LANES;
     let blocks = g.m.div_ceil(MB);
     let mut tbuf = [[0.0f32; MB]; NR];
-    for b in 0..blocks {
-        let xp = g.x.add(b * g.k * MB);
-        let mvalid = MB.min(g.m - b * MB);
-        let mut n0 = 0;
-        while n0 < g.n {
-            let nvalid = NR.min(g.n - n0);
-            let mut wr = [g.w; NR];
+    // Columns outer, row blocks inner: the `NR` rows of `w` stay in L1 while every packed block
+    // of `x` passes over them (`w` is the large operand in the similarity and MLP products).
+    let mut n0 = 0;
+    while n0 < g.n {
+        let nvalid = NR.min(g.n - n0);
+        let mut wr = [g.w; NR];
+        if !WP {
             for j in 0..NR {
                 wr[j] = g.w.add((n0 + j.min(nvalid - 1)) * g.k);
             }
+        }
+        let panel = g.w.add(n0 * g.k); // panel n0 / NR starts at (n0 / NR) * k * NR = n0 * k
+        for b in 0..blocks {
+            let xp = g.x.add(b * g.k * MB);
+            let mvalid = MB.min(g.m - b * MB);
             let mut acc = [[S::zero(); NR]; MRV];
             for kk in 0..g.k {
                 let mut xv = [S::zero(); MRV];
@@ -864,7 +916,7 @@ pub(crate) unsafe fn linear_packed_body<S: Simd, const MRV: usize, const NR: usi
                     xv[v] = S::load(xp.add(kk * MB + v * l));
                 }
                 for j in 0..NR {
-                    let wv = S::splat(*wr[j].add(kk));
+                    let wv = S::splat(if WP { *panel.add(kk * NR + j) } else { *wr[j].add(kk) });
                     for v in 0..MRV {
                         acc[v][j] = S::fmadd(xv[v], wv, acc[v][j]);
                     }
@@ -889,8 +941,8 @@ pub(crate) unsafe fn linear_packed_body<S: Simd, const MRV: usize, const NR: usi
                     *yr.add(j) = tbuf[j][i];
                 }
             }
-            n0 += NR;
         }
+        n0 += NR;
     }
 }
 
@@ -906,17 +958,29 @@ pub(crate) enum RowOp {
     AddExpCols,
     /// `row[j] = (e^(row[j] - cmax[j]) / csum[j]) * (e^(row[j] - m) * inv)` (the dual softmax).
     DualSoftmax { m: f32, inv: f32 },
+    /// DualSoftmax, or 0 for a vector whose lanes all lie below `max(floor[j], floor_row)`
+    /// (`floor` in the third column pointer).
+    DualSoftmaxAbove { m: f32, inv: f32, floor_row: f32 },
     /// `acc[j] = row[j] > acc[j] ? row[j] : acc[j]`.
     MaxInto,
     /// `row[j] = e^row[j]`.
     Exp,
     /// `row[j] = e^(row[j] - m)`, returns their sum.
     ExpShiftSum { m: f32 },
+    /// Returns the maximum, NaN never replacing (`-inf` for an empty row).
+    Max,
+    /// Returns the maximum, NaN propagating (as `softmax::max`).
+    MaxNan,
 }
 
 /// `sum_j e^(x[j] - m)`.
 pub(crate) fn sum_exp(be: Backend, x: &[f32], m: f32) -> f32 {
     dispatch_row(be, RowOp::SumExp { m }, &Rows::read(x))
+}
+
+/// Maximum of `x`; `nan`: a NaN propagates (as `softmax::max`), else it never replaces.
+pub(crate) fn row_max(be: Backend, x: &[f32], nan: bool) -> f32 {
+    dispatch_row(be, if nan { RowOp::MaxNan } else { RowOp::Max }, &Rows::read(x))
 }
 
 /// `x[j] = e^x[j]`.
@@ -945,6 +1009,27 @@ pub(crate) fn dual_softmax(
 ) -> Result<(), Error> {
     let r = Rows::in_place(x, cmax, csum).ok_or(internal("dual softmax lengths"))?;
     dispatch_row(be, RowOp::DualSoftmax { m, inv }, &r);
+    Ok(())
+}
+
+/// [`dual_softmax`], or 0 for a vector of lanes all below `max(floor[j], floor_row)`.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn dual_softmax_above(
+    be: Backend,
+    x: &mut [f32],
+    m: f32,
+    inv: f32,
+    cmax: &[f32],
+    csum: &[f32],
+    floor: &[f32],
+    floor_row: f32,
+) -> Result<(), Error> {
+    let mut r = Rows::in_place(x, cmax, csum).ok_or(internal("dual softmax lengths"))?;
+    if floor.len() < r.n {
+        return Err(internal("dual softmax floor length"));
+    }
+    r.c3 = floor.as_ptr();
+    dispatch_row(be, RowOp::DualSoftmaxAbove { m, inv, floor_row }, &r);
     Ok(())
 }
 
@@ -990,6 +1075,8 @@ pub(crate) struct Rows {
     acc: *mut f32,
     c1: *const f32,
     c2: *const f32,
+    /// Third column vector (DualSoftmaxAbove's floors), set after `in_place`.
+    c3: *const f32,
     n: usize,
 }
 
@@ -1002,6 +1089,7 @@ impl Rows {
             acc: core::ptr::null_mut(),
             c1: core::ptr::null(),
             c2: core::ptr::null(),
+            c3: core::ptr::null(),
             n: x.len(),
         }
     }
@@ -1011,7 +1099,15 @@ impl Rows {
         let n = x.len();
         let ptr = x.as_mut_ptr();
         let ok = (c1.is_empty() && c2.is_empty()) || (c1.len() >= n && c2.len() >= n);
-        ok.then_some(Rows { x: ptr, out: ptr, acc: core::ptr::null_mut(), c1: c1.as_ptr(), c2: c2.as_ptr(), n })
+        ok.then_some(Rows {
+            x: ptr,
+            out: ptr,
+            acc: core::ptr::null_mut(),
+            c1: c1.as_ptr(),
+            c2: c2.as_ptr(),
+            c3: core::ptr::null(),
+            n,
+        })
     }
 
     /// A row read into an accumulator of at least its length (MaxInto; AddExpCols with `shift`).
@@ -1024,6 +1120,7 @@ impl Rows {
             acc: acc.as_mut_ptr(),
             c1: shift.as_ptr(),
             c2: core::ptr::null(),
+            c3: core::ptr::null(),
             n,
         })
     }
@@ -1031,11 +1128,34 @@ impl Rows {
 
 /// # Safety
 /// `S` available; `r` comes from the constructor that matches `op` (`read` for SumExp,
-/// `in_place` for Exp and, with both column vectors, DualSoftmax, `into_acc` for MaxInto and,
-/// with the shifts, AddExpCols).
+/// `in_place` for Exp and, with both column vectors, DualSoftmax (DualSoftmaxAbove: and `c3`
+/// covering `n`), `into_acc` for MaxInto and, with the shifts, AddExpCols).
 #[inline(always)]
 pub(crate) unsafe fn row_op_body<S: Simd>(op: RowOp, r: &Rows) -> f32 {
     let l = S::LANES;
+    if let RowOp::Max | RowOp::MaxNan = op {
+        // Full vectors lane-wise, then the lanes and the tail in order (a maximum is exact, so
+        // the order does not change the value; NaN handling is the scalar one).
+        let nan = matches!(op, RowOp::MaxNan);
+        let full = r.n - r.n % l;
+        let mut acc = S::splat(f32::NEG_INFINITY);
+        let mut j = 0;
+        while j < full {
+            let v = S::load(r.x.add(j));
+            acc = if nan { S::max_nan(acc, v) } else { S::max_keep(acc, v) };
+            j += l;
+        }
+        let mut lanes = [f32::NEG_INFINITY; 16];
+        S::store(lanes.as_mut_ptr(), acc);
+        let mut m = f32::NEG_INFINITY;
+        let tail = core::slice::from_raw_parts(r.x.add(full), r.n - full);
+        for &v in lanes.iter().take(l).chain(tail) {
+            if v > m || (nan && v.is_nan()) {
+                m = v;
+            }
+        }
+        return m;
+    }
     let mut sum = S::zero();
     let mut j = 0;
     while j < r.n {
@@ -1060,6 +1180,19 @@ pub(crate) unsafe fn row_op_body<S: Simd>(op: RowOp, r: &Rows) -> f32 {
                 let rowp = S::mul(S::exp(S::sub(v, S::splat(m))), S::splat(inv));
                 S::store_n(r.out.add(j), S::mul(col, rowp), k);
             }
+            RowOp::DualSoftmaxAbove { m, inv, floor_row } => {
+                let floor = S::max_keep(S::load_n(r.c3.add(j), k), S::splat(floor_row));
+                // Zero-filled tail lanes may pass: they are computed and not stored.
+                if S::any_ge(v, floor) {
+                    let cmax = S::load_n(r.c1.add(j), k);
+                    let csum = S::load_n(r.c2.add(j), k);
+                    let col = S::div(S::exp(S::sub(v, cmax)), csum);
+                    let rowp = S::mul(S::exp(S::sub(v, S::splat(m))), S::splat(inv));
+                    S::store_n(r.out.add(j), S::mul(col, rowp), k);
+                } else {
+                    S::store_n(r.out.add(j), S::zero(), k);
+                }
+            }
             RowOp::MaxInto => {
                 let acc = r.acc.add(j);
                 S::store_n(acc, S::max_keep(S::load_n(acc, k), v), k);
@@ -1070,6 +1203,7 @@ pub(crate) unsafe fn row_op_body<S: Simd>(op: RowOp, r: &Rows) -> f32 {
                 S::store_n(r.out.add(j), e, k);
                 sum = S::add(sum, if k < l { S::keep(e, k) } else { e });
             }
+            RowOp::Max | RowOp::MaxNan => {}
         }
         j += l;
     }

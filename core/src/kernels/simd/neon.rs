@@ -89,6 +89,10 @@ impl Simd for Neon {
         vbslq_f32(vcgtq_f32(v, c), v, c)
     }
     #[inline(always)]
+    unsafe fn any_ge(a: float32x4_t, b: float32x4_t) -> bool {
+        vmaxvq_u32(vcgeq_f32(a, b)) != 0
+    }
+    #[inline(always)]
     unsafe fn exp(x: float32x4_t) -> float32x4_t {
         // Clamp keeping NaN: select on the comparisons (false for NaN).
         let lo = vdupq_n_f32(EXP_LO);
@@ -162,7 +166,11 @@ pub(crate) unsafe fn row_op_neon(op: RowOp, r: &Rows) -> f32 {
 
 #[target_feature(enable = "neon")]
 pub(crate) unsafe fn linear_packed_neon(g: &Gemm) {
-    super::linear_packed_body::<Neon, 4, 6, 16>(g)
+    if g.w_panels {
+        super::linear_packed_body::<Neon, 4, 6, 16, true>(g)
+    } else {
+        super::linear_packed_body::<Neon, 4, 6, 16, false>(g)
+    }
 }
 
 #[target_feature(enable = "neon")]

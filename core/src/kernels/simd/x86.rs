@@ -85,6 +85,10 @@ impl Simd for Avx2 {
         _mm256_max_ps(v, c)
     }
     #[inline(always)]
+    unsafe fn any_ge(a: __m256, b: __m256) -> bool {
+        _mm256_movemask_ps(_mm256_cmp_ps::<_CMP_GE_OQ>(a, b)) != 0
+    }
+    #[inline(always)]
     unsafe fn exp(x: __m256) -> __m256 {
         let xc = _mm256_max_ps(_mm256_set1_ps(EXP_LO), x); // NaN stays (second operand)
         let xc = _mm256_min_ps(_mm256_set1_ps(EXP_HI), xc);
@@ -216,6 +220,10 @@ impl Simd for Avx512 {
         _mm512_max_ps(v, c)
     }
     #[inline(always)]
+    unsafe fn any_ge(a: __m512, b: __m512) -> bool {
+        _mm512_cmp_ps_mask::<_CMP_GE_OQ>(a, b) != 0
+    }
+    #[inline(always)]
     unsafe fn exp(x: __m512) -> __m512 {
         let xc = _mm512_max_ps(_mm512_set1_ps(EXP_LO), x); // NaN stays (second operand)
         let xc = _mm512_min_ps(_mm512_set1_ps(EXP_HI), xc);
@@ -317,12 +325,20 @@ pub(crate) unsafe fn row_op_avx2(op: RowOp, r: &Rows) -> f32 {
 
 #[target_feature(enable = "avx512f,avx2,fma")]
 pub(crate) unsafe fn linear_packed_avx512(g: &Gemm) {
-    super::linear_packed_body::<Avx512, 2, 12, 32>(g)
+    if g.w_panels {
+        super::linear_packed_body::<Avx512, 2, 12, 32, true>(g)
+    } else {
+        super::linear_packed_body::<Avx512, 2, 12, 32, false>(g)
+    }
 }
 
 #[target_feature(enable = "avx2,fma")]
 pub(crate) unsafe fn linear_packed_avx2(g: &Gemm) {
-    super::linear_packed_body::<Avx2, 2, 6, 16>(g)
+    if g.w_panels {
+        super::linear_packed_body::<Avx2, 2, 6, 16, true>(g)
+    } else {
+        super::linear_packed_body::<Avx2, 2, 6, 16, false>(g)
+    }
 }
 
 #[target_feature(enable = "avx512f,avx2,fma")]
