@@ -484,10 +484,7 @@ impl ModelConfig {
             fine_window: get_u32(Key::FineWindow)?,
             regress_slice_dim: get_u32(Key::RegressSliceDim)?,
             regress_temperature: get_f32(Key::RegressTemperature)?,
-            fine_centred_window: match get(Key::FineCentredWindow) {
-                Err(_) => false,
-                Ok(_) => get_bool(Key::FineCentredWindow)?,
-            },
+            fine_centred_window: get(Key::FineCentredWindow).is_ok() && get_bool(Key::FineCentredWindow)?,
             dsmax_temperature: get_f32(Key::DsmaxTemperature)?,
             threshold: get_f32(Key::Threshold)?,
             opt_threshold: get_f32(Key::OptThreshold).unwrap_or(25.0),

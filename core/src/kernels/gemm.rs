@@ -76,15 +76,7 @@ pub fn linear_with(
     ldy: usize,
     scratch: &mut [f32],
 ) -> Result<(), Error> {
-    match be.resolve() {
-        be if be == Backend::Scalar || k == 0 => linear(Backend::Scalar, x, m, k, w, n, bias, act, y, ldy),
-        be => {
-            if scratch.len() < scratch_len(m, k) {
-                return Err(internal("linear scratch smaller than scratch_len"));
-            }
-            super::simd::linear_packed(be, x, m, k, w, false, n, bias, act, y, ldy, scratch)
-        }
-    }
+    packed_product(be, x, m, k, w, false, n, bias, act, y, ldy, scratch)
 }
 
 /// f32 elements [`pack_weights`] writes for an `n x k` matrix (every backend).
@@ -121,13 +113,33 @@ pub fn linear_prepacked(
     ldy: usize,
     scratch: &mut [f32],
 ) -> Result<(), Error> {
+    packed_product(be, x, m, k, w_packed, true, n, bias, act, y, ldy, scratch)
+}
+
+/// [`linear_with`] (`w` in rows) or [`linear_prepacked`] (`w` in [`pack_weights`]'s layout, which
+/// on the scalar backend is the rows).
+#[allow(clippy::too_many_arguments)]
+fn packed_product(
+    be: Backend,
+    x: &[f32],
+    m: usize,
+    k: usize,
+    w: &[f32],
+    w_panels: bool,
+    n: usize,
+    bias: Option<&[f32]>,
+    act: Act,
+    y: &mut [f32],
+    ldy: usize,
+    scratch: &mut [f32],
+) -> Result<(), Error> {
     match be.resolve() {
-        be if be == Backend::Scalar || k == 0 => linear(Backend::Scalar, x, m, k, w_packed, n, bias, act, y, ldy),
+        be if be == Backend::Scalar || k == 0 => linear(Backend::Scalar, x, m, k, w, n, bias, act, y, ldy),
         be => {
             if scratch.len() < scratch_len(m, k) {
                 return Err(internal("linear scratch smaller than scratch_len"));
             }
-            super::simd::linear_packed(be, x, m, k, w_packed, true, n, bias, act, y, ldy, scratch)
+            super::simd::linear_packed(be, x, m, k, w, w_panels, n, bias, act, y, ldy, scratch)
         }
     }
 }

@@ -98,18 +98,7 @@ pub fn add_exp_cols(be: Backend, acc: &mut [f32], x: &[f32], shift: &[f32]) -> R
 /// `x[j] = (exp(x[j] - cmax[j]) / csum[j]) * (exp(x[j] - m) * inv)`, with the row's maximum `m`
 /// and reciprocal sum `inv` and the columns' maxima and sums.
 pub fn dual_softmax_row(be: Backend, x: &mut [f32], m: f32, inv: f32, cmax: &[f32], csum: &[f32]) -> Result<(), Error> {
-    if cmax.len() < x.len() || csum.len() < x.len() {
-        return Err(internal("dual softmax lengths"));
-    }
-    match be.resolve() {
-        Backend::Scalar => {
-            for ((v, &cm), &cs) in x.iter_mut().zip(cmax).zip(csum) {
-                *v = (exp(be, *v - cm) / cs) * (exp(be, *v - m) * inv);
-            }
-            Ok(())
-        }
-        be => super::simd::dual_softmax(be, x, m, inv, cmax, csum),
-    }
+    dual_softmax(be, x, m, inv, cmax, csum, None)
 }
 
 /// [`dual_softmax_row`] that may skip the work where the confidence cannot exceed a threshold:
@@ -128,17 +117,30 @@ pub fn dual_softmax_row_above(
     floor: &[f32],
     floor_row: f32,
 ) -> Result<(), Error> {
-    if cmax.len() < x.len() || csum.len() < x.len() || floor.len() < x.len() {
+    dual_softmax(be, x, m, inv, cmax, csum, Some((floor, floor_row)))
+}
+
+fn dual_softmax(
+    be: Backend,
+    x: &mut [f32],
+    m: f32,
+    inv: f32,
+    cmax: &[f32],
+    csum: &[f32],
+    floor: Option<(&[f32], f32)>,
+) -> Result<(), Error> {
+    if cmax.len() < x.len() || csum.len() < x.len() || floor.is_some_and(|(f, _)| f.len() < x.len()) {
         return Err(internal("dual softmax lengths"));
     }
     match be.resolve() {
         Backend::Scalar => {
-            for (((v, &cm), &cs), &f) in x.iter_mut().zip(cmax).zip(csum).zip(floor) {
-                *v = if *v >= f && *v >= floor_row { (exp(be, *v - cm) / cs) * (exp(be, *v - m) * inv) } else { 0.0 };
+            for (j, ((v, &cm), &cs)) in x.iter_mut().zip(cmax).zip(csum).enumerate() {
+                let above = floor.is_none_or(|(f, fr)| *v >= f.get(j).copied().unwrap_or(0.0) && *v >= fr);
+                *v = if above { (exp(be, *v - cm) / cs) * (exp(be, *v - m) * inv) } else { 0.0 };
             }
             Ok(())
         }
-        be => super::simd::dual_softmax_above(be, x, m, inv, cmax, csum, floor, floor_row),
+        be => super::simd::dual_softmax(be, x, m, inv, cmax, csum, floor),
     }
 }
 

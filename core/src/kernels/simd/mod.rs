@@ -842,16 +842,9 @@ pub(crate) fn linear_packed(
     let mb = pack_rows(be);
     let blocks = m.div_ceil(mb);
     let packed_fits = blocks.checked_mul(mb).and_then(|v| v.checked_mul(k)).is_some_and(|v| v <= packed.len());
-    let w_fits = if w_panels {
-        x.len() >= m * k
-            && w.len() >= n.div_ceil(panel_cols(be)) * panel_cols(be) * k
-            && y.len() >= (m - 1) * ldy + n
-            && ldy >= n
-            && bias.is_none_or(|b| b.len() >= n)
-    } else {
-        linear_operands_fit(x, m, k, w, n, bias, y, ldy)
-    };
-    if !w_fits || !packed_fits {
+    // Panels hold at least the `n * k` rows do, so the row check covers both layouts.
+    let panels_fit = !w_panels || w.len() >= n.div_ceil(panel_cols(be)) * panel_cols(be) * k;
+    if !linear_operands_fit(x, m, k, w, n, bias, y, ldy) || !panels_fit || !packed_fits {
         return Err(internal("linear packed bounds"));
     }
     // Pack: block b, step kk, lane i holds x[b*mb + i][kk] (zero past m).
@@ -957,10 +950,9 @@ pub(crate) enum RowOp {
     /// `acc[j] += e^(row[j] - shift[j])`.
     AddExpCols,
     /// `row[j] = (e^(row[j] - cmax[j]) / csum[j]) * (e^(row[j] - m) * inv)` (the dual softmax).
-    DualSoftmax { m: f32, inv: f32 },
-    /// DualSoftmax, or 0 for a vector whose lanes all lie below `max(floor[j], floor_row)`
+    /// With `floor_row`: 0 for a vector whose lanes all lie below `max(floor[j], floor_row)`
     /// (`floor` in the third column pointer).
-    DualSoftmaxAbove { m: f32, inv: f32, floor_row: f32 },
+    DualSoftmax { m: f32, inv: f32, floor_row: Option<f32> },
     /// `acc[j] = row[j] > acc[j] ? row[j] : acc[j]`.
     MaxInto,
     /// `row[j] = e^row[j]`.
@@ -998,7 +990,8 @@ pub(crate) fn exp_shift_sum(be: Backend, x: &mut [f32], m: f32) -> f32 {
     }
 }
 
-/// `x[j] = (e^(x[j] - cmax[j]) / csum[j]) * (e^(x[j] - m) * inv)`.
+/// `x[j] = (e^(x[j] - cmax[j]) / csum[j]) * (e^(x[j] - m) * inv)`; with `floor = (f, fr)`, 0 for
+/// a vector of lanes all below `max(f[j], fr)`.
 pub(crate) fn dual_softmax(
     be: Backend,
     x: &mut [f32],
@@ -1006,30 +999,16 @@ pub(crate) fn dual_softmax(
     inv: f32,
     cmax: &[f32],
     csum: &[f32],
-) -> Result<(), Error> {
-    let r = Rows::in_place(x, cmax, csum).ok_or(internal("dual softmax lengths"))?;
-    dispatch_row(be, RowOp::DualSoftmax { m, inv }, &r);
-    Ok(())
-}
-
-/// [`dual_softmax`], or 0 for a vector of lanes all below `max(floor[j], floor_row)`.
-#[allow(clippy::too_many_arguments)]
-pub(crate) fn dual_softmax_above(
-    be: Backend,
-    x: &mut [f32],
-    m: f32,
-    inv: f32,
-    cmax: &[f32],
-    csum: &[f32],
-    floor: &[f32],
-    floor_row: f32,
+    floor: Option<(&[f32], f32)>,
 ) -> Result<(), Error> {
     let mut r = Rows::in_place(x, cmax, csum).ok_or(internal("dual softmax lengths"))?;
-    if floor.len() < r.n {
-        return Err(internal("dual softmax floor length"));
+    if let Some((f, _)) = floor {
+        if f.len() < r.n {
+            return Err(internal("dual softmax floor length"));
+        }
+        r.c3 = f.as_ptr();
     }
-    r.c3 = floor.as_ptr();
-    dispatch_row(be, RowOp::DualSoftmaxAbove { m, inv, floor_row }, &r);
+    dispatch_row(be, RowOp::DualSoftmax { m, inv, floor_row: floor.map(|(_, fr)| fr) }, &r);
     Ok(())
 }
 
@@ -1128,7 +1107,7 @@ impl Rows {
 
 /// # Safety
 /// `S` available; `r` comes from the constructor that matches `op` (`read` for SumExp,
-/// `in_place` for Exp and, with both column vectors, DualSoftmax (DualSoftmaxAbove: and `c3`
+/// `in_place` for Exp and, with both column vectors, DualSoftmax (with `floor_row`: and `c3`
 /// covering `n`), `into_acc` for MaxInto and, with the shifts, AddExpCols).
 #[inline(always)]
 pub(crate) unsafe fn row_op_body<S: Simd>(op: RowOp, r: &Rows) -> f32 {
@@ -1173,25 +1152,17 @@ pub(crate) unsafe fn row_op_body<S: Simd>(op: RowOp, r: &Rows) -> f32 {
                 let acc = r.acc.add(j);
                 S::store_n(acc, S::add(S::load_n(acc, k), e), k);
             }
-            RowOp::DualSoftmax { m, inv } => {
-                let cmax = S::load_n(r.c1.add(j), k);
-                let csum = S::load_n(r.c2.add(j), k);
-                let col = S::div(S::exp(S::sub(v, cmax)), csum);
-                let rowp = S::mul(S::exp(S::sub(v, S::splat(m))), S::splat(inv));
-                S::store_n(r.out.add(j), S::mul(col, rowp), k);
-            }
-            RowOp::DualSoftmaxAbove { m, inv, floor_row } => {
-                let floor = S::max_keep(S::load_n(r.c3.add(j), k), S::splat(floor_row));
-                // Zero-filled tail lanes may pass: they are computed and not stored.
-                if S::any_ge(v, floor) {
-                    let cmax = S::load_n(r.c1.add(j), k);
-                    let csum = S::load_n(r.c2.add(j), k);
-                    let col = S::div(S::exp(S::sub(v, cmax)), csum);
-                    let rowp = S::mul(S::exp(S::sub(v, S::splat(m))), S::splat(inv));
-                    S::store_n(r.out.add(j), S::mul(col, rowp), k);
+            RowOp::DualSoftmax { m, inv, floor_row } => {
+                // Zero-filled tail lanes may pass the floor: they are computed and not stored.
+                let above =
+                    floor_row.is_none_or(|fr| S::any_ge(v, S::max_keep(S::load_n(r.c3.add(j), k), S::splat(fr))));
+                let conf = if above {
+                    let col = S::div(S::exp(S::sub(v, S::load_n(r.c1.add(j), k))), S::load_n(r.c2.add(j), k));
+                    S::mul(col, S::mul(S::exp(S::sub(v, S::splat(m))), S::splat(inv)))
                 } else {
-                    S::store_n(r.out.add(j), S::zero(), k);
-                }
+                    S::zero()
+                };
+                S::store_n(r.out.add(j), conf, k);
             }
             RowOp::MaxInto => {
                 let acc = r.acc.add(j);
