@@ -168,6 +168,7 @@ pub fn run(
 ) -> Result<(), Error> {
     for i in 0..config.layer_count as usize {
         let lw = load_layer(&mut Loader::new(file, &mut *dequant), config, i)?;
+        pack_mlp(be, config, &lw, s.wpack)?;
         match config.layer_kind(i) {
             LayerKind::SelfAttention => {
                 let rope = config.rope;
@@ -183,7 +184,16 @@ pub fn run(
     Ok(())
 }
 
-/// `x <- layer(x, source)`; `source = None` means `x` itself.
+/// Packs `lw`'s two MLP matrices into `wpack` ([`wpack_len`]) for [`update`], once per layer.
+pub fn pack_mlp(be: Backend, config: &ModelConfig, lw: &LayerWeights, wpack: &mut [f32]) -> Result<(), Error> {
+    let (d, hd) = (config.d_model as usize, config.mlp_hidden as usize);
+    let (w0p, w2p) = wpack.split_at_mut(packed_weights_len(hd, 2 * d).min(wpack.len()));
+    pack_weights(be, lw.mlp0, hd, 2 * d, w0p)?;
+    pack_weights(be, lw.mlp2, d, hd, w2p)
+}
+
+/// `x <- layer(x, source)`; `source = None` means `x` itself. `s.wpack` holds `lw`'s MLP
+/// matrices as [`pack_mlp`] wrote them.
 #[allow(clippy::too_many_arguments)]
 pub fn update(
     be: Backend,
@@ -279,10 +289,7 @@ pub fn update(
 
     // 4. Upsample, MLP, norm2, residual, in tiles of tokens (token ranges split into tasks).
     let merged: &[f32] = s.qa.get(..lq * d).ok_or(internal("merged"))?;
-    let (w0p, w2p) = s.wpack.split_at_mut(packed_weights_len(hd, 2 * d).min(s.wpack.len()));
-    pack_weights(be, lw.mlp0, hd, 2 * d, w0p)?;
-    pack_weights(be, lw.mlp2, d, hd, w2p)?;
-    let (w0p, w2p) = (&*w0p, &*w2p);
+    let (w0p, w2p) = s.wpack.split_at(packed_weights_len(hd, 2 * d).min(s.wpack.len()));
     let n = task_count(par, lx.div_ceil(MLP_TILE));
     run_chunks(par, n, x, lx, d, s.tiles, tile_scratch_len(d, hd), &|first, xs, slot| {
         let (cat, rest) = slot.split_at_mut(MLP_TILE * 2 * d);
