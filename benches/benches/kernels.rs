@@ -50,7 +50,7 @@ use matchgs_core::coarse_matching::{find_matches, MatchSetup, Scratch, SimInputs
 use matchgs_core::kernels::activation::{self, Act, LEAKY_SLOPE};
 use matchgs_core::kernels::batchnorm::{batchnorm_rows, BatchNorm};
 use matchgs_core::kernels::conv1x1::conv1x1_rows;
-use matchgs_core::kernels::conv3x3::{conv3x3_rows_with, scratch_len, Conv3x3};
+use matchgs_core::kernels::conv3x3::{conv3x3_rows_algo, conv3x3_rows_with, scratch_len, Algo, Conv3x3};
 use matchgs_core::kernels::conv3x3_int8::{
     conv3x3_int8_rows, scratch_len as int8_scratch_len, supported as int8_supported, QuantConv3x3,
 };
@@ -239,6 +239,15 @@ fn conv3x3_cases(b: &mut Bench) {
             let mut out = SlabMut::rows(&mut y, cout, oh, ow, a, rows).expect("output slab");
             ok(conv3x3_rows_with(be, &Sequential, &conv, &input, &mut out, act, a, e, &mut scratch));
         });
+        // Stride 1 runs Winograd F(2x2, 3x3) above (GFLOP/s counted as the direct convolution's
+        // 2 * cin * cout * 9 per pixel, so an effective rate); here the direct kernel it replaced.
+        if stride == 1 {
+            b.case("conv3x3_direct", &label, flops, bytes, Bound::Compute, |be| {
+                let mut out = SlabMut::rows(&mut y, cout, oh, ow, a, rows).expect("output slab");
+                let r = conv3x3_rows_algo(be, Algo::Direct, &Sequential, &conv, &input, &mut out, act, a, e, &mut scratch);
+                ok(r);
+            });
+        }
         // The same convolution with int8 weights and dynamically quantized activations (only on
         // backends with an integer kernel; the others run int8 files through the f32 kernel). The
         // time includes quantizing the activations and packing the weights, as in the model.

@@ -13,7 +13,7 @@ use matchgs_weights::{ModelConfig, WeightsFile};
 
 use crate::error::{internal, Error};
 use crate::kernels::activation::Act;
-use crate::kernels::conv3x3::{conv3x3_rows_packed, pack, Conv3x3};
+use crate::kernels::conv3x3::{conv3x3_rows_packed, pack, Algo, Conv3x3};
 use crate::kernels::conv3x3_int8::{self as int8, conv3x3_any, quant_of, QuantConv3x3};
 use crate::kernels::Backend;
 use crate::parallel::{Parallel, Sequential};
@@ -241,9 +241,9 @@ pub fn conv3x3_in_place_with(
     scratch: &mut [f32],
     act: Act,
 ) -> Result<(), Error> {
-    let (packed, scratch) = pack(be, conv, scratch)?;
+    let (packed, scratch) = pack(be, Algo::Auto, conv, scratch)?;
     bands_in_place(conv, x, c, h, w, line, &mut |input, out, r0, r1| {
-        conv3x3_rows_packed(be, par, conv, packed, input, out, act, r0, r1, &mut *scratch)
+        conv3x3_rows_packed(be, par, conv, &packed, input, out, act, r0, r1, &mut *scratch)
     })
 }
 

@@ -23,7 +23,7 @@ use crate::kernels::activation::{Act, LEAKY_SLOPE};
 use crate::kernels::batchnorm::{batchnorm_rows, BatchNorm};
 use crate::kernels::conv1x1::conv1x1_rows;
 use crate::kernels::conv3x3::Conv3x3;
-use crate::kernels::conv3x3_int8::{conv3x3_any, quant_of, QuantConv3x3};
+use crate::kernels::conv3x3_int8::{conv3x3_any_packed, pack_any, quant_of, QuantConv3x3};
 use crate::kernels::gemm::linear_with;
 use crate::kernels::upsample::{row_nested, taps, Taps};
 use crate::kernels::Backend;
@@ -142,6 +142,10 @@ fn level(
     }
     let mut lin = LineBuffer::new(line_in, cmid, BAND + 4, h, w)?;
     let mut lmid = LineBuffer::new(line_mid, cmid, BAND + 2, h, w)?;
+    // Both convolutions packed once for the whole level (not once per band).
+    let (conv_a_q, conv_b_q) = (lv.conv_a_q.as_ref(), lv.conv_b_q.as_ref());
+    let (packed_a, scratch) = pack_any(be, &lv.conv_a, conv_a_q, scratch)?;
+    let (packed_b, scratch) = pack_any(be, &lv.conv_b, conv_b_q, scratch)?;
     let mut r0 = 0;
     while r0 < h {
         let r1 = (r0 + BAND).min(h);
@@ -171,11 +175,12 @@ fn level(
         let fresh = lmid.advance(mlo, mhi)?;
         if fresh < mhi {
             let mut dst = lmid.slab_mut();
-            conv3x3_any(
+            conv3x3_any_packed(
                 be,
                 par,
                 &lv.conv_a,
-                lv.conv_a_q.as_ref(),
+                conv_a_q,
+                &packed_a,
                 &lin.slab(),
                 &mut dst,
                 Act::None,
@@ -187,11 +192,12 @@ fn level(
         }
         // Second conv into the level output, in place over rows [r0, r1).
         let mut out = SlabMut::full(skip, cskip, h, w)?;
-        conv3x3_any(
+        conv3x3_any_packed(
             be,
             par,
             &lv.conv_b,
-            lv.conv_b_q.as_ref(),
+            conv_b_q,
+            &packed_b,
             &lmid.slab(),
             &mut out,
             Act::None,

@@ -200,6 +200,18 @@ impl<'s, 'a> Band<'s, 'a> {
         // `&mut self` borrow keeps at most one row of this band alive at a time.
         unsafe { r.data.part(start, start + r.w) }
     }
+
+    /// Rows `y` and `y + 1` of channel `ch` at once, each when in the band and the map.
+    pub(crate) fn row_pair_mut(&mut self, ch: usize, y: usize) -> [Option<&mut [f32]>; 2] {
+        let r = self.rows;
+        let at = |y: usize| {
+            (ch < r.c && y >= self.y0 && y < self.y1 && y >= r.row0 && y < r.row0 + r.rows)
+                .then(|| (ch * r.rows + (y - r.row0)) * r.w)
+        };
+        // SAFETY: as in `row_mut`; the two rows are distinct, so the slices do not overlap, and
+        // the `&mut self` borrow keeps them the only rows of this band alive.
+        [at(y), at(y + 1)].map(|s| s.and_then(|s| unsafe { r.data.part(s, s + r.w) }))
+    }
 }
 
 /// Runs `f(i, slot_i, band_i)` for `n` tasks, task `i` owning rows `split(b - a, n, i)` (offset by

@@ -159,7 +159,7 @@ pub struct FpnScratch {
     pub lateral: usize,
     pub line_in: usize,
     pub line_mid: usize,
-    /// SIMD 3x3 convolution scratch of the largest FPN convolution.
+    /// SIMD 3x3 convolution scratch of the larger FPN level (both its convolutions).
     pub conv: usize,
     /// Packing scratch of the SIMD lateral product on the tokens.
     pub pack: usize,
@@ -290,7 +290,8 @@ impl Plan {
         // FPN: the 1/4 level mixes d channels at width w4, the 1/2 level c2 channels at width w2.
         let mid_row = mul(d, maxd(&|x| x.w4))?.max(mul(c2, maxd(&|x| x.w2))?);
         let (w4, w2) = (maxd(&|x| x.w4), maxd(&|x| x.w2));
-        let fconv = [cs(d, d, w4, 1), cs(d, c2, w4, 1), cs(c2, c2, w2, 1), cs(c2, c1, w2, 1)];
+        // Each level packs both its convolutions once, then runs them with the rest.
+        let fconv = [cs(d, d, w4, 1) + cs(d, c2, w4, 1), cs(c2, c2, w2, 1) + cs(c2, c1, w2, 1)];
         let fpn = FpnScratch {
             lateral: mul(d, lmax)?,
             line_in: mul(mid_row, BAND + 4)?,

@@ -7,7 +7,9 @@
 use matchgs_core::backbone::conv3x3_in_place_with;
 use matchgs_core::kernels::activation::Act;
 use matchgs_core::kernels::conv1x1::conv1x1_rows;
-use matchgs_core::kernels::conv3x3::{conv3x3_rows, conv3x3_rows_with, reference, scratch_len, Conv3x3};
+use matchgs_core::kernels::conv3x3::{
+    conv3x3_rows, conv3x3_rows_algo, conv3x3_rows_with, reference, scratch_len, Algo, Conv3x3,
+};
 use matchgs_core::kernels::gemm::{
     linear, linear_prepacked, linear_with, pack_weights, packed_weights_len, scratch_len as gemm_scratch_len,
 };
@@ -98,6 +100,37 @@ fn conv3x3_simd_equals_scalar() {
                 conv3x3_rows_with(be, &Sequential, &conv, &input, &mut out, act, y, y + 1, &mut scratch).unwrap();
             }
             assert_eq!(rows, got, "{} row by row", be.name());
+        }
+    }
+}
+
+/// Stride 1 runs Winograd F(2x2, 3x3) by default: it is as close to the scalar reference as the
+/// direct SIMD kernel (forced with `Algo::Direct`), and it is a different computation (other bits).
+#[test]
+fn conv3x3_winograd_and_direct_both_match_scalar() {
+    let mut r = Rng(14);
+    let shapes: &[(usize, usize, usize, usize)] =
+        &[(64, 64, 9, 40), (128, 96, 6, 80), (17, 30, 7, 23), (1, 3, 2, 1), (256, 256, 3, 20), (33, 12, 12, 161)];
+    for &(cin, cout, h, w) in shapes {
+        let x = r.vec(cin * h * w);
+        let wt = r.vec(cout * cin * 9);
+        let b = r.vec(cout);
+        let conv = Conv3x3 { weight: &wt, bias: Some(&b), cin, cout, stride: 1 };
+        let input = Slab::full(&x, cin, h, w).unwrap();
+        let mut want = vec![0.0; cout * h * w];
+        conv3x3_rows(&conv, &input, &mut SlabMut::full(&mut want, cout, h, w).unwrap(), Act::Relu, 0, h).unwrap();
+        let mut scratch = vec![f32::NAN; scratch_len(cin, cout, w, 1, 1)];
+        for be in simd_paths() {
+            let mut got = [vec![f32::NAN; cout * h * w], vec![f32::NAN; cout * h * w]];
+            for (algo, g) in [Algo::Auto, Algo::Direct].into_iter().zip(got.iter_mut()) {
+                let mut out = SlabMut::full(g, cout, h, w).unwrap();
+                conv3x3_rows_algo(be, algo, &Sequential, &conv, &input, &mut out, Act::Relu, 0, h, &mut scratch).unwrap();
+                let e = rel_err(g, &want);
+                assert!(e <= TOL, "{} {algo:?} {cin}->{cout} {h}x{w}: rel err {e:e}", be.name());
+            }
+            if cin > 8 {
+                assert_ne!(got[0], got[1], "{} {cin}->{cout}: Winograd gave the direct kernel's bits", be.name());
+            }
         }
     }
 }

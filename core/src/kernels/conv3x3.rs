@@ -18,7 +18,7 @@
 
 use super::activation::Act;
 use super::simd::{self, Conv3Row, LANES_MAX, PK};
-use super::Backend;
+use super::{winograd, Backend};
 use crate::error::{internal, Error};
 use crate::parallel::{run_row_bands, task_count, Band, Parallel, Sequential, SharedRows, MAX_TASKS};
 use crate::tensor::{Slab, SlabMut};
@@ -66,7 +66,28 @@ pub fn conv3x3(conv: &Conv3x3, input: &Slab, out: &mut SlabMut, act: Act) -> Res
 /// (the same for every backend): the packed weights, then per task a ring of three staged input
 /// rows and one output row of every channel.
 pub fn scratch_len(cin: usize, cout: usize, in_w: usize, stride: usize, tasks: usize) -> usize {
-    packed_len(cin, cout) + tasks.clamp(1, MAX_TASKS) * task_len(cin, cout, in_w, stride)
+    let (mut packed, mut task) = (packed_len(cin, cout), task_len(cin, cout, in_w, stride));
+    if stride == 1 {
+        packed = packed.max(winograd::packed_len(cin, cout));
+        task = task.max(winograd::task_len(cin, cout, in_w));
+    }
+    packed + tasks.clamp(1, MAX_TASKS) * task
+}
+
+/// How the SIMD backends compute a convolution (the scalar backend always runs the reference
+/// order of [`reference`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Algo {
+    /// Winograd F(2x2, 3x3) (`kernels::winograd`) for stride 1, the direct kernel for stride 2.
+    Auto,
+    /// The direct kernel for both strides (to compare the two; benches and tests).
+    Direct,
+}
+
+/// Weights packed by [`pack`] for one backend and algorithm.
+pub(crate) struct Packed<'s> {
+    w: &'s [f32],
+    winograd: bool,
 }
 
 fn packed_len(cin: usize, cout: usize) -> usize {
@@ -120,8 +141,25 @@ pub fn conv3x3_rows_with(
     b: usize,
     scratch: &mut [f32],
 ) -> Result<(), Error> {
-    let (packed, rest) = pack(be, conv, scratch)?;
-    conv3x3_rows_packed(be, par, conv, packed, input, out, act, a, b, rest)
+    conv3x3_rows_algo(be, Algo::Auto, par, conv, input, out, act, a, b, scratch)
+}
+
+/// [`conv3x3_rows_with`] with the SIMD algorithm chosen by `algo`.
+#[allow(clippy::too_many_arguments)]
+pub fn conv3x3_rows_algo(
+    be: Backend,
+    algo: Algo,
+    par: &dyn Parallel,
+    conv: &Conv3x3,
+    input: &Slab,
+    out: &mut SlabMut,
+    act: Act,
+    a: usize,
+    b: usize,
+    scratch: &mut [f32],
+) -> Result<(), Error> {
+    let (packed, rest) = pack(be, algo, conv, scratch)?;
+    conv3x3_rows_packed(be, par, conv, &packed, input, out, act, a, b, rest)
 }
 
 /// Splits `scratch` into the weights packed for backend `be` (nothing for the scalar one) and the
@@ -129,14 +167,24 @@ pub fn conv3x3_rows_with(
 /// once.
 pub(crate) fn pack<'s>(
     be: Backend,
+    algo: Algo,
     conv: &Conv3x3,
     scratch: &'s mut [f32],
-) -> Result<(&'s [f32], &'s mut [f32]), Error> {
+) -> Result<(Packed<'s>, &'s mut [f32]), Error> {
     if be.resolve() == Backend::Scalar {
-        return Ok((&[], scratch));
+        return Ok((Packed { w: &[], winograd: false }, scratch));
     }
     if conv.weight.len() != conv.cout * conv.cin * 9 {
         return Err(internal("conv3x3 weight length"));
+    }
+    if algo == Algo::Auto && conv.stride == 1 {
+        let plen = winograd::packed_len(conv.cin, conv.cout);
+        if scratch.len() < plen {
+            return Err(internal("conv3x3 scratch smaller than scratch_len"));
+        }
+        let (packed, rest) = scratch.split_at_mut(plen);
+        winograd::pack(be, conv, packed)?;
+        return Ok((Packed { w: packed, winograd: true }, rest));
     }
     let plen = packed_len(conv.cin, conv.cout);
     if scratch.len() < plen {
@@ -154,7 +202,7 @@ pub(crate) fn pack<'s>(
             }
         }
     }
-    Ok((packed, rest))
+    Ok((Packed { w: packed, winograd: false }, rest))
 }
 
 /// [`conv3x3_rows_with`] with the weights already packed by [`pack`] and `scratch` its rest.
@@ -163,7 +211,7 @@ pub(crate) fn conv3x3_rows_packed(
     be: Backend,
     par: &dyn Parallel,
     conv: &Conv3x3,
-    packed: &[f32],
+    packed: &Packed,
     input: &Slab,
     out: &mut SlabMut,
     act: Act,
@@ -177,6 +225,10 @@ pub(crate) fn conv3x3_rows_packed(
     if !check_rows(conv, input, out, a, b)? {
         return Ok(());
     }
+    if packed.winograd {
+        return winograd::rows_packed(be, par, conv, packed.w, input, out, act, a, b, scratch);
+    }
+    let packed = packed.w;
     let n = task_count(par, b - a);
     let shared = SharedRows::new(out);
     match be.resolve() {

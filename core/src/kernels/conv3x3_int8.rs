@@ -63,6 +63,50 @@ pub(crate) fn conv3x3_any(
     }
 }
 
+/// A convolution's weights packed once for whichever kernel [`conv3x3_any`] would run, so that a
+/// caller running many row ranges (the streamed FPN bands) packs once.
+pub(crate) enum PackedAny<'s> {
+    F32(super::conv3x3::Packed<'s>),
+    Int8(PackedI8<'s>),
+}
+
+/// Packs `conv` (or `q`, as [`conv3x3_any`] chooses) into the front of `scratch`; returns the
+/// packing and the rest. A caller packing several convolutions into one scratch needs the sum
+/// of their [`scratch_len`]s (and the f32 ones), each with its tasks.
+pub(crate) fn pack_any<'s>(
+    be: Backend,
+    conv: &Conv3x3,
+    q: Option<&QuantConv3x3>,
+    scratch: &'s mut [f32],
+) -> Result<(PackedAny<'s>, &'s mut [f32]), Error> {
+    match q {
+        Some(q) if supported(be) => pack(q, scratch).map(|(p, rest)| (PackedAny::Int8(p), rest)),
+        _ => super::conv3x3::pack(be, super::conv3x3::Algo::Auto, conv, scratch).map(|(p, rest)| (PackedAny::F32(p), rest)),
+    }
+}
+
+/// [`conv3x3_any`] with weights from [`pack_any`] (for the same `conv`, `q` and `be`).
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn conv3x3_any_packed(
+    be: Backend,
+    par: &dyn Parallel,
+    conv: &Conv3x3,
+    q: Option<&QuantConv3x3>,
+    packed: &PackedAny,
+    input: &Slab,
+    out: &mut SlabMut,
+    act: Act,
+    a: usize,
+    b: usize,
+    scratch: &mut [f32],
+) -> Result<(), Error> {
+    match (packed, q) {
+        (PackedAny::Int8(p), Some(q)) => conv3x3_int8_rows_packed(be, par, q, p, input, out, act, a, b, scratch),
+        (PackedAny::F32(p), _) => super::conv3x3::conv3x3_rows_packed(be, par, conv, p, input, out, act, a, b, scratch),
+        (PackedAny::Int8(_), None) => Err(internal("int8 packing without int8 weights")),
+    }
+}
+
 /// The int8 data of a loaded tensor, if it is stored as int8.
 pub(crate) fn quant_of<'w>(
     conv: Conv3x3<'w>,

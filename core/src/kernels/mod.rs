@@ -27,6 +27,7 @@ pub mod maxpool;
 pub(crate) mod simd;
 pub mod softmax;
 pub mod upsample;
+pub(crate) mod winograd;
 
 /// Which implementation family runs the kernels.
 ///

@@ -31,6 +31,7 @@ use crate::error::{internal, Error};
 
 #[cfg(target_arch = "aarch64")]
 pub(crate) mod neon;
+pub(crate) mod winograd;
 #[cfg(target_arch = "x86_64")]
 pub(crate) mod x86;
 
@@ -635,7 +636,7 @@ pub(crate) fn linear(
     if !linear_operands_fit(x, m, k, w, n, bias, y, ldy) {
         return Err(internal("linear simd bounds"));
     }
-    let g = Gemm { x: x.as_ptr(), m, k, w: w.as_ptr(), w_panels: false, n, bias, act, y: y.as_mut_ptr(), ldy };
+    let g = Gemm { x: x.as_ptr(), m, k, w: w.as_ptr(), w_panels: false, n, bias, act, y: y.as_mut_ptr(), ldy, y_cols: false };
     match be.resolve() {
         #[cfg(target_arch = "x86_64")]
         // SAFETY: AVX-512F/AVX2/FMA detected (resolve); the operand extents were checked above and
@@ -689,6 +690,8 @@ pub(crate) struct Gemm<'a> {
     act: Act,
     y: *mut f32,
     ldy: usize,
+    /// Packed products only: `y` column-major (`y[j * ldy + i]`, whole blocks of rows stored).
+    y_cols: bool,
 }
 
 /// # Safety
@@ -859,18 +862,52 @@ pub(crate) fn linear_packed(
             tail.iter_mut().for_each(|d| *d = 0.0);
         }
     }
-    let g = Gemm { x: packed.as_ptr(), m, k, w: w.as_ptr(), w_panels, n, bias, act, y: y.as_mut_ptr(), ldy };
+    let g = Gemm { x: packed.as_ptr(), m, k, w: w.as_ptr(), w_panels, n, bias, act, y: y.as_mut_ptr(), ldy, y_cols: false };
+    run_packed(be, &g)
+}
+
+/// The packed product of `x` already in [`linear_packed`]'s packed layout (`m` rows in blocks of
+/// [`pack_rows`]) and `w` in panels of [`panel_cols`], no bias or activation, into `y` stored
+/// column-major: `y[j * ldy + i]` for column `j`, row `i`, whole blocks of rows (so `ldy` must hold
+/// `m` rounded up to the block).
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn gemm_packed_x(
+    be: Backend,
+    xp: &[f32],
+    m: usize,
+    k: usize,
+    w: &[f32],
+    n: usize,
+    y: &mut [f32],
+    ldy: usize,
+) -> Result<(), Error> {
+    if m == 0 || n == 0 {
+        return Ok(());
+    }
+    let mb = pack_rows(be);
+    let rows = m.div_ceil(mb) * mb;
+    let x_fits = rows.checked_mul(k).is_some_and(|v| v <= xp.len());
+    let w_fits = n.div_ceil(panel_cols(be)).checked_mul(panel_cols(be) * k).is_some_and(|v| v <= w.len());
+    let y_fits = ldy >= rows && (n - 1).checked_mul(ldy).and_then(|v| v.checked_add(rows)).is_some_and(|v| v <= y.len());
+    if !x_fits || !w_fits || !y_fits {
+        return Err(internal("packed product bounds"));
+    }
+    let g = Gemm { x: xp.as_ptr(), m, k, w: w.as_ptr(), w_panels: true, n, bias: None, act: Act::None, y: y.as_mut_ptr(), ldy, y_cols: true };
+    run_packed(be, &g)
+}
+
+fn run_packed(be: Backend, g: &Gemm) -> Result<(), Error> {
     match be.resolve() {
         #[cfg(target_arch = "x86_64")]
-        // SAFETY: AVX-512F/AVX2/FMA detected (resolve); x was packed into `blocks * 32 * k`
-        // checked elements, w (rows or panels of 12), y and bias extents were checked above.
-        Backend::Avx512 => unsafe { x86::linear_packed_avx512(&g) },
+        // SAFETY: AVX-512F/AVX2/FMA detected (resolve); the callers checked that x holds whole
+        // packed blocks of 32 rows by k, w its rows or panels of 12, and y and bias their extents.
+        Backend::Avx512 => unsafe { x86::linear_packed_avx512(g) },
         #[cfg(target_arch = "x86_64")]
-        // SAFETY: as above (blocks of 16 rows), with AVX2 and FMA detected.
-        Backend::Avx2Fma => unsafe { x86::linear_packed_avx2(&g) },
+        // SAFETY: as above (blocks of 16 rows, panels of 6), with AVX2 and FMA detected.
+        Backend::Avx2Fma => unsafe { x86::linear_packed_avx2(g) },
         #[cfg(target_arch = "aarch64")]
-        // SAFETY: as above (blocks of 16 rows), with NEON detected.
-        Backend::Neon => unsafe { neon::linear_packed_neon(&g) },
+        // SAFETY: as above (blocks of 16 rows, panels of 6), with NEON detected.
+        Backend::Neon => unsafe { neon::linear_packed_neon(g) },
         _ => return Err(internal("linear simd without a SIMD backend")),
     }
     Ok(())
@@ -914,6 +951,14 @@ pub(crate) unsafe fn linear_packed_body<S: Simd, const MRV: usize, const NR: usi
                         acc[v][j] = S::fmadd(xv[v], wv, acc[v][j]);
                     }
                 }
+            }
+            if g.y_cols {
+                for j in 0..nvalid {
+                    for v in 0..MRV {
+                        S::store(g.y.add((n0 + j) * g.ldy + b * MB + v * l), acc[v][j]);
+                    }
+                }
+                continue;
             }
             for j in 0..NR {
                 let bj = match g.bias {

@@ -187,3 +187,13 @@ pub(crate) unsafe fn layernorm_neon(p: &LnArgs) {
 pub(crate) unsafe fn pool_neon(p: &PoolArgs, depthwise: bool) {
     super::pool_body::<Neon>(p, depthwise)
 }
+
+#[target_feature(enable = "neon")]
+pub(crate) unsafe fn wino_in_neon(p: &super::winograd::WinoIn) {
+    super::winograd::input_body::<Neon>(p)
+}
+
+#[target_feature(enable = "neon")]
+pub(crate) unsafe fn wino_out_neon(p: &super::winograd::WinoOut) {
+    super::winograd::output_body::<Neon>(p)
+}

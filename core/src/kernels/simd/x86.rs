@@ -511,3 +511,23 @@ unsafe fn tile_i8_avx2<const NV: usize>(a: &Conv3RowI8, out: *mut f32, c4: usize
         }
     }
 }
+
+#[target_feature(enable = "avx512f,avx2,fma")]
+pub(crate) unsafe fn wino_in_avx512(p: &super::winograd::WinoIn) {
+    super::winograd::input_body::<Avx512>(p)
+}
+
+#[target_feature(enable = "avx2,fma")]
+pub(crate) unsafe fn wino_in_avx2(p: &super::winograd::WinoIn) {
+    super::winograd::input_body::<Avx2>(p)
+}
+
+#[target_feature(enable = "avx512f,avx2,fma")]
+pub(crate) unsafe fn wino_out_avx512(p: &super::winograd::WinoOut) {
+    super::winograd::output_body::<Avx512>(p)
+}
+
+#[target_feature(enable = "avx2,fma")]
+pub(crate) unsafe fn wino_out_avx2(p: &super::winograd::WinoOut) {
+    super::winograd::output_body::<Avx2>(p)
+}

@@ -1,0 +1,285 @@
+//! Stride-1 3x3 convolution by Winograd's minimal filtering F(2x2, 3x3) (Lavin and Gray 2016):
+//! each 2x2 block of output pixels comes from its 4x4 input tile with 16 multiplications per
+//! (input, output) channel pair instead of 36, a 2.25x saving on the layers that dominate the
+//! matcher (stride-1 3x3 convolutions are ~96 % of its 3x3 work).
+//!
+//! Per convolution the filters are transformed once, `U = G g G^T` (in f64, rounded once), into
+//! 16 matrices in the column panels of the packed product. Per chunk of tile rows a task stages
+//! each input row split into even and odd padded columns, transforms every channel's 4x4 tiles
+//! into 16 matrices `V` (vectors along tiles, already in the packed product's row blocks), runs
+//! the 16 products `M_c = V_c U_c` (`simd::gemm_packed_x`, column-major so the tiles stay
+//! contiguous) and transforms `M` back, adding the bias and the activation, straight into the
+//! output rows.
+//!
+//! Exactness: every output value is a fixed function of its tile's inputs and the weights (the
+//! same lanes, the same order over channels), so results do not depend on bands, tasks or which
+//! rows are asked for; a tile's top output row never reads its bottom input row and vice versa,
+//! so a band starting or ending on an odd row needs no input row outside `conv.input_rows`. The
+//! rounding differs from the direct kernels (`kernels::conv3x3`; the transforms add and subtract
+//! inputs and products before summing), within the SIMD tolerance against the scalar reference.
+
+use super::activation::Act;
+use super::conv3x3::Conv3x3;
+use super::simd::{self, winograd as wk, LANES_MAX, PACK_M, PANEL_N};
+use super::Backend;
+use crate::error::{internal, Error};
+use crate::parallel::{run_row_bands, task_count, Band, Parallel, SharedRows};
+use crate::tensor::{Slab, SlabMut};
+
+/// Floats of the transformed weights for every backend.
+pub(crate) fn packed_len(cin: usize, cout: usize) -> usize {
+    16 * cout.div_ceil(PANEL_N) * PANEL_N * cin
+}
+
+/// Chunk geometry for output width `ow` on a backend with `lanes` lanes and packed row blocks
+/// of `mb` rows.
+#[derive(Clone, Copy, Debug)]
+struct Geometry {
+    /// Output width, and its tiles per tile row rounded up to the lanes.
+    ow: usize,
+    tiles_pad: usize,
+    /// Tile rows per chunk (so that a chunk fills whole packed blocks), and its rows of `V`.
+    rows: usize,
+    m_pad: usize,
+    /// Offset of the odd half of a staged row, and a staged row's length.
+    odd: usize,
+    staged: usize,
+}
+
+impl Geometry {
+    fn new(ow: usize, cin: usize, cout: usize, lanes: usize, mb: usize) -> Geometry {
+        let tiles_pad = tiles_pad(ow, lanes);
+        let step = mb / gcd(tiles_pad, mb);
+        let rows = (chunk_target(cin, cout) / tiles_pad).clamp(1, ROWS_MAX).div_ceil(step) * step;
+        let odd = tiles_pad + LANES_MAX;
+        Geometry { ow, tiles_pad, rows, m_pad: rows * tiles_pad, odd, staged: 2 * odd }
+    }
+}
+
+/// Most tile rows per chunk before rounding to whole blocks (which adds at most 3: `mb / lanes`
+/// is at most 4).
+const ROWS_MAX: usize = 8;
+
+/// Input rows staged per chunk, at most.
+const STAGED_MAX: usize = 2 * (ROWS_MAX + 3) + 2;
+
+/// Tiles of a tile row of output width `ow`, rounded up to `lanes`.
+fn tiles_pad(ow: usize, lanes: usize) -> usize {
+    ow.div_ceil(2).div_ceil(lanes).max(1) * lanes
+}
+
+/// Tiles per chunk aimed at: about 1 MB of `V` and `M`.
+fn chunk_target(cin: usize, cout: usize) -> usize {
+    (16384 / (cin + cout).max(1)).max(1)
+}
+
+/// Floats of one task's scratch, a bound that grows with `ow` (workspaces are sized for the
+/// widest image and used for narrower ones): `m_pad = rows * tiles_pad <= target + step *
+/// tiles_pad` with `step = mb / gcd(tiles_pad, mb) <= mb / lanes`.
+fn task_len_bound(ow: usize, cin: usize, cout: usize, lanes: usize, mb: usize) -> usize {
+    let tp = tiles_pad(ow, lanes);
+    let m_pad = chunk_target(cin, cout) + (mb / lanes) * tp;
+    STAGED_MAX * 2 * (tp + LANES_MAX) + 16 * m_pad * (cin + cout)
+}
+
+fn gcd(a: usize, b: usize) -> usize {
+    if b == 0 {
+        a
+    } else {
+        gcd(b, a % b)
+    }
+}
+
+/// The (lanes, packed block) pairs of the SIMD backends, for sizes that hold on every one.
+const SHAPES: [(usize, usize); 3] = [(16, PACK_M), (8, 16), (4, 16)];
+
+/// Floats of one task's scratch for input width `w` (every backend).
+pub(crate) fn task_len(cin: usize, cout: usize, w: usize) -> usize {
+    SHAPES.iter().map(|&(l, mb)| task_len_bound(w, cin, cout, l, mb)).max().unwrap_or(0)
+}
+
+/// Transforms `conv`'s filters for backend `be` into `out` (at least [`packed_len`] floats):
+/// component `c = 4i + j`, output channel `co`, input channel `ci` at
+/// `c * np * cin + (co / nr) * cin * nr + ci * nr + co % nr` (`nr` = panel width, `np` = `cout`
+/// rounded up to it; zero past `cout`).
+pub(crate) fn pack(be: Backend, conv: &Conv3x3, out: &mut [f32]) -> Result<(), Error> {
+    let (cin, cout) = (conv.cin, conv.cout);
+    let nr = simd::panel_cols(be);
+    let np = cout.div_ceil(nr) * nr;
+    let comp = np * cin;
+    if conv.weight.len() != cout * cin * 9 || out.len() < 16 * comp {
+        return Err(internal("winograd pack bounds"));
+    }
+    // A panel of `nr` output channels at a time, so that each component's lanes are written
+    // contiguously (channels past `cout` zero).
+    for (pi, panel_base) in (0..np).step_by(nr).enumerate() {
+        for ci in 0..cin {
+            let mut u = [[0.0f32; 16]; PANEL_N];
+            for (j, uj) in u.iter_mut().enumerate().take(nr) {
+                if let Some(g) = conv.weight.get(((panel_base + j) * cin + ci) * 9..((panel_base + j) * cin + ci + 1) * 9) {
+                    *uj = transform_filter(g);
+                }
+            }
+            let at = pi * cin * nr + ci * nr;
+            for c in 0..16 {
+                for (d, uj) in out[c * comp + at..c * comp + at + nr].iter_mut().zip(&u) {
+                    *d = uj[c];
+                }
+            }
+        }
+    }
+    Ok(())
+}
+
+/// `G g G^T` with `G = [1 0 0; 1/2 1/2 1/2; 1/2 -1/2 1/2; 0 0 1]`, row-major 4x4.
+fn transform_filter(g: &[f32]) -> [f32; 16] {
+    let gd = |r: usize, c: usize| f64::from(g[r * 3 + c]);
+    let apply = |a: f64, b: f64, c: f64| [a, 0.5 * (a + b + c), 0.5 * (a - b + c), c];
+    // Rows: t[i][col] = sum_r G[i][r] g[r][col].
+    let mut t = [[0.0f64; 3]; 4];
+    for col in 0..3 {
+        let v = apply(gd(0, col), gd(1, col), gd(2, col));
+        for i in 0..4 {
+            t[i][col] = v[i];
+        }
+    }
+    let mut u = [0.0f32; 16];
+    for i in 0..4 {
+        let v = apply(t[i][0], t[i][1], t[i][2]);
+        for j in 0..4 {
+            u[i * 4 + j] = v[j] as f32;
+        }
+    }
+    u
+}
+
+/// Output rows `[a, b)` of the stride-1 `conv` with the weights [`pack`]ed for `be` (a SIMD
+/// backend) and `scratch` of `task_count` tasks of [`task_len`]. The caller checked the shapes
+/// and rows (`conv3x3::check_rows`).
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn rows_packed(
+    be: Backend,
+    par: &dyn Parallel,
+    conv: &Conv3x3,
+    packed: &[f32],
+    input: &Slab,
+    out: &mut SlabMut,
+    act: Act,
+    a: usize,
+    b: usize,
+    scratch: &mut [f32],
+) -> Result<(), Error> {
+    if conv.stride != 1 || be.resolve() == Backend::Scalar {
+        return Err(internal("winograd needs stride 1 and a SIMD backend"));
+    }
+    if packed.len() < packed_len(conv.cin, conv.cout) {
+        return Err(internal("winograd packed weights"));
+    }
+    let geo = Geometry::new(out.w, conv.cin, conv.cout, simd::lanes(be), simd::pack_rows(be));
+    let slot = task_len(conv.cin, conv.cout, out.w);
+    let n = task_count(par, b - a);
+    if scratch.len() < n * slot {
+        return Err(internal("winograd scratch smaller than scratch_len"));
+    }
+    let shared = SharedRows::new(out);
+    run_row_bands(par, n, &shared, a, b, scratch, slot, &|slot, band| task(be, conv, packed, input, band, act, &geo, slot))
+}
+
+/// One task: the tile rows covering its band, a chunk at a time.
+#[allow(clippy::too_many_arguments)]
+fn task(
+    be: Backend,
+    conv: &Conv3x3,
+    packed: &[f32],
+    input: &Slab,
+    band: &mut Band,
+    act: Act,
+    geo: &Geometry,
+    slot: &mut [f32],
+) -> Result<(), Error> {
+    let (y0, y1) = band.range();
+    if y0 >= y1 {
+        return Ok(());
+    }
+    let (cin, cout) = (conv.cin, conv.cout);
+    let (stage, rest) = slot.split_at_mut(STAGED_MAX * geo.staged);
+    let (v, rest) = rest.split_at_mut(16 * geo.m_pad * cin);
+    let m = rest.get_mut(..16 * geo.m_pad * cout).ok_or(internal("winograd scratch"))?;
+    let mb = simd::pack_rows(be);
+    let wcomp = cout.div_ceil(simd::panel_cols(be)) * simd::panel_cols(be) * cin;
+    let (ty_end, mut ty) = (y1.div_ceil(2), y0 / 2);
+    while ty < ty_end {
+        let rows = geo.rows.min(ty_end - ty);
+        // Input transform, channel by channel: stage the chunk's input rows once, then each
+        // tile row reads four of them.
+        let top = 2 * ty as isize - 1;
+        let staged_rows = 2 * rows + 2;
+        for ci in 0..cin {
+            for (k, dst) in stage.chunks_exact_mut(geo.staged).take(staged_rows).enumerate() {
+                stage_row(input_row(input, ci, top + k as isize), dst, geo.odd);
+            }
+            for r in 0..rows {
+                let row = |k: usize| stage.get((2 * r + k) * geo.staged..(2 * r + k + 1) * geo.staged).unwrap_or(&[]);
+                let (m0, rs) = (r * geo.tiles_pad, [row(0), row(1), row(2), row(3)]);
+                wk::input(be, rs, geo.odd, geo.tiles_pad, v, m0, geo.m_pad, ci, cin)?;
+            }
+        }
+        let used = (rows * geo.tiles_pad).div_ceil(mb) * mb;
+        for c in 0..16 {
+            let vc = &v[c * geo.m_pad * cin..(c + 1) * geo.m_pad * cin];
+            let mc = &mut m[c * geo.m_pad * cout..(c + 1) * geo.m_pad * cout];
+            let uc = packed.get(c * wcomp..(c + 1) * wcomp).ok_or(internal("winograd packed weights"))?;
+            simd::gemm_packed_x(be, vc, used, cin, uc, cout, mc, geo.m_pad)?;
+        }
+        // Output transform into the band's rows.
+        for r in 0..rows {
+            let ya = 2 * (ty + r);
+            for co in 0..cout {
+                let rows2 = band.row_pair_mut(co, ya);
+                if rows2.iter().all(|r| r.is_none()) {
+                    continue;
+                }
+                let bias = conv.bias.and_then(|bias| bias.get(co).copied()).unwrap_or(0.0);
+                let mc = &m[co * geo.m_pad + r * geo.tiles_pad..];
+                wk::output(be, mc, geo.m_pad * cout, geo.tiles_pad, bias, act, rows2, geo.ow)?;
+            }
+        }
+        ty += rows;
+    }
+    Ok(())
+}
+
+/// Input row `y` of channel `ci`: `None` (zeros) outside the map or the rows `input` holds.
+fn input_row<'a>(input: &Slab<'a>, ci: usize, y: isize) -> Option<&'a [f32]> {
+    if y < 0 || y as usize >= input.h {
+        return None;
+    }
+    input.row(ci, y as usize)
+}
+
+/// `dst = [even padded columns | odd padded columns]` of `src` (padded column `p` = `src[p - 1]`,
+/// zero outside), the odd half at `odd`.
+fn stage_row(src: Option<&[f32]>, dst: &mut [f32], odd: usize) {
+    let (even, odds) = dst.split_at_mut(odd.min(dst.len()));
+    let Some(src) = src else {
+        dst.iter_mut().for_each(|v| *v = 0.0);
+        return;
+    };
+    // Even padded columns 2i hold src[2i - 1] (i >= 1); odd ones 2i + 1 hold src[2i].
+    let pairs = src.len() / 2;
+    if let (Some(e), Some(o)) = (even.get_mut(1..pairs + 1), odds.get_mut(..pairs)) {
+        for ((e, o), p) in e.iter_mut().zip(o.iter_mut()).zip(src.chunks_exact(2)) {
+            *o = p[0];
+            *e = p[1];
+        }
+    }
+    let tail = src.len() % 2;
+    if let Some(o) = odds.get_mut(pairs) {
+        *o = if tail == 1 { src[src.len() - 1] } else { 0.0 };
+    }
+    if let Some(e) = even.first_mut() {
+        *e = 0.0;
+    }
+    even.iter_mut().skip(pairs + 1).for_each(|v| *v = 0.0);
+    odds.iter_mut().skip(pairs + 1).for_each(|v| *v = 0.0);
+}
