@@ -40,6 +40,7 @@ def make_config(arch: dict) -> dict:
     cfg["coarse"]["nhead"] = arch["nhead"]
     cfg["coarse"]["layer_names"] = list(arch["layer_names"])
     cfg["coarse"]["npe"] = list(arch["npe"])
+    cfg["match_fine"]["local_regress_temperature"] = float(arch.get("regress_temperature", 10.0))
     return cfg
 
 

@@ -120,8 +120,9 @@ def main(argv=None):
         st = os.path.join(d, "model.safetensors")
         save_file(matcher.export_state_dict(), st)
         for dtype, path in outs.items():
-            centred = ["--fine-centred-window"] if matcher.centred else []
-            subprocess.run([a.binary, "convert", st, path, "--dtype", dtype] + centred, check=True)
+            flags = ["--regress-temperature", repr(float(matcher.local_temperature))]
+            flags += ["--fine-centred-window"] if matcher.centred else []
+            subprocess.run([a.binary, "convert", st, path, "--dtype", dtype] + flags, check=True)
     report = {"model": outs["f32"], "fnv1a64": fnv1a64(outs["f32"]), "bytes": os.path.getsize(outs["f32"]), "pairs": {}}
     pairs = fixture_pairs()
     for name, im0, im1 in pairs + full_pairs():

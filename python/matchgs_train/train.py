@@ -34,7 +34,7 @@ from .voxel import VoxelEncoder, info_nce, select_gaussians, snap_to_gaussians
 # Options that define the run (a resume with other values is refused).
 FIXED = ("arch", "size", "data", "homography_share", "batch", "lr", "weight_decay", "warmup",
          "coarse_steps", "align", "tau", "lambda_v", "lambda_q", "seed", "fine_matches",
-         "align_matches", "gaussian_cap", "fine_w", "fine2_w", "neg_w")
+         "align_matches", "gaussian_cap", "fine_w", "fine2_w", "neg_w", "init")
 
 
 def parse_args(argv=None):
@@ -65,6 +65,8 @@ def parse_args(argv=None):
     p.add_argument("--align-matches", type=int, default=128, help="correspondences per pair for the alignment")
     p.add_argument("--gaussian-cap", type=int, default=30000, help="Gaussians per pair fed to the voxel encoder")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--init", default=None, metavar="CKPT",
+                   help="start from the weights of this checkpoint or final.pt (fresh optimizer and schedule)")
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: all cores)")
     p.add_argument("--device", default="cpu")
     p.add_argument("--no-bf16", action="store_true", help="train in f32 (bf16 autocast is the default)")
@@ -118,6 +120,8 @@ class Trainer:
         self.model = arch_mod.Matcher(self.arch).to(self.dev)
         self.voxel = (VoxelEncoder(out_dim=self.arch["head"]["out_dim"]).to(self.dev)
                       if a.align != "none" else None)
+        if a.init:
+            self.init_from(a.init)
         params = list(self.model.parameters()) + (list(self.voxel.parameters()) if self.voxel else [])
         self.opt = torch.optim.AdamW(params, lr=a.lr, weight_decay=a.weight_decay)
         self.params = params
@@ -126,6 +130,17 @@ class Trainer:
         if self.world > 1:  # same start on every rank; gradients averaged by hand (see train_step)
             for p in params:
                 dist.broadcast(p.data, 0)
+
+    def init_from(self, path: str):
+        """Weights (model, and the voxel encoder where both have one) of another run; the
+        architecture may differ only in what holds no parameters (e.g. ``regress_temperature``)."""
+        ck = torch.load(path, map_location=self.dev, weights_only=False)
+        try:
+            self.model.load_state_dict(ck["model"])
+        except RuntimeError as e:
+            sys.exit(f"train: --init {path}: its weights do not fit --arch {self.a.arch}: {e}")
+        if self.voxel is not None and ck.get("voxel"):
+            self.voxel.load_state_dict(ck["voxel"])
 
     # --------------------------------------------------------------------------------------
     def config(self) -> dict:

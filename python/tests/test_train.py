@@ -102,13 +102,13 @@ def test_voxel_encoder_reads_the_right_voxels():
     assert voxel_keys(torch.tensor([[-1, 0, 0]])) < voxel_keys(torch.tensor([[0, 0, 0]]))
 
 
-def _train(out, steps, tmp_path):
+def _train(out, steps, tmp_path, extra=()):
     from matchgs_train import train
     arch = tmp_path / "tiny.json"
     arch.write_text(json.dumps(TINY))
     a = train.parse_args(["--out", str(out), "--arch", str(arch), "--size", "128x96", "--steps", str(steps),
                           "--coarse-steps", "2", "--align", "none", "--ckpt-every", "2", "--quiet",
-                          "--threads", "1", "--no-bf16", "--warmup", "2"])
+                          "--threads", "1", "--no-bf16", "--warmup", "2", *extra])
     torch.set_num_threads(1)
     return train.Trainer(a).run()
 
@@ -123,6 +123,22 @@ def test_a_resumed_run_is_the_same_run(tmp_path):
         assert torch.equal(a[k], b[k]), k
 
 
+def test_init_starts_from_another_runs_weights(tmp_path):
+    _train(tmp_path / "base", 2, tmp_path)
+    base = torch.load(tmp_path / "base" / "final.pt", weights_only=False)["model"]
+    # Zero steps: the new run's weights are the base run's.
+    _train(tmp_path / "init0", 0, tmp_path, ["--init", str(tmp_path / "base" / "final.pt")])
+    got = torch.load(tmp_path / "init0" / "final.pt", weights_only=False)["model"]
+    assert all(torch.equal(base[k], got[k]) for k in base)
+    fresh = torch.load(tmp_path / "base" / "checkpoint.pt", weights_only=False)
+    assert fresh["config"]["init"] is None
+    # A checkpoint of another architecture is refused by name.
+    other = tmp_path / "other.pt"
+    torch.save({"model": {"bogus.weight": torch.zeros(1)}}, other)
+    with pytest.raises(SystemExit, match="do not fit"):
+        _train(tmp_path / "bad", 1, tmp_path, ["--init", str(other)])
+
+
 def test_resume_with_other_options_is_refused(tmp_path):
     _train(tmp_path / "r", 2, tmp_path)
     from matchgs_train import train
@@ -131,13 +147,15 @@ def test_resume_with_other_options_is_refused(tmp_path):
         train.Trainer(a).run()
 
 
-@pytest.mark.parametrize("centred", [False, True])
-def test_inference_stage2_equals_training_expectation(centred):
+@pytest.mark.parametrize("centred,temperature", [(False, 10.0), (True, 10.0), (True, 1.0)])
+def test_inference_stage2_equals_training_expectation(centred, temperature):
     """The deploy model's fine matching (upstream FineMatching, rolled when centred) computes the
-    stage-2 expectation the trainer supervises, at the stage-1 pixel it picks."""
+    stage-2 expectation the trainer supervises, at the stage-1 pixel it picks, with the
+    architecture's regression temperature."""
     from matchgs_train.arch import Matcher
     torch.manual_seed(0)
-    model = Matcher(dict(TINY, fine_centred=centred))
+    model = Matcher(dict(TINY, fine_centred=centred, regress_temperature=temperature))
+    assert model.local_temperature == temperature
     fm = model.inference_model().fine_matching
     M, C = 40, TINY["block_dims"][1]
     w0, w1 = torch.randn(M, 64, C), torch.randn(M, 100, C)
@@ -151,7 +169,7 @@ def test_inference_stage2_equals_training_expectation(centred):
     got = data["mkpts1_f"] - data["mkpts1_c"]
     assert torch.allclose(got, want, atol=1e-5)
     # The two windows really differ.
-    other = Matcher(dict(TINY, fine_centred=not centred))
+    other = Matcher(dict(TINY, fine_centred=not centred, regress_temperature=temperature))
     other.load_state_dict(model.state_dict())
     with torch.no_grad():
         _, ff = other.fine_scores(w0, w1)

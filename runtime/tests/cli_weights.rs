@@ -147,12 +147,15 @@ fn convert_options_reach_the_config() {
         "--threshold".as_ref(),
         "0.3".as_ref(),
         "--fine-centred-window".as_ref(),
+        "--regress-temperature".as_ref(),
+        "1.5".as_ref(),
     ]);
     assert!(ok, "{err}");
     let (ok, stdout, _) = run(&["inspect".as_ref(), out.as_os_str()]);
     assert!(ok);
     for want in [
         "fine.centred_window        true",
+        "fine.regress_temperature   1.5",
         "coarse.npe                 [832, 832, 640, 640]",
         "coarse.nhead               4",
         "coarse.layers              cross,self",
@@ -166,4 +169,12 @@ fn convert_options_reach_the_config() {
     let (ok, _, err) =
         run(&["convert".as_ref(), st.as_os_str(), out.as_os_str(), "--layers".as_ref(), "self,bogus".as_ref()]);
     assert_one_line_error(ok, &err, "\"bogus\" is neither");
+    let (ok, _, err) = run(&[
+        "convert".as_ref(),
+        st.as_os_str(),
+        out.as_os_str(),
+        "--regress-temperature".as_ref(),
+        "0".as_ref(),
+    ]);
+    assert_one_line_error(ok, &err, "temperatures must be finite and positive");
 }

@@ -53,6 +53,9 @@ pub struct ConvertArgs {
     /// (`python/matchgs_train` models; upstream checkpoints: leave it off).
     #[arg(long)]
     pub fine_centred_window: bool,
+    /// Stage-2 softmax temperature (the 3x3 scores are divided by it; upstream: 10).
+    #[arg(long, default_value_t = 10.0)]
+    pub regress_temperature: f32,
 }
 
 pub fn run(args: ConvertArgs) -> CliResult {
@@ -80,6 +83,7 @@ pub fn run(args: ConvertArgs) -> CliResult {
         border_rm: args.border,
         head_d2: args.head_d2,
         fine_centred_window: args.fine_centred_window,
+        regress_temperature: args.regress_temperature,
         ..ConvertOptions::default()
     };
     if let Some(npe) = &args.npe {
