@@ -239,8 +239,9 @@ fn conv3x3_cases(b: &mut Bench) {
             let mut out = SlabMut::rows(&mut y, cout, oh, ow, a, rows).expect("output slab");
             ok(conv3x3_rows_with(be, &Sequential, &conv, &input, &mut out, act, a, e, &mut scratch));
         });
-        // Stride 1 runs Winograd F(2x2, 3x3) above (GFLOP/s counted as the direct convolution's
-        // 2 * cin * cout * 9 per pixel, so an effective rate); here the direct kernel it replaced.
+        // `conv3x3` runs `Algo::Auto`: Winograd F(2x2, 3x3) for the stride-1 layers where it pays
+        // off (`uses_winograd`; GFLOP/s counted as the direct convolution's 2 * cin * cout * 9 per
+        // pixel, so an effective rate), and here the direct kernel for every stride-1 layer.
         if stride == 1 {
             b.case("conv3x3_direct", &label, flops, bytes, Bound::Compute, |be| {
                 let mut out = SlabMut::rows(&mut y, cout, oh, ow, a, rows).expect("output slab");

@@ -8,7 +8,7 @@ use matchgs_core::backbone::conv3x3_in_place_with;
 use matchgs_core::kernels::activation::Act;
 use matchgs_core::kernels::conv1x1::conv1x1_rows;
 use matchgs_core::kernels::conv3x3::{
-    conv3x3_rows, conv3x3_rows_algo, conv3x3_rows_with, reference, scratch_len, Algo, Conv3x3,
+    conv3x3_rows, conv3x3_rows_algo, conv3x3_rows_with, reference, scratch_len, uses_winograd, Algo, Conv3x3,
 };
 use matchgs_core::kernels::gemm::{
     linear, linear_prepacked, linear_with, pack_weights, packed_weights_len, scratch_len as gemm_scratch_len,
@@ -104,33 +104,57 @@ fn conv3x3_simd_equals_scalar() {
     }
 }
 
-/// Stride 1 runs Winograd F(2x2, 3x3) by default: it is as close to the scalar reference as the
-/// direct SIMD kernel (forced with `Algo::Direct`), and it is a different computation (other bits).
+/// Stride 1 by Winograd F(2x2, 3x3) (forced, and chosen by `Algo::Auto` where it pays off) is as
+/// close to the scalar reference as the direct SIMD kernel (forced with `Algo::Direct`), gives the
+/// same bits row by row as for the whole map, and is a different computation (other bits).
 #[test]
 fn conv3x3_winograd_and_direct_both_match_scalar() {
     let mut r = Rng(14);
-    let shapes: &[(usize, usize, usize, usize)] =
-        &[(64, 64, 9, 40), (128, 96, 6, 80), (17, 30, 7, 23), (1, 3, 2, 1), (256, 256, 3, 20), (33, 12, 12, 161)];
-    for &(cin, cout, h, w) in shapes {
+    let shapes: &[(usize, usize, usize, usize)] = &[
+        (64, 64, 9, 40),
+        (128, 96, 6, 80),
+        (17, 30, 7, 23),
+        (1, 3, 2, 1),
+        (3, 4, 7, 9),
+        (6, 7, 12, 70),
+        (5, 17, 9, 33),
+        (16, 16, 5, 16),
+        (3, 1, 4, 95),
+        (24, 40, 5, 81),
+        (256, 256, 3, 20),
+        (33, 12, 12, 161),
+        (128, 64, 5, 31),
+    ];
+    for (n, &(cin, cout, h, w)) in shapes.iter().enumerate() {
         let x = r.vec(cin * h * w);
         let wt = r.vec(cout * cin * 9);
         let b = r.vec(cout);
-        let conv = Conv3x3 { weight: &wt, bias: Some(&b), cin, cout, stride: 1 };
+        let conv = Conv3x3 { weight: &wt, bias: (n % 3 != 2).then_some(&b[..]), cin, cout, stride: 1 };
+        let act = ACTS[n % 3];
         let input = Slab::full(&x, cin, h, w).unwrap();
         let mut want = vec![0.0; cout * h * w];
-        conv3x3_rows(&conv, &input, &mut SlabMut::full(&mut want, cout, h, w).unwrap(), Act::Relu, 0, h).unwrap();
+        conv3x3_rows(&conv, &input, &mut SlabMut::full(&mut want, cout, h, w).unwrap(), act, 0, h).unwrap();
         let mut scratch = vec![f32::NAN; scratch_len(cin, cout, w, 1, 1)];
         for be in simd_paths() {
-            let mut got = [vec![f32::NAN; cout * h * w], vec![f32::NAN; cout * h * w]];
-            for (algo, g) in [Algo::Auto, Algo::Direct].into_iter().zip(got.iter_mut()) {
+            let mut got = [vec![f32::NAN; cout * h * w], vec![f32::NAN; cout * h * w], vec![f32::NAN; cout * h * w]];
+            for (algo, g) in [Algo::Winograd, Algo::Direct, Algo::Auto].into_iter().zip(got.iter_mut()) {
                 let mut out = SlabMut::full(g, cout, h, w).unwrap();
-                conv3x3_rows_algo(be, algo, &Sequential, &conv, &input, &mut out, Act::Relu, 0, h, &mut scratch).unwrap();
+                conv3x3_rows_algo(be, algo, &Sequential, &conv, &input, &mut out, act, 0, h, &mut scratch).unwrap();
                 let e = rel_err(g, &want);
                 assert!(e <= TOL, "{} {algo:?} {cin}->{cout} {h}x{w}: rel err {e:e}", be.name());
             }
+            let mut rows = vec![f32::NAN; cout * h * w];
+            let mut out = SlabMut::full(&mut rows, cout, h, w).unwrap();
+            for y in 0..h {
+                conv3x3_rows_algo(be, Algo::Winograd, &Sequential, &conv, &input, &mut out, act, y, y + 1, &mut scratch)
+                    .unwrap();
+            }
+            assert_eq!(rows, got[0], "{} Winograd row by row", be.name());
             if cin > 8 {
                 assert_ne!(got[0], got[1], "{} {cin}->{cout}: Winograd gave the direct kernel's bits", be.name());
             }
+            let auto_is = if uses_winograd(be, &conv) { &got[0] } else { &got[1] };
+            assert_eq!(&got[2], auto_is, "{} {cin}->{cout}: Auto is neither", be.name());
         }
     }
 }
@@ -171,7 +195,7 @@ fn conv3x3_simd_row_windows_and_scratch_errors() {
         let mut o2 = vec![0.0; c * h * w];
         let mut out2 = SlabMut::full(&mut o2, c, h, w).unwrap();
         assert!(conv3x3_rows_with(be, &Sequential, &conv, &input, &mut out2, Act::None, 0, h, &mut scratch).is_err());
-        let mut short = vec![0.0; scratch.len() - 1];
+        let mut short = vec![0.0; 8];
         let mut out = SlabMut::rows(&mut o, c, h, w, 3, 3).unwrap();
         assert!(conv3x3_rows_with(be, &Sequential, &conv, &input, &mut out, Act::None, 3, 6, &mut short).is_err());
     }

@@ -78,10 +78,25 @@ pub fn scratch_len(cin: usize, cout: usize, in_w: usize, stride: usize, tasks: u
 /// order of [`reference`]).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Algo {
-    /// Winograd F(2x2, 3x3) (`kernels::winograd`) for stride 1, the direct kernel for stride 2.
+    /// Winograd F(2x2, 3x3) (`kernels::winograd`) for the stride-1 convolutions where it pays
+    /// off ([`uses_winograd`]), the direct kernel otherwise.
     Auto,
     /// The direct kernel for both strides (to compare the two; benches and tests).
     Direct,
+    /// Winograd for every stride-1 convolution (tests), the direct kernel for stride 2.
+    Winograd,
+}
+
+/// Whether [`Algo::Auto`] runs `conv` by Winograd on backend `be`: stride 1, a SIMD backend, and
+/// `cin * cout / (cin + cout) >= 40`, where the 16 products outweigh the per-tile transforms
+/// (measured here: 64->64 is 25 % slower than direct, 128->64 13 % faster, 256->256 1.9x).
+pub fn uses_winograd(be: Backend, conv: &Conv3x3) -> bool {
+    winograd_for(be, Algo::Auto, conv)
+}
+
+fn winograd_for(be: Backend, algo: Algo, conv: &Conv3x3) -> bool {
+    let pays = conv.cin * conv.cout >= 40 * (conv.cin + conv.cout);
+    conv.stride == 1 && be.resolve() != Backend::Scalar && (algo == Algo::Winograd || algo == Algo::Auto && pays)
 }
 
 /// Weights packed by [`pack`] for one backend and algorithm.
@@ -177,7 +192,7 @@ pub(crate) fn pack<'s>(
     if conv.weight.len() != conv.cout * conv.cin * 9 {
         return Err(internal("conv3x3 weight length"));
     }
-    if algo == Algo::Auto && conv.stride == 1 {
+    if winograd_for(be, algo, conv) {
         let plen = winograd::packed_len(conv.cin, conv.cout);
         if scratch.len() < plen {
             return Err(internal("conv3x3 scratch smaller than scratch_len"));

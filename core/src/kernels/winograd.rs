@@ -41,8 +41,7 @@ struct Geometry {
     /// Tile rows per chunk (so that a chunk fills whole packed blocks), and its rows of `V`.
     rows: usize,
     m_pad: usize,
-    /// Offset of the odd half of a staged row, and a staged row's length.
-    odd: usize,
+    /// A staged (zero-padded) input row's length.
     staged: usize,
 }
 
@@ -51,8 +50,7 @@ impl Geometry {
         let tiles_pad = tiles_pad(ow, lanes);
         let step = mb / gcd(tiles_pad, mb);
         let rows = (chunk_target(cin, cout) / tiles_pad).clamp(1, ROWS_MAX).div_ceil(step) * step;
-        let odd = tiles_pad + LANES_MAX;
-        Geometry { ow, tiles_pad, rows, m_pad: rows * tiles_pad, odd, staged: 2 * odd }
+        Geometry { ow, tiles_pad, rows, m_pad: rows * tiles_pad, staged: staged_len(tiles_pad) }
     }
 }
 
@@ -62,6 +60,11 @@ const ROWS_MAX: usize = 8;
 
 /// Input rows staged per chunk, at most.
 const STAGED_MAX: usize = 2 * (ROWS_MAX + 3) + 2;
+
+/// A staged row: `[0, input row, 0...]` covering `2 * tiles_pad + 2 * LANES_MAX` columns.
+fn staged_len(tiles_pad: usize) -> usize {
+    2 * tiles_pad + 2 * LANES_MAX
+}
 
 /// Tiles of a tile row of output width `ow`, rounded up to `lanes`.
 fn tiles_pad(ow: usize, lanes: usize) -> usize {
@@ -79,7 +82,7 @@ fn chunk_target(cin: usize, cout: usize) -> usize {
 fn task_len_bound(ow: usize, cin: usize, cout: usize, lanes: usize, mb: usize) -> usize {
     let tp = tiles_pad(ow, lanes);
     let m_pad = chunk_target(cin, cout) + (mb / lanes) * tp;
-    STAGED_MAX * 2 * (tp + LANES_MAX) + 16 * m_pad * (cin + cout)
+    STAGED_MAX * staged_len(tp) + 16 * m_pad * (cin + cout)
 }
 
 fn gcd(a: usize, b: usize) -> usize {
@@ -216,12 +219,12 @@ fn task(
         let staged_rows = 2 * rows + 2;
         for ci in 0..cin {
             for (k, dst) in stage.chunks_exact_mut(geo.staged).take(staged_rows).enumerate() {
-                stage_row(input_row(input, ci, top + k as isize), dst, geo.odd);
+                stage_row(input_row(input, ci, top + k as isize), dst);
             }
             for r in 0..rows {
                 let row = |k: usize| stage.get((2 * r + k) * geo.staged..(2 * r + k + 1) * geo.staged).unwrap_or(&[]);
                 let (m0, rs) = (r * geo.tiles_pad, [row(0), row(1), row(2), row(3)]);
-                wk::input(be, rs, geo.odd, geo.tiles_pad, v, m0, geo.m_pad, ci, cin)?;
+                wk::input(be, rs, geo.tiles_pad, v, m0, geo.m_pad, ci, cin)?;
             }
         }
         let used = (rows * geo.tiles_pad).div_ceil(mb) * mb;
@@ -257,29 +260,14 @@ fn input_row<'a>(input: &Slab<'a>, ci: usize, y: isize) -> Option<&'a [f32]> {
     input.row(ci, y as usize)
 }
 
-/// `dst = [even padded columns | odd padded columns]` of `src` (padded column `p` = `src[p - 1]`,
-/// zero outside), the odd half at `odd`.
-fn stage_row(src: Option<&[f32]>, dst: &mut [f32], odd: usize) {
-    let (even, odds) = dst.split_at_mut(odd.min(dst.len()));
-    let Some(src) = src else {
-        dst.iter_mut().for_each(|v| *v = 0.0);
-        return;
-    };
-    // Even padded columns 2i hold src[2i - 1] (i >= 1); odd ones 2i + 1 hold src[2i].
-    let pairs = src.len() / 2;
-    if let (Some(e), Some(o)) = (even.get_mut(1..pairs + 1), odds.get_mut(..pairs)) {
-        for ((e, o), p) in e.iter_mut().zip(o.iter_mut()).zip(src.chunks_exact(2)) {
-            *o = p[0];
-            *e = p[1];
-        }
+/// `dst = [0, src..., 0...]` (zeros for a missing row).
+fn stage_row(src: Option<&[f32]>, dst: &mut [f32]) {
+    let n = src.map_or(0, |s| s.len().min(dst.len().saturating_sub(1)));
+    if let (Some(src), Some(d)) = (src, dst.get_mut(1..1 + n)) {
+        d.copy_from_slice(&src[..n]);
     }
-    let tail = src.len() % 2;
-    if let Some(o) = odds.get_mut(pairs) {
-        *o = if tail == 1 { src[src.len() - 1] } else { 0.0 };
+    if let Some(first) = dst.first_mut() {
+        *first = 0.0;
     }
-    if let Some(e) = even.first_mut() {
-        *e = 0.0;
-    }
-    even.iter_mut().skip(pairs + 1).for_each(|v| *v = 0.0);
-    odds.iter_mut().skip(pairs + 1).for_each(|v| *v = 0.0);
+    dst.iter_mut().skip(1 + n).for_each(|v| *v = 0.0);
 }

@@ -85,6 +85,9 @@ pub(crate) trait Simd: Copy {
     unsafe fn max_nan(d: Self::V, s: Self::V) -> Self::V;
     /// Interleaves `a` and `b`: `(a0 b0 a1 b1 ..., ... a(L-1) b(L-1))` as two vectors.
     unsafe fn zip(a: Self::V, b: Self::V) -> (Self::V, Self::V);
+    /// The inverse of [`Simd::zip`]: the even and the odd lanes of `(a, b)` read as one vector of
+    /// `2 * LANES` values.
+    unsafe fn unzip(a: Self::V, b: Self::V) -> (Self::V, Self::V);
 
     #[inline(always)]
     unsafe fn act(v: Self::V, a: Act) -> Self::V {

@@ -135,6 +135,10 @@ impl Simd for Neon {
         (vzip1q_f32(a, b), vzip2q_f32(a, b))
     }
     #[inline(always)]
+    unsafe fn unzip(a: float32x4_t, b: float32x4_t) -> (float32x4_t, float32x4_t) {
+        (vuzp1q_f32(a, b), vuzp2q_f32(a, b))
+    }
+    #[inline(always)]
     unsafe fn hsum(v: float32x4_t) -> f32 {
         let s = vadd_f32(vget_low_f32(v), vget_high_f32(v));
         vget_lane_f32::<0>(s) + vget_lane_f32::<1>(s)

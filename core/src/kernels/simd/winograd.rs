@@ -13,10 +13,8 @@ use crate::kernels::activation::Act;
 
 /// Input transform of one channel over `tiles` tiles (a multiple of the lane count).
 pub(crate) struct WinoIn {
-    /// The tile row's four staged input rows, each `[even columns | odd columns]` of the
-    /// zero-padded row (padded column `p` = input column `p - 1`): even half at 0, odd at `odd`.
+    /// The tile row's four input rows, zero padded: padded column `p` = input column `p - 1`.
     pub(crate) rows: [*const f32; 4],
-    pub(crate) odd: usize,
     pub(crate) tiles: usize,
     /// Tile `t`, component `c` goes to `v + c * comp_stride + (u / mb) * block_stride + u % mb`
     /// with `u = m0 + t` (`m0` and `mb` multiples of the lanes).
@@ -42,7 +40,7 @@ pub(crate) struct WinoOut {
 }
 
 /// # Safety
-/// `S` available; every staged row holds `odd + tiles + LANES + 1` floats; `v` as documented.
+/// `S` available; every padded row holds `2 * tiles + 2 * LANES` floats; `v` as documented.
 #[inline(always)]
 pub(crate) unsafe fn input_body<S: Simd>(p: &WinoIn) {
     let l = S::LANES;
@@ -51,8 +49,12 @@ pub(crate) unsafe fn input_body<S: Simd>(p: &WinoIn) {
         // e[r][c]: row r of the tile, column c (padded columns 2t + c).
         let mut e = [[S::zero(); 4]; 4];
         for (r, er) in e.iter_mut().enumerate() {
-            let row = p.rows[r];
-            *er = [S::load(row.add(t)), S::load(row.add(p.odd + t)), S::load(row.add(t + 1)), S::load(row.add(p.odd + t + 1))];
+            // Padded columns 2t + 2i + c for lanes i: (c = 0, 1) from one pair of vectors,
+            // (c = 2, 3) from the pair two columns on.
+            let row = p.rows[r].add(2 * t);
+            let (c0, c1) = S::unzip(S::load(row), S::load(row.add(l)));
+            let (c2, c3) = S::unzip(S::load(row.add(2)), S::load(row.add(l + 2)));
+            *er = [c0, c1, c2, c3];
         }
         // B^T over rows, then over columns.
         let rows = [
@@ -124,12 +126,11 @@ pub(crate) unsafe fn output_body<S: Simd>(p: &WinoOut) {
 
 /// Input transform of channel `ci` (of `cin`) over one tile row into `v` (16 components of
 /// `m_pad * cin` floats in packed blocks of `mb` rows), the row's tiles at `m0..m0 + tiles`;
-/// `rows` the four staged input rows (odd half at `odd`). Backend `be` must be a SIMD one.
+/// `rows` the four zero-padded input rows. Backend `be` must be a SIMD one.
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn input(
     be: Backend,
     rows: [&[f32]; 4],
-    odd: usize,
     tiles: usize,
     v: &mut [f32],
     m0: usize,
@@ -138,7 +139,7 @@ pub(crate) fn input(
     cin: usize,
 ) -> Result<(), Error> {
     let (l, mb) = (super::lanes(be), super::pack_rows(be));
-    let rows_fit = odd > tiles && rows.iter().all(|r| r.len() > odd + tiles);
+    let rows_fit = rows.iter().all(|r| r.len() >= 2 * tiles + 2 * l);
     let v_fits = 16usize.checked_mul(m_pad).and_then(|x| x.checked_mul(cin)).is_some_and(|x| x <= v.len());
     let aligned = l > 1 && tiles % l == 0 && m0 % l == 0 && mb % l == 0 && m_pad % mb == 0;
     if !rows_fit || !v_fits || !aligned || m0 + tiles > m_pad || ci >= cin {
@@ -146,7 +147,6 @@ pub(crate) fn input(
     }
     let p = WinoIn {
         rows: rows.map(|r| r.as_ptr()),
-        odd,
         tiles,
         v: v[ci * mb..].as_mut_ptr(),
         m0,
@@ -156,7 +156,8 @@ pub(crate) fn input(
     };
     match be.resolve() {
         #[cfg(target_arch = "x86_64")]
-        // SAFETY: AVX-512F detected (resolve). Loads reach staged index `odd + tiles` (checked);
+        // SAFETY: AVX-512F detected (resolve). Loads reach padded index `2 * tiles + 2 * LANES - 1`
+        // (checked);
         // component c of tile t < tiles is stored at c * m_pad * cin + (u / mb) * cin * mb + ci *
         // mb + u % mb with u = m0 + t < m_pad, below 16 * m_pad * cin (checked), and a vector of
         // lanes never crosses a block (m0, t multiples of the lanes, which divide mb).
