@@ -66,12 +66,27 @@ pub fn conv3x3(conv: &Conv3x3, input: &Slab, out: &mut SlabMut, act: Act) -> Res
 /// (the same for every backend): the packed weights, then per task a ring of three staged input
 /// rows and one output row of every channel.
 pub fn scratch_len(cin: usize, cout: usize, in_w: usize, stride: usize, tasks: usize) -> usize {
-    let (mut packed, mut task) = (packed_len(cin, cout), task_len(cin, cout, in_w, stride));
+    packed_len_any(cin, cout, stride) + tasks.clamp(1, MAX_TASKS) * task_len_any(cin, cout, in_w, stride)
+}
+
+/// Floats [`pack`] takes off the front of the scratch, for either algorithm.
+pub(crate) fn packed_len_any(cin: usize, cout: usize, stride: usize) -> usize {
+    let direct = packed_len(cin, cout);
     if stride == 1 {
-        packed = packed.max(winograd::packed_len(cin, cout));
-        task = task.max(winograd::task_len(cin, cout, in_w));
+        direct.max(winograd::packed_len(cin, cout))
+    } else {
+        direct
     }
-    packed + tasks.clamp(1, MAX_TASKS) * task
+}
+
+/// Floats of one task's scratch, for either algorithm.
+pub(crate) fn task_len_any(cin: usize, cout: usize, in_w: usize, stride: usize) -> usize {
+    let direct = task_len(cin, cout, in_w, stride);
+    if stride == 1 {
+        direct.max(winograd::task_len(cin, cout, in_w))
+    } else {
+        direct
+    }
 }
 
 /// How the SIMD backends compute a convolution (the scalar backend always runs the reference

@@ -85,6 +85,16 @@ pub(crate) fn pack_any<'s>(
     }
 }
 
+/// Scratch for [`pack_any`]-ing every convolution `(cin, cout, in_w, stride)` of `convs` into one
+/// buffer and then running them one at a time with up to `tasks` tasks: every packing (for
+/// either kernel) plus the largest task scratch.
+pub(crate) fn scratch_len_packed_together(convs: &[(usize, usize, usize, usize)], tasks: usize) -> usize {
+    use super::conv3x3::{packed_len_any, task_len_any};
+    let packs: usize = convs.iter().map(|&(ci, co, _, s)| packed_len_any(ci, co, s).max(shared_len(ci, co))).sum();
+    let task = convs.iter().map(|&(ci, co, w, s)| task_len_any(ci, co, w, s).max(task_len(ci, co, w, s))).max();
+    packs + tasks.clamp(1, MAX_TASKS) * task.unwrap_or(0)
+}
+
 /// [`conv3x3_any`] with weights from [`pack_any`] (for the same `conv`, `q` and `be`).
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn conv3x3_any_packed(

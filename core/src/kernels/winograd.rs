@@ -76,13 +76,18 @@ fn chunk_target(cin: usize, cout: usize) -> usize {
     (16384 / (cin + cout).max(1)).max(1)
 }
 
-/// Floats of one task's scratch, a bound that grows with `ow` (workspaces are sized for the
-/// widest image and used for narrower ones): `m_pad = rows * tiles_pad <= target + step *
-/// tiles_pad` with `step = mb / gcd(tiles_pad, mb) <= mb / lanes`.
-fn task_len_bound(ow: usize, cin: usize, cout: usize, lanes: usize, mb: usize) -> usize {
-    let tp = tiles_pad(ow, lanes);
-    let m_pad = chunk_target(cin, cout) + (mb / lanes) * tp;
-    STAGED_MAX * staged_len(tp) + 16 * m_pad * (cin + cout)
+/// Floats of one task's scratch for output width `ow` and every narrower one (workspaces are
+/// sized for the widest image and used for narrower ones, and the chunk shape is not monotone
+/// in the width): the largest need over the tile-row lengths up to `ow`'s.
+fn task_len_upto(ow: usize, cin: usize, cout: usize, lanes: usize, mb: usize) -> usize {
+    let top = tiles_pad(ow, lanes);
+    (1..=top / lanes)
+        .map(|k| {
+            let g = Geometry::new(2 * k * lanes, cin, cout, lanes, mb);
+            STAGED_MAX * g.staged + 16 * g.m_pad * (cin + cout)
+        })
+        .max()
+        .unwrap_or(0)
 }
 
 fn gcd(a: usize, b: usize) -> usize {
@@ -98,7 +103,7 @@ const SHAPES: [(usize, usize); 3] = [(16, PACK_M), (8, 16), (4, 16)];
 
 /// Floats of one task's scratch for input width `w` (every backend).
 pub(crate) fn task_len(cin: usize, cout: usize, w: usize) -> usize {
-    SHAPES.iter().map(|&(l, mb)| task_len_bound(w, cin, cout, l, mb)).max().unwrap_or(0)
+    SHAPES.iter().map(|&(l, mb)| task_len_upto(w, cin, cout, l, mb)).max().unwrap_or(0)
 }
 
 /// Transforms `conv`'s filters for backend `be` into `out` (at least [`packed_len`] floats):
