@@ -15,6 +15,10 @@
 //! lanes, plus one output row of every channel. Each output row is computed from its three input
 //! rows alone, so results do not depend on how rows are banded or split into tasks
 //! ([`crate::parallel`]). `kernels::conv3x3_int8` is the int8 variant.
+//!
+//! Stride-1 convolutions with enough channels ([`uses_winograd`]) run by Winograd F(2x2, 3x3)
+//! instead (`kernels::winograd`; [`Algo`] forces either), with its own packing and scratch
+//! (both within [`scratch_len`]).
 
 use super::activation::Act;
 use super::simd::{self, Conv3Row, LANES_MAX, PK};
