@@ -52,7 +52,8 @@ use matchgs_core::kernels::batchnorm::{batchnorm_rows, BatchNorm};
 use matchgs_core::kernels::conv1x1::conv1x1_rows;
 use matchgs_core::kernels::conv3x3::{conv3x3_rows_algo, conv3x3_rows_with, scratch_len, Algo, Conv3x3};
 use matchgs_core::kernels::conv3x3_int8::{
-    conv3x3_int8_rows, scratch_len as int8_scratch_len, supported as int8_supported, QuantConv3x3,
+    conv3x3_int8_rows, conv3x3_int8_rows_bits, scratch_len as int8_scratch_len, supported as int8_supported,
+    QuantConv3x3, WeightBits,
 };
 use matchgs_core::kernels::depthwise::aggregate;
 use matchgs_core::kernels::gemm::{
@@ -258,6 +259,12 @@ fn conv3x3_cases(b: &mut Bench) {
         b.case_on("conv3x3_int8", &label, flops, bytes / 4.0, Bound::Compute, int8_supported, |be| {
             let mut out = SlabMut::rows(&mut y, cout, oh, ow, a, rows).expect("output slab");
             ok(conv3x3_int8_rows(be, &Sequential, &q, &input, &mut out, act, a, e, &mut qscratch));
+        });
+        // 7-bit weights: on AVX2 the `vpmaddubsw` kernel of CPUs without AVX-VNNI.
+        b.case_on("conv3x3_int8_7bit", &label, flops, bytes / 4.0, Bound::Compute, int8_supported, |be| {
+            let mut out = SlabMut::rows(&mut y, cout, oh, ow, a, rows).expect("output slab");
+            let r = conv3x3_int8_rows_bits(be, WeightBits::Seven, &Sequential, &q, &input, &mut out, act, a, e, &mut qscratch);
+            ok(r);
         });
     }
 }

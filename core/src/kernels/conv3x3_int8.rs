@@ -80,7 +80,7 @@ pub(crate) fn pack_any<'s>(
     scratch: &'s mut [f32],
 ) -> Result<(PackedAny<'s>, &'s mut [f32]), Error> {
     match q {
-        Some(q) if supported(be) => pack(q, scratch).map(|(p, rest)| (PackedAny::Int8(p), rest)),
+        Some(q) if supported(be) => pack(q, seven_bit(be), scratch).map(|(p, rest)| (PackedAny::Int8(p), rest)),
         _ => super::conv3x3::pack(be, super::conv3x3::Algo::Auto, conv, scratch).map(|(p, rest)| (PackedAny::F32(p), rest)),
     }
 }
@@ -134,9 +134,33 @@ pub fn supported(be: Backend) -> bool {
     match be.resolve() {
         Backend::Scalar => true,
         Backend::Avx512 => simd::has_avx512_vnni(),
-        Backend::Avx2Fma => simd::has_avx_vnni(),
+        // AVX-VNNI, else `vpmaddubsw` on 7-bit weights.
+        Backend::Avx2Fma => true,
         _ => false,
     }
+}
+
+/// Which weights the integer kernels multiply.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum WeightBits {
+    /// The file's 8-bit weights, except where the kernel needs 7 ([`seven_bit`]).
+    Auto,
+    /// Every weight halved to 7 bits on every backend (`|w| <= 64`, rounded half away from zero,
+    /// scales doubled): what AVX2 without AVX-VNNI runs, forced for tests.
+    Seven,
+}
+
+/// Whether [`WeightBits::Auto`] halves the weights on backend `be`: AVX2 without AVX-VNNI, whose
+/// `vpmaddubsw` adds two u8 x s8 products in a saturating 16-bit lane (`2 * 255 * 127`
+/// overflows it; `2 * 255 * 64 = 32640` does not).
+pub fn seven_bit(be: Backend) -> bool {
+    be.resolve() == Backend::Avx2Fma && !simd::has_avx_vnni()
+}
+
+/// A weight halved to 7 bits: `w / 2` rounded half away from zero (`-64..=64` for any i8).
+pub fn halve(w: i8) -> i8 {
+    let w = w as i16;
+    ((w + w.signum()) / 2) as i8
 }
 
 /// Output columns per row buffer, rounded up so that the vector kernels store whole vectors.
@@ -234,7 +258,24 @@ pub fn conv3x3_int8_rows(
     b: usize,
     scratch: &mut [f32],
 ) -> Result<(), Error> {
-    let (packed, rest) = pack(q, scratch)?;
+    conv3x3_int8_rows_bits(be, WeightBits::Auto, par, q, input, out, act, a, b, scratch)
+}
+
+/// [`conv3x3_int8_rows`] with the weights chosen by `bits`.
+#[allow(clippy::too_many_arguments)]
+pub fn conv3x3_int8_rows_bits(
+    be: Backend,
+    bits: WeightBits,
+    par: &dyn Parallel,
+    q: &QuantConv3x3,
+    input: &Slab,
+    out: &mut SlabMut,
+    act: Act,
+    a: usize,
+    b: usize,
+    scratch: &mut [f32],
+) -> Result<(), Error> {
+    let (packed, rest) = pack(q, bits == WeightBits::Seven || seven_bit(be), scratch)?;
     conv3x3_int8_rows_packed(be, par, q, &packed, input, out, act, a, b, rest)
 }
 
@@ -245,10 +286,17 @@ pub(crate) struct PackedI8<'s> {
     wq: &'s [i8],
     wsum: &'s [i32],
     scales: &'s [f32],
+    /// Halved to 7 bits ([`WeightBits::Seven`]).
+    seven: bool,
 }
 
-/// Packs `q` into the front of `scratch`; returns the packing and the rest (the tasks' scratch).
-pub(crate) fn pack<'s>(q: &QuantConv3x3, scratch: &'s mut [f32]) -> Result<(PackedI8<'s>, &'s mut [f32]), Error> {
+/// Packs `q` (halved to 7 bits when `seven`) into the front of `scratch`; returns the packing and
+/// the rest (the tasks' scratch).
+pub(crate) fn pack<'s>(
+    q: &QuantConv3x3,
+    seven: bool,
+    scratch: &'s mut [f32],
+) -> Result<(PackedI8<'s>, &'s mut [f32]), Error> {
     let (cin, cout) = (q.conv.cin, q.conv.cout);
     if q.values.len() != cout * cin * 9
         || q.scales.len() != cout
@@ -275,6 +323,7 @@ pub(crate) fn pack<'s>(q: &QuantConv3x3, scratch: &'s mut [f32]) -> Result<(Pack
         for (ci, taps) in src.chunks_exact(9).enumerate() {
             let (g, l) = (ci / 4, ci % 4);
             for (tap, &v) in taps.iter().enumerate() {
+                let v = if seven { halve(v) } else { v };
                 if let Some(d) = wq.get_mut((((cb * 9 + tap) * cq + g) * PK + m) * 4 + l) {
                     *d = v;
                 }
@@ -284,10 +333,10 @@ pub(crate) fn pack<'s>(q: &QuantConv3x3, scratch: &'s mut [f32]) -> Result<(Pack
             }
         }
         if let Some(d) = scales.get_mut(co) {
-            *d = s;
+            *d = if seven { 2.0 * s } else { s };
         }
     }
-    Ok((PackedI8 { wq, wsum, scales }, rest))
+    Ok((PackedI8 { wq, wsum, scales, seven }, rest))
 }
 
 /// [`conv3x3_int8_rows`] with the weights already packed by [`pack`] and `scratch` its rest.
@@ -379,6 +428,7 @@ fn band_rows(be: Backend, c: &Rows, band: &mut Band, act: Act, stage: &mut [u8],
             wsum: c.packed.wsum,
             cscale: c.cscale,
             bias: conv.bias,
+            seven: c.packed.seven,
         };
         match be.resolve() {
             Backend::Scalar => row_scalar(&args, row)?,

@@ -268,6 +268,8 @@ pub(crate) struct Conv3RowI8<'a> {
     /// `s_x * s_w[co]`, padded to whole panels.
     pub cscale: &'a [f32],
     pub bias: Option<&'a [f32]>,
+    /// Weights within `-64..=64` (the `vpmaddubsw` kernel requires it).
+    pub seven: bool,
 }
 
 /// Whether the CPU runs the AVX-512 VNNI integer kernels.
@@ -334,7 +336,11 @@ pub(crate) fn conv3x3_row_i8(be: Backend, a: &Conv3RowI8, out: &mut [f32]) -> Re
         Backend::Avx512 if has_avx512_vnni() => unsafe { x86::conv3x3_row_i8_avx512(a, out.as_mut_ptr()) },
         #[cfg(target_arch = "x86_64")]
         // SAFETY: has_avx_vnni() confirmed AVX2, FMA and AVX-VNNI; the same checked bounds.
-        Backend::Avx2Fma if has_avx_vnni() => unsafe { x86::conv3x3_row_i8_avxvnni(a, out.as_mut_ptr()) },
+        Backend::Avx2Fma if has_avx_vnni() && !a.seven => unsafe { x86::conv3x3_row_i8_avxvnni(a, out.as_mut_ptr()) },
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: AVX2 and FMA detected (resolve); the same checked bounds; 7-bit weights, so the
+        // 16-bit pair sums of `vpmaddubsw` cannot saturate.
+        Backend::Avx2Fma if a.seven => unsafe { x86::conv3x3_row_i8_avx2(a, out.as_mut_ptr()) },
         _ => return Err(internal("int8 conv simd without an integer kernel")),
     }
     Ok(())

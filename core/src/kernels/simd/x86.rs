@@ -467,14 +467,33 @@ unsafe fn tile_i8<const NV: usize>(a: &Conv3RowI8, out: *mut f32, cb: usize, v0:
 /// `cout * owp` floats.
 #[target_feature(enable = "avx2,fma,avxvnni")]
 pub(crate) unsafe fn conv3x3_row_i8_avxvnni(a: &Conv3RowI8, out: *mut f32) {
+    row_i8_avx2::<true>(a, out)
+}
+
+/// The int8 3x3 row kernel on plain AVX2: as [`conv3x3_row_i8_avxvnni`] with each `vpdpbusd`
+/// replaced by `vpmaddubsw` (u8 x s8 pairs summed into i16), `vpmaddwd` by ones (pairs of those
+/// into i32) and an add: the same integer sums as long as no 16-bit pair sum saturates, which
+/// 7-bit weights guarantee (`2 * 255 * 64 < 32768`).
+///
+/// # Safety
+///
+/// AVX2 present; `a` satisfies the bounds `conv3x3_row_i8` checks and has weights within
+/// `-64..=64`; `out` holds `cout * owp` floats.
+#[target_feature(enable = "avx2,fma")]
+pub(crate) unsafe fn conv3x3_row_i8_avx2(a: &Conv3RowI8, out: *mut f32) {
+    row_i8_avx2::<false>(a, out)
+}
+
+#[inline(always)]
+unsafe fn row_i8_avx2<const VNNI: bool>(a: &Conv3RowI8, out: *mut f32) {
     let nvec = a.owp / 8;
     for c4 in 0..a.cout.div_ceil(4) {
         let mut v0 = 0;
         while v0 < nvec {
             match nvec - v0 {
-                1 => tile_i8_avx2::<1>(a, out, c4, v0),
-                2 => tile_i8_avx2::<2>(a, out, c4, v0),
-                _ => tile_i8_avx2::<3>(a, out, c4, v0),
+                1 => tile_i8_avx2::<1, VNNI>(a, out, c4, v0),
+                2 => tile_i8_avx2::<2, VNNI>(a, out, c4, v0),
+                _ => tile_i8_avx2::<3, VNNI>(a, out, c4, v0),
             }
             v0 += (nvec - v0).min(3);
         }
@@ -483,7 +502,8 @@ pub(crate) unsafe fn conv3x3_row_i8_avxvnni(a: &Conv3RowI8, out: *mut f32) {
 
 /// One register tile: channels `c4 * 4 ..` (half of a weight panel), column vectors `v0 ..`.
 #[inline(always)]
-unsafe fn tile_i8_avx2<const NV: usize>(a: &Conv3RowI8, out: *mut f32, c4: usize, v0: usize) {
+unsafe fn tile_i8_avx2<const NV: usize, const VNNI: bool>(a: &Conv3RowI8, out: *mut f32, c4: usize, v0: usize) {
+    let ones = _mm256_set1_epi16(1);
     const PK: usize = super::PK;
     let (cb, m0) = (c4 * 4 / PK, c4 * 4 % PK);
     let (stage, packed) = (a.stage.as_ptr(), a.packed.as_ptr());
@@ -502,7 +522,11 @@ unsafe fn tile_i8_avx2<const NV: usize>(a: &Conv3RowI8, out: *mut f32, c4: usize
                 for (m, accm) in acc.iter_mut().enumerate() {
                     let w = _mm256_set1_epi32(wp.add(m).read_unaligned());
                     for (av, &xv) in accm.iter_mut().zip(x.iter()) {
-                        *av = _mm256_dpbusd_avx_epi32(*av, xv, w);
+                        *av = if VNNI {
+                            _mm256_dpbusd_avx_epi32(*av, xv, w)
+                        } else {
+                            _mm256_add_epi32(*av, _mm256_madd_epi16(_mm256_maddubs_epi16(xv, w), ones))
+                        };
                     }
                 }
             }
