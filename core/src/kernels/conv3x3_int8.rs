@@ -11,15 +11,19 @@
 //! and `out = act((acc - z * sum_{used ky, kx, ci} q) as f32 * (s_x * s_w[co]) + bias[co])`
 //! (multiply, then add, unfused). The integer sums are exact (|acc| < 2^31 for cin <= 1024), so
 //! every backend gives the same bits: the scalar twin here, AVX-512 VNNI (`vpdpbusd`, 64
-//! multiply-adds per instruction) and AVX-VNNI (the 256-bit form) in `kernels::simd`.
+//! multiply-adds per instruction), AVX-VNNI (the 256-bit form) and plain AVX2 in
+//! `kernels::simd`. Plain AVX2 multiplies with `vpmaddubsw`, which adds two u8 x s8 products in
+//! a saturating 16-bit lane, so there the weights are first halved to 7 bits ([`halve`], scales
+//! doubled; [`WeightBits`]): its results are the scalar twin's on those weights. The staging,
+//! activation range and epilogue loops are compiled per backend (`simd::autovec`).
 //!
 //! The input rows are staged per channel quad, `[ci / 4][column][ci % 4]` bytes, in the column
 //! geometry of the f32 kernel (stride 2: even and odd columns apart), so a vector of 16 columns x
 //! 4 channels is 64 contiguous bytes and one broadcast 32-bit weight group multiplies it.
 //!
-//! A backend without an integer kernel (AVX2 without AVX-VNNI, NEON) does not come here: the
-//! model runs such files with their weights widened to f32 ([`supported`]). (Not yet written:
-//! AVX2 `vpmaddubsw` with 7-bit weights, NEON `sdot`.)
+//! A backend without an integer kernel (NEON, for now) does not come here: the model runs such
+//! files with their weights widened to f32 ([`supported`]). (Not yet written: NEON `sdot` or a
+//! widening-multiply kernel.)
 
 use super::activation::Act;
 use super::conv3x3::{check_rows, stage_geometry, Conv3x3, StageRing};
@@ -188,23 +192,13 @@ pub fn scratch_len(cin: usize, cout: usize, in_w: usize, stride: usize, tasks: u
 }
 
 /// Minimum and maximum (both starting at 0) of channels `[c0, c1)` of `input` rows `[lo, hi)`.
-fn min_max(input: &Slab, c0: usize, c1: usize, lo: usize, hi: usize) -> Result<(f32, f32), Error> {
+fn min_max(be: Backend, input: &Slab, c0: usize, c1: usize, lo: usize, hi: usize) -> Result<(f32, f32), Error> {
     // 16 running minima and maxima (vectorisable; the order does not matter for min and max).
     let (mut mins, mut maxs) = ([0.0f32; 16], [0.0f32; 16]);
     for ch in c0..c1 {
         for y in lo..hi {
             let row = input.row(ch, y).ok_or(internal("int8 conv input row"))?;
-            let chunks = row.chunks_exact(16);
-            for &v in chunks.remainder() {
-                mins[0] = if v < mins[0] { v } else { mins[0] };
-                maxs[0] = if v > maxs[0] { v } else { maxs[0] };
-            }
-            for c in chunks {
-                for l in 0..16 {
-                    mins[l] = if c[l] < mins[l] { c[l] } else { mins[l] };
-                    maxs[l] = if c[l] > maxs[l] { c[l] } else { maxs[l] };
-                }
-            }
+            simd::autovec::min_max(be, row, &mut mins, &mut maxs);
         }
     }
     let min = mins.iter().fold(0.0f32, |m, &v| if v < m { v } else { m });
@@ -216,6 +210,7 @@ fn min_max(input: &Slab, c0: usize, c1: usize, lo: usize, hi: usize) -> Result<(
 /// `n` tasks (each leaves its minimum and maximum at the start of its scratch slot; merged in
 /// task order, which cannot change a minimum or a maximum).
 fn activation_quant(
+    be: Backend,
     par: &dyn Parallel,
     n: usize,
     input: &Slab,
@@ -229,7 +224,7 @@ fn activation_quant(
     }
     run_tasks(par, n, scratch, slot, &|i, s| {
         let (c0, c1) = split(input.c, n, i);
-        let (mn, mx) = min_max(input, c0, c1, lo, hi)?;
+        let (mn, mx) = min_max(be, input, c0, c1, lo, hi)?;
         s[0] = mn;
         s[1] = mx;
         Ok(())
@@ -367,7 +362,7 @@ pub(crate) fn conv3x3_int8_rows_packed(
     if scratch.len() < n * slot {
         return Err(internal("int8 conv scratch smaller than scratch_len"));
     }
-    let (z, sx) = activation_quant(par, n, input, lo, hi, scratch, slot)?;
+    let (z, sx) = activation_quant(be, par, n, input, lo, hi, scratch, slot)?;
     let cq = cin.div_ceil(4);
     let (rs, offs) = stage_geometry(input.w, s);
     let out_rows = SharedRows::new(out);
@@ -379,12 +374,13 @@ pub(crate) fn conv3x3_int8_rows_packed(
             *c = sx * w;
         }
         let stage: &mut [u8] = bytemuck::cast_slice_mut(stage);
-        let ctx = Rows { q, input, packed, cscale, z, inv: 1.0 / sx, rs, offs };
+        let ctx = Rows { be, q, input, packed, cscale, z, inv: 1.0 / sx, rs, offs };
         band_rows(be, &ctx, band, act, stage, row)
     })
 }
 
 struct Rows<'a> {
+    be: Backend,
     q: &'a QuantConv3x3<'a>,
     input: &'a Slab<'a>,
     packed: &'a PackedI8<'a>,
@@ -442,20 +438,14 @@ fn band_rows(be: Backend, c: &Rows, band: &mut Band, act: Act, stage: &mut [u8],
                     let d = diag.get(co).copied().ok_or(internal("int8 conv diag"))?;
                     let x = c.input.row(co, y * s).ok_or(internal("int8 conv centre row"))?;
                     if s == 1 {
-                        for ((o, &v), &xv) in dst.iter_mut().zip(src).zip(x) {
-                            *o = act.apply(v + d * xv);
-                        }
+                        simd::autovec::epilogue(be, src, Some((d, x)), act, dst);
                     } else {
                         for ((o, &v), &xv) in dst.iter_mut().zip(src).zip(x.iter().step_by(s)) {
                             *o = act.apply(v + d * xv);
                         }
                     }
                 }
-                None => {
-                    for (o, &v) in dst.iter_mut().zip(src) {
-                        *o = act.apply(v);
-                    }
-                }
+                None => simd::autovec::epilogue(be, src, None, act, dst),
             }
         }
     }
@@ -503,9 +493,7 @@ fn stage_row(c: &Rows, iy: usize, dst: &mut [u8]) -> Result<(), Error> {
         } else if full {
             // The hot case, written so that it vectorises.
             let d = quad.get_mut(1..1 + w).ok_or(internal("int8 stage row"))?;
-            for ((((d, &a), &b), &e), &f) in d.iter_mut().zip(src[0]).zip(src[1]).zip(src[2]).zip(src[3]) {
-                *d = quant(a) | quant(b) << 8 | quant(e) << 16 | quant(f) << 24;
-            }
+            simd::autovec::quantize_quads(c.be, src, inv, z, d);
         } else {
             for (k, d) in quad.iter_mut().skip(1).take(w).enumerate() {
                 *d = word(k);

@@ -7,6 +7,8 @@
 
 use core::arch::x86_64::*;
 
+use crate::kernels::activation::Act;
+
 use super::{
     Conv1Row, Conv3Row, Conv3RowI8, Gemm, LnArgs, PoolArgs, RowOp, Rows, Simd, Up2Row, EXP_C, EXP_HI, EXP_LN2_HI,
     EXP_LN2_LO, EXP_LO,
@@ -570,4 +572,34 @@ pub(crate) unsafe fn wino_out_avx512(p: &super::winograd::WinoOut) {
 #[target_feature(enable = "avx2,fma")]
 pub(crate) unsafe fn wino_out_avx2(p: &super::winograd::WinoOut) {
     super::winograd::output_body::<Avx2>(p)
+}
+
+#[target_feature(enable = "avx512f,avx512bw,avx2,fma")]
+pub(crate) unsafe fn quantize_quads_avx512(src: [&[f32]; 4], inv: f32, z: f32, dst: &mut [u32]) {
+    super::autovec::quantize_quads_body(src, inv, z, dst)
+}
+
+#[target_feature(enable = "avx2,fma")]
+pub(crate) unsafe fn quantize_quads_avx2(src: [&[f32]; 4], inv: f32, z: f32, dst: &mut [u32]) {
+    super::autovec::quantize_quads_body(src, inv, z, dst)
+}
+
+#[target_feature(enable = "avx512f,avx512bw,avx2,fma")]
+pub(crate) unsafe fn min_max_avx512(row: &[f32], mins: &mut [f32; 16], maxs: &mut [f32; 16]) {
+    super::autovec::min_max_body(row, mins, maxs)
+}
+
+#[target_feature(enable = "avx2,fma")]
+pub(crate) unsafe fn min_max_avx2(row: &[f32], mins: &mut [f32; 16], maxs: &mut [f32; 16]) {
+    super::autovec::min_max_body(row, mins, maxs)
+}
+
+#[target_feature(enable = "avx512f,avx512bw,avx2,fma")]
+pub(crate) unsafe fn epilogue_avx512(src: &[f32], diag: Option<(f32, &[f32])>, act: Act, dst: &mut [f32]) {
+    super::autovec::epilogue_body(src, diag, act, dst)
+}
+
+#[target_feature(enable = "avx2,fma")]
+pub(crate) unsafe fn epilogue_avx2(src: &[f32], diag: Option<(f32, &[f32])>, act: Act, dst: &mut [f32]) {
+    super::autovec::epilogue_body(src, diag, act, dst)
 }

@@ -1,0 +1,92 @@
+//! Portable loops of the int8 convolution (quantizing the staged rows, the activation range, the
+//! float epilogue), compiled once more per x86 backend with its target features so that the
+//! compiler vectorises them at that width. The operations and their order are those of the
+//! portable build (Rust never contracts a multiply and an add into an FMA), so every path gives
+//! the same bits. aarch64 has NEON in its baseline, so the portable build is its vector build.
+
+use super::Backend;
+use crate::kernels::activation::Act;
+
+/// `dst[k] = q(src[0][k]) | q(src[1][k]) << 8 | q(src[2][k]) << 16 | q(src[3][k]) << 24` with
+/// `q(x) = (x * inv + z + 0.5)` clamped to `[0, 255]` and truncated, over the shortest input.
+#[inline(always)]
+pub(crate) fn quantize_quads_body(src: [&[f32]; 4], inv: f32, z: f32, dst: &mut [u32]) {
+    let quant = |x: f32| (x * inv + z + 0.5).clamp(0.0, 255.0) as u8 as u32;
+    for ((((d, &a), &b), &e), &f) in dst.iter_mut().zip(src[0]).zip(src[1]).zip(src[2]).zip(src[3]) {
+        *d = quant(a) | quant(b) << 8 | quant(e) << 16 | quant(f) << 24;
+    }
+}
+
+/// Folds `row` into 16 running minima and maxima (lane `k % 16` for the full chunks, lane 0 for
+/// the rest; NaNs are skipped, as the comparisons say).
+#[inline(always)]
+pub(crate) fn min_max_body(row: &[f32], mins: &mut [f32; 16], maxs: &mut [f32; 16]) {
+    let chunks = row.chunks_exact(16);
+    for &v in chunks.remainder() {
+        mins[0] = if v < mins[0] { v } else { mins[0] };
+        maxs[0] = if v > maxs[0] { v } else { maxs[0] };
+    }
+    for c in chunks {
+        for l in 0..16 {
+            mins[l] = if c[l] < mins[l] { c[l] } else { mins[l] };
+            maxs[l] = if c[l] > maxs[l] { c[l] } else { maxs[l] };
+        }
+    }
+}
+
+/// `dst[k] = act(src[k] + d * x[k])` with `(d, x)` from `diag` (x already at the output's
+/// columns), else `act(src[k])`, over the shortest input.
+#[inline(always)]
+pub(crate) fn epilogue_body(src: &[f32], diag: Option<(f32, &[f32])>, act: Act, dst: &mut [f32]) {
+    match diag {
+        Some((d, x)) => {
+            for ((o, &v), &xv) in dst.iter_mut().zip(src).zip(x) {
+                *o = act.apply(v + d * xv);
+            }
+        }
+        None => {
+            for (o, &v) in dst.iter_mut().zip(src) {
+                *o = act.apply(v);
+            }
+        }
+    }
+}
+
+/// [`quantize_quads_body`] for backend `be`.
+pub(crate) fn quantize_quads(be: Backend, src: [&[f32]; 4], inv: f32, z: f32, dst: &mut [u32]) {
+    match be.resolve() {
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: AVX-512F/AVX2/FMA detected (resolve); the body is safe, bounds-checked code.
+        Backend::Avx512 => unsafe { super::x86::quantize_quads_avx512(src, inv, z, dst) },
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: AVX2 and FMA detected; the body is safe, bounds-checked code.
+        Backend::Avx2Fma => unsafe { super::x86::quantize_quads_avx2(src, inv, z, dst) },
+        _ => quantize_quads_body(src, inv, z, dst),
+    }
+}
+
+/// [`min_max_body`] for backend `be`.
+pub(crate) fn min_max(be: Backend, row: &[f32], mins: &mut [f32; 16], maxs: &mut [f32; 16]) {
+    match be.resolve() {
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: AVX-512F/AVX2/FMA detected (resolve); the body is safe, bounds-checked code.
+        Backend::Avx512 => unsafe { super::x86::min_max_avx512(row, mins, maxs) },
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: AVX2 and FMA detected; the body is safe, bounds-checked code.
+        Backend::Avx2Fma => unsafe { super::x86::min_max_avx2(row, mins, maxs) },
+        _ => min_max_body(row, mins, maxs),
+    }
+}
+
+/// [`epilogue_body`] for backend `be`.
+pub(crate) fn epilogue(be: Backend, src: &[f32], diag: Option<(f32, &[f32])>, act: Act, dst: &mut [f32]) {
+    match be.resolve() {
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: AVX-512F/AVX2/FMA detected (resolve); the body is safe, bounds-checked code.
+        Backend::Avx512 => unsafe { super::x86::epilogue_avx512(src, diag, act, dst) },
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: AVX2 and FMA detected; the body is safe, bounds-checked code.
+        Backend::Avx2Fma => unsafe { super::x86::epilogue_avx2(src, diag, act, dst) },
+        _ => epilogue_body(src, diag, act, dst),
+    }
+}
