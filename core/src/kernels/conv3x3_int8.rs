@@ -456,7 +456,7 @@ fn band_rows(be: Backend, c: &Rows, band: &mut Band, act: Act, stage: &mut [u8],
 fn stage_row(c: &Rows, iy: usize, dst: &mut [u8]) -> Result<(), Error> {
     dst.iter_mut().for_each(|v| *v = c.z);
     let (z, inv) = (c.z as f32, c.inv);
-    let quant = |x: f32| (x * inv + z + 0.5).clamp(0.0, 255.0) as u8 as u32;
+    let quant = |x: f32| simd::autovec::quantize(x, inv, z);
     let conv = &c.q.conv;
     let w = c.input.w;
     let words: &mut [u32] = bytemuck::try_cast_slice_mut(dst).map_err(|_| internal("int8 stage alignment"))?;

@@ -7,11 +7,22 @@
 use super::Backend;
 use crate::kernels::activation::Act;
 
+/// One activation quantized: `x * inv + z + 0.5` clamped to `[0, 255]` (NaN to 0) and truncated
+/// (what `clamp(..) as u8` gives, written so that it vectorises: the saturating `as` does not).
+#[inline(always)]
+pub(crate) fn quantize(x: f32, inv: f32, z: f32) -> u32 {
+    let v = x * inv + z + 0.5;
+    let v = if v >= 0.0 { v } else { 0.0 }.min(255.0);
+    // SAFETY: `v` is finite and within [0, 255] (a NaN fails `>= 0` and becomes 0; `min` caps it),
+    // so its truncation is a valid i32.
+    unsafe { v.to_int_unchecked::<i32>() as u32 }
+}
+
 /// `dst[k] = q(src[0][k]) | q(src[1][k]) << 8 | q(src[2][k]) << 16 | q(src[3][k]) << 24` with
-/// `q(x) = (x * inv + z + 0.5)` clamped to `[0, 255]` and truncated, over the shortest input.
+/// `q` = [`quantize`], over the shortest input.
 #[inline(always)]
 pub(crate) fn quantize_quads_body(src: [&[f32]; 4], inv: f32, z: f32, dst: &mut [u32]) {
-    let quant = |x: f32| (x * inv + z + 0.5).clamp(0.0, 255.0) as u8 as u32;
+    let quant = |x: f32| quantize(x, inv, z);
     for ((((d, &a), &b), &e), &f) in dst.iter_mut().zip(src[0]).zip(src[1]).zip(src[2]).zip(src[3]) {
         *d = quant(a) | quant(b) << 8 | quant(e) << 16 | quant(f) << 24;
     }
