@@ -101,3 +101,21 @@ pub(crate) fn epilogue(be: Backend, src: &[f32], diag: Option<(f32, &[f32])>, ac
         _ => epilogue_body(src, diag, act, dst),
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::quantize;
+
+    #[test]
+    fn quantize_equals_clamp_as_u8() {
+        let specials = [f32::NAN, f32::INFINITY, f32::NEG_INFINITY, -0.0, 0.0, 0.49, 0.5, 254.5, 254.99, 255.0, 255.5, 1e30, -1e30];
+        let mut xs: Vec<f32> = specials.to_vec();
+        xs.extend((-3000..3000).map(|i| i as f32 * 0.1037));
+        for &x in &xs {
+            for (inv, z) in [(1.0, 0.0), (0.37, 128.0), (12.5, 0.0)] {
+                let want = (x * inv + z + 0.5).clamp(0.0, 255.0) as u8 as u32;
+                assert_eq!(quantize(x, inv, z), want, "x {x} inv {inv} z {z}");
+            }
+        }
+    }
+}
