@@ -246,7 +246,8 @@ fn conv3x3_cases(b: &mut Bench) {
         if stride == 1 {
             b.case("conv3x3_direct", &label, flops, bytes, Bound::Compute, |be| {
                 let mut out = SlabMut::rows(&mut y, cout, oh, ow, a, rows).expect("output slab");
-                let r = conv3x3_rows_algo(be, Algo::Direct, &Sequential, &conv, &input, &mut out, act, a, e, &mut scratch);
+                let r =
+                    conv3x3_rows_algo(be, Algo::Direct, &Sequential, &conv, &input, &mut out, act, a, e, &mut scratch);
                 ok(r);
             });
         }
@@ -263,7 +264,18 @@ fn conv3x3_cases(b: &mut Bench) {
         // 7-bit weights: on AVX2 the `vpmaddubsw` kernel of CPUs without AVX-VNNI.
         b.case_on("conv3x3_int8_7bit", &label, flops, bytes / 4.0, Bound::Compute, int8_supported, |be| {
             let mut out = SlabMut::rows(&mut y, cout, oh, ow, a, rows).expect("output slab");
-            let r = conv3x3_int8_rows_bits(be, WeightBits::Seven, &Sequential, &q, &input, &mut out, act, a, e, &mut qscratch);
+            let r = conv3x3_int8_rows_bits(
+                be,
+                WeightBits::Seven,
+                &Sequential,
+                &q,
+                &input,
+                &mut out,
+                act,
+                a,
+                e,
+                &mut qscratch,
+            );
             ok(r);
         });
     }

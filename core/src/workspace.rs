@@ -292,7 +292,8 @@ impl Plan {
         let (w4, w2) = (maxd(&|x| x.w4), maxd(&|x| x.w2));
         // Each level packs both its convolutions once, then runs them with the rest.
         let together = crate::kernels::conv3x3_int8::scratch_len_packed_together;
-        let fconv = [together(&[(d, d, w4, 1), (d, c2, w4, 1)], tasks), together(&[(c2, c2, w2, 1), (c2, c1, w2, 1)], tasks)];
+        let fconv =
+            [together(&[(d, d, w4, 1), (d, c2, w4, 1)], tasks), together(&[(c2, c2, w2, 1), (c2, c1, w2, 1)], tasks)];
         let fpn = FpnScratch {
             lateral: mul(d, lmax)?,
             line_in: mul(mid_row, BAND + 4)?,

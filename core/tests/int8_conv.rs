@@ -20,7 +20,17 @@ impl Lcg {
 }
 
 #[allow(clippy::too_many_arguments)]
-fn run(be: Backend, bits: WeightBits, q: &QuantConv3x3, x: &[f32], h: usize, w: usize, act: Act, a: usize, b: usize) -> Vec<f32> {
+fn run(
+    be: Backend,
+    bits: WeightBits,
+    q: &QuantConv3x3,
+    x: &[f32],
+    h: usize,
+    w: usize,
+    act: Act,
+    a: usize,
+    b: usize,
+) -> Vec<f32> {
     let c = &q.conv;
     let (oh, ow) = (c.out_size(h), c.out_size(w));
     let mut out = vec![f32::NAN; c.cout * oh * ow];
@@ -68,7 +78,9 @@ fn vector_kernels_match_the_scalar_twin_and_stay_near_f32() {
         // AVX-VNNI runs them through vpmaddubsw).
         let values7: Vec<i8> = values.iter().map(|&v| halve(v)).collect();
         let scales7: Vec<f32> = scales.iter().map(|&s| 2.0 * s).collect();
-        for (act, bits) in [Act::None, Act::Relu].into_iter().flat_map(|a| [(a, WeightBits::Auto), (a, WeightBits::Seven)]) {
+        for (act, bits) in
+            [Act::None, Act::Relu].into_iter().flat_map(|a| [(a, WeightBits::Auto), (a, WeightBits::Seven)])
+        {
             let scalar = run(Backend::Scalar, bits, &q, &x, h, w, act, 0, oh);
             assert!(scalar.iter().all(|v| v.is_finite()));
             for &be in &backends {

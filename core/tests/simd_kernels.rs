@@ -146,8 +146,19 @@ fn conv3x3_winograd_and_direct_both_match_scalar() {
             let mut rows = vec![f32::NAN; cout * h * w];
             let mut out = SlabMut::full(&mut rows, cout, h, w).unwrap();
             for y in 0..h {
-                conv3x3_rows_algo(be, Algo::Winograd, &Sequential, &conv, &input, &mut out, act, y, y + 1, &mut scratch)
-                    .unwrap();
+                conv3x3_rows_algo(
+                    be,
+                    Algo::Winograd,
+                    &Sequential,
+                    &conv,
+                    &input,
+                    &mut out,
+                    act,
+                    y,
+                    y + 1,
+                    &mut scratch,
+                )
+                .unwrap();
             }
             assert_eq!(rows, got[0], "{} Winograd row by row", be.name());
             if cin > 8 {

@@ -169,12 +169,7 @@ fn convert_options_reach_the_config() {
     let (ok, _, err) =
         run(&["convert".as_ref(), st.as_os_str(), out.as_os_str(), "--layers".as_ref(), "self,bogus".as_ref()]);
     assert_one_line_error(ok, &err, "\"bogus\" is neither");
-    let (ok, _, err) = run(&[
-        "convert".as_ref(),
-        st.as_os_str(),
-        out.as_os_str(),
-        "--regress-temperature".as_ref(),
-        "0".as_ref(),
-    ]);
+    let (ok, _, err) =
+        run(&["convert".as_ref(), st.as_os_str(), out.as_os_str(), "--regress-temperature".as_ref(), "0".as_ref()]);
     assert_one_line_error(ok, &err, "temperatures must be finite and positive");
 }

@@ -85,7 +85,8 @@ pub(crate) fn pack_any<'s>(
 ) -> Result<(PackedAny<'s>, &'s mut [f32]), Error> {
     match q {
         Some(q) if supported(be) => pack(q, seven_bit(be), scratch).map(|(p, rest)| (PackedAny::Int8(p), rest)),
-        _ => super::conv3x3::pack(be, super::conv3x3::Algo::Auto, conv, scratch).map(|(p, rest)| (PackedAny::F32(p), rest)),
+        _ => super::conv3x3::pack(be, super::conv3x3::Algo::Auto, conv, scratch)
+            .map(|(p, rest)| (PackedAny::F32(p), rest)),
     }
 }
 

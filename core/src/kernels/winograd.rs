@@ -124,7 +124,9 @@ pub(crate) fn pack(be: Backend, conv: &Conv3x3, out: &mut [f32]) -> Result<(), E
         for ci in 0..cin {
             let mut u = [[0.0f32; 16]; PANEL_N];
             for (j, uj) in u.iter_mut().enumerate().take(nr) {
-                if let Some(g) = conv.weight.get(((panel_base + j) * cin + ci) * 9..((panel_base + j) * cin + ci + 1) * 9) {
+                if let Some(g) =
+                    conv.weight.get(((panel_base + j) * cin + ci) * 9..((panel_base + j) * cin + ci + 1) * 9)
+                {
                     *uj = transform_filter(g);
                 }
             }
@@ -190,7 +192,9 @@ pub(crate) fn rows_packed(
         return Err(internal("winograd scratch smaller than scratch_len"));
     }
     let shared = SharedRows::new(out);
-    run_row_bands(par, n, &shared, a, b, scratch, slot, &|slot, band| task(be, conv, packed, input, band, act, &geo, slot))
+    run_row_bands(par, n, &shared, a, b, scratch, slot, &|slot, band| {
+        task(be, conv, packed, input, band, act, &geo, slot)
+    })
 }
 
 /// One task: the tile rows covering its band, a chunk at a time.

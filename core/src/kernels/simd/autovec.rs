@@ -108,7 +108,21 @@ mod tests {
 
     #[test]
     fn quantize_equals_clamp_as_u8() {
-        let specials = [f32::NAN, f32::INFINITY, f32::NEG_INFINITY, -0.0, 0.0, 0.49, 0.5, 254.5, 254.99, 255.0, 255.5, 1e30, -1e30];
+        let specials = [
+            f32::NAN,
+            f32::INFINITY,
+            f32::NEG_INFINITY,
+            -0.0,
+            0.0,
+            0.49,
+            0.5,
+            254.5,
+            254.99,
+            255.0,
+            255.5,
+            1e30,
+            -1e30,
+        ];
         let mut xs: Vec<f32> = specials.to_vec();
         xs.extend((-3000..3000).map(|i| i as f32 * 0.1037));
         for &x in &xs {

@@ -29,9 +29,9 @@ use super::activation::Act;
 use super::Backend;
 use crate::error::{internal, Error};
 
+pub(crate) mod autovec;
 #[cfg(target_arch = "aarch64")]
 pub(crate) mod neon;
-pub(crate) mod autovec;
 pub(crate) mod winograd;
 #[cfg(target_arch = "x86_64")]
 pub(crate) mod x86;
@@ -646,7 +646,19 @@ pub(crate) fn linear(
     if !linear_operands_fit(x, m, k, w, n, bias, y, ldy) {
         return Err(internal("linear simd bounds"));
     }
-    let g = Gemm { x: x.as_ptr(), m, k, w: w.as_ptr(), w_panels: false, n, bias, act, y: y.as_mut_ptr(), ldy, y_cols: false };
+    let g = Gemm {
+        x: x.as_ptr(),
+        m,
+        k,
+        w: w.as_ptr(),
+        w_panels: false,
+        n,
+        bias,
+        act,
+        y: y.as_mut_ptr(),
+        ldy,
+        y_cols: false,
+    };
     match be.resolve() {
         #[cfg(target_arch = "x86_64")]
         // SAFETY: AVX-512F/AVX2/FMA detected (resolve); the operand extents were checked above and
@@ -872,7 +884,8 @@ pub(crate) fn linear_packed(
             tail.iter_mut().for_each(|d| *d = 0.0);
         }
     }
-    let g = Gemm { x: packed.as_ptr(), m, k, w: w.as_ptr(), w_panels, n, bias, act, y: y.as_mut_ptr(), ldy, y_cols: false };
+    let g =
+        Gemm { x: packed.as_ptr(), m, k, w: w.as_ptr(), w_panels, n, bias, act, y: y.as_mut_ptr(), ldy, y_cols: false };
     run_packed(be, &g)
 }
 
@@ -898,11 +911,24 @@ pub(crate) fn gemm_packed_x(
     let rows = m.div_ceil(mb) * mb;
     let x_fits = rows.checked_mul(k).is_some_and(|v| v <= xp.len());
     let w_fits = n.div_ceil(panel_cols(be)).checked_mul(panel_cols(be) * k).is_some_and(|v| v <= w.len());
-    let y_fits = ldy >= rows && (n - 1).checked_mul(ldy).and_then(|v| v.checked_add(rows)).is_some_and(|v| v <= y.len());
+    let y_fits =
+        ldy >= rows && (n - 1).checked_mul(ldy).and_then(|v| v.checked_add(rows)).is_some_and(|v| v <= y.len());
     if !x_fits || !w_fits || !y_fits {
         return Err(internal("packed product bounds"));
     }
-    let g = Gemm { x: xp.as_ptr(), m, k, w: w.as_ptr(), w_panels: true, n, bias: None, act: Act::None, y: y.as_mut_ptr(), ldy, y_cols: true };
+    let g = Gemm {
+        x: xp.as_ptr(),
+        m,
+        k,
+        w: w.as_ptr(),
+        w_panels: true,
+        n,
+        bias: None,
+        act: Act::None,
+        y: y.as_mut_ptr(),
+        ldy,
+        y_cols: true,
+    };
     run_packed(be, &g)
 }
 
