@@ -11,7 +11,8 @@
 //! and `out = act((acc - z * sum_{used ky, kx, ci} q) as f32 * (s_x * s_w[co]) + bias[co])`
 //! (multiply, then add, unfused). The integer sums are exact (|acc| < 2^31 for cin <= 1024), so
 //! every backend gives the same bits: the scalar twin here, AVX-512 VNNI (`vpdpbusd`, 64
-//! multiply-adds per instruction), AVX-VNNI (the 256-bit form) and plain AVX2 in
+//! multiply-adds per instruction), AVX-VNNI (the 256-bit form), plain AVX2 and NEON with the
+//! dot-product extension (`sdot` by element, on the activations offset by -128) in
 //! `kernels::simd`. Plain AVX2 multiplies with `vpmaddubsw`, which adds two u8 x s8 products in
 //! a saturating 16-bit lane, so there the weights are first halved to 7 bits ([`halve`], scales
 //! doubled; [`WeightBits`]): its results are the scalar twin's on those weights. The staging,
@@ -21,9 +22,9 @@
 //! geometry of the f32 kernel (stride 2: even and odd columns apart), so a vector of 16 columns x
 //! 4 channels is 64 contiguous bytes and one broadcast 32-bit weight group multiplies it.
 //!
-//! A backend without an integer kernel (NEON, for now) does not come here: the model runs such
-//! files with their weights widened to f32 ([`supported`]). (Not yet written: NEON `sdot` or a
-//! widening-multiply kernel.)
+//! A backend without an integer kernel (NEON without the dot-product extension, e.g. Cortex-A53
+//! or A72) does not come here: the model runs such files with their weights widened to f32
+//! ([`supported`]); a widening multiply would be no faster than the f32 kernel there.
 
 use super::activation::Act;
 use super::conv3x3::{check_rows, stage_geometry, Conv3x3, StageRing};
@@ -141,7 +142,7 @@ pub fn supported(be: Backend) -> bool {
         Backend::Avx512 => simd::has_avx512_vnni(),
         // AVX-VNNI, else `vpmaddubsw` on 7-bit weights.
         Backend::Avx2Fma => true,
-        _ => false,
+        Backend::Neon => simd::has_neon_dotprod(),
     }
 }
 

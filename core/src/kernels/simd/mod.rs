@@ -307,6 +307,22 @@ pub(crate) fn has_avx_vnni() -> bool {
     }
 }
 
+/// Whether the CPU runs the NEON dot-product (`sdot`) integer kernels.
+pub(crate) fn has_neon_dotprod() -> bool {
+    #[cfg(all(target_arch = "aarch64", feature = "std"))]
+    {
+        Backend::Neon.is_supported() && std::arch::is_aarch64_feature_detected!("dotprod")
+    }
+    #[cfg(all(target_arch = "aarch64", not(feature = "std")))]
+    {
+        Backend::Neon.is_supported() && cfg!(target_feature = "dotprod")
+    }
+    #[cfg(not(target_arch = "aarch64"))]
+    {
+        false
+    }
+}
+
 /// Runs the integer row kernel of backend `be` after checking every access it makes.
 pub(crate) fn conv3x3_row_i8(be: Backend, a: &Conv3RowI8, out: &mut [f32]) -> Result<(), Error> {
     let bad = || internal("int8 conv simd bounds");
@@ -342,6 +358,10 @@ pub(crate) fn conv3x3_row_i8(be: Backend, a: &Conv3RowI8, out: &mut [f32]) -> Re
         // SAFETY: AVX2 and FMA detected (resolve); the same checked bounds; 7-bit weights, so the
         // 16-bit pair sums of `vpmaddubsw` cannot saturate.
         Backend::Avx2Fma if a.seven => unsafe { x86::conv3x3_row_i8_avx2(a, out.as_mut_ptr()) },
+        #[cfg(target_arch = "aarch64")]
+        // SAFETY: has_neon_dotprod() confirmed NEON and the dot-product extension; the same
+        // checked bounds.
+        Backend::Neon if has_neon_dotprod() => unsafe { neon::conv3x3_row_i8_neon(a, out.as_mut_ptr()) },
         _ => return Err(internal("int8 conv simd without an integer kernel")),
     }
     Ok(())
