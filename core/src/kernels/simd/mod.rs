@@ -270,6 +270,7 @@ pub(crate) struct Conv3RowI8<'a> {
     pub cscale: &'a [f32],
     pub bias: Option<&'a [f32]>,
     /// Weights within `-64..=64` (the `vpmaddubsw` kernel requires it).
+    #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
     pub seven: bool,
 }
 
