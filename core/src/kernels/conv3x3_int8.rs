@@ -1,10 +1,11 @@
 //! 3x3 convolution with int8 weights and dynamically quantized 8-bit activations.
 //!
 //! Weights are symmetric int8 per output channel (`w = q * s_w[co]`, as stored in `.mgw` files).
-//! Activations are quantized per call from the input rows it reads: non-negative inputs (images,
-//! ReLU outputs) to `u = round(x / s_x)` in 0..=255 with `s_x = max / 255`; signed inputs to
-//! `u = round(x / s_x) + 128` with `s_x = max|x| / 127` (zero point `z` = 128, which is also the
-//! value of the zero padding, so every tap reads a quantized value). Then, exactly in integers,
+//! Activations are quantized per call from the input rows it reads, asymmetrically: the range
+//! `[min(0, min x), max(0, max x)]` onto 0..=255, `u = round(x / s_x) + z` with `s_x = (max -
+//! min) / 255` and the zero point `z = round(-min / s_x)` (0 for non-negative inputs such as
+//! images and ReLU outputs; `z` is also the value of the zero padding, so every tap reads a
+//! quantized value). Then, exactly in integers,
 //!
 //! `acc[co][y][x] = sum over used kernel rows ky, kx, ci of q[co][ci][ky][kx] * u[ci][y*s+ky-1][x*s+kx-1]`
 //!
@@ -236,8 +237,13 @@ fn activation_quant(
         min = if s[0] < min { s[0] } else { min };
         max = if s[1] > max { s[1] } else { max };
     }
-    let (z, s) = if min >= 0.0 { (0u8, max / 255.0) } else { (128u8, max.max(-min) / 127.0) };
-    let s = if s > 0.0 && s.is_finite() { s } else { 1.0 };
+    // min <= 0 <= max (both start at 0). Asymmetric: [min, max] onto 0..=255 with 0.0 at the
+    // integer z, so that a skewed range (LeakyReLU outputs, say) keeps all 8 bits.
+    let s = (max - min) / 255.0;
+    if !(s > 0.0 && s.is_finite()) {
+        return Ok((0, 1.0));
+    }
+    let z = (-min / s + 0.5).clamp(0.0, 255.0) as u8;
     Ok((z, s))
 }
 
