@@ -5,11 +5,11 @@
 //!
 //! Per convolution the filters are transformed once, `U = G g G^T` (in f64, rounded once), into
 //! 16 matrices in the column panels of the packed product. Per chunk of tile rows a task stages
-//! each input row split into even and odd padded columns, transforms every channel's 4x4 tiles
-//! into 16 matrices `V` (vectors along tiles, already in the packed product's row blocks), runs
-//! the 16 products `M_c = V_c U_c` (`simd::gemm_packed_x`, column-major so the tiles stay
-//! contiguous) and transforms `M` back, adding the bias and the activation, straight into the
-//! output rows.
+//! each input row once, zero padded (split into even and odd columns in registers), transforms
+//! every channel's 4x4 tiles into 16 matrices `V` (vectors along tiles, already in the packed
+//! product's row blocks), runs the 16 products `M_c = V_c U_c` (`simd::gemm_packed_x`,
+//! column-major so the tiles stay contiguous) and transforms `M` back, adding the bias and the
+//! activation, straight into the output rows.
 //!
 //! Exactness: every output value is a fixed function of its tile's inputs and the weights (the
 //! same lanes, the same order over channels), so results do not depend on bands, tasks or which
