@@ -52,7 +52,7 @@ use matchgs_core::kernels::batchnorm::{batchnorm_rows, BatchNorm};
 use matchgs_core::kernels::conv1x1::conv1x1_rows;
 use matchgs_core::kernels::conv3x3::{conv3x3_rows_algo, conv3x3_rows_with, scratch_len, Algo, Conv3x3};
 use matchgs_core::kernels::conv3x3_int8::{
-    conv3x3_int8_rows, conv3x3_int8_rows_bits, scratch_len as int8_scratch_len, supported as int8_supported,
+    conv3x3_int8_rows, conv3x3_int8_rows_bits, scratch_len as int8_scratch_len, seven_bit, supported as int8_supported,
     QuantConv3x3, WeightBits,
 };
 use matchgs_core::kernels::depthwise::aggregate;
@@ -60,6 +60,7 @@ use matchgs_core::kernels::gemm::{
     linear, linear_prepacked, linear_with, pack_weights, packed_weights_len, scratch_len as gemm_scratch_len,
 };
 use matchgs_core::kernels::layernorm::layernorm;
+use matchgs_core::kernels::linear_int8::{self, QuantLinear, Tokens};
 use matchgs_core::kernels::maxpool::maxpool;
 use matchgs_core::kernels::softmax::softmax_inplace;
 use matchgs_core::kernels::upsample::{row_nested, taps, token_channels_last};
@@ -315,6 +316,19 @@ fn gemm_cases(b: &mut Bench) {
             ok(pack_weights(be, &w, n, kk, &mut wp));
             for (xt, yt) in x.chunks(MLP_TILE * kk).zip(y.chunks_mut(MLP_TILE * n)) {
                 ok(linear_prepacked(be, xt, xt.len() / kk, kk, &wp, n, None, act, yt, n, &mut scratch));
+            }
+        });
+        // int8 weights and per-token 8-bit activations (the transformer MLP of int8 files): tiles
+        // of MLP_TILE tokens, output channel-major; the weights packed once per call, as per layer.
+        let (values, scales) = to_i8_per_channel(&w, n, 127).expect("int8 weights");
+        let q = QuantLinear { values: &values, scales: &scales, n, k: kk };
+        let mut qp = vec![0.0f32; linear_int8::packed_len(n, kk)];
+        let mut qs = vec![0.0f32; linear_int8::tile_len(n, kk, MLP_TILE)];
+        b.case_on("gemm_int8", &label, flops, bytes / 4.0, Bound::Compute, int8_supported, |be| {
+            ok(linear_int8::pack(&q, seven_bit(be), &mut qp));
+            let p = linear_int8::PackedLinear::view(&qp, n, kk, seven_bit(be)).expect("packing");
+            for xt in x.chunks(MLP_TILE * kk) {
+                ok(linear_int8::tile(be, &p, Tokens::Rows(xt), xt.len() / kk, None, act, &mut qs).map(|_| ()));
             }
         });
     }

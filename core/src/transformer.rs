@@ -10,6 +10,9 @@
 //! 4. per token: `m` bilinearly upsampled by `a` (channels-last order), `h = LeakyReLU([x, m] W1^T)`,
 //!    `x += norm2(h W2^T)`.
 //!
+//! In int8 files whose backend has an integer kernel, the two MLP products run on int8 weights
+//! with activations quantized per token ([`linear_int8`]); everything else stays f32.
+//!
 //! A self layer updates both images with the same weights; a cross layer updates image 0 from
 //! image 1 and then image 1 from the **already updated** image 0 (the reference's sequential
 //! order). Updates run in place: everything a token's new value depends on besides the token
@@ -19,17 +22,19 @@ use matchgs_weights::{LayerKind, ModelConfig, WeightsFile};
 
 use crate::error::{internal, Error};
 use crate::kernels::activation::{Act, LEAKY_SLOPE};
+use crate::kernels::conv3x3_int8::{seven_bit, supported};
 use crate::kernels::depthwise::aggregate;
-use crate::kernels::gemm::{linear_prepacked, linear_with, pack_weights, packed_weights_len};
+use crate::kernels::gemm::{linear, linear_prepacked, linear_with, pack_weights, packed_weights_len};
 use crate::kernels::layernorm::layernorm;
+use crate::kernels::linear_int8::{self, PackedLinear, QuantLinear, Tokens};
 use crate::kernels::maxpool::maxpool;
 use crate::kernels::softmax;
 use crate::kernels::upsample::{taps, token_channels_last};
-use crate::kernels::{dot, Backend};
+use crate::kernels::Backend;
 use crate::parallel::{run_chunks, task_count, Parallel};
 use crate::rope;
 use crate::weights::{name, Loader};
-use crate::workspace::MLP_TILE;
+use crate::workspace::{ATTENTION_ROWS, MLP_TILE};
 
 /// Weights of one encoder layer.
 #[derive(Clone, Copy, Debug)]
@@ -41,6 +46,9 @@ pub struct LayerWeights<'a> {
     pub merge: &'a [f32],
     pub mlp0: &'a [f32],
     pub mlp2: &'a [f32],
+    /// `mlp0` and `mlp2` as stored when int8 (run by the integer kernel where the backend has one).
+    pub mlp0_q: Option<QuantLinear<'a>>,
+    pub mlp2_q: Option<QuantLinear<'a>>,
     pub norm1_w: &'a [f32],
     pub norm1_b: &'a [f32],
     pub norm2_w: &'a [f32],
@@ -53,7 +61,17 @@ pub(crate) fn load_layer<'s>(ld: &mut Loader<'s>, config: &ModelConfig, i: usize
     let a = config.agg_size0 as usize;
     let hd = config.mlp_hidden as usize;
     let p = "loftr_coarse.layers";
+    let quant = |name: &crate::weights::Name, n: usize, k: usize| -> Result<Option<QuantLinear<'s>>, Error> {
+        Ok(match ld.raw(name)? {
+            matchgs_weights::TensorData::I8 { values, scales } => Some(QuantLinear { values, scales, n, k }),
+            _ => None,
+        })
+    };
+    let (mlp0_q, mlp2_q) =
+        (quant(&name!("{p}.{i}.mlp.0.weight"), hd, 2 * d)?, quant(&name!("{p}.{i}.mlp.2.weight"), d, hd)?);
     Ok(LayerWeights {
+        mlp0_q,
+        mlp2_q,
         aggregate: ld.get(&name!("{p}.{i}.aggregate.weight"), &[d, 1, a, a])?,
         q: ld.get(&name!("{p}.{i}.q_proj.weight"), &[d, d])?,
         k: ld.get(&name!("{p}.{i}.k_proj.weight"), &[d, d])?,
@@ -96,16 +114,26 @@ pub struct Scratch<'b> {
     pub wpack: &'b mut [f32],
 }
 
-/// f32 scratch of the packed MLP matrices (`hidden x 2d` and `d x hidden`).
+/// f32 scratch of the packed MLP matrices (`hidden x 2d` and `d x hidden`), f32 or int8.
 pub fn wpack_len(d: usize, hidden: usize) -> usize {
-    packed_weights_len(hidden, 2 * d) + packed_weights_len(d, hidden)
+    let f32_len = packed_weights_len(hidden, 2 * d) + packed_weights_len(d, hidden);
+    f32_len.max(linear_int8::packed_len(hidden, 2 * d) + linear_int8::packed_len(d, hidden))
 }
 
 /// f32 scratch of one task's MLP tiles: the concatenated input, the hidden layer, the output and
-/// the packing scratch of the two products.
+/// the packing scratch of the two products (f32), or the two int8 tiles' scratch.
 pub fn tile_scratch_len(d: usize, hidden: usize) -> usize {
     let gs = crate::kernels::gemm::scratch_len;
-    MLP_TILE * (2 * d + hidden + d) + gs(MLP_TILE, 2 * d).max(gs(MLP_TILE, hidden))
+    let f32_len = MLP_TILE * (2 * d + hidden + d) + gs(MLP_TILE, 2 * d).max(gs(MLP_TILE, hidden));
+    let int8_len = MLP_TILE * (2 * d + d)
+        + linear_int8::tile_len(hidden, 2 * d, MLP_TILE)
+        + linear_int8::tile_len(d, hidden, MLP_TILE);
+    f32_len.max(int8_len)
+}
+
+/// Whether the layer's MLP runs in integers: both matrices stored as int8 and an integer kernel.
+fn int8_mlp(be: Backend, lw: &LayerWeights) -> bool {
+    lw.mlp0_q.is_some() && lw.mlp2_q.is_some() && supported(be)
 }
 
 /// `y[m][d] = x[m][k] w^T` (bias-free), rows split into tasks, each computing its rows in blocks
@@ -187,6 +215,11 @@ pub fn run(
 /// Packs `lw`'s two MLP matrices into `wpack` ([`wpack_len`]) for [`update`], once per layer.
 pub fn pack_mlp(be: Backend, config: &ModelConfig, lw: &LayerWeights, wpack: &mut [f32]) -> Result<(), Error> {
     let (d, hd) = (config.d_model as usize, config.mlp_hidden as usize);
+    if let (Some(q0), Some(q2), true) = (&lw.mlp0_q, &lw.mlp2_q, int8_mlp(be, lw)) {
+        let (w0p, w2p) = wpack.split_at_mut(linear_int8::packed_len(hd, 2 * d).min(wpack.len()));
+        linear_int8::pack(q0, seven_bit(be), w0p)?;
+        return linear_int8::pack(q2, seven_bit(be), w2p);
+    }
     let (w0p, w2p) = wpack.split_at_mut(packed_weights_len(hd, 2 * d).min(wpack.len()));
     pack_weights(be, lw.mlp0, hd, 2 * d, w0p)?;
     pack_weights(be, lw.mlp2, d, hd, w2p)
@@ -259,42 +292,70 @@ pub fn update(
         }
 
         // 3. Attention per head (query rows split into tasks), then merge (into qa, now free).
+        // Heads are made contiguous first: k_h and q_h `[nhead][l][dh]` (into ka and k), v_h
+        // transposed `[nhead][dh][lk]` (into qa), so that both products are `gemm::linear`s.
+        let (q, v) = (&*q, &*v);
+        let kh = ka;
+        let vt = s.qa.get_mut(..lk * d).ok_or(internal("v heads"))?;
+        for (j, (krow, vrow)) in k.chunks_exact(d).zip(v.chunks_exact(d)).enumerate() {
+            for h in 0..nhead {
+                let (src, dst) = (h * dh..(h + 1) * dh, (h * lk + j) * dh);
+                kh.get_mut(dst..dst + dh).ok_or(internal("k heads"))?.copy_from_slice(&krow[src.clone()]);
+                for (c, &x) in vrow[src].iter().enumerate() {
+                    *vt.get_mut((h * dh + c) * lk + j).ok_or(internal("v heads"))? = x;
+                }
+            }
+        }
+        let qh = s.k.get_mut(..lq * d).ok_or(internal("q heads"))?;
+        for (i, qrow) in q.chunks_exact(d).enumerate() {
+            for (h, src) in qrow.chunks_exact(dh).enumerate() {
+                let dst = (h * lq + i) * dh;
+                qh.get_mut(dst..dst + dh).ok_or(internal("q heads"))?.copy_from_slice(src);
+            }
+        }
         let o = s.o.get_mut(..lq * d).ok_or(internal("o"))?;
         let scale = 1.0 / libm::sqrtf(dh as f32);
-        let (q, k, v) = (&*q, &*k, &*v);
-        let n = task_count(par, lq);
-        run_chunks(par, n, o, lq, d, s.scores, lk, &|first, orows, scores| {
-            for (qi, orow) in q.chunks_exact(d).skip(first).zip(orows.chunks_exact_mut(d)) {
+        let (qh, kh, vt) = (&*qh, &*kh, &*vt);
+        let n = task_count(par, lq.div_ceil(ATTENTION_ROWS));
+        run_chunks(par, n, o, lq, d, s.scores, lk * ATTENTION_ROWS, &|first, orows, scores| {
+            let rows = orows.len() / d;
+            for r0 in (0..rows).step_by(ATTENTION_ROWS) {
+                let m = ATTENTION_ROWS.min(rows - r0);
+                let sc = scores.get_mut(..m * lk).ok_or(internal("attention scores"))?;
                 for h in 0..nhead {
-                    let qh = qi.get(h * dh..(h + 1) * dh).ok_or(internal("q head"))?;
-                    for (sc, kj) in scores.iter_mut().zip(k.chunks_exact(d)) {
-                        let kh = kj.get(h * dh..(h + 1) * dh).unwrap_or(&[]);
-                        *sc = dot(qh, kh) * scale;
+                    let qb = qh.get((h * lq + first + r0) * dh..).ok_or(internal("q head"))?;
+                    let kb = kh.get(h * lk * dh..(h + 1) * lk * dh).ok_or(internal("k head"))?;
+                    linear(be, qb, m, dh, kb, lk, None, Act::None, sc, lk)?;
+                    for row in sc.chunks_exact_mut(lk.max(1)) {
+                        row.iter_mut().for_each(|v| *v *= scale);
+                        softmax::softmax_inplace(be, row);
                     }
-                    softmax::softmax_inplace(be, scores);
-                    let oh = orow.get_mut(h * dh..(h + 1) * dh).ok_or(internal("o head"))?;
-                    oh.iter_mut().for_each(|v| *v = 0.0);
-                    for (&p, vj) in scores.iter().zip(v.chunks_exact(d)) {
-                        let vh = vj.get(h * dh..(h + 1) * dh).unwrap_or(&[]);
-                        for (ov, &vv) in oh.iter_mut().zip(vh) {
-                            *ov += p * vv;
-                        }
-                    }
+                    let vb = vt.get(h * dh * lk..(h + 1) * dh * lk).ok_or(internal("v head"))?;
+                    let ob = orows.get_mut(r0 * d + h * dh..).ok_or(internal("o head"))?;
+                    linear(be, sc, m, lk, vb, dh, None, Act::None, ob, d)?;
                 }
             }
             Ok(())
         })?;
-        linear_rows(be, par, o, lq, d, lw.merge, qa, &mut *s.tiles, tile_scratch_len(d, hd))?;
+        let merged = s.qa.get_mut(..lq * d).ok_or(internal("qa"))?;
+        linear_rows(be, par, o, lq, d, lw.merge, merged, &mut *s.tiles, tile_scratch_len(d, hd))?;
     }
 
     // 4. Upsample, MLP, norm2, residual, in tiles of tokens (token ranges split into tasks).
     let merged: &[f32] = s.qa.get(..lq * d).ok_or(internal("merged"))?;
-    let (w0p, w2p) = s.wpack.split_at(packed_weights_len(hd, 2 * d).min(s.wpack.len()));
+    let int8 = int8_mlp(be, lw);
+    let split = if int8 { linear_int8::packed_len(hd, 2 * d) } else { packed_weights_len(hd, 2 * d) };
+    let (w0p, w2p) = s.wpack.split_at(split.min(s.wpack.len()));
+    let packed_int8 = if int8 {
+        let seven = seven_bit(be);
+        Some((PackedLinear::view(w0p, hd, 2 * d, seven)?, PackedLinear::view(w2p, d, hd, seven)?))
+    } else {
+        None
+    };
     let n = task_count(par, lx.div_ceil(MLP_TILE));
     run_chunks(par, n, x, lx, d, s.tiles, tile_scratch_len(d, hd), &|first, xs, slot| {
         let (cat, rest) = slot.split_at_mut(MLP_TILE * 2 * d);
-        let (hidden, rest) = rest.split_at_mut(MLP_TILE * hd);
-        let (out, pack) = rest.split_at_mut(MLP_TILE * d);
+        let (out, rest) = rest.split_at_mut(MLP_TILE * d);
         for (c, xt) in xs.chunks_mut(MLP_TILE * d).enumerate() {
             let t0 = first + c * MLP_TILE;
             let nt = xt.len() / d;
@@ -307,10 +368,28 @@ pub fn update(
                 let tx = taps(xx, qg.w, a);
                 token_channels_last(be, merged, qg.w, d, ty, tx, right)?;
             }
-            let hidden = hidden.get_mut(..nt * hd).ok_or(internal("hidden"))?;
-            linear_prepacked(be, cat, nt, 2 * d, w0p, hd, None, Act::LeakyRelu(LEAKY_SLOPE), hidden, hd, pack)?;
             let out = out.get_mut(..nt * d).ok_or(internal("mlp out"))?;
-            linear_prepacked(be, hidden, nt, hd, w2p, d, None, Act::None, out, d, pack)?;
+            match &packed_int8 {
+                Some((p0, p2)) => {
+                    let (s0, s2) = rest.split_at_mut(linear_int8::tile_len(hd, 2 * d, MLP_TILE).min(rest.len()));
+                    let act = Act::LeakyRelu(LEAKY_SLOPE);
+                    let (hidden, ld) = linear_int8::tile(be, p0, Tokens::Rows(cat), nt, None, act, s0)?;
+                    let (o, ld2) = linear_int8::tile(be, p2, Tokens::Columns(hidden, ld), nt, None, Act::None, s2)?;
+                    // Channel-major [d][ld2] to token-major [nt][d].
+                    for (ch, orow) in o.chunks_exact(ld2).enumerate().take(d) {
+                        for (dst, &v) in out.iter_mut().skip(ch).step_by(d).zip(orow) {
+                            *dst = v;
+                        }
+                    }
+                }
+                None => {
+                    let (hidden, pack) = rest.split_at_mut(MLP_TILE * hd);
+                    let hidden = hidden.get_mut(..nt * hd).ok_or(internal("hidden"))?;
+                    let act = Act::LeakyRelu(LEAKY_SLOPE);
+                    linear_prepacked(be, cat, nt, 2 * d, w0p, hd, None, act, hidden, hd, pack)?;
+                    linear_prepacked(be, hidden, nt, hd, w2p, d, None, Act::None, out, d, pack)?;
+                }
+            }
             layernorm(be, out, d, lw.norm2_w, lw.norm2_b)?;
             for (xv, &ov) in xt.iter_mut().zip(out.iter()) {
                 *xv += ov;

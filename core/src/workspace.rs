@@ -30,6 +30,8 @@ pub const BAND: usize = 16;
 pub const SIM_ROWS: usize = 32;
 /// Tokens per MLP tile in the coarse transformer.
 pub const MLP_TILE: usize = 64;
+/// Query rows per block of attention scores in the coarse transformer.
+pub const ATTENTION_ROWS: usize = 8;
 const ALIGN: usize = 64;
 
 /// Sizes derived from one image's height and width.
@@ -118,7 +120,7 @@ pub struct TransformerScratch {
     pub k: usize,
     pub v: usize,
     pub o: usize,
-    /// Attention scores, one row per task.
+    /// Attention scores, [`ATTENTION_ROWS`] rows per task.
     pub scores: usize,
     pub freqs: usize,
     /// MLP tiles (and the projections' packing scratch), one
@@ -254,7 +256,7 @@ impl Plan {
             k: mul(la, d)?,
             v: mul(la, d)?,
             o: mul(la, d)?,
-            scores: mul(la, tasks)?,
+            scores: mul(mul(la, ATTENTION_ROWS)?, tasks)?,
             freqs: d / 4 + 1,
             tiles: mul(crate::transformer::tile_scratch_len(d, hidden), tasks)?,
             wpack: crate::transformer::wpack_len(d, hidden),

@@ -94,7 +94,7 @@ pub(crate) fn task_len_any(cin: usize, cout: usize, in_w: usize, stride: usize) 
 }
 
 /// How the SIMD backends compute a convolution (the scalar backend always runs the reference
-/// order of [`reference`]).
+/// order of [`reference()`]).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Algo {
     /// Winograd F(2x2, 3x3) (`kernels::winograd`) for the stride-1 convolutions where it pays

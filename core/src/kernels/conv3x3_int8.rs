@@ -434,10 +434,7 @@ fn band_rows(be: Backend, c: &Rows, band: &mut Band, act: Act, stage: &mut [u8],
             bias: conv.bias,
             seven: c.packed.seven,
         };
-        match be.resolve() {
-            Backend::Scalar => row_scalar(&args, row)?,
-            _ => simd::conv3x3_row_i8(be, &args, row)?,
-        }
+        run_row(be, &args, row)?;
         for (co, src) in row.chunks_exact(owp.max(1)).enumerate().take(cout) {
             let dst = band.row_mut(co, y).ok_or(internal("int8 conv output row"))?;
             match c.q.diag {
@@ -509,6 +506,14 @@ fn stage_row(c: &Rows, iy: usize, dst: &mut [u8]) -> Result<(), Error> {
         }
     }
     Ok(())
+}
+
+/// One output row of the integer kernel of `be` (which must be [`supported`]) or its scalar twin.
+pub(crate) fn run_row(be: Backend, a: &Conv3RowI8, out: &mut [f32]) -> Result<(), Error> {
+    match be.resolve() {
+        Backend::Scalar => row_scalar(a, out),
+        _ => simd::conv3x3_row_i8(be, a, out),
+    }
 }
 
 /// The scalar twin of the vector row kernels (same integer sums, same float epilogue).

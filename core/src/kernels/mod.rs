@@ -22,6 +22,7 @@ pub mod conv3x3_int8;
 pub mod depthwise;
 pub mod gemm;
 pub mod layernorm;
+pub mod linear_int8;
 pub mod maxpool;
 #[allow(unsafe_code)]
 pub(crate) mod simd;

@@ -63,6 +63,51 @@ pub(crate) fn epilogue_body(src: &[f32], diag: Option<(f32, &[f32])>, act: Act, 
     }
 }
 
+/// `dst[j] = q(row[4j]) | q(row[4j + 1]) << 8 | q(row[4j + 2]) << 16 | q(row[4j + 3]) << 24` over
+/// the whole quads of `row` (one token's channels into its quads), `q` = [`quantize`].
+#[inline(always)]
+pub(crate) fn quantize_words_body(row: &[f32], inv: f32, z: f32, dst: &mut [u32]) {
+    let quant = |x: f32| quantize(x, inv, z);
+    for (d, c) in dst.iter_mut().zip(row.chunks_exact(4)) {
+        *d = quant(c[0]) | quant(c[1]) << 8 | quant(c[2]) << 16 | quant(c[3]) << 24;
+    }
+}
+
+/// `dst[t] |= quantize(src[t], inv[t], z[t]) << shift` (one channel of many tokens, each with its
+/// own scale), over the shortest input.
+#[inline(always)]
+pub(crate) fn quantize_columns_body(src: &[f32], inv: &[f32], z: &[f32], shift: u32, dst: &mut [u32]) {
+    for (((d, &v), &iv), &zt) in dst.iter_mut().zip(src).zip(inv).zip(z) {
+        *d |= quantize(v, iv, zt) << shift;
+    }
+}
+
+/// `mins[t] = min(mins[t], src[t])`, `maxs[t]` likewise (NaNs skipped), over the shortest input.
+#[inline(always)]
+pub(crate) fn min_max_columns_body(src: &[f32], mins: &mut [f32], maxs: &mut [f32]) {
+    for ((&v, mn), mx) in src.iter().zip(mins.iter_mut()).zip(maxs.iter_mut()) {
+        *mn = if v < *mn { v } else { *mn };
+        *mx = if v > *mx { v } else { *mx };
+    }
+}
+
+/// One output channel of the int8 linear product over its tokens:
+/// `row[t] = act((row[t] - zero[t] * ws) * (scale[t] * sw) + b)`, over the shortest input.
+#[inline(always)]
+pub(crate) fn token_epilogue_body(row: &mut [f32], c: ChannelScale, scale: &[f32], zero: &[f32], act: Act) {
+    for ((v, &st), &zt) in row.iter_mut().zip(scale).zip(zero) {
+        *v = act.apply((*v - zt * c.ws) * (st * c.sw) + c.b);
+    }
+}
+
+/// An output channel's weight sum, weight scale and bias (see [`token_epilogue_body`]).
+#[derive(Clone, Copy)]
+pub(crate) struct ChannelScale {
+    pub ws: f32,
+    pub sw: f32,
+    pub b: f32,
+}
+
 /// [`quantize_quads_body`] for backend `be`.
 pub(crate) fn quantize_quads(be: Backend, src: [&[f32]; 4], inv: f32, z: f32, dst: &mut [u32]) {
     match be.resolve() {
@@ -99,6 +144,58 @@ pub(crate) fn epilogue(be: Backend, src: &[f32], diag: Option<(f32, &[f32])>, ac
         // SAFETY: AVX2 and FMA detected; the body is safe, bounds-checked code.
         Backend::Avx2Fma => unsafe { super::x86::epilogue_avx2(src, diag, act, dst) },
         _ => epilogue_body(src, diag, act, dst),
+    }
+}
+
+/// [`quantize_words_body`] for backend `be`.
+pub(crate) fn quantize_words(be: Backend, row: &[f32], inv: f32, z: f32, dst: &mut [u32]) {
+    match be.resolve() {
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: AVX-512F/AVX2/FMA detected (resolve); the body is safe, bounds-checked code.
+        Backend::Avx512 => unsafe { super::x86::quantize_words_avx512(row, inv, z, dst) },
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: AVX2 and FMA detected; the body is safe, bounds-checked code.
+        Backend::Avx2Fma => unsafe { super::x86::quantize_words_avx2(row, inv, z, dst) },
+        _ => quantize_words_body(row, inv, z, dst),
+    }
+}
+
+/// [`quantize_columns_body`] for backend `be`.
+pub(crate) fn quantize_columns(be: Backend, src: &[f32], inv: &[f32], z: &[f32], shift: u32, dst: &mut [u32]) {
+    match be.resolve() {
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: AVX-512F/AVX2/FMA detected (resolve); the body is safe, bounds-checked code.
+        Backend::Avx512 => unsafe { super::x86::quantize_columns_avx512(src, inv, z, shift, dst) },
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: AVX2 and FMA detected; the body is safe, bounds-checked code.
+        Backend::Avx2Fma => unsafe { super::x86::quantize_columns_avx2(src, inv, z, shift, dst) },
+        _ => quantize_columns_body(src, inv, z, shift, dst),
+    }
+}
+
+/// [`min_max_columns_body`] for backend `be`.
+pub(crate) fn min_max_columns(be: Backend, src: &[f32], mins: &mut [f32], maxs: &mut [f32]) {
+    match be.resolve() {
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: AVX-512F/AVX2/FMA detected (resolve); the body is safe, bounds-checked code.
+        Backend::Avx512 => unsafe { super::x86::min_max_columns_avx512(src, mins, maxs) },
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: AVX2 and FMA detected; the body is safe, bounds-checked code.
+        Backend::Avx2Fma => unsafe { super::x86::min_max_columns_avx2(src, mins, maxs) },
+        _ => min_max_columns_body(src, mins, maxs),
+    }
+}
+
+/// [`token_epilogue_body`] for backend `be`.
+pub(crate) fn token_epilogue(be: Backend, row: &mut [f32], c: ChannelScale, scale: &[f32], zero: &[f32], act: Act) {
+    match be.resolve() {
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: AVX-512F/AVX2/FMA detected (resolve); the body is safe, bounds-checked code.
+        Backend::Avx512 => unsafe { super::x86::token_epilogue_avx512(row, c, scale, zero, act) },
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: AVX2 and FMA detected; the body is safe, bounds-checked code.
+        Backend::Avx2Fma => unsafe { super::x86::token_epilogue_avx2(row, c, scale, zero, act) },
+        _ => token_epilogue_body(row, c, scale, zero, act),
     }
 }
 

@@ -603,3 +603,55 @@ pub(crate) unsafe fn epilogue_avx512(src: &[f32], diag: Option<(f32, &[f32])>, a
 pub(crate) unsafe fn epilogue_avx2(src: &[f32], diag: Option<(f32, &[f32])>, act: Act, dst: &mut [f32]) {
     super::autovec::epilogue_body(src, diag, act, dst)
 }
+
+#[target_feature(enable = "avx512f,avx512bw,avx2,fma")]
+pub(crate) unsafe fn quantize_words_avx512(row: &[f32], inv: f32, z: f32, dst: &mut [u32]) {
+    super::autovec::quantize_words_body(row, inv, z, dst)
+}
+
+#[target_feature(enable = "avx2,fma")]
+pub(crate) unsafe fn quantize_words_avx2(row: &[f32], inv: f32, z: f32, dst: &mut [u32]) {
+    super::autovec::quantize_words_body(row, inv, z, dst)
+}
+
+#[target_feature(enable = "avx512f,avx512bw,avx2,fma")]
+pub(crate) unsafe fn quantize_columns_avx512(src: &[f32], inv: &[f32], z: &[f32], shift: u32, dst: &mut [u32]) {
+    super::autovec::quantize_columns_body(src, inv, z, shift, dst)
+}
+
+#[target_feature(enable = "avx2,fma")]
+pub(crate) unsafe fn quantize_columns_avx2(src: &[f32], inv: &[f32], z: &[f32], shift: u32, dst: &mut [u32]) {
+    super::autovec::quantize_columns_body(src, inv, z, shift, dst)
+}
+
+#[target_feature(enable = "avx512f,avx512bw,avx2,fma")]
+pub(crate) unsafe fn min_max_columns_avx512(src: &[f32], mins: &mut [f32], maxs: &mut [f32]) {
+    super::autovec::min_max_columns_body(src, mins, maxs)
+}
+
+#[target_feature(enable = "avx2,fma")]
+pub(crate) unsafe fn min_max_columns_avx2(src: &[f32], mins: &mut [f32], maxs: &mut [f32]) {
+    super::autovec::min_max_columns_body(src, mins, maxs)
+}
+
+#[target_feature(enable = "avx512f,avx512bw,avx2,fma")]
+pub(crate) unsafe fn token_epilogue_avx512(
+    row: &mut [f32],
+    c: super::autovec::ChannelScale,
+    scale: &[f32],
+    zero: &[f32],
+    act: Act,
+) {
+    super::autovec::token_epilogue_body(row, c, scale, zero, act)
+}
+
+#[target_feature(enable = "avx2,fma")]
+pub(crate) unsafe fn token_epilogue_avx2(
+    row: &mut [f32],
+    c: super::autovec::ChannelScale,
+    scale: &[f32],
+    zero: &[f32],
+    act: Act,
+) {
+    super::autovec::token_epilogue_body(row, c, scale, zero, act)
+}
