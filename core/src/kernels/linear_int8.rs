@@ -8,7 +8,9 @@
 //! large token does not coarsen the others, and no result depends on how tokens are tiled or split
 //! into tasks. The integer sums `acc[o][t] = sum_c q[o][c] * u[t][c]` are exact, then
 //!
-//! `y[t][o] = act((acc - z_t * sum_c q[o][c]) * (s_t * s_w[o]) + b[o])` (in f32, in that order).
+//! `y[t][o] = act((acc - z_t * sum_c q[o][c]) * (s_t * s_w[o]) + b[o])` (in f32, in that order;
+//! `acc` and `z_t * sum q` are exact in f32 up to `k = 516`, rounded the same way on every backend
+//! beyond).
 //!
 //! The integer sums run on the int8 3x3 row kernel of every backend (and its scalar twin), used as
 //! a 1x3 "convolution" over three segments of the input: with `cq = ceil(k / 12)` channel quads
