@@ -237,14 +237,15 @@ fn activation_quant(
         min = if s[0] < min { s[0] } else { min };
         max = if s[1] > max { s[1] } else { max };
     }
-    // min <= 0 <= max (both start at 0). Asymmetric: [min, max] onto 0..=255 with 0.0 at the
-    // integer z, so that a skewed range (LeakyReLU outputs, say) keeps all 8 bits.
+    Ok(asymmetric(min, max).map_or((0, 1.0), |(s, z)| (z, s)))
+}
+
+/// Scale and zero point of the range `[min, max]` (`min <= 0 <= max`): asymmetric, onto 0..=255
+/// with 0.0 at the integer `z`, so that a skewed range (LeakyReLU outputs, say) keeps all 8 bits;
+/// `None` for an empty or infinite range.
+pub(crate) fn asymmetric(min: f32, max: f32) -> Option<(f32, u8)> {
     let s = (max - min) / 255.0;
-    if !(s > 0.0 && s.is_finite()) {
-        return Ok((0, 1.0));
-    }
-    let z = (-min / s + 0.5).clamp(0.0, 255.0) as u8;
-    Ok((z, s))
+    (s > 0.0 && s.is_finite()).then(|| (s, (-min / s + 0.5).clamp(0.0, 255.0) as u8))
 }
 
 /// Computes absolute output rows `[a, b)` of `q` on `input` into `out` with backend `be` (which

@@ -20,7 +20,7 @@
 //! Its weight panels keep room for nine taps, of which this uses three.
 
 use super::activation::Act;
-use super::conv3x3_int8::{halve, run_row};
+use super::conv3x3_int8::{asymmetric, halve, run_row};
 use super::simd::autovec::ChannelScale;
 use super::simd::{self, Conv3RowI8, LANES_MAX, PK};
 use super::Backend;
@@ -142,6 +142,9 @@ pub fn tile<'s>(
     scratch: &'s mut [f32],
 ) -> Result<(&'s mut [f32], usize), Error> {
     let (n, k) = (p.n, p.k);
+    if bias.is_some_and(|b| b.len() < n) {
+        return Err(internal("int8 linear bias shorter than the output"));
+    }
     let owp = padded_tokens(nt);
     let cq = quads(k);
     let scratch = scratch.get_mut(..tile_len(n, k, nt)).ok_or(internal("int8 linear scratch smaller than tile_len"))?;
@@ -171,9 +174,6 @@ pub fn tile<'s>(
         seven: p.seven,
     };
     run_row(be, &args, out)?;
-    if bias.is_some_and(|b| b.len() < n) {
-        return Err(internal("int8 linear bias shorter than the output"));
-    }
     for (o, row) in out.chunks_exact_mut(owp).enumerate() {
         let ws = p.wsum.get(o * 3 + 1).copied().ok_or(internal("int8 linear sums"))? as f32;
         let sw = p.scales.get(o).copied().ok_or(internal("int8 linear scales"))?;
@@ -221,15 +221,9 @@ fn quantize_tokens(
             }
         }
     }
-    // (min, max) -> (s, z) in place (as the int8 convolution: `s = (max - min) / 255`).
+    // (min, max) -> (s, z, 1 / s) in place, as the int8 convolution quantizes.
     for ((mn, mx), iv) in scale.iter_mut().zip(zero.iter_mut()).zip(inv.iter_mut()) {
-        let s = (*mx - *mn) / 255.0;
-        if s > 0.0 && s.is_finite() {
-            let z = (-*mn / s + 0.5).clamp(0.0, 255.0) as u8;
-            (*mn, *mx, *iv) = (s, z as f32, 1.0 / s);
-        } else {
-            (*mn, *mx, *iv) = (0.0, 0.0, 0.0);
-        }
+        (*mn, *mx, *iv) = asymmetric(*mn, *mx).map_or((0.0, 0.0, 0.0), |(s, z)| (s, z as f32, 1.0 / s));
     }
     words.iter_mut().for_each(|w| *w = 0);
     let (zero, inv) = (&*zero, &*inv);
