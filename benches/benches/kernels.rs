@@ -46,7 +46,7 @@ use std::time::{Duration, Instant};
 
 use criterion::{BenchmarkId, Criterion, SamplingMode, Throughput};
 use matchgs_benches::{backend_name, backends, core_peak, env_or, env_secs, load_average, median, Peak};
-use matchgs_core::coarse_matching::{find_matches, MatchSetup, Scratch, SimInputs};
+use matchgs_core::coarse_matching::{self, find_matches, MatchSetup, Scratch, SimInputs};
 use matchgs_core::kernels::activation::{self, Act, LEAKY_SLOPE};
 use matchgs_core::kernels::batchnorm::{batchnorm_rows, BatchNorm};
 use matchgs_core::kernels::conv1x1::conv1x1_rows;
@@ -378,10 +378,11 @@ fn coarse_matching_cases(b: &mut Bench) {
     f1.chunks_exact_mut(c).for_each(unit);
     let s = SimInputs { f0: &f0, f1: &f1, c, l0: L, l1: L, q: None, temperature: 0.1 };
     let pack = matchgs_core::kernels::gemm::scratch_len(SIM_ROWS, c);
-    let mut tile = vec![0.0f32; matchgs_core::coarse_matching::task_len(L, L, 1, pack)];
-    let mut rows = vec![0.0f32; 3 * L];
-    let mut ids = vec![0u32; 2 * L];
-    let mut cols = vec![0.0f32; 4 * L];
+    let mut tile = vec![0.0f32; coarse_matching::task_len(L, L, 1, pack)];
+    let mut rows = vec![0.0f32; coarse_matching::rows_len(L)];
+    let mut ids = vec![0u32; coarse_matching::row_ids_len(L)];
+    let mut cols = vec![0.0f32; coarse_matching::cols_len(L)];
+    let mut groups = vec![0.0f32; coarse_matching::groups_len(L, L)];
     let mut out = vec![CoarseMatch { i: 0, j: 0, conf: 0.0 }; L];
     let flops = 2.0 * (L * L * c) as f64;
     let bytes = 4.0 * (2 * L * c) as f64;
@@ -390,7 +391,14 @@ fn coarse_matching_cases(b: &mut Bench) {
         let label = format!("{name} {L}x{L}x{c}");
         let mut found = 0usize;
         b.case("coarse_matching", &label, flops, bytes, Bound::Compute, |be| {
-            let sc = Scratch { tasks: &mut tile, pack, rows: &mut rows, row_ids: &mut ids, cols: &mut cols };
+            let sc = Scratch {
+                tasks: &mut tile,
+                pack,
+                rows: &mut rows,
+                row_ids: &mut ids,
+                cols: &mut cols,
+                groups: &mut groups,
+            };
             found = find_matches(be, &Sequential, &s, &setup, sc, &mut out, &mut NoInspector).expect("find_matches");
         });
         eprintln!("coarse_matching {name}: {found} matches");

@@ -7,29 +7,59 @@
 //! `conf == max over the row` and `conf == max over the column`, both maxima over **all** cells;
 //! for each row the first such column; matches in ascending row order.
 //!
-//! The matrix is produced in blocks of [`SIM_ROWS`] rows, recomputed in each pass (every entry is
-//! the same deterministic dot product each time, so values agree bit for bit across passes and the
-//! exact-equality tests keep their meaning):
+//! The matrix is produced in blocks of [`SIM_ROWS`] rows (every entry is the same deterministic
+//! dot product whenever it is recomputed, so values agree bit for bit across passes and the
+//! exact-equality tests keep their meaning).
 //!
-//! * full mode, pass A: row max and `1/sum exp` (rows are complete inside a block), column max;
-//!   pass B: column `sum exp`; pass C: the confidences, their row maximum with its first index and
-//!   a tie flag, and the column maxima. Pass C skips the exponentials where a confidence cannot
-//!   exceed a non-negative threshold (both softmax factors are at most 1, so each must exceed it:
-//!   [`floor`]) and writes 0 there; a skipped value lies at or below the threshold, so it can
-//!   neither be a match nor hide one, and every value above the threshold is exact;
-//! * opt mode: one pass for the row and column maxima of `S`.
+//! Full mode takes **one pass** over the matrix in the usual case:
 //!
-//! A row whose maximum is not tied has only one candidate column; a tied row (rare: duplicated
-//! features) is recomputed alone and scanned in order, so ties resolve as upstream does.
+//! * rows are complete inside a block: each row's max and `1/sum exp`, and its *candidates*, the
+//!   columns whose logit reaches the row's [`floor`]: only they can have a confidence above a
+//!   non-negative threshold (both softmax factors are at most 1, so each must exceed it). The
+//!   row factors sum to 1, so a row has at most about `1 / threshold` candidates; up to
+//!   [`CANDIDATES`] are kept (any threshold above about 0.126 always fits, upstream's is 0.2);
+//! * column max and `sum exp` as online softmax statistics of fixed row groups (a group's sum is
+//!   rescaled whenever its running max grows), merged in group order. The groups depend only on
+//!   `L0`, never on the task count, so the sums are the same for any number of threads;
+//! * then the candidates' confidences (the backend's [`dual_softmax_row`] on the gathered
+//!   candidates, which gives each element exactly its full-row value), their row best and the
+//!   column maxima. A value above the threshold is always a candidate, so these maxima decide
+//!   every possible match exactly as maxima over the whole matrix would.
+//!
+//! When a row has more candidates than fit (a threshold near 0), a second pass computes every
+//! confidence (skipping the exponentials below the floors, which then hold 0), their row maxima
+//! with the first index and a tie flag, and the column maxima; a tied row is recomputed alone at
+//! the end and scanned in order, so ties resolve as upstream does. Opt mode is one pass for the row
+//! and column maxima of `S`, decided the same way.
 
 use crate::error::{internal, Error};
 use crate::kernels::activation::Act;
 use crate::kernels::gemm::{linear, linear_with, scratch_len};
-use crate::kernels::softmax::{add_exp_cols, dual_softmax_row, dual_softmax_row_above, max_into, row_max, sum_exp};
+use crate::kernels::softmax::{
+    add_exp_cols, dual_softmax_row, dual_softmax_row_above, exp, exp_inplace, max_into, row_max, sum_exp,
+};
 use crate::kernels::Backend;
-use crate::parallel::{run_chunks, run_chunks2, task_count, Parallel, MAX_TASKS};
+use crate::parallel::{run_chunks2, run_chunks3, task_count, Parallel, MAX_TASKS};
 use crate::workspace::SIM_ROWS;
 use crate::{CoarseMatch, Inspector, MatchMode};
+
+/// Candidate columns kept per row in the one-pass full mode (see the module docs).
+pub const CANDIDATES: usize = 8;
+
+/// Most row groups of the column statistics (they cap the tasks of the full-mode pass).
+pub const COLUMN_GROUPS: usize = 32;
+
+/// f32 entries per row in [`Scratch::rows`]: max logit, `1/sum`, best confidence, then the
+/// candidates' values (logits, then confidences).
+pub const ROW_F32: usize = 3 + CANDIDATES;
+
+/// u32 entries per row in [`Scratch::row_ids`]: the candidate count (or [`RECOMPUTE`]), then the
+/// candidates' columns in ascending order.
+pub const ROW_U32: usize = 1 + CANDIDATES;
+
+/// Candidate count of a row that must be recomputed and scanned (a tied best, or too many
+/// candidates before the second pass).
+const RECOMPUTE: u32 = u32::MAX;
 
 /// What the similarity is computed from.
 #[derive(Clone, Copy, Debug)]
@@ -55,7 +85,7 @@ pub struct MatchSetup {
     pub border: usize,
 }
 
-/// Scratch (see `workspace::CoarseScratch`).
+/// Scratch (see `workspace::CoarseScratch`); the `*_len` functions give each length.
 pub struct Scratch<'b> {
     /// Task scratch: up to [`MAX_TASKS`] chunks of [`task_len`]`(L0, L1, heads, pack)` (the
     /// number of chunks that fit is the most tasks used).
@@ -65,18 +95,45 @@ pub struct Scratch<'b> {
     /// [`workspace_len`](crate::workspace_len) includes), or 0: the SIMD backends then use their
     /// unpacked product.
     pub pack: usize,
-    /// `[L0][3]`: row max of S, 1/sum, best confidence.
+    /// `[L0][ROW_F32]` ([`rows_len`]).
     pub rows: &'b mut [f32],
-    /// `[L0][2]`: first argmax of the confidence, tie flag.
+    /// `[L0][ROW_U32]` ([`row_ids_len`]).
     pub row_ids: &'b mut [u32],
-    /// `4 x L1`: column max of S, sum, best confidence, floor.
+    /// `4 x L1` ([`cols_len`]): column max of S, sum, best confidence, floor.
     pub cols: &'b mut [f32],
+    /// `[groups][2][L1]` ([`groups_len`]): the row groups' column max and sum.
+    pub groups: &'b mut [f32],
 }
 
 /// f32 scratch of one task: a block of similarity rows (`heads` = 2 with the patch head), the
 /// packing scratch and one partial column statistic.
 pub fn task_len(l0: usize, l1: usize, heads: usize, pack: usize) -> usize {
     SIM_ROWS.min(l0.max(1)) * heads * l1 + pack + l1
+}
+
+/// Length of [`Scratch::rows`].
+pub fn rows_len(l0: usize) -> usize {
+    ROW_F32 * l0
+}
+
+/// Length of [`Scratch::row_ids`].
+pub fn row_ids_len(l0: usize) -> usize {
+    ROW_U32 * l0
+}
+
+/// Length of [`Scratch::cols`].
+pub fn cols_len(l1: usize) -> usize {
+    4 * l1
+}
+
+/// Length of [`Scratch::groups`].
+pub fn groups_len(l0: usize, l1: usize) -> usize {
+    l0.div_ceil(group_rows(l0)) * 2 * l1
+}
+
+/// Rows per group of the column statistics: whole blocks, at most [`COLUMN_GROUPS`] groups.
+fn group_rows(l0: usize) -> usize {
+    l0.div_ceil(SIM_ROWS).div_ceil(COLUMN_GROUPS).max(1) * SIM_ROWS
 }
 
 /// `y = a b^T` with the packed SIMD product when `pack` is large enough, else the unpacked one
@@ -172,9 +229,9 @@ fn is_border(cell: usize, grid: (usize, usize), b: usize) -> bool {
 /// Finds the coarse matches. Writes them (ascending `i`) to `out` and returns how many there are;
 /// `out` must hold `L0` entries (at most one match per row).
 ///
-/// Row passes split blocks of rows into tasks (each task keeps partial column maxima, merged in
-/// task order: a maximum does not depend on the order); the column-sum pass splits columns, each
-/// task summing its columns over all rows in order. So the result is the same for any task count.
+/// The full-mode pass splits the fixed row groups into tasks; the other row passes split rows
+/// into tasks, each keeping partial column maxima merged in task order (a maximum does not depend
+/// on the order). So the result is the same for any task count.
 #[allow(clippy::too_many_arguments)]
 pub fn find_matches(
     be: Backend,
@@ -189,9 +246,10 @@ pub fn find_matches(
     if s.f0.len() < l0 * s.c || s.f1.len() < l1 * s.c || out.len() < l0 {
         return Err(internal("coarse matching sizes"));
     }
-    let rows = sc.rows.get_mut(..3 * l0).ok_or(internal("coarse row statistics"))?;
-    let ids = sc.row_ids.get_mut(..2 * l0).ok_or(internal("coarse row ids"))?;
-    let (cmax, rest) = sc.cols.get_mut(..4 * l1).ok_or(internal("coarse column statistics"))?.split_at_mut(l1);
+    let rows = sc.rows.get_mut(..rows_len(l0)).ok_or(internal("coarse row statistics"))?;
+    let ids = sc.row_ids.get_mut(..row_ids_len(l0)).ok_or(internal("coarse row ids"))?;
+    let groups = sc.groups.get_mut(..groups_len(l0, l1)).ok_or(internal("coarse column groups"))?;
+    let (cmax, rest) = sc.cols.get_mut(..cols_len(l1)).ok_or(internal("coarse column statistics"))?.split_at_mut(l1);
     let (csum, rest) = rest.split_at_mut(l1);
     let (cbest, cfloor) = rest.split_at_mut(l1);
     let threshold = setup.threshold;
@@ -203,95 +261,126 @@ pub fn find_matches(
         return Err(internal("coarse task scratch"));
     }
     let nrow = task_count(par, l0.div_ceil(SIM_ROWS)).min(fit);
-    let mode = setup.mode;
 
-    // Row pass: `mode` Opt (S) or Full pass A / C (dual softmax), per-row statistics and partial
-    // column maxima (of S in pass A, of the confidence otherwise), merged into `into`.
-    #[derive(Clone, Copy, PartialEq)]
-    enum RowPass {
-        Opt,
-        Stats,
-        Conf,
-    }
-    let row_pass = |pass: RowPass,
-                    rows: &mut [f32],
-                    ids: &mut [u32],
-                    cols: (&[f32], &[f32], &[f32]),
-                    into: &mut [f32],
-                    tasks: &mut [f32]|
-     -> Result<(), Error> {
-        let (cm, cs, cf) = cols;
-        run_chunks2(par, nrow, rows, 3, ids, 2, l0, tasks, slot, &|first, rws, ids, slot| {
+    // A row pass over all confidences (opt mode: S; full mode: the dual softmax, skipping the
+    // exponentials below the floors): each row's best with its first index (tied: RECOMPUTE), and
+    // the column maxima into `cbest`.
+    let all_confidences = |rows: &mut [f32],
+                           ids: &mut [u32],
+                           (cm, cs, cf): (&[f32], &[f32], &[f32]),
+                           cbest: &mut [f32],
+                           tasks: &mut [f32]| {
+        run_chunks2(par, nrow, rows, ROW_F32, ids, ROW_U32, l0, tasks, slot, &|first, rws, ids, slot| {
             let (tile, rest) = slot.split_at_mut(tile_len);
             let (pack, partial) = rest.split_at_mut(sc.pack);
             partial.iter_mut().for_each(|v| *v = f32::NEG_INFINITY);
-            let end = first + ids.len() / 2;
+            let end = first + ids.len() / ROW_U32;
             let mut i0 = first;
             while i0 < end {
                 let i1 = (i0 + SIM_ROWS).min(end);
                 sim_block(be, s, pack, i0, i1, tile)?;
                 for (i, row) in (i0..i1).zip(tile.chunks_exact_mut(l1)) {
                     let k = i - first;
-                    let st = rws.get_mut(3 * k..3 * k + 3).ok_or(internal("coarse row slot"))?;
-                    let id = ids.get_mut(2 * k..2 * k + 2).ok_or(internal("coarse id slot"))?;
-                    if pass == RowPass::Stats {
-                        let m = row_max(be, row, true);
-                        st[0] = m;
-                        st[1] = 1.0 / sum_exp(be, row, m);
-                    } else {
-                        if pass == RowPass::Conf {
-                            let floor_row = floor(st[0], 1.0 / st[1], threshold);
-                            dual_softmax_row_above(be, row, st[0], st[1], cm, cs, cf, floor_row)?;
-                        }
-                        let (best, arg, tie) = row_best(be, row, threshold);
-                        st[2] = best;
-                        id[0] = arg;
-                        id[1] = tie;
+                    let st = rws.get_mut(ROW_F32 * k..ROW_F32 * (k + 1)).ok_or(internal("coarse row slot"))?;
+                    let id = ids.get_mut(ROW_U32 * k..ROW_U32 * (k + 1)).ok_or(internal("coarse id slot"))?;
+                    if setup.mode == MatchMode::Full {
+                        let floor_row = floor(st[0], 1.0 / st[1], threshold);
+                        dual_softmax_row_above(be, row, st[0], st[1], cm, cs, cf, floor_row)?;
                     }
+                    let (best, arg, tie) = row_best(be, row, threshold);
+                    (st[2], st[3]) = (best, best);
+                    id[0] = if tie { RECOMPUTE } else { 1 };
+                    id[1] = arg;
                     max_into(be, partial, row)?;
                 }
                 i0 = i1;
             }
             Ok(())
         })?;
-        into.iter_mut().for_each(|v| *v = f32::NEG_INFINITY);
+        cbest.iter_mut().for_each(|v| *v = f32::NEG_INFINITY);
         for t in 0..nrow {
             let partial = tasks.get(t * slot + tile_len + sc.pack..(t + 1) * slot).ok_or(internal("partial"))?;
-            max_into(be, into, partial)?;
+            max_into(be, cbest, partial)?;
         }
-        Ok(())
+        Ok::<(), Error>(())
     };
 
-    match mode {
-        MatchMode::Opt => row_pass(RowPass::Opt, rows, ids, (&[], &[], &[]), cbest, sc.tasks)?,
+    match setup.mode {
+        MatchMode::Opt => all_confidences(rows, ids, (&[], &[], &[]), cbest, sc.tasks)?,
         MatchMode::Full => {
-            // Pass A: row max and 1/sum, column max.
-            row_pass(RowPass::Stats, rows, ids, (&[], &[], &[]), cmax, sc.tasks)?;
-            // Pass B: column sums, columns split into tasks, rows in order.
-            let ncol = task_count(par, l1.div_ceil(SIM_ROWS)).min(fit);
-            let cm: &[f32] = cmax;
-            csum.iter_mut().for_each(|v| *v = 0.0);
-            run_chunks(par, ncol, csum, l1, 1, sc.tasks, slot, &|j0, sums, slot| {
+            // The one pass: row statistics and candidates, the groups' column statistics.
+            let grows = group_rows(l0);
+            let ngroups = l0.div_ceil(grows);
+            let ntask = task_count(par, ngroups).min(fit);
+            let parts = ((&mut *rows, ROW_F32 * grows), (&mut *ids, ROW_U32 * grows), (&mut *groups, 2 * l1));
+            run_chunks3(par, ntask, ngroups, parts.0, parts.1, parts.2, sc.tasks, slot, &|g0, rws, ids, gs, slot| {
                 let (tile, rest) = slot.split_at_mut(tile_len);
-                let pack = rest.get_mut(..sc.pack).ok_or(internal("pack"))?;
-                let j1 = j0 + sums.len();
-                let shift = cm.get(j0..j1).ok_or(internal("column max"))?;
-                let mut i0 = 0;
-                while i0 < l0 {
-                    let i1 = (i0 + SIM_ROWS).min(l0);
-                    sim_block_cols(be, s, pack, i0, i1, j0, j1, tile)?;
-                    for row in tile.chunks_exact(j1 - j0).take(i1 - i0) {
-                        add_exp_cols(be, sums, row, shift)?;
+                let (pack, grown) = rest.split_at_mut(sc.pack);
+                let first = g0 * grows;
+                for (g, part) in gs.chunks_exact_mut(2 * l1).enumerate() {
+                    let (gmax, gsum) = part.split_at_mut(l1);
+                    gmax.iter_mut().for_each(|v| *v = f32::NEG_INFINITY);
+                    gsum.iter_mut().for_each(|v| *v = 0.0);
+                    let end = (first + (g + 1) * grows).min(l0);
+                    let mut i0 = first + g * grows;
+                    while i0 < end {
+                        let i1 = (i0 + SIM_ROWS).min(end);
+                        sim_block(be, s, pack, i0, i1, tile)?;
+                        let block = tile.get(..(i1 - i0) * l1).ok_or(internal("coarse block"))?;
+                        for (i, row) in (i0..i1).zip(block.chunks_exact(l1)) {
+                            let k = i - first;
+                            let st = rws.get_mut(ROW_F32 * k..ROW_F32 * (k + 1)).ok_or(internal("coarse row slot"))?;
+                            let id = ids.get_mut(ROW_U32 * k..ROW_U32 * (k + 1)).ok_or(internal("coarse id slot"))?;
+                            row_candidates(be, row, threshold, st, id);
+                        }
+                        // Online column softmax statistics: grow the max, rescale the sum to it.
+                        grown.copy_from_slice(gmax);
+                        for row in block.chunks_exact(l1) {
+                            max_into(be, grown, row)?;
+                        }
+                        for ((sum, m), &g) in gsum.iter_mut().zip(gmax.iter_mut()).zip(grown.iter()) {
+                            if g != *m {
+                                *sum *= exp(be, *m - g);
+                                *m = g;
+                            }
+                        }
+                        for row in block.chunks_exact(l1) {
+                            add_exp_cols(be, gsum, row, gmax)?;
+                        }
+                        i0 = i1;
                     }
-                    i0 = i1;
                 }
                 Ok(())
             })?;
-            // Pass C: confidences, their row best and column maxima.
-            for ((f, &m), &s) in cfloor.iter_mut().zip(cmax.iter()).zip(csum.iter()) {
-                *f = floor(m, s, threshold);
+            // Merge the groups in order.
+            cmax.iter_mut().for_each(|v| *v = f32::NEG_INFINITY);
+            csum.iter_mut().for_each(|v| *v = 0.0);
+            for part in groups.chunks_exact(2 * l1) {
+                max_into(be, cmax, &part[..l1])?;
             }
-            row_pass(RowPass::Conf, rows, ids, (cmax, csum, cfloor), cbest, sc.tasks)?;
+            let scale = sc.tasks.get_mut(..l1).ok_or(internal("coarse merge scratch"))?;
+            for part in groups.chunks_exact(2 * l1) {
+                let (gmax, gsum) = part.split_at(l1);
+                for ((e, &g), &m) in scale.iter_mut().zip(gmax).zip(cmax.iter()) {
+                    *e = g - m;
+                }
+                exp_inplace(be, scale);
+                for (((c, &e), &g), (&m, &sum)) in
+                    csum.iter_mut().zip(scale.iter()).zip(gmax).zip(cmax.iter().zip(gsum))
+                {
+                    *c += if g == m { sum } else { sum * e };
+                }
+            }
+            let overflow = ids.chunks_exact(ROW_U32).any(|id| id[0] == RECOMPUTE);
+            if overflow {
+                // Too many candidates somewhere: every confidence, in a second pass.
+                for ((f, &m), &s) in cfloor.iter_mut().zip(cmax.iter()).zip(csum.iter()) {
+                    *f = floor(m, s, threshold);
+                }
+                all_confidences(rows, ids, (cmax, csum, cfloor), cbest, sc.tasks)?;
+            } else {
+                candidate_confidences(be, rows, ids, cmax, csum, cbest)?;
+            }
         }
     }
 
@@ -305,9 +394,9 @@ pub fn find_matches(
         while i0 < l0 {
             let i1 = (i0 + SIM_ROWS).min(l0);
             sim_block(be, s, pack, i0, i1, tile)?;
-            if mode == MatchMode::Full {
-                for (r, row) in tile.chunks_exact_mut(l1).take(i1 - i0).enumerate() {
-                    let st = rows.get(3 * (i0 + r)..3 * (i0 + r) + 2).ok_or(internal("row stats"))?;
+            if setup.mode == MatchMode::Full {
+                for (i, row) in (i0..i1).zip(tile.chunks_exact_mut(l1)) {
+                    let st = rows.get(ROW_F32 * i..ROW_F32 * i + 2).ok_or(internal("row stats"))?;
                     dual_softmax_row(be, row, st[0], st[1], cmax, csum)?;
                 }
             }
@@ -322,29 +411,28 @@ pub fn find_matches(
         if is_border(i, setup.grid0, setup.border) {
             continue;
         }
-        let st = rows.get(3 * i..3 * i + 3).ok_or(internal("row stats"))?;
-        let id = ids.get(2 * i..2 * i + 2).ok_or(internal("row ids"))?;
+        let st = rows.get(ROW_F32 * i..ROW_F32 * (i + 1)).ok_or(internal("row stats"))?;
+        let id = ids.get(ROW_U32 * i..ROW_U32 * (i + 1)).ok_or(internal("row ids"))?;
         let best = st[2];
         // Strictly above (a NaN confidence is never above).
         #[allow(clippy::neg_cmp_op_on_partial_ord)]
         if !(best > setup.threshold) {
             continue;
         }
-        let found = if id[1] == 0 {
-            let j = id[0] as usize;
-            let ok = !is_border(j, setup.grid1, setup.border) && cbest.get(j).is_some_and(|&c| c == best);
-            ok.then_some(j)
-        } else {
+        let mutual =
+            |j: usize, v: f32| v == best && cbest.get(j) == Some(&v) && !is_border(j, setup.grid1, setup.border);
+        let found = if id[0] == RECOMPUTE {
             // Recompute this row alone and take the first column meeting every condition.
             sim_block(be, s, pack, i, i + 1, tile)?;
             let row = tile.get_mut(..l1).ok_or(internal("tie row"))?;
-            if mode == MatchMode::Full {
+            if setup.mode == MatchMode::Full {
                 dual_softmax_row(be, row, st[0], st[1], cmax, csum)?;
             }
-            row.iter()
-                .zip(cbest.iter())
-                .enumerate()
-                .position(|(j, (&v, &c))| v == best && v == c && !is_border(j, setup.grid1, setup.border))
+            row.iter().enumerate().position(|(j, &v)| mutual(j, v))
+        } else {
+            let count = (id[0] as usize).min(CANDIDATES);
+            let (cols, vals) = (&id[1..1 + count], &st[3..3 + count]);
+            cols.iter().zip(vals).find(|&(&j, &v)| mutual(j as usize, v)).map(|(&j, _)| j as usize)
         };
         if let Some(j) = found {
             let slot = out.get_mut(n).ok_or(internal("coarse match capacity"))?;
@@ -355,16 +443,78 @@ pub fn find_matches(
     Ok(n)
 }
 
+/// One row's max and `1/sum exp` into `st[0..2]`, and its candidates: the columns (ascending)
+/// whose logit reaches the row's [`floor`], into `id[1..]` with their logits in `st[3..]`, and
+/// their count into `id[0]` ([`RECOMPUTE`] when more than [`CANDIDATES`]).
+fn row_candidates(be: Backend, row: &[f32], threshold: f32, st: &mut [f32], id: &mut [u32]) {
+    let m = row_max(be, row, true);
+    let inv = 1.0 / sum_exp(be, row, m);
+    (st[0], st[1]) = (m, inv);
+    let floor_row = floor(m, 1.0 / inv, threshold);
+    const CHUNK: usize = 32;
+    let mut count = 0usize;
+    'scan: for (c, chunk) in row.chunks(CHUNK).enumerate() {
+        // Branch-free test first (it vectorises); most chunks hold no candidate.
+        if !chunk.iter().fold(false, |any, &v| any | (v >= floor_row)) {
+            continue;
+        }
+        for (k, &v) in chunk.iter().enumerate() {
+            if v >= floor_row {
+                if count == CANDIDATES {
+                    count = usize::MAX;
+                    break 'scan;
+                }
+                id[1 + count] = (c * CHUNK + k) as u32;
+                st[3 + count] = v;
+                count += 1;
+            }
+        }
+    }
+    id[0] = if count == usize::MAX { RECOMPUTE } else { count as u32 };
+}
+
+/// Turns every row's candidate logits into their confidences, sets the row best (`-inf` without
+/// candidates) and the column maxima `cbest` over all candidates.
+fn candidate_confidences(
+    be: Backend,
+    rows: &mut [f32],
+    ids: &[u32],
+    cmax: &[f32],
+    csum: &[f32],
+    cbest: &mut [f32],
+) -> Result<(), Error> {
+    cbest.iter_mut().for_each(|v| *v = f32::NEG_INFINITY);
+    let (mut cm, mut cs) = ([0.0f32; CANDIDATES], [0.0f32; CANDIDATES]);
+    for (st, id) in rows.chunks_exact_mut(ROW_F32).zip(ids.chunks_exact(ROW_U32)) {
+        let count = (id[0] as usize).min(CANDIDATES);
+        for (k, &j) in id[1..1 + count].iter().enumerate() {
+            cm[k] = *cmax.get(j as usize).ok_or(internal("candidate column"))?;
+            cs[k] = *csum.get(j as usize).ok_or(internal("candidate column"))?;
+        }
+        let (m, inv) = (st[0], st[1]);
+        let vals = &mut st[3..3 + count];
+        dual_softmax_row(be, vals, m, inv, &cm[..count], &cs[..count])?;
+        let mut best = f32::NEG_INFINITY;
+        for (&v, &j) in vals.iter().zip(&id[1..1 + count]) {
+            best = if v > best { v } else { best };
+            let c = cbest.get_mut(j as usize).ok_or(internal("candidate column"))?;
+            *c = if v > *c { v } else { *c };
+        }
+        st[2] = best;
+    }
+    Ok(())
+}
+
 /// Row maximum (NaN never replacing), and where it is above `threshold` (only such rows can
-/// match) its first index and whether it occurs again; `(best, 0, 0)` otherwise.
-fn row_best(be: Backend, row: &[f32], threshold: f32) -> (f32, u32, u32) {
+/// match) its first index and whether it occurs again; `(best, 0, false)` otherwise.
+fn row_best(be: Backend, row: &[f32], threshold: f32) -> (f32, u32, bool) {
     let best = row_max(be, row, false);
     // Strictly above (a NaN threshold admits nothing).
     #[allow(clippy::neg_cmp_op_on_partial_ord)]
     if !(best > threshold) {
-        return (best, 0, 0);
+        return (best, 0, false);
     }
     let arg = row.iter().position(|&v| v == best).unwrap_or(0);
     let tie = row.get(arg + 1..).is_some_and(|rest| rest.contains(&best));
-    (best, arg as u32, tie as u32)
+    (best, arg as u32, tie)
 }

@@ -423,6 +423,7 @@ impl<'a> Model<'a> {
                 rows: b.f32s(c.rows)?,
                 row_ids: b.u32s(c.row_ids)?,
                 cols: b.f32s(c.cols)?,
+                groups: b.f32s(c.groups)?,
             };
             let q = head_w.map(|(hw, hc)| (&*q0, &*q1, hc.embed_dim as usize, hw.lambda * hw.lambda));
             let inputs = SimInputs {

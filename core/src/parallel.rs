@@ -285,6 +285,40 @@ pub(crate) fn run_chunks2(
     })
 }
 
+/// [`run_chunks2`] over three arrays with ragged ends: task `i` gets items `split(items, n, i)` of
+/// `a`, `b` and `c` (`a_len`, `b_len`, `c_len` elements per item), each part clipped to the end of
+/// its array, so an array may stop inside its last item.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn run_chunks3(
+    par: &dyn Parallel,
+    n: usize,
+    items: usize,
+    (a, a_len): (&mut [f32], usize),
+    (b, b_len): (&mut [u32], usize),
+    (c, c_len): (&mut [f32], usize),
+    slots: &mut [f32],
+    slot_len: usize,
+    f: &(dyn Fn(usize, &mut [f32], &mut [u32], &mut [f32], &mut [f32]) -> Result<(), Error> + Sync),
+) -> Result<(), Error> {
+    for len in [a_len, b_len, c_len] {
+        items.checked_mul(len).ok_or(Error::SizeOverflow)?;
+    }
+    let (sa, sb, sc) = (Disjoint::new(a), Disjoint::new(b), Disjoint::new(c));
+    run_tasks(par, n, slots, slot_len, &|i, slot| {
+        let (lo, hi) = split(items, n, i);
+        let clip = |len: usize, total: usize| ((lo * len).min(total), (hi * len).min(total));
+        let ((a0, a1), (b0, b1), (c0, c1)) = (clip(a_len, sa.len), clip(b_len, sb.len), clip(c_len, sc.len));
+        // SAFETY: `split` gives the n tasks disjoint item ranges (clipping to a common end keeps
+        // them disjoint), and each task index runs once.
+        let ca = unsafe { sa.part(a0, a1) }.ok_or(internal("task chunk"))?;
+        // SAFETY: as above.
+        let cb = unsafe { sb.part(b0, b1) }.ok_or(internal("task chunk"))?;
+        // SAFETY: as above.
+        let cc = unsafe { sc.part(c0, c1) }.ok_or(internal("task chunk"))?;
+        f(lo, ca, cb, cc, slot)
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

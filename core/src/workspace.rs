@@ -146,12 +146,14 @@ pub struct CoarseScratch {
     /// Task scratch ([`coarse_matching::task_len`](crate::coarse_matching::task_len) per task):
     /// one block of similarity rows, packing scratch, one partial column statistic.
     pub tasks: usize,
-    /// Per-row statistics of image 0 (f32 each): max logit, 1/sum, best confidence.
+    /// Per-row statistics of image 0 (f32): max logit, 1/sum, best confidence, candidates.
     pub rows: usize,
-    /// Per-row first argmax and tie flag (u32 each).
+    /// Per-row candidate count and columns (u32).
     pub row_ids: usize,
-    /// Per-column statistics of image 1 (f32 each): max logit, sum, best confidence, floor.
+    /// Per-column statistics of image 1 (f32): max logit, sum, best confidence, floor.
     pub cols: usize,
+    /// Per-row-group column max and sum (f32).
+    pub groups: usize,
     /// Packing scratch of the SIMD similarity products per task (inside `tasks`).
     pub pack: usize,
 }
@@ -284,9 +286,10 @@ impl Plan {
         let coarse = CoarseScratch {
             tasks: mul(crate::coarse_matching::task_len(dims[0].l, dims[1].l, heads, sim_pack), tasks)?,
             pack: sim_pack,
-            rows: mul(3, dims[0].l)?,
-            row_ids: mul(2, dims[0].l)?,
+            rows: mul(crate::coarse_matching::ROW_F32, dims[0].l)?,
+            row_ids: mul(crate::coarse_matching::ROW_U32, dims[0].l)?,
             cols: mul(4, dims[1].l)?,
+            groups: crate::coarse_matching::groups_len(dims[0].l, dims[1].l),
         };
 
         // FPN: the 1/4 level mixes d channels at width w4, the 1/2 level c2 channels at width w2.
@@ -397,7 +400,14 @@ impl Plan {
             ),
             (
                 "coarse matching",
-                sum(&[q, bytes(c.tasks, 4)?, bytes(c.rows, 4)?, bytes(c.row_ids, 4)?, bytes(c.cols, 4)?])?,
+                sum(&[
+                    q,
+                    bytes(c.tasks, 4)?,
+                    bytes(c.rows, 4)?,
+                    bytes(c.row_ids, 4)?,
+                    bytes(c.cols, 4)?,
+                    bytes(c.groups, 4)?,
+                ])?,
             ),
             ("fine FPN", mul(self.fpn_image_bytes()?, images)?),
             ("fine matching", sum(&[bytes(fi.win0, 4)?, bytes(fi.win1, 4)?, bytes(fi.sim, 4)?, bytes(fi.stats, 4)?])?),

@@ -2,15 +2,17 @@
 //! semantics.
 #![allow(clippy::needless_range_loop)]
 
-use matchgs_core::coarse_matching::{find_matches, task_len, MatchSetup, Scratch, SimInputs};
+use matchgs_core::coarse_matching::{
+    cols_len, find_matches, groups_len, row_ids_len, rows_len, task_len, MatchSetup, Scratch, SimInputs,
+};
 use matchgs_core::fine_matching::{refine, FineInputs, FineScratch};
 use matchgs_core::kernels::activation::Act;
 use matchgs_core::kernels::gemm::linear;
 use matchgs_core::kernels::upsample::{pixel_nested, taps};
 use matchgs_core::kernels::Backend;
 use matchgs_core::workspace::ImageDims;
-use matchgs_core::Sequential;
 use matchgs_core::{CoarseMatch, Inspector, MatchMode};
+use matchgs_core::{Parallel, Sequential};
 
 const BE: Backend = Backend::Scalar;
 
@@ -106,17 +108,31 @@ fn reference(s: &SimInputs, setup: &MatchSetup) -> (Vec<CoarseMatch>, Vec<f32>) 
     (matches, conf)
 }
 
-fn run_tiled(s: &SimInputs, setup: &MatchSetup) -> (Vec<CoarseMatch>, Vec<f32>) {
+/// Runs the tasks in reverse order, as an executor may.
+struct Reversed(usize);
+// SAFETY: each index of 0..n is visited once before `run` returns.
+unsafe impl Parallel for Reversed {
+    fn tasks(&self) -> usize {
+        self.0
+    }
+    fn run(&self, n: usize, task: &(dyn Fn(usize) + Sync)) {
+        (0..n).rev().for_each(task);
+    }
+}
+
+fn run_tiled(s: &SimInputs, setup: &MatchSetup, par: &dyn Parallel) -> (Vec<CoarseMatch>, Vec<f32>) {
     let (l0, l1) = (s.l0, s.l1);
     let heads = 1 + s.q.is_some() as usize;
-    let mut tile = vec![0.0f32; task_len(l0, l1, heads, 0)];
-    let mut rows = vec![0.0f32; 3 * l0];
-    let mut ids = vec![0u32; 2 * l0];
-    let mut cols = vec![0.0f32; 4 * l1];
+    let mut tile = vec![0.0f32; 8 * task_len(l0, l1, heads, 0)];
+    let mut rows = vec![0.0f32; rows_len(l0)];
+    let mut ids = vec![0u32; row_ids_len(l0)];
+    let mut cols = vec![0.0f32; cols_len(l1)];
+    let mut groups = vec![0.0f32; groups_len(l0, l1)];
     let mut out = vec![CoarseMatch { i: 0, j: 0, conf: 0.0 }; l0];
     let mut insp = ConfRows::default();
-    let sc = Scratch { tasks: &mut tile, pack: 0, rows: &mut rows, row_ids: &mut ids, cols: &mut cols };
-    let n = find_matches(BE, &Sequential, s, setup, sc, &mut out, &mut insp).unwrap();
+    let sc =
+        Scratch { tasks: &mut tile, pack: 0, rows: &mut rows, row_ids: &mut ids, cols: &mut cols, groups: &mut groups };
+    let n = find_matches(BE, par, s, setup, sc, &mut out, &mut insp).unwrap();
     out.truncate(n);
     (out, insp.0)
 }
@@ -150,6 +166,8 @@ fn tiled_coarse_matching_equals_materialised() {
         };
         for (mode, thr) in [
             (MatchMode::Full, 0.2f32),
+            (MatchMode::Full, 0.5),
+            // Rows with more candidates than kept: the second pass.
             (MatchMode::Full, 0.02),
             (MatchMode::Full, 0.0),
             (MatchMode::Opt, 5.0),
@@ -157,14 +175,23 @@ fn tiled_coarse_matching_equals_materialised() {
         ] {
             for border in [0usize, 1, 2] {
                 let setup = MatchSetup { grid0: g0, grid1: g1, mode, threshold: thr, border };
+                let what = format!("case {case} {mode:?} thr {thr} border {border}");
                 let (want, conf) = reference(&s, &setup);
-                let (got, rows) = run_tiled(&s, &setup);
-                assert_eq!(got, want, "case {case} {mode:?} thr {thr} border {border}");
+                let (got, rows) = run_tiled(&s, &setup, &Sequential);
+                // The column sums accumulate in another order than the reference's (row groups,
+                // module docs), so confidences agree to rounding and the decisions exactly.
+                let close = |a: f32, b: f32| (a - b).abs() <= 1e-6 + 1e-5 * b.abs();
+                let pairs = |m: &[CoarseMatch]| m.iter().map(|m| (m.i, m.j)).collect::<Vec<_>>();
+                assert_eq!(pairs(&got), pairs(&want), "{what}");
+                assert!(got.iter().zip(&want).all(|(a, b)| close(a.conf, b.conf)), "{what}");
                 assert_eq!(rows.len(), conf.len());
-                assert!(
-                    rows.iter().zip(&conf).all(|(a, b)| a.to_bits() == b.to_bits()),
-                    "conf rows are the materialised matrix"
-                );
+                assert!(rows.iter().zip(&conf).all(|(&a, &b)| close(a, b)), "conf rows are the materialised matrix");
+                // Each match's confidence is its inspected entry, bit for bit.
+                assert!(got.iter().all(|m| rows[m.i as usize * l1 + m.j as usize].to_bits() == m.conf.to_bits()));
+                // The same result for any task count and order.
+                let (again, rows_again) = run_tiled(&s, &setup, &Reversed(5));
+                assert_eq!(again, got, "{what}: 5 tasks in reverse");
+                assert!(rows_again.iter().zip(&rows).all(|(a, b)| a.to_bits() == b.to_bits()));
             }
         }
     }
@@ -180,7 +207,7 @@ fn identical_features_tie_like_upstream() {
     let s = SimInputs { f0: &f, f1: &f, c, l0: l, l1: l, q: None, temperature: 0.1 };
     let setup = MatchSetup { grid0: g, grid1: g, mode: MatchMode::Full, threshold: 0.0, border: 1 };
     let (want, _) = reference(&s, &setup);
-    let (got, _) = run_tiled(&s, &setup);
+    let (got, _) = run_tiled(&s, &setup, &Sequential);
     assert_eq!(got, want);
     assert_eq!(got.len(), 16);
     assert!(got.iter().all(|m| m.j == 7));

@@ -3,7 +3,9 @@
 //! bit for bit, ties included), with and without packing scratch, and agree with the scalar path.
 #![allow(clippy::neg_cmp_op_on_partial_ord)] // `!(x > thr)` also rejects NaN, on purpose
 
-use matchgs_core::coarse_matching::{find_matches, task_len, MatchSetup, Scratch, SimInputs};
+use matchgs_core::coarse_matching::{
+    cols_len, find_matches, groups_len, row_ids_len, rows_len, task_len, MatchSetup, Scratch, SimInputs,
+};
 use matchgs_core::kernels::gemm::scratch_len;
 use matchgs_core::kernels::Backend;
 use matchgs_core::workspace::SIM_ROWS;
@@ -34,10 +36,12 @@ fn run(be: Backend, s: &SimInputs, setup: &MatchSetup, packed: bool) -> (Vec<Coa
     let heads = 1 + s.q.is_some() as usize;
     let pack = if packed { scratch_len(SIM_ROWS, s.c.max(s.q.map_or(0, |q| q.2))) } else { 0 };
     let mut tile = vec![0.0f32; task_len(l0, l1, heads, pack)];
-    let (mut rows, mut ids, mut cols) = (vec![0.0f32; 3 * l0], vec![0u32; 2 * l0], vec![0.0f32; 4 * l1]);
+    let (mut rows, mut ids) = (vec![0.0f32; rows_len(l0)], vec![0u32; row_ids_len(l0)]);
+    let (mut cols, mut groups) = (vec![0.0f32; cols_len(l1)], vec![0.0f32; groups_len(l0, l1)]);
     let mut out = vec![CoarseMatch { i: 0, j: 0, conf: 0.0 }; l0];
     let mut insp = ConfRows::default();
-    let sc = Scratch { tasks: &mut tile, pack, rows: &mut rows, row_ids: &mut ids, cols: &mut cols };
+    let sc =
+        Scratch { tasks: &mut tile, pack, rows: &mut rows, row_ids: &mut ids, cols: &mut cols, groups: &mut groups };
     let n = find_matches(be, &Sequential, s, setup, sc, &mut out, &mut insp).unwrap();
     out.truncate(n);
     (out, insp.0)
