@@ -8,7 +8,7 @@ use crate::fine_matching::{self, FineInputs, FineScratch};
 use crate::fine_preprocess::{self, FpnScratch};
 use crate::head::{self, HeadScratch};
 use crate::kernels::Backend;
-use crate::parallel::{run_tasks, Parallel, Sequential};
+use crate::parallel::{run_chunks2, run_tasks, task_count, Parallel, Sequential};
 use crate::transformer::{self, Grid};
 use crate::weights::Loader;
 use crate::workspace::{Arena, Plan};
@@ -478,15 +478,12 @@ impl<'a> Model<'a> {
         both_images(par, per_image, &mut *scratch, &mut jobs, &fpn_one)?;
         inspector.phase_done(Phase::FineFpn);
 
-        // 7. Fine matching of the first `written` coarse matches.
+        // 7. Fine matching of the first `written` coarse matches, split into tasks (each match
+        // is refined on its own, so the split changes no bit).
         let mut a = Arena::new(&mut *scratch);
         let fs = &plan.fine;
-        let mut s = FineScratch {
-            win0: a.f32s(fs.win0)?,
-            win1: a.f32s(fs.win1)?,
-            sim: a.f32s(fs.sim)?,
-            stats: a.f32s(fs.stats)?,
-        };
+        let slots = a.f32s(fs.slot() * fs.tasks)?;
+        let stage1 = a.u32s(fs.stage1)?.get_mut(..2 * written).ok_or(internal("stage-1 indices"))?;
         let inputs = FineInputs {
             half0: x1_0,
             half1: x1_1,
@@ -498,10 +495,22 @@ impl<'a> Model<'a> {
             window: cfg.fine_window as usize,
             centred: cfg.fine_centred_window,
         };
-        for (k, (m, o)) in coarse.iter().zip(out.iter_mut()).enumerate() {
-            let (r, st) = fine_matching::refine(be, &inputs, m, &mut s)?;
-            *o = r;
-            inspector.fine_stage1(k, st.l, st.q);
+        let out = out.get_mut(..written).ok_or(internal("match output"))?;
+        let n = task_count(par, written).min(fs.tasks);
+        run_chunks2(par, n, out, 1, stage1, 2, written, slots, fs.slot(), &|first, outs, st1, slot| {
+            let (win0, rest) = slot.split_at_mut(fs.win0);
+            let (win1, rest) = rest.split_at_mut(fs.win1);
+            let (sim, stats) = rest.split_at_mut(fs.sim);
+            let mut s = FineScratch { win0, win1, sim, stats };
+            for ((o, st), m) in outs.iter_mut().zip(st1.chunks_exact_mut(2)).zip(coarse.iter().skip(first)) {
+                let (r, s1) = fine_matching::refine(be, &inputs, m, &mut s)?;
+                *o = r;
+                (st[0], st[1]) = (s1.l as u32, s1.q as u32);
+            }
+            Ok(())
+        })?;
+        for (k, st) in stage1.chunks_exact(2).enumerate() {
+            inspector.fine_stage1(k, st[0] as usize, st[1] as usize);
         }
         inspector.phase_done(Phase::FineMatching);
         Ok(stats)

@@ -250,7 +250,7 @@ pub(crate) fn run_chunks(
     slot_len: usize,
     f: &(dyn Fn(usize, &mut [f32], &mut [f32]) -> Result<(), Error> + Sync),
 ) -> Result<(), Error> {
-    run_chunks2(par, n, data, item_len, &mut [], 0, items, slots, slot_len, &|first, chunk, _, slot| {
+    run_chunks2(par, n, data, item_len, &mut [] as &mut [u32], 0, items, slots, slot_len, &|first, chunk, _, slot| {
         f(first, chunk, slot)
     })
 }
@@ -258,17 +258,17 @@ pub(crate) fn run_chunks(
 /// [`run_chunks`] over two arrays cut at the same items: task `i` gets items `split(items, n, i)`
 /// of `a` (`a_len` elements per item) and of `b` (`b_len` per item).
 #[allow(clippy::too_many_arguments)]
-pub(crate) fn run_chunks2(
+pub(crate) fn run_chunks2<A: Send, B: Send>(
     par: &dyn Parallel,
     n: usize,
-    a: &mut [f32],
+    a: &mut [A],
     a_len: usize,
-    b: &mut [u32],
+    b: &mut [B],
     b_len: usize,
     items: usize,
     slots: &mut [f32],
     slot_len: usize,
-    f: &(dyn Fn(usize, &mut [f32], &mut [u32], &mut [f32]) -> Result<(), Error> + Sync),
+    f: &(dyn Fn(usize, &mut [A], &mut [B], &mut [f32]) -> Result<(), Error> + Sync),
 ) -> Result<(), Error> {
     let need_a = items.checked_mul(a_len).ok_or(Error::SizeOverflow)?;
     let need_b = items.checked_mul(b_len).ok_or(Error::SizeOverflow)?;

@@ -171,10 +171,22 @@ pub struct FpnScratch {
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
 pub struct FineScratch {
+    /// Per task (the matches are refined in parallel, one slot of the four per task).
     pub win0: usize,
     pub win1: usize,
     pub sim: usize,
     pub stats: usize,
+    /// Tasks the slots are made for.
+    pub tasks: usize,
+    /// Stage-1 indices of every match (u32, two per image-0 token), for the inspector.
+    pub stage1: usize,
+}
+
+impl FineScratch {
+    /// f32 elements of one task's slot.
+    pub fn slot(&self) -> usize {
+        self.win0 + self.win1 + self.sim + self.stats
+    }
 }
 
 fn mul(a: usize, b: usize) -> Result<usize, Error> {
@@ -326,6 +338,8 @@ impl Plan {
             win1: mul3(fw + 2, fw + 2, c1)?,
             sim: mul3(fw, fw, (fw + 2) * (fw + 2))?,
             stats: mul(2, (fw + 2) * (fw + 2))?,
+            tasks,
+            stage1: mul(2, dims[0].l)?,
         };
 
         Ok(Plan { dims, tasks, x1, x2, feat, matches, dequant, backbone, transformer, head, coarse, fpn, fine })
@@ -410,7 +424,7 @@ impl Plan {
                 ])?,
             ),
             ("fine FPN", mul(self.fpn_image_bytes()?, images)?),
-            ("fine matching", sum(&[bytes(fi.win0, 4)?, bytes(fi.win1, 4)?, bytes(fi.sim, 4)?, bytes(fi.stats, 4)?])?),
+            ("fine matching", sum(&[bytes(mul(fi.slot(), fi.tasks)?, 4)?, bytes(fi.stage1, 4)?])?),
         ])
     }
 
