@@ -48,7 +48,7 @@ pub fn exp(be: Backend, x: f32) -> f32 {
 /// In-place softmax over the whole slice, multiplying by the reciprocal of the sum (SIMD: the
 /// vector exponential and lane-wise partial sums).
 pub fn softmax_inplace(be: Backend, x: &mut [f32]) {
-    let m = max(x);
+    let m = row_max(be, x, true);
     let s = match be.resolve() {
         Backend::Scalar => {
             let mut s = 0.0f32;

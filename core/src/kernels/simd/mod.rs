@@ -1340,9 +1340,12 @@ pub(crate) unsafe fn up2_body<S: Simd>(p: &Up2Row) -> usize {
     let (o0, o1) = (S::splat(p.w.lo.0), S::splat(p.w.lo.1));
     let (h0, h1) = (S::splat(p.w.h.0), S::splat(p.w.h.1));
     let mut k = 1;
-    while k + l < p.n {
-        let (a, b, c) = (S::load(p.r0.add(k - 1)), S::load(p.r0.add(k)), S::load(p.r0.add(k + 1)));
-        let (a1, b1, c1) = (S::load(p.r1.add(k - 1)), S::load(p.r1.add(k)), S::load(p.r1.add(k + 1)));
+    // The full vectors from column 1, then one more ending at column n - 2 (overlapping the
+    // last, which recomputes the same values) instead of a scalar tail.
+    while k < p.n - 1 && p.n >= l + 2 {
+        let at = if k + l < p.n { k } else { p.n - 1 - l };
+        let (a, b, c) = (S::load(p.r0.add(at - 1)), S::load(p.r0.add(at)), S::load(p.r0.add(at + 1)));
+        let (a1, b1, c1) = (S::load(p.r1.add(at - 1)), S::load(p.r1.add(at)), S::load(p.r1.add(at + 1)));
         // (a*l0 + b*l1)*h0 + (c*l0 + d*l1)*h1, unfused, as the scalar kernel.
         let even = S::add(
             S::mul(S::add(S::mul(a, e0), S::mul(b, e1)), h0),
@@ -1353,9 +1356,9 @@ pub(crate) unsafe fn up2_body<S: Simd>(p: &Up2Row) -> usize {
             S::mul(S::add(S::mul(b1, o0), S::mul(c1, o1)), h1),
         );
         let (lo, hi) = S::zip(even, odd);
-        S::store(p.out.add(2 * k), lo);
-        S::store(p.out.add(2 * k + l), hi);
-        k += l;
+        S::store(p.out.add(2 * at), lo);
+        S::store(p.out.add(2 * at + l), hi);
+        k = at + l;
     }
     k
 }
