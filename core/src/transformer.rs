@@ -375,12 +375,7 @@ pub fn update(
                     let act = Act::LeakyRelu(LEAKY_SLOPE);
                     let (hidden, ld) = linear_int8::tile(be, p0, Tokens::Rows(cat), nt, None, act, s0)?;
                     let (o, ld2) = linear_int8::tile(be, p2, Tokens::Columns(hidden, ld), nt, None, Act::None, s2)?;
-                    // Channel-major [d][ld2] to token-major [nt][d].
-                    for (ch, orow) in o.chunks_exact(ld2).enumerate().take(d) {
-                        for (dst, &v) in out.iter_mut().skip(ch).step_by(d).zip(orow) {
-                            *dst = v;
-                        }
-                    }
+                    to_token_major(o, ld2, d, nt, out)?;
                 }
                 None => {
                     let (hidden, pack) = rest.split_at_mut(MLP_TILE * hd);
@@ -397,5 +392,25 @@ pub fn update(
         }
         Ok(())
     })?;
+    Ok(())
+}
+
+/// Channel-major `src` (`[d][ld]`, tokens `0..nt` of each row) to token-major `dst` (`[nt][d]`),
+/// in blocks of 16 tokens: a block's channel rows (one cache line each) stay in cache while its
+/// output rows are written in order.
+fn to_token_major(src: &[f32], ld: usize, d: usize, nt: usize, dst: &mut [f32]) -> Result<(), Error> {
+    const BLOCK: usize = 16;
+    let dst = dst.get_mut(..nt * d).ok_or(internal("token-major transpose output"))?;
+    if ld < nt || src.len() < d * ld {
+        return Err(internal("token-major transpose input"));
+    }
+    for (b, block) in dst.chunks_mut(BLOCK * d.max(1)).enumerate() {
+        for (k, row) in block.chunks_exact_mut(d).enumerate() {
+            let t = b * BLOCK + k;
+            for (v, col) in row.iter_mut().zip(src.chunks_exact(ld)) {
+                *v = col[t];
+            }
+        }
+    }
     Ok(())
 }
