@@ -238,12 +238,14 @@ pub(crate) unsafe fn conv3x3_row_i8_neon(a: &Conv3RowI8, out: *mut f32) {
     for cb in 0..a.cout.div_ceil(super::PK) {
         let mut v0 = 0;
         while v0 < nvec {
-            match nvec - v0 {
+            // Balanced last tiles (3 + 1 vectors run as 2 + 2).
+            let nv = super::tile_vectors(nvec - v0, 3);
+            match nv {
                 1 => tile_i8::<1>(a, out, cb, v0),
                 2 => tile_i8::<2>(a, out, cb, v0),
                 _ => tile_i8::<3>(a, out, cb, v0),
             }
-            v0 += (nvec - v0).min(3);
+            v0 += nv;
         }
     }
 }

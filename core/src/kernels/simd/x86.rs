@@ -403,12 +403,14 @@ pub(crate) unsafe fn conv3x3_row_i8_avx512(a: &Conv3RowI8, out: *mut f32) {
     for cb in 0..a.cout.div_ceil(super::PK) {
         let mut v0 = 0;
         while v0 < nvec {
-            match nvec - v0 {
+            // Balanced last tiles (3 + 1 vectors run as 2 + 2).
+            let nv = super::tile_vectors(nvec - v0, 3);
+            match nv {
                 1 => tile_i8::<1>(a, out, cb, v0),
                 2 => tile_i8::<2>(a, out, cb, v0),
                 _ => tile_i8::<3>(a, out, cb, v0),
             }
-            v0 += (nvec - v0).min(3);
+            v0 += nv;
         }
     }
 }
@@ -492,12 +494,14 @@ unsafe fn row_i8_avx2<const VNNI: bool>(a: &Conv3RowI8, out: *mut f32) {
     for c4 in 0..a.cout.div_ceil(4) {
         let mut v0 = 0;
         while v0 < nvec {
-            match nvec - v0 {
+            // Balanced last tiles (3 + 1 vectors run as 2 + 2).
+            let nv = super::tile_vectors(nvec - v0, 3);
+            match nv {
                 1 => tile_i8_avx2::<1, VNNI>(a, out, c4, v0),
                 2 => tile_i8_avx2::<2, VNNI>(a, out, c4, v0),
                 _ => tile_i8_avx2::<3, VNNI>(a, out, c4, v0),
             }
-            v0 += (nvec - v0).min(3);
+            v0 += nv;
         }
     }
 }
