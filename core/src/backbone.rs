@@ -112,7 +112,7 @@ pub fn run(
     let (c0, c1, c2, d) = (wd[0], wd[1], wd[2], wd[3]);
     let BackboneBuffers { image, stem, x1, x2, c3, line, conv: cs, dequant, tokens } = buf;
     for b in blocks(config) {
-        let (conv, q) = load_block(&mut Loader::new(file, &mut *dequant), &b)?;
+        let (conv, q) = load_block(&mut Loader::new(file, &mut *dequant).int8_kernels(int8::supported(be)), &b)?;
         let q = q.as_ref();
         match (b.stage, b.index) {
             (0, _) => {

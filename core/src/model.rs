@@ -456,7 +456,8 @@ impl<'a> Model<'a> {
 
         // 6. Fine FPN (x2 and x1 are overwritten in place), the images side by side or one after
         // the other as the backbone.
-        let fpn_w = fine_preprocess::load(&mut Loader::new(&self.file, &mut *dequant), cfg)?;
+        let int8 = crate::kernels::conv3x3_int8::supported(be);
+        let fpn_w = fine_preprocess::load(&mut Loader::new(&self.file, &mut *dequant).int8_kernels(int8), cfg)?;
         let fpn_one = |k: usize, job: &mut ImageJob, scratch: &mut [u8], par: &dyn Parallel| {
             let mut a = Arena::new(scratch);
             let f = &plan.fpn;

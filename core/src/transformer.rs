@@ -69,6 +69,17 @@ pub(crate) fn load_layer<'s>(ld: &mut Loader<'s>, config: &ModelConfig, i: usize
     };
     let (mlp0_q, mlp2_q) =
         (quant(&name!("{p}.{i}.mlp.0.weight"), hd, 2 * d)?, quant(&name!("{p}.{i}.mlp.2.weight"), d, hd)?);
+    // The f32 MLP matrices are needed unless both run on the integer kernel.
+    let both_int8 = mlp0_q.is_some() && mlp2_q.is_some();
+    let mut mlp = |name: &crate::weights::Name, dims: &[usize]| {
+        if both_int8 {
+            ld.get_unless_int8(name, dims)
+        } else {
+            ld.get(name, dims)
+        }
+    };
+    let (mlp0, mlp2) =
+        (mlp(&name!("{p}.{i}.mlp.0.weight"), &[hd, 2 * d])?, mlp(&name!("{p}.{i}.mlp.2.weight"), &[d, hd])?);
     Ok(LayerWeights {
         mlp0_q,
         mlp2_q,
@@ -77,8 +88,8 @@ pub(crate) fn load_layer<'s>(ld: &mut Loader<'s>, config: &ModelConfig, i: usize
         k: ld.get(&name!("{p}.{i}.k_proj.weight"), &[d, d])?,
         v: ld.get(&name!("{p}.{i}.v_proj.weight"), &[d, d])?,
         merge: ld.get(&name!("{p}.{i}.merge.weight"), &[d, d])?,
-        mlp0: ld.get(&name!("{p}.{i}.mlp.0.weight"), &[hd, 2 * d])?,
-        mlp2: ld.get(&name!("{p}.{i}.mlp.2.weight"), &[d, hd])?,
+        mlp0,
+        mlp2,
         norm1_w: ld.get(&name!("{p}.{i}.norm1.weight"), &[d])?,
         norm1_b: ld.get(&name!("{p}.{i}.norm1.bias"), &[d])?,
         norm2_w: ld.get(&name!("{p}.{i}.norm2.weight"), &[d])?,
@@ -195,7 +206,8 @@ pub fn run(
     dequant: &mut [f32],
 ) -> Result<(), Error> {
     for i in 0..config.layer_count as usize {
-        let lw = load_layer(&mut Loader::new(file, &mut *dequant), config, i)?;
+        let mut ld = Loader::new(file, &mut *dequant).int8_kernels(supported(be));
+        let lw = load_layer(&mut ld, config, i)?;
         pack_mlp(be, config, &lw, s.wpack)?;
         match config.layer_kind(i) {
             LayerKind::SelfAttention => {

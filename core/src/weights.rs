@@ -53,15 +53,33 @@ pub(crate) struct Loader<'s> {
     file: WeightsFile<'s>,
     buf: &'s mut [f32],
     check_only: bool,
+    int8_kernels: bool,
 }
 
 impl<'s> Loader<'s> {
     pub(crate) fn new(file: &WeightsFile<'s>, buf: &'s mut [f32]) -> Loader<'s> {
-        Loader { file: *file, buf, check_only: false }
+        Loader { file: *file, buf, check_only: false, int8_kernels: false }
     }
 
     pub(crate) fn check(file: &WeightsFile<'s>) -> Loader<'s> {
-        Loader { file: *file, buf: &mut [], check_only: true }
+        Loader { file: *file, buf: &mut [], check_only: true, int8_kernels: false }
+    }
+
+    /// Tells the loader whether the integer kernels will run the int8 tensors handed out by
+    /// [`Loader::conv3x3`] and [`Loader::get_unless_int8`], which then skip widening them.
+    pub(crate) fn int8_kernels(mut self, on: bool) -> Loader<'s> {
+        self.int8_kernels = on;
+        self
+    }
+
+    /// [`Loader::get`], but an int8 tensor comes back empty when the integer kernels run it
+    /// ([`Loader::int8_kernels`]): the caller uses the stored int8 data instead.
+    pub(crate) fn get_unless_int8(&mut self, name: &Name, dims: &[usize]) -> Result<&'s [f32], Error> {
+        let t = self.checked(name, dims)?;
+        if self.int8_kernels && matches!(t.data, TensorData::I8 { .. }) {
+            return Ok(&[]);
+        }
+        self.get(name, dims)
     }
 
     /// The tensor `name`, which must have exactly `dims`, as f32.
@@ -118,9 +136,9 @@ impl<'s> Loader<'s> {
             Err(matchgs_weights::Error::MissingTensor { .. }) => None,
             Err(e) => return Err(e.into()),
         };
-        let Some(diag) = diag else { return Ok((self.get(name, dims)?, None)) };
+        let Some(diag) = diag else { return Ok((self.get_unless_int8(name, dims)?, None)) };
         let t = self.checked(name, dims)?;
-        if self.check_only {
+        if self.check_only || (self.int8_kernels && matches!(t.data, TensorData::I8 { .. })) {
             return Ok((&[], Some(diag)));
         }
         // W + diag at [co][co][1][1], in the buffer.
