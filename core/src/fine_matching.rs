@@ -46,6 +46,12 @@ pub struct FineInputs<'a> {
     pub centred: bool,
 }
 
+/// Length of [`FineScratch::stats`] for an image-0 window side `window`: the image-1 window's
+/// column max, sum and log-denominator.
+pub fn stats_len(window: usize) -> usize {
+    3 * (window + 2) * (window + 2)
+}
+
 /// Scratch of one match (see `workspace::FineScratch`).
 pub struct FineScratch<'b> {
     pub win0: &'b mut [f32],
@@ -109,7 +115,8 @@ pub fn refine(be: Backend, inp: &FineInputs, m: &CoarseMatch, s: &mut FineScratc
             *v = dot(a, p1.get(..cf).unwrap_or(&[]));
         }
     }
-    let (cmax, csum) = s.stats.get_mut(..2 * n1).ok_or(internal("fine stats"))?.split_at_mut(n1);
+    let (cmax, rest) = s.stats.get_mut(..3 * n1).ok_or(internal("fine stats"))?.split_at_mut(n1);
+    let (csum, clog) = rest.split_at_mut(n1);
     cmax.iter_mut().for_each(|v| *v = f32::NEG_INFINITY);
     csum.iter_mut().for_each(|v| *v = 0.0);
     for row in sim.chunks_exact(n1) {
@@ -118,20 +125,35 @@ pub fn refine(be: Backend, inp: &FineInputs, m: &CoarseMatch, s: &mut FineScratc
     for row in sim.chunks_exact(n1) {
         softmax::add_exp_cols(be, csum, row, cmax)?;
     }
+    // log(column softmax denominator), for the skip test below.
+    for ((lc, &m), &sum) in clog.iter_mut().zip(cmax.iter()).zip(csum.iter()) {
+        *lc = m + libm::logf(sum);
+    }
     let mut best = f32::NEG_INFINITY;
+    let mut log_best = f32::NEG_INFINITY;
     let mut arg = Stage1 { l: 0, q: 0 };
     for (l, row) in sim.chunks_exact(n1).enumerate() {
         let rm = max(row);
         let rs = softmax::sum_exp(be, row, rm);
         let rinv = 1.0 / rs;
+        let lr = rm + libm::logf(rs);
         for q in 0..n0 {
             let r = (q / ww + 1) * w1 + (q % ww + 1);
             let v = row.get(r).copied().unwrap_or(f32::NEG_INFINITY);
+            // Skip the exponentials where the confidence is certainly below the best so far
+            // (its logarithm, 2v - lc - lr, is more than a rounding margin below log(best)):
+            // such a value could not replace the best, so the result is exact.
+            let lc = clog.get(r).copied().unwrap_or(f32::NAN);
+            let margin = 1e-2 + 1e-5 * (2.0 * v.abs() + lc.abs() + lr.abs());
+            if 2.0 * v - lc - lr < log_best - margin {
+                continue;
+            }
             let p = (exp(be, v - cmax.get(r).copied().unwrap_or(0.0)) / csum.get(r).copied().unwrap_or(1.0))
                 * (exp(be, v - rm) * rinv);
             if p > best {
                 best = p;
                 arg = Stage1 { l, q };
+                log_best = libm::logf(p);
             }
         }
     }

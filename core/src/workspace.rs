@@ -337,7 +337,7 @@ impl Plan {
             win0: mul3(fw, fw, c1)?,
             win1: mul3(fw + 2, fw + 2, c1)?,
             sim: mul3(fw, fw, (fw + 2) * (fw + 2))?,
-            stats: mul(2, (fw + 2) * (fw + 2))?,
+            stats: crate::fine_matching::stats_len(fw),
             tasks,
             stage1: mul(2, dims[0].l)?,
         };

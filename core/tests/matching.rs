@@ -5,7 +5,7 @@
 use matchgs_core::coarse_matching::{
     cols_len, find_matches, groups_len, row_ids_len, rows_len, task_len, MatchSetup, Scratch, SimInputs,
 };
-use matchgs_core::fine_matching::{refine, FineInputs, FineScratch};
+use matchgs_core::fine_matching::{refine, stats_len, FineInputs, FineScratch};
 use matchgs_core::kernels::activation::Act;
 use matchgs_core::kernels::gemm::linear;
 use matchgs_core::kernels::upsample::{pixel_nested, taps};
@@ -362,7 +362,7 @@ fn fine_matching_equals_naive_unfold_with_wrap() {
     let mut win0 = vec![0.0; 64 * c];
     let mut win1 = vec![0.0; 100 * c];
     let mut sim = vec![0.0; 64 * 100];
-    let mut stats = vec![0.0; 200];
+    let mut stats = vec![0.0; stats_len(8)];
     let inputs = FineInputs {
         half0: &half[0],
         half1: &half[1],
@@ -399,7 +399,7 @@ fn centred_stage2_window_equals_naive_and_differs_from_upstream() {
     let dims = [ImageDims::new(64, 96, 4), ImageDims::new(96, 64, 4)];
     let half: Vec<Vec<f32>> = dims.iter().map(|d| (0..c * d.h2 * d.w2).map(|_| r.f()).collect()).collect();
     let (mut win0, mut win1, mut sim, mut stats) =
-        (vec![0.0; 64 * c], vec![0.0; 100 * c], vec![0.0; 6400], vec![0.0; 200]);
+        (vec![0.0; 64 * c], vec![0.0; 100 * c], vec![0.0; 6400], vec![0.0; stats_len(8)]);
     let upstream = FineInputs {
         half0: &half[0],
         half1: &half[1],
