@@ -23,19 +23,22 @@ use crate::kernels::activation::{Act, LEAKY_SLOPE};
 use crate::kernels::batchnorm::{batchnorm_rows, BatchNorm};
 use crate::kernels::conv1x1::conv1x1_rows;
 use crate::kernels::conv3x3::Conv3x3;
-use crate::kernels::conv3x3_int8::{conv3x3_any_packed, pack_any, quant_of, QuantConv3x3};
+use crate::kernels::conv3x3_int8::{conv3x3_any_packed, pack_any, quant_of, seven_bit, supported, QuantConv3x3};
 use crate::kernels::gemm::linear_with;
+use crate::kernels::linear_int8::{self, PackedLinear, QuantLinear, Tokens};
 use crate::kernels::upsample::{row_nested, taps, Taps};
 use crate::kernels::Backend;
 use crate::parallel::Parallel;
 use crate::tensor::{Slab, SlabMut};
 use crate::weights::{name, Loader};
-use crate::workspace::{ImageDims, BAND};
+use crate::workspace::{ImageDims, BAND, MLP_TILE};
 
 /// One FPN level: lateral 1x1 conv, then conv3x3 -> BN -> LeakyReLU -> conv3x3.
 #[derive(Clone, Copy, Debug)]
 pub struct Level<'a> {
     pub lateral: &'a [f32],
+    /// `lateral` as stored when int8 (run by the integer kernel where the backend has one).
+    pub lateral_q: Option<QuantLinear<'a>>,
     pub conv_a: Conv3x3<'a>,
     /// `conv_a` as stored when int8 (run by the integer kernel where the backend has one).
     pub conv_a_q: Option<QuantConv3x3<'a>>,
@@ -48,13 +51,29 @@ pub struct Level<'a> {
 #[derive(Clone, Copy, Debug)]
 pub struct FpnWeights<'a> {
     pub layer3_outconv: &'a [f32],
+    pub layer3_outconv_q: Option<QuantLinear<'a>>,
     pub level2: Level<'a>,
     pub level1: Level<'a>,
 }
 
+/// A 1x1 convolution's weights `[n][k]` as stored when int8.
+fn quant_linear<'s>(
+    ld: &Loader<'s>,
+    name: &crate::weights::Name,
+    n: usize,
+    k: usize,
+) -> Result<Option<QuantLinear<'s>>, Error> {
+    Ok(match ld.raw(name)? {
+        matchgs_weights::TensorData::I8 { values, scales } => Some(QuantLinear { values, scales, n, k }),
+        _ => None,
+    })
+}
+
 fn load_level<'s>(ld: &mut Loader<'s>, k: usize, cskip: usize, cmid: usize) -> Result<Level<'s>, Error> {
     let p = "fine_preprocess";
-    let lateral = ld.get(&name!("{p}.layer{k}_outconv.weight"), &[cmid, cskip, 1, 1])?;
+    let lname = name!("{p}.layer{k}_outconv.weight");
+    let lateral = ld.get_unless_int8(&lname, &[cmid, cskip, 1, 1])?;
+    let lateral_q = quant_linear(ld, &lname, cmid, cskip)?;
     let (wa, diag_a) = ld.conv3x3(&name!("{p}.layer{k}_outconv2.0.weight"), &[cmid, cmid, 3, 3])?;
     let mut bn = |field: &str| ld.get(&name!("{p}.layer{k}_outconv2.1.{field}"), &[cmid]);
     let bn = BatchNorm { weight: bn("weight")?, bias: bn("bias")?, mean: bn("running_mean")?, var: bn("running_var")? };
@@ -63,6 +82,7 @@ fn load_level<'s>(ld: &mut Loader<'s>, k: usize, cskip: usize, cmid: usize) -> R
     let conv_b = Conv3x3 { weight: wb, bias: None, cin: cmid, cout: cskip, stride: 1 };
     Ok(Level {
         lateral,
+        lateral_q,
         conv_a,
         conv_a_q: quant_of(conv_a, ld.raw(&name!("{p}.layer{k}_outconv2.0.weight"))?, diag_a),
         bn,
@@ -75,8 +95,10 @@ fn load_level<'s>(ld: &mut Loader<'s>, k: usize, cskip: usize, cmid: usize) -> R
 pub(crate) fn load<'s>(ld: &mut Loader<'s>, config: &ModelConfig) -> Result<FpnWeights<'s>, Error> {
     let wd = config.backbone_widths.map(|v| v as usize);
     let (c1, c2, d) = (wd[1], wd[2], wd[3]);
+    let name3 = name!("fine_preprocess.layer3_outconv.weight");
     Ok(FpnWeights {
-        layer3_outconv: ld.get(&name!("fine_preprocess.layer3_outconv.weight"), &[d, d, 1, 1])?,
+        layer3_outconv: ld.get_unless_int8(&name3, &[d, d, 1, 1])?,
+        layer3_outconv_q: quant_linear(ld, &name3, d, d)?,
         level2: load_level(ld, 2, c2, d)?,
         level1: load_level(ld, 1, c1, c2)?,
     })
@@ -92,6 +114,17 @@ pub struct FpnScratch<'b> {
     pub conv: &'b mut [f32],
     /// Packing scratch of the SIMD product of the lateral 1x1 convolution on the tokens.
     pub pack: &'b mut [f32],
+    /// The int8 lateral convolutions' packed weights and tile ([`int8_len`]).
+    pub int8: &'b mut [f32],
+}
+
+/// f32 words of [`FpnScratch::int8`]: the largest lateral's packing and tile (the token lateral
+/// in tiles of [`MLP_TILE`] tokens, the level laterals one row at a time).
+pub fn int8_len(config: &ModelConfig, w4: usize, w2: usize) -> usize {
+    let wd = config.backbone_widths.map(|v| v as usize);
+    let (c1, c2, d) = (wd[1], wd[2], wd[3]);
+    let one = |n: usize, k: usize, nt: usize| linear_int8::packed_len(n, k) + linear_int8::tile_len(n, k, nt);
+    one(d, d, MLP_TILE).max(one(d, c2, w4)).max(one(c2, c1, w2))
 }
 
 /// Runs the FPN of one image. `tokens` are the coarse tokens already divided by `sqrt(C)`;
@@ -114,12 +147,40 @@ pub fn run(
     let l = dims.l;
     // layer3_outconv on tokens, channel-major out: y[co][l] = dot(W[co], t_l).
     let lat = s.lateral.get_mut(..d * l).ok_or(internal("fpn lateral"))?;
-    linear_with(be, fw.layer3_outconv, d, d, tokens, l, None, Act::None, lat, l, &mut *s.pack)?;
+    match fw.layer3_outconv_q.filter(|_| supported(be)) {
+        Some(q) => {
+            let (packed, tile) = pack_lateral(be, &q, &mut *s.int8)?;
+            for t0 in (0..l).step_by(MLP_TILE) {
+                let nt = MLP_TILE.min(l - t0);
+                let x = tokens.get(t0 * d..(t0 + nt) * d).ok_or(internal("fpn tokens"))?;
+                let (o, ld) = linear_int8::tile(be, &packed, Tokens::Rows(x), nt, None, Act::None, &mut *tile)?;
+                for (dst, src) in lat.chunks_exact_mut(l).zip(o.chunks_exact(ld)) {
+                    dst.get_mut(t0..t0 + nt).ok_or(internal("fpn lateral"))?.copy_from_slice(&src[..nt]);
+                }
+            }
+        }
+        None => linear_with(be, fw.layer3_outconv, d, d, tokens, l, None, Act::None, lat, l, &mut *s.pack)?,
+    }
     let coarse = Slab::full(lat, d, dims.hc, dims.wc)?;
     let lines = (&mut *s.line_in, &mut *s.line_mid, &mut *s.conv);
-    level(be, par, &fw.level2, &coarse, x2, c2, dims.h4, dims.w4, d, lines)?;
+    level(be, par, &fw.level2, &coarse, x2, c2, dims.h4, dims.w4, d, lines, &mut *s.int8)?;
     let coarse = Slab::full(x2, c2, dims.h4, dims.w4)?;
-    level(be, par, &fw.level1, &coarse, x1, c1, dims.h2, dims.w2, c2, (s.line_in, s.line_mid, s.conv))
+    level(be, par, &fw.level1, &coarse, x1, c1, dims.h2, dims.w2, c2, (s.line_in, s.line_mid, s.conv), s.int8)
+}
+
+/// Packs an int8 lateral into the front of `scratch`; returns it and the rest (the tile scratch).
+fn pack_lateral<'s>(
+    be: Backend,
+    q: &QuantLinear,
+    scratch: &'s mut [f32],
+) -> Result<(PackedLinear<'s>, &'s mut [f32]), Error> {
+    let len = linear_int8::packed_len(q.n, q.k);
+    if scratch.len() < len {
+        return Err(internal("fpn int8 scratch"));
+    }
+    let (words, rest) = scratch.split_at_mut(len);
+    linear_int8::pack(q, seven_bit(be), words)?;
+    Ok((PackedLinear::view(words, q.n, q.k, seven_bit(be))?, rest))
 }
 
 /// One streamed level: `skip` (`cskip x h x w`) becomes
@@ -136,10 +197,15 @@ fn level(
     w: usize,
     cmid: usize,
     (line_in, line_mid, scratch): (&mut [f32], &mut [f32], &mut [f32]),
+    int8: &mut [f32],
 ) -> Result<(), Error> {
     if coarse.c != cmid || coarse.h * 2 != h || coarse.w * 2 != w {
         return Err(internal("fpn level sizes"));
     }
+    let mut lateral_q = match lv.lateral_q.filter(|_| supported(be)) {
+        Some(q) => Some(pack_lateral(be, &q, int8)?),
+        None => None,
+    };
     let mut lin = LineBuffer::new(line_in, cmid, BAND + 4, h, w)?;
     let mut lmid = LineBuffer::new(line_mid, cmid, BAND + 2, h, w)?;
     // Both convolutions packed once for the whole level (not once per band).
@@ -167,8 +233,21 @@ fn level(
                     row_nested(be, a, b, t.l0, t.l1, 2, out)?;
                 }
             }
-            let src = Slab::full(skip, cskip, h, w)?;
-            conv1x1_rows(be, lv.lateral, &src, &mut dst, fresh, ihi, true)?;
+            match &mut lateral_q {
+                // One row of pixels per tile: input channel c of pixel x at skip[c * h * w + y * w + x].
+                Some((packed, tile)) => {
+                    for y in fresh..ihi {
+                        let x = skip.get(y * w..).ok_or(internal("fpn skip row"))?;
+                        let (o, ld) =
+                            linear_int8::tile(be, packed, Tokens::Columns(x, h * w), w, None, Act::None, &mut **tile)?;
+                        for (ch, src) in o.chunks_exact(ld).enumerate().take(cmid) {
+                            let d = dst.row_mut(ch, y).ok_or(internal("fpn line row"))?;
+                            d.iter_mut().zip(src).for_each(|(d, &v)| *d += v);
+                        }
+                    }
+                }
+                None => conv1x1_rows(be, lv.lateral, &Slab::full(skip, cskip, h, w)?, &mut dst, fresh, ihi, true)?,
+            }
         }
         // First conv, BN, LeakyReLU: rows [r0 - 1, r1 + 1).
         let (mlo, mhi) = (r0.saturating_sub(1), (r1 + 1).min(h));

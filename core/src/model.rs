@@ -467,6 +467,7 @@ impl<'a> Model<'a> {
                 line_mid: a.f32s(f.line_mid)?,
                 conv: a.f32s(f.conv)?,
                 pack: a.f32s(f.pack)?,
+                int8: a.f32s(f.int8)?,
             };
             let dk = dims.get(k).ok_or(internal("dims"))?;
             fine_preprocess::run(be, par, &fpn_w, cfg, dk, job.feat, job.x2, job.x1, s)

@@ -167,6 +167,8 @@ pub struct FpnScratch {
     pub conv: usize,
     /// Packing scratch of the SIMD lateral product on the tokens.
     pub pack: usize,
+    /// The int8 laterals' packing and tile.
+    pub int8: usize,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
@@ -317,6 +319,7 @@ impl Plan {
             line_mid: mul(mid_row, BAND + 2)?,
             conv: fconv.into_iter().max().unwrap_or(0),
             pack: gs(d, d),
+            int8: crate::fine_preprocess::int8_len(config, w4, w2),
         };
 
         // Weights of the largest phase after the backbone (which has its own), as f32.
@@ -380,7 +383,14 @@ impl Plan {
     /// Bytes of one image's FPN scratch.
     pub fn fpn_image_bytes(&self) -> Result<usize, Error> {
         let f = &self.fpn;
-        sum(&[bytes(f.lateral, 4)?, bytes(f.line_in, 4)?, bytes(f.line_mid, 4)?, bytes(f.conv, 4)?, bytes(f.pack, 4)?])
+        sum(&[
+            bytes(f.lateral, 4)?,
+            bytes(f.line_in, 4)?,
+            bytes(f.line_mid, 4)?,
+            bytes(f.conv, 4)?,
+            bytes(f.pack, 4)?,
+            bytes(f.int8, 4)?,
+        ])
     }
 
     /// Bytes of each phase's scratch.
