@@ -309,15 +309,14 @@ pub fn update(
         let (q, v) = (&*q, &*v);
         let kh = ka;
         let vt = s.qa.get_mut(..lk * d).ok_or(internal("v heads"))?;
-        for (j, (krow, vrow)) in k.chunks_exact(d).zip(v.chunks_exact(d)).enumerate() {
-            for h in 0..nhead {
-                let (src, dst) = (h * dh..(h + 1) * dh, (h * lk + j) * dh);
-                kh.get_mut(dst..dst + dh).ok_or(internal("k heads"))?.copy_from_slice(&krow[src.clone()]);
-                for (c, &x) in vrow[src].iter().enumerate() {
-                    *vt.get_mut((h * dh + c) * lk + j).ok_or(internal("v heads"))? = x;
-                }
+        for (j, krow) in k.chunks_exact(d).enumerate() {
+            for (h, src) in krow.chunks_exact(dh).enumerate() {
+                let dst = (h * lk + j) * dh;
+                kh.get_mut(dst..dst + dh).ok_or(internal("k heads"))?.copy_from_slice(src);
             }
         }
+        // v [lk][d] transposed: vt[c][j] = v[j][c] (channel c = h * dh + ...).
+        to_token_major(v, d, lk, d, vt)?;
         let qh = s.k.get_mut(..lq * d).ok_or(internal("q heads"))?;
         for (i, qrow) in q.chunks_exact(d).enumerate() {
             for (h, src) in qrow.chunks_exact(dh).enumerate() {

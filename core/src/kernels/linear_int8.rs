@@ -81,14 +81,16 @@ pub fn pack(q: &QuantLinear, seven: bool, out: &mut [f32]) -> Result<(), Error> 
     for (o, (row, &s)) in q.values.chunks_exact(k).zip(q.scales).enumerate() {
         let (cb, m) = (o / PK, o % PK);
         let mut sum = 0i32;
-        for (c, &v) in row.iter().enumerate() {
-            let v = if seven { halve(v) } else { v };
-            let (j, l) = (c / 4, c % 4);
-            // Quad j is segment j / cq (tap 3 + kx of kernel row 1), quad j % cq within it.
+        // Quad j = kx * cq + g (channels 4j..4j+4) is quad g of segment kx (tap 3 + kx of kernel
+        // row 1).
+        for (j, quad) in row.chunks(4).enumerate() {
             let (kx, g) = (j / cq, j % cq);
-            let at = (((cb * 9 + 3 + kx) * cq + g) * PK + m) * 4 + l;
-            *wq.get_mut(at).ok_or(internal("int8 linear pack"))? = v;
-            sum += v as i32;
+            let at = (((cb * 9 + 3 + kx) * cq + g) * PK + m) * 4;
+            let dst = wq.get_mut(at..at + quad.len()).ok_or(internal("int8 linear pack"))?;
+            for (d, &v) in dst.iter_mut().zip(quad) {
+                *d = if seven { halve(v) } else { v };
+                sum += *d as i32;
+            }
         }
         *wsum.get_mut(o * 3 + 1).ok_or(internal("int8 linear pack"))? = sum;
         *scales.get_mut(o).ok_or(internal("int8 linear pack"))? = if seven { 2.0 * s } else { s };
