@@ -22,10 +22,12 @@ resized to ``--size``) for every engine:
   flags (done in numpy, untimed), the window unfold/gather and the two-stage fine matching
   (~1 GFLOP of ~436 at 640x480). ``intra_op_num_threads = N``, ``inter_op_num_threads = 1``.
 * **Ours**: the same training-form weights exported to safetensors, ``matchgs convert`` to .mgw,
-  then ``matchgs match IMG0 IMG1 --weights M.mgw --resize none --json`` on the same PNGs, one
-  process per run (``--ours-repeats``, default ``--repeats``). The time is the JSON's
-  ``timings_ms.match`` (the ``match_pair`` call: no weight loading or image decoding, but each run
-  is a fresh process, so first-touch page faults of the workspace are included); the dense part is
+  then ``matchgs match IMG0 IMG1 --weights M.mgw --resize none --warmup 1 --json`` on the same
+  PNGs, one process per run (``--ours-repeats``, default ``--repeats``). The time is the JSON's
+  ``timings_ms.match`` (the ``match_pair`` call: no weight loading or image decoding), measured
+  after ``--ours-warmup`` (default 1) untimed matches on the same workspace, as PyTorch and ONNX
+  Runtime are measured after their warm-up round; ``--ours-warmup 0`` times a cold process
+  (first-touch page faults of the workspace included, about 30 ms at 640x480); the dense part is
   the sum of its backbone, transformer, coarse_matching and fine_fpn phases. ``--threads`` is passed
   when ``matchgs match --help`` offers it; otherwise ours runs single-threaded, and the table says so.
 
@@ -491,11 +493,14 @@ class Ours:
             raise Failure(f"matchgs convert failed; log {log}:\n{tail(log)}")
         help_text = subprocess.run([binary, "match", "--help"], capture_output=True, text=True).stdout
         self.has_threads = "--threads" in help_text
+        self.warmup = args.ours_warmup if "--warmup" in help_text else 0
         self.base = [binary, "match", os.path.join(args.workdir, "image0.png"),
                      os.path.join(args.workdir, "image1.png"), "--weights", self.mgw, "--resize", "none",
                      "--mode", "full"]
         if self.has_threads:
             self.base += ["--threads", str(args.threads)]
+        if self.warmup:
+            self.base += ["--warmup", str(self.warmup)]
         self.runs = []
         self.k = 0
 
@@ -520,6 +525,7 @@ class Ours:
             "phases_ms": {k: statistics.median(r["timings_ms"][k] for r in runs) for k in runs[0]["timings_ms"]},
             "peak_rss_mb": max(r["rss"] for r in runs),
             "threads": self.args.threads if self.has_threads else 1,
+            "warmup": self.warmup,
             "threads_note": "" if self.has_threads else "no --threads in matchgs match yet: single-threaded",
             "dtype": self.dtype,
             "i": [m["i"] for m in last["matches"]],
@@ -630,10 +636,13 @@ def report(args, R, started, finished):
     lines.append(f"- Input: {w}x{h} (WxH), scikit-image Motorcycle stereo pair (grayscale, centre crop, resize); "
                  f"released architecture, seeded random weights (seed {args.seed}, BN calibrated, conditioned), "
                  f"full mode, threshold 0.2, border 2")
+    ours_w = R["ours-f32"].get("warmup", 0) if R.get("ours-f32") else 0
     lines.append(f"- Runs: {args.warmup} warm-up + {args.repeats} timed rounds, every engine once per round in a "
                  f"rotating order (PyTorch and ONNX Runtime in long-lived processes; ours "
                  f"{len(R['ours-f32']['times_s']) if R.get('ours-f32') else 0} timed `matchgs match` process(es) per precision, one pair "
-                 f"each); medians")
+                 f"each, " + (f"timed after {ours_w} untimed warm-up match(es) in the same process (`--warmup {ours_w}`)"
+                              if ours_w else "each a cold process (first-touch page faults of the workspace included)")
+                 + "); medians")
     lines.append("")
     lines.append("| engine | work | threads | median ms | min ms | vs PyTorch (same work) | peak RSS MB |")
     lines.append("|---|---|---:|---:|---:|---:|---:|")
@@ -808,6 +817,9 @@ def main():
     ap.add_argument("--ours-repeats", type=int, default=None,
                     help="timed runs (processes) of ours (default: --repeats)")
     ap.add_argument("--warmup", type=int, default=1, help="untimed runs before PyTorch/ORT timing (default 1)")
+    ap.add_argument("--ours-warmup", type=int, default=1,
+                    help="untimed matches each `matchgs match` process runs before its timed one, on the same "
+                         "workspace (default 1, like the other engines' warm-up; 0: a cold process)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the random weights (default 0)")
     ap.add_argument("--workdir", default=None, help="keep intermediate files here (default: a temp dir, removed)")
     ap.add_argument("--keep", action="store_true", help="keep the temp work directory")

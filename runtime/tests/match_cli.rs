@@ -291,3 +291,34 @@ fn a_closed_stdout_ends_quietly() {
     assert!(!err.contains("panicked"), "panic on a closed pipe: {err}");
     assert_eq!(out.status.code(), Some(0), "stderr {err}");
 }
+
+#[test]
+fn warm_up_matches_leave_the_result_unchanged() {
+    // `--warmup` reruns the match on the same (now dirty) workspace: every byte of the result must
+    // be the same as from a fresh one, for f32 and int8 weights.
+    let dir = tmp("warmup");
+    let models = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models");
+    for weights in [data("small_random.mgw"), models.join("matchgs_default_int8.mgw")] {
+        let matches = |warmup: &str| {
+            let json = dir.join(format!("w{warmup}.json"));
+            let o = run(&[
+                data("pair_a.png").as_os_str(),
+                data("pair_b.png").as_os_str(),
+                "--weights".as_ref(),
+                weights.as_os_str(),
+                "--threads".as_ref(),
+                "2".as_ref(),
+                "--warmup".as_ref(),
+                warmup.as_ref(),
+                "--json".as_ref(),
+                json.as_os_str(),
+            ]);
+            assert!(o.status.success(), "{:?}", text(&o));
+            let doc: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+            doc["matches"].clone()
+        };
+        let cold = matches("0");
+        assert!(cold.as_array().is_some_and(|m| !m.is_empty()), "{}: no matches", weights.display());
+        assert_eq!(matches("2"), cold, "{}", weights.display());
+    }
+}

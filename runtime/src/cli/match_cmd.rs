@@ -64,6 +64,11 @@ pub struct MatchArgs {
     /// With --dump, also write the L0 x L1 confidence matrix (conf_matrix.npy).
     #[arg(long)]
     pub dump_conf: bool,
+    /// Untimed matches of the same pair to run first, on the same workspace, so that the
+    /// reported timings are those of a warm, long-running process (as a robot's loop, or a
+    /// benchmark's warm-up round) rather than including the workspace's first-touch page faults.
+    #[arg(long, default_value_t = 0)]
+    pub warmup: usize,
 }
 
 /// Records what `--dump`, `--json` and the summary need, and phase times.
@@ -170,6 +175,13 @@ pub fn run(args: MatchArgs) -> CliResult {
     let mut workspace = vec![0u8; ws_len];
     let capacity = (n0.height / 8) * (n0.width / 8);
     let mut out = vec![Match { x0: 0.0, y0: 0.0, x1: 0.0, y1: 0.0, confidence: 0.0, i: 0, j: 0 }; capacity];
+    let g0 = GrayImage::new(&n0.pixels, n0.width, n0.height);
+    let g1 = GrayImage::new(&n1.pixels, n1.width, n1.height);
+    for _ in 0..args.warmup {
+        model
+            .match_pair_with(&g0, &g1, &opts, &mut workspace, &mut out, &mut matchgs_core::NoInspector, &executor)
+            .map_err(|e| cli_err!("matching failed: {e}"))?;
+    }
     let now = Instant::now();
     let mut rec = Recorder {
         start: now,
@@ -181,8 +193,6 @@ pub fn run(args: MatchArgs) -> CliResult {
         w_c: (0, 0),
         conf: if args.dump_conf { Some(Vec::new()) } else { None },
     };
-    let g0 = GrayImage::new(&n0.pixels, n0.width, n0.height);
-    let g1 = GrayImage::new(&n1.pixels, n1.width, n1.height);
     let stats = model
         .match_pair_with(&g0, &g1, &opts, &mut workspace, &mut out, &mut rec, &executor)
         .map_err(|e| cli_err!("matching failed: {e}"))?;
