@@ -468,6 +468,9 @@ pub fn convert_eloftr(dict: &StateDict, opts: &ConvertOptions) -> Result<Convert
     Ok(Converted { config, tensors, form, dropped })
 }
 
+/// Inputs per output below which an int8 conversion keeps a matrix in f32 (see [`to_mgw`]).
+pub const INT8_MIN_FAN_IN: usize = 64;
+
 /// Serialises a converted model; matrices (rank >= 2) are stored in `dtype`, vectors in f32.
 ///
 /// int8: a square 3x3 convolution `X.weight` (`[c, c, 3, 3]`) is stored as its weights with the
@@ -475,9 +478,20 @@ pub fn convert_eloftr(dict: &StateDict, opts: &ConvertOptions) -> Result<Convert
 /// (`[c]`); the matcher adds `diag[co] * x[co]` at the centre. A fused RepVGG block's identity
 /// branch lives in those taps, ~15x larger than the others, and would otherwise set every
 /// channel's scale and wipe out the small weights (5-7 % weight error instead of ~1 %).
+///
+/// int8 also keeps in f32 every matrix whose outputs sum fewer than [`INT8_MIN_FAN_IN`] inputs
+/// (the first convolution, on the 1-channel image: 9): a short sum averages no rounding error
+/// away. On the default model, quantizing that one convolution alone cost a third of the int8
+/// file's coarse-match agreement with f32 (rocket pair: Jaccard 0.834 with it, 0.935 without),
+/// for about 1 % of the FLOPs.
 pub fn to_mgw(conv: &Converted, dtype: TargetDtype) -> Result<Vec<u8>, ConvertError> {
     let mut w = Writer::new(conv.config).map_err(ConvertError::Write)?;
     for (name, t) in &conv.tensors {
+        let fan_in: usize = t.shape.iter().skip(1).product();
+        if dtype == TargetDtype::Int8 && t.shape.len() >= 2 && fan_in < INT8_MIN_FAN_IN {
+            w.add(name, &t.shape, OwnedData::F32(t.values.clone())).map_err(ConvertError::Write)?;
+            continue;
+        }
         let square3x3 = matches!(t.shape[..], [a, b, 3, 3] if a == b);
         if dtype == TargetDtype::Int8 && square3x3 && name.ends_with(".weight") {
             let c = t.shape[0];

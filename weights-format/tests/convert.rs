@@ -1,7 +1,7 @@
 //! EfficientLoFTR conversion: architecture inference, fusion semantics, key diagnostics.
 
 use matchgs_weights::convert::{
-    convert_eloftr, fuse_repvgg_block, to_mgw, ConvertError, ConvertOptions, Form, TargetDtype,
+    convert_eloftr, fuse_repvgg_block, to_mgw, ConvertError, ConvertOptions, Form, TargetDtype, INT8_MIN_FAN_IN,
 };
 use matchgs_weights::safetensors_import::{export, import, ImportedTensor, StateDict};
 use matchgs_weights::{AlignedVec, LayerKind, TensorData, WeightsFile};
@@ -247,13 +247,31 @@ fn writes_every_dtype_and_reads_back() {
         let f = WeightsFile::parse(&bytes).unwrap();
         f.verify_checksums().unwrap();
         assert_eq!(*f.config(), conv.config);
-        // int8: every square 3x3 convolution gains its diagonal centre taps as `X.diag`.
-        let square = conv.tensors.values().filter(|t| matches!(t.shape[..], [a, b, 3, 3] if a == b)).count();
+        // int8: every square 3x3 convolution gains its diagonal centre taps as `X.diag`; matrices
+        // with fewer than INT8_MIN_FAN_IN inputs per output stay f32.
+        let fan_in = |t: &ImportedTensor| t.shape.iter().skip(1).product::<usize>();
+        if dtype == TargetDtype::Int8 {
+            for (name, t) in conv.tensors.iter().filter(|(_, t)| t.shape.len() >= 2) {
+                let want = if fan_in(t) < INT8_MIN_FAN_IN { "f32" } else { "int8" };
+                assert_eq!(f.tensor(name).unwrap().data.dtype().name(), want, "{name} {:?}", t.shape);
+            }
+            let l0 = f.tensor("backbone.layer0.rbr_reparam.weight").unwrap();
+            assert_eq!(l0.data.dtype().name(), "f32", "the 1-channel first convolution stays f32");
+        }
+        let square = conv
+            .tensors
+            .values()
+            .filter(|t| matches!(t.shape[..], [a, b, 3, 3] if a == b) && fan_in(t) >= INT8_MIN_FAN_IN)
+            .count();
         let extra = if dtype == TargetDtype::Int8 { square } else { 0 };
         assert!(square > 0);
         assert_eq!(f.tensor_count(), conv.tensors.len() + extra);
         if dtype == TargetDtype::Int8 {
-            for (name, t) in conv.tensors.iter().filter(|(_, t)| matches!(t.shape[..], [a, b, 3, 3] if a == b)) {
+            for (name, t) in conv
+                .tensors
+                .iter()
+                .filter(|(_, t)| matches!(t.shape[..], [a, b, 3, 3] if a == b) && fan_in(t) >= INT8_MIN_FAN_IN)
+            {
                 let c = t.shape[0];
                 let diag = f.tensor(&format!("{}.diag", name.trim_end_matches(".weight"))).unwrap();
                 let diag = diag.f32().unwrap();
