@@ -56,24 +56,11 @@ pub struct FpnWeights<'a> {
     pub level1: Level<'a>,
 }
 
-/// A 1x1 convolution's weights `[n][k]` as stored when int8.
-fn quant_linear<'s>(
-    ld: &Loader<'s>,
-    name: &crate::weights::Name,
-    n: usize,
-    k: usize,
-) -> Result<Option<QuantLinear<'s>>, Error> {
-    Ok(match ld.raw(name)? {
-        matchgs_weights::TensorData::I8 { values, scales } => Some(QuantLinear { values, scales, n, k }),
-        _ => None,
-    })
-}
-
 fn load_level<'s>(ld: &mut Loader<'s>, k: usize, cskip: usize, cmid: usize) -> Result<Level<'s>, Error> {
     let p = "fine_preprocess";
     let lname = name!("{p}.layer{k}_outconv.weight");
     let lateral = ld.get_unless_int8(&lname, &[cmid, cskip, 1, 1])?;
-    let lateral_q = quant_linear(ld, &lname, cmid, cskip)?;
+    let lateral_q = QuantLinear::of(ld.raw(&lname)?, cmid, cskip);
     let (wa, diag_a) = ld.conv3x3(&name!("{p}.layer{k}_outconv2.0.weight"), &[cmid, cmid, 3, 3])?;
     let mut bn = |field: &str| ld.get(&name!("{p}.layer{k}_outconv2.1.{field}"), &[cmid]);
     let bn = BatchNorm { weight: bn("weight")?, bias: bn("bias")?, mean: bn("running_mean")?, var: bn("running_var")? };
@@ -98,7 +85,7 @@ pub(crate) fn load<'s>(ld: &mut Loader<'s>, config: &ModelConfig) -> Result<FpnW
     let name3 = name!("fine_preprocess.layer3_outconv.weight");
     Ok(FpnWeights {
         layer3_outconv: ld.get_unless_int8(&name3, &[d, d, 1, 1])?,
-        layer3_outconv_q: quant_linear(ld, &name3, d, d)?,
+        layer3_outconv_q: QuantLinear::of(ld.raw(&name3)?, d, d),
         level2: load_level(ld, 2, c2, d)?,
         level1: load_level(ld, 1, c1, c2)?,
     })

@@ -61,14 +61,9 @@ pub(crate) fn load_layer<'s>(ld: &mut Loader<'s>, config: &ModelConfig, i: usize
     let a = config.agg_size0 as usize;
     let hd = config.mlp_hidden as usize;
     let p = "loftr_coarse.layers";
-    let quant = |name: &crate::weights::Name, n: usize, k: usize| -> Result<Option<QuantLinear<'s>>, Error> {
-        Ok(match ld.raw(name)? {
-            matchgs_weights::TensorData::I8 { values, scales } => Some(QuantLinear { values, scales, n, k }),
-            _ => None,
-        })
-    };
+    let (mlp0_name, mlp2_name) = (name!("{p}.{i}.mlp.0.weight"), name!("{p}.{i}.mlp.2.weight"));
     let (mlp0_q, mlp2_q) =
-        (quant(&name!("{p}.{i}.mlp.0.weight"), hd, 2 * d)?, quant(&name!("{p}.{i}.mlp.2.weight"), d, hd)?);
+        (QuantLinear::of(ld.raw(&mlp0_name)?, hd, 2 * d), QuantLinear::of(ld.raw(&mlp2_name)?, d, hd));
     // The f32 MLP matrices are needed unless both run on the integer kernel.
     let both_int8 = mlp0_q.is_some() && mlp2_q.is_some();
     let mut mlp = |name: &crate::weights::Name, dims: &[usize]| {
@@ -78,8 +73,7 @@ pub(crate) fn load_layer<'s>(ld: &mut Loader<'s>, config: &ModelConfig, i: usize
             ld.get(name, dims)
         }
     };
-    let (mlp0, mlp2) =
-        (mlp(&name!("{p}.{i}.mlp.0.weight"), &[hd, 2 * d])?, mlp(&name!("{p}.{i}.mlp.2.weight"), &[d, hd])?);
+    let (mlp0, mlp2) = (mlp(&mlp0_name, &[hd, 2 * d])?, mlp(&mlp2_name, &[d, hd])?);
     Ok(LayerWeights {
         mlp0_q,
         mlp2_q,
@@ -309,21 +303,11 @@ pub fn update(
         let (q, v) = (&*q, &*v);
         let kh = ka;
         let vt = s.qa.get_mut(..lk * d).ok_or(internal("v heads"))?;
-        for (j, krow) in k.chunks_exact(d).enumerate() {
-            for (h, src) in krow.chunks_exact(dh).enumerate() {
-                let dst = (h * lk + j) * dh;
-                kh.get_mut(dst..dst + dh).ok_or(internal("k heads"))?.copy_from_slice(src);
-            }
-        }
+        split_heads(k, lk, dh, kh)?;
         // v [lk][d] transposed: vt[c][j] = v[j][c] (channel c = h * dh + ...).
-        to_token_major(v, d, lk, d, vt)?;
+        transpose(v, d, lk, d, vt)?;
         let qh = s.k.get_mut(..lq * d).ok_or(internal("q heads"))?;
-        for (i, qrow) in q.chunks_exact(d).enumerate() {
-            for (h, src) in qrow.chunks_exact(dh).enumerate() {
-                let dst = (h * lq + i) * dh;
-                qh.get_mut(dst..dst + dh).ok_or(internal("q heads"))?.copy_from_slice(src);
-            }
-        }
+        split_heads(q, lq, dh, qh)?;
         let o = s.o.get_mut(..lq * d).ok_or(internal("o"))?;
         let scale = 1.0 / libm::sqrtf(dh as f32);
         let (qh, kh, vt) = (&*qh, &*kh, &*vt);
@@ -386,7 +370,8 @@ pub fn update(
                     let act = Act::LeakyRelu(LEAKY_SLOPE);
                     let (hidden, ld) = linear_int8::tile(be, p0, Tokens::Rows(cat), nt, None, act, s0)?;
                     let (o, ld2) = linear_int8::tile(be, p2, Tokens::Columns(hidden, ld), nt, None, Act::None, s2)?;
-                    to_token_major(o, ld2, d, nt, out)?;
+                    // Channel-major [d][ld2] to token-major [nt][d].
+                    transpose(o, ld2, d, nt, out)?;
                 }
                 None => {
                     let (hidden, pack) = rest.split_at_mut(MLP_TILE * hd);
@@ -406,20 +391,32 @@ pub fn update(
     Ok(())
 }
 
-/// Channel-major `src` (`[d][ld]`, tokens `0..nt` of each row) to token-major `dst` (`[nt][d]`),
-/// in blocks of 16 tokens: a block's channel rows (one cache line each) stay in cache while its
-/// output rows are written in order.
-fn to_token_major(src: &[f32], ld: usize, d: usize, nt: usize, dst: &mut [f32]) -> Result<(), Error> {
-    const BLOCK: usize = 16;
-    let dst = dst.get_mut(..nt * d).ok_or(internal("token-major transpose output"))?;
-    if ld < nt || src.len() < d * ld {
-        return Err(internal("token-major transpose input"));
+/// Token rows `src` (`[l][nhead * dh]`) to heads `dst` (`[nhead][l][dh]`).
+fn split_heads(src: &[f32], l: usize, dh: usize, dst: &mut [f32]) -> Result<(), Error> {
+    let d = src.len() / l.max(1);
+    for (j, row) in src.chunks_exact(d.max(1)).take(l).enumerate() {
+        for (h, head) in row.chunks_exact(dh.max(1)).enumerate() {
+            let at = (h * l + j) * dh;
+            dst.get_mut(at..at + dh).ok_or(internal("attention heads"))?.copy_from_slice(head);
+        }
     }
-    for (b, block) in dst.chunks_mut(BLOCK * d.max(1)).enumerate() {
-        for (k, row) in block.chunks_exact_mut(d).enumerate() {
-            let t = b * BLOCK + k;
-            for (v, col) in row.iter_mut().zip(src.chunks_exact(ld)) {
-                *v = col[t];
+    Ok(())
+}
+
+/// `dst[c][r] = src[r * ld + c]` for `rows` rows of `src` (stride `ld`) and its first `cols`
+/// columns (`dst` is `[cols][rows]`), in blocks of 16 output rows: a block's source rows (one
+/// cache line each) stay in cache while its output rows are written in order.
+fn transpose(src: &[f32], ld: usize, rows: usize, cols: usize, dst: &mut [f32]) -> Result<(), Error> {
+    const BLOCK: usize = 16;
+    let dst = dst.get_mut(..cols * rows).ok_or(internal("transpose output"))?;
+    if ld < cols || src.len() < rows * ld {
+        return Err(internal("transpose input"));
+    }
+    for (b, block) in dst.chunks_mut(BLOCK * rows.max(1)).enumerate() {
+        for (k, out) in block.chunks_exact_mut(rows).enumerate() {
+            let c = b * BLOCK + k;
+            for (v, row) in out.iter_mut().zip(src.chunks_exact(ld)) {
+                *v = row[c];
             }
         }
     }

@@ -76,15 +76,25 @@ impl<'s> Loader<'s> {
     /// ([`Loader::int8_kernels`]): the caller uses the stored int8 data instead.
     pub(crate) fn get_unless_int8(&mut self, name: &Name, dims: &[usize]) -> Result<&'s [f32], Error> {
         let t = self.checked(name, dims)?;
-        if self.int8_kernels && matches!(t.data, TensorData::I8 { .. }) {
+        if self.runs_int8(&t) {
             return Ok(&[]);
         }
-        self.get(name, dims)
+        self.as_f32(t)
+    }
+
+    /// Whether `t` is int8 and the integer kernels will run it.
+    fn runs_int8(&self, t: &matchgs_weights::Tensor) -> bool {
+        self.int8_kernels && matches!(t.data, TensorData::I8 { .. })
     }
 
     /// The tensor `name`, which must have exactly `dims`, as f32.
     pub(crate) fn get(&mut self, name: &Name, dims: &[usize]) -> Result<&'s [f32], Error> {
         let t = self.checked(name, dims)?;
+        self.as_f32(t)
+    }
+
+    /// `t` borrowed (f32) or widened into the buffer.
+    fn as_f32(&mut self, t: matchgs_weights::Tensor<'s>) -> Result<&'s [f32], Error> {
         if let TensorData::F32(v) = t.data {
             return Ok(v);
         }
@@ -92,7 +102,7 @@ impl<'s> Loader<'s> {
             return Ok(&[]);
         }
         let dst = self.take(t.shape.numel())?;
-        widen(&t.data, dims.first().copied().unwrap_or(1), dst)?;
+        widen(&t.data, t.shape.dims().first().copied().unwrap_or(1), dst)?;
         Ok(dst)
     }
 
@@ -138,7 +148,7 @@ impl<'s> Loader<'s> {
         };
         let Some(diag) = diag else { return Ok((self.get_unless_int8(name, dims)?, None)) };
         let t = self.checked(name, dims)?;
-        if self.check_only || (self.int8_kernels && matches!(t.data, TensorData::I8 { .. })) {
+        if self.check_only || self.runs_int8(&t) {
             return Ok((&[], Some(diag)));
         }
         // W + diag at [co][co][1][1], in the buffer.

@@ -35,6 +35,16 @@ pub struct QuantLinear<'w> {
     pub k: usize,
 }
 
+impl<'w> QuantLinear<'w> {
+    /// The `[n][k]` int8 weights of a stored tensor, if it is stored as int8.
+    pub fn of(data: matchgs_weights::TensorData<'w>, n: usize, k: usize) -> Option<QuantLinear<'w>> {
+        match data {
+            matchgs_weights::TensorData::I8 { values, scales } => Some(QuantLinear { values, scales, n, k }),
+            _ => None,
+        }
+    }
+}
+
 /// Channel quads per segment (three segments cover `k`).
 fn quads(k: usize) -> usize {
     k.div_ceil(12)
