@@ -27,6 +27,8 @@ from patch_head import PatchEmbeddingHead, attach_head  # noqa: E402
 # ``fine_centred``: the stage-2 3x3 window is centred on the stage-1 pixel (the ``.mgw`` key
 # ``fine.centred_window``). Upstream's window sits one pixel up-left of it, where the shared
 # features cannot express the sub-pixel target, so its stage 2 does not learn (models/README.md).
+# ``backbone_deploy`` (set by ``train --init FILE.mgw``): the RepVGG blocks are built fused (one
+# 3x3 convolution each), as a ``.mgw`` stores them.
 ROBOT = dict(num_blocks=[1, 2, 3], block_dims=[32, 64, 128], nhead=4,
              layer_names=["self", "cross"] * 2, npe=[832, 832, 832, 832],
              head=dict(d2=128, d3=64, embed_dim=128, out_dim=128, lam=0.5), fine_centred=True)
@@ -62,6 +64,10 @@ class Matcher(nn.Module):
         self.slicedim = cfg["match_fine"]["local_regress_slicedim"]
         self.W = cfg["fine_window_size"]
         self.centred = bool(arch.get("fine_centred", False))
+        if arch.get("backbone_deploy"):  # started from a .mgw, which holds the fused convolutions
+            bb = self.loftr.backbone
+            for block in [bb.layer0] + [b for layer in (bb.layer1, bb.layer2, bb.layer3) for b in layer]:
+                block.switch_to_deploy()
 
     # ----------------------------------------------------------------------------------------
     def coarse(self, image0: torch.Tensor, image1: torch.Tensor) -> dict:
@@ -197,6 +203,27 @@ def load_matcher(path: str) -> Matcher:
     m = Matcher(ck["arch"])
     m.load_state_dict(ck["model"])
     return m.eval()
+
+
+def load_mgw_weights(model: Matcher, path: str) -> None:
+    """Copy the tensors of a ``.mgw`` into ``model`` (built with ``backbone_deploy``): every
+    parameter and BatchNorm statistic must be in the file with its shape, and every tensor of the
+    file must be used; int8 and f16 tensors arrive dequantised."""
+    from .mgw import read_mgw
+
+    _, tensors = read_mgw(path)
+    own = {("patch_head." + k[len("head."):] if k.startswith("head.") else k[len("loftr."):]): v
+           for k, v in model.state_dict().items() if not k.endswith("num_batches_tracked")}
+    missing = sorted(set(own) - set(tensors))
+    unused = sorted(set(tensors) - set(own))
+    if missing or unused:
+        raise ValueError(f"{path}: does not fit the architecture: missing {missing[:6]}, unused {unused[:6]}")
+    with torch.no_grad():
+        for k, v in own.items():
+            t = tensors[k]
+            if tuple(t.shape) != tuple(v.shape):
+                raise ValueError(f"{path}: {k} has shape {list(t.shape)}, the architecture wants {list(v.shape)}")
+            v.copy_(torch.from_numpy(t))
 
 
 def load_for_inference(path: str) -> nn.Module:

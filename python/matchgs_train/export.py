@@ -96,6 +96,23 @@ def compare(ref, k, ij):
                 within_1e3=float(np.mean(np.array(err) <= 1e-3)) if common else 1.0)
 
 
+def to_mgw(matcher, path: str, dtype: str = "f32", binary: str = "target/release/matchgs") -> None:
+    """``matcher`` (a trainer ``Matcher``) -> safetensors -> ``matchgs convert`` -> ``path``, with
+    the architecture's parameter-free choices passed as convert flags."""
+    from safetensors.torch import save_file
+
+    arch = matcher.arch
+    flags = ["--regress-temperature", repr(float(matcher.local_temperature)),
+             "--nhead", str(arch["nhead"]), "--layers", ",".join(arch["layer_names"])]
+    flags += ["--fine-centred-window"] if matcher.centred else []
+    flags += ["--head-d2", str(arch["head"]["d2"])] if arch.get("head") else []
+    with tempfile.TemporaryDirectory() as d:
+        st = os.path.join(d, "model.safetensors")
+        save_file(matcher.export_state_dict(), st)
+        subprocess.run([binary, "convert", st, path, "--dtype", dtype] + flags, check=True,
+                       stdout=subprocess.DEVNULL)
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(prog="python -m matchgs_train.export", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -112,17 +129,11 @@ def main(argv=None):
     matcher = load_matcher(a.checkpoint)
     model = matcher.inference_model()
     os.makedirs(a.models, exist_ok=True)
-    from safetensors.torch import save_file
     outs = {"f32": os.path.join(a.models, a.name + ".mgw"), "int8": os.path.join(a.models, a.name + "_int8.mgw")}
     if a.f16:
         outs["f16"] = os.path.join(a.models, a.name + "_f16.mgw")
-    with tempfile.TemporaryDirectory() as d:
-        st = os.path.join(d, "model.safetensors")
-        save_file(matcher.export_state_dict(), st)
-        for dtype, path in outs.items():
-            flags = ["--regress-temperature", repr(float(matcher.local_temperature))]
-            flags += ["--fine-centred-window"] if matcher.centred else []
-            subprocess.run([a.binary, "convert", st, path, "--dtype", dtype] + flags, check=True)
+    for dtype, path in outs.items():
+        to_mgw(matcher, path, dtype, a.binary)
     report = {"model": outs["f32"], "fnv1a64": fnv1a64(outs["f32"]), "bytes": os.path.getsize(outs["f32"]), "pairs": {}}
     pairs = fixture_pairs()
     for name, im0, im1 in pairs + full_pairs():

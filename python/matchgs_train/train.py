@@ -34,7 +34,7 @@ from .voxel import VoxelEncoder, info_nce, select_gaussians, snap_to_gaussians
 # Options that define the run (a resume with other values is refused).
 FIXED = ("arch", "size", "data", "homography_share", "batch", "lr", "weight_decay", "warmup",
          "coarse_steps", "align", "tau", "lambda_v", "lambda_q", "seed", "fine_matches",
-         "align_matches", "gaussian_cap", "fine_w", "fine2_w", "neg_w", "init")
+         "align_matches", "gaussian_cap", "fine_w", "fine2_w", "neg_w", "init", "train")
 
 
 def parse_args(argv=None):
@@ -66,7 +66,11 @@ def parse_args(argv=None):
     p.add_argument("--gaussian-cap", type=int, default=30000, help="Gaussians per pair fed to the voxel encoder")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--init", default=None, metavar="CKPT",
-                   help="start from the weights of this checkpoint or final.pt (fresh optimizer and schedule)")
+                   help="start from the weights of this checkpoint, final.pt or .mgw file (fresh optimizer "
+                        "and schedule; a .mgw brings its fused backbone, see python/README.md)")
+    p.add_argument("--train", choices=["all", "fine"], default="all",
+                   help="fine: train the fine FPN only, with the fine losses; backbone, transformer and head "
+                        "stay frozen, so the coarse matches do not change (needs --align none)")
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: all cores)")
     p.add_argument("--device", default="cpu")
     p.add_argument("--no-bf16", action="store_true", help="train in f32 (bf16 autocast is the default)")
@@ -85,6 +89,27 @@ def resolve_arch(name: str) -> dict:
         return a
     with open(name) as f:
         return json.load(f)
+
+
+def mgw_arch(path: str, arch: dict, arch_name: str) -> dict:
+    """The architecture of a ``.mgw`` to start from: its shapes must be those of ``--arch``; the
+    parameter-free choices (``fine_centred``, ``regress_temperature``) are taken from ``--arch``."""
+    from .mgw import MgwError, arch_of, read_mgw
+
+    try:
+        file_arch = arch_of(read_mgw(path)[0])
+    except (OSError, MgwError, KeyError) as e:
+        sys.exit(f"train: --init {path}: {e}")
+    shapes = lambda d: {k: d.get(k) for k in ("num_blocks", "block_dims", "nhead", "layer_names", "npe")}  # noqa: E731
+    fh = file_arch["head"]
+    want = arch.get("head")
+    if want:  # the file knows d2 + d3, and d2 only where it carries head.d2
+        want = dict(transformed=want["d2"] + want["d3"], d2=want["d2"] if fh and fh["d2"] is not None else None,
+                    embed_dim=want["embed_dim"], out_dim=want["out_dim"])
+    if shapes(file_arch) != shapes(arch) or fh != want:
+        sys.exit(f"train: --init {path}: its architecture {shapes(file_arch)}, head {fh} "
+                 f"is not --arch {arch_name}: {shapes(arch)}, head {want}")
+    return dict(arch, backbone_deploy=True)
 
 
 def lr_at(step: int, a) -> float:
@@ -108,6 +133,10 @@ class Trainer:
             sys.exit(f"train: --size {a.size}: both sides must be multiples of 32")
         self.size = (W, H)
         self.arch = resolve_arch(a.arch)
+        if a.init and a.init.endswith(".mgw"):
+            self.arch = mgw_arch(a.init, self.arch, a.arch)
+        if a.train == "fine" and a.align != "none":
+            sys.exit("train: --train fine freezes the head: use --align none")
         if a.align != "none" and not self.arch.get("head"):
             sys.exit("train: --align needs an architecture with the patch head (use --align none)")
         roots = splat_roots(a.data)
@@ -122,7 +151,11 @@ class Trainer:
                       if a.align != "none" else None)
         if a.init:
             self.init_from(a.init)
-        params = list(self.model.parameters()) + (list(self.voxel.parameters()) if self.voxel else [])
+        if a.train == "fine":
+            for name, p in self.model.named_parameters():
+                p.requires_grad_(name.startswith("loftr.fine_preprocess."))
+        params = [p for p in self.model.parameters() if p.requires_grad]
+        params += list(self.voxel.parameters()) if self.voxel else []
         self.opt = torch.optim.AdamW(params, lr=a.lr, weight_decay=a.weight_decay)
         self.params = params
         self.step, self.wall = 0, 0.0
@@ -134,6 +167,12 @@ class Trainer:
     def init_from(self, path: str):
         """Weights (model, and the voxel encoder where both have one) of another run; the
         architecture may differ only in what holds no parameters (e.g. ``regress_temperature``)."""
+        if path.endswith(".mgw"):
+            try:
+                arch_mod.load_mgw_weights(self.model, path)
+            except ValueError as e:
+                sys.exit(f"train: --init {path}: {e}")
+            return
         ck = torch.load(path, map_location=self.dev, weights_only=False)
         try:
             self.model.load_state_dict(ck["model"])
@@ -197,13 +236,15 @@ class Trainer:
         b = torch.cat([torch.full((len(i),), k, dtype=torch.long) for k, (_, i, _) in enumerate(samples)]).to(dev)
         gi = torch.from_numpy(np.concatenate([i for _, i, _ in samples])).to(dev)
         gj = torch.from_numpy(np.concatenate([j for _, _, j in samples])).to(dev)
-        full = self.step >= a.coarse_steps
+        fine_only = a.train == "fine"
+        full = fine_only or self.step >= a.coarse_steps
         logs = {}
         with torch.autocast(device_type=dev.type, dtype=torch.bfloat16, enabled=self.bf16):
             model = self.model
-            co = model.coarse(im0, im1)
-            lc, acc = coarse_loss(co["sim"], b, gi, gj, a.neg_w)
-            loss = lc
+            with torch.set_grad_enabled(not fine_only):
+                co = model.coarse(im0, im1)
+                lc, acc = coarse_loss(co["sim"], b, gi, gj, a.neg_w)
+            loss = 0.0 if fine_only else lc
             logs.update(coarse=lc.item(), coarse_acc=acc.item())
             if full:
                 fb, fi, fj, rows, cols, res, val = [], [], [], [], [], [], []
@@ -285,6 +326,10 @@ class Trainer:
         session_start_wall = self.wall
         bar = _Progress(a.steps, self.step, quiet=a.quiet or self.rank > 0)
         self.model.train()
+        if a.train == "fine":  # frozen parts in eval mode (no BatchNorm statistics updates)
+            for part in (self.model.loftr.backbone, self.model.loftr.loftr_coarse, self.model.head):
+                if part is not None:
+                    part.eval()
         while self.step < a.steps:
             t0 = time.time()
             rng = np.random.default_rng([a.seed, self.step, self.rank])

@@ -13,6 +13,8 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 from matchgs_train import data as D  # noqa: E402
 from matchgs_train.voxel import VoxelEncoder, info_nce, voxel_keys  # noqa: E402
 
+_BINARY = os.path.join(os.path.dirname(__file__), "..", "..", "target", "release", "matchgs")
+
 TINY = dict(num_blocks=[1, 1, 1], block_dims=[16, 16, 32], nhead=2, layer_names=["self", "cross"],
             npe=[832, 832, 832, 832], head=dict(d2=16, d3=8, embed_dim=16, out_dim=16, lam=0.5))
 
@@ -175,3 +177,46 @@ def test_inference_stage2_equals_training_expectation(centred, temperature):
         _, ff = other.fine_scores(w0, w1)
         alt = other.expectation(ff, torch.arange(M), l, q // 8, q % 8)
     assert (alt - want).abs().max() > 1e-2
+
+
+@pytest.mark.skipif(not os.path.isfile(_BINARY), reason="no target/release/matchgs (cargo build --release)")
+def test_init_from_mgw_round_trips_and_fine_only_training_freezes_the_rest(tmp_path):
+    from matchgs_train.arch import load_matcher
+    from matchgs_train.export import to_mgw
+    from matchgs_train.mgw import read_mgw
+    _train(tmp_path / "base", 2, tmp_path)
+    exported = tmp_path / "base.mgw"
+    to_mgw(load_matcher(str(tmp_path / "base" / "final.pt")), str(exported), binary=_BINARY)
+    # .mgw -> trainer (fused backbone) -> .mgw gives the same bytes.
+    _train(tmp_path / "init0", 0, tmp_path, ["--init", str(exported)])
+    again = tmp_path / "again.mgw"
+    start = load_matcher(str(tmp_path / "init0" / "final.pt"))
+    assert start.arch["backbone_deploy"]
+    to_mgw(start, str(again), binary=_BINARY)
+    assert again.read_bytes() == exported.read_bytes()
+    # int8 files read back dequantised, within half a quantisation step of the f32 weights.
+    to_mgw(start, str(tmp_path / "int8.mgw"), "int8", _BINARY)
+    _, f32 = read_mgw(str(exported))
+    _, q = read_mgw(str(tmp_path / "int8.mgw"), verify=True)
+    w = f32["loftr_coarse.layers.0.mlp.0.weight"]
+    step = np.abs(w).max(1, keepdims=True) / 127
+    assert np.all(np.abs(q["loftr_coarse.layers.0.mlp.0.weight"] - w) <= step / 2 + 1e-7)
+    # --train fine: only the fine FPN moves.
+    _train(tmp_path / "fine", 2, tmp_path, ["--init", str(exported), "--train", "fine"])
+    before = start.state_dict()
+    after = load_matcher(str(tmp_path / "fine" / "final.pt")).state_dict()
+    for k in before:
+        same = torch.equal(before[k], after[k])
+        if k.startswith("loftr.fine_preprocess.") and k.endswith("weight"):
+            assert not same, k
+        elif not k.startswith("loftr.fine_preprocess."):
+            assert same, k
+    # Bad files and other architectures are refused by name.
+    cut = tmp_path / "cut.mgw"
+    cut.write_bytes(exported.read_bytes()[:-64])
+    with pytest.raises(SystemExit, match="truncated"):
+        _train(tmp_path / "bad", 1, tmp_path, ["--init", str(cut)])
+    from matchgs_train import train
+    a = train.parse_args(["--out", str(tmp_path / "robot"), "--init", str(exported), "--align", "none"])
+    with pytest.raises(SystemExit, match="is not --arch robot"):
+        train.Trainer(a)
