@@ -141,7 +141,7 @@ def arch_of(config: Dict[str, float]) -> dict:
                 regress_temperature=float(config["fine.regress_temperature"]), backbone_deploy=True)
     if config["backbone.width.0"] != arch["block_dims"][0]:
         raise MgwError("backbone.width.0 differs from backbone.width.1 (the trainer builds them equal)")
-    if config.get("head.present"):  # the d2 / d3 split of ``transformed`` is known only where head.d2 is
-        arch["head"] = dict(transformed=config["head.transformed_dim"], d2=config.get("head.d2"),
+    if config.get("head.present"):  # the d2 / d3 split of ``transformed`` is known where head.d2 > 0
+        arch["head"] = dict(transformed=config["head.transformed_dim"], d2=config.get("head.d2") or None,
                             embed_dim=config["head.hidden_dim"], out_dim=config["head.embed_dim"])
     return arch
