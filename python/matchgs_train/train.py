@@ -135,6 +135,9 @@ class Trainer:
         self.arch = resolve_arch(a.arch)
         if a.init and a.init.endswith(".mgw"):
             self.arch = mgw_arch(a.init, self.arch, a.arch)
+        elif a.init and os.path.exists(a.init):  # a run that started from a .mgw has a fused backbone
+            if torch.load(a.init, map_location="cpu", weights_only=False).get("arch", {}).get("backbone_deploy"):
+                self.arch["backbone_deploy"] = True
         if a.train == "fine" and a.align != "none":
             sys.exit("train: --train fine freezes the head: use --align none")
         if a.align != "none" and not self.arch.get("head"):

@@ -211,6 +211,10 @@ def test_init_from_mgw_round_trips_and_fine_only_training_freezes_the_rest(tmp_p
             assert not same, k
         elif not k.startswith("loftr.fine_preprocess."):
             assert same, k
+    # Such a run's checkpoint starts another run (its fused backbone carried over).
+    _train(tmp_path / "chain", 0, tmp_path, ["--init", str(tmp_path / "fine" / "final.pt")])
+    chained = load_matcher(str(tmp_path / "chain" / "final.pt")).state_dict()
+    assert all(torch.equal(after[k], chained[k]) for k in after)
     # Bad files and other architectures are refused by name.
     cut = tmp_path / "cut.mgw"
     cut.write_bytes(exported.read_bytes()[:-64])
