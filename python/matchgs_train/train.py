@@ -45,7 +45,7 @@ def parse_args(argv=None):
                    help="splat dataset folder(s) or glob(s) (matchgs datagen run output); repeatable")
     p.add_argument("--homography-share", type=float, default=0.5,
                    help="share of pairs from photo homographies (1.0 without --data)")
-    p.add_argument("--arch", default="robot", help="robot, robot-nohead, or a JSON architecture file")
+    p.add_argument("--arch", default="robot", help="robot, robot-upstream-window, robot-nohead, or a JSON architecture file")
     p.add_argument("--size", default="320x256", help="training size WxH (multiples of 32)")
     p.add_argument("--steps", type=int, default=3000)
     p.add_argument("--coarse-steps", type=int, default=1000, help="first steps with the coarse loss only")
@@ -76,6 +76,8 @@ def parse_args(argv=None):
     p.add_argument("--no-bf16", action="store_true", help="train in f32 (bf16 autocast is the default)")
     p.add_argument("--ckpt-every", type=int, default=100, help="checkpoint every N steps")
     p.add_argument("--max-minutes", type=float, default=0, help="stop (resumable) after this wall time")
+    p.add_argument("--until", type=int, default=0, metavar="STEP",
+                   help="stop (resumable, with a checkpoint) at this step of the --steps schedule")
     p.add_argument("--quiet", action="store_true")
     return p.parse_args(argv)
 
@@ -83,6 +85,8 @@ def parse_args(argv=None):
 def resolve_arch(name: str) -> dict:
     if name == "robot":
         return dict(arch_mod.ROBOT)
+    if name == "robot-upstream-window":  # stage 1 of the shipped default model (models/README.md)
+        return dict(arch_mod.ROBOT, fine_centred=False)
     if name == "robot-nohead":
         a = dict(arch_mod.ROBOT)
         a["head"] = None
@@ -334,6 +338,10 @@ class Trainer:
                 if part is not None:
                     part.eval()
         while self.step < a.steps:
+            if a.until and self.step >= a.until:
+                print(f"stopped at --until {a.until} (checkpoint {self.ckpt_path()}); a higher --until or none "
+                      "continues the schedule", flush=True)
+                return False
             t0 = time.time()
             rng = np.random.default_rng([a.seed, self.step, self.rank])
             logs = self.train_step(rng)
@@ -346,7 +354,7 @@ class Trainer:
             self.step += 1
             bar.update(self.step, logs)
             out_of_time = a.max_minutes and (time.time() - start) / 60 >= a.max_minutes
-            if self.step % a.ckpt_every == 0 or self.step == a.steps or out_of_time:
+            if self.step % a.ckpt_every == 0 or self.step in (a.steps, a.until) or out_of_time:
                 self.save()
             if out_of_time:
                 print(f"\nstopped after --max-minutes {a.max_minutes} at step {self.step}; "

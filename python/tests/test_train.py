@@ -119,10 +119,14 @@ def test_a_resumed_run_is_the_same_run(tmp_path):
     _train(tmp_path / "straight", 4, tmp_path)
     _train(tmp_path / "resumed", 2, tmp_path)
     _train(tmp_path / "resumed", 4, tmp_path)  # continues from the step-2 checkpoint
+    assert not _train(tmp_path / "until", 4, tmp_path, ["--until", "3"])  # stops inside the schedule
+    assert torch.load(tmp_path / "until" / "checkpoint.pt", weights_only=False)["step"] == 3
+    _train(tmp_path / "until", 4, tmp_path)
     a = torch.load(tmp_path / "straight" / "final.pt", weights_only=False)["model"]
-    b = torch.load(tmp_path / "resumed" / "final.pt", weights_only=False)["model"]
-    for k in a:
-        assert torch.equal(a[k], b[k]), k
+    for run in ("resumed", "until"):
+        b = torch.load(tmp_path / run / "final.pt", weights_only=False)["model"]
+        for k in a:
+            assert torch.equal(a[k], b[k]), (run, k)
 
 
 def test_init_starts_from_another_runs_weights(tmp_path):
