@@ -329,6 +329,10 @@ class Trainer:
         if self.step == 0 and not self.rank:
             with open(log_path, "w", newline="") as f:
                 csv.writer(f).writerow(fields)
+        elif not self.rank and os.path.exists(log_path):  # drop the rows logged after the checkpoint
+            rows = list(csv.reader(open(log_path, newline="")))
+            with open(log_path, "w", newline="") as f:
+                csv.writer(f).writerows([rows[0]] + [r for r in rows[1:] if r and int(r[0]) < self.step])
         start = time.time()
         session_start_wall = self.wall
         bar = _Progress(a.steps, self.step, quiet=a.quiet or self.rank > 0)

@@ -121,7 +121,11 @@ def test_a_resumed_run_is_the_same_run(tmp_path):
     _train(tmp_path / "resumed", 4, tmp_path)  # continues from the step-2 checkpoint
     assert not _train(tmp_path / "until", 4, tmp_path, ["--until", "3"])  # stops inside the schedule
     assert torch.load(tmp_path / "until" / "checkpoint.pt", weights_only=False)["step"] == 3
+    with open(tmp_path / "until" / "log.csv", "a") as f:  # rows of steps after the checkpoint (a killed run)
+        f.write("3,0,0\n4,0,0\n")
     _train(tmp_path / "until", 4, tmp_path)
+    steps = [r.split(",")[0] for r in (tmp_path / "until" / "log.csv").read_text().splitlines()[1:]]
+    assert steps == ["0", "1", "2", "3"]
     a = torch.load(tmp_path / "straight" / "final.pt", weights_only=False)["model"]
     for run in ("resumed", "until"):
         b = torch.load(tmp_path / run / "final.pt", weights_only=False)["model"]
