@@ -65,9 +65,7 @@ class Matcher(nn.Module):
         self.W = cfg["fine_window_size"]
         self.centred = bool(arch.get("fine_centred", False))
         if arch.get("backbone_deploy"):  # started from a .mgw, which holds the fused convolutions
-            bb = self.loftr.backbone
-            for block in [bb.layer0] + [b for layer in (bb.layer1, bb.layer2, bb.layer3) for b in layer]:
-                block.switch_to_deploy()
+            reparameter(self.loftr)  # fuses the RepVGG blocks only; the fine FPN keeps its BatchNorms
 
     # ----------------------------------------------------------------------------------------
     def coarse(self, image0: torch.Tensor, image1: torch.Tensor) -> dict:

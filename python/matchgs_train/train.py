@@ -137,10 +137,12 @@ class Trainer:
             sys.exit(f"train: --size {a.size}: both sides must be multiples of 32")
         self.size = (W, H)
         self.arch = resolve_arch(a.arch)
+        init_ck = None
         if a.init and a.init.endswith(".mgw"):
             self.arch = mgw_arch(a.init, self.arch, a.arch)
-        elif a.init and os.path.exists(a.init):  # a run that started from a .mgw has a fused backbone
-            if torch.load(a.init, map_location="cpu", weights_only=False).get("arch", {}).get("backbone_deploy"):
+        elif a.init:
+            init_ck = torch.load(a.init, map_location=self.dev, weights_only=False)
+            if init_ck.get("arch", {}).get("backbone_deploy"):  # a run that started from a .mgw
                 self.arch["backbone_deploy"] = True
         if a.train == "fine" and a.align != "none":
             sys.exit("train: --train fine freezes the head: use --align none")
@@ -157,7 +159,7 @@ class Trainer:
         self.voxel = (VoxelEncoder(out_dim=self.arch["head"]["out_dim"]).to(self.dev)
                       if a.align != "none" else None)
         if a.init:
-            self.init_from(a.init)
+            self.init_from(a.init, init_ck)
         if a.train == "fine":
             for name, p in self.model.named_parameters():
                 p.requires_grad_(name.startswith("loftr.fine_preprocess."))
@@ -171,16 +173,16 @@ class Trainer:
             for p in params:
                 dist.broadcast(p.data, 0)
 
-    def init_from(self, path: str):
-        """Weights (model, and the voxel encoder where both have one) of another run; the
-        architecture may differ only in what holds no parameters (e.g. ``regress_temperature``)."""
-        if path.endswith(".mgw"):
+    def init_from(self, path: str, ck):
+        """Weights (model, and the voxel encoder where both have one) of another run (``ck``, its
+        loaded checkpoint) or of a ``.mgw`` (``ck`` None); the architecture may differ only in
+        what holds no parameters (e.g. ``regress_temperature``)."""
+        if ck is None:
             try:
                 arch_mod.load_mgw_weights(self.model, path)
             except ValueError as e:
                 sys.exit(f"train: --init {path}: {e}")
             return
-        ck = torch.load(path, map_location=self.dev, weights_only=False)
         try:
             self.model.load_state_dict(ck["model"])
         except RuntimeError as e:
