@@ -124,10 +124,12 @@ def warp(s: Sample, pts: np.ndarray, forward: bool = True) -> Tuple[np.ndarray, 
     return p, valid
 
 
-def coarse_gt(s: Sample) -> Tuple[np.ndarray, np.ndarray]:
+def coarse_gt(s: Sample, with_overlap: bool = False):
     """One-to-one ground-truth coarse matches (i, j), flat cell indices. Cell i's pixel
     (8x+4, 8y+4) is warped; j is the cell of the pixel it rounds to; where several i land in one
-    j, the one whose warp is nearest to j's centre (8x+3.5, 8y+3.5) is kept."""
+    j, the one whose warp is nearest to j's centre (8x+3.5, 8y+3.5) is kept. ``with_overlap``
+    also returns each match's :func:`overlap_weight` of that warp's offset from j's centre, in
+    cells (upstream's ``COARSE_OVERLAP_WEIGHT``)."""
     H_, W_ = s.image0.shape
     hc, wc = H_ // CELL, W_ // CELL
     yy, xx = np.mgrid[0:hc, 0:wc]
@@ -153,7 +155,17 @@ def coarse_gt(s: Sample) -> Tuple[np.ndarray, np.ndarray]:
     first[1:] = j[order][1:] != j[order][:-1]
     sel = order[first]
     sel.sort()
+    if with_overlap:
+        return i[sel], j[sel], overlap_weight((p1[sel] - centre[sel]) / CELL)
     return i[sel], j[sel]
+
+
+def overlap_weight(offset: np.ndarray) -> np.ndarray:
+    """Upstream EfficientLoFTR's loss weight for a ground-truth match whose warp lies ``offset``
+    [..., 2] (in grid units) from the grid point it was rounded to: the overlap area
+    ``(1 - 2|dx|)(1 - 2|dy|)`` of the warped unit square and the grid cell, in [0, 1]; a warp
+    that lands between two grid points (an ambiguous target) counts for little."""
+    return np.clip(1.0 - 2.0 * np.abs(offset), 0.0, 1.0).prod(-1).astype(np.float32)
 
 
 def fine_gt(s: Sample, i: np.ndarray, j: np.ndarray, wc: int):

@@ -3,6 +3,8 @@
 * coarse: focal loss on the dual-softmax confidence, alpha 0.25, gamma 2, at the ground-truth
   matches plus the focal negative term over every other entry (weights ``pos_w``, ``neg_w``);
 * fine stage 1: focal loss on the 8x8 -> inner 8x8 window dual softmax at the ground-truth pixels;
+* optionally (``train --overlap-weight``, as upstream's EfficientLoFTR recipe) the coarse and
+  stage-1 positive terms weighted by how squarely the warp lands on its target;
 * fine stage 2: L2 between the 3x3 soft-argmax expectation and the sub-pixel ground truth.
 """
 from __future__ import annotations
@@ -17,13 +19,22 @@ def focal_pos(logp: torch.Tensor) -> torch.Tensor:
     return -(ALPHA * (1 - p).pow(GAMMA) * logp)
 
 
+def weighted_mean(x: torch.Tensor, w: torch.Tensor = None) -> torch.Tensor:
+    """The mean of ``x``, or its ``w``-weighted mean. Upstream multiplies the terms by their overlap
+    weights and takes the plain mean, which also scales those losses down about 4x against the
+    others; the weighted mean keeps ``--fine-w`` and the coarse balance meaning what they did."""
+    return x.mean() if w is None else (x * w).sum() / w.sum().clamp(min=1e-6)
+
+
 def coarse_loss(sim: torch.Tensor, b: torch.Tensor, i: torch.Tensor, j: torch.Tensor,
-                neg_w: float = 1.0):
-    """sim [B, L, S] (similarity / temperature); ground truth (b, i, j). Returns the loss and the
-    share of ground-truth rows whose dual-softmax argmax is the ground-truth column."""
+                neg_w: float = 1.0, pos_weight: torch.Tensor = None):
+    """sim [B, L, S] (similarity / temperature); ground truth (b, i, j), optionally weighted per
+    match (``pos_weight`` [M], upstream's overlap weight; see :func:`weighted_mean`). Returns
+    the loss and the share of ground-truth rows whose dual-softmax argmax is the ground-truth
+    column."""
     sim = sim.float()
     logp = sim.log_softmax(2) + sim.log_softmax(1)
-    pos = focal_pos(logp[b, i, j]).mean()
+    pos = weighted_mean(focal_pos(logp[b, i, j]), pos_weight)
     p = logp.exp()
     neg_all = -(ALPHA * p.pow(GAMMA) * torch.log1p(-p.clamp(max=1 - 1e-6)))
     neg = (neg_all.sum() - neg_all[b, i, j].sum()) / max(neg_all.numel() - len(b), 1)
@@ -33,15 +44,18 @@ def coarse_loss(sim: torch.Tensor, b: torch.Tensor, i: torch.Tensor, j: torch.Te
 
 
 def fine_losses(logp_f: torch.Tensor, expec: torch.Tensor, row: torch.Tensor, col: torch.Tensor,
-                resid: torch.Tensor, valid: torch.Tensor, m_sel: torch.Tensor, l_sel: torch.Tensor):
+                resid: torch.Tensor, valid: torch.Tensor, m_sel: torch.Tensor, l_sel: torch.Tensor,
+                pos_weight: torch.Tensor = None):
     """logp_f [M, 64, 10, 10] stage-1 log dual softmax; (row, col, resid, valid) [M, 64] ground
     truth per window-0 pixel; ``expec`` [K, 2] the stage-2 expectation at the ground-truth pixels
-    (m_sel, l_sel) (the valid ones). Returns (stage-1 loss, stage-2 loss, stage-1 accuracy)."""
+    (m_sel, l_sel) (the valid ones); ``pos_weight`` [M, 64] optional weights of the stage-1
+    terms (upstream's ``FINE_OVERLAP_WEIGHT``). Returns (stage-1 loss, stage-2 loss, stage-1
+    accuracy)."""
     M = logp_f.shape[0]
     inner = logp_f[:, :, 1:-1, 1:-1].reshape(M, 64, 64)
     target = row * 8 + col
     m, l = torch.nonzero(valid, as_tuple=True)
-    s1 = focal_pos(inner[m, l, target[m, l]]).mean()
+    s1 = weighted_mean(focal_pos(inner[m, l, target[m, l]]), None if pos_weight is None else pos_weight[m, l])
     with torch.no_grad():
         acc = (inner[m, l].argmax(-1) == target[m, l]).float().mean()
     s2 = ((expec - resid[m_sel, l_sel]) ** 2).sum(-1).mean()

@@ -27,14 +27,16 @@ import torch
 import torch.distributed as dist
 
 from . import arch as arch_mod
-from .data import HomographyPhotos, SplatScenes, coarse_gt, fine_gt, splat_roots, world_points
+from .data import HomographyPhotos, SplatScenes, coarse_gt, fine_gt, overlap_weight, splat_roots, world_points
 from .losses import coarse_loss, fine_losses
 from .voxel import VoxelEncoder, info_nce, select_gaussians, snap_to_gaussians
 
 # Options that define the run (a resume with other values is refused).
 FIXED = ("arch", "size", "data", "homography_share", "batch", "lr", "weight_decay", "warmup",
          "coarse_steps", "align", "tau", "lambda_v", "lambda_q", "seed", "fine_matches",
-         "align_matches", "gaussian_cap", "fine_w", "fine2_w", "neg_w", "init", "train")
+         "align_matches", "gaussian_cap", "fine_w", "fine2_w", "neg_w", "init", "train", "overlap_weight")
+# What a run written before an option existed used (so that it still resumes).
+FIXED_BEFORE = {"overlap_weight": False}
 
 
 def parse_args(argv=None):
@@ -62,6 +64,9 @@ def parse_args(argv=None):
     p.add_argument("--fine2-w", type=float, default=1.0, help="weight of the stage-2 (sub-pixel) loss")
     p.add_argument("--neg-w", type=float, default=1.0, help="weight of the coarse negative term")
     p.add_argument("--fine-matches", type=int, default=96, help="ground-truth windows per pair for the fine losses")
+    p.add_argument("--overlap-weight", action="store_true",
+                   help="weight the coarse and stage-1 fine positives by how squarely their warp lands "
+                        "(upstream EfficientLoFTR's COARSE_/FINE_OVERLAP_WEIGHT)")
     p.add_argument("--align-matches", type=int, default=128, help="correspondences per pair for the alignment")
     p.add_argument("--gaussian-cap", type=int, default=30000, help="Gaussians per pair fed to the voxel encoder")
     p.add_argument("--seed", type=int, default=0)
@@ -212,7 +217,8 @@ class Trainer:
         if not os.path.exists(self.ckpt_path()):
             return
         ck = torch.load(self.ckpt_path(), map_location=self.dev, weights_only=False)
-        diff = {k: (ck["config"].get(k), v) for k, v in self.config().items() if ck["config"].get(k) != v}
+        was = lambda k: ck["config"].get(k, FIXED_BEFORE.get(k))  # noqa: E731
+        diff = {k: (was(k), v) for k, v in self.config().items() if was(k) != v}
         if diff:
             sys.exit(f"train: {self.a.out} holds a run with other options {diff} "
                      "(use another --out, or the same options to resume)")
@@ -230,9 +236,9 @@ class Trainer:
         while len(samples) < self.a.batch:
             src = self.photos if (self.splat is None or rng.random() < self.share) else self.splat
             s = src.sample(rng)
-            i, j = coarse_gt(s)
+            i, j, w = coarse_gt(s, with_overlap=True)
             if len(i) >= 16:
-                samples.append((s, i, j))
+                samples.append((s, i, j, w))
         return samples
 
     def train_step(self, rng):
@@ -240,11 +246,12 @@ class Trainer:
         samples = self.batch(rng)
         W, H = self.size
         wc = W // 8
-        im0 = torch.from_numpy(np.stack([s.image0 for s, _, _ in samples]))[:, None].to(dev)
-        im1 = torch.from_numpy(np.stack([s.image1 for s, _, _ in samples]))[:, None].to(dev)
-        b = torch.cat([torch.full((len(i),), k, dtype=torch.long) for k, (_, i, _) in enumerate(samples)]).to(dev)
-        gi = torch.from_numpy(np.concatenate([i for _, i, _ in samples])).to(dev)
-        gj = torch.from_numpy(np.concatenate([j for _, _, j in samples])).to(dev)
+        im0 = torch.from_numpy(np.stack([s[0].image0 for s in samples]))[:, None].to(dev)
+        im1 = torch.from_numpy(np.stack([s[0].image1 for s in samples]))[:, None].to(dev)
+        b = torch.cat([torch.full((len(s[1]),), k, dtype=torch.long) for k, s in enumerate(samples)]).to(dev)
+        gi = torch.from_numpy(np.concatenate([s[1] for s in samples])).to(dev)
+        gj = torch.from_numpy(np.concatenate([s[2] for s in samples])).to(dev)
+        gw = torch.from_numpy(np.concatenate([s[3] for s in samples])).to(dev) if a.overlap_weight else None
         fine_only = a.train == "fine"
         full = fine_only or self.step >= a.coarse_steps
         logs = {}
@@ -252,12 +259,12 @@ class Trainer:
             model = self.model
             with torch.set_grad_enabled(not fine_only):
                 co = model.coarse(im0, im1)
-                lc, acc = coarse_loss(co["sim"], b, gi, gj, a.neg_w)
+                lc, acc = coarse_loss(co["sim"], b, gi, gj, a.neg_w, gw)
             loss = 0.0 if fine_only else lc
             logs.update(coarse=lc.item(), coarse_acc=acc.item())
             if full:
                 fb, fi, fj, rows, cols, res, val = [], [], [], [], [], [], []
-                for k, (s, i, j) in enumerate(samples):
+                for k, (s, i, j, _) in enumerate(samples):
                     pick = rng.choice(len(i), min(a.fine_matches, len(i)), replace=False)
                     row, col, resid, valid = fine_gt(s, i[pick], j[pick], wc)
                     fb.append(np.full(len(pick), k)); fi.append(i[pick]); fj.append(j[pick])  # noqa: E702
@@ -268,7 +275,8 @@ class Trainer:
                 logp_f, ff = model.fine_scores(w0, w1)
                 m_sel, l_sel = torch.nonzero(valid, as_tuple=True)
                 expec = model.expectation(ff, m_sel, l_sel, row[m_sel, l_sel], col[m_sel, l_sel])
-                l1, l2, facc = fine_losses(logp_f, expec, row, col, resid, valid, m_sel, l_sel)
+                fw = t([overlap_weight(resid.cpu().numpy())]) if a.overlap_weight else None
+                l1, l2, facc = fine_losses(logp_f, expec, row, col, resid, valid, m_sel, l_sel, fw)
                 loss = loss + a.fine_w * l1 + a.fine2_w * l2
                 logs.update(fine1=l1.item(), fine2=l2.item(), fine_acc=facc.item())
             if self.voxel is not None:
@@ -290,13 +298,13 @@ class Trainer:
             g["lr"] = lr_at(self.step, a)
         self.opt.step()
         logs.update(loss=loss.item(), lr=lr_at(self.step, a),
-                    splat=sum(s.source == "splat" for s, _, _ in samples))
+                    splat=sum(s[0].source == "splat" for s in samples))
         return logs
 
     def alignment(self, samples, co, rng, wc):
         """InfoNCE between voxel embeddings and the patch embeddings at ground-truth matches."""
         vs, qa, qb, groups = [], [], [], []
-        for k, (s, i, j) in enumerate(samples):
+        for k, (s, i, j, _) in enumerate(samples):
             if s.source != "splat" or s.gaussians is None:
                 continue
             pick = rng.choice(len(i), min(self.a.align_matches, len(i)), replace=False)

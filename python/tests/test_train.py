@@ -232,3 +232,44 @@ def test_init_from_mgw_round_trips_and_fine_only_training_freezes_the_rest(tmp_p
     a = train.parse_args(["--out", str(tmp_path / "robot"), "--init", str(exported), "--align", "none"])
     with pytest.raises(SystemExit, match="is not --arch robot"):
         train.Trainer(a)
+
+
+def test_overlap_weights_follow_how_squarely_the_warp_lands():
+    # a shift of 2 px = a quarter cell: every coarse weight is (1 - 2 * (0.25 + 0.5 / 8))(1 - ...)
+    # (the warped pixel is 8x+4, the cell centre 8x+3.5); fine residuals of a 0.25 px shift weigh 0.5
+    wc = 128 // 8
+    H = np.array([[1, 0, 2.0], [0, 1, 0.25], [0, 0, 1]])
+    s = homography_sample(H)
+    i, j, w = D.coarse_gt(s, with_overlap=True)
+    assert (i == j).all()
+    assert np.allclose(w, (1 - 2 * (2.5 / 8)) * (1 - 2 * (0.75 / 8)))
+    row, col, resid, valid = D.fine_gt(s, i, j, wc)
+    fw = D.overlap_weight(resid)
+    assert np.allclose(fw[valid], 0.5)
+    assert D.overlap_weight(np.array([[0.5, 0.0], [0.0, 0.0], [-0.3, 0.1]])).tolist() == pytest.approx([0, 1, 0.32])
+
+
+def test_weighted_losses_are_weighted_means_of_the_positive_terms():
+    from matchgs_train.losses import coarse_loss, fine_losses, focal_pos
+
+    g = torch.Generator().manual_seed(0)
+    sim = torch.randn(1, 12, 12, generator=g) * 3
+    b, i, j = torch.zeros(4, dtype=torch.long), torch.arange(4), torch.tensor([3, 1, 7, 2])
+    plain, _ = coarse_loss(sim, b, i, j)
+    assert coarse_loss(sim, b, i, j, pos_weight=torch.full((4,), 0.3))[0] == pytest.approx(plain.item())
+    pos = focal_pos(sim.log_softmax(2) + sim.log_softmax(1))[b, i, j]
+    first = plain - pos.mean() + pos[0]  # the same negative term, only match 0's positive term
+    assert coarse_loss(sim, b, i, j, pos_weight=torch.tensor([1.0, 0, 0, 0]))[0] == pytest.approx(first.item())
+    assert first != pytest.approx(plain.item())
+    logp = torch.randn(2, 64, 10, 10, generator=g).log_softmax(-1)
+    row, col = torch.randint(0, 8, (2, 64), generator=g), torch.randint(0, 8, (2, 64), generator=g)
+    resid, valid = torch.zeros(2, 64, 2), torch.ones(2, 64, dtype=torch.bool)
+    m, l = torch.nonzero(valid, as_tuple=True)
+    ex = torch.zeros(len(m), 2)
+    s1 = fine_losses(logp, ex, row, col, resid, valid, m, l)[0]
+    assert fine_losses(logp, ex, row, col, resid, valid, m, l, torch.full((2, 64), 0.5))[0] == pytest.approx(s1.item())
+    w = torch.zeros(2, 64)
+    w[1] = 1
+    second = fine_losses(logp[1:], ex[64:], row[1:], col[1:], resid[1:], valid[1:], m[:64], l[:64])[0]
+    assert fine_losses(logp, ex, row, col, resid, valid, m, l, w)[0] == pytest.approx(second.item())
+    assert second != pytest.approx(s1.item())
