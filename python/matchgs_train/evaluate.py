@@ -318,7 +318,8 @@ def eval_homography(matchers, photos: Sequence[str] = HOMOGRAPHY_PHOTOS, pairs_p
     into ``cv2.findHomography(k0, k1, cv2.RANSAC, 3.0, confidence=0.99999)`` (< 4 matches =
     failure) and the corner error (:func:`metrics.homography_corner_error`, inf on failure).
     Summary: mean matches, mean precisions, AUC@3/5/10 px of the corner errors, median corner
-    error, failures."""
+    error, failures; and, as a diagnostic, the median corner error of
+    :func:`metrics.oracle_homography` (least squares on the ground-truth inliers)."""
     names = _unique_names(matchers)
     per = {n: [] for n in names}
     w, h = size
@@ -334,6 +335,7 @@ def eval_homography(matchers, photos: Sequence[str] = HOMOGRAPHY_PHOTOS, pairs_p
                 r[f"prec@{t:g}"] = float(np.mean(err < t)) if len(err) else 0.0
             H_est = M.estimate_homography(k0, k1, conf, RANSAC_MAX_MATCHES, HOMOGRAPHY_RANSAC_PX, 0.99999)
             r["corner_err"] = M.homography_corner_error(H_est, H, w, h)
+            r["oracle_corner_err"] = M.homography_corner_error(M.oracle_homography(k0, k1, H), H, w, h)
             r["failed"] = H_est is None
             r["wall_ms"] = wall
             r["reported_ms"] = rep
@@ -349,6 +351,7 @@ def eval_homography(matchers, photos: Sequence[str] = HOMOGRAPHY_PHOTOS, pairs_p
             s[f"prec@{t:g}"] = _mean([r[f"prec@{t:g}"] for r in rows])
         s.update(M.error_auc(ce, HOMOGRAPHY_AUC_PX))
         s["median_corner_err"] = _median(ce)
+        s["median_oracle_corner_err"] = _median([r["oracle_corner_err"] for r in rows])
         s["failures"] = int(sum(r["failed"] for r in rows))
         s["wall_ms"] = _mean([r["wall_ms"] for r in rows])
         s["reported_ms"] = _mean([r["reported_ms"] for r in rows])
@@ -568,7 +571,7 @@ _COLUMNS = {
     "homography": [("pairs", "pairs", "int"), ("matches/pair", "matches", "f1"), ("prec@1", "prec@1", "f3"),
                    ("prec@3", "prec@3", "f3"), ("prec@5", "prec@5", "f3"), ("AUC@3", "auc@3", "pct"),
                    ("AUC@5", "auc@5", "pct"), ("AUC@10", "auc@10", "pct"), ("median corner err px", "median_corner_err", "f2"),
-                   ("failures", "failures", "int"), ("ms/pair", "wall_ms", "f1"), ("reported ms", "reported_ms", "f1")],
+                   ("LS on GT inliers px", "median_oracle_corner_err", "f2"), ("failures", "failures", "int"), ("ms/pair", "wall_ms", "f1"), ("reported ms", "reported_ms", "f1")],
     "dataset": [("pairs", "pairs", "int"), ("AUC@5", "auc@5", "pct"), ("AUC@10", "auc@10", "pct"),
                 ("AUC@20", "auc@20", "pct"), ("matches/pair", "matches", "f1"), ("epi prec", "epi_prec", "f3"),
                 ("median err deg", "median_err", "f2"), ("failures", "failures", "int"), ("ms/pair", "wall_ms", "f1"),

@@ -266,6 +266,23 @@ def estimate_homography(k0, k1, conf=None, max_matches: int = 1000, thr_px: floa
     return H
 
 
+def oracle_homography(k0, k1, H_gt, thr_px: float = 3.0) -> Optional[np.ndarray]:
+    """A diagnostic, not the protocol: the least-squares homography (``cv2.findHomography``
+    method 0) of the matches the *ground truth* calls inliers (``||H_gt k0 - k1|| < thr_px``), all
+    of them. Its corner error is what the matches' geometry allows when no inlier has to be
+    guessed; the gap to :func:`estimate_homography`'s is what RANSAC loses to their pixel noise
+    (``EVAL.md``). Fewer than 4 such matches gives None."""
+    k0 = _as_points(k0)
+    k1 = _as_points(k1)
+    keep = homography_reprojection_error(k0, k1, H_gt) < thr_px
+    if keep.sum() < 4:
+        return None
+    H, _ = cv2.findHomography(k0[keep], k1[keep], 0)
+    if H is None or H.shape != (3, 3) or not np.all(np.isfinite(H)):
+        return None
+    return H
+
+
 # ----------------------------------------------------------------------------------------------
 # Rectified stereo
 # ----------------------------------------------------------------------------------------------

@@ -140,6 +140,12 @@ def test_homography_corner_error():
     H_est = M.estimate_homography(k0, k1, rng.uniform(size=200), max_matches=50)
     assert M.homography_corner_error(H_est, H, 640, 480) < 1e-3
     assert M.estimate_homography(k0[:3], k1[:3]) is None
+    # the oracle fit ignores a gross outlier (the ground truth rejects it) and fits the rest exactly
+    k1_bad = k1.copy()
+    k1_bad[:20] += 40.0
+    assert M.homography_corner_error(M.oracle_homography(k0, k1_bad, H), H, 640, 480) < 1e-3
+    assert M.oracle_homography(k0[:23], k1_bad[:23], H) is None  # 3 ground-truth inliers
+    assert M.oracle_homography(k0[:24], k1_bad[:24], H) is not None  # 4
 
 
 def test_homography_pair_convention_and_determinism():
