@@ -261,9 +261,12 @@ def estimate_homography(k0, k1, conf=None, max_matches: int = 1000, thr_px: floa
     if len(k0) < 4:
         return None
     H, _ = cv2.findHomography(k0, k1, cv2.RANSAC, thr_px, confidence=confidence)
-    if H is None or H.shape != (3, 3) or not np.all(np.isfinite(H)):
-        return None
-    return H
+    return _solution(H)
+
+
+def _solution(H) -> Optional[np.ndarray]:
+    """``cv2.findHomography``'s result, or None where it found none (or a non-finite one)."""
+    return H if H is not None and H.shape == (3, 3) and np.all(np.isfinite(H)) else None
 
 
 def oracle_homography(k0, k1, H_gt, thr_px: float = 3.0) -> Optional[np.ndarray]:
@@ -277,10 +280,7 @@ def oracle_homography(k0, k1, H_gt, thr_px: float = 3.0) -> Optional[np.ndarray]
     keep = homography_reprojection_error(k0, k1, H_gt) < thr_px
     if keep.sum() < 4:
         return None
-    H, _ = cv2.findHomography(k0[keep], k1[keep], 0)
-    if H is None or H.shape != (3, 3) or not np.all(np.isfinite(H)):
-        return None
-    return H
+    return _solution(cv2.findHomography(k0[keep], k1[keep], 0)[0])
 
 
 # ----------------------------------------------------------------------------------------------

@@ -246,12 +246,12 @@ class Trainer:
         samples = self.batch(rng)
         W, H = self.size
         wc = W // 8
-        im0 = torch.from_numpy(np.stack([s[0].image0 for s in samples]))[:, None].to(dev)
-        im1 = torch.from_numpy(np.stack([s[0].image1 for s in samples]))[:, None].to(dev)
-        b = torch.cat([torch.full((len(s[1]),), k, dtype=torch.long) for k, s in enumerate(samples)]).to(dev)
-        gi = torch.from_numpy(np.concatenate([s[1] for s in samples])).to(dev)
-        gj = torch.from_numpy(np.concatenate([s[2] for s in samples])).to(dev)
-        gw = torch.from_numpy(np.concatenate([s[3] for s in samples])).to(dev) if a.overlap_weight else None
+        im0 = torch.from_numpy(np.stack([s.image0 for s, _, _, _ in samples]))[:, None].to(dev)
+        im1 = torch.from_numpy(np.stack([s.image1 for s, _, _, _ in samples]))[:, None].to(dev)
+        b = torch.cat([torch.full((len(i),), k, dtype=torch.long) for k, (_, i, _, _) in enumerate(samples)]).to(dev)
+        gi = torch.from_numpy(np.concatenate([i for _, i, _, _ in samples])).to(dev)
+        gj = torch.from_numpy(np.concatenate([j for _, _, j, _ in samples])).to(dev)
+        gw = torch.from_numpy(np.concatenate([w for _, _, _, w in samples])).to(dev) if a.overlap_weight else None
         fine_only = a.train == "fine"
         full = fine_only or self.step >= a.coarse_steps
         logs = {}
@@ -275,7 +275,7 @@ class Trainer:
                 logp_f, ff = model.fine_scores(w0, w1)
                 m_sel, l_sel = torch.nonzero(valid, as_tuple=True)
                 expec = model.expectation(ff, m_sel, l_sel, row[m_sel, l_sel], col[m_sel, l_sel])
-                fw = t([overlap_weight(resid.cpu().numpy())]) if a.overlap_weight else None
+                fw = t([overlap_weight(r) for r in res]) if a.overlap_weight else None
                 l1, l2, facc = fine_losses(logp_f, expec, row, col, resid, valid, m_sel, l_sel, fw)
                 loss = loss + a.fine_w * l1 + a.fine2_w * l2
                 logs.update(fine1=l1.item(), fine2=l2.item(), fine_acc=facc.item())
@@ -298,7 +298,7 @@ class Trainer:
             g["lr"] = lr_at(self.step, a)
         self.opt.step()
         logs.update(loss=loss.item(), lr=lr_at(self.step, a),
-                    splat=sum(s[0].source == "splat" for s in samples))
+                    splat=sum(s.source == "splat" for s, _, _, _ in samples))
         return logs
 
     def alignment(self, samples, co, rng, wc):
