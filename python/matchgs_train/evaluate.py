@@ -229,6 +229,7 @@ RANSAC_MAX_MATCHES = 1000
 HOMOGRAPHY_RANSAC_PX = 3.0
 HOMOGRAPHY_AUC_PX = (3, 5, 10)
 HOMOGRAPHY_PREC_PX = (1, 3, 5)
+RANSAC_ORDERS = 10                           # extra RANSAC runs per pair, on shuffled input orders
 
 
 def load_photo(photo: Union[str, np.ndarray], size: Tuple[int, int] = HOMOGRAPHY_SIZE) -> np.ndarray:
@@ -336,6 +337,9 @@ def eval_homography(matchers, photos: Sequence[str] = HOMOGRAPHY_PHOTOS, pairs_p
             H_est = M.estimate_homography(k0, k1, conf, RANSAC_MAX_MATCHES, HOMOGRAPHY_RANSAC_PX, 0.99999)
             r["corner_err"] = M.homography_corner_error(H_est, H, w, h)
             r["oracle_corner_err"] = M.homography_corner_error(M.oracle_homography(k0, k1, H), H, w, h)
+            r["order_corner_errs"] = [M.homography_corner_error(M.estimate_homography(
+                k0, k1, conf, RANSAC_MAX_MATCHES, HOMOGRAPHY_RANSAC_PX, 0.99999, order_seed=k), H, w, h)
+                for k in range(RANSAC_ORDERS)]
             r["failed"] = H_est is None
             r["wall_ms"] = wall
             r["reported_ms"] = rep
@@ -352,6 +356,9 @@ def eval_homography(matchers, photos: Sequence[str] = HOMOGRAPHY_PHOTOS, pairs_p
         s.update(M.error_auc(ce, HOMOGRAPHY_AUC_PX))
         s["median_corner_err"] = _median(ce)
         s["median_oracle_corner_err"] = _median([r["oracle_corner_err"] for r in rows])
+        by_order = [_median([r["order_corner_errs"][k] for r in rows]) for k in range(RANSAC_ORDERS)]
+        s["median_corner_err_orders"] = by_order
+        s["median_corner_err_orders_range"] = f"{min(by_order):.2f}-{max(by_order):.2f}" if by_order else None
         s["failures"] = int(sum(r["failed"] for r in rows))
         s["wall_ms"] = _mean([r["wall_ms"] for r in rows])
         s["reported_ms"] = _mean([r["reported_ms"] for r in rows])
@@ -571,6 +578,7 @@ _COLUMNS = {
     "homography": [("pairs", "pairs", "int"), ("matches/pair", "matches", "f1"), ("prec@1", "prec@1", "f3"),
                    ("prec@3", "prec@3", "f3"), ("prec@5", "prec@5", "f3"), ("AUC@3", "auc@3", "pct"),
                    ("AUC@5", "auc@5", "pct"), ("AUC@10", "auc@10", "pct"), ("median corner err px", "median_corner_err", "f2"),
+                   (f"median, {RANSAC_ORDERS} RANSAC input orders", "median_corner_err_orders_range", "str"),
                    ("LS on GT inliers px", "median_oracle_corner_err", "f2"), ("failures", "failures", "int"), ("ms/pair", "wall_ms", "f1"), ("reported ms", "reported_ms", "f1")],
     "dataset": [("pairs", "pairs", "int"), ("AUC@5", "auc@5", "pct"), ("AUC@10", "auc@10", "pct"),
                 ("AUC@20", "auc@20", "pct"), ("matches/pair", "matches", "f1"), ("epi prec", "epi_prec", "f3"),

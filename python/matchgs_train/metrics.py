@@ -246,11 +246,13 @@ def homography_reprojection_error(k0, k1, H_gt) -> np.ndarray:
 
 
 def estimate_homography(k0, k1, conf=None, max_matches: int = 1000, thr_px: float = 3.0,
-                        confidence: float = 0.99999) -> Optional[np.ndarray]:
+                        confidence: float = 0.99999, order_seed: Optional[int] = None) -> Optional[np.ndarray]:
     """The HPatches protocol solver: keep at most the ``max_matches`` most confident matches
     (stable sort by descending ``conf``; all matches, in order, when ``conf`` is None), then
     ``cv2.findHomography(k0, k1, cv2.RANSAC, thr_px, confidence=confidence)``. Fewer than 4
-    matches, or no solution, gives None."""
+    matches, or no solution, gives None. ``order_seed``: the kept matches are shuffled first
+    (``default_rng(order_seed).permutation``); OpenCV's RANSAC samples with a fixed seed, so this
+    is how to see how much its result owes to the input order (``EVAL.md``)."""
     k0 = _as_points(k0)
     k1 = _as_points(k1)
     if conf is not None and len(k0) > max_matches:
@@ -260,6 +262,9 @@ def estimate_homography(k0, k1, conf=None, max_matches: int = 1000, thr_px: floa
         k0, k1 = k0[:max_matches], k1[:max_matches]
     if len(k0) < 4:
         return None
+    if order_seed is not None:
+        order = np.random.default_rng(order_seed).permutation(len(k0))
+        k0, k1 = k0[order], k1[order]
     H, _ = cv2.findHomography(k0, k1, cv2.RANSAC, thr_px, confidence=confidence)
     return _solution(H)
 

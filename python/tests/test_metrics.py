@@ -146,6 +146,12 @@ def test_homography_corner_error():
     assert M.homography_corner_error(M.oracle_homography(k0, k1_bad, H), H, 640, 480) < 1e-3
     assert M.oracle_homography(k0[:23], k1_bad[:23], H) is None  # 3 ground-truth inliers
     assert M.oracle_homography(k0[:24], k1_bad[:24], H) is not None  # 4
+    # a shuffled input order: exact matches still give H; on noisy ones the order changes the
+    # answer (OpenCV's RANSAC draws its samples with a fixed seed), the same seed reproduces it
+    assert M.homography_corner_error(M.estimate_homography(k0, k1, order_seed=3), H, 640, 480) < 1e-3
+    noisy = k1 + rng.normal(0, 1.0, k1.shape)
+    a, b = (M.estimate_homography(k0, noisy, order_seed=s) for s in (1, 2))
+    assert not np.allclose(a, b) and np.array_equal(a, M.estimate_homography(k0, noisy, order_seed=1))
 
 
 def test_homography_pair_convention_and_determinism():
