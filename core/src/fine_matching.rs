@@ -18,6 +18,15 @@
 //!    images), so its stage 2 barely learns; models whose config sets `fine.centred_window` use
 //!    `rr = r + 1 + dy`, `cc = c + 1 + dx` instead, the 3x3 around the stage-1 pixel.
 //!
+//! With `fine.mutual_pick` (models trained here that set it), stage 1 changes in three ways, all
+//! free of thresholds: an image-0 pixel `l` whose row of `P` peaks on the dropped ring (first
+//! argmax over all `(W+2)^2` pixels) is passed over, since its match most likely lies outside the
+//! inner window; the image-1 pixel is re-picked as `l`'s nearest neighbour in `Cf` (first argmax
+//! over the inner pixels), without the column softmax, which favours the window's edges because
+//! the image-0 window has no ring; and the match is dropped unless `l` is in turn the nearest
+//! neighbour of that pixel in `Cf` (first argmax over the image-0 pixels), or when every `l` was
+//! passed over.
+//!
 //! Output in the "pixel index - 3.5" frame: `p0 = 8*(xc0, yc0) + (l%W, l/W) - W/2 + 0.5`,
 //! `p1 = 8*(xc1, yc1) + (c, r) - W/2 + 0.5 + E`.
 
@@ -44,6 +53,8 @@ pub struct FineInputs<'a> {
     pub window: usize,
     /// Stage-2 window centred on the stage-1 pixel (`fine.centred_window`), else upstream's.
     pub centred: bool,
+    /// The mutual-nearest-neighbour stage-1 pick (`fine.mutual_pick`), else upstream's.
+    pub mutual: bool,
 }
 
 /// Length of [`FineScratch::stats`] for an image-0 window side `window`: the image-1 window's
@@ -67,8 +78,13 @@ pub struct Stage1 {
     pub q: usize,
 }
 
-/// Refines one coarse match.
-pub fn refine(be: Backend, inp: &FineInputs, m: &CoarseMatch, s: &mut FineScratch) -> Result<(Match, Stage1), Error> {
+/// Refines one coarse match; `None` when the mutual pick (`FineInputs::mutual`) drops it.
+pub fn refine(
+    be: Backend,
+    inp: &FineInputs,
+    m: &CoarseMatch,
+    s: &mut FineScratch,
+) -> Result<Option<(Match, Stage1)>, Error> {
     let (c, ww) = (inp.c, inp.window);
     let w1 = ww + 2;
     let (n0, n1) = (ww * ww, w1 * w1);
@@ -137,6 +153,9 @@ pub fn refine(be: Backend, inp: &FineInputs, m: &CoarseMatch, s: &mut FineScratc
         let rs = softmax::sum_exp(be, row, rm);
         let rinv = 1.0 / rs;
         let lr = rm + libm::logf(rs);
+        if inp.mutual && peaks_on_ring(be, row, cmax, csum, clog, rm, rinv, lr, w1) {
+            continue;
+        }
         for q in 0..n0 {
             let r = (q / ww + 1) * w1 + (q % ww + 1);
             let v = row.get(r).copied().unwrap_or(f32::NEG_INFINITY);
@@ -156,6 +175,21 @@ pub fn refine(be: Backend, inp: &FineInputs, m: &CoarseMatch, s: &mut FineScratc
                 log_best = libm::logf(p);
             }
         }
+    }
+
+    if inp.mutual {
+        if best == f32::NEG_INFINITY {
+            return Ok(None); // every image-0 pixel peaked on the ring
+        }
+        let inner = |q: usize| (q / ww + 1) * w1 + (q % ww + 1);
+        let row = sim.get(arg.l * n1..(arg.l + 1) * n1).ok_or(internal("fine row"))?;
+        let q = first_argmax((0..n0).map(|q| row.get(inner(q)).copied().unwrap_or(f32::NEG_INFINITY)));
+        let r = inner(q);
+        let l = first_argmax(sim.chunks_exact(n1).map(|row| row.get(r).copied().unwrap_or(f32::NEG_INFINITY)));
+        if l != arg.l {
+            return Ok(None);
+        }
+        arg.q = q;
     }
 
     // Stage 2: scale the regression channels of window 1, then the 3x3 logits.
@@ -192,5 +226,55 @@ pub fn refine(be: Backend, inp: &FineInputs, m: &CoarseMatch, s: &mut FineScratc
     let y0 = (yc0 as f32 * 8.0) + (((arg.l / ww) as f32 - half) + 0.5);
     let x1 = ((xc1 as f32 * 8.0) + (((arg.q % ww) as f32 - half) + 0.5)) + ex;
     let y1 = ((yc1 as f32 * 8.0) + (((arg.q / ww) as f32 - half) + 0.5)) + ey;
-    Ok((Match { x0, y0, x1, y1, confidence: m.conf, i: m.i, j: m.j }, arg))
+    Ok(Some((Match { x0, y0, x1, y1, confidence: m.conf, i: m.i, j: m.j }, arg)))
+}
+
+/// Index of the first maximum (NaN never wins; 0 for an empty or all-NaN sequence).
+fn first_argmax(values: impl Iterator<Item = f32>) -> usize {
+    let (mut best, mut arg) = (f32::NEG_INFINITY, 0);
+    for (k, v) in values.enumerate() {
+        if v > best {
+            (best, arg) = (v, k);
+        }
+    }
+    arg
+}
+
+/// Whether the first argmax of `P` over a whole image-1 window row (ring included, row-major)
+/// lies on the ring. Decided in log space (`log P = 2v - lc - lr`) unless the ring's and the
+/// inner pixels' best are within a rounding margin; then with `P` itself, as in the stage-1 loop.
+#[allow(clippy::too_many_arguments)]
+fn peaks_on_ring(
+    be: Backend,
+    row: &[f32],
+    cmax: &[f32],
+    csum: &[f32],
+    clog: &[f32],
+    rm: f32,
+    rinv: f32,
+    lr: f32,
+    w1: usize,
+) -> bool {
+    let on_ring = |r: usize| {
+        let (y, x) = (r / w1, r % w1);
+        y == 0 || x == 0 || y + 1 == w1 || x + 1 == w1
+    };
+    let (mut ring, mut inner) = (f32::NEG_INFINITY, f32::NEG_INFINITY);
+    for (r, (&v, &lc)) in row.iter().zip(clog.iter()).enumerate() {
+        let lp = 2.0 * v - lc - lr;
+        if on_ring(r) {
+            ring = ring.max(lp);
+        } else {
+            inner = inner.max(lp);
+        }
+    }
+    let margin = 1e-2 + 1e-5 * (ring.abs() + inner.abs());
+    if ring > inner + margin || inner > ring + margin {
+        return ring > inner;
+    }
+    let p = row
+        .iter()
+        .zip(cmax.iter().zip(csum.iter()))
+        .map(|(&v, (&cm, &cs))| (exp(be, v - cm) / cs) * (exp(be, v - rm) * rinv));
+    on_ring(first_argmax(p))
 }

@@ -11,6 +11,9 @@ use crate::kernels::Backend;
 use crate::parallel::{run_chunks2, run_tasks, task_count, Parallel, Sequential};
 use crate::transformer::{self, Grid};
 use crate::weights::Loader;
+
+/// Stage-1 index marking a match the mutual pick dropped.
+const DROPPED: u32 = u32::MAX;
 use crate::workspace::{Arena, Plan};
 use crate::{backbone, rope};
 
@@ -102,7 +105,8 @@ impl CoarseMatch {
 /// What a call found.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct MatchStats {
-    /// Every match found (may exceed the output capacity).
+    /// Every match found (may exceed the output capacity); with `fine.mutual_pick`, those that
+    /// pass its check (the matches past the capacity are then refined too, to count them).
     pub total: usize,
     /// Matches written (`min(total, out.len())`: the first ones in ascending `i`, refined).
     pub written: usize,
@@ -450,7 +454,8 @@ impl<'a> Model<'a> {
 
         let written = total.min(out.len());
         let stats = MatchStats { total, written, grid0: (dims[0].hc, dims[0].wc), grid1: (dims[1].hc, dims[1].wc) };
-        if written == 0 {
+        // (With the mutual pick, a call without room still refines every match to count them.)
+        if written == 0 && (total == 0 || !cfg.fine_mutual_pick) {
             return Ok(stats);
         }
 
@@ -496,6 +501,7 @@ impl<'a> Model<'a> {
             temperature: cfg.regress_temperature,
             window: cfg.fine_window as usize,
             centred: cfg.fine_centred_window,
+            mutual: cfg.fine_mutual_pick,
         };
         let out = out.get_mut(..written).ok_or(internal("match output"))?;
         let n = task_count(par, written).min(fs.tasks);
@@ -505,16 +511,63 @@ impl<'a> Model<'a> {
             let (sim, stats) = rest.split_at_mut(fs.sim);
             let mut s = FineScratch { win0, win1, sim, stats };
             for ((o, st), m) in outs.iter_mut().zip(st1.chunks_exact_mut(2)).zip(coarse.iter().skip(first)) {
-                let (r, s1) = fine_matching::refine(be, &inputs, m, &mut s)?;
-                *o = r;
-                (st[0], st[1]) = (s1.l as u32, s1.q as u32);
+                match fine_matching::refine(be, &inputs, m, &mut s)? {
+                    Some((r, s1)) => {
+                        *o = r;
+                        (st[0], st[1]) = (s1.l as u32, s1.q as u32);
+                    }
+                    None => st[0] = DROPPED,
+                }
             }
             Ok(())
         })?;
-        for (k, st) in stage1.chunks_exact(2).enumerate() {
+        if !inputs.mutual {
+            for (k, st) in stage1.chunks_exact(2).enumerate() {
+                inspector.fine_stage1(k, st[0] as usize, st[1] as usize);
+            }
+            inspector.phase_done(Phase::FineMatching);
+            return Ok(stats);
+        }
+        // The mutual pick drops some: the kept ones move up (in order), the freed slots take the
+        // next coarse matches that pass, and `total` counts every match that passes, so that
+        // `written = min(total, out.len())` still holds.
+        let mut kept = 0;
+        for k in 0..written {
+            let (Some(&l), Some(&q)) = (stage1.get(2 * k), stage1.get(2 * k + 1)) else {
+                return Err(internal("stage-1 indices"));
+            };
+            if l != DROPPED {
+                let m = *out.get(k).ok_or(internal("match output"))?;
+                *out.get_mut(kept).ok_or(internal("match output"))? = m;
+                stage1.get_mut(2 * kept..2 * kept + 2).ok_or(internal("stage-1 indices"))?.copy_from_slice(&[l, q]);
+                kept += 1;
+            }
+        }
+        let mut found = kept;
+        if total > written {
+            let slot = slots.get_mut(..fs.slot()).ok_or(internal("fine slot"))?;
+            let (win0, rest) = slot.split_at_mut(fs.win0);
+            let (win1, rest) = rest.split_at_mut(fs.win1);
+            let (sim, stats_buf) = rest.split_at_mut(fs.sim);
+            let mut s = FineScratch { win0, win1, sim, stats: stats_buf };
+            for m in coarse.iter().skip(written) {
+                if let Some((r, s1)) = fine_matching::refine(be, &inputs, m, &mut s)? {
+                    if let Some(o) = out.get_mut(found) {
+                        *o = r;
+                        stage1
+                            .get_mut(2 * found..2 * found + 2)
+                            .ok_or(internal("stage-1 indices"))?
+                            .copy_from_slice(&[s1.l as u32, s1.q as u32]);
+                    }
+                    found += 1;
+                }
+            }
+        }
+        let written = found.min(written);
+        for (k, st) in stage1.chunks_exact(2).take(written).enumerate() {
             inspector.fine_stage1(k, st[0] as usize, st[1] as usize);
         }
         inspector.phase_done(Phase::FineMatching);
-        Ok(stats)
+        Ok(MatchStats { total: found, written, ..stats })
     }
 }

@@ -228,6 +228,22 @@ enum Stage2 {
 }
 
 fn naive_fine(half: [&[f32]; 2], dims: [ImageDims; 2], c: usize, s: usize, m: &CoarseMatch, mode: Stage2) -> [f32; 4] {
+    naive_fine_pick(half, dims, c, s, m, mode, false).expect("upstream's pick never drops")
+}
+
+/// [`naive_fine`] with the mutual stage-1 pick when `mutual` (`None`: dropped), written from its
+/// definition: the full P matrix, rows whose first argmax over all 100 pixels is on the ring
+/// left out, the joint first argmax, then the nearest neighbour of l in Cf over the inner pixels
+/// and the mutual check.
+fn naive_fine_pick(
+    half: [&[f32]; 2],
+    dims: [ImageDims; 2],
+    c: usize,
+    s: usize,
+    m: &CoarseMatch,
+    mode: Stage2,
+    mutual: bool,
+) -> Option<[f32; 4]> {
     let full = |k: usize| -> Vec<f32> {
         let d = dims[k];
         let mut out = vec![0.0f32; c * d.h * d.w];
@@ -286,6 +302,16 @@ fn naive_fine(half: [&[f32]; 2], dims: [ImageDims; 2], c: usize, s: usize, m: &C
             csum[r] += libm::expf(sim[l][r] - cmax[r]);
         }
     }
+    let ring = |r: usize| r / 10 == 0 || r % 10 == 0 || r / 10 == 9 || r % 10 == 9;
+    let first_max = |v: &mut dyn Iterator<Item = f32>| {
+        let (mut b, mut a) = (f32::NEG_INFINITY, 0);
+        for (k, x) in v.enumerate() {
+            if x > b {
+                (b, a) = (x, k);
+            }
+        }
+        a
+    };
     let (mut best, mut bl, mut bq) = (f32::NEG_INFINITY, 0, 0);
     for l in 0..64 {
         let rm = sim[l].iter().copied().fold(f32::NEG_INFINITY, f32::max);
@@ -294,14 +320,27 @@ fn naive_fine(half: [&[f32]; 2], dims: [ImageDims; 2], c: usize, s: usize, m: &C
             rs += libm::expf(sim[l][r] - rm);
         }
         let inv = 1.0 / rs;
+        let p = |r: usize| (libm::expf(sim[l][r] - cmax[r]) / csum[r]) * (libm::expf(sim[l][r] - rm) * inv);
+        if mutual && ring(first_max(&mut (0..100).map(p))) {
+            continue;
+        }
         for q in 0..64 {
             let r = (q / 8 + 1) * 10 + q % 8 + 1;
-            let p = (libm::expf(sim[l][r] - cmax[r]) / csum[r]) * (libm::expf(sim[l][r] - rm) * inv);
-            if p > best {
-                best = p;
+            if p(r) > best {
+                best = p(r);
                 bl = l;
                 bq = q;
             }
+        }
+    }
+    if mutual {
+        if best == f32::NEG_INFINITY {
+            return None;
+        }
+        let inner = |q: usize| (q / 8 + 1) * 10 + q % 8 + 1;
+        bq = first_max(&mut (0..64).map(|q| sim[bl][inner(q)]));
+        if first_max(&mut (0..64).map(|l| sim[l][inner(bq)])) != bl {
+            return None;
         }
     }
     let ss = (s as f64).sqrt() as f32;
@@ -338,12 +377,12 @@ fn naive_fine(half: [&[f32]; 2], dims: [ImageDims; 2], c: usize, s: usize, m: &C
         ex += ((k % 3) as f32 - 1.0) * (v * inv);
         ey += ((k / 3) as f32 - 1.0) * (v * inv);
     }
-    [
+    Some([
         xc0 as f32 * 8.0 + ((bl % 8) as f32 - 4.0 + 0.5),
         yc0 as f32 * 8.0 + ((bl / 8) as f32 - 4.0 + 0.5),
         (xc1 as f32 * 8.0 + ((bq % 8) as f32 - 4.0 + 0.5)) + ex,
         (yc1 as f32 * 8.0 + ((bq / 8) as f32 - 4.0 + 0.5)) + ey,
-    ]
+    ])
 }
 
 /// Same arithmetic as the crate's dot product (8 interleaved lanes, fixed tree, tail).
@@ -353,32 +392,44 @@ fn matchgs_core_dot(a: &[f32], b: &[f32]) -> f32 {
     y[0]
 }
 
-#[test]
-fn fine_matching_equals_naive_unfold_with_wrap() {
-    let mut r = Rng(21);
-    let (c, s) = (16usize, 8usize);
+/// Random 1/2-resolution fine maps (16 channels, the last 8 for stage 2) of a 64x96 and a 96x64
+/// image, and upstream's fine settings for them.
+fn random_fine_maps(seed: u64) -> ([ImageDims; 2], Vec<Vec<f32>>) {
+    let mut r = Rng(seed);
     let dims = [ImageDims::new(64, 96, 4), ImageDims::new(96, 64, 4)];
-    let half: Vec<Vec<f32>> = dims.iter().map(|d| (0..c * d.h2 * d.w2).map(|_| r.f()).collect()).collect();
-    let mut win0 = vec![0.0; 64 * c];
-    let mut win1 = vec![0.0; 100 * c];
-    let mut sim = vec![0.0; 64 * 100];
-    let mut stats = vec![0.0; stats_len(8)];
-    let inputs = FineInputs {
+    let half = dims.iter().map(|d| (0..16 * d.h2 * d.w2).map(|_| r.f()).collect()).collect();
+    (dims, half)
+}
+
+fn upstream_fine(half: &[Vec<f32>], dims: [ImageDims; 2]) -> FineInputs<'_> {
+    FineInputs {
         half0: &half[0],
         half1: &half[1],
         dims0: dims[0],
         dims1: dims[1],
-        c,
-        slice: s,
+        c: 16,
+        slice: 8,
         temperature: 10.0,
         window: 8,
         centred: false,
-    };
+        mutual: false,
+    }
+}
+
+#[test]
+fn fine_matching_equals_naive_unfold_with_wrap() {
+    let (dims, half) = random_fine_maps(21);
+    let (c, s) = (16usize, 8usize);
+    let mut win0 = vec![0.0; 64 * c];
+    let mut win1 = vec![0.0; 100 * c];
+    let mut sim = vec![0.0; 64 * 100];
+    let mut stats = vec![0.0; stats_len(8)];
+    let inputs = upstream_fine(&half, dims);
     let (mut wraps, mut wrap_differs) = (0, 0);
     for k in 0..60u32 {
         let m = CoarseMatch { i: (k * 7) % dims[0].l as u32, j: (k * 13 + 3) % dims[1].l as u32, conf: 0.5 };
         let mut sc = FineScratch { win0: &mut win0, win1: &mut win1, sim: &mut sim, stats: &mut stats };
-        let (got, st) = refine(BE, &inputs, &m, &mut sc).unwrap();
+        let (got, st) = refine(BE, &inputs, &m, &mut sc).unwrap().unwrap();
         let want = naive_fine([&half[0], &half[1]], dims, c, s, &m, Stage2::Upstream);
         assert_eq!([got.x0, got.y0, got.x1, got.y1], want, "match {k}");
         if st.q / 8 == 0 || st.q % 8 == 0 {
@@ -394,36 +445,50 @@ fn fine_matching_equals_naive_unfold_with_wrap() {
 
 #[test]
 fn centred_stage2_window_equals_naive_and_differs_from_upstream() {
-    let mut r = Rng(22);
+    let (dims, half) = random_fine_maps(22);
     let (c, s) = (16usize, 8usize);
-    let dims = [ImageDims::new(64, 96, 4), ImageDims::new(96, 64, 4)];
-    let half: Vec<Vec<f32>> = dims.iter().map(|d| (0..c * d.h2 * d.w2).map(|_| r.f()).collect()).collect();
     let (mut win0, mut win1, mut sim, mut stats) =
         (vec![0.0; 64 * c], vec![0.0; 100 * c], vec![0.0; 6400], vec![0.0; stats_len(8)]);
-    let upstream = FineInputs {
-        half0: &half[0],
-        half1: &half[1],
-        dims0: dims[0],
-        dims1: dims[1],
-        c,
-        slice: s,
-        temperature: 10.0,
-        window: 8,
-        centred: false,
-    };
+    let upstream = upstream_fine(&half, dims);
     let centred = FineInputs { centred: true, ..upstream };
     let mut differs = 0;
     for k in 0..60u32 {
         let m = CoarseMatch { i: (k * 7) % dims[0].l as u32, j: (k * 13 + 3) % dims[1].l as u32, conf: 0.5 };
         let mut sc = FineScratch { win0: &mut win0, win1: &mut win1, sim: &mut sim, stats: &mut stats };
-        let (got, st) = refine(BE, &centred, &m, &mut sc).unwrap();
+        let (got, st) = refine(BE, &centred, &m, &mut sc).unwrap().unwrap();
         let want = naive_fine([&half[0], &half[1]], dims, c, s, &m, Stage2::Centred);
         assert_eq!([got.x0, got.y0, got.x1, got.y1], want, "match {k}");
         let mut sc = FineScratch { win0: &mut win0, win1: &mut win1, sim: &mut sim, stats: &mut stats };
-        let (up, up_st) = refine(BE, &upstream, &m, &mut sc).unwrap();
+        let (up, up_st) = refine(BE, &upstream, &m, &mut sc).unwrap().unwrap();
         assert_eq!(st, up_st, "stage 1 does not depend on the stage-2 window");
         assert_eq!([got.x0, got.y0], [up.x0, up.y0]);
         differs += ([got.x1, got.y1] != [up.x1, up.y1]) as usize;
     }
     assert!(differs > 50, "the centred window must change stage 2 ({differs} of 60 differ)");
+}
+
+#[test]
+fn mutual_pick_equals_naive_and_drops_or_moves_some_matches() {
+    let (dims, half) = random_fine_maps(23);
+    let (c, s) = (16usize, 8usize);
+    let (mut win0, mut win1, mut sim, mut stats) =
+        (vec![0.0; 64 * c], vec![0.0; 100 * c], vec![0.0; 6400], vec![0.0; stats_len(8)]);
+    let upstream = FineInputs { centred: true, ..upstream_fine(&half, dims) };
+    let mutual = FineInputs { mutual: true, ..upstream };
+    let (mut dropped, mut moved, mut same) = (0, 0, 0);
+    for k in 0..80u32 {
+        let m = CoarseMatch { i: (k * 7) % dims[0].l as u32, j: (k * 13 + 3) % dims[1].l as u32, conf: 0.5 };
+        let mut sc = FineScratch { win0: &mut win0, win1: &mut win1, sim: &mut sim, stats: &mut stats };
+        let got = refine(BE, &mutual, &m, &mut sc).unwrap().map(|(g, _)| [g.x0, g.y0, g.x1, g.y1]);
+        let want = naive_fine_pick([&half[0], &half[1]], dims, c, s, &m, Stage2::Centred, true);
+        assert_eq!(got, want, "match {k}");
+        let mut sc = FineScratch { win0: &mut win0, win1: &mut win1, sim: &mut sim, stats: &mut stats };
+        let (up, _) = refine(BE, &upstream, &m, &mut sc).unwrap().unwrap();
+        match got {
+            None => dropped += 1,
+            Some(g) if g == [up.x0, up.y0, up.x1, up.y1] => same += 1,
+            Some(_) => moved += 1,
+        }
+    }
+    assert!(dropped > 0 && moved > 0 && same > 0, "dropped {dropped}, moved {moved}, same {same} of 80");
 }

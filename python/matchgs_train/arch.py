@@ -19,6 +19,8 @@ if _PY not in sys.path:  # matchgs_ref and patch_head live next to this package
     sys.path.insert(0, _PY)
 
 from efficientloftr_inference import LoFTR, full_config, reparameter  # noqa: E402
+from efficientloftr_inference.loftr.utils.fine_matching import FineMatching  # noqa: E402
+from kornia.utils.grid import create_meshgrid  # noqa: E402
 from matchgs_ref.model import _backbone_builder  # noqa: E402
 from patch_head import PatchEmbeddingHead, attach_head  # noqa: E402
 
@@ -27,11 +29,15 @@ from patch_head import PatchEmbeddingHead, attach_head  # noqa: E402
 # ``fine_centred``: the stage-2 3x3 window is centred on the stage-1 pixel (the ``.mgw`` key
 # ``fine.centred_window``). Upstream's window sits one pixel up-left of it, where the shared
 # features cannot express the sub-pixel target, so its stage 2 does not learn (models/README.md).
+# ``fine_mutual_pick``: stage 1 keeps only a mutual-nearest-neighbour pixel pair off the window's
+# ring (``MutualFineMatching``; the ``.mgw`` key ``fine.mutual_pick``); inference only, training
+# is unchanged.
 # ``backbone_deploy`` (set by ``train --init FILE.mgw``): the RepVGG blocks are built fused (one
 # 3x3 convolution each), as a ``.mgw`` stores them.
 ROBOT = dict(num_blocks=[1, 2, 3], block_dims=[32, 64, 128], nhead=4,
              layer_names=["self", "cross"] * 2, npe=[832, 832, 832, 832],
-             head=dict(d2=128, d3=64, embed_dim=128, out_dim=128, lam=0.5), fine_centred=True)
+             head=dict(d2=128, d3=64, embed_dim=128, out_dim=128, lam=0.5), fine_centred=True,
+             fine_mutual_pick=True)
 
 
 def make_config(arch: dict) -> dict:
@@ -64,6 +70,7 @@ class Matcher(nn.Module):
         self.slicedim = cfg["match_fine"]["local_regress_slicedim"]
         self.W = cfg["fine_window_size"]
         self.centred = bool(arch.get("fine_centred", False))
+        self.mutual_pick = bool(arch.get("fine_mutual_pick", False))
         if arch.get("backbone_deploy"):  # started from a .mgw, which holds the fused convolutions
             reparameter(self.loftr)  # fuses the RepVGG blocks only; the fine FPN keeps its BatchNorms
 
@@ -156,6 +163,8 @@ class Matcher(nn.Module):
         and what ``LoFTR.forward`` runs (eval mode, f32)."""
         m = copy.deepcopy(self.loftr).float().eval()
         reparameter(m)
+        if self.mutual_pick:
+            m.fine_matching = MutualFineMatching(m.fine_matching.config)
         if self.centred:
             m.fine_matching = CentredFineMatching(m.fine_matching)
         if self.head is not None:
@@ -227,3 +236,52 @@ def load_mgw_weights(model: Matcher, path: str) -> None:
 def load_for_inference(path: str) -> nn.Module:
     """Upstream LoFTR (deploy form, eval, head attached) from a trainer checkpoint."""
     return load_matcher(path).inference_model()
+
+
+class MutualFineMatching(FineMatching):
+    """Upstream ``FineMatching`` with the mutual stage-1 pick of ``fine.mutual_pick`` (the Rust
+    ``fine_matching`` module says why): in the dual-softmax matrix P [M, 64, 10x10], image-0
+    pixels whose row's first argmax lies on the ring are left out; the joint first argmax over the
+    rest and the inner pixels gives l; the image-1 pixel becomes l's first argmax in the stage-1
+    similarity over the inner pixels; the match is kept only if l is in turn that pixel's first
+    argmax over the image-0 pixels (and some l was left). Stage 2 is upstream's; the dropped
+    matches leave every per-match entry of ``data``."""
+
+    PER_MATCH = ("b_ids", "i_ids", "j_ids", "mconf", "mkpts0_c", "mkpts1_c", "mkpts0_f", "mkpts1_f", "m_bids")
+
+    def forward(self, feat_0, feat_1, data):
+        M, WW, C = feat_0.shape
+        s = self.local_regress_slicedim
+        self._sim = torch.einsum("mlc,mrc->mlr", feat_0[..., :-s] / C ** .5, feat_1[..., :-s] / C ** .5)
+        self._keep = None
+        super().forward(feat_0, feat_1, data)
+        if self._keep is not None and M:
+            keep = self._keep
+            for k in self.PER_MATCH:
+                v = data.get(k)
+                if torch.is_tensor(v) and v.shape[:1] == keep.shape:
+                    data[k] = v[keep]
+
+    @torch.no_grad()
+    def get_fine_ds_match(self, conf_matrix, data):
+        sim = self._sim[:len(data["mconf"])]
+        M, WW, N1 = sim.shape
+        W, side = self.W, int(round(N1 ** 0.5))
+        P = sim.softmax(1) * sim.softmax(2)
+        r = torch.arange(N1, device=sim.device)
+        ring = (r // side == 0) | (r % side == 0) | (r // side == side - 1) | (r % side == side - 1)
+        skip = ring[P.argmax(-1)]  # [M, WW]
+        inner = P.reshape(M, WW, side, side)[..., 1:-1, 1:-1].reshape(M, WW, WW)
+        inner = inner.masked_fill(skip[..., None], -1.0)
+        val, idx = inner.reshape(M, -1).max(-1)
+        idx_l = idx // WW
+        m = torch.arange(M, device=sim.device)
+        sim_in = sim.reshape(M, WW, side, side)[..., 1:-1, 1:-1].reshape(M, WW, WW)
+        idx_r = sim_in[m, idx_l].argmax(-1)
+        self._keep = (val >= 0) & (sim_in[m, :, idx_r].argmax(-1) == idx_l)
+        # upstream's bookkeeping for the picked (l, r), scale 1 (one image pair, no resizing)
+        data.update({"idx_l": idx_l[:, None], "idx_r": idx_r[:, None]})
+        grid = create_meshgrid(W, W, False, sim.device).reshape(1, -1, 2)[0] - W // 2 + 0.5
+        scale = self.scale
+        data.update({"mkpts0_c": data["mkpts0_c"] + grid[idx_l] * scale,
+                     "mkpts1_c": data["mkpts1_c"] + grid[idx_r] * scale})

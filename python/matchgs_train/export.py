@@ -105,6 +105,7 @@ def to_mgw(matcher, path: str, dtype: str = "f32", binary: str = "target/release
     flags = ["--regress-temperature", repr(float(matcher.local_temperature)),
              "--nhead", str(arch["nhead"]), "--layers", ",".join(arch["layer_names"])]
     flags += ["--fine-centred-window"] if matcher.centred else []
+    flags += ["--fine-mutual-pick"] if matcher.mutual_pick else []
     flags += ["--head-d2", str(arch["head"]["d2"])] if arch.get("head") else []
     with tempfile.TemporaryDirectory() as d:
         st = os.path.join(d, "model.safetensors")
@@ -144,7 +145,8 @@ def main(argv=None):
             row[dtype] = compare(ref, k, ij)
         report["pairs"][name] = row
         print(f"{name:28} " + "  ".join(f"{k}: ref {v['ref']} ours {v['ours']} Jaccard {v['jaccard']:.4f} "
-                                       f"median {v['median_disp']:.4f} px" for k, v in row.items()), flush=True)
+                                       f"median {v['median_disp']:.4f} px, within 1e-3 px {v['within_1e3']:.3f}"
+                                       for k, v in row.items()), flush=True)
         if a.fixture and any(name == n for n, _, _ in pairs):
             case = os.path.join(a.fixture, name)
             os.makedirs(os.path.join(case, "full"), exist_ok=True)

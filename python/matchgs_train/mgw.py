@@ -27,7 +27,7 @@ CONFIG_KEYS = {
     0x80000026: "coarse.mlp_hidden", 0x80000027: "coarse.rope", 0x80000028: "coarse.npe.0",
     0x80000029: "coarse.npe.1", 0x8000002A: "coarse.npe.2", 0x8000002B: "coarse.npe.3",
     0x80000030: "fine.window", 0x80000031: "fine.regress_slice_dim", 0x80000032: "fine.regress_temperature",
-    0x80000033: "fine.centred_window",
+    0x80000033: "fine.centred_window", 0x80000034: "fine.mutual_pick",
     0x80000040: "match.dsmax_temperature", 0x80000041: "match.threshold", 0x80000042: "match.border_rm",
     0x80000050: "head.present", 0x80000051: "head.transformed_dim", 0x80000052: "head.hidden_dim",
     0x80000053: "head.embed_dim",
@@ -138,6 +138,7 @@ def arch_of(config: Dict[str, float]) -> dict:
                 layer_names=["cross" if kinds >> i & 1 else "self" for i in range(n)],
                 npe=[config[f"coarse.npe.{i}"] for i in range(4)],
                 head=None, fine_centred=bool(config.get("fine.centred_window", 0)),
+                fine_mutual_pick=bool(config.get("fine.mutual_pick", 0)),
                 regress_temperature=float(config["fine.regress_temperature"]), backbone_deploy=True)
     if config["backbone.width.0"] != arch["block_dims"][0]:
         raise MgwError("backbone.width.0 differs from backbone.width.1 (the trainer builds them equal)")

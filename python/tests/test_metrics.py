@@ -25,6 +25,7 @@ from matchgs_train.matchers import MgwMatcher, SiftMatcher, TorchMatcher  # noqa
 _REPO = os.path.dirname(_PY)
 _BINARY = os.path.join(_REPO, "target", "release", "matchgs")
 _MGW = os.path.join(_REPO, "examples", "data", "small_random.mgw")
+_DEFAULT_MGW = os.path.join(_REPO, "models", "matchgs_default.mgw")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -256,3 +257,30 @@ def test_torch_and_mgw_agree():
     assert np.allclose(a[2][order_a], b[2][order_b], atol=1e-3)
     with pytest.raises(ValueError):
         t.match(img0[:250], img1)
+
+
+@pytest.mark.skipif(not (os.path.isfile(_BINARY) and os.path.isfile(_DEFAULT_MGW)), reason="no matchgs binary / default model")
+def test_default_model_torch_and_mgw_agree_with_the_mutual_pick():
+    torch = pytest.importorskip("torch")
+    torch.set_num_threads(1)
+    from matchgs_train import arch as A
+    from matchgs_train.mgw import arch_of, read_mgw
+
+    arch = arch_of(read_mgw(_DEFAULT_MGW)[0])
+    assert arch["fine_mutual_pick"] and arch["fine_centred"]
+    model = A.Matcher(dict(A.ROBOT, **{k: arch[k] for k in ("fine_mutual_pick", "fine_centred", "backbone_deploy")}))
+    A.load_mgw_weights(model, _DEFAULT_MGW)
+    inference = model.eval().inference_model()
+    t = TorchMatcher(inference)
+    g = MgwMatcher(_DEFAULT_MGW, binary=_BINARY, threads=1)
+    img0, img1, _ = E.homography_pair("rocket", E.pair_rng(0, "rocket", 0), (320, 256))
+    a, b = t.match(img0, img1), g.match(img0, img1)
+    assert len(a[0]) == len(b[0]) > 50
+    for x, y in zip(a, b):  # the same matches in the same order (ascending coarse cell)
+        assert np.allclose(x, y, atol=1e-3)
+    # the pick dropped some of upstream's matches, and moved some of the rest
+    inference.fine_matching = A.CentredFineMatching(A.FineMatching(inference.fine_matching.inner.config))
+    up = t.match(img0, img1)
+    assert len(up[0]) > len(a[0])
+    kept = {tuple(p) for p in np.round(up[1], 3)}
+    assert any(tuple(p) not in kept for p in np.round(a[1], 3))

@@ -64,6 +64,7 @@ fn convert_then_inspect_every_dtype() {
         assert!(stdout.contains("backbone.layer3.1.rbr_reparam.weight"), "{stdout}");
         assert!(stdout.contains("coarse.layers              self,cross"), "{stdout}");
         assert!(stdout.contains("fine.centred_window        false"), "{stdout}");
+        assert!(stdout.contains("fine.mutual_pick           false"), "{stdout}");
         let mlp = stdout.lines().find(|l| l.starts_with("loftr_coarse.layers.0.mlp.0.weight")).unwrap();
         assert!(mlp.contains(dtype) && mlp.contains("[128, 128]") && mlp.ends_with("ok"), "{mlp}");
         assert!(!stdout.contains("MISMATCH"));
@@ -147,6 +148,7 @@ fn convert_options_reach_the_config() {
         "--threshold".as_ref(),
         "0.3".as_ref(),
         "--fine-centred-window".as_ref(),
+        "--fine-mutual-pick".as_ref(),
         "--regress-temperature".as_ref(),
         "1.5".as_ref(),
     ]);
@@ -155,6 +157,7 @@ fn convert_options_reach_the_config() {
     assert!(ok);
     for want in [
         "fine.centred_window        true",
+        "fine.mutual_pick           true",
         "fine.regress_temperature   1.5",
         "coarse.npe                 [832, 832, 640, 640]",
         "coarse.nhead               4",

@@ -2,14 +2,15 @@
 //! against the PyTorch model it was converted from, on the pairs of `fixtures/default_model/`
 //! (written by `python -m matchgs_train.export`, which also records the model's fingerprint):
 //! coarse match sets (i, j) Jaccard >= 0.99 and fine points within 1e-3 px on >= 99 % of the
-//! common matches; and the int8 file against the f32 one: Jaccard >= 0.90, median fine
-//! displacement <= 0.25 px (issue 4's reduced-precision thresholds, on trained weights).
+//! common matches; and the int8 file against the f32 one: coarse match sets Jaccard >= 0.90,
+//! median fine displacement <= 0.25 px (issue 4's reduced-precision thresholds, on trained
+//! weights), and the refined sets, which the mutual stage-1 pick thins, Jaccard >= 0.80.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use matchgs::npy;
-use matchgs_core::{GrayImage, Match, MatchMode, MatchOptions, Model};
+use matchgs_core::{CoarseMatch, GrayImage, Inspector, Match, MatchMode, MatchOptions, Model};
 use matchgs_weights::{AlignedVec, WeightsFile};
 use serde_json::Value;
 
@@ -31,7 +32,21 @@ fn load_gray(path: &Path) -> (Vec<u8>, usize, usize) {
     (img.into_raw(), w as usize, h as usize)
 }
 
-fn run(model_bytes: &AlignedVec, dir: &Path, opts: &MatchOptions) -> Vec<Match> {
+/// Records the coarse matches (i, j) before fine refinement.
+#[derive(Default)]
+struct CoarseSet(Vec<Match>);
+
+impl Inspector for CoarseSet {
+    fn coarse_matches(&mut self, matches: &[CoarseMatch], _w0c: usize, _w1c: usize) {
+        self.0 = matches
+            .iter()
+            .map(|m| Match { x0: 0.0, y0: 0.0, x1: 0.0, y1: 0.0, confidence: m.conf, i: m.i, j: m.j })
+            .collect();
+    }
+}
+
+/// The refined matches and the coarse ones (which differ where `fine.mutual_pick` drops some).
+fn run(model_bytes: &AlignedVec, dir: &Path, opts: &MatchOptions) -> (Vec<Match>, Vec<Match>) {
     let file = WeightsFile::parse(model_bytes).expect("parse mgw");
     let model = Model::from_weights(&file).expect("model");
     let (p0, w0, h0) = load_gray(&dir.join("image0.png"));
@@ -39,9 +54,10 @@ fn run(model_bytes: &AlignedVec, dir: &Path, opts: &MatchOptions) -> Vec<Match> 
     let (img0, img1) = (GrayImage::new(&p0, w0, h0), GrayImage::new(&p1, w1, h1));
     let mut ws = vec![0u8; matchgs_core::workspace_len_pair(model.config(), (h0, w0), (h1, w1)).expect("ws")];
     let mut out = vec![Match { x0: 0.0, y0: 0.0, x1: 0.0, y1: 0.0, confidence: 0.0, i: 0, j: 0 }; (h0 / 8) * (w0 / 8)];
-    let st = model.match_pair(&img0, &img1, opts, &mut ws, &mut out).expect("match");
+    let mut coarse = CoarseSet::default();
+    let st = model.match_pair_inspect(&img0, &img1, opts, &mut ws, &mut out, &mut coarse).expect("match");
     out.truncate(st.written);
-    out
+    (out, coarse.0)
 }
 
 /// (Jaccard of the (i, j) sets, share of common matches within 1e-3 px, median displacement).
@@ -112,12 +128,14 @@ fn default_model_matches_its_pytorch_reference() {
             })
             .collect();
         assert!(reference.len() >= 50, "{name}: only {} reference matches: not a trained model?", reference.len());
-        let ours = run(&f32_model, dir, &opts);
+        let (ours, ours_coarse) = run(&f32_model, dir, &opts);
         let (jaccard, within, _) = compare(&reference, &ours);
-        let int8 = run(&int8_model, dir, &opts);
+        let (int8, int8_coarse) = run(&int8_model, dir, &opts);
         let (j8, _, median8) = compare(&ours, &int8);
+        let (j8_coarse, _, _) = compare(&ours_coarse, &int8_coarse);
         println!(
-            "{name:30} PyTorch {} ours f32 {} Jaccard {jaccard:.4} within 1e-3 px {within:.4} | int8 {} Jaccard vs f32 {j8:.4} median displacement {median8:.4} px",
+            "{name:30} PyTorch {} ours f32 {} Jaccard {jaccard:.4} within 1e-3 px {within:.4} | int8 {} Jaccard vs f32 \
+             {j8:.4} (coarse {j8_coarse:.4}) median displacement {median8:.4} px",
             reference.len(),
             ours.len(),
             int8.len()
@@ -125,9 +143,43 @@ fn default_model_matches_its_pytorch_reference() {
         if !(jaccard >= 0.99 && within >= 0.99) {
             failures.push(format!("{name}: f32 Jaccard {jaccard:.4}, within 1e-3 px {within:.4}"));
         }
-        if !(j8 >= 0.90 && median8 <= 0.25) {
-            failures.push(format!("{name}: int8 Jaccard {j8:.4}, median displacement {median8:.4} px"));
+        // int8 against f32: the coarse sets as issue 4 bounds them; the refined sets also differ
+        // where the mutual pick (fine.mutual_pick) keeps a match in one and drops it in the other.
+        if !(j8_coarse >= 0.90 && j8 >= 0.80 && median8 <= 0.25) {
+            failures.push(format!(
+                "{name}: int8 Jaccard coarse {j8_coarse:.4}, refined {j8:.4}, median displacement {median8:.4} px"
+            ));
         }
     }
     assert!(failures.is_empty(), "default model parity failures:\n{}", failures.join("\n"));
+}
+
+#[test]
+fn mutual_pick_counts_and_fills_like_any_other_call() {
+    let bytes = AlignedVec::from_bytes(&std::fs::read(repo().join("models/matchgs_default.mgw")).expect("model"));
+    let file = WeightsFile::parse(&bytes).expect("parse mgw");
+    assert!(file.config().fine_mutual_pick, "the default model uses the mutual stage-1 pick");
+    let model = Model::from_weights(&file).expect("model");
+    let dir = repo().join("fixtures/default_model/motorcycle_352x256");
+    let (p0, w0, h0) = load_gray(&dir.join("image0.png"));
+    let (p1, w1, h1) = load_gray(&dir.join("image1.png"));
+    let (img0, img1) = (GrayImage::new(&p0, w0, h0), GrayImage::new(&p1, w1, h1));
+    let opts = MatchOptions::from_config(model.config(), MatchMode::Full);
+    let mut ws = vec![0u8; matchgs_core::workspace_len_pair(model.config(), (h0, w0), (h1, w1)).expect("ws")];
+    let mut run = |cap: usize| {
+        let mut out = vec![Match { x0: 0.0, y0: 0.0, x1: 0.0, y1: 0.0, confidence: 0.0, i: 0, j: 0 }; cap];
+        let mut coarse = CoarseSet::default();
+        let st = model.match_pair_inspect(&img0, &img1, &opts, &mut ws, &mut out, &mut coarse).expect("match");
+        assert_eq!(st.written, st.total.min(cap));
+        out.truncate(st.written);
+        (st.total, out, coarse.0.len())
+    };
+    let (total, all, coarse) = run(4096);
+    assert!(total > 100 && total < coarse, "the pick keeps most and drops some: {total} of {coarse}");
+    // fewer slots: the same total, and the first kept matches; no slots: the same total
+    for cap in [total / 3, total - 1] {
+        let (t, some, _) = run(cap);
+        assert_eq!((t, &some[..]), (total, &all[..cap]), "capacity {cap}");
+    }
+    assert_eq!(run(0).0, total);
 }

@@ -110,6 +110,7 @@ fn load_model_bytes(dir: &Path, meta: &Value, dtype: TargetDtype) -> AlignedVec 
         regress_slice_dim: arch["local_regress_slicedim"].as_u64().expect("slice") as u32,
         head_d2: meta["head"].get("d2").and_then(|v| v.as_u64()).map(|v| v as u32),
         fine_centred_window: arch.get("fine_centred").and_then(|v| v.as_bool()).unwrap_or(false),
+        fine_mutual_pick: arch.get("fine_mutual_pick").and_then(|v| v.as_bool()).unwrap_or(false),
     };
     let conv = convert_eloftr(&dict, &opts).expect("convert");
     AlignedVec::from_bytes(&to_mgw(&conv, dtype).expect("to_mgw"))

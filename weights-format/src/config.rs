@@ -51,6 +51,7 @@ pub enum Key {
     RegressSliceDim = REQ | 0x31,
     RegressTemperature = REQ | 0x32,
     FineCentredWindow = REQ | 0x33,
+    FineMutualPick = REQ | 0x34,
     DsmaxTemperature = REQ | 0x40,
     Threshold = REQ | 0x41,
     BorderRm = REQ | 0x42,
@@ -64,7 +65,7 @@ pub enum Key {
 
 impl Key {
     /// Every key of this format version, in ascending key order.
-    pub const ALL: [Key; 34] = [
+    pub const ALL: [Key; 35] = [
         Key::OptThreshold,
         Key::HeadD2,
         Key::Arch,
@@ -92,6 +93,7 @@ impl Key {
         Key::RegressSliceDim,
         Key::RegressTemperature,
         Key::FineCentredWindow,
+        Key::FineMutualPick,
         Key::DsmaxTemperature,
         Key::Threshold,
         Key::BorderRm,
@@ -132,6 +134,7 @@ impl Key {
             Key::RegressSliceDim => "fine.regress_slice_dim",
             Key::RegressTemperature => "fine.regress_temperature",
             Key::FineCentredWindow => "fine.centred_window",
+            Key::FineMutualPick => "fine.mutual_pick",
             Key::DsmaxTemperature => "match.dsmax_temperature",
             Key::Threshold => "match.threshold",
             Key::BorderRm => "match.border_rm",
@@ -214,6 +217,11 @@ pub struct ModelConfig {
     /// Written only when true, so upstream files stay readable by readers that predate the key;
     /// it is required-to-understand because such a reader would refine wrongly.
     pub fine_centred_window: bool,
+    /// Stage 1 keeps only a pixel pair that is a mutual nearest neighbour in the fine similarity,
+    /// with its image-1 pixel off the window's ring (see `fine_matching`); models trained by
+    /// `python/matchgs_train`. `false` is upstream's pick. Written only when true, like
+    /// `fine_centred_window`.
+    pub fine_mutual_pick: bool,
     pub dsmax_temperature: f32,
     /// Default threshold of the "full" mode (dual-softmax confidence).
     pub threshold: f32,
@@ -244,6 +252,7 @@ impl ModelConfig {
             regress_slice_dim: 8,
             regress_temperature: 10.0,
             fine_centred_window: false,
+            fine_mutual_pick: false,
             dsmax_temperature: 0.1,
             threshold: 0.2,
             opt_threshold: 25.0,
@@ -381,6 +390,7 @@ impl ModelConfig {
             Key::RegressSliceDim => u(self.regress_slice_dim),
             Key::RegressTemperature => f(self.regress_temperature),
             Key::FineCentredWindow => self.fine_centred_window.then_some(1),
+            Key::FineMutualPick => self.fine_mutual_pick.then_some(1),
             Key::DsmaxTemperature => f(self.dsmax_temperature),
             Key::Threshold => f(self.threshold),
             Key::OptThreshold => f(self.opt_threshold),
@@ -485,6 +495,7 @@ impl ModelConfig {
             regress_slice_dim: get_u32(Key::RegressSliceDim)?,
             regress_temperature: get_f32(Key::RegressTemperature)?,
             fine_centred_window: get(Key::FineCentredWindow).is_ok() && get_bool(Key::FineCentredWindow)?,
+            fine_mutual_pick: get(Key::FineMutualPick).is_ok() && get_bool(Key::FineMutualPick)?,
             dsmax_temperature: get_f32(Key::DsmaxTemperature)?,
             threshold: get_f32(Key::Threshold)?,
             opt_threshold: get_f32(Key::OptThreshold).unwrap_or(25.0),

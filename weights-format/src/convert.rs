@@ -53,6 +53,8 @@ pub struct ConvertOptions {
     pub regress_slice_dim: u32,
     /// Stage-2 window centred on the stage-1 pixel (see `ModelConfig::fine_centred_window`).
     pub fine_centred_window: bool,
+    /// Mutual-nearest-neighbour stage-1 pick (see `ModelConfig::fine_mutual_pick`).
+    pub fine_mutual_pick: bool,
     /// Informational split of the head's transformed channels (DESIGN.md §3 default 128).
     pub head_d2: Option<u32>,
 }
@@ -73,6 +75,7 @@ impl Default for ConvertOptions {
             regress_temperature: r.regress_temperature,
             regress_slice_dim: r.regress_slice_dim,
             fine_centred_window: r.fine_centred_window,
+            fine_mutual_pick: r.fine_mutual_pick,
             head_d2: None,
         }
     }
@@ -290,6 +293,7 @@ fn infer(dict: &StateDict, opts: &ConvertOptions) -> Result<(ModelConfig, Vec<Ve
     cfg.regress_temperature = opts.regress_temperature;
     cfg.regress_slice_dim = opts.regress_slice_dim;
     cfg.fine_centred_window = opts.fine_centred_window;
+    cfg.fine_mutual_pick = opts.fine_mutual_pick;
 
     // Optional patch-embedding head.
     if keys.iter().any(|k| k.starts_with("patch_head.")) {
@@ -635,6 +639,7 @@ pub mod random {
             regress_temperature: config.regress_temperature,
             regress_slice_dim: config.regress_slice_dim,
             fine_centred_window: config.fine_centred_window,
+            fine_mutual_pick: config.fine_mutual_pick,
             head_d2: config.head.map(|h| h.d2),
         }
     }

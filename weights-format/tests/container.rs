@@ -147,26 +147,48 @@ fn head_config_and_empty_file_round_trip() {
     assert!(matches!(f.tensor("x"), Err(Error::MissingTensor { .. })));
 }
 
-#[test]
-fn centred_window_is_written_only_when_set() {
+/// A boolean key written only when true: one more 16-byte record, read back; absent reads false;
+/// a value other than 0 or 1 is refused by name.
+fn flag_is_written_only_when_set(
+    key: u32,
+    name: &'static str,
+    set: fn(&mut ModelConfig),
+    get: fn(&ModelConfig) -> bool,
+) {
     let upstream = Writer::new(ModelConfig::released_eloftr()).unwrap().to_bytes();
     let mut cfg = ModelConfig::released_eloftr();
-    cfg.fine_centred_window = true;
-    let centred = Writer::new(cfg).unwrap().to_bytes();
-    // One more 16-byte record (files are padded to 64 bytes, so compare the record counts).
-    let records = |b: &[u8]| b.windows(4).filter(|w| *w == 0x8000_0033u32.to_le_bytes()).count();
-    assert_eq!(records(&upstream), 0);
-    assert_eq!(records(&centred), 1);
-    let buf = AlignedVec::from_bytes(&centred);
-    assert_eq!(*WeightsFile::parse(&buf).unwrap().config(), cfg);
-    let buf = AlignedVec::from_bytes(&upstream);
-    assert!(!WeightsFile::parse(&buf).unwrap().config().fine_centred_window);
-    // A value other than 0 or 1 is refused by name.
-    let mut b = centred.clone();
-    let at = b.windows(4).position(|w| w == 0x8000_0033u32.to_le_bytes()).unwrap();
+    set(&mut cfg);
+    let flagged = Writer::new(cfg).unwrap().to_bytes();
+    // Files are padded to 64 bytes, so compare the record counts.
+    let records = |b: &[u8]| b.windows(4).filter(|w| *w == key.to_le_bytes()).count();
+    assert_eq!((records(&upstream), records(&flagged)), (0, 1), "{name}");
+    assert_eq!(*WeightsFile::parse(&AlignedVec::from_bytes(&flagged)).unwrap().config(), cfg);
+    assert!(!get(WeightsFile::parse(&AlignedVec::from_bytes(&upstream)).unwrap().config()));
+    let mut b = flagged.clone();
+    let at = b.windows(4).position(|w| w == key.to_le_bytes()).unwrap();
     b[at + 8] = 2;
     reseal(&mut b);
-    assert_eq!(parse(&b), Err(Error::ConfigBadValue { key: "fine.centred_window" }));
+    assert_eq!(parse(&b), Err(Error::ConfigBadValue { key: name }));
+}
+
+#[test]
+fn centred_window_is_written_only_when_set() {
+    flag_is_written_only_when_set(
+        0x8000_0033,
+        "fine.centred_window",
+        |c| c.fine_centred_window = true,
+        |c| c.fine_centred_window,
+    );
+}
+
+#[test]
+fn mutual_pick_is_written_only_when_set() {
+    flag_is_written_only_when_set(
+        0x8000_0034,
+        "fine.mutual_pick",
+        |c| c.fine_mutual_pick = true,
+        |c| c.fine_mutual_pick,
+    );
 }
 
 #[test]

@@ -53,6 +53,10 @@ pub struct ConvertArgs {
     /// (`python/matchgs_train` models; upstream checkpoints: leave it off).
     #[arg(long)]
     pub fine_centred_window: bool,
+    /// Stage 1 keeps only mutual-nearest-neighbour pixel pairs off the window's ring
+    /// (`python/matchgs_train` models that set it; upstream checkpoints: leave it off).
+    #[arg(long)]
+    pub fine_mutual_pick: bool,
     /// Stage-2 softmax temperature (the 3x3 scores are divided by it; upstream: 10).
     #[arg(long, default_value_t = 10.0)]
     pub regress_temperature: f32,
@@ -83,6 +87,7 @@ pub fn run(args: ConvertArgs) -> CliResult {
         border_rm: args.border,
         head_d2: args.head_d2,
         fine_centred_window: args.fine_centred_window,
+        fine_mutual_pick: args.fine_mutual_pick,
         regress_temperature: args.regress_temperature,
         ..ConvertOptions::default()
     };

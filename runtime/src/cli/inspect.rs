@@ -70,6 +70,7 @@ fn report(args: &InspectArgs, out: &mut String) -> CliResult {
         (Key::RegressSliceDim.name(), c.regress_slice_dim.to_string()),
         (Key::RegressTemperature.name(), c.regress_temperature.to_string()),
         (Key::FineCentredWindow.name(), c.fine_centred_window.to_string()),
+        (Key::FineMutualPick.name(), c.fine_mutual_pick.to_string()),
         (Key::DsmaxTemperature.name(), c.dsmax_temperature.to_string()),
         (Key::Threshold.name(), c.threshold.to_string()),
         (Key::OptThreshold.name(), c.opt_threshold.to_string()),
