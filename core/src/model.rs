@@ -11,11 +11,11 @@ use crate::kernels::Backend;
 use crate::parallel::{run_chunks2, run_tasks, task_count, Parallel, Sequential};
 use crate::transformer::{self, Grid};
 use crate::weights::Loader;
+use crate::workspace::{Arena, Plan};
+use crate::{backbone, rope};
 
 /// Stage-1 index marking a match the mutual pick dropped.
 const DROPPED: u32 = u32::MAX;
-use crate::workspace::{Arena, Plan};
-use crate::{backbone, rope};
 
 /// A grayscale 8-bit image: row `y` is `pixels[y * stride .. y * stride + width]`.
 /// The network input is `pixel / 255` in f32, with no other normalisation.
