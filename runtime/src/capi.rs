@@ -354,7 +354,8 @@ unsafe fn image<'a>(img: *const MatchgsImage) -> Result<GrayImage<'a>, MatchgsSt
 
 /// Matches two images. `options` may be null for the model's "full" defaults. The first
 /// `min(total, capacity)` matches (ascending coarse cell of image 0) are written to `out`, and
-/// `*total` (if not null) receives how many were found. `out` may be null when `capacity` is 0.
+/// `*total` (if not null) receives how many were found (for a model with `fine.mutual_pick`, how
+/// many pass its check). `out` may be null when `capacity` is 0.
 ///
 /// # Safety
 /// Pointers must be null or valid: `model` from `matchgs_open` (its buffer alive), images as in
