@@ -145,6 +145,8 @@ pub fn refine(
     for ((lc, &m), &sum) in clog.iter_mut().zip(cmax.iter()).zip(csum.iter()) {
         *lc = m + libm::logf(sum);
     }
+    // Row-major index in the image-1 window of inner pixel `q`.
+    let inner = |q: usize| (q / ww + 1) * w1 + (q % ww + 1);
     let mut best = f32::NEG_INFINITY;
     let mut log_best = f32::NEG_INFINITY;
     let mut arg = Stage1 { l: 0, q: 0 };
@@ -157,7 +159,7 @@ pub fn refine(
             continue;
         }
         for q in 0..n0 {
-            let r = (q / ww + 1) * w1 + (q % ww + 1);
+            let r = inner(q);
             let v = row.get(r).copied().unwrap_or(f32::NEG_INFINITY);
             // Skip the exponentials where the confidence is certainly below the best so far
             // (its logarithm, 2v - lc - lr, is more than a rounding margin below log(best)):
@@ -181,7 +183,6 @@ pub fn refine(
         if best == f32::NEG_INFINITY {
             return Ok(None); // every image-0 pixel peaked on the ring
         }
-        let inner = |q: usize| (q / ww + 1) * w1 + (q % ww + 1);
         let row = sim.get(arg.l * n1..(arg.l + 1) * n1).ok_or(internal("fine row"))?;
         let q = first_argmax((0..n0).map(|q| row.get(inner(q)).copied().unwrap_or(f32::NEG_INFINITY)));
         let r = inner(q);

@@ -531,37 +531,29 @@ impl<'a> Model<'a> {
         // The mutual pick drops some: the kept ones move up (in order), the freed slots take the
         // next coarse matches that pass, and `total` counts every match that passes, so that
         // `written = min(total, out.len())` still holds.
-        let mut kept = 0;
-        for k in 0..written {
-            let (Some(&l), Some(&q)) = (stage1.get(2 * k), stage1.get(2 * k + 1)) else {
-                return Err(internal("stage-1 indices"));
+        let slot = slots.get_mut(..fs.slot()).ok_or(internal("fine slot"))?;
+        let (win0, rest) = slot.split_at_mut(fs.win0);
+        let (win1, rest) = rest.split_at_mut(fs.win1);
+        let (sim, stats_buf) = rest.split_at_mut(fs.sim);
+        let mut s = FineScratch { win0, win1, sim, stats: stats_buf };
+        let mut found = 0;
+        for (k, m) in coarse.iter().enumerate() {
+            let kept = if k < written {
+                let (Some(&l), Some(&q)) = (stage1.get(2 * k), stage1.get(2 * k + 1)) else {
+                    return Err(internal("stage-1 indices"));
+                };
+                let r = *out.get(k).ok_or(internal("match output"))?;
+                (l != DROPPED).then_some((r, l, q))
+            } else {
+                fine_matching::refine(be, &inputs, m, &mut s)?.map(|(r, s1)| (r, s1.l as u32, s1.q as u32))
             };
-            if l != DROPPED {
-                let m = *out.get(k).ok_or(internal("match output"))?;
-                *out.get_mut(kept).ok_or(internal("match output"))? = m;
-                stage1.get_mut(2 * kept..2 * kept + 2).ok_or(internal("stage-1 indices"))?.copy_from_slice(&[l, q]);
-                kept += 1;
+            let Some((r, l, q)) = kept else { continue };
+            // `found <= k`: the slot written was already read.
+            if let Some(o) = out.get_mut(found) {
+                *o = r;
+                stage1.get_mut(2 * found..2 * found + 2).ok_or(internal("stage-1 indices"))?.copy_from_slice(&[l, q]);
             }
-        }
-        let mut found = kept;
-        if total > written {
-            let slot = slots.get_mut(..fs.slot()).ok_or(internal("fine slot"))?;
-            let (win0, rest) = slot.split_at_mut(fs.win0);
-            let (win1, rest) = rest.split_at_mut(fs.win1);
-            let (sim, stats_buf) = rest.split_at_mut(fs.sim);
-            let mut s = FineScratch { win0, win1, sim, stats: stats_buf };
-            for m in coarse.iter().skip(written) {
-                if let Some((r, s1)) = fine_matching::refine(be, &inputs, m, &mut s)? {
-                    if let Some(o) = out.get_mut(found) {
-                        *o = r;
-                        stage1
-                            .get_mut(2 * found..2 * found + 2)
-                            .ok_or(internal("stage-1 indices"))?
-                            .copy_from_slice(&[s1.l as u32, s1.q as u32]);
-                    }
-                    found += 1;
-                }
-            }
+            found += 1;
         }
         let written = found.min(written);
         for (k, st) in stage1.chunks_exact(2).take(written).enumerate() {

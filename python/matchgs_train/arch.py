@@ -282,6 +282,5 @@ class MutualFineMatching(FineMatching):
         # upstream's bookkeeping for the picked (l, r), scale 1 (one image pair, no resizing)
         data.update({"idx_l": idx_l[:, None], "idx_r": idx_r[:, None]})
         grid = create_meshgrid(W, W, False, sim.device).reshape(1, -1, 2)[0] - W // 2 + 0.5
-        scale = self.scale
-        data.update({"mkpts0_c": data["mkpts0_c"] + grid[idx_l] * scale,
-                     "mkpts1_c": data["mkpts1_c"] + grid[idx_r] * scale})
+        data.update({"mkpts0_c": data["mkpts0_c"] + grid[idx_l] * self.scale,
+                     "mkpts1_c": data["mkpts1_c"] + grid[idx_r] * self.scale})
