@@ -414,7 +414,9 @@ def eval_dataset(matchers, dataset_dir: str, max_pairs: Optional[int] = 100, siz
     resized to ``size`` (W, H, multiples of 32; INTER_AREA when shrinking), K scaled in the
     pixel-centre convention, ``T_0to1 = T1 @ inv(T0)``. ``max_pairs`` pairs evenly spaced over
     ``pairs.npy`` (all when None). Reports AUC@5/10/20 deg, mean matches and the epipolar precision
-    (squared symmetric epipolar distance < 5e-4, per-pair mean averaged over pairs)."""
+    (squared symmetric epipolar distance < 5e-4, per-pair mean averaged over pairs); and the AUCs
+    for each of :data:`RANSAC_ORDERS` shuffles of the same matches (``auc_orders``, their mean
+    ``auc@T_orders_mean``), since OpenCV's RANSAC result depends on the input order."""
     w, h = size
     if w % 32 or h % 32:
         raise ValueError(f"eval_dataset: size {w}x{h} must be a multiple of 32")
@@ -448,6 +450,7 @@ def eval_dataset(matchers, dataset_dir: str, max_pairs: Optional[int] = 100, siz
             k0, k1, conf, wall, rep = timed_match(m, img0, img1)
             r = {"pair": int(p), "i": i, "j": j, "matches": int(len(k0))}
             r.update(M.pose_error(k0, k1, K0, K1, T))
+            r["order_errs"] = [M.pose_error(k0, k1, K0, K1, T, order_seed=k)["err"] for k in range(RANSAC_ORDERS)]
             r["epi_prec"] = M.epipolar_precision(k0, k1, T, K0, K1, EPI_THR)
             r["wall_ms"] = wall
             r["reported_ms"] = rep
@@ -463,6 +466,13 @@ def eval_dataset(matchers, dataset_dir: str, max_pairs: Optional[int] = 100, siz
         s["matches"] = _mean([r["matches"] for r in rows])
         s["epi_prec"] = _mean([r["epi_prec"] for r in rows])
         s["median_err"] = _median(errs)
+        by_order = [M.error_auc([r["order_errs"][k] for r in rows], POSE_AUC_DEG) for k in range(RANSAC_ORDERS)]
+        s["auc_orders"] = by_order
+        mean = {f"auc@{t}": _mean([a[f"auc@{t}"] for a in by_order]) for t in POSE_AUC_DEG}
+        s.update({f"{k}_orders_mean": v for k, v in mean.items()})
+        a5 = [a["auc@5"] for a in by_order] if by_order else [float("nan")]
+        s["auc_orders_summary"] = ("/".join(f"{100 * mean[f'auc@{t}']:.1f}" for t in POSE_AUC_DEG)
+                                   + f" (AUC@5 {100 * min(a5):.1f}-{100 * max(a5):.1f})")
         s["failures"] = int(sum(1 for e in errs if not np.isfinite(e)))
         s["wall_ms"] = _mean([r["wall_ms"] for r in rows])
         s["reported_ms"] = _mean([r["reported_ms"] for r in rows])
@@ -581,7 +591,9 @@ _COLUMNS = {
                    (f"median, {RANSAC_ORDERS} RANSAC input orders", "median_corner_err_orders_range", "str"),
                    ("LS on GT inliers px", "median_oracle_corner_err", "f2"), ("failures", "failures", "int"), ("ms/pair", "wall_ms", "f1"), ("reported ms", "reported_ms", "f1")],
     "dataset": [("pairs", "pairs", "int"), ("AUC@5", "auc@5", "pct"), ("AUC@10", "auc@10", "pct"),
-                ("AUC@20", "auc@20", "pct"), ("matches/pair", "matches", "f1"), ("epi prec", "epi_prec", "f3"),
+                ("AUC@20", "auc@20", "pct"),
+                (f"AUC@5/10/20, mean of {RANSAC_ORDERS} RANSAC input orders", "auc_orders_summary", "str"),
+                ("matches/pair", "matches", "f1"), ("epi prec", "epi_prec", "f3"),
                 ("median err deg", "median_err", "f2"), ("failures", "failures", "int"), ("ms/pair", "wall_ms", "f1"),
                 ("reported ms", "reported_ms", "f1")],
 }

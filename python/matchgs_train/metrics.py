@@ -79,7 +79,7 @@ def _normalise(k: np.ndarray, K: np.ndarray) -> np.ndarray:
 
 
 def estimate_pose(k0, k1, K0, K1, thr_px: float = 0.5, conf: float = 0.99999,
-                  distance_thresh: Optional[float] = None
+                  distance_thresh: Optional[float] = None, order_seed: Optional[int] = None
                   ) -> Optional[Tuple[np.ndarray, np.ndarray, np.ndarray]]:
     """Relative pose from matches with the LoFTR protocol. Returns ``(R, t, inlier_mask)`` or
     ``None`` (failure: fewer than 5 matches, or no essential matrix).
@@ -106,11 +106,22 @@ def estimate_pose(k0, k1, K0, K1, thr_px: float = 0.5, conf: float = 0.99999,
     was right after the kept solution's recoverPose (RANSAC and cheirality inliers).
     An OpenCV exception (degenerate input, e.g. the ``solvePoly`` assertion on near-duplicate
     points) also counts as a failure (upstream would crash instead).
+    ``order_seed``: the matches are shuffled first (``default_rng(order_seed).permutation``; the
+    mask comes back in the caller's order), to see how much the result owes to the input order, as
+    :func:`estimate_homography`'s.
     """
     k0 = _as_points(k0)
     k1 = _as_points(k1)
     if len(k0) < 5:
         return None
+    if order_seed is not None:
+        order = np.random.default_rng(order_seed).permutation(len(k0))
+        ret = estimate_pose(k0[order], k1[order], K0, K1, thr_px, conf, distance_thresh)
+        if ret is None:
+            return None
+        mask = np.empty_like(ret[2])
+        mask[order] = ret[2]
+        return ret[0], ret[1], mask
     K0 = np.asarray(K0, dtype=np.float64)
     K1 = np.asarray(K1, dtype=np.float64)
     k0n = _normalise(k0, K0)
@@ -162,11 +173,12 @@ def relative_pose_error(T_0to1, R, t, ignore_gt_t_thr: float = 0.0) -> Tuple[flo
     return t_err, R_err
 
 
-def pose_error(k0, k1, K0, K1, T_0to1, thr_px: float = 0.5, conf: float = 0.99999) -> Dict[str, float]:
+def pose_error(k0, k1, K0, K1, T_0to1, thr_px: float = 0.5, conf: float = 0.99999,
+               order_seed: Optional[int] = None) -> Dict[str, float]:
     """:func:`estimate_pose` + :func:`relative_pose_error` for one pair. Returns
     ``{"R_err", "t_err", "err" (= max of the two), "inliers"}``; a failure gives ``inf`` errors
     and 0 inliers."""
-    ret = estimate_pose(k0, k1, K0, K1, thr_px=thr_px, conf=conf)
+    ret = estimate_pose(k0, k1, K0, K1, thr_px=thr_px, conf=conf, order_seed=order_seed)
     if ret is None:
         return {"R_err": float("inf"), "t_err": float("inf"), "err": float("inf"), "inliers": 0}
     R, t, mask = ret

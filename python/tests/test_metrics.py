@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 import sys
 
 import cv2
@@ -94,6 +95,68 @@ def test_pose_exact_correspondences():
     assert np.allclose(R, T[:3, :3], atol=1e-5)
     assert np.allclose(t, T[:3, 3] / np.linalg.norm(T[:3, 3]), atol=1e-5) or \
         np.allclose(-t, T[:3, 3] / np.linalg.norm(T[:3, 3]), atol=1e-5)
+
+
+def test_pose_order_seed_keeps_the_callers_order():
+    k0, k1, K0, K1, T = _scene(np.random.default_rng(2))
+    bad = np.arange(0, len(k1), 7)
+    k1 = k1.copy()
+    k1[bad] += 40.0  # outliers at known indices
+    R, t, mask = M.estimate_pose(k0, k1, K0, K1, order_seed=5)
+    assert not mask[bad].any() and mask.sum() == len(k0) - len(bad)
+    r = M.pose_error(k0, k1, K0, K1, T, order_seed=5)
+    assert r["err"] < 1e-3 and r["inliers"] == len(k0) - len(bad)
+
+
+class _ExactMatcher:
+    """Returns the exact projections of one point cloud into the two views it is shown (a view is
+    recognised by its image), in a fixed order: what a perfect matcher would give."""
+
+    name = "exact"
+    last_reported_ms = None
+
+    def __init__(self, images, Ks, Ts, X):
+        self.views = {im.tobytes(): (K, T) for im, K, T in zip(images, Ks, Ts)}
+        self.X = X
+
+    def _project(self, img):
+        K, T = self.views[img.tobytes()]
+        Xc = self.X @ T[:3, :3].T + T[:3, 3]
+        return (Xc @ K.T)[:, :2] / Xc[:, 2:]
+
+    def match(self, img0, img1):
+        return self._project(img0), self._project(img1), np.ones(len(self.X))
+
+
+def test_dataset_protocol_reports_every_ransac_order(tmp_path):
+    rng = np.random.default_rng(3)
+    w, h = 640, 480
+    images = [rng.integers(0, 256, (h, w, 3), dtype=np.uint8) for _ in range(3)]
+    K = np.array([[500.0, 0, 319.5], [0, 500.0, 239.5], [0, 0, 1]])
+    Ts = []
+    for k in range(3):
+        R, _ = cv2.Rodrigues(np.array([0.02 * k, -0.08 * k, 0.01]))
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = R, [0.5 * k, 0.05 * k, 0.0]
+        Ts.append(T)
+    os.makedirs(tmp_path / "images")
+    for k, im in enumerate(images):
+        cv2.imwrite(str(tmp_path / "images" / f"{k:06d}.png"), im[..., ::-1])
+    np.save(tmp_path / "intrinsics.npy", np.stack([K] * 3))
+    np.save(tmp_path / "poses.npy", np.stack(Ts))
+    np.save(tmp_path / "pairs.npy", np.array([[0, 1], [1, 2], [0, 2]]))
+    X = np.concatenate([rng.uniform(-3, 3, (300, 2)), rng.uniform(6, 12, (300, 1))], 1)
+    gray = [E.to_gray_u8(im) for im in images]
+    res = E.eval_dataset([_ExactMatcher(gray, [K] * 3, Ts, X)], str(tmp_path), verbose=False)
+    s = res["methods"]["exact"]
+    assert s["pairs"] == 3 and s["failures"] == 0
+    assert len(s["auc_orders"]) == E.RANSAC_ORDERS
+    assert all(len(r["order_errs"]) == E.RANSAC_ORDERS for r in s["per_pair"])
+    assert max(e for r in s["per_pair"] for e in r["order_errs"]) < 0.05
+    assert s["auc@5_orders_mean"] > 0.99 and s["auc@5"] > 0.99
+    a5, a10, a20, lo, hi = (float(v) for v in re.fullmatch(
+        r"([\d.]+)/([\d.]+)/([\d.]+) \(AUC@5 ([\d.]+)-([\d.]+)\)", s["auc_orders_summary"]).groups())
+    assert a5 == pytest.approx(100 * s["auc@5_orders_mean"], abs=0.05) and lo <= a5 <= hi and a20 >= a10 >= a5
 
 
 def test_pose_failures_and_sign():
