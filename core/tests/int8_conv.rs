@@ -85,7 +85,13 @@ fn vector_kernels_match_the_scalar_twin_and_stay_near_f32() {
             assert!(scalar.iter().all(|v| v.is_finite()));
             for &be in &backends {
                 let got = run(be, bits, &q, &x, h, w, act, 0, oh);
-                let same = got.iter().zip(&scalar).all(|(a, b)| a.to_bits() == b.to_bits());
+                // Auto on AVX2 without AVX-VNNI multiplies 7-bit weights: its twin is scalar Seven.
+                let twin = if bits == WeightBits::Auto && seven_bit(be) {
+                    run(Backend::Scalar, WeightBits::Seven, &q, &x, h, w, act, 0, oh)
+                } else {
+                    scalar.clone()
+                };
+                let same = got.iter().zip(&twin).all(|(a, b)| a.to_bits() == b.to_bits());
                 assert!(same, "{be:?} {bits:?} differs from the scalar twin ({cin}x{cout} {h}x{w} s{stride})");
             }
             // Against f32 on the dequantized weights: the activation step is max|x| / 127 (or 255);
