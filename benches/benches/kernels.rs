@@ -52,8 +52,8 @@ use matchgs_core::kernels::batchnorm::{batchnorm_rows, BatchNorm};
 use matchgs_core::kernels::conv1x1::conv1x1_rows;
 use matchgs_core::kernels::conv3x3::{conv3x3_rows_algo, conv3x3_rows_with, scratch_len, Algo, Conv3x3};
 use matchgs_core::kernels::conv3x3_int8::{
-    conv3x3_int8_rows, conv3x3_int8_rows_bits, scratch_len as int8_scratch_len, seven_bit, supported as int8_supported,
-    QuantConv3x3, WeightBits,
+    conv3x3_int8_rows, conv3x3_int8_rows_with, scratch_len as int8_scratch_len, supported as int8_supported,
+    Int8Kernel, QuantConv3x3,
 };
 use matchgs_core::kernels::depthwise::aggregate;
 use matchgs_core::kernels::gemm::{
@@ -262,12 +262,12 @@ fn conv3x3_cases(b: &mut Bench) {
             let mut out = SlabMut::rows(&mut y, cout, oh, ow, a, rows).expect("output slab");
             ok(conv3x3_int8_rows(be, &Sequential, &q, &input, &mut out, act, a, e, &mut qscratch));
         });
-        // 7-bit weights: on AVX2 the `vpmaddubsw` kernel of CPUs without AVX-VNNI.
-        b.case_on("conv3x3_int8_7bit", &label, flops, bytes / 4.0, Bound::Compute, int8_supported, |be| {
+        // On AVX2, the `vpmaddubsw` kernel of CPUs without AVX-VNNI, forced (the same bits).
+        b.case_on("conv3x3_int8_plain_avx2", &label, flops, bytes / 4.0, Bound::Compute, int8_supported, |be| {
             let mut out = SlabMut::rows(&mut y, cout, oh, ow, a, rows).expect("output slab");
-            let r = conv3x3_int8_rows_bits(
+            let r = conv3x3_int8_rows_with(
                 be,
-                WeightBits::Seven,
+                Int8Kernel::PlainAvx2,
                 &Sequential,
                 &q,
                 &input,
@@ -325,8 +325,8 @@ fn gemm_cases(b: &mut Bench) {
         let mut qp = vec![0.0f32; linear_int8::packed_len(n, kk)];
         let mut qs = vec![0.0f32; linear_int8::tile_len(n, kk, MLP_TILE)];
         b.case_on("gemm_int8", &label, flops, bytes / 4.0, Bound::Compute, int8_supported, |be| {
-            ok(linear_int8::pack(&q, seven_bit(be), &mut qp));
-            let p = linear_int8::PackedLinear::view(&qp, n, kk, seven_bit(be)).expect("packing");
+            ok(linear_int8::pack(&q, &mut qp));
+            let p = linear_int8::PackedLinear::view(&qp, n, kk, false).expect("packing");
             for xt in x.chunks(MLP_TILE * kk) {
                 ok(linear_int8::tile(be, &p, Tokens::Rows(xt), xt.len() / kk, None, act, &mut qs).map(|_| ()));
             }

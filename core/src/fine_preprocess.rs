@@ -23,7 +23,7 @@ use crate::kernels::activation::{Act, LEAKY_SLOPE};
 use crate::kernels::batchnorm::{batchnorm_rows, BatchNorm};
 use crate::kernels::conv1x1::conv1x1_rows;
 use crate::kernels::conv3x3::Conv3x3;
-use crate::kernels::conv3x3_int8::{conv3x3_any_packed, pack_any, quant_of, seven_bit, supported, QuantConv3x3};
+use crate::kernels::conv3x3_int8::{conv3x3_any_packed, pack_any, quant_of, supported, QuantConv3x3};
 use crate::kernels::gemm::linear_with;
 use crate::kernels::linear_int8::{self, PackedLinear, QuantLinear, Tokens};
 use crate::kernels::upsample::{row_nested, taps, Taps};
@@ -136,7 +136,7 @@ pub fn run(
     let lat = s.lateral.get_mut(..d * l).ok_or(internal("fpn lateral"))?;
     match fw.layer3_outconv_q.filter(|_| supported(be)) {
         Some(q) => {
-            let (packed, tile) = pack_lateral(be, &q, &mut *s.int8)?;
+            let (packed, tile) = pack_lateral(&q, &mut *s.int8)?;
             for t0 in (0..l).step_by(MLP_TILE) {
                 let nt = MLP_TILE.min(l - t0);
                 let x = tokens.get(t0 * d..(t0 + nt) * d).ok_or(internal("fpn tokens"))?;
@@ -156,18 +156,14 @@ pub fn run(
 }
 
 /// Packs an int8 lateral into the front of `scratch`; returns it and the rest (the tile scratch).
-fn pack_lateral<'s>(
-    be: Backend,
-    q: &QuantLinear,
-    scratch: &'s mut [f32],
-) -> Result<(PackedLinear<'s>, &'s mut [f32]), Error> {
+fn pack_lateral<'s>(q: &QuantLinear, scratch: &'s mut [f32]) -> Result<(PackedLinear<'s>, &'s mut [f32]), Error> {
     let len = linear_int8::packed_len(q.n, q.k);
     if scratch.len() < len {
         return Err(internal("fpn int8 scratch"));
     }
     let (words, rest) = scratch.split_at_mut(len);
-    linear_int8::pack(q, seven_bit(be), words)?;
-    Ok((PackedLinear::view(words, q.n, q.k, seven_bit(be))?, rest))
+    linear_int8::pack(q, words)?;
+    Ok((PackedLinear::view(words, q.n, q.k, false)?, rest))
 }
 
 /// One streamed level: `skip` (`cskip x h x w`) becomes
@@ -190,7 +186,7 @@ fn level(
         return Err(internal("fpn level sizes"));
     }
     let mut lateral_q = match lv.lateral_q.filter(|_| supported(be)) {
-        Some(q) => Some(pack_lateral(be, &q, int8)?),
+        Some(q) => Some(pack_lateral(&q, int8)?),
         None => None,
     };
     let mut lin = LineBuffer::new(line_in, cmid, BAND + 4, h, w)?;

@@ -22,7 +22,7 @@ use matchgs_weights::{LayerKind, ModelConfig, WeightsFile};
 
 use crate::error::{internal, Error};
 use crate::kernels::activation::{Act, LEAKY_SLOPE};
-use crate::kernels::conv3x3_int8::{seven_bit, supported};
+use crate::kernels::conv3x3_int8::supported;
 use crate::kernels::depthwise::aggregate;
 use crate::kernels::gemm::{linear, linear_prepacked, linear_with, pack_weights, packed_weights_len};
 use crate::kernels::layernorm::layernorm;
@@ -223,8 +223,8 @@ pub fn pack_mlp(be: Backend, config: &ModelConfig, lw: &LayerWeights, wpack: &mu
     let (d, hd) = (config.d_model as usize, config.mlp_hidden as usize);
     if let (Some(q0), Some(q2), true) = (&lw.mlp0_q, &lw.mlp2_q, int8_mlp(be, lw)) {
         let (w0p, w2p) = wpack.split_at_mut(linear_int8::packed_len(hd, 2 * d).min(wpack.len()));
-        linear_int8::pack(q0, seven_bit(be), w0p)?;
-        return linear_int8::pack(q2, seven_bit(be), w2p);
+        linear_int8::pack(q0, w0p)?;
+        return linear_int8::pack(q2, w2p);
     }
     let (w0p, w2p) = wpack.split_at_mut(packed_weights_len(hd, 2 * d).min(wpack.len()));
     pack_weights(be, lw.mlp0, hd, 2 * d, w0p)?;
@@ -342,8 +342,7 @@ pub fn update(
     let split = if int8 { linear_int8::packed_len(hd, 2 * d) } else { packed_weights_len(hd, 2 * d) };
     let (w0p, w2p) = s.wpack.split_at(split.min(s.wpack.len()));
     let packed_int8 = if int8 {
-        let seven = seven_bit(be);
-        Some((PackedLinear::view(w0p, hd, 2 * d, seven)?, PackedLinear::view(w2p, d, hd, seven)?))
+        Some((PackedLinear::view(w0p, hd, 2 * d, false)?, PackedLinear::view(w2p, d, hd, false)?))
     } else {
         None
     };

@@ -3,9 +3,7 @@
 
 use matchgs_core::kernels::activation::Act;
 use matchgs_core::kernels::conv3x3::{reference, Conv3x3};
-use matchgs_core::kernels::conv3x3_int8::{
-    conv3x3_int8_rows_bits, halve, scratch_len, seven_bit, supported, QuantConv3x3, WeightBits,
-};
+use matchgs_core::kernels::conv3x3_int8::{conv3x3_int8_rows_with, scratch_len, supported, Int8Kernel, QuantConv3x3};
 use matchgs_core::kernels::Backend;
 use matchgs_core::tensor::{Slab, SlabMut};
 use matchgs_core::Sequential;
@@ -22,7 +20,7 @@ impl Lcg {
 #[allow(clippy::too_many_arguments)]
 fn run(
     be: Backend,
-    bits: WeightBits,
+    kernel: Int8Kernel,
     q: &QuantConv3x3,
     x: &[f32],
     h: usize,
@@ -37,7 +35,7 @@ fn run(
     let input = Slab::full(x, c.cin, h, w).unwrap();
     let mut o = SlabMut::full(&mut out, c.cout, oh, ow).unwrap();
     let mut scratch = vec![f32::NAN; scratch_len(c.cin, c.cout, w, c.stride, 1)];
-    conv3x3_int8_rows_bits(be, bits, &Sequential, q, &input, &mut o, act, a, b, &mut scratch).unwrap();
+    conv3x3_int8_rows_with(be, kernel, &Sequential, q, &input, &mut o, act, a, b, &mut scratch).unwrap();
     out
 }
 
@@ -74,33 +72,20 @@ fn vector_kernels_match_the_scalar_twin_and_stay_near_f32() {
         let conv = Conv3x3 { weight: &[], bias: Some(&bias), cin, cout, stride };
         let q = QuantConv3x3 { conv, values: &values, scales: &scales, diag: diag.as_deref() };
         let (oh, ow) = (conv.out_size(h), conv.out_size(w));
-        // The 7-bit weights every backend multiplies with WeightBits::Seven (AVX2 without
-        // AVX-VNNI runs them through vpmaddubsw).
-        let values7: Vec<i8> = values.iter().map(|&v| halve(v)).collect();
-        let scales7: Vec<f32> = scales.iter().map(|&s| 2.0 * s).collect();
-        for (act, bits) in
-            [Act::None, Act::Relu].into_iter().flat_map(|a| [(a, WeightBits::Auto), (a, WeightBits::Seven)])
-        {
-            let scalar = run(Backend::Scalar, bits, &q, &x, h, w, act, 0, oh);
+        for act in [Act::None, Act::Relu] {
+            let scalar = run(Backend::Scalar, Int8Kernel::Auto, &q, &x, h, w, act, 0, oh);
             assert!(scalar.iter().all(|v| v.is_finite()));
             for &be in &backends {
-                let got = run(be, bits, &q, &x, h, w, act, 0, oh);
-                // Auto on AVX2 without AVX-VNNI multiplies 7-bit weights: its twin is scalar Seven.
-                let twin = if bits == WeightBits::Auto && seven_bit(be) {
-                    run(Backend::Scalar, WeightBits::Seven, &q, &x, h, w, act, 0, oh)
-                } else {
-                    scalar.clone()
-                };
-                let same = got.iter().zip(&twin).all(|(a, b)| a.to_bits() == b.to_bits());
-                assert!(same, "{be:?} {bits:?} differs from the scalar twin ({cin}x{cout} {h}x{w} s{stride})");
+                // Each backend's kernel, and AVX2's plain (no AVX-VNNI) kernel forced.
+                for kernel in [Int8Kernel::Auto, Int8Kernel::PlainAvx2] {
+                    let got = run(be, kernel, &q, &x, h, w, act, 0, oh);
+                    let same = got.iter().zip(&scalar).all(|(a, b)| a.to_bits() == b.to_bits());
+                    assert!(same, "{be:?} {kernel:?} differs from the scalar twin ({cin}x{cout} {h}x{w} s{stride})");
+                }
             }
             // Against f32 on the dequantized weights: the activation step is max|x| / 127 (or 255);
             // each output sums cin * 9 terms with independent rounding errors of at most half a step.
-            let (values, scales) = match bits {
-                WeightBits::Seven => (&values7, &scales7),
-                WeightBits::Auto => (&values, &scales),
-            };
-            let mut deq = dequantize_i8(values, scales);
+            let mut deq = dequantize_i8(&values, &scales);
             for (co, d) in diag.iter().flatten().enumerate() {
                 deq[(co * cin + co) * 9 + 4] += d;
             }
@@ -108,7 +93,7 @@ fn vector_kernels_match_the_scalar_twin_and_stay_near_f32() {
             let mut want = vec![0.0f32; cout * oh * ow];
             reference(&dconv, &x, h, w, &mut want, act).unwrap();
             let step = if signed { 2.0 / 127.0 } else { 3.0 / 255.0 };
-            let wmax = dequantize_i8(values, scales).iter().fold(0.0f32, |m, v| m.max(v.abs()));
+            let wmax = dequantize_i8(&values, &scales).iter().fold(0.0f32, |m, v| m.max(v.abs()));
             let bound = 0.5 * step * wmax * (cin as f32 * 9.0).sqrt() * 4.0 + 1e-5;
             let err = want.iter().zip(&scalar).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
             assert!(err <= bound, "{cin}x{cout}: int8 error {err} above {bound}");
@@ -117,10 +102,42 @@ fn vector_kernels_match_the_scalar_twin_and_stay_near_f32() {
 }
 
 #[test]
-fn seven_bit_weights_round_half_away_from_zero_and_fit_vpmaddubsw() {
-    assert_eq!([127, 126, 3, 2, 1, 0, -1, -2, -3, -127, -128].map(halve), [64, 63, 2, 1, 1, 0, -1, -1, -2, -64, -64]);
-    assert!((i8::MIN..=i8::MAX).all(|v| (2 * 255 * (halve(v) as i32).abs()) < 32768));
-    // Only plain AVX2 needs them; this host reports what it runs.
-    eprintln!("7-bit weights by default: avx2 {}, avx512 {}", seven_bit(Backend::Avx2Fma), seven_bit(Backend::Avx512));
-    assert!(!seven_bit(Backend::Scalar) && !seven_bit(Backend::Avx512));
+fn full_range_weights_give_exact_sums_on_every_kernel() {
+    // 127 and -128 against activations at 255: a u8 x s8 pair sum of 2 * 255 * 127 would
+    // saturate the 16-bit lanes of `vpmaddubsw` if the plain AVX2 kernel multiplied the weights
+    // unsplit.
+    let (cin, cout, h, w) = (12, 5, 4, 19);
+    let values: Vec<i8> = (0..cout * cin * 9).map(|i| [127i8, 127, -128, -128, 127, -1][(i / 9 + i / 7) % 6]).collect();
+    let scales: Vec<f32> = (0..cout).map(|o| 0.01 + 0.001 * o as f32).collect();
+    let x: Vec<f32> = (0..cin * h * w).map(|i| if i % 11 == 5 { 0.0 } else { 2.5 }).collect();
+    let conv = Conv3x3 { weight: &[], bias: None, cin, cout, stride: 1 };
+    let q = QuantConv3x3 { conv, values: &values, scales: &scales, diag: None };
+    let (oh, ow) = (conv.out_size(h), conv.out_size(w));
+    // With a zero point of 0 the outputs are the integer sums times one scale: check them exactly.
+    let step = 2.5f32 / 255.0;
+    let scalar = run(Backend::Scalar, Int8Kernel::Auto, &q, &x, h, w, Act::None, 0, oh);
+    for co in 0..cout {
+        for y in 0..oh {
+            for xo in 0..ow {
+                let mut acc = 0i64;
+                for ci in 0..cin {
+                    for (ky, kx) in (0..3).flat_map(|ky| (0..3).map(move |kx| (ky, kx))) {
+                        let (iy, ix) = (y as isize + ky - 1, xo as isize + kx - 1);
+                        if iy >= 0 && ix >= 0 && (iy as usize) < h && (ix as usize) < w {
+                            let u = if x[(ci * h + iy as usize) * w + ix as usize] > 0.0 { 255 } else { 0 };
+                            acc += u * values[((co * cin + ci) * 3 + ky as usize) * 3 + kx as usize] as i64;
+                        }
+                    }
+                }
+                let want = acc as f32 * (step * scales[co]);
+                assert_eq!(scalar[(co * oh + y) * ow + xo].to_bits(), want.to_bits(), "scalar twin at {co} {y} {xo}");
+            }
+        }
+    }
+    for be in Backend::ALL.into_iter().filter(|&b| b.is_supported() && supported(b)) {
+        for kernel in [Int8Kernel::Auto, Int8Kernel::PlainAvx2] {
+            let got = run(be, kernel, &q, &x, h, w, Act::None, 0, oh);
+            assert!(got.iter().zip(&scalar).all(|(a, b)| a.to_bits() == b.to_bits()), "{be:?} {kernel:?}");
+        }
+    }
 }

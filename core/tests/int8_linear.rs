@@ -3,7 +3,7 @@
 //! result stays within the quantization error of the f32 product.
 
 use matchgs_core::kernels::activation::Act;
-use matchgs_core::kernels::conv3x3_int8::{halve, supported};
+use matchgs_core::kernels::conv3x3_int8::supported;
 use matchgs_core::kernels::linear_int8::{pack, packed_len, tile, tile_len, PackedLinear, QuantLinear, Tokens};
 use matchgs_core::kernels::Backend;
 use matchgs_weights::quantize::to_i8_per_channel;
@@ -77,23 +77,15 @@ fn every_backend_gives_the_reference_bits_and_stays_near_f32() {
             }
         }
         let xt: Vec<f32> = (0..k * nt).map(|i| x[(i % nt) * k + i / nt]).collect(); // [k][nt]
-        for seven in [false, true] {
-            let (vals, scs): (Vec<i8>, Vec<f32>) = if seven {
-                (values.iter().map(|&v| halve(v)).collect(), scales.iter().map(|&s| 2.0 * s).collect())
-            } else {
-                (values.clone(), scales.clone())
-            };
-            let q = QuantLinear { values: &values, scales: &scales, n, k };
-            let mut words = vec![f32::NAN; packed_len(n, k)];
-            pack(&q, seven, &mut words).unwrap();
-            let p = PackedLinear::view(&words, n, k, seven).unwrap();
+        let q = QuantLinear { values: &values, scales: &scales, n, k };
+        let mut words = vec![f32::NAN; packed_len(n, k)];
+        pack(&q, &mut words).unwrap();
+        // Each backend's kernel, and AVX2's plain (no AVX-VNNI) kernel forced.
+        for plain_avx2 in [false, true] {
+            let p = PackedLinear::view(&words, n, k, plain_avx2).unwrap();
             for act in [Act::None, Act::LeakyRelu(0.01)] {
-                let want = reference(&vals, &scs, n, k, &x, nt, &bias, act);
+                let want = reference(&values, &scales, n, k, &x, nt, &bias, act);
                 for be in backends() {
-                    // The AVX2 path without AVX-VNNI multiplies only 7-bit weights.
-                    if !seven && matchgs_core::kernels::conv3x3_int8::seven_bit(be) {
-                        continue;
-                    }
                     for cols in [false, true] {
                         let mut scratch = vec![f32::NAN; tile_len(n, k, nt) + 5];
                         let input = if cols { Tokens::Columns(&xt, nt) } else { Tokens::Rows(&x) };
@@ -104,7 +96,7 @@ fn every_backend_gives_the_reference_bits_and_stays_near_f32() {
                                 assert_eq!(
                                     g.to_bits(),
                                     w.to_bits(),
-                                    "{be:?} n {n} k {k} t {t} o {o} seven {seven} cols {cols}: {g} vs {w}"
+                                    "{be:?} n {n} k {k} t {t} o {o} plain_avx2 {plain_avx2} cols {cols}: {g} vs {w}"
                                 );
                             }
                         }
@@ -119,7 +111,7 @@ fn every_backend_gives_the_reference_bits_and_stays_near_f32() {
                         let exact: f32 =
                             act.apply(row.iter().zip(&wf[o * k..]).map(|(a, b)| a * b).sum::<f32>() + bias[o]);
                         let wmax = wf[o * k..(o + 1) * k].iter().fold(0.0f32, |m, &v| m.max(v.abs()));
-                        let tol = (k as f32).sqrt() * amax * wmax * if seven { 0.03 } else { 0.02 } + 1e-5;
+                        let tol = (k as f32).sqrt() * amax * wmax * 0.02 + 1e-5;
                         let got = want[t * n + o];
                         assert!(
                             (got - exact).abs() <= tol,
@@ -137,11 +129,11 @@ fn bad_sizes_are_errors_not_panics() {
     let values = vec![1i8; 6];
     let scales = vec![1.0f32; 2];
     let q = QuantLinear { values: &values, scales: &scales, n: 2, k: 3 };
-    assert!(pack(&q, false, &mut vec![0.0; packed_len(2, 3) - 1]).is_err());
+    assert!(pack(&q, &mut vec![0.0; packed_len(2, 3) - 1]).is_err());
     let bad = QuantLinear { values: &values, scales: &scales, n: 3, k: 3 };
-    assert!(pack(&bad, false, &mut vec![0.0; packed_len(3, 3)]).is_err());
+    assert!(pack(&bad, &mut vec![0.0; packed_len(3, 3)]).is_err());
     let mut words = vec![0.0; packed_len(2, 3)];
-    pack(&q, false, &mut words).unwrap();
+    pack(&q, &mut words).unwrap();
     assert!(PackedLinear::view(&words[1..], 2, 3, false).is_err());
     let p = PackedLinear::view(&words, 2, 3, false).unwrap();
     let x = vec![1.0f32; 3 * 4];
@@ -152,4 +144,33 @@ fn bad_sizes_are_errors_not_panics() {
     assert!(tile(Backend::Scalar, &p, Tokens::Rows(&x), 5, None, Act::None, &mut vec![0.0; tile_len(2, 3, 5)]).is_err());
     assert!(tile(Backend::Scalar, &p, Tokens::Columns(&x, 3), 4, None, Act::None, &mut vec![0.0; tile_len(2, 3, 4)])
         .is_err());
+}
+
+#[test]
+fn full_range_weights_give_exact_sums_on_every_kernel() {
+    // 127 and -128 against activations at 255: a u8 x s8 pair sum of 2 * 255 * 127 would
+    // saturate the 16-bit lanes of `vpmaddubsw` if the plain AVX2 kernel multiplied the weights
+    // unsplit.
+    let (n, k, nt) = (9, 40, 5);
+    let values: Vec<i8> = (0..n * k).map(|i| [127i8, 127, -128, -128, 127, -1][(i / 2 + i / k) % 6]).collect();
+    let scales: Vec<f32> = (0..n).map(|o| 0.01 + 0.001 * o as f32).collect();
+    let bias = vec![0.0f32; n];
+    let x: Vec<f32> = (0..nt * k).map(|i| if i % 7 == 3 { 0.0 } else { 2.5 }).collect();
+    let q = QuantLinear { values: &values, scales: &scales, n, k };
+    let mut words = vec![f32::NAN; packed_len(n, k)];
+    pack(&q, &mut words).unwrap();
+    let want = reference(&values, &scales, n, k, &x, nt, &bias, Act::None);
+    for plain_avx2 in [false, true] {
+        let p = PackedLinear::view(&words, n, k, plain_avx2).unwrap();
+        for be in backends() {
+            let mut scratch = vec![f32::NAN; tile_len(n, k, nt)];
+            let (out, owp) = tile(be, &p, Tokens::Rows(&x), nt, Some(&bias), Act::None, &mut scratch).unwrap();
+            for t in 0..nt {
+                for o in 0..n {
+                    let (g, w) = (out[o * owp + t], want[t * n + o]);
+                    assert_eq!(g.to_bits(), w.to_bits(), "{be:?} plain_avx2 {plain_avx2} t {t} o {o}: {g} vs {w}");
+                }
+            }
+        }
+    }
 }

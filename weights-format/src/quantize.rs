@@ -11,8 +11,7 @@ pub fn to_f16(values: &[f32]) -> Vec<f16> {
 /// values, i.e. the first dimension) gets `scale = max|w| / qmax` and `q = round(w / scale)`
 /// clamped to `[-qmax, qmax]`. An all-zero channel gets scale 1 so every scale stays positive.
 ///
-/// `qmax` is 127 for full int8; 63 keeps weights to 7 bits for kernels whose 16-bit pair sums
-/// must not saturate (AVX2 `vpmaddubsw`).
+/// `qmax` is 127 for full int8 (what `.mgw` files store); smaller values give fewer bits.
 ///
 /// Returns `None` if `channels` is zero or does not divide the length, or `qmax` is not in 1..=127,
 /// or a value is not finite.

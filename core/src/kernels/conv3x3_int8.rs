@@ -15,9 +15,10 @@
 //! multiply-adds per instruction), AVX-VNNI (the 256-bit form), plain AVX2 and NEON with the
 //! dot-product extension (`sdot` by element, on the activations offset by -128) in
 //! `kernels::simd`. Plain AVX2 multiplies with `vpmaddubsw`, which adds two u8 x s8 products in
-//! a saturating 16-bit lane, so there the weights are first halved to 7 bits ([`halve`], scales
-//! doubled; [`WeightBits`]): its results are the scalar twin's on those weights. The staging,
-//! activation range and epilogue loops are compiled per backend (`simd::autovec`).
+//! a saturating 16-bit lane, so there each weight is split as `w = 2 * (w >> 1) + (w & 1)` and
+//! the two halves multiply apart (no pair sum saturates): the same exact sums, twice the
+//! multiplies. The staging, activation range and epilogue loops are compiled per backend
+//! (`simd::autovec`).
 //!
 //! The input rows are staged per channel quad, `[ci / 4][column][ci % 4]` bytes, in the column
 //! geometry of the f32 kernel (stride 2: even and odd columns apart), so a vector of 16 columns x
@@ -86,7 +87,7 @@ pub(crate) fn pack_any<'s>(
     scratch: &'s mut [f32],
 ) -> Result<(PackedAny<'s>, &'s mut [f32]), Error> {
     match q {
-        Some(q) if supported(be) => pack(q, seven_bit(be), scratch).map(|(p, rest)| (PackedAny::Int8(p), rest)),
+        Some(q) if supported(be) => pack(q, false, scratch).map(|(p, rest)| (PackedAny::Int8(p), rest)),
         _ => super::conv3x3::pack(be, super::conv3x3::Algo::Auto, conv, scratch)
             .map(|(p, rest)| (PackedAny::F32(p), rest)),
     }
@@ -141,33 +142,19 @@ pub fn supported(be: Backend) -> bool {
     match be.resolve() {
         Backend::Scalar => true,
         Backend::Avx512 => simd::has_avx512_vnni(),
-        // AVX-VNNI, else `vpmaddubsw` on 7-bit weights.
+        // AVX-VNNI, else `vpmaddubsw` on split weights.
         Backend::Avx2Fma => true,
         Backend::Neon => simd::has_neon_dotprod(),
     }
 }
 
-/// Which weights the integer kernels multiply.
+/// Which integer kernel runs on the AVX2 backend.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum WeightBits {
-    /// The file's 8-bit weights, except where the kernel needs 7 ([`seven_bit`]).
+pub enum Int8Kernel {
+    /// AVX-VNNI where the CPU has it, else the plain AVX2 kernel (every other backend: its one).
     Auto,
-    /// Every weight halved to 7 bits on every backend (`|w| <= 64`, rounded half away from zero,
-    /// scales doubled): what AVX2 without AVX-VNNI runs, forced for tests.
-    Seven,
-}
-
-/// Whether [`WeightBits::Auto`] halves the weights on backend `be`: AVX2 without AVX-VNNI, whose
-/// `vpmaddubsw` adds two u8 x s8 products in a saturating 16-bit lane (`2 * 255 * 127`
-/// overflows it; `2 * 255 * 64 = 32640` does not).
-pub fn seven_bit(be: Backend) -> bool {
-    be.resolve() == Backend::Avx2Fma && !simd::has_avx_vnni()
-}
-
-/// A weight halved to 7 bits: `w / 2` rounded half away from zero (`-64..=64` for any i8).
-pub fn halve(w: i8) -> i8 {
-    let w = w as i16;
-    ((w + w.signum()) / 2) as i8
+    /// The plain AVX2 kernel even where AVX-VNNI is present (tests, benches); the same bits.
+    PlainAvx2,
 }
 
 /// Output columns per row buffer, rounded up so that the vector kernels store whole vectors.
@@ -262,14 +249,14 @@ pub fn conv3x3_int8_rows(
     b: usize,
     scratch: &mut [f32],
 ) -> Result<(), Error> {
-    conv3x3_int8_rows_bits(be, WeightBits::Auto, par, q, input, out, act, a, b, scratch)
+    conv3x3_int8_rows_with(be, Int8Kernel::Auto, par, q, input, out, act, a, b, scratch)
 }
 
-/// [`conv3x3_int8_rows`] with the weights chosen by `bits`.
+/// [`conv3x3_int8_rows`] on the integer kernel chosen by `kernel`.
 #[allow(clippy::too_many_arguments)]
-pub fn conv3x3_int8_rows_bits(
+pub fn conv3x3_int8_rows_with(
     be: Backend,
-    bits: WeightBits,
+    kernel: Int8Kernel,
     par: &dyn Parallel,
     q: &QuantConv3x3,
     input: &Slab,
@@ -279,7 +266,7 @@ pub fn conv3x3_int8_rows_bits(
     b: usize,
     scratch: &mut [f32],
 ) -> Result<(), Error> {
-    let (packed, rest) = pack(q, bits == WeightBits::Seven || seven_bit(be), scratch)?;
+    let (packed, rest) = pack(q, kernel == Int8Kernel::PlainAvx2, scratch)?;
     conv3x3_int8_rows_packed(be, par, q, &packed, input, out, act, a, b, rest)
 }
 
@@ -290,15 +277,15 @@ pub(crate) struct PackedI8<'s> {
     wq: &'s [i8],
     wsum: &'s [i32],
     scales: &'s [f32],
-    /// Halved to 7 bits ([`WeightBits::Seven`]).
-    seven: bool,
+    /// Run by the plain AVX2 kernel ([`Int8Kernel::PlainAvx2`]).
+    plain_avx2: bool,
 }
 
-/// Packs `q` (halved to 7 bits when `seven`) into the front of `scratch`; returns the packing and
+/// Packs `q` (for the plain AVX2 kernel when `plain_avx2`) into the front of `scratch`; returns the packing and
 /// the rest (the tasks' scratch).
 pub(crate) fn pack<'s>(
     q: &QuantConv3x3,
-    seven: bool,
+    plain_avx2: bool,
     scratch: &'s mut [f32],
 ) -> Result<(PackedI8<'s>, &'s mut [f32]), Error> {
     let (cin, cout) = (q.conv.cin, q.conv.cout);
@@ -327,7 +314,6 @@ pub(crate) fn pack<'s>(
         for (ci, taps) in src.chunks_exact(9).enumerate() {
             let (g, l) = (ci / 4, ci % 4);
             for (tap, &v) in taps.iter().enumerate() {
-                let v = if seven { halve(v) } else { v };
                 if let Some(d) = wq.get_mut((((cb * 9 + tap) * cq + g) * PK + m) * 4 + l) {
                     *d = v;
                 }
@@ -337,10 +323,10 @@ pub(crate) fn pack<'s>(
             }
         }
         if let Some(d) = scales.get_mut(co) {
-            *d = if seven { 2.0 * s } else { s };
+            *d = s;
         }
     }
-    Ok((PackedI8 { wq, wsum, scales, seven }, rest))
+    Ok((PackedI8 { wq, wsum, scales, plain_avx2 }, rest))
 }
 
 /// [`conv3x3_int8_rows`] with the weights already packed by [`pack`] and `scratch` its rest.
@@ -433,7 +419,7 @@ fn band_rows(be: Backend, c: &Rows, band: &mut Band, act: Act, stage: &mut [u8],
             wsum: c.packed.wsum,
             cscale: c.cscale,
             bias: conv.bias,
-            seven: c.packed.seven,
+            plain_avx2: c.packed.plain_avx2,
         };
         run_row(be, &args, row)?;
         for (co, src) in row.chunks_exact(owp.max(1)).enumerate().take(cout) {

@@ -20,7 +20,7 @@
 //! Its weight panels keep room for nine taps, of which this uses three.
 
 use super::activation::Act;
-use super::conv3x3_int8::{asymmetric, halve, run_row};
+use super::conv3x3_int8::{asymmetric, run_row};
 use super::simd::autovec::ChannelScale;
 use super::simd::{self, Conv3RowI8, LANES_MAX, PK};
 use super::Backend;
@@ -69,9 +69,8 @@ pub fn tile_len(n: usize, k: usize, nt: usize) -> usize {
     3 * quads(k) * (owp + 1) + n * owp + 3 * owp
 }
 
-/// Packs `q` (halved to 7 bits, scales doubled, when `seven`: see
-/// [`seven_bit`](super::conv3x3_int8::seven_bit)) into `out` ([`packed_len`] words).
-pub fn pack(q: &QuantLinear, seven: bool, out: &mut [f32]) -> Result<(), Error> {
+/// Packs `q` into `out` ([`packed_len`] words).
+pub fn pack(q: &QuantLinear, out: &mut [f32]) -> Result<(), Error> {
     let (n, k) = (q.n, q.k);
     if q.values.len() != n * k || q.scales.len() != n || n == 0 || k == 0 {
         return Err(internal("int8 linear weights"));
@@ -98,12 +97,12 @@ pub fn pack(q: &QuantLinear, seven: bool, out: &mut [f32]) -> Result<(), Error> 
             let at = (((cb * 9 + 3 + kx) * cq + g) * PK + m) * 4;
             let dst = wq.get_mut(at..at + quad.len()).ok_or(internal("int8 linear pack"))?;
             for (d, &v) in dst.iter_mut().zip(quad) {
-                *d = if seven { halve(v) } else { v };
+                *d = v;
                 sum += *d as i32;
             }
         }
         *wsum.get_mut(o * 3 + 1).ok_or(internal("int8 linear pack"))? = sum;
-        *scales.get_mut(o).ok_or(internal("int8 linear pack"))? = if seven { 2.0 * s } else { s };
+        *scales.get_mut(o).ok_or(internal("int8 linear pack"))? = s;
     }
     Ok(())
 }
@@ -117,18 +116,27 @@ pub struct PackedLinear<'p> {
     ones: &'p [f32],
     n: usize,
     k: usize,
-    seven: bool,
+    plain_avx2: bool,
 }
 
 impl<'p> PackedLinear<'p> {
-    /// Views `words` written by [`pack`] for an `n x k` layer (`seven` as packed).
-    pub fn view(words: &'p [f32], n: usize, k: usize, seven: bool) -> Result<PackedLinear<'p>, Error> {
+    /// Views `words` written by [`pack`] for an `n x k` layer, to be run by the plain AVX2
+    /// kernel even where AVX-VNNI is present when `plain_avx2` (tests, benches).
+    pub fn view(words: &'p [f32], n: usize, k: usize, plain_avx2: bool) -> Result<PackedLinear<'p>, Error> {
         let words = words.get(..packed_len(n, k)).ok_or(internal("int8 linear packing smaller than packed_len"))?;
         let blocks = n.div_ceil(PK);
         let (wq, meta) = words.split_at(blocks * 9 * quads(k) * PK);
         let (wsum, meta) = meta.split_at(blocks * PK * 3);
         let (scales, ones) = meta.split_at(blocks * PK);
-        Ok(PackedLinear { wq: bytemuck::cast_slice(wq), wsum: bytemuck::cast_slice(wsum), scales, ones, n, k, seven })
+        Ok(PackedLinear {
+            wq: bytemuck::cast_slice(wq),
+            wsum: bytemuck::cast_slice(wsum),
+            scales,
+            ones,
+            n,
+            k,
+            plain_avx2,
+        })
     }
 }
 
@@ -183,7 +191,7 @@ pub fn tile<'s>(
         wsum: p.wsum,
         cscale: p.ones,
         bias: None,
-        seven: p.seven,
+        plain_avx2: p.plain_avx2,
     };
     run_row(be, &args, out)?;
     for (o, row) in out.chunks_exact_mut(owp).enumerate() {

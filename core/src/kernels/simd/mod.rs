@@ -269,9 +269,9 @@ pub(crate) struct Conv3RowI8<'a> {
     /// `s_x * s_w[co]`, padded to whole panels.
     pub cscale: &'a [f32],
     pub bias: Option<&'a [f32]>,
-    /// Weights within `-64..=64` (the `vpmaddubsw` kernel requires it).
+    /// The plain AVX2 kernel even where AVX-VNNI is present ([`Int8Kernel::PlainAvx2`](super::conv3x3_int8::Int8Kernel)).
     #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
-    pub seven: bool,
+    pub plain_avx2: bool,
 }
 
 /// Whether the CPU runs the AVX-512 VNNI integer kernels.
@@ -354,11 +354,12 @@ pub(crate) fn conv3x3_row_i8(be: Backend, a: &Conv3RowI8, out: &mut [f32]) -> Re
         Backend::Avx512 if has_avx512_vnni() => unsafe { x86::conv3x3_row_i8_avx512(a, out.as_mut_ptr()) },
         #[cfg(target_arch = "x86_64")]
         // SAFETY: has_avx_vnni() confirmed AVX2, FMA and AVX-VNNI; the same checked bounds.
-        Backend::Avx2Fma if has_avx_vnni() && !a.seven => unsafe { x86::conv3x3_row_i8_avxvnni(a, out.as_mut_ptr()) },
+        Backend::Avx2Fma if has_avx_vnni() && !a.plain_avx2 => unsafe {
+            x86::conv3x3_row_i8_avxvnni(a, out.as_mut_ptr())
+        },
         #[cfg(target_arch = "x86_64")]
-        // SAFETY: AVX2 and FMA detected (resolve); the same checked bounds; 7-bit weights, so the
-        // 16-bit pair sums of `vpmaddubsw` cannot saturate.
-        Backend::Avx2Fma if a.seven => unsafe { x86::conv3x3_row_i8_avx2(a, out.as_mut_ptr()) },
+        // SAFETY: AVX2 and FMA detected (resolve); the same checked bounds.
+        Backend::Avx2Fma => unsafe { x86::conv3x3_row_i8_avx2(a, out.as_mut_ptr()) },
         #[cfg(target_arch = "aarch64")]
         // SAFETY: has_neon_dotprod() confirmed NEON and the dot-product extension; the same
         // checked bounds.

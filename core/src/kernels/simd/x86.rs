@@ -475,14 +475,16 @@ pub(crate) unsafe fn conv3x3_row_i8_avxvnni(a: &Conv3RowI8, out: *mut f32) {
 }
 
 /// The int8 3x3 row kernel on plain AVX2: as [`conv3x3_row_i8_avxvnni`] with each `vpdpbusd`
-/// replaced by `vpmaddubsw` (u8 x s8 pairs summed into i16), `vpmaddwd` by ones (pairs of those
-/// into i32) and an add: the same integer sums as long as no 16-bit pair sum saturates, which
-/// 7-bit weights guarantee (`2 * 255 * 64 < 32768`).
+/// replaced by `vpmaddubsw` (u8 x s8 pairs summed into a saturating i16) and `vpmaddwd` (pairs
+/// of those into i32). A full-range pair sum (`2 * 255 * 128`) would saturate, so each weight is
+/// split as `w = 2 * h + l`, `h = w >> 1` (`-64..=63`) and `l = w & 1`: the `h` pairs (at most
+/// `2 * 255 * 64 < 32768` in size) are summed into i32 by `vpmaddwd` with 2, the `l` pairs with
+/// 1, so the integer sums are exact, as on every other backend.
 ///
 /// # Safety
 ///
-/// AVX2 present; `a` satisfies the bounds `conv3x3_row_i8` checks and has weights within
-/// `-64..=64`; `out` holds `cout * owp` floats.
+/// AVX2 present; `a` satisfies the bounds `conv3x3_row_i8` checks; `out` holds `cout * owp`
+/// floats.
 #[target_feature(enable = "avx2,fma")]
 pub(crate) unsafe fn conv3x3_row_i8_avx2(a: &Conv3RowI8, out: *mut f32) {
     row_i8_avx2::<false>(a, out)
@@ -509,7 +511,8 @@ unsafe fn row_i8_avx2<const VNNI: bool>(a: &Conv3RowI8, out: *mut f32) {
 /// One register tile: channels `c4 * 4 ..` (half of a weight panel), column vectors `v0 ..`.
 #[inline(always)]
 unsafe fn tile_i8_avx2<const NV: usize, const VNNI: bool>(a: &Conv3RowI8, out: *mut f32, c4: usize, v0: usize) {
-    let ones = _mm256_set1_epi16(1);
+    let (ones, twos) = (_mm256_set1_epi16(1), _mm256_set1_epi16(2));
+    let (low_bit, high_bits, sign_bit) = (_mm256_set1_epi8(1), _mm256_set1_epi8(-2), _mm256_set1_epi8(-128));
     const PK: usize = super::PK;
     let (cb, m0) = (c4 * 4 / PK, c4 * 4 % PK);
     let (stage, packed) = (a.stage.as_ptr(), a.packed.as_ptr());
@@ -527,12 +530,22 @@ unsafe fn tile_i8_avx2<const NV: usize, const VNNI: bool>(a: &Conv3RowI8, out: *
                 }
                 for (m, accm) in acc.iter_mut().enumerate() {
                     let w = _mm256_set1_epi32(wp.add(m).read_unaligned());
-                    for (av, &xv) in accm.iter_mut().zip(x.iter()) {
-                        *av = if VNNI {
-                            _mm256_dpbusd_avx_epi32(*av, xv, w)
-                        } else {
-                            _mm256_add_epi32(*av, _mm256_madd_epi16(_mm256_maddubs_epi16(xv, w), ones))
-                        };
+                    if VNNI {
+                        for (av, &xv) in accm.iter_mut().zip(x.iter()) {
+                            *av = _mm256_dpbusd_avx_epi32(*av, xv, w);
+                        }
+                    } else {
+                        // Per byte: h = w >> 1 (arithmetic: the sign bit kept), l = w & 1.
+                        let l = _mm256_and_si256(w, low_bit);
+                        let h = _mm256_or_si256(
+                            _mm256_srli_epi16::<1>(_mm256_and_si256(w, high_bits)),
+                            _mm256_and_si256(w, sign_bit),
+                        );
+                        for (av, &xv) in accm.iter_mut().zip(x.iter()) {
+                            let hs = _mm256_madd_epi16(_mm256_maddubs_epi16(xv, h), twos);
+                            let ls = _mm256_madd_epi16(_mm256_maddubs_epi16(xv, l), ones);
+                            *av = _mm256_add_epi32(*av, _mm256_add_epi32(hs, ls));
+                        }
                     }
                 }
             }
