@@ -326,7 +326,7 @@ fn gemm_cases(b: &mut Bench) {
         let mut qs = vec![0.0f32; linear_int8::tile_len(n, kk, MLP_TILE)];
         b.case_on("gemm_int8", &label, flops, bytes / 4.0, Bound::Compute, int8_supported, |be| {
             ok(linear_int8::pack(&q, &mut qp));
-            let p = linear_int8::PackedLinear::view(&qp, n, kk, false).expect("packing");
+            let p = linear_int8::PackedLinear::view(&qp, n, kk).expect("packing");
             for xt in x.chunks(MLP_TILE * kk) {
                 ok(linear_int8::tile(be, &p, Tokens::Rows(xt), xt.len() / kk, None, act, &mut qs).map(|_| ()));
             }

@@ -265,7 +265,7 @@ fn in_place(
 ) -> Result<(), Error> {
     match q {
         Some(q) if int8::supported(be) => {
-            let (packed, scratch) = int8::pack(q, false, scratch)?;
+            let (packed, scratch) = int8::pack(q, scratch)?;
             bands_in_place(conv, x, c, h, w, line, &mut |input, out, r0, r1| {
                 int8::conv3x3_int8_rows_packed(be, par, q, &packed, input, out, act, r0, r1, &mut *scratch)
             })

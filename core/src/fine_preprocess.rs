@@ -163,7 +163,7 @@ fn pack_lateral<'s>(q: &QuantLinear, scratch: &'s mut [f32]) -> Result<(PackedLi
     }
     let (words, rest) = scratch.split_at_mut(len);
     linear_int8::pack(q, words)?;
-    Ok((PackedLinear::view(words, q.n, q.k, false)?, rest))
+    Ok((PackedLinear::view(words, q.n, q.k)?, rest))
 }
 
 /// One streamed level: `skip` (`cskip x h x w`) becomes

@@ -341,11 +341,8 @@ pub fn update(
     let int8 = int8_mlp(be, lw);
     let split = if int8 { linear_int8::packed_len(hd, 2 * d) } else { packed_weights_len(hd, 2 * d) };
     let (w0p, w2p) = s.wpack.split_at(split.min(s.wpack.len()));
-    let packed_int8 = if int8 {
-        Some((PackedLinear::view(w0p, hd, 2 * d, false)?, PackedLinear::view(w2p, d, hd, false)?))
-    } else {
-        None
-    };
+    let packed_int8 =
+        if int8 { Some((PackedLinear::view(w0p, hd, 2 * d)?, PackedLinear::view(w2p, d, hd)?)) } else { None };
     let n = task_count(par, lx.div_ceil(MLP_TILE));
     run_chunks(par, n, x, lx, d, s.tiles, tile_scratch_len(d, hd), &|first, xs, slot| {
         let (cat, rest) = slot.split_at_mut(MLP_TILE * 2 * d);

@@ -3,7 +3,7 @@
 //! result stays within the quantization error of the f32 product.
 
 use matchgs_core::kernels::activation::Act;
-use matchgs_core::kernels::conv3x3_int8::supported;
+use matchgs_core::kernels::conv3x3_int8::{supported, Int8Kernel};
 use matchgs_core::kernels::linear_int8::{pack, packed_len, tile, tile_len, PackedLinear, QuantLinear, Tokens};
 use matchgs_core::kernels::Backend;
 use matchgs_weights::quantize::to_i8_per_channel;
@@ -81,8 +81,8 @@ fn every_backend_gives_the_reference_bits_and_stays_near_f32() {
         let mut words = vec![f32::NAN; packed_len(n, k)];
         pack(&q, &mut words).unwrap();
         // Each backend's kernel, and AVX2's plain (no AVX-VNNI) kernel forced.
-        for plain_avx2 in [false, true] {
-            let p = PackedLinear::view(&words, n, k, plain_avx2).unwrap();
+        for kernel in [Int8Kernel::Auto, Int8Kernel::PlainAvx2] {
+            let p = PackedLinear::view(&words, n, k).unwrap().with_kernel(kernel);
             for act in [Act::None, Act::LeakyRelu(0.01)] {
                 let want = reference(&values, &scales, n, k, &x, nt, &bias, act);
                 for be in backends() {
@@ -96,7 +96,7 @@ fn every_backend_gives_the_reference_bits_and_stays_near_f32() {
                                 assert_eq!(
                                     g.to_bits(),
                                     w.to_bits(),
-                                    "{be:?} n {n} k {k} t {t} o {o} plain_avx2 {plain_avx2} cols {cols}: {g} vs {w}"
+                                    "{be:?} n {n} k {k} t {t} o {o} {kernel:?} cols {cols}: {g} vs {w}"
                                 );
                             }
                         }
@@ -134,8 +134,8 @@ fn bad_sizes_are_errors_not_panics() {
     assert!(pack(&bad, &mut vec![0.0; packed_len(3, 3)]).is_err());
     let mut words = vec![0.0; packed_len(2, 3)];
     pack(&q, &mut words).unwrap();
-    assert!(PackedLinear::view(&words[1..], 2, 3, false).is_err());
-    let p = PackedLinear::view(&words, 2, 3, false).unwrap();
+    assert!(PackedLinear::view(&words[1..], 2, 3).is_err());
+    let p = PackedLinear::view(&words, 2, 3).unwrap();
     let x = vec![1.0f32; 3 * 4];
     // Scratch one word short; input shorter than its tokens.
     assert!(
@@ -160,15 +160,15 @@ fn full_range_weights_give_exact_sums_on_every_kernel() {
     let mut words = vec![f32::NAN; packed_len(n, k)];
     pack(&q, &mut words).unwrap();
     let want = reference(&values, &scales, n, k, &x, nt, &bias, Act::None);
-    for plain_avx2 in [false, true] {
-        let p = PackedLinear::view(&words, n, k, plain_avx2).unwrap();
+    for kernel in [Int8Kernel::Auto, Int8Kernel::PlainAvx2] {
+        let p = PackedLinear::view(&words, n, k).unwrap().with_kernel(kernel);
         for be in backends() {
             let mut scratch = vec![f32::NAN; tile_len(n, k, nt)];
             let (out, owp) = tile(be, &p, Tokens::Rows(&x), nt, Some(&bias), Act::None, &mut scratch).unwrap();
             for t in 0..nt {
                 for o in 0..n {
                     let (g, w) = (out[o * owp + t], want[t * n + o]);
-                    assert_eq!(g.to_bits(), w.to_bits(), "{be:?} plain_avx2 {plain_avx2} t {t} o {o}: {g} vs {w}");
+                    assert_eq!(g.to_bits(), w.to_bits(), "{be:?} {kernel:?} t {t} o {o}: {g} vs {w}");
                 }
             }
         }

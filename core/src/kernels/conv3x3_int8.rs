@@ -87,7 +87,7 @@ pub(crate) fn pack_any<'s>(
     scratch: &'s mut [f32],
 ) -> Result<(PackedAny<'s>, &'s mut [f32]), Error> {
     match q {
-        Some(q) if supported(be) => pack(q, false, scratch).map(|(p, rest)| (PackedAny::Int8(p), rest)),
+        Some(q) if supported(be) => pack(q, scratch).map(|(p, rest)| (PackedAny::Int8(p), rest)),
         _ => super::conv3x3::pack(be, super::conv3x3::Algo::Auto, conv, scratch)
             .map(|(p, rest)| (PackedAny::F32(p), rest)),
     }
@@ -266,7 +266,8 @@ pub fn conv3x3_int8_rows_with(
     b: usize,
     scratch: &mut [f32],
 ) -> Result<(), Error> {
-    let (packed, rest) = pack(q, kernel == Int8Kernel::PlainAvx2, scratch)?;
+    let (mut packed, rest) = pack(q, scratch)?;
+    packed.plain_avx2 = kernel == Int8Kernel::PlainAvx2;
     conv3x3_int8_rows_packed(be, par, q, &packed, input, out, act, a, b, rest)
 }
 
@@ -281,13 +282,8 @@ pub(crate) struct PackedI8<'s> {
     plain_avx2: bool,
 }
 
-/// Packs `q` (for the plain AVX2 kernel when `plain_avx2`) into the front of `scratch`; returns the packing and
-/// the rest (the tasks' scratch).
-pub(crate) fn pack<'s>(
-    q: &QuantConv3x3,
-    plain_avx2: bool,
-    scratch: &'s mut [f32],
-) -> Result<(PackedI8<'s>, &'s mut [f32]), Error> {
+/// Packs `q` into the front of `scratch`; returns the packing and the rest (the tasks' scratch).
+pub(crate) fn pack<'s>(q: &QuantConv3x3, scratch: &'s mut [f32]) -> Result<(PackedI8<'s>, &'s mut [f32]), Error> {
     let (cin, cout) = (q.conv.cin, q.conv.cout);
     if q.values.len() != cout * cin * 9
         || q.scales.len() != cout
@@ -326,7 +322,7 @@ pub(crate) fn pack<'s>(
             *d = s;
         }
     }
-    Ok((PackedI8 { wq, wsum, scales, plain_avx2 }, rest))
+    Ok((PackedI8 { wq, wsum, scales, plain_avx2: false }, rest))
 }
 
 /// [`conv3x3_int8_rows`] with the weights already packed by [`pack`] and `scratch` its rest.

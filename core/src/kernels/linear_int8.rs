@@ -20,7 +20,7 @@
 //! Its weight panels keep room for nine taps, of which this uses three.
 
 use super::activation::Act;
-use super::conv3x3_int8::{asymmetric, run_row};
+use super::conv3x3_int8::{asymmetric, run_row, Int8Kernel};
 use super::simd::autovec::ChannelScale;
 use super::simd::{self, Conv3RowI8, LANES_MAX, PK};
 use super::Backend;
@@ -120,9 +120,8 @@ pub struct PackedLinear<'p> {
 }
 
 impl<'p> PackedLinear<'p> {
-    /// Views `words` written by [`pack`] for an `n x k` layer, to be run by the plain AVX2
-    /// kernel even where AVX-VNNI is present when `plain_avx2` (tests, benches).
-    pub fn view(words: &'p [f32], n: usize, k: usize, plain_avx2: bool) -> Result<PackedLinear<'p>, Error> {
+    /// Views `words` written by [`pack`] for an `n x k` layer.
+    pub fn view(words: &'p [f32], n: usize, k: usize) -> Result<PackedLinear<'p>, Error> {
         let words = words.get(..packed_len(n, k)).ok_or(internal("int8 linear packing smaller than packed_len"))?;
         let blocks = n.div_ceil(PK);
         let (wq, meta) = words.split_at(blocks * 9 * quads(k) * PK);
@@ -135,8 +134,13 @@ impl<'p> PackedLinear<'p> {
             ones,
             n,
             k,
-            plain_avx2,
+            plain_avx2: false,
         })
+    }
+
+    /// The same packing, run by the integer kernel `kernel` picks (tests, benches).
+    pub fn with_kernel(self, kernel: Int8Kernel) -> PackedLinear<'p> {
+        PackedLinear { plain_avx2: kernel == Int8Kernel::PlainAvx2, ..self }
     }
 }
 
