@@ -65,9 +65,14 @@ impl MatchOptions {
     }
 }
 
-/// One correspondence, in the network-input pixel frame of the reference ("pixel index - 3.5":
-/// integer coordinates are pixel centres, shifted by the fine window's half size). To get
-/// coordinates of an image that was resized before matching, scale by `original / network`.
+/// One correspondence, as pixel positions of the two images given to the matcher, in the OpenCV
+/// convention: `(x, y)` with x right and y down, the centre of pixel (row r, column c) at
+/// `(c, r)`, so the top-left pixel covers `[-0.5, 0.5]^2`. This holds for every model: the core
+/// adds the file's [`ModelConfig::output_offset`] to the network's raw fine frame ("pixel index
+/// - 3.5", which `--dump` and the parity fixtures keep). For an image resized from `W x H` to
+/// `w x h` before matching, the original position is `(x + 0.5) * W / w - 0.5` (and likewise in
+/// y): the inverse of a resize with half-pixel centres such as OpenCV's `INTER_LINEAR` and
+/// `INTER_AREA` (`matchgs::image_io::to_original` does this).
 /// `repr(C)`: the C ABI hands caller arrays of its identical `MatchgsMatch` to the core.
 #[derive(Clone, Copy, Debug, PartialEq)]
 #[repr(C)]
@@ -525,6 +530,7 @@ impl<'a> Model<'a> {
             for (k, st) in stage1.chunks_exact(2).enumerate() {
                 inspector.fine_stage1(k, st[0] as usize, st[1] as usize);
             }
+            to_pixel_frame(out, cfg.output_offset());
             inspector.phase_done(Phase::FineMatching);
             return Ok(stats);
         }
@@ -559,7 +565,23 @@ impl<'a> Model<'a> {
         for (k, st) in stage1.chunks_exact(2).take(written).enumerate() {
             inspector.fine_stage1(k, st[0] as usize, st[1] as usize);
         }
+        to_pixel_frame(out.get_mut(..written).ok_or(internal("match output"))?, cfg.output_offset());
         inspector.phase_done(Phase::FineMatching);
         Ok(MatchStats { total: found, written, ..stats })
+    }
+}
+
+/// Moves matches from the network's raw fine frame to pixel positions: `raw + offset`
+/// ([`ModelConfig::output_offset`]). Kept out of the fine stage so that its parity with the
+/// reference stays in the reference's frame.
+fn to_pixel_frame(out: &mut [Match], offset: f32) {
+    if offset == 0.0 {
+        return;
+    }
+    for m in out {
+        m.x0 += offset;
+        m.y0 += offset;
+        m.x1 += offset;
+        m.y1 += offset;
     }
 }

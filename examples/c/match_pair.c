@@ -120,6 +120,8 @@ int main(int argc, char **argv) {
     size_t shown = total < capacity ? total : capacity;
     printf("workspace %zu bytes\n", ws_len);
     printf("matches %zu\n", total);
+    /* Pixel positions in each image, OpenCV convention (pixel centres at integer coordinates). */
+    printf("first matches, (x0, y0) -> (x1, y1) in pixels:\n");
     for (size_t k = 0; k < shown && k < 10; k++) {
         printf("  (%.3f, %.3f) -> (%.3f, %.3f)  conf %.4f\n", matches[k].x0, matches[k].y0, matches[k].x1,
                matches[k].y1, matches[k].confidence);

@@ -39,6 +39,12 @@ ROBOT = dict(num_blocks=[1, 2, 3], block_dims=[32, 64, 128], nhead=4,
              head=dict(d2=128, d3=64, embed_dim=128, out_dim=128, lam=0.5), fine_centred=True,
              fine_mutual_pick=True)
 
+# The output frame of the models trained here. Upstream's fine-window arithmetic puts its raw
+# outputs (``mkpts0_f``, ``mkpts1_f``) at "pixel index - 3.5"; our supervision (``data.fine_gt``)
+# labels window pixel l with its own pixel, so raw + 3.5 is the pixel position (OpenCV
+# convention). The export records it in the .mgw (``output.offset``), so every interface of the
+# Rust matcher reports pixel positions; ``inference_model`` carries it for the PyTorch side.
+OUTPUT_OFFSET = 3.5
 
 def make_config(arch: dict) -> dict:
     cfg = full_config()
@@ -160,8 +166,10 @@ class Matcher(nn.Module):
     # ----------------------------------------------------------------------------------------
     def inference_model(self) -> nn.Module:
         """A deploy-form upstream LoFTR with the head attached: what ``matchgs convert`` fuses
-        and what ``LoFTR.forward`` runs (eval mode, f32)."""
+        and what ``LoFTR.forward`` runs (eval mode, f32). Its ``output_offset`` attribute is
+        :data:`OUTPUT_OFFSET` (``matchers.TorchMatcher`` adds it)."""
         m = copy.deepcopy(self.loftr).float().eval()
+        m.output_offset = OUTPUT_OFFSET
         reparameter(m)
         if self.mutual_pick:
             m.fine_matching = MutualFineMatching(m.fine_matching.config)

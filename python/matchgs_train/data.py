@@ -9,9 +9,11 @@ Two sources, both giving grayscale pairs of one fixed training size:
 * ``HomographyPhotos``: random homographies of photographs (exact ground truth, no Gaussians).
 
 Convention: pixel (row i, column j) is the point (x, y) = (j, i) (the generator's and the Rust
-matcher's "pixel index" frame). A coarse cell c covers pixels 8c .. 8c+7. The supervision is
-written so that the network output + 3.5 is the true pixel index (the upstream output frame is
-"pixel index - 3.5", see ``matchers.TorchMatcher``).
+matcher's pixel positions, the OpenCV convention). A coarse cell c covers pixels 8c .. 8c+7. The
+supervision labels each fine-window pixel with its own pixel position, so the network's raw
+output (upstream's "pixel index - 3.5" frame) + ``arch.OUTPUT_OFFSET`` (3.5) is the pixel
+position; the export records that offset in the .mgw, and every interface reports pixel
+positions.
 """
 from __future__ import annotations
 

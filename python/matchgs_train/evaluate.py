@@ -652,12 +652,12 @@ def _build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--sift", action="store_true", help="OpenCV SIFT + ratio test 0.8")
     ap.add_argument("--torch", action="append", default=[], metavar="CKPT",
                     help="a matchgs_train checkpoint (matchgs_train.arch.load_for_inference); repeatable")
-    ap.add_argument("--torch-offset", type=float, default=3.5,
-                    help="added to the torch model's keypoints (3.5 for matchgs_train models, 0 for upstream-trained)")
+    ap.add_argument("--torch-offset", type=float, default=None,
+                    help="override the torch model's output frame (default: its own, 3.5 for matchgs_train "
+                         "checkpoints, 0 otherwise)")
     ap.add_argument("--torch-ref", action="append", default=[], metavar="VARIANT",
                     help="development: a random matchgs_ref.build_model(VARIANT) model (results meaningless)")
     ap.add_argument("--mgw", action="append", default=[], metavar="FILE", help="a .mgw file run by the Rust CLI; repeatable")
-    ap.add_argument("--mgw-offset", type=float, default=3.5, help="added to the Rust CLI's keypoints")
     ap.add_argument("--binary", default="target/release/matchgs", help="the matchgs binary (relative: cwd, then repo root)")
     ap.add_argument("--threads", type=int, default=None,
                     help="threads for torch, OpenCV and the Rust CLI (default: each library's own default)")
@@ -699,8 +699,7 @@ def build_matchers(args) -> list:
             matchers.append(TorchMatcher(matchgs_ref.build_model(v), offset=args.torch_offset,
                                          threshold=args.threshold, name=f"torch-ref:{v}"))
     for w in args.mgw:
-        matchers.append(MgwMatcher(w, binary=args.binary, threads=args.threads, threshold=args.threshold,
-                                   offset=args.mgw_offset))
+        matchers.append(MgwMatcher(w, binary=args.binary, threads=args.threads, threshold=args.threshold))
     return matchers
 
 

@@ -28,7 +28,7 @@ import cv2
 import numpy as np
 import torch
 
-from .arch import load_matcher
+from .arch import OUTPUT_OFFSET, load_matcher
 
 
 def fnv1a64(path: str) -> str:
@@ -76,7 +76,8 @@ def cli_matches(binary, mgw, im0, im1, threads=1):
         subprocess.run([binary, "match", p0, p1, "--weights", mgw, "--resize", "none", "--json", js,
                         "--threads", str(threads)], check=True, stdout=subprocess.DEVNULL)
         m = json.load(open(js))["matches"]
-    k = np.array([[r["x0"], r["y0"], r["x1"], r["y1"]] for r in m], np.float64).reshape(-1, 4)
+    # the CLI reports pixel positions; the reference's raw frame is OUTPUT_OFFSET below them
+    k = np.array([[r["x0"], r["y0"], r["x1"], r["y1"]] for r in m], np.float64).reshape(-1, 4) - OUTPUT_OFFSET
     ij = np.array([[r["i"], r["j"]] for r in m], np.int64).reshape(-1, 2)
     return k, ij
 
@@ -107,6 +108,7 @@ def to_mgw(matcher, path: str, dtype: str = "f32", binary: str = "target/release
     flags += ["--fine-centred-window"] if matcher.centred else []
     flags += ["--fine-mutual-pick"] if matcher.mutual_pick else []
     flags += ["--head-d2", str(arch["head"]["d2"])] if arch.get("head") else []
+    flags += ["--output-offset", repr(OUTPUT_OFFSET)]
     with tempfile.TemporaryDirectory() as d:
         st = os.path.join(d, "model.safetensors")
         save_file(matcher.export_state_dict(), st)

@@ -4,17 +4,20 @@ A matcher is any object with
 
 * ``name: str``
 * ``match(img0, img1) -> (k0, k1, conf)``: ``img0``/``img1`` uint8 grayscale ``[H, W]``;
-  ``k0``/``k1`` float64 ``[N, 2]`` of ``(x, y)`` in the **pixel-index frame** of each input
-  image (pixel (row i, col j) is at (x, y) = (j, i)); ``conf`` float64 ``[N]``, higher = better.
+  ``k0``/``k1`` float64 ``[N, 2]`` of ``(x, y)`` pixel positions in each input image, in the
+  OpenCV convention (the centre of pixel (row i, col j) is at (x, y) = (j, i)); ``conf`` float64
+  ``[N]``, higher = better.
 
 Optional: ``last_reported_ms`` (float or None), a time the matcher measured itself for its last
 call (the Rust CLI's own "match" time); the protocols record it next to their wall-clock time.
 
-Offsets. Upstream EfficientLoFTR outputs its fine keypoints in a "pixel index - 3.5" frame (the
-fine window arithmetic); models trained by ``matchgs_train`` are supervised so that
-``output + 3.5`` is the true pixel index, hence the default ``offset=3.5`` of
-:class:`TorchMatcher` and :class:`MgwMatcher`. Checkpoints trained by upstream's own code (whose
-GT uses the same shifted frame) need ``offset=0``.
+Output frames. Upstream EfficientLoFTR's raw fine keypoints are in a "pixel index - 3.5" frame
+(the fine-window arithmetic). Checkpoints trained by upstream's own code are supervised in that
+frame as if it were the pixel frame (offset 0); models trained by ``matchgs_train`` are
+supervised so that raw + 3.5 is the pixel (``arch.OUTPUT_OFFSET``). :class:`TorchMatcher` adds
+the model's own ``output_offset`` attribute (0 when absent); the Rust matcher applies the offset
+its ``.mgw`` records (``output.offset``), so :class:`MgwMatcher` takes its coordinates as they
+are.
 """
 from __future__ import annotations
 
@@ -95,18 +98,19 @@ class TorchMatcher:
     the model's device (H, W multiples of 32). Output: ``data["mkpts0_f"] + offset``,
     ``data["mkpts1_f"] + offset``, ``data["mconf"]``.
 
-    * ``offset``: 3.5 (default) for models trained by matchgs_train, 0 for upstream-trained
-      checkpoints (see the module docstring).
+    * ``offset``: the model's output frame; default ``model.output_offset`` (set by
+      ``arch.Matcher.inference_model``: 3.5), else 0, right for upstream-trained checkpoints
+      (see the module docstring).
     * ``threshold``: if given, sets ``model.coarse_matching.thr`` (strict ``conf > thr``; dual
       softmax probability in full mode, raw logit in opt mode). The model is modified in place.
     * A model in train mode is switched to eval for the call and switched back afterwards (the
       trainer can evaluate mid-training).
     """
 
-    def __init__(self, model, offset: float = 3.5, threshold: Optional[float] = None,
+    def __init__(self, model, offset: Optional[float] = None, threshold: Optional[float] = None,
                  name: str = "torch"):
         self.model = model
-        self.offset = float(offset)
+        self.offset = float(getattr(model, "output_offset", 0.0) if offset is None else offset)
         self.name = name
         self.last_reported_ms = None
         if threshold is not None:
@@ -150,8 +154,8 @@ class MgwMatcher:
     """The Rust matcher through its CLI: writes both images as PNG into a temporary folder and
     runs ``BINARY match IMG0 IMG1 --weights W --resize none --json OUT [--threads N]
     [--threshold T]`` (full mode, the border stored in the weights), then reads the JSON's
-    ``matches`` (``x0 y0 x1 y1 confidence``, in the "pixel index - 3.5" frame of the network
-    input, which is the image itself with ``--resize none``) and adds ``offset``.
+    ``matches`` (``x0 y0 x1 y1 confidence``: pixel positions of the network input, which is the
+    image itself with ``--resize none``; the CLI applies the model's ``output.offset``).
 
     ``last_reported_ms`` is the CLI's own ``timings_ms.match`` (network time, excluding process
     start, weight loading and PNG decoding); ``last_timings_ms`` holds all its timings.
@@ -159,7 +163,7 @@ class MgwMatcher:
     """
 
     def __init__(self, weights: str, binary: str = "target/release/matchgs", threads: Optional[int] = None,
-                 threshold: Optional[float] = None, offset: float = 3.5, name: Optional[str] = None,
+                 threshold: Optional[float] = None, name: Optional[str] = None,
                  timeout_s: float = 600.0):
         self.binary = self._resolve(binary)
         if not os.path.isfile(weights):
@@ -171,7 +175,6 @@ class MgwMatcher:
         self.weights = os.path.abspath(weights)
         self.threads = threads
         self.threshold = threshold
-        self.offset = float(offset)
         self.timeout_s = timeout_s
         self.name = name or f"mgw:{os.path.basename(weights)}"
         self.last_reported_ms: Optional[float] = None
@@ -220,7 +223,7 @@ class MgwMatcher:
         if not ms:
             return empty_matches()
         a = np.array([[m["x0"], m["y0"], m["x1"], m["y1"], m["confidence"]] for m in ms], dtype=np.float64)
-        return a[:, 0:2] + self.offset, a[:, 2:4] + self.offset, a[:, 4].copy()
+        return a[:, 0:2], a[:, 2:4], a[:, 4].copy()
 
 
 def timed_match(matcher, img0: np.ndarray, img1: np.ndarray):

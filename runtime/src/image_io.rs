@@ -176,6 +176,19 @@ fn axis_coeffs(src: usize, dst: usize) -> Vec<(usize, usize, i32, i32)> {
         .collect()
 }
 
+/// Maps a coordinate of a resized image back to the image it was resized from: a point `v` on
+/// an axis of `net` pixels lies at `(v + 0.5) * orig / net - 0.5` on the original axis of `orig`
+/// pixels. Both are in the OpenCV convention (pixel centres at integer coordinates, so pixel `k`
+/// covers `[k - 0.5, k + 0.5]`), and this is the exact inverse of the sampling position of
+/// [`resize`] (and of OpenCV's `INTER_LINEAR` and `INTER_AREA`): the centre of network pixel `k`
+/// maps to the original position [`resize`] sampled for it. Identity when `net == orig`.
+pub fn to_original(v: f32, net: usize, orig: usize) -> f32 {
+    if net == orig || net == 0 {
+        return v;
+    }
+    ((v as f64 + 0.5) * (orig as f64 / net as f64) - 0.5) as f32
+}
+
 /// Bilinear resize (OpenCV INTER_LINEAR semantics for 8-bit images).
 pub fn resize(img: &Gray, tw: usize, th: usize) -> Gray {
     if tw == img.width && th == img.height {
@@ -225,5 +238,33 @@ mod tests {
         // 2x downscale with half-pixel centres averages pixel pairs.
         let d = resize(&g, 2, 1);
         assert_eq!(d.pixels, vec![25, 45]);
+    }
+
+    /// An image whose value is its own x (a ramp), resized down and up: each network pixel's value
+    /// is the original x that `resize` sampled for it, and `to_original` of that pixel's centre
+    /// must give the same x (to the 8-bit rounding). Plain scaling (`x * orig / net`) is off by
+    /// `0.5 * (orig / net - 1)`, which the downscale below makes 0.75 px.
+    #[test]
+    fn to_original_inverts_the_resize_sampling() {
+        let (w, h) = (250usize, 4usize);
+        let ramp = Gray { width: w, height: h, pixels: (0..w * h).map(|k| (k % w) as u8).collect() };
+        for tw in [100usize, 125, 160, 250, 320] {
+            let net = resize(&ramp, tw, h);
+            let scale = w as f32 / tw as f32;
+            let mut worst = 0.0f32;
+            // skip the clamped borders, where the sample position leaves the image
+            let margin = (scale.ceil() as usize).max(1) + 1;
+            for k in margin..tw - margin {
+                let sampled = net.pixels[k] as f32;
+                worst = worst.max((to_original(k as f32, tw, w) - sampled).abs());
+            }
+            assert!(worst <= 0.5 + 1e-4, "{w} -> {tw}: to_original is {worst} px from the sampled x");
+            let naive = |k: usize| k as f32 * scale;
+            if tw == 100 {
+                let k = tw / 2;
+                assert!((naive(k) - net.pixels[k] as f32).abs() >= 0.7, "the ramp must tell the two mappings apart");
+            }
+        }
+        assert_eq!(to_original(12.25, 640, 640), 12.25);
     }
 }

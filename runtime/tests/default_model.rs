@@ -116,12 +116,16 @@ fn default_model_matches_its_pytorch_reference() {
         let (k0, _) = npy::read::<f32>(&dir.join("full/mkpts0_f.npy")).expect("mkpts0_f");
         let (k1, _) = npy::read::<f32>(&dir.join("full/mkpts1_f.npy")).expect("mkpts1_f");
         let (conf, _) = npy::read::<f32>(&dir.join("full/mconf.npy")).expect("mconf");
+        // The fixture is in PyTorch's raw frame; the matcher returns pixel positions, the raw
+        // frame plus the file's output offset (the same f32 addition: parity stays exact).
+        let off = WeightsFile::parse(&f32_model).expect("parse mgw").config().output_offset();
+        assert_eq!(off, 3.5, "models trained by matchgs_train record output.offset 3.5");
         let reference: Vec<Match> = (0..ri.len())
             .map(|k| Match {
-                x0: k0[2 * k],
-                y0: k0[2 * k + 1],
-                x1: k1[2 * k],
-                y1: k1[2 * k + 1],
+                x0: k0[2 * k] + off,
+                y0: k0[2 * k + 1] + off,
+                x1: k1[2 * k] + off,
+                y1: k1[2 * k + 1] + off,
                 confidence: conf[k],
                 i: ri[k] as u32,
                 j: rj[k] as u32,

@@ -88,20 +88,27 @@ fn example_pair_writes_json_viz_and_dumps() {
     assert_eq!(c0[0], (ii[0] % 44) as f32 * 8.0);
     assert!((p0[0] - c0[0]).abs() <= 3.5 && (p0[1] - c0[1]).abs() <= 3.5);
 
-    // JSON: the same matches, in original-image coordinates (x * 370 / 352, y * 250 / 224).
+    // JSON: the same matches as pixel positions of the original images: the raw frame plus the
+    // model's output offset (0 for this upstream-style random model), then the resize undone
+    // with half-pixel centres, (x + 0.5) * 370 / 352 - 0.5.
     let doc: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
     let matches = doc["matches"].as_array().unwrap();
     assert_eq!(matches.len(), m);
     assert_eq!(doc["num_matches"], m);
+    assert_eq!(doc["output_offset"], 0.0);
+    assert!(doc["coordinates"].as_str().unwrap().contains("OpenCV"));
     let x0 = matches[0]["x0"].as_f64().unwrap() as f32;
     let y0 = matches[0]["y0"].as_f64().unwrap() as f32;
-    assert!((x0 - p0[0] * 370.0 / 352.0).abs() < 1e-3 && (y0 - p0[1] * 250.0 / 224.0).abs() < 1e-3);
+    let (wx, wy) = ((p0[0] + 0.5) * 370.0 / 352.0 - 0.5, (p0[1] + 0.5) * 250.0 / 224.0 - 0.5);
+    assert!((x0 - wx).abs() < 1e-3 && (y0 - wy).abs() < 1e-3, "({x0}, {y0}) against ({wx}, {wy})");
+    assert!(out.contains("first 3 matches") || m < 3, "{out}");
+    assert!(!err.contains("does not record its output frame"), "{err}");
     assert!(doc["timings_ms"]["backbone"].as_f64().is_some() && doc["timings_ms"]["total"].as_f64().is_some());
     assert_eq!(doc["image1"]["network_width"], 352);
 
-    // Visualisation: side by side at the original sizes.
+    // Visualisation: side by side at the original sizes, with the 24-px legend strip below.
     let img = image::open(&viz).unwrap();
-    assert_eq!((img.width(), img.height()), (740, 250));
+    assert_eq!((img.width(), img.height()), (740, 250 + 24));
 }
 
 #[test]

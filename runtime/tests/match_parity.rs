@@ -111,6 +111,9 @@ fn load_model_bytes(dir: &Path, meta: &Value, dtype: TargetDtype) -> AlignedVec 
         head_d2: meta["head"].get("d2").and_then(|v| v.as_u64()).map(|v| v as u32),
         fine_centred_window: arch.get("fine_centred").and_then(|v| v.as_bool()).unwrap_or(false),
         fine_mutual_pick: arch.get("fine_mutual_pick").and_then(|v| v.as_bool()).unwrap_or(false),
+        // upstream modules: the reference's raw frame is the reported one, so the fixtures'
+        // points compare as they are
+        output_offset: 0.0,
     };
     let conv = convert_eloftr(&dict, &opts).expect("convert");
     AlignedVec::from_bytes(&to_mgw(&conv, dtype).expect("to_mgw"))

@@ -61,13 +61,15 @@ pub enum Key {
     HeadHiddenDim = REQ | 0x52,
     HeadEmbedDim = REQ | 0x53,
     HeadD2 = 0x54,
+    OutputOffset = 0x60,
 }
 
 impl Key {
     /// Every key of this format version, in ascending key order.
-    pub const ALL: [Key; 35] = [
+    pub const ALL: [Key; 36] = [
         Key::OptThreshold,
         Key::HeadD2,
+        Key::OutputOffset,
         Key::Arch,
         Key::BackboneBlocks0,
         Key::BackboneBlocks1,
@@ -144,13 +146,18 @@ impl Key {
             Key::HeadHiddenDim => "head.hidden_dim",
             Key::HeadEmbedDim => "head.embed_dim",
             Key::HeadD2 => "head.d2",
+            Key::OutputOffset => "output.offset",
         }
     }
 
     fn kind(self) -> u32 {
         match self {
             Key::LayerKinds => KIND_U64,
-            Key::RegressTemperature | Key::DsmaxTemperature | Key::Threshold | Key::OptThreshold => KIND_F32,
+            Key::RegressTemperature
+            | Key::DsmaxTemperature
+            | Key::Threshold
+            | Key::OptThreshold
+            | Key::OutputOffset => KIND_F32,
             _ => KIND_U32,
         }
     }
@@ -230,6 +237,13 @@ pub struct ModelConfig {
     /// Border cells removed before mutual-nearest matching.
     pub border_rm: u32,
     pub head: Option<HeadConfig>,
+    /// The model's output frame: what to add to the network's fine coordinates (both images, x
+    /// and y) to get pixel positions in the OpenCV convention (pixel centres at integers). The
+    /// fine-window arithmetic puts the raw outputs at "pixel index - 3.5"; models trained by
+    /// upstream code are supervised in that frame as if it were the pixel frame (0), models
+    /// trained here are supervised so that the raw output + 3.5 is the pixel (3.5). `None`: the
+    /// file predates the key (treated as 0, see [`ModelConfig::output_offset`]).
+    pub output_offset: Option<f32>,
 }
 
 impl ModelConfig {
@@ -258,7 +272,14 @@ impl ModelConfig {
             opt_threshold: 25.0,
             border_rm: 2,
             head: None,
+            output_offset: Some(0.0),
         }
+    }
+
+    /// The offset [`ModelConfig::output_offset`] records, or 0 (upstream's frame) for files that
+    /// predate the key.
+    pub fn output_offset(&self) -> f32 {
+        self.output_offset.unwrap_or(0.0)
     }
 
     /// Kind of coarse layer `i` (layers past `layer_count` report self).
@@ -333,6 +354,11 @@ impl ModelConfig {
         if self.border_rm > 1024 {
             return bad("match.border_rm must be at most 1024");
         }
+        if let Some(o) = self.output_offset {
+            if !o.is_finite() || o.abs() > 64.0 {
+                return bad("output.offset must be finite and at most 64 px in magnitude");
+            }
+        }
         if let Some(h) = self.head {
             if h.transformed_dim == 0 || h.hidden_dim == 0 || h.embed_dim == 0 {
                 return bad("head dimensions must be positive");
@@ -400,6 +426,7 @@ impl ModelConfig {
             Key::HeadHiddenDim => self.head.map(|h| h.hidden_dim as u64),
             Key::HeadEmbedDim => self.head.map(|h| h.embed_dim as u64),
             Key::HeadD2 => self.head.map(|h| h.d2 as u64),
+            Key::OutputOffset => self.output_offset.map(|o| o.to_bits() as u64),
         }
     }
 
@@ -501,6 +528,7 @@ impl ModelConfig {
             opt_threshold: get_f32(Key::OptThreshold).unwrap_or(25.0),
             border_rm: get_u32(Key::BorderRm)?,
             head,
+            output_offset: get_f32(Key::OutputOffset).ok(),
         };
         config.validate()?;
         Ok(config)

@@ -57,6 +57,9 @@ pub struct ConvertOptions {
     pub fine_mutual_pick: bool,
     /// Informational split of the head's transformed channels (DESIGN.md §3 default 128).
     pub head_d2: Option<u32>,
+    /// The model's output frame (see `ModelConfig::output_offset`): 0 for upstream-trained
+    /// checkpoints, 3.5 for models trained by `python/matchgs_train`. Always recorded.
+    pub output_offset: f32,
 }
 
 impl Default for ConvertOptions {
@@ -77,6 +80,7 @@ impl Default for ConvertOptions {
             fine_centred_window: r.fine_centred_window,
             fine_mutual_pick: r.fine_mutual_pick,
             head_d2: None,
+            output_offset: r.output_offset(),
         }
     }
 }
@@ -294,6 +298,7 @@ fn infer(dict: &StateDict, opts: &ConvertOptions) -> Result<(ModelConfig, Vec<Ve
     cfg.regress_slice_dim = opts.regress_slice_dim;
     cfg.fine_centred_window = opts.fine_centred_window;
     cfg.fine_mutual_pick = opts.fine_mutual_pick;
+    cfg.output_offset = Some(opts.output_offset);
 
     // Optional patch-embedding head.
     if keys.iter().any(|k| k.starts_with("patch_head.")) {
@@ -641,6 +646,7 @@ pub mod random {
             fine_centred_window: config.fine_centred_window,
             fine_mutual_pick: config.fine_mutual_pick,
             head_d2: config.head.map(|h| h.d2),
+            output_offset: config.output_offset(),
         }
     }
 }

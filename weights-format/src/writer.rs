@@ -78,6 +78,24 @@ struct Pending {
     data: OwnedData,
 }
 
+/// The file `file` with its config replaced by `config` and every tensor copied as it is stored
+/// (same dtype, values and scales): re-stamps a config field, such as `output.offset`, on an
+/// existing file without re-converting it.
+pub fn with_config(file: &crate::WeightsFile, config: ModelConfig) -> Result<Vec<u8>, WriteError> {
+    use crate::TensorData;
+    let mut w = Writer::new(config)?;
+    for t in file.tensors() {
+        let t = t.map_err(WriteError::Config)?;
+        let data = match t.data {
+            TensorData::F32(v) => OwnedData::F32(v.to_vec()),
+            TensorData::F16(v) => OwnedData::F16(v.to_vec()),
+            TensorData::I8 { values, scales } => OwnedData::I8 { values: values.to_vec(), scales: scales.to_vec() },
+        };
+        w.add(t.name, t.shape.dims(), data)?;
+    }
+    Ok(w.to_bytes())
+}
+
 /// Collects a config and tensors, then serialises them.
 pub struct Writer {
     config: ModelConfig,

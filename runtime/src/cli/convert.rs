@@ -1,4 +1,6 @@
 //! `matchgs convert IN.safetensors OUT.mgw`: upstream EfficientLoFTR state dict -> `.mgw`.
+//! `matchgs convert IN.mgw OUT.mgw --output-offset X`: the same tensors with the output frame
+//! recorded (for files written before `output.offset` existed).
 
 use std::path::PathBuf;
 
@@ -18,7 +20,8 @@ pub enum DtypeArg {
 
 #[derive(clap::Args)]
 pub struct ConvertArgs {
-    /// Input state dict (safetensors; see python/export_state_dict.py for .ckpt/.pth files).
+    /// Input state dict (safetensors; see python/export_state_dict.py for .ckpt/.pth files), or
+    /// a .mgw file whose output frame --output-offset re-stamps (nothing else changes).
     pub input: PathBuf,
     /// Output weights file.
     pub output: PathBuf,
@@ -60,10 +63,22 @@ pub struct ConvertArgs {
     /// Stage-2 softmax temperature (the 3x3 scores are divided by it; upstream: 10).
     #[arg(long, default_value_t = 10.0)]
     pub regress_temperature: f32,
+    /// The model's output frame: what turns its raw fine coordinates into pixel positions
+    /// (OpenCV convention). 0 for checkpoints trained by upstream code (the default), 3.5 for
+    /// models trained by python/matchgs_train (its export passes it).
+    #[arg(long)]
+    pub output_offset: Option<f32>,
 }
 
 pub fn run(args: ConvertArgs) -> CliResult {
     let bytes = std::fs::read(&args.input).map_err(|e| cli_err!("cannot read {}: {e}", args.input.display()))?;
+    if bytes.starts_with(&matchgs_weights::format::MAGIC) {
+        return restamp(&args, &bytes);
+    }
+    let output_offset = args.output_offset.unwrap_or(0.0);
+    if !(output_offset.is_finite() && output_offset.abs() <= 64.0) {
+        return Err(cli_err!("--output-offset must be a finite number of pixels, at most 64 in magnitude"));
+    }
     let dict = import(&bytes).map_err(|e| cli_err!("{}: {e}", args.input.display()))?;
     let layer_kinds = match &args.layers {
         None => None,
@@ -89,6 +104,7 @@ pub fn run(args: ConvertArgs) -> CliResult {
         fine_centred_window: args.fine_centred_window,
         fine_mutual_pick: args.fine_mutual_pick,
         regress_temperature: args.regress_temperature,
+        output_offset,
         ..ConvertOptions::default()
     };
     if let Some(npe) = &args.npe {
@@ -135,6 +151,34 @@ pub fn run(args: ConvertArgs) -> CliResult {
             Some(h) => format!(", patch head {}->{}->{}", h.transformed_dim, h.hidden_dim, h.embed_dim),
             None => String::new(),
         }
+    );
+    Ok(())
+}
+
+/// `.mgw` in, `.mgw` out: the same tensors, with `--output-offset` recorded. Every other option
+/// would change what the tensors mean, so it is refused.
+fn restamp(args: &ConvertArgs, bytes: &[u8]) -> CliResult {
+    let Some(offset) = args.output_offset else {
+        return Err(cli_err!(
+            "{} is already a .mgw file; converting one again only re-stamps its output frame (--output-offset X)",
+            args.input.display()
+        ));
+    };
+    let aligned = matchgs_weights::AlignedVec::from_bytes(bytes);
+    let file = matchgs_weights::WeightsFile::parse(&aligned)
+        .map_err(|e| cli_err!("{}: not a valid weights file: {e}", args.input.display()))?;
+    file.verify_checksums().map_err(|e| cli_err!("{}: {e}", args.input.display()))?;
+    let mut config = *file.config();
+    config.output_offset = Some(offset);
+    let out = matchgs_weights::writer::with_config(&file, config).map_err(|e| cli_err!("{e}"))?;
+    write_atomically(&args.output, &out)?;
+    crate::outln!(
+        "re-stamped {} -> {}: output.offset {} (was {}), {} tensors unchanged",
+        args.input.display(),
+        args.output.display(),
+        offset,
+        file.config().output_offset.map_or("not recorded".to_string(), |o| o.to_string()),
+        file.tensor_count()
     );
     Ok(())
 }

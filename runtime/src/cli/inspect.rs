@@ -85,6 +85,15 @@ fn report(args: &InspectArgs, out: &mut String) -> CliResult {
                 None => "none".into(),
             },
         ),
+        (
+            Key::OutputOffset.name(),
+            match c.output_offset {
+                Some(o) => format!("{o} (pixel position = raw network output + {o}, OpenCV convention)"),
+                None => "not recorded (an older file): assumed 0, upstream's frame; \
+                         `matchgs convert IN.mgw OUT.mgw --output-offset X` records it"
+                    .into(),
+            },
+        ),
     ];
     for (k, v) in rows {
         println!("  {k:<26} {v}");

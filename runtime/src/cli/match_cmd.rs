@@ -1,9 +1,11 @@
 //! `matchgs match IMG0 IMG1 --weights M.mgw`: semi-dense matching of two images.
 //!
-//! Images are read as 8-bit grayscale and resized to the network size (see [`crate::image_io`]);
-//! matches are reported in each original image's pixel coordinates (`x * W_orig / W_net`, as
-//! upstream scales its outputs), in the reference's "pixel index - 3.5" convention. `--dump`
-//! writes the network-frame intermediates the parity tests compare.
+//! Images are read as 8-bit grayscale and resized to the network size (see [`crate::image_io`]).
+//! Every coordinate this command reports (stdout, `--json`, `--viz`) is a pixel position in the
+//! original image, in the OpenCV convention (x right, y down, pixel centres at integer
+//! coordinates): the core returns pixel positions of the network input (it applies the model's
+//! `output.offset`), and [`image_io::to_original`] undoes the resize. `--dump` writes the
+//! network-frame intermediates the parity tests compare, in the reference's raw frame.
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -55,9 +57,24 @@ pub struct MatchArgs {
     /// Write the matches and timings as JSON.
     #[arg(long)]
     pub json: Option<PathBuf>,
-    /// Write a side-by-side PNG with match lines coloured by confidence.
+    /// Write a side-by-side PNG of the matches (coloured by confidence, or by --viz-homography /
+    /// --viz-fundamental), with a legend.
     #[arg(long)]
     pub viz: Option<PathBuf>,
+    /// Most matches --viz draws, picked evenly over image 0 (the most confident in each region).
+    #[arg(long, default_value_t = 300)]
+    pub viz_max: usize,
+    /// Colour --viz by a known homography from image 0 to image 1 (a text file of 9 numbers,
+    /// row-major, original pixel coordinates): green within --viz-threshold px, red beyond.
+    #[arg(long, conflicts_with = "viz_fundamental")]
+    pub viz_homography: Option<PathBuf>,
+    /// Colour --viz by a known fundamental matrix (9 numbers, row-major, `p1^T F p0 = 0` in
+    /// original pixel coordinates) by the symmetric epipolar distance.
+    #[arg(long)]
+    pub viz_fundamental: Option<PathBuf>,
+    /// Inlier threshold in pixels for --viz-homography and --viz-fundamental.
+    #[arg(long, default_value_t = 3.0)]
+    pub viz_threshold: f32,
     /// Write .npy intermediates (network-input frame) into this directory.
     #[arg(long)]
     pub dump: Option<PathBuf>,
@@ -70,6 +87,10 @@ pub struct MatchArgs {
     #[arg(long, default_value_t = 0)]
     pub warmup: usize,
 }
+
+/// What the reported coordinates are (printed, and recorded in `--json`).
+const COORDINATES: &str =
+    "pixel positions in the original images, OpenCV convention: x right, y down, pixel centres at integer coordinates";
 
 /// Records what `--dump`, `--json` and the summary need, and phase times.
 struct Recorder {
@@ -143,6 +164,24 @@ pub fn run(args: MatchArgs) -> CliResult {
         .map_err(|e| cli_err!("{}: not a valid weights file: {e}", args.weights.display()))?;
     let model = Model::from_weights(&file).map_err(|e| cli_err!("{}: {e}", args.weights.display()))?;
     let cfg = *model.config();
+    if cfg.output_offset.is_none() {
+        eprintln!(
+            "warning: {} does not record its output frame (output.offset; files written before 2026-12-21): \
+             assuming 0, upstream EfficientLoFTR's. A model trained by matchgs_train needs 3.5: \
+             `matchgs convert {} FIXED.mgw --output-offset 3.5`",
+            args.weights.display(),
+            args.weights.display()
+        );
+    }
+    if !(args.viz_threshold.is_finite() && args.viz_threshold > 0.0) {
+        return Err(cli_err!("--viz-threshold must be a positive number of pixels"));
+    }
+    let read_matrix = |p: &Path| -> Result<[f64; 9], super::CliError> {
+        let text = std::fs::read_to_string(p).map_err(|e| cli_err!("cannot read {}: {e}", p.display()))?;
+        viz::parse_matrix3(&text).map_err(|e| cli_err!("{}: {e}", p.display()))
+    };
+    let homography = args.viz_homography.as_deref().map(read_matrix).transpose()?;
+    let fundamental = args.viz_fundamental.as_deref().map(read_matrix).transpose()?;
 
     let p0 = prepare(&args.img0, resize)?;
     let p1 = prepare(&args.img1, resize)?;
@@ -199,26 +238,42 @@ pub fn run(args: MatchArgs) -> CliResult {
     let match_ms = rec.start.elapsed().as_secs_f64() * 1e3;
     out.truncate(stats.written);
 
-    // Original-image coordinates.
-    let sx0 = p0.original.width as f32 / n0.width as f32;
-    let sy0 = p0.original.height as f32 / n0.height as f32;
-    let sx1 = p1.original.width as f32 / n1.width as f32;
-    let sy1 = p1.original.height as f32 / n1.height as f32;
-    let orig: Vec<[f32; 4]> = out.iter().map(|m| [m.x0 * sx0, m.y0 * sy0, m.x1 * sx1, m.y1 * sy1]).collect();
+    // Pixel positions in the original images (the core's are in the network inputs).
+    let orig: Vec<[f32; 4]> = out
+        .iter()
+        .map(|m| {
+            [
+                image_io::to_original(m.x0, n0.width, p0.original.width),
+                image_io::to_original(m.y0, n0.height, p0.original.height),
+                image_io::to_original(m.x1, n1.width, p1.original.width),
+                image_io::to_original(m.y1, n1.height, p1.original.height),
+            ]
+        })
+        .collect();
+    let lines: Vec<viz::Line> = orig
+        .iter()
+        .zip(&out)
+        .map(|(p, m)| viz::Line { x0: p[0], y0: p[1], x1: p[2], y1: p[3], confidence: m.confidence })
+        .collect();
+    let geometry = match (&homography, &fundamental) {
+        (Some(h), _) => Some((viz::homography_errors(h, &lines), "homography")),
+        (_, Some(f)) => Some((viz::epipolar_errors(f, &lines), "epipolar geometry")),
+        _ => None,
+    };
 
     if let Some(dir) = &args.dump {
-        dump(dir, &rec, &out)?;
+        dump(dir, &rec, &out, cfg.output_offset())?;
     }
     if let Some(path) = &args.viz {
         ensure_parent(path)?;
-        let conf: Vec<f32> = out.iter().map(|m| m.confidence).collect();
-        let values = viz::colour_values(&conf, mode == MatchMode::Opt);
-        let lines: Vec<viz::Line> = orig
-            .iter()
-            .zip(values)
-            .map(|(p, v)| viz::Line { x0: p[0], y0: p[1], x1: p[2], y1: p[3], value: v })
-            .collect();
-        viz::write_png(path, &p0.original, &p1.original, &lines).map_err(|e| cli_err!("{e}"))?;
+        let colouring = match &geometry {
+            Some((errors, what)) => {
+                viz::Colouring::Geometry { errors: errors.clone(), threshold: args.viz_threshold, what }
+            }
+            None => viz::Colouring::Confidence { logits: mode == MatchMode::Opt },
+        };
+        viz::write_png(path, &p0.original, &p1.original, &lines, args.viz_max, &colouring)
+            .map_err(|e| cli_err!("{e}"))?;
     }
     let total_ms = t_start.elapsed().as_secs_f64() * 1e3;
     if let Some(path) = &args.json {
@@ -232,11 +287,16 @@ pub fn run(args: MatchArgs) -> CliResult {
         let matches: Vec<serde_json::Value> = out
             .iter()
             .zip(&orig)
-            .map(|(m, p)| {
-                serde_json::json!({
+            .enumerate()
+            .map(|(k, (m, p))| {
+                let mut v = serde_json::json!({
                     "x0": p[0], "y0": p[1], "x1": p[2], "y1": p[3],
                     "confidence": m.confidence, "i": m.i, "j": m.j,
-                })
+                });
+                if let Some((errors, _)) = &geometry {
+                    v["geometry_error_px"] = errors[k].into();
+                }
+                v
             })
             .collect();
         let mut timings = serde_json::Map::new();
@@ -253,7 +313,8 @@ pub fn run(args: MatchArgs) -> CliResult {
             "mode": match mode { MatchMode::Full => "full", MatchMode::Opt => "opt" },
             "threshold": opts.threshold,
             "border": opts.border_rm,
-            "coordinates": "original image pixels, x * W_orig / W_net of the network-frame (pixel index - 3.5) output",
+            "coordinates": COORDINATES,
+            "output_offset": cfg.output_offset(),
             "num_matches": out.len(),
             "matches": matches,
             "workspace_bytes": ws_len,
@@ -291,6 +352,17 @@ pub fn run(args: MatchArgs) -> CliResult {
         phase_list.join(", "),
         ws_len as f64 / 1e6
     );
+    if let Some((errors, what)) = &geometry {
+        let inliers = errors.iter().filter(|&&e| e < args.viz_threshold).count();
+        crate::outln!("{inliers} of {} matches within {} px of the given {what}", errors.len(), args.viz_threshold);
+    }
+    if !orig.is_empty() {
+        let shown = orig.len().min(3);
+        crate::outln!("first {shown} matches, x0 y0 -> x1 y1 ({COORDINATES}):");
+        for p in &orig[..shown] {
+            crate::outln!("  {:.2} {:.2} -> {:.2} {:.2}", p[0], p[1], p[2], p[3]);
+        }
+    }
     if out.is_empty() {
         eprintln!(
             "warning: no matches above threshold {} (mode {:?}); try a lower --threshold or --border 0",
@@ -310,7 +382,9 @@ fn ensure_parent(path: &Path) -> CliResult {
     }
 }
 
-fn dump(dir: &Path, rec: &Recorder, out: &[Match]) -> CliResult {
+/// Writes the `--dump` intermediates in the reference's raw network frame (the parity contract):
+/// the fine points are the core's pixel positions less the model's `output_offset`.
+fn dump(dir: &Path, rec: &Recorder, out: &[Match], offset: f32) -> CliResult {
     std::fs::create_dir_all(dir).map_err(|e| cli_err!("cannot create {}: {e}", dir.display()))?;
     let w =
         |name: &str, r: std::io::Result<()>| r.map_err(|e| cli_err!("cannot write {}: {e}", dir.join(name).display()));
@@ -325,8 +399,8 @@ fn dump(dir: &Path, rec: &Recorder, out: &[Match]) -> CliResult {
     let p1: Vec<f32> = coarse.iter().flat_map(|cm| cm.points(rec.w_c.0, rec.w_c.1)[2..].to_vec()).collect();
     w("mkpts0_c.npy", npy::write(&dir.join("mkpts0_c.npy"), &p0, &[m, 2]))?;
     w("mkpts1_c.npy", npy::write(&dir.join("mkpts1_c.npy"), &p1, &[m, 2]))?;
-    let f0: Vec<f32> = out.iter().flat_map(|p| [p.x0, p.y0]).collect();
-    let f1: Vec<f32> = out.iter().flat_map(|p| [p.x1, p.y1]).collect();
+    let f0: Vec<f32> = out.iter().flat_map(|p| [p.x0 - offset, p.y0 - offset]).collect();
+    let f1: Vec<f32> = out.iter().flat_map(|p| [p.x1 - offset, p.y1 - offset]).collect();
     w("mkpts0_f.npy", npy::write(&dir.join("mkpts0_f.npy"), &f0, &[m, 2]))?;
     w("mkpts1_f.npy", npy::write(&dir.join("mkpts1_f.npy"), &f1, &[m, 2]))?;
     let conf: Vec<f32> = out.iter().map(|p| p.confidence).collect();
