@@ -27,7 +27,8 @@
 //! neighbour of that pixel in `Cf` (first argmax over the image-0 pixels), or when every `l` was
 //! passed over.
 //!
-//! Output in the "pixel index - 3.5" frame: `p0 = 8*(xc0, yc0) + (l%W, l/W) - W/2 + 0.5`,
+//! Output in the reference's raw "pixel index - 3.5" frame (the model then adds the file's
+//! `output.offset` to report pixel positions, see `Match`): `p0 = 8*(xc0, yc0) + (l%W, l/W) - W/2 + 0.5`,
 //! `p1 = 8*(xc1, yc1) + (c, r) - W/2 + 0.5 + E`.
 
 use crate::error::{internal, Error};

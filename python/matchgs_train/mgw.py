@@ -17,7 +17,7 @@ DTYPES = {1: (np.float32, 4), 2: (np.float16, 2), 3: (np.int8, 1)}
 
 # Config keys (FORMAT.md, "Config section"): name and kind (1 u32, 2 f32, 3 u64).
 CONFIG_KEYS = {
-    0x00000043: "match.opt_threshold", 0x00000054: "head.d2",
+    0x00000043: "match.opt_threshold", 0x00000054: "head.d2", 0x00000060: "output.offset",
     0x80000001: "arch",
     0x80000010: "backbone.blocks.0", 0x80000011: "backbone.blocks.1", 0x80000012: "backbone.blocks.2",
     0x80000013: "backbone.blocks.3", 0x80000014: "backbone.width.0", 0x80000015: "backbone.width.1",

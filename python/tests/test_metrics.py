@@ -347,3 +347,31 @@ def test_default_model_torch_and_mgw_agree_with_the_mutual_pick():
     assert len(up[0]) > len(a[0])
     kept = {tuple(p) for p in np.round(up[1], 3)}
     assert any(tuple(p) not in kept for p in np.round(a[1], 3))
+
+
+@pytest.mark.skipif(not (os.path.isfile(_BINARY) and os.path.isfile(_DEFAULT_MGW)), reason="no matchgs binary / default model")
+def test_mgw_matcher_reports_pixel_positions():
+    """The default model through MgwMatcher on a photo and its OpenCV similarity warp (scale
+    1.12, rotation 6 degrees about the centre; cv2.warpAffine samples with pixel centres at
+    integers, the OpenCV convention): no offset to add, median error < 0.5 px, inlier mean error
+    < 0.15 px per axis (a dropped 3.5 px frame offset would bias it by ~0.8 px in y)."""
+    from matchgs_train.mgw import read_mgw
+
+    assert read_mgw(_DEFAULT_MGW)[0]["output.offset"] == 3.5
+    img = _astronaut()
+    h, w = 256, 320
+    img0 = cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)
+    A = cv2.getRotationMatrix2D(((w - 1) / 2, (h - 1) / 2), -6.0, 1.12)
+    img1 = cv2.warpAffine(img0, A, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+    k0, k1, _ = MgwMatcher(_DEFAULT_MGW, binary=_BINARY, threads=1).match(img0, img1)
+    assert len(k0) > 100
+    err = k1 - (k0 @ A[:, :2].T + A[:, 2])
+    norm = np.linalg.norm(err, axis=1)
+    assert np.median(norm) < 0.5, np.median(norm)
+    bias = err[norm < 3].mean(0)
+    assert np.all(np.abs(bias) < 0.15), bias
+
+
+def _astronaut():
+    import skimage.data
+    return cv2.cvtColor(skimage.data.astronaut(), cv2.COLOR_RGB2GRAY)

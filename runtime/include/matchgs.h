@@ -66,7 +66,11 @@ typedef struct {
   uint32_t stride;
 } MatchgsImage;
 
-// One correspondence in the input images' pixel frame (see the Rust docs of `Match`).
+// One correspondence: `(x0, y0)` in image 0 and `(x1, y1)` in image 1 are pixel positions of
+// the images passed to `matchgs_match`, in the OpenCV convention (x right, y down, the centre
+// of the pixel in row r, column c at (c, r)), for every model (the library applies the file's
+// `output.offset`). If you resized an image from W x H to w x h before matching, its original
+// position is `(x + 0.5) * W / w - 0.5` (likewise in y).
 typedef struct {
   float x0;
   float y0;

@@ -62,8 +62,9 @@ pub struct MatchArgs {
     #[arg(long)]
     pub viz: Option<PathBuf>,
     /// Most matches --viz draws, picked evenly over image 0 (the most confident in each region).
-    #[arg(long, default_value_t = 300)]
-    pub viz_max: usize,
+    /// Default: one per 30x30 px of image 0, at most 300.
+    #[arg(long)]
+    pub viz_max: Option<usize>,
     /// Colour --viz by a known homography from image 0 to image 1 (a text file of 9 numbers,
     /// row-major, original pixel coordinates): green within --viz-threshold px, red beyond.
     #[arg(long, conflicts_with = "viz_fundamental")]
@@ -272,7 +273,9 @@ pub fn run(args: MatchArgs) -> CliResult {
             }
             None => viz::Colouring::Confidence { logits: mode == MatchMode::Opt },
         };
-        viz::write_png(path, &p0.original, &p1.original, &lines, args.viz_max, &colouring)
+        let (w, h) = (p0.original.width, p0.original.height);
+        let max_lines = args.viz_max.unwrap_or((w * h / 900).clamp(1, 300));
+        viz::write_png(path, &p0.original, &p1.original, &lines, max_lines, &colouring)
             .map_err(|e| cli_err!("{e}"))?;
     }
     let total_ms = t_start.elapsed().as_secs_f64() * 1e3;
