@@ -8,6 +8,13 @@ Accepts a PyTorch Lightning checkpoint ({"state_dict": {...}, ...}), a {"model":
 ``num_batches_tracked`` key, keeps key names exactly as they are (the ``matcher.`` prefix of
 Lightning checkpoints is handled by the Rust converter), writes floating-point tensors as
 contiguous float32 and leaves other dtypes as they are.
+
+Hyperparameters that tensor shapes cannot show (head count, layer order, aggregation and RoPE
+sizes, thresholds, the output frame...) go into the safetensors metadata as JSON under
+``matchgs.config``, which `matchgs convert` reads: from the checkpoint's Lightning
+``hyper_parameters`` or a config saved beside the state dict, from ``--config FILE.json``, and
+from explicit arguments (``--nhead``, ``--layers``, ``--agg-size1``, ``--npe``,
+``--output-offset``), later ones winning. What none of them gives, `convert` assumes and says so.
 """
 from __future__ import annotations
 
@@ -90,6 +97,77 @@ def extract_state_dict(obj, path: str):
          f"or a mapping of names to tensors)")
 
 
+# The safetensors metadata key `matchgs convert` reads the configuration from (JSON).
+CONFIG_KEY = "matchgs.config"
+# Upstream's lower-case LoFTR config entries that tensor shapes cannot show, and our `matchgs`
+# section (what upstream has no key for). Anything else in a found config is left out.
+KNOWN = {
+    "coarse": ("nhead", "layer_names", "agg_size0", "agg_size1", "rope", "npe"),
+    "match_coarse": ("thr", "border_rm", "dsmax_temperature"),
+    "match_fine": ("local_regress_temperature", "local_regress_slicedim"),
+    "matchgs": ("fine_centred_window", "fine_mutual_pick", "head_d2", "output_offset", "opt_threshold"),
+}
+
+
+def _lower(obj):
+    """A config tree with lower-case keys (yacs CfgNodes are dicts with upper-case keys)."""
+    if isinstance(obj, dict):
+        return {str(k).lower(): _lower(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_lower(v) for v in obj]
+    return obj
+
+
+def find_config(obj):
+    """The LoFTR configuration a checkpoint carries, lower-cased, or None: Lightning's
+    ``hyper_parameters`` (upstream stores its yacs config there, possibly under ``config``), or a
+    config dict saved beside the state dict (``config`` / ``cfg``). Upstream's layout nests the
+    matcher's settings under ``loftr``."""
+    if not isinstance(obj, dict):
+        return None
+    for key in ("hyper_parameters", "config", "cfg"):
+        cand = obj.get(key)
+        if not isinstance(cand, dict):
+            continue
+        cand = _lower(cand)
+        for inner in ("config", "cfg"):
+            if isinstance(cand.get(inner), dict):
+                cand = cand[inner]
+        cand = cand.get("loftr", cand)
+        if any(sec in cand for sec in KNOWN):
+            return cand
+    return None
+
+
+def select(config):
+    """The entries of ``config`` that `matchgs convert` reads (see KNOWN)."""
+    out = {}
+    for sec, keys in KNOWN.items():
+        got = {k: config[sec][k] for k in keys if isinstance(config.get(sec), dict) and k in config[sec]}
+        if got:
+            out[sec] = got
+    return out
+
+
+def overrides(args):
+    """The explicit hyperparameter arguments, as a config tree."""
+    c = {}
+    put = lambda sec, k, v: c.setdefault(sec, {}).__setitem__(k, v) if v is not None else None  # noqa: E731
+    put("coarse", "nhead", args.nhead)
+    put("coarse", "layer_names", args.layers.split(",") if args.layers else None)
+    put("coarse", "agg_size1", args.agg_size1)
+    put("coarse", "npe", [int(v) for v in args.npe.split(",")] if args.npe else None)
+    put("matchgs", "output_offset", args.output_offset)
+    return c
+
+
+def merge(base, extra):
+    out = {sec: dict(v) for sec, v in base.items()}
+    for sec, v in extra.items():
+        out.setdefault(sec, {}).update(v)
+    return out
+
+
 def convert(sd):
     import torch
     out = {}
@@ -105,10 +183,22 @@ def convert(sd):
     return out, dropped
 
 
+def json_line(config):
+    import json
+    return json.dumps(config, sort_keys=True)
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("ckpt", help="input .ckpt / .pth / .pt")
     ap.add_argument("out", help="output .safetensors")
+    ap.add_argument("--config", help="a JSON file with the model's configuration (upstream's LoFTR config, "
+                                     "upper- or lower-case, optionally under 'loftr'), if the checkpoint has none")
+    ap.add_argument("--nhead", type=int, help="attention heads (overrides the found config)")
+    ap.add_argument("--layers", help="coarse layer order, e.g. self,cross,self,cross")
+    ap.add_argument("--agg-size1", type=int, help="key/value aggregation size")
+    ap.add_argument("--npe", help="RoPE rescaling train_h,train_w,test_h,test_w")
+    ap.add_argument("--output-offset", type=float, help="the model's output frame (0 upstream-trained, 3.5 matchgs_train)")
     args = ap.parse_args()
     try:
         import torch  # noqa: F401
@@ -120,8 +210,28 @@ def main():
     out, dropped = convert(sd)
     if not out:
         fail(f"{args.ckpt}: the state dict is empty")
+    found = find_config(obj)
+    if args.config:
+        import json
+        try:
+            with open(args.config) as f:
+                found = find_config({"config": json.load(f)})
+        except (OSError, ValueError) as e:
+            fail(f"--config {args.config}: {e}")
+        if found is None:
+            fail(f"--config {args.config}: no LoFTR configuration in it (coarse / match_coarse / match_fine)")
+    config = merge(select(found or {}), overrides(args))
+    metadata = {"format": "pt"}
+    if config:
+        metadata[CONFIG_KEY] = json_line(config)
+    if config:
+        source = "--config" if args.config else "the checkpoint" if found else "the arguments"
+        print(f"{args.out}: configuration from {source}: {json_line(config)}")
+    else:
+        print(f"{args.out}: no configuration found; matchgs convert will assume upstream's defaults and "
+              f"say so (pass --config or --nhead ... to record them)")
     try:
-        save_file(out, args.out, metadata={"format": "pt"})
+        save_file(out, args.out, metadata=metadata)
     except Exception as e:  # noqa: BLE001
         fail(f"{args.out}: cannot write ({type(e).__name__}: {e})")
     n = sum(t.numel() for t in out.values())

@@ -97,22 +97,35 @@ def compare(ref, k, ij):
                 within_1e3=float(np.mean(np.array(err) <= 1e-3)) if common else 1.0)
 
 
+# What `matchgs convert` reads from the safetensors metadata (python/export_state_dict.py writes
+# the same for other checkpoints): upstream's lower-case config entries that shapes cannot show.
+CONFIG_ENTRIES = (("coarse", ("nhead", "layer_names", "agg_size0", "agg_size1", "rope", "npe")),
+                  ("match_coarse", ("thr", "border_rm", "dsmax_temperature")),
+                  ("match_fine", ("local_regress_temperature", "local_regress_slicedim")))
+
+
+def convert_config(matcher) -> dict:
+    """The configuration `matchgs convert` needs for ``matcher``, as its ``matchgs.config``
+    metadata: the upstream config the model was built with, and our ``matchgs`` section."""
+    cfg = matcher.loftr.config
+    out = {sec: {k: cfg[sec][k] for k in keys if k in cfg.get(sec, {})} for sec, keys in CONFIG_ENTRIES}
+    ours = {"fine_centred_window": bool(matcher.centred), "fine_mutual_pick": bool(matcher.mutual_pick),
+            "output_offset": OUTPUT_OFFSET, "opt_threshold": 25.0}
+    if matcher.arch.get("head"):
+        ours["head_d2"] = int(matcher.arch["head"]["d2"])
+    out["matchgs"] = ours
+    return out
+
+
 def to_mgw(matcher, path: str, dtype: str = "f32", binary: str = "target/release/matchgs") -> None:
-    """``matcher`` (a trainer ``Matcher``) -> safetensors -> ``matchgs convert`` -> ``path``, with
-    the architecture's parameter-free choices passed as convert flags."""
+    """``matcher`` (a trainer ``Matcher``) -> safetensors with its configuration in the metadata
+    -> ``matchgs convert --strict`` (nothing may be assumed) -> ``path``."""
     from safetensors.torch import save_file
 
-    arch = matcher.arch
-    flags = ["--regress-temperature", repr(float(matcher.local_temperature)),
-             "--nhead", str(arch["nhead"]), "--layers", ",".join(arch["layer_names"])]
-    flags += ["--fine-centred-window"] if matcher.centred else []
-    flags += ["--fine-mutual-pick"] if matcher.mutual_pick else []
-    flags += ["--head-d2", str(arch["head"]["d2"])] if arch.get("head") else []
-    flags += ["--output-offset", repr(OUTPUT_OFFSET)]
     with tempfile.TemporaryDirectory() as d:
         st = os.path.join(d, "model.safetensors")
-        save_file(matcher.export_state_dict(), st)
-        subprocess.run([binary, "convert", st, path, "--dtype", dtype] + flags, check=True,
+        save_file(matcher.export_state_dict(), st, metadata={"matchgs.config": json.dumps(convert_config(matcher))})
+        subprocess.run([binary, "convert", st, path, "--dtype", dtype, "--strict"], check=True,
                        stdout=subprocess.DEVNULL)
 
 

@@ -62,14 +62,16 @@ pub enum Key {
     HeadEmbedDim = REQ | 0x53,
     HeadD2 = 0x54,
     OutputOffset = 0x60,
+    ConvertAssumed = 0x61,
 }
 
 impl Key {
     /// Every key of this format version, in ascending key order.
-    pub const ALL: [Key; 36] = [
+    pub const ALL: [Key; 37] = [
         Key::OptThreshold,
         Key::HeadD2,
         Key::OutputOffset,
+        Key::ConvertAssumed,
         Key::Arch,
         Key::BackboneBlocks0,
         Key::BackboneBlocks1,
@@ -147,12 +149,13 @@ impl Key {
             Key::HeadEmbedDim => "head.embed_dim",
             Key::HeadD2 => "head.d2",
             Key::OutputOffset => "output.offset",
+            Key::ConvertAssumed => "convert.assumed",
         }
     }
 
     fn kind(self) -> u32 {
         match self {
-            Key::LayerKinds => KIND_U64,
+            Key::LayerKinds | Key::ConvertAssumed => KIND_U64,
             Key::RegressTemperature
             | Key::DsmaxTemperature
             | Key::Threshold
@@ -244,7 +247,30 @@ pub struct ModelConfig {
     /// trained here are supervised so that the raw output + 3.5 is the pixel (3.5). `None`: the
     /// file predates the key (treated as 0, see [`ModelConfig::output_offset`]).
     pub output_offset: Option<f32>,
+    /// Which of [`ASSUMABLE`] the converter had to assume (bit i: `ASSUMABLE[i]`) because neither
+    /// a flag nor the checkpoint's metadata gave it. Informational: `matchgs inspect` marks them.
+    pub assumed: u64,
 }
+
+/// The config values that tensor shapes cannot show, which a converter may have to assume
+/// (bit i of [`ModelConfig::assumed`] is entry i). The four `coarse.npe` entries count as one.
+pub const ASSUMABLE: [Key; 15] = [
+    Key::NHead,
+    Key::LayerKinds,
+    Key::AggSize1,
+    Key::Rope,
+    Key::Npe0,
+    Key::DsmaxTemperature,
+    Key::RegressSliceDim,
+    Key::RegressTemperature,
+    Key::FineCentredWindow,
+    Key::FineMutualPick,
+    Key::Threshold,
+    Key::OptThreshold,
+    Key::BorderRm,
+    Key::HeadD2,
+    Key::OutputOffset,
+];
 
 impl ModelConfig {
     /// The released EfficientLoFTR architecture (`eloftr_outdoor.ckpt`) with its default thresholds.
@@ -273,7 +299,18 @@ impl ModelConfig {
             border_rm: 2,
             head: None,
             output_offset: Some(0.0),
+            assumed: 0,
         }
+    }
+
+    /// Whether the converter assumed `key` (see [`ModelConfig::assumed`]; `coarse.npe.1..3`
+    /// follow `coarse.npe.0`).
+    pub fn is_assumed(&self, key: Key) -> bool {
+        let key = match key {
+            Key::Npe1 | Key::Npe2 | Key::Npe3 => Key::Npe0,
+            k => k,
+        };
+        ASSUMABLE.iter().position(|k| *k == key).is_some_and(|i| self.assumed >> i & 1 == 1)
     }
 
     /// The offset [`ModelConfig::output_offset`] records, or 0 (upstream's frame) for files that
@@ -354,6 +391,9 @@ impl ModelConfig {
         if self.border_rm > 1024 {
             return bad("match.border_rm must be at most 1024");
         }
+        if self.assumed >> ASSUMABLE.len() != 0 {
+            return bad("convert.assumed has bits set beyond the assumable keys");
+        }
         if let Some(o) = self.output_offset {
             if !o.is_finite() || o.abs() > 64.0 {
                 return bad("output.offset must be finite and at most 64 px in magnitude");
@@ -427,6 +467,7 @@ impl ModelConfig {
             Key::HeadEmbedDim => self.head.map(|h| h.embed_dim as u64),
             Key::HeadD2 => self.head.map(|h| h.d2 as u64),
             Key::OutputOffset => self.output_offset.map(|o| o.to_bits() as u64),
+            Key::ConvertAssumed => (self.assumed != 0).then_some(self.assumed),
         }
     }
 
@@ -529,6 +570,7 @@ impl ModelConfig {
             border_rm: get_u32(Key::BorderRm)?,
             head,
             output_offset: get_f32(Key::OutputOffset).ok(),
+            assumed: get(Key::ConvertAssumed).unwrap_or(0),
         };
         config.validate()?;
         Ok(config)

@@ -58,9 +58,20 @@ pub fn import(bytes: &[u8]) -> Result<StateDict, ImportError> {
     Ok(out)
 }
 
+/// The string metadata of a safetensors file (its header's `__metadata__`; empty when absent).
+pub fn metadata(bytes: &[u8]) -> Result<BTreeMap<String, String>, ImportError> {
+    let (_, meta) = SafeTensors::read_metadata(bytes).map_err(|e| ImportError::Format(e.to_string()))?;
+    Ok(meta.metadata().iter().flatten().map(|(k, v)| (k.clone(), v.clone())).collect())
+}
+
 /// Serialises an f32 state dict as safetensors (used by tests and tools). Fails if a tensor's
 /// shape does not match its number of values.
 pub fn export(dict: &StateDict) -> Result<Vec<u8>, ImportError> {
+    export_with_metadata(dict, &BTreeMap::new())
+}
+
+/// [`export`] with string metadata in the header's `__metadata__`.
+pub fn export_with_metadata(dict: &StateDict, metadata: &BTreeMap<String, String>) -> Result<Vec<u8>, ImportError> {
     let mut views = Vec::with_capacity(dict.len());
     for (k, t) in dict {
         let bytes: &[u8] = bytemuck::cast_slice(&t.values);
@@ -68,5 +79,6 @@ pub fn export(dict: &StateDict) -> Result<Vec<u8>, ImportError> {
             .map_err(|e| ImportError::Format(format!("tensor {k:?}: {e}")))?;
         views.push((k.clone(), view));
     }
-    safetensors::serialize(views, &None).map_err(|e| ImportError::Format(e.to_string()))
+    let meta = (!metadata.is_empty()).then(|| metadata.iter().map(|(k, v)| (k.clone(), v.clone())).collect());
+    safetensors::serialize(views, &meta).map_err(|e| ImportError::Format(e.to_string()))
 }

@@ -4,9 +4,10 @@
 
 use std::path::PathBuf;
 
+use matchgs_weights::config::{Key, ASSUMABLE};
 use matchgs_weights::convert::{convert_eloftr, to_mgw, ConvertOptions, Form, TargetDtype};
-use matchgs_weights::safetensors_import::import;
-use matchgs_weights::LayerKind;
+use matchgs_weights::safetensors_import::{import, metadata};
+use matchgs_weights::{LayerKind, ModelConfig};
 
 use super::CliResult;
 use crate::cli_err;
@@ -28,46 +29,165 @@ pub struct ConvertArgs {
     /// Precision of weight matrices; vectors (biases, norms) stay f32.
     #[arg(long, value_enum, default_value = "f32")]
     pub dtype: DtypeArg,
-    /// Attention heads (not visible in shapes). Default: d_model / 32, as upstream.
+    /// Refuse to assume any value that neither a flag nor the checkpoint's metadata gives.
+    #[arg(long)]
+    pub strict: bool,
+    /// Attention heads. Default: the metadata's, else d_model / 32 (upstream's), assumed.
     #[arg(long)]
     pub nhead: Option<u32>,
-    /// Coarse layer order, e.g. "self,cross,self,cross". Default: alternating, starting with self.
+    /// Coarse layer order, e.g. "self,cross,self,cross". Default: the metadata's, else
+    /// alternating from self, assumed.
     #[arg(long, value_delimiter = ',')]
     pub layers: Option<Vec<String>>,
-    /// Key/value max-pool size. Default: the query aggregation size.
+    /// Key/value max-pool size. Default: the metadata's, else the query aggregation size, assumed.
     #[arg(long)]
     pub agg_size1: Option<u32>,
-    /// RoPE rescaling "train_h,train_w,test_h,test_w" (upstream: 832,832,832,832).
+    /// Rotary position encoding in the self layers (true/false). Default: the metadata's, else
+    /// true (upstream), assumed.
+    #[arg(long)]
+    pub rope: Option<bool>,
+    /// RoPE rescaling "train_h,train_w,test_h,test_w". Default: the metadata's, else 832 x 4.
     #[arg(long, value_delimiter = ',')]
     pub npe: Option<Vec<u32>>,
-    /// Default coarse threshold of the "full" mode.
-    #[arg(long, default_value_t = 0.2)]
-    pub threshold: f32,
-    /// Default coarse threshold of the "opt" mode (raw logit).
-    #[arg(long, default_value_t = 25.0)]
-    pub opt_threshold: f32,
-    /// Border cells removed before mutual-nearest matching.
-    #[arg(long, default_value_t = 2)]
-    pub border: u32,
-    /// The "2D" share of the patch head's transformed channels (informational).
+    /// Coarse similarity temperature. Default: the metadata's, else 0.1.
+    #[arg(long)]
+    pub dsmax_temperature: Option<f32>,
+    /// Trailing fine channels of the stage-2 regression. Default: the metadata's, else 8.
+    #[arg(long)]
+    pub regress_slice_dim: Option<u32>,
+    /// Stage-2 softmax temperature (the 3x3 scores are divided by it). Default: the metadata's,
+    /// else 10.
+    #[arg(long)]
+    pub regress_temperature: Option<f32>,
+    /// The stage-2 window is centred on the stage-1 pixel (python/matchgs_train models).
+    /// Default: the metadata's, else false (upstream).
+    #[arg(long, num_args = 0..=1, default_missing_value = "true")]
+    pub fine_centred_window: Option<bool>,
+    /// Stage 1 keeps only mutual-nearest-neighbour pixel pairs off the window's ring
+    /// (python/matchgs_train models that set it). Default: the metadata's, else false.
+    #[arg(long, num_args = 0..=1, default_missing_value = "true")]
+    pub fine_mutual_pick: Option<bool>,
+    /// Default coarse threshold of the "full" mode. Default: the metadata's, else 0.2.
+    #[arg(long)]
+    pub threshold: Option<f32>,
+    /// Default coarse threshold of the "opt" mode (raw logit). Default: the metadata's, else 25.
+    #[arg(long)]
+    pub opt_threshold: Option<f32>,
+    /// Border cells removed before mutual-nearest matching. Default: the metadata's, else 2.
+    #[arg(long)]
+    pub border: Option<u32>,
+    /// The "2D" share of the patch head's transformed channels (informational). Default: the
+    /// metadata's, else 0 (unknown).
     #[arg(long)]
     pub head_d2: Option<u32>,
-    /// The model was trained with the stage-2 window centred on the stage-1 pixel
-    /// (`python/matchgs_train` models; upstream checkpoints: leave it off).
-    #[arg(long)]
-    pub fine_centred_window: bool,
-    /// Stage 1 keeps only mutual-nearest-neighbour pixel pairs off the window's ring
-    /// (`python/matchgs_train` models that set it; upstream checkpoints: leave it off).
-    #[arg(long)]
-    pub fine_mutual_pick: bool,
-    /// Stage-2 softmax temperature (the 3x3 scores are divided by it; upstream: 10).
-    #[arg(long, default_value_t = 10.0)]
-    pub regress_temperature: f32,
     /// The model's output frame: what turns its raw fine coordinates into pixel positions
-    /// (OpenCV convention). 0 for checkpoints trained by upstream code (the default), 3.5 for
-    /// models trained by python/matchgs_train (its export passes it).
+    /// (OpenCV convention). Default: the metadata's, else 0 (checkpoints trained by upstream
+    /// code); 3.5 for models trained by python/matchgs_train (its export records it).
     #[arg(long)]
     pub output_offset: Option<f32>,
+}
+
+/// The safetensors metadata key holding the checkpoint's configuration as JSON: upstream's
+/// lower-case LoFTR config (`coarse`, `match_coarse`, `match_fine`) plus a `matchgs` section for
+/// what upstream has no key for (python/export_state_dict.py and the trainer's export write it).
+pub const CONFIG_METADATA_KEY: &str = "matchgs.config";
+
+/// Where each value the shapes cannot show comes from: a flag, else the metadata, else an
+/// assumption that is reported (and refused with `--strict`).
+struct Resolver {
+    meta: serde_json::Value,
+    strict: bool,
+    assumed: u64,
+    lines: Vec<String>,
+}
+
+impl Resolver {
+    /// `given` (a flag), else the metadata at `path`, else `default` (value and how to print
+    /// it; `None`: the conversion decides from the shapes), which is an assumption.
+    #[allow(clippy::too_many_arguments)]
+    fn pick<T>(
+        &mut self,
+        key: Key,
+        flag: &str,
+        given: Option<T>,
+        path: &[&str],
+        read: impl Fn(&serde_json::Value) -> Option<T>,
+        default: Option<(T, String)>,
+        why: &str,
+    ) -> Result<Option<T>, super::CliError> {
+        if given.is_some() {
+            return Ok(given);
+        }
+        if let Some(v) = path.iter().try_fold(&self.meta, |v, k| v.get(k)) {
+            return match read(v) {
+                Some(t) => Ok(Some(t)),
+                None => Err(cli_err!(
+                    "metadata {CONFIG_METADATA_KEY}: {} = {v} is not a valid {}",
+                    path.join("."),
+                    key.name()
+                )),
+            };
+        }
+        let (value, text) = match default {
+            Some((v, t)) => (Some(v), Some(t)),
+            None => (None, None),
+        };
+        self.assume(key, flag, text, why)?;
+        Ok(value)
+    }
+
+    /// Records an assumption; `value` None when only the conversion knows it (filled in later).
+    fn assume(&mut self, key: Key, flag: &str, value: Option<String>, why: &str) -> Result<(), super::CliError> {
+        let name = if key == Key::Npe0 { "coarse.npe" } else { key.name() };
+        if self.strict {
+            self.lines.push(format!("{name} ({flag})"));
+            return Ok(());
+        }
+        let value = value.unwrap_or_else(|| "?".into());
+        self.lines.push(format!("{name} = {value} ({why}); not in the checkpoint's metadata: pass {flag} to set it"));
+        if let Some(i) = ASSUMABLE.iter().position(|k| *k == key) {
+            self.assumed |= 1 << i;
+        }
+        Ok(())
+    }
+}
+
+/// A default and its printed form.
+fn d<T: std::fmt::Display>(v: T) -> Option<(T, String)> {
+    let text = v.to_string();
+    Some((v, text))
+}
+
+fn as_u32(v: &serde_json::Value) -> Option<u32> {
+    v.as_u64().and_then(|n| u32::try_from(n).ok())
+}
+
+fn as_f32(v: &serde_json::Value) -> Option<f32> {
+    v.as_f64().map(|f| f as f32).filter(|f| f.is_finite())
+}
+
+fn layer_kind(name: &str) -> Result<LayerKind, String> {
+    match name.trim() {
+        "self" => Ok(LayerKind::SelfAttention),
+        "cross" => Ok(LayerKind::CrossAttention),
+        other => Err(format!("{other:?} is neither \"self\" nor \"cross\"")),
+    }
+}
+
+/// The configuration in the checkpoint's metadata (an empty object when there is none).
+fn metadata_config(bytes: &[u8], input: &std::path::Path) -> Result<serde_json::Value, super::CliError> {
+    let meta = metadata(bytes).map_err(|e| cli_err!("{}: {e}", input.display()))?;
+    match meta.get(CONFIG_METADATA_KEY) {
+        None => Ok(serde_json::json!({})),
+        Some(text) => {
+            let v: serde_json::Value = serde_json::from_str(text)
+                .map_err(|e| cli_err!("{}: metadata {CONFIG_METADATA_KEY} is not JSON: {e}", input.display()))?;
+            if !v.is_object() {
+                return Err(cli_err!("{}: metadata {CONFIG_METADATA_KEY} is not a JSON object", input.display()));
+            }
+            Ok(v)
+        }
+    }
 }
 
 pub fn run(args: ConvertArgs) -> CliResult {
@@ -75,45 +195,193 @@ pub fn run(args: ConvertArgs) -> CliResult {
     if bytes.starts_with(&matchgs_weights::format::MAGIC) {
         return restamp(&args, &bytes);
     }
-    let output_offset = args.output_offset.unwrap_or(0.0);
-    if !(output_offset.is_finite() && output_offset.abs() <= 64.0) {
-        return Err(cli_err!("--output-offset must be a finite number of pixels, at most 64 in magnitude"));
-    }
     let dict = import(&bytes).map_err(|e| cli_err!("{}: {e}", args.input.display()))?;
-    let layer_kinds = match &args.layers {
+    let mut r =
+        Resolver { meta: metadata_config(&bytes, &args.input)?, strict: args.strict, assumed: 0, lines: Vec::new() };
+    let up = ModelConfig::released_eloftr();
+    let layers_flag = match &args.layers {
         None => None,
         Some(names) => Some(
             names
                 .iter()
-                .map(|n| match n.trim() {
-                    "self" => Ok(LayerKind::SelfAttention),
-                    "cross" => Ok(LayerKind::CrossAttention),
-                    other => Err(cli_err!("--layers: {other:?} is neither \"self\" nor \"cross\"")),
-                })
+                .map(|n| layer_kind(n).map_err(|e| cli_err!("--layers: {e}")))
                 .collect::<Result<Vec<_>, _>>()?,
         ),
     };
-    let mut opts = ConvertOptions {
-        nhead: args.nhead,
-        layer_kinds,
-        agg_size1: args.agg_size1,
-        threshold: args.threshold,
-        opt_threshold: args.opt_threshold,
-        border_rm: args.border,
-        head_d2: args.head_d2,
-        fine_centred_window: args.fine_centred_window,
-        fine_mutual_pick: args.fine_mutual_pick,
-        regress_temperature: args.regress_temperature,
-        output_offset,
-        ..ConvertOptions::default()
+    let read_layers = |v: &serde_json::Value| {
+        v.as_array()?.iter().map(|n| n.as_str().and_then(|s| layer_kind(s).ok())).collect::<Option<Vec<_>>>()
     };
-    if let Some(npe) = &args.npe {
-        let [a, b, c, d] = npe[..] else {
-            return Err(cli_err!("--npe needs 4 values train_h,train_w,test_h,test_w, got {}", npe.len()));
-        };
-        opts.npe = [a, b, c, d];
+    let npe_flag = match &args.npe {
+        None => None,
+        Some(v) => match v[..] {
+            [a, b, c, d] => Some([a, b, c, d]),
+            _ => return Err(cli_err!("--npe needs 4 values train_h,train_w,test_h,test_w, got {}", v.len())),
+        },
+    };
+    let read_npe = |v: &serde_json::Value| match v.as_array()?.iter().map(as_u32).collect::<Option<Vec<_>>>()?[..] {
+        [a, b, c, d] => Some([a, b, c, d]),
+        _ => None,
+    };
+    let c = |k: &'static str| ["coarse", k];
+    let nhead =
+        r.pick(Key::NHead, "--nhead", args.nhead, &c("nhead"), as_u32, None, "d_model / 32, upstream's rule")?;
+    let layer_kinds = r.pick(
+        Key::LayerKinds,
+        "--layers",
+        layers_flag,
+        &c("layer_names"),
+        read_layers,
+        None,
+        "alternating from self",
+    )?;
+    let agg_size1 = r.pick(
+        Key::AggSize1,
+        "--agg-size1",
+        args.agg_size1,
+        &c("agg_size1"),
+        as_u32,
+        None,
+        "the query aggregation size",
+    )?;
+    let rope = r.pick(Key::Rope, "--rope", args.rope, &c("rope"), |v| v.as_bool(), d(up.rope), "upstream's")?;
+    let npe = r.pick(
+        Key::Npe0,
+        "--npe",
+        npe_flag.map(|a| a.to_vec()),
+        &c("npe"),
+        |v| read_npe(v).map(|a| a.to_vec()),
+        None,
+        "upstream's",
+    )?;
+    let mc = |k: &'static str| ["match_coarse", k];
+    let mf = |k: &'static str| ["match_fine", k];
+    let ours = |k: &'static str| ["matchgs", k];
+    let dsmax = r.pick(
+        Key::DsmaxTemperature,
+        "--dsmax-temperature",
+        args.dsmax_temperature,
+        &mc("dsmax_temperature"),
+        as_f32,
+        d(up.dsmax_temperature),
+        "upstream's",
+    )?;
+    let slice = r.pick(
+        Key::RegressSliceDim,
+        "--regress-slice-dim",
+        args.regress_slice_dim,
+        &mf("local_regress_slicedim"),
+        as_u32,
+        d(up.regress_slice_dim),
+        "upstream's",
+    )?;
+    let rtemp = r.pick(
+        Key::RegressTemperature,
+        "--regress-temperature",
+        args.regress_temperature,
+        &mf("local_regress_temperature"),
+        as_f32,
+        d(up.regress_temperature),
+        "upstream's",
+    )?;
+    let centred = r.pick(
+        Key::FineCentredWindow,
+        "--fine-centred-window",
+        args.fine_centred_window,
+        &ours("fine_centred_window"),
+        |v| v.as_bool(),
+        d(false),
+        "upstream's window",
+    )?;
+    let mutual = r.pick(
+        Key::FineMutualPick,
+        "--fine-mutual-pick",
+        args.fine_mutual_pick,
+        &ours("fine_mutual_pick"),
+        |v| v.as_bool(),
+        d(false),
+        "upstream's pick",
+    )?;
+    let thr =
+        r.pick(Key::Threshold, "--threshold", args.threshold, &mc("thr"), as_f32, d(up.threshold), "upstream's")?;
+    let opt_thr = r.pick(
+        Key::OptThreshold,
+        "--opt-threshold",
+        args.opt_threshold,
+        &ours("opt_threshold"),
+        as_f32,
+        d(up.opt_threshold),
+        "upstream's",
+    )?;
+    let border =
+        r.pick(Key::BorderRm, "--border", args.border, &mc("border_rm"), as_u32, d(up.border_rm), "upstream's")?;
+    let has_head = dict.keys().any(|k| k.starts_with("patch_head.") || k.starts_with("matcher.patch_head."));
+    let head_d2 = if has_head {
+        r.pick(Key::HeadD2, "--head-d2", args.head_d2, &ours("head_d2"), as_u32, None, "unknown, informational")?
+    } else {
+        None
+    };
+    let offset = r.pick(
+        Key::OutputOffset,
+        "--output-offset",
+        args.output_offset,
+        &ours("output_offset"),
+        as_f32,
+        d(0.0),
+        "upstream-trained",
+    )?;
+    let output_offset = offset.unwrap_or(0.0);
+    if !(output_offset.abs() <= 64.0) {
+        return Err(cli_err!(
+            "output offset {output_offset} must be a finite number of pixels, at most 64 in magnitude"
+        ));
     }
-    let conv = convert_eloftr(&dict, &opts).map_err(|e| cli_err!("{}: {e}", args.input.display()))?;
+    if args.strict && !r.lines.is_empty() {
+        return Err(cli_err!(
+            "--strict: neither a flag nor the checkpoint's metadata ({CONFIG_METADATA_KEY}) gives {}",
+            r.lines.join(", ")
+        ));
+    }
+    let opts = ConvertOptions {
+        nhead,
+        layer_kinds,
+        agg_size1,
+        rope: rope.unwrap_or(up.rope),
+        npe: npe.and_then(|v| v.try_into().ok()).unwrap_or(up.npe),
+        threshold: thr.unwrap_or(up.threshold),
+        opt_threshold: opt_thr.unwrap_or(up.opt_threshold),
+        border_rm: border.unwrap_or(up.border_rm),
+        dsmax_temperature: dsmax.unwrap_or(up.dsmax_temperature),
+        regress_temperature: rtemp.unwrap_or(up.regress_temperature),
+        regress_slice_dim: slice.unwrap_or(up.regress_slice_dim),
+        fine_centred_window: centred.unwrap_or(false),
+        fine_mutual_pick: mutual.unwrap_or(false),
+        head_d2,
+        output_offset,
+    };
+    let mut conv = convert_eloftr(&dict, &opts).map_err(|e| cli_err!("{}: {e}", args.input.display()))?;
+    conv.config.assumed = r.assumed;
+    // Values only the conversion knows (they depend on the shapes).
+    let c = &conv.config;
+    let known = |k: Key| match k {
+        Key::NHead => c.nhead.to_string(),
+        Key::AggSize1 => c.agg_size1.to_string(),
+        Key::LayerKinds => (0..c.layer_count as usize)
+            .map(|i| if c.layer_kind(i) == LayerKind::CrossAttention { "cross" } else { "self" })
+            .collect::<Vec<_>>()
+            .join(","),
+        Key::HeadD2 => c.head.map_or(0, |h| h.d2).to_string(),
+        Key::Npe0 => format!("{:?}", c.npe),
+        _ => String::new(),
+    };
+    for line in &r.lines {
+        let (name, rest) = line.split_once(" = ").unwrap_or((line, ""));
+        let key = if name == "coarse.npe" { Some(&Key::Npe0) } else { ASSUMABLE.iter().find(|k| k.name() == name) };
+        let line = match (rest.strip_prefix('?'), key) {
+            (Some(tail), Some(k)) => format!("{name} = {}{tail}", known(*k)),
+            _ => line.clone(),
+        };
+        eprintln!("convert: assumed {line}");
+    }
     let dtype = match args.dtype {
         DtypeArg::F32 => TargetDtype::F32,
         DtypeArg::F16 => TargetDtype::F16,

@@ -2,7 +2,7 @@
 
 use std::path::PathBuf;
 
-use matchgs_weights::config::Key;
+use matchgs_weights::config::{Key, ASSUMABLE};
 use matchgs_weights::{AlignedVec, LayerKind, WeightsFile};
 
 use super::CliResult;
@@ -95,8 +95,15 @@ fn report(args: &InspectArgs, out: &mut String) -> CliResult {
             },
         ),
     ];
+    let assumed_key = |name: &str| match name {
+        "coarse.layers" => Some(Key::LayerKinds),
+        "coarse.npe" => Some(Key::Npe0),
+        "head" => Some(Key::HeadD2),
+        n => ASSUMABLE.iter().copied().find(|k| k.name() == n),
+    };
     for (k, v) in rows {
-        println!("  {k:<26} {v}");
+        let mark = if assumed_key(k).is_some_and(|key| c.is_assumed(key)) { "  (assumed by convert)" } else { "" };
+        println!("  {k:<26} {v}{mark}");
     }
     println!("\n{:<52} {:<5} {:<18} {:>10}  crc32c", "tensor", "dtype", "shape", "bytes");
     let mut bad = 0usize;

@@ -275,8 +275,7 @@ pub fn run(args: MatchArgs) -> CliResult {
         };
         let (w, h) = (p0.original.width, p0.original.height);
         let max_lines = args.viz_max.unwrap_or((w * h / 900).clamp(1, 300));
-        viz::write_png(path, &p0.original, &p1.original, &lines, max_lines, &colouring)
-            .map_err(|e| cli_err!("{e}"))?;
+        viz::write_png(path, &p0.original, &p1.original, &lines, max_lines, &colouring).map_err(|e| cli_err!("{e}"))?;
     }
     let total_ms = t_start.elapsed().as_secs_f64() * 1e3;
     if let Some(path) = &args.json {
