@@ -51,10 +51,10 @@ use matchgs_benches::{
     backend_name, backends, bench_model, bench_pair, bench_size, core_peak, cores, dtype_name, env_or, env_secs,
     load_average, median, pair_flops, PairFlops, Peak,
 };
+use matchgs_convert::TargetDtype;
 use matchgs_core::{
     workspace_len_tasks, GrayImage, Inspector, Match, MatchMode, MatchOptions, MatchStats, Model, Phase,
 };
-use matchgs_weights::convert::TargetDtype;
 use matchgs_weights::WeightsFile;
 
 /// One configuration to bench.

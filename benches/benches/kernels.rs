@@ -46,6 +46,7 @@ use std::time::{Duration, Instant};
 
 use criterion::{BenchmarkId, Criterion, SamplingMode, Throughput};
 use matchgs_benches::{backend_name, backends, core_peak, env_or, env_secs, load_average, median, Peak};
+use matchgs_convert::quantize::to_i8_per_channel;
 use matchgs_core::coarse_matching::{self, find_matches, MatchSetup, Scratch, SimInputs};
 use matchgs_core::kernels::activation::{self, Act, LEAKY_SLOPE};
 use matchgs_core::kernels::batchnorm::{batchnorm_rows, BatchNorm};
@@ -69,7 +70,6 @@ use matchgs_core::tensor::{Slab, SlabMut};
 use matchgs_core::workspace::{MLP_TILE, SIM_ROWS};
 use matchgs_core::Sequential;
 use matchgs_core::{CoarseMatch, MatchMode, NoInspector};
-use matchgs_weights::quantize::to_i8_per_channel;
 
 // The released architecture at 640x480: 1/2 = 240x320, 1/4 = 120x160, 1/8 = 60x80 (L = 4800),
 // d_model 256, MLP hidden 512, aggregation 4 (300 aggregated tokens), 8 heads of 32.

@@ -8,10 +8,10 @@
 use std::time::Instant;
 
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
-use matchgs::splat::ply;
-use matchgs::splat::render::{RenderOptions, Renderer};
-use matchgs::splat::scene::Scene;
-use matchgs::splat::synth::{room, SynthConfig};
+use matchgs_splat::ply;
+use matchgs_splat::render::{RenderOptions, Renderer};
+use matchgs_splat::scene::Scene;
+use matchgs_splat::synth::{room, SynthConfig};
 
 fn env(name: &str, default: usize) -> usize {
     std::env::var(name).ok().and_then(|v| v.parse().ok()).unwrap_or(default)

@@ -8,9 +8,9 @@
 
 use std::time::Duration;
 
+use matchgs_convert::random::{options_for, training_form};
+use matchgs_convert::{convert_eloftr, to_mgw, ConvertOptions, TargetDtype};
 use matchgs_core::Backend;
-use matchgs_weights::convert::random::{options_for, training_form};
-use matchgs_weights::convert::{convert_eloftr, to_mgw, ConvertOptions, TargetDtype};
 use matchgs_weights::{AlignedVec, ModelConfig};
 
 // ---------------------------------------------------------------------------------------------
@@ -227,7 +227,7 @@ pub fn bench_model(seed: u64, dtype: TargetDtype) -> Result<(AlignedVec, String)
     match std::env::var("MATCHGS_BENCH_SAFETENSORS") {
         Ok(path) => {
             let bytes = std::fs::read(&path).map_err(|e| format!("{path}: {e}"))?;
-            let dict = matchgs_weights::safetensors_import::import(&bytes).map_err(|e| format!("{path}: {e}"))?;
+            let dict = matchgs_convert::safetensors_import::import(&bytes).map_err(|e| format!("{path}: {e}"))?;
             let conv = convert_eloftr(&dict, &ConvertOptions::default()).map_err(|e| format!("{path}: {e:?}"))?;
             let mgw = to_mgw(&conv, dtype).map_err(|e| format!("to_mgw: {e:?}"))?;
             Ok((AlignedVec::from_bytes(&mgw), format!("{path} (converted like `matchgs convert`)")))

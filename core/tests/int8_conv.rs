@@ -1,13 +1,13 @@
 //! The int8 3x3 convolution: the vector kernels give the scalar twin's bits; the result stays
 //! within the quantization error of the f32 convolution of the dequantized weights.
 
+use matchgs_convert::quantize::{dequantize_i8, to_i8_per_channel};
 use matchgs_core::kernels::activation::Act;
 use matchgs_core::kernels::conv3x3::{reference, Conv3x3};
 use matchgs_core::kernels::conv3x3_int8::{conv3x3_int8_rows_with, scratch_len, supported, Int8Kernel, QuantConv3x3};
 use matchgs_core::kernels::Backend;
 use matchgs_core::tensor::{Slab, SlabMut};
 use matchgs_core::Sequential;
-use matchgs_weights::quantize::{dequantize_i8, to_i8_per_channel};
 
 struct Lcg(u64);
 impl Lcg {

@@ -2,11 +2,11 @@
 //! independent integer reference of the documented arithmetic, for both input layouts, and the
 //! result stays within the quantization error of the f32 product.
 
+use matchgs_convert::quantize::to_i8_per_channel;
 use matchgs_core::kernels::activation::Act;
 use matchgs_core::kernels::conv3x3_int8::{supported, Int8Kernel};
 use matchgs_core::kernels::linear_int8::{pack, packed_len, tile, tile_len, PackedLinear, QuantLinear, Tokens};
 use matchgs_core::kernels::Backend;
-use matchgs_weights::quantize::to_i8_per_channel;
 
 struct Lcg(u64);
 impl Lcg {

@@ -1,13 +1,13 @@
 //! Model-level behaviour: building from weights, input and workspace checks, capacity, and
 //! independence from workspace alignment. Models are seeded random ones of small architectures.
 
+use matchgs_convert::quantize::dequantize_i8;
+use matchgs_convert::random::{options_for, training_form};
+use matchgs_convert::{convert_eloftr, to_mgw, TargetDtype};
 use matchgs_core::kernels::conv3x3_int8::supported as int8_supported;
 use matchgs_core::{
     workspace_len, workspace_len_pair, Backend, Error, GrayImage, Match, MatchMode, MatchOptions, Model, Plan,
 };
-use matchgs_weights::convert::random::{options_for, training_form};
-use matchgs_weights::convert::{convert_eloftr, to_mgw, TargetDtype};
-use matchgs_weights::quantize::dequantize_i8;
 use matchgs_weights::writer::{OwnedData, Writer};
 use matchgs_weights::{AlignedVec, HeadConfig, ModelConfig, TensorData, WeightsFile};
 

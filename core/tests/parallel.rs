@@ -4,12 +4,12 @@
 
 use std::sync::atomic::{AtomicUsize, Ordering};
 
+use matchgs_convert::random::{options_for, training_form};
+use matchgs_convert::{convert_eloftr, to_mgw, TargetDtype};
 use matchgs_core::{
     workspace_len_tasks, Backend, Error, GrayImage, Inspector, Match, MatchMode, MatchOptions, Model, NoInspector,
     Parallel, Sequential,
 };
-use matchgs_weights::convert::random::{options_for, training_form};
-use matchgs_weights::convert::{convert_eloftr, to_mgw, TargetDtype};
 use matchgs_weights::{AlignedVec, HeadConfig, ModelConfig, WeightsFile};
 
 /// Real threads claiming tasks from a counter (the runtime's executor, in test form).

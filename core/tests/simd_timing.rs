@@ -12,10 +12,10 @@
 
 use std::time::Instant;
 
+use matchgs_convert::random::{options_for, training_form};
+use matchgs_convert::{convert_eloftr, to_mgw, TargetDtype};
 use matchgs_core::Sequential;
 use matchgs_core::{workspace_len, Backend, GrayImage, Inspector, Match, MatchMode, MatchOptions, Model, Phase};
-use matchgs_weights::convert::random::{options_for, training_form};
-use matchgs_weights::convert::{convert_eloftr, to_mgw, TargetDtype};
 use matchgs_weights::{AlignedVec, ModelConfig, WeightsFile};
 
 fn image(w: usize, h: usize, shift: usize) -> Vec<u8> {

@@ -3,7 +3,7 @@
 #![no_main]
 
 use libfuzzer_sys::fuzz_target;
-use matchgs::splat::camera;
+use matchgs_splat::camera;
 
 fuzz_target!(|data: &[u8]| {
     // The first byte picks how the rest is read, so one corpus covers every reader.

@@ -3,7 +3,7 @@
 #![no_main]
 
 use libfuzzer_sys::fuzz_target;
-use matchgs::splat::ply;
+use matchgs_splat::ply;
 
 fuzz_target!(|data: &[u8]| {
     if let Ok(g) = ply::parse(data) {
@@ -12,6 +12,6 @@ fuzz_target!(|data: &[u8]| {
         let back = ply::parse(&bytes).expect("re-parse");
         assert_eq!(back, g);
         // Preparing the scene for rendering must not panic either.
-        let _ = matchgs::splat::Scene::from_gaussians(back);
+        let _ = matchgs_splat::Scene::from_gaussians(back);
     }
 });

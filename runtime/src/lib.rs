@@ -1,21 +1,16 @@
 //! `matchgs`: the integration layer between the `no_std` matcher and the world.
 //!
 //! * Without `std`: the C ABI ([`capi`]; header `include/matchgs.h`).
-//! * With `std` (default): file loading, image I/O, the `matchgs` CLI and the splat data
-//!   generator.
+//! * With `std` (default): file loading, image I/O and the `matchgs` CLI, whose `datagen`
+//!   commands drive the splat data generator (`matchgs-splat`) and whose `convert` drives
+//!   `matchgs-convert`.
 #![cfg_attr(not(feature = "std"), no_std)]
 
-#[cfg(feature = "std")]
-pub mod atomic_file;
 pub mod capi;
 #[cfg(feature = "std")]
 pub mod cli;
 #[cfg(feature = "std")]
 pub mod image_io;
-#[cfg(feature = "std")]
-pub mod npy;
-#[cfg(feature = "std")]
-pub mod splat;
 #[cfg(feature = "std")]
 pub mod threads;
 #[cfg(feature = "std")]

@@ -3,8 +3,8 @@
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-use matchgs_weights::convert::random::training_form;
-use matchgs_weights::safetensors_import::export;
+use matchgs_convert::random::training_form;
+use matchgs_convert::safetensors_import::export;
 use matchgs_weights::ModelConfig;
 
 fn bin() -> Command {
@@ -109,10 +109,10 @@ fn truncated_and_foreign_files_give_one_line_errors() {
 
     // A safetensors file of some other network names the missing keys.
     let other = dir.join("other.safetensors");
-    let mut d = matchgs_weights::safetensors_import::StateDict::new();
+    let mut d = matchgs_convert::safetensors_import::StateDict::new();
     d.insert(
         "conv1.weight".into(),
-        matchgs_weights::safetensors_import::ImportedTensor { shape: vec![2, 2], values: vec![0.0; 4] },
+        matchgs_convert::safetensors_import::ImportedTensor { shape: vec![2, 2], values: vec![0.0; 4] },
     );
     std::fs::write(&other, export(&d).unwrap()).unwrap();
     let (ok, _, err) = run(&["convert".as_ref(), other.as_os_str(), out.as_os_str()]);

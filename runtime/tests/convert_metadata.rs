@@ -10,9 +10,9 @@ use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
-use matchgs::npy;
+use matchgs_convert::safetensors_import::{export_with_metadata, import};
 use matchgs_core::{GrayImage, Match, MatchMode, MatchOptions, Model};
-use matchgs_weights::safetensors_import::{export_with_metadata, import};
+use matchgs_splat::npy;
 use matchgs_weights::{AlignedVec, WeightsFile};
 use serde_json::{json, Value};
 

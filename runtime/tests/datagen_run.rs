@@ -5,8 +5,8 @@ use std::path::{Path, PathBuf};
 
 use clap::Parser;
 use matchgs::cli::datagen::{self, DatagenCommand};
-use matchgs::npy;
-use matchgs::splat::dataset::{self, DatasetConfig, RunOptions};
+use matchgs_splat::dataset::{self, DatasetConfig, RunOptions};
+use matchgs_splat::npy;
 
 #[derive(Parser)]
 struct Cli {

@@ -9,8 +9,8 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use matchgs::npy;
 use matchgs_core::{CoarseMatch, GrayImage, Inspector, Match, MatchMode, MatchOptions, Model};
+use matchgs_splat::npy;
 use matchgs_weights::{AlignedVec, WeightsFile};
 use serde_json::Value;
 

@@ -5,7 +5,7 @@
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
-use matchgs::npy;
+use matchgs_splat::npy;
 
 fn bin() -> Command {
     Command::new(env!("CARGO_BIN_EXE_matchgs"))

@@ -16,10 +16,10 @@
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 
-use matchgs::npy;
+use matchgs_convert::safetensors_import::import;
+use matchgs_convert::{convert_eloftr, to_mgw, ConvertOptions, TargetDtype};
 use matchgs_core::{CoarseMatch, GrayImage, Inspector, Match, MatchMode, MatchOptions, Model};
-use matchgs_weights::convert::{convert_eloftr, to_mgw, ConvertOptions, TargetDtype};
-use matchgs_weights::safetensors_import::import;
+use matchgs_splat::npy;
 use matchgs_weights::{AlignedVec, LayerKind, WeightsFile};
 use serde_json::Value;
 

@@ -3,8 +3,9 @@
 //! * `#![no_std]`, no `alloc` by default: [`WeightsFile::parse`] validates a `&[u8]` (flash, mmap,
 //!   `include_bytes!` through [`include_weights!`]) and hands out `&[f32]`, `&[f16]`, or `&[i8]`
 //!   with per-channel `&[f32]` scales, without copying. It never panics and never allocates.
-//! * With `std`: the [`writer`], the [`quantize`]r, the safetensors importer and the EfficientLoFTR
-//!   checkpoint converter ([`convert`]).
+//! * With `std`: the [`writer`] and [`AlignedVec`] (owned, 64-byte aligned file bytes).
+//!
+//! Converting upstream checkpoints into `.mgw` files is the `matchgs-convert` crate's job.
 //!
 //! The byte layout is specified in `FORMAT.md` next to this crate.
 #![cfg_attr(not(feature = "std"), no_std)]
@@ -17,12 +18,6 @@ pub mod error;
 pub mod format;
 mod reader;
 
-#[cfg(feature = "std")]
-pub mod convert;
-#[cfg(feature = "std")]
-pub mod quantize;
-#[cfg(feature = "std")]
-pub mod safetensors_import;
 #[cfg(feature = "std")]
 pub mod writer;
 

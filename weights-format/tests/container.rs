@@ -1,7 +1,8 @@
 //! Round trips and one test per rejection. Byte offsets below are the ones FORMAT.md specifies.
 
+use matchgs_convert::quantize;
 use matchgs_weights::writer::{reseal, OwnedData, Writer};
-use matchgs_weights::{quantize, AlignedVec, Error, ModelConfig, TensorData, TensorFault, WeightsFile};
+use matchgs_weights::{AlignedVec, Error, ModelConfig, TensorData, TensorFault, WeightsFile};
 
 const ENTRY: usize = 64; // first directory entry
 const ENTRY_LEN: usize = 160;

@@ -4,9 +4,9 @@
 
 use std::path::PathBuf;
 
+use matchgs_convert::safetensors_import::{import, metadata};
+use matchgs_convert::{convert_eloftr, to_mgw, ConvertOptions, Form, TargetDtype};
 use matchgs_weights::config::{Key, ASSUMABLE};
-use matchgs_weights::convert::{convert_eloftr, to_mgw, ConvertOptions, Form, TargetDtype};
-use matchgs_weights::safetensors_import::{import, metadata};
 use matchgs_weights::{LayerKind, ModelConfig};
 
 use super::CliResult;
@@ -453,5 +453,5 @@ fn restamp(args: &ConvertArgs, bytes: &[u8]) -> CliResult {
 
 /// Writes `bytes` atomically, so a failed run never leaves a partial file.
 pub fn write_atomically(path: &std::path::Path, bytes: &[u8]) -> CliResult {
-    crate::atomic_file::write(path, bytes).map_err(|e| cli_err!("cannot write {}: {e}", path.display()))
+    matchgs_splat::atomic_file::write(path, bytes).map_err(|e| cli_err!("cannot write {}: {e}", path.display()))
 }

@@ -5,14 +5,14 @@ use std::time::Instant;
 
 use super::CliResult;
 use crate::cli_err;
-use crate::splat::camera::{self, to_cameras_json};
-use crate::splat::dataset::{self, DatasetConfig, RunOptions};
-use crate::splat::image_io::{write_atomic, Rgb8, Texture};
-use crate::splat::render::{DepthMode, RenderOptions, Renderer};
-use crate::splat::scene::Scene;
-use crate::splat::synth::{self, SynthConfig};
-use crate::splat::views::CheckReference;
-use crate::splat::{ply, SplatError};
+use matchgs_splat::camera::{self, to_cameras_json};
+use matchgs_splat::dataset::{self, DatasetConfig, RunOptions};
+use matchgs_splat::image_io::{write_atomic, Rgb8, Texture};
+use matchgs_splat::render::{DepthMode, RenderOptions, Renderer};
+use matchgs_splat::scene::Scene;
+use matchgs_splat::synth::{self, SynthConfig};
+use matchgs_splat::views::CheckReference;
+use matchgs_splat::{ply, SplatError};
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
 pub enum DepthArg {
@@ -364,7 +364,7 @@ fn render_cmd(a: RenderArgs) -> CliResult {
     mkdir(&a.out)?;
     Rgb8::from_f32(w, h, &f.color).write_png(&a.out.join("color.png")).map_err(e)?;
     let w_npy = |name: &str, d: &[f32], shape: &[usize]| {
-        crate::npy::write(&a.out.join(name), d, shape).map_err(|er| cli_err!("cannot write {name}: {er}"))
+        matchgs_splat::npy::write(&a.out.join(name), d, shape).map_err(|er| cli_err!("cannot write {name}: {er}"))
     };
     w_npy("depth.npy", &depth, &[h, w])?;
     w_npy("normal.npy", &f.normals(), &[h, w, 3])?;

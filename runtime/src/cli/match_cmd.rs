@@ -16,9 +16,9 @@ use matchgs_weights::{AlignedVec, WeightsFile};
 use super::CliResult;
 use crate::cli_err;
 use crate::image_io::{self, Gray, Resize};
-use crate::npy;
 use crate::threads::ScopedThreads;
 use crate::viz;
+use matchgs_splat::npy;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
 pub enum ModeArg {

@@ -1,8 +1,8 @@
 //! The 3DGS PLY reader: round trips, layout variants, and a clear error (never a panic) on bad input.
 
-use matchgs::splat::ply::{self, Gaussians};
-use matchgs::splat::rng::Rng;
-use matchgs::splat::synth::random_gaussians;
+use matchgs_splat::ply::{self, Gaussians};
+use matchgs_splat::rng::Rng;
+use matchgs_splat::synth::random_gaussians;
 
 fn header(props: &[(&str, &str)], n: usize) -> String {
     let mut h = format!("ply\nformat binary_little_endian 1.0\nelement vertex {n}\n");

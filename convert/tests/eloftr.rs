@@ -1,9 +1,9 @@
 //! EfficientLoFTR conversion: architecture inference, fusion semantics, key diagnostics.
 
-use matchgs_weights::convert::{
+use matchgs_convert::safetensors_import::{export, import, ImportedTensor, StateDict};
+use matchgs_convert::{
     convert_eloftr, fuse_repvgg_block, to_mgw, ConvertError, ConvertOptions, Form, TargetDtype, INT8_MIN_FAN_IN,
 };
-use matchgs_weights::safetensors_import::{export, import, ImportedTensor, StateDict};
 use matchgs_weights::{AlignedVec, LayerKind, TensorData, WeightsFile};
 
 struct Rng(u64);
@@ -316,7 +316,7 @@ fn safetensors_round_trip() {
 
 #[test]
 fn random_models_of_any_architecture_convert_back_to_their_config() {
-    use matchgs_weights::convert::random::{options_for, training_form};
+    use matchgs_convert::random::{options_for, training_form};
     use matchgs_weights::{HeadConfig, ModelConfig};
     let released = ModelConfig::released_eloftr();
     let d = training_form(&released, 1, "matcher.");

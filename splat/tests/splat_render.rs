@@ -1,10 +1,10 @@
 //! The fast renderer against the scalar reference, thread-count invariance, and INRIA semantics on
 //! hand-computable cases.
 
-use matchgs::splat::camera::Camera;
-use matchgs::splat::render::{reference, Features, Frame, RenderOptions, Renderer};
-use matchgs::splat::scene::Scene;
-use matchgs::splat::synth::random_gaussians;
+use matchgs_splat::camera::Camera;
+use matchgs_splat::render::{reference, Features, Frame, RenderOptions, Renderer};
+use matchgs_splat::scene::Scene;
+use matchgs_splat::synth::random_gaussians;
 
 fn test_camera(w: u32, h: u32) -> Camera {
     Camera::look_at("t", w, h, 0.9 * w as f64, [0.1, -0.2, 0.0], [0.0, 0.0, 3.0], [0.0, 1.0, 0.0])
@@ -82,7 +82,7 @@ fn output_is_identical_for_any_thread_count_and_buffer_reuse() {
 }
 
 fn one_gaussian(pos: [f32; 3], scales: [f32; 3], opacity: f32, rgb: [f32; 3]) -> Scene {
-    use matchgs::splat::ply::{Gaussians, SH_C0};
+    use matchgs_splat::ply::{Gaussians, SH_C0};
     let g = Gaussians {
         sh_degree: 0,
         positions: vec![pos],
@@ -97,7 +97,7 @@ fn one_gaussian(pos: [f32; 3], scales: [f32; 3], opacity: f32, rgb: [f32; 3]) ->
 #[test]
 fn single_gaussian_matches_the_inria_formulas() {
     let (w, h, f) = (64u32, 32u32, 100.0);
-    let cam = Camera::centered("c", w, h, f, f, matchgs::splat::math::identity(), [0.0; 3]);
+    let cam = Camera::centered("c", w, h, f, f, matchgs_splat::math::identity(), [0.0; 3]);
     let z = 5.0f32;
     let mx = 3.0f32;
     let s = (15.7f32).sqrt() * z / f as f32;
@@ -157,8 +157,8 @@ fn single_gaussian_matches_the_inria_formulas() {
 #[test]
 fn saturation_stops_before_the_gaussian_that_would_cross_1e_4() {
     // Ten opaque (α = 0.99 after the cap) fronto-parallel Gaussians in a row: T goes 1, 0.01, 1e-4...
-    use matchgs::splat::ply::Gaussians;
-    let cam = Camera::centered("c", 16, 16, 50.0, 50.0, matchgs::splat::math::identity(), [0.0; 3]);
+    use matchgs_splat::ply::Gaussians;
+    let cam = Camera::centered("c", 16, 16, 50.0, 50.0, matchgs_splat::math::identity(), [0.0; 3]);
     let mut g = Gaussians { sh_degree: 0, ..Default::default() };
     for k in 0..10 {
         g.positions.push([0.0, 0.0, 1.0 + k as f32 * 0.1]);
@@ -181,7 +181,7 @@ fn saturation_stops_before_the_gaussian_that_would_cross_1e_4() {
 
 #[test]
 fn procedural_scene_fast_equals_reference() {
-    use matchgs::splat::synth::{room, SynthConfig};
+    use matchgs_splat::synth::{room, SynthConfig};
     let cfg = SynthConfig {
         gaussians: 6000,
         views: 3,
@@ -205,7 +205,7 @@ fn procedural_scene_fast_equals_reference() {
 
 #[test]
 fn sh_evaluation_matches_direct_formulas() {
-    use matchgs::splat::render::eval_sh;
+    use matchgs_splat::render::eval_sh;
     let dir = [0.48f32, -0.6, 0.64];
     let mut sh = vec![0f32; 16 * 3];
     // Coefficient k of channel c = k + 0.1 c.

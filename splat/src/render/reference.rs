@@ -5,8 +5,8 @@
 //! renderer must reproduce. No tiling, no lanes, no threads, no block skipping.
 
 use super::{exp_f32, project, Features, Frame, FrameStats, RenderOptions, View, TILE};
-use crate::splat::camera::Camera;
-use crate::splat::scene::Scene;
+use crate::camera::Camera;
+use crate::scene::Scene;
 
 pub fn render(scene: &Scene, cam: &Camera, opts: &RenderOptions, features: Option<Features>) -> Frame {
     let view = View::new(cam);

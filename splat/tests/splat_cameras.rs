@@ -1,8 +1,8 @@
 //! Camera readers: 3DGS cameras.json and COLMAP cameras/images in .bin and .txt.
 
-use matchgs::splat::camera::{self, Camera, ColmapCamera, ColmapImage};
-use matchgs::splat::math;
-use matchgs::splat::rng::Rng;
+use matchgs_splat::camera::{self, Camera, ColmapCamera, ColmapImage};
+use matchgs_splat::math;
+use matchgs_splat::rng::Rng;
 
 fn cams() -> Vec<Camera> {
     (0..5)

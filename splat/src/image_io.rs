@@ -177,8 +177,8 @@ impl Texture {
 /// The photographs bundled with the crate (scikit-image sample data, CC0; see `runtime/assets`).
 pub fn bundled_textures() -> Vec<Texture> {
     let sources: [(&[u8], &str); 2] = [
-        (include_bytes!("../../assets/chelsea.jpg"), "chelsea.jpg"),
-        (include_bytes!("../../assets/coffee.jpg"), "coffee.jpg"),
+        (include_bytes!("../assets/chelsea.jpg"), "chelsea.jpg"),
+        (include_bytes!("../assets/coffee.jpg"), "coffee.jpg"),
     ];
     sources.iter().filter_map(|(b, n)| Texture::from_bytes(b, n).ok()).collect()
 }

@@ -1,5 +1,5 @@
-//! The splat data generator: trained 3D Gaussian Splatting scenes in, matcher training data out
-//! (DESIGN.md §7, paper §III-B).
+//! `matchgs-splat`, the splat data generator: trained 3D Gaussian Splatting scenes in, matcher
+//! training data out (DESIGN.md §7, paper §III-B).
 //!
 //! * [`ply`]: the INRIA PLY layout (reader, validated, never panics; writer).
 //! * [`camera`]: pinhole cameras and the 3DGS `cameras.json` / COLMAP `cameras`+`images` readers.
@@ -12,6 +12,8 @@
 //! * [`features`]: the 59-d Gaussian feature export with multi-scale voxel indices.
 //! * [`synth`]: procedural scenes on analytic surfaces with exact geometry.
 //! * [`dataset`]: the dataset writer (resumable, atomic, shardable) and its reader for `eval`.
+//! * [`npy`] and [`atomic_file`]: `.npy` arrays and atomic file writes (the `matchgs` CLI uses
+//!   them too).
 //!
 //! ## Pixel convention (used everywhere in this module)
 //!
@@ -24,12 +26,14 @@
 // Comparisons are written `!(x > 0.0)` on purpose throughout: they also reject NaN.
 #![allow(clippy::neg_cmp_op_on_partial_ord)]
 
+pub mod atomic_file;
 pub mod camera;
 pub mod corr;
 pub mod dataset;
 pub mod features;
 pub mod image_io;
 pub mod math;
+pub mod npy;
 pub mod ply;
 pub mod render;
 pub mod rng;
@@ -56,7 +60,7 @@ impl std::error::Error for SplatError {}
 
 /// Builds a [`SplatError`] from a format string.
 macro_rules! serr {
-    ($($t:tt)*) => { $crate::splat::SplatError(format!($($t)*)) };
+    ($($t:tt)*) => { $crate::SplatError(format!($($t)*)) };
 }
 pub(crate) use serr;
 

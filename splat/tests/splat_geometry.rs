@@ -1,16 +1,16 @@
 //! Depth, correspondences and the Table I metrics against the exact geometry of procedural scenes;
 //! novel-view sampling, the pre-rendering check and the Gaussian feature export.
 
-use matchgs::splat::camera::Camera;
-use matchgs::splat::corr::{self, DepthView, Pair};
-use matchgs::splat::dataset::{masked_depth, valid_mask, Validity};
-use matchgs::splat::features;
-use matchgs::splat::math;
-use matchgs::splat::render::{DepthMode, RenderOptions, Renderer};
-use matchgs::splat::rng::Rng;
-use matchgs::splat::scene::Scene;
-use matchgs::splat::synth::{room, SynthConfig, SynthScene};
-use matchgs::splat::views::{self, CheckStats, SamplingConfig};
+use matchgs_splat::camera::Camera;
+use matchgs_splat::corr::{self, DepthView, Pair};
+use matchgs_splat::dataset::{masked_depth, valid_mask, Validity};
+use matchgs_splat::features;
+use matchgs_splat::math;
+use matchgs_splat::render::{DepthMode, RenderOptions, Renderer};
+use matchgs_splat::rng::Rng;
+use matchgs_splat::scene::Scene;
+use matchgs_splat::synth::{room, SynthConfig, SynthScene};
+use matchgs_splat::views::{self, CheckStats, SamplingConfig};
 
 fn scene(gaussians: usize, sphere: bool, w: u32, h: u32, views: usize) -> (SynthScene, Scene) {
     let cfg = SynthConfig { gaussians, views, width: w, height: h, sphere, sh_degree: 0, ..Default::default() };
@@ -187,7 +187,7 @@ fn loftr_warp_follows_warp_kpts() {
 
 #[test]
 fn curved_surfaces_get_gaussians_sized_from_their_curvature() {
-    use matchgs::splat::synth::{ring_cameras, room_geometry, sizing};
+    use matchgs_splat::synth::{ring_cameras, room_geometry, sizing};
     let cfg = SynthConfig { gaussians: 300_000, views: 12, ..Default::default() };
     let g = room_geometry(true);
     let cams = ring_cameras(&cfg);
@@ -267,7 +267,7 @@ fn novel_views_respect_the_bounds_and_the_seed() {
 fn pre_rendering_check_rejects_outliers() {
     let (s, sc) = scene(40_000, true, 96, 72, 12);
     let mut r = Renderer::new();
-    let extent = matchgs::splat::scene::camera_extent(&s.cameras);
+    let extent = matchgs_splat::scene::camera_extent(&s.cameras);
     let mut stats = |c: &Camera| {
         let f = r.render(&sc, c, &RenderOptions::default(), None);
         views::check_stats(f, DepthMode::Plane, 0.5, 0.15 * extent)
@@ -291,7 +291,7 @@ fn pre_rendering_check_rejects_outliers() {
 
 #[test]
 fn gaussian_features_layout() {
-    use matchgs::splat::ply::Gaussians;
+    use matchgs_splat::ply::Gaussians;
     let q = [-2.0f32, 0.0, 0.0, 2.0]; // unnormalised, w < 0
     let mut sh = [0f32; 4 * 3];
     for (k, v) in sh.iter_mut().enumerate() {
