@@ -1,5 +1,5 @@
 """The matcher we train: upstream EfficientLoFTR modules (``efficientloftr_inference``, unmodified)
-in a small architecture, with the MatchGS patch-embedding head (``python/patch_head.py``).
+in a small architecture, with the MatchGS patch-embedding head (``patch_head.py``).
 
 The architecture is a plain dict (stored in every checkpoint), so a user can train any size the
 Rust side reads (DESIGN.md section 3): RepVGG blocks per stage, widths, heads, layer order.
@@ -7,22 +7,17 @@ Rust side reads (DESIGN.md section 3): RepVGG blocks per stage, widths, heads, l
 from __future__ import annotations
 
 import copy
-import os
-import sys
 from typing import Dict
 
 import torch
 import torch.nn as nn
 
-_PY = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-if _PY not in sys.path:  # matchgs_ref and patch_head live next to this package
-    sys.path.insert(0, _PY)
+from efficientloftr_inference import LoFTR, full_config, reparameter
+from efficientloftr_inference.loftr.utils.fine_matching import FineMatching
+from kornia.utils.grid import create_meshgrid
 
-from efficientloftr_inference import LoFTR, full_config, reparameter  # noqa: E402
-from efficientloftr_inference.loftr.utils.fine_matching import FineMatching  # noqa: E402
-from kornia.utils.grid import create_meshgrid  # noqa: E402
-from matchgs_ref.model import _backbone_builder  # noqa: E402
-from patch_head import PatchEmbeddingHead, attach_head  # noqa: E402
+from .patch_head import PatchEmbeddingHead, attach_head
+from .reference.model import _backbone_builder
 
 # The default model ("robot"): 32/64/128 widths, 1+1+2+3 RepVGG blocks, d_model 128 with 4 heads
 # of 32, two self/cross pairs. 1.45 M matcher parameters (+0.2 M head), 75 GFLOP at 640x480.

@@ -694,9 +694,9 @@ def build_matchers(args) -> list:
             matchers.append(TorchMatcher(model, offset=args.torch_offset, threshold=args.threshold,
                                          name=f"torch:{os.path.basename(ck)}"))
         for v in args.torch_ref:
-            import matchgs_ref
+            from .reference import build_model
 
-            matchers.append(TorchMatcher(matchgs_ref.build_model(v), offset=args.torch_offset,
+            matchers.append(TorchMatcher(build_model(v), offset=args.torch_offset,
                                          threshold=args.threshold, name=f"torch-ref:{v}"))
     for w in args.mgw:
         matchers.append(MgwMatcher(w, binary=args.binary, threads=args.threads, threshold=args.threshold))

@@ -33,12 +33,12 @@ from typing import Optional, Tuple
 import cv2
 import numpy as np
 
+from . import REPO_ROOT as _REPO_ROOT
+
 Matches = Tuple[np.ndarray, np.ndarray, np.ndarray]
 
 __all__ = ["SiftMatcher", "TorchMatcher", "MgwMatcher", "empty_matches", "check_gray", "timed_match"]
 
-# The repo root (python/matchgs_train/matchers.py -> ../..): default location of the binary.
-_REPO_ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", ".."))
 
 
 def empty_matches() -> Matches:
@@ -92,7 +92,7 @@ class SiftMatcher:
 
 class TorchMatcher:
     """An upstream ``efficientloftr_inference.LoFTR`` (optionally with the MatchGS patch head
-    attached by ``patch_head.attach_head``), run in eval mode under ``torch.no_grad()``.
+    attached by ``matchgs_train.patch_head.attach_head``), run in eval mode under ``torch.no_grad()``.
 
     Input: ``data = {"image0": t0, "image1": t1}``, tensors [1, 1, H, W] float32 = uint8 / 255 on
     the model's device (H, W multiples of 32). Output: ``data["mkpts0_f"] + offset``,

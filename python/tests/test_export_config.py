@@ -16,7 +16,7 @@ _PY = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 if _PY not in sys.path:
     sys.path.insert(0, _PY)
 
-import export_state_dict as X  # noqa: E402
+from matchgs_train.tools import export_state_dict as X  # noqa: E402
 
 _REPO = os.path.dirname(_PY)
 _BINARY = os.path.join(_REPO, "target", "release", "matchgs")

@@ -306,9 +306,9 @@ def test_sift_protocol_sanity():
 def test_torch_and_mgw_agree():
     torch = pytest.importorskip("torch")
     torch.set_num_threads(1)
-    import matchgs_ref
+    from matchgs_train.reference import build_model
 
-    t = TorchMatcher(matchgs_ref.build_model("small_a"))  # = examples/data/small_random.mgw
+    t = TorchMatcher(build_model("small_a"))  # = examples/data/small_random.mgw
     g = MgwMatcher(_MGW, binary=_BINARY, threads=1)
     img0, img1, _ = E.homography_pair("rocket", E.pair_rng(0, "rocket", 0), (320, 256))
     a, b = t.match(img0, img1), g.match(img0, img1)

@@ -1,9 +1,8 @@
-#!/usr/bin/env python3
 """RepVGG fusion fixtures: training-form backbone tensors and upstream's fused result.
 
-    python/make_fusion_fixtures.py                                   # small_a -> fixtures/fusion/
-    python/make_fusion_fixtures.py --variant small_b
-    python/make_fusion_fixtures.py --variant released --out /tmp/fusion_full --all-keys
+    python -m matchgs_train.tools.make_fusion_fixtures               # small_a -> fixtures/fusion/
+    python -m matchgs_train.tools.make_fusion_fixtures --variant small_b
+    python -m matchgs_train.tools.make_fusion_fixtures --variant released --out /tmp/fusion_full --all-keys
 
 Writes OUT/<variant>_train.safetensors: the training-form tensors (RepVGG 3x3 / 1x1 / identity
 branches with their BatchNorm weight, bias, running_mean, running_var; no num_batches_tracked)
@@ -16,22 +15,18 @@ from __future__ import annotations
 
 import argparse
 import os
-import sys
 
 import torch
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-
-from matchgs_ref import DEFAULT_SEED, KEY_PREFIX, VARIANTS, build_model, deploy_form, state_dict_training_form  # noqa: E402
-
-REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+from .. import REPO_ROOT
+from ..reference import DEFAULT_SEED, KEY_PREFIX, VARIANTS, build_model, deploy_form, state_dict_training_form
 
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--variant", default="small_a", choices=sorted(VARIANTS))
-    ap.add_argument("--out", default=os.path.join(REPO, "fixtures", "fusion"))
-    ap.add_argument("--seed", type=int, help="default: the variant's default seed (matchgs_ref.DEFAULT_SEED)")
+    ap.add_argument("--out", default=os.path.join(REPO_ROOT, "fixtures", "fusion"))
+    ap.add_argument("--seed", type=int, help="default: the variant's default seed (matchgs_train.reference.DEFAULT_SEED)")
     ap.add_argument("--all-keys", action="store_true",
                     help="write the whole training-form state dict, not only backbone.* (large for released)")
     ap.add_argument("--threads", type=int, default=1)

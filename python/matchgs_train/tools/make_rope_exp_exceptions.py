@@ -1,4 +1,3 @@
-#!/usr/bin/env python3
 """Regenerates `EXP_EXCEPTIONS` in core/src/rope.rs: the RoPE frequency arguments where the
 reference's f32 `torch.exp` is not the correctly rounded exponential.
 
@@ -8,8 +7,8 @@ and (with MKL on x86) about 1 % of those values are one ulp off the correctly ro
 after the f16 rounding of the tables that flips many entries. The Rust side computes the
 correctly rounded value and applies these recorded one-ulp corrections.
 
-    ~/.venvs/ref/bin/python python/make_rope_exp_exceptions.py            # prints the Rust array
-    ~/.venvs/ref/bin/python python/make_rope_exp_exceptions.py --check    # compares with rope.rs
+    ~/.venvs/ref/bin/python -m matchgs_train.tools.make_rope_exp_exceptions           # prints the Rust array
+    ~/.venvs/ref/bin/python -m matchgs_train.tools.make_rope_exp_exceptions --check   # compares with rope.rs
 
 Entries are `(d/4) << 16 | f << 1 | up` (up = 1: the reference is one ulp above), sorted, for
 every d_model in 4..=1024 that is a multiple of 4. The table depends on the torch build (tested:
@@ -23,6 +22,8 @@ import sys
 
 import numpy as np
 import torch
+
+from .. import REPO_ROOT
 
 
 def exceptions():
@@ -49,7 +50,7 @@ def main():
     a = ap.parse_args()
     table = exceptions()
     if a.check:
-        src = open(os.path.join(os.path.dirname(__file__), "..", "core", "src", "rope.rs")).read()
+        src = open(os.path.join(REPO_ROOT, "core", "src", "rope.rs")).read()
         body = src.split("pub const EXP_EXCEPTIONS")[1].split("];")[0]
         committed = [int(x, 16) for x in re.findall(r"0x[0-9a-fA-F]+", body)]
         if committed != table:

@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Export a PyTorch checkpoint's state dict to safetensors, for `matchgs convert`.
 
-    python/export_state_dict.py eloftr_outdoor.ckpt eloftr_outdoor.safetensors
+    python -m matchgs_train.tools.export_state_dict eloftr_outdoor.ckpt eloftr_outdoor.safetensors
 
 Accepts a PyTorch Lightning checkpoint ({"state_dict": {...}, ...}), a {"model": {...}} /
 {"model_state_dict": {...}} wrapper, or a plain state dict (.ckpt / .pth / .pt). Drops every

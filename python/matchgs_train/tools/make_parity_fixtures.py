@@ -1,9 +1,8 @@
-#!/usr/bin/env python3
 """Parity fixtures for the Rust inference, from the upstream PyTorch EfficientLoFTR (CPU, fp32).
 
-    python/make_parity_fixtures.py                       # all committed cases -> fixtures/parity/
-    python/make_parity_fixtures.py --case small_a_camera_homography
-    python/make_parity_fixtures.py --variant released --pair motorcycle --size 640x480 --out /tmp/parity_full
+    python -m matchgs_train.tools.make_parity_fixtures   # all committed cases -> fixtures/parity/
+    python -m matchgs_train.tools.make_parity_fixtures --case small_a_camera_homography
+    python -m matchgs_train.tools.make_parity_fixtures --variant released --pair motorcycle --size 640x480 --out /tmp/parity_full
 
 Sizes are WIDTHxHEIGHT. Each case is written to OUT/<case>/ (layout: fixtures/README.md). The
 reference outputs come from the deploy form (upstream ``reparameter()``) of the model whose
@@ -22,20 +21,17 @@ import warnings
 import numpy as np
 import torch
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-
-from matchgs_ref import (CONDITIONING, DEFAULT_SEED, KEY_PREFIX, architecture, build_model,  # noqa: E402
-                         deploy_form, homography_pair, make_config, motorcycle_pair,
-                         state_dict_training_form, to_tensor, versions)
-from patch_head import PatchEmbeddingHead, attach_head  # noqa: E402
+from .. import REPO_ROOT
+from ..patch_head import PatchEmbeddingHead, attach_head
+from ..reference import (CONDITIONING, DEFAULT_SEED, KEY_PREFIX, architecture, build_model, deploy_form,
+                         homography_pair, make_config, motorcycle_pair, state_dict_training_form, to_tensor,
+                         versions)
 
 warnings.filterwarnings("ignore", message=".*CUDA is not available.*")
 warnings.filterwarnings("ignore", message=".*autocast.*")
 
-REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-
 # Opt-mode logit threshold: upstream's opt config uses 25 on trained weights. The conditioned
-# random models (matchgs_ref.model.condition_for_matching) have logits ~ 160 * cosine and their
+# random models (matchgs_train.reference.model.condition_for_matching) have logits ~ 160 * cosine and their
 # raw-logit mutual nearest neighbours lie densely in ~[100, 170]; unless a case fixes `opt_thr`,
 # the threshold is placed in the widest gap of the middle half of those logits (pick_opt_threshold)
 # so that it cuts some, keeps some, and is far from every decision. meta.json records it.
@@ -429,7 +425,7 @@ def make_case(name, spec, out_root, threads, seed=None, search_seeds=20):
         "files": files,
         "versions": versions(),
         "torch_threads": threads,
-        "generator": "python/make_parity_fixtures.py",
+        "generator": "python -m matchgs_train.tools.make_parity_fixtures",
     }
     with open(os.path.join(case_dir, "meta.json"), "w") as fh:
         json.dump(meta, fh, indent=1, sort_keys=False)
@@ -482,7 +478,7 @@ def dir_size(path):
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--out", default=os.path.join(REPO, "fixtures", "parity"),
+    ap.add_argument("--out", default=os.path.join(REPO_ROOT, "fixtures", "parity"),
                     help="output root; each case goes to OUT/<case>/ (default: fixtures/parity)")
     ap.add_argument("--case", action="append", help=f"committed case(s) to make; default all: {', '.join(CASES)}")
     ap.add_argument("--variant", help="make one custom case of this variant instead (released, small_a, small_b)")
@@ -527,7 +523,7 @@ def main():
             if not args.no_verify:
                 verify_case(d)
     print(f"total size of {args.out}: {dir_size(args.out) / 1e6:.3f} MB")
-    fixtures = os.path.join(REPO, "fixtures")
+    fixtures = os.path.join(REPO_ROOT, "fixtures")
     if os.path.isdir(fixtures):
         print(f"total size of {fixtures}: {dir_size(fixtures) / 1e6:.3f} MB")
 
