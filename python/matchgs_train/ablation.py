@@ -50,7 +50,7 @@ def main(argv=None):
     if a.skip_eval:
         return
     from .arch import load_for_inference
-    from .evaluate import evaluate_all, json_safe, to_markdown
+    from .eval import evaluate_all, json_safe, to_markdown
     from .matchers import TorchMatcher
     matchers = [TorchMatcher(load_for_inference(os.path.join(a.out, arm, "final.pt")), name=arm) for arm in arms]
     sets = [(f"dataset:{a.eval_scene}", {"max_pairs": 0}), "motorcycle", "homography"]

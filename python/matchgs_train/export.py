@@ -42,7 +42,7 @@ def fnv1a64(path: str) -> str:
 def fixture_pairs():
     """(name, image0 u8, image1 u8): small, real, not used in training."""
     import skimage.data
-    from .evaluate import homography_pair, pair_rng
+    from .eval import homography_pair, pair_rng
     left, right, _ = skimage.data.stereo_motorcycle()
     g = lambda im: cv2.cvtColor(im, cv2.COLOR_RGB2GRAY)  # noqa: E731
     moto = [cv2.resize(g(im), (352, 256), interpolation=cv2.INTER_AREA) for im in (left, right)]
@@ -52,7 +52,7 @@ def fixture_pairs():
 
 def full_pairs():
     import skimage.data
-    from .evaluate import homography_pair, pair_rng
+    from .eval import homography_pair, pair_rng
     left, right, _ = skimage.data.stereo_motorcycle()
     g = lambda im: cv2.cvtColor(im, cv2.COLOR_RGB2GRAY)  # noqa: E731
     moto = [cv2.resize(g(im), (704, 480), interpolation=cv2.INTER_AREA) for im in (left, right)]

@@ -19,7 +19,7 @@ if _PY not in sys.path:
     sys.path.insert(0, _PY)
 cv2.setNumThreads(1)
 
-from matchgs_train import evaluate as E  # noqa: E402
+from matchgs_train import eval as E  # noqa: E402
 from matchgs_train import metrics as M  # noqa: E402
 from matchgs_train.matchers import MgwMatcher, SiftMatcher, TorchMatcher  # noqa: E402
 

@@ -1,0 +1,120 @@
+"""Protocol 3: relative pose AUC@5/10/20 (LoFTR protocol) on a ``matchgs datagen`` dataset folder
+(EVAL.md)."""
+from __future__ import annotations
+
+import os
+from typing import Dict, Optional, Tuple
+
+import cv2
+import numpy as np
+
+from .. import metrics as M
+from ..matchers import timed_match
+from .common import RANSAC_ORDERS, Progress, mean_skip_none, median_skip_none, resize_u8, to_gray_u8, unique_names
+
+POSE_AUC_DEG = (5, 10, 20)
+EPI_THR = 5e-4
+
+
+def scale_intrinsics(K: np.ndarray, sx: float, sy: float) -> np.ndarray:
+    """Pixel-centre convention: ``fx *= sx, cx = (cx + 0.5) * sx - 0.5`` (same for y)."""
+    K = np.array(K, dtype=np.float64)
+    K[0, 0] *= sx
+    K[1, 1] *= sy
+    K[0, 1] *= sx
+    K[0, 2] = (K[0, 2] + 0.5) * sx - 0.5
+    K[1, 2] = (K[1, 2] + 0.5) * sy - 0.5
+    return K
+
+
+def load_dataset(dataset_dir: str):
+    """``(intrinsics [N,3,3], poses [N,4,4] world->camera, pairs [P,2])`` of a datagen folder."""
+    Ks = np.load(os.path.join(dataset_dir, "intrinsics.npy")).astype(np.float64)
+    Ts = np.load(os.path.join(dataset_dir, "poses.npy")).astype(np.float64)
+    pairs = np.load(os.path.join(dataset_dir, "pairs.npy")).astype(np.int64).reshape(-1, 2)
+    return Ks, Ts, pairs
+
+
+def _select(n: int, max_pairs: Optional[int]) -> np.ndarray:
+    if max_pairs is None or max_pairs <= 0 or max_pairs >= n:
+        return np.arange(n)
+    return np.unique(np.round(np.linspace(0, n - 1, max_pairs)).astype(np.int64))
+
+
+def eval_dataset(matchers, dataset_dir: str, max_pairs: Optional[int] = 100, size: Tuple[int, int] = (640, 480),
+                 verbose: bool = True) -> dict:
+    """Relative pose with the LoFTR protocol on a datagen dataset: images gray (``rgb2gray``) and
+    resized to ``size`` (W, H, multiples of 32; INTER_AREA when shrinking), K scaled in the
+    pixel-centre convention, ``T_0to1 = T1 @ inv(T0)``. ``max_pairs`` pairs evenly spaced over
+    ``pairs.npy`` (all when None). Reports AUC@5/10/20 deg, mean matches and the epipolar precision
+    (squared symmetric epipolar distance < 5e-4, per-pair mean averaged over pairs); and the AUCs
+    for each of :data:`RANSAC_ORDERS` shuffles of the same matches (``auc_orders``, their mean
+    ``auc@T_orders_mean``), since OpenCV's RANSAC result depends on the input order."""
+    w, h = size
+    if w % 32 or h % 32:
+        raise ValueError(f"eval_dataset: size {w}x{h} must be a multiple of 32")
+    Ks, Ts, pairs = load_dataset(dataset_dir)
+    sel = _select(len(pairs), max_pairs)
+    cache: Dict[int, Tuple[np.ndarray, np.ndarray]] = {}
+
+    def view(i: int):
+        if i not in cache:
+            p = os.path.join(dataset_dir, "images", f"{i:06d}.png")
+            bgr = cv2.imread(p, cv2.IMREAD_COLOR)
+            if bgr is None:
+                raise FileNotFoundError(f"eval_dataset: cannot read {p}")
+            g = to_gray_u8(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
+            H0, W0 = g.shape
+            cache[i] = (resize_u8(g, w, h), scale_intrinsics(Ks[i], w / W0, h / H0))
+            if len(cache) > 64:
+                cache.pop(next(iter(cache)))
+        return cache[i]
+
+    names = unique_names(matchers)
+    per = {n: [] for n in names}
+    prog = Progress(f"dataset {os.path.basename(os.path.normpath(dataset_dir))}", len(sel), verbose)
+    for p in sel:
+        i, j = (int(v) for v in pairs[p])
+        img0, K0 = view(i)
+        img1, K1 = view(j)
+        T = Ts[j] @ np.linalg.inv(Ts[i])
+        bits = []
+        for name, m in zip(names, matchers):
+            k0, k1, conf, wall, rep = timed_match(m, img0, img1)
+            r = {"pair": int(p), "i": i, "j": j, "matches": int(len(k0))}
+            r.update(M.pose_error(k0, k1, K0, K1, T))
+            r["order_errs"] = [M.pose_error(k0, k1, K0, K1, T, order_seed=k)["err"] for k in range(RANSAC_ORDERS)]
+            r["epi_prec"] = M.epipolar_precision(k0, k1, T, K0, K1, EPI_THR)
+            r["wall_ms"] = wall
+            r["reported_ms"] = rep
+            per[name].append(r)
+            bits.append(f"{name} {r['matches']} m, err {r['err']:.2f} deg")
+        prog(f"pair {p} ({i},{j}): " + "; ".join(bits))
+    methods = {}
+    for name in names:
+        rows = per[name]
+        errs = [r["err"] for r in rows]
+        s = {"pairs": len(rows)}
+        s.update(M.error_auc(errs, POSE_AUC_DEG))
+        s["matches"] = mean_skip_none([r["matches"] for r in rows])
+        s["epi_prec"] = mean_skip_none([r["epi_prec"] for r in rows])
+        s["median_err"] = median_skip_none(errs)
+        by_order = [M.error_auc([r["order_errs"][k] for r in rows], POSE_AUC_DEG) for k in range(RANSAC_ORDERS)]
+        s["auc_orders"] = by_order
+        mean = {f"auc@{t}": mean_skip_none([a[f"auc@{t}"] for a in by_order]) for t in POSE_AUC_DEG}
+        s.update({f"{k}_orders_mean": v for k, v in mean.items()})
+        a5 = [a["auc@5"] for a in by_order] if by_order else [float("nan")]
+        s["auc_orders_summary"] = ("/".join(f"{100 * mean[f'auc@{t}']:.1f}" for t in POSE_AUC_DEG)
+                                   + f" (AUC@5 {100 * min(a5):.1f}-{100 * max(a5):.1f})")
+        s["failures"] = int(sum(1 for e in errs if not np.isfinite(e)))
+        s["wall_ms"] = mean_skip_none([r["wall_ms"] for r in rows])
+        s["reported_ms"] = mean_skip_none([r["reported_ms"] for r in rows])
+        s["per_pair"] = rows
+        methods[name] = s
+    return {
+        "set": f"dataset:{dataset_dir}",
+        "params": {"dataset_dir": os.path.abspath(dataset_dir), "size": list(size), "max_pairs": max_pairs,
+                   "pairs_total": int(len(pairs)), "pairs_used": [int(v) for v in sel],
+                   "ransac": {"thr_px": 0.5, "conf": 0.99999}, "epi_thr": EPI_THR},
+        "methods": methods,
+    }
