@@ -1,4 +1,4 @@
-"""python/export_state_dict.py carries the hyperparameters tensor shapes cannot show into the
+"""matchgs_train.tools.export_state_dict carries the hyperparameters tensor shapes cannot show into the
 safetensors metadata, and `matchgs convert` reads them (no torch needed: the config helpers work
 on plain dicts, and the round trip writes safetensors with numpy)."""
 from __future__ import annotations
@@ -6,20 +6,14 @@ from __future__ import annotations
 import json
 import os
 import subprocess
-import sys
 import tempfile
 from types import SimpleNamespace
 
 import pytest
 
-_PY = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-if _PY not in sys.path:
-    sys.path.insert(0, _PY)
+from matchgs_train.tools import export_state_dict as X
 
-from matchgs_train.tools import export_state_dict as X  # noqa: E402
-
-_REPO = os.path.dirname(_PY)
-_BINARY = os.path.join(_REPO, "target", "release", "matchgs")
+_REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 _FIXTURE = os.path.join(_REPO, "fixtures", "parity", "small_a_motorcycle")
 
 # Upstream's yacs config as a Lightning checkpoint stores it (upper case, under LOFTR).
@@ -52,8 +46,7 @@ def test_a_config_beside_the_state_dict_and_explicit_arguments():
     assert merged == {"coarse": {"nhead": 6, "npe": [640, 640, 480, 480]}, "matchgs": {"output_offset": 3.5}}
 
 
-@pytest.mark.skipif(not os.path.isfile(_BINARY), reason="no target/release/matchgs")
-def test_the_metadata_written_here_is_what_convert_reads():
+def test_the_metadata_written_here_is_what_convert_reads(matchgs_bin):
     np = pytest.importorskip("numpy")
     st_numpy = pytest.importorskip("safetensors.numpy")
     tensors = st_numpy.load_file(os.path.join(_FIXTURE, "weights.safetensors"))
@@ -64,14 +57,14 @@ def test_the_metadata_written_here_is_what_convert_reads():
         st, mgw = os.path.join(d, "m.safetensors"), os.path.join(d, "m.mgw")
         st_numpy.save_file({k: np.ascontiguousarray(v) for k, v in tensors.items()}, st,
                            metadata={"format": "pt", X.CONFIG_KEY: X.json_line(config)})
-        r = subprocess.run([_BINARY, "convert", st, mgw, "--strict"], capture_output=True, text=True)
+        r = subprocess.run([matchgs_bin, "convert", st, mgw, "--strict"], capture_output=True, text=True)
         assert r.returncode == 0, r.stderr
         assert "assumed" not in r.stderr
         assert "4 heads" in r.stdout
-        r = subprocess.run([_BINARY, "inspect", mgw], capture_output=True, text=True)
+        r = subprocess.run([matchgs_bin, "inspect", mgw], capture_output=True, text=True)
         assert "assumed" not in r.stdout
         # without the metadata, convert says what it assumed
         st_numpy.save_file({k: np.ascontiguousarray(v) for k, v in tensors.items()}, st)
-        r = subprocess.run([_BINARY, "convert", st, mgw], capture_output=True, text=True)
+        r = subprocess.run([matchgs_bin, "convert", st, mgw], capture_output=True, text=True)
         assert r.returncode == 0 and "convert: assumed coarse.nhead = 1" in r.stderr, r.stderr
     assert json.loads(X.json_line(config))["coarse"]["nhead"] == 4

@@ -1,30 +1,26 @@
 """Tests of python/matchgs_train/metrics.py and of the evaluation protocols' conventions.
 
-Run: ``~/.venvs/ref/bin/python -m pytest python/tests/test_metrics.py -q`` (a few seconds; the
-Rust CLI comparison is skipped when target/release/matchgs is missing).
+Run: ``python -m pytest python/tests/test_metrics.py -q`` (a few seconds; the Rust CLI
+comparisons are skipped without a matchgs binary, see conftest.py, and the PyTorch ones without
+torch).
 """
 from __future__ import annotations
 
 import math
 import os
 import re
-import sys
 
 import cv2
 import numpy as np
 import pytest
 
-_PY = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-if _PY not in sys.path:
-    sys.path.insert(0, _PY)
+from matchgs_train import eval as E
+from matchgs_train import metrics as M
+from matchgs_train.matchers import MgwMatcher, SiftMatcher, TorchMatcher
+
 cv2.setNumThreads(1)
 
-from matchgs_train import eval as E  # noqa: E402
-from matchgs_train import metrics as M  # noqa: E402
-from matchgs_train.matchers import MgwMatcher, SiftMatcher, TorchMatcher  # noqa: E402
-
-_REPO = os.path.dirname(_PY)
-_BINARY = os.path.join(_REPO, "target", "release", "matchgs")
+_REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 _MGW = os.path.join(_REPO, "examples", "data", "small_random.mgw")
 _DEFAULT_MGW = os.path.join(_REPO, "models", "matchgs_default.mgw")
 
@@ -302,14 +298,13 @@ def test_sift_protocol_sanity():
     assert hom["median_corner_err"] < 1.0 and hom["prec@3"] > 0.7 and hom["failures"] == 0
 
 
-@pytest.mark.skipif(not (os.path.isfile(_BINARY) and os.path.isfile(_MGW)), reason="no matchgs binary / example mgw")
-def test_torch_and_mgw_agree():
+def test_torch_and_mgw_agree(matchgs_bin):
     torch = pytest.importorskip("torch")
     torch.set_num_threads(1)
     from matchgs_train.reference import build_model
 
     t = TorchMatcher(build_model("small_a"))  # = examples/data/small_random.mgw
-    g = MgwMatcher(_MGW, binary=_BINARY, threads=1)
+    g = MgwMatcher(_MGW, binary=matchgs_bin, threads=1)
     img0, img1, _ = E.homography_pair("rocket", E.pair_rng(0, "rocket", 0), (320, 256))
     a, b = t.match(img0, img1), g.match(img0, img1)
     assert len(a[0]) == len(b[0]) > 0
@@ -322,8 +317,7 @@ def test_torch_and_mgw_agree():
         t.match(img0[:250], img1)
 
 
-@pytest.mark.skipif(not (os.path.isfile(_BINARY) and os.path.isfile(_DEFAULT_MGW)), reason="no matchgs binary / default model")
-def test_default_model_torch_and_mgw_agree_with_the_mutual_pick():
+def test_default_model_torch_and_mgw_agree_with_the_mutual_pick(matchgs_bin):
     torch = pytest.importorskip("torch")
     torch.set_num_threads(1)
     from matchgs_train import arch as A
@@ -335,7 +329,7 @@ def test_default_model_torch_and_mgw_agree_with_the_mutual_pick():
     A.load_mgw_weights(model, _DEFAULT_MGW)
     inference = model.eval().inference_model()
     t = TorchMatcher(inference)
-    g = MgwMatcher(_DEFAULT_MGW, binary=_BINARY, threads=1)
+    g = MgwMatcher(_DEFAULT_MGW, binary=matchgs_bin, threads=1)
     img0, img1, _ = E.homography_pair("rocket", E.pair_rng(0, "rocket", 0), (320, 256))
     a, b = t.match(img0, img1), g.match(img0, img1)
     assert len(a[0]) == len(b[0]) > 50
@@ -349,8 +343,7 @@ def test_default_model_torch_and_mgw_agree_with_the_mutual_pick():
     assert any(tuple(p) not in kept for p in np.round(a[1], 3))
 
 
-@pytest.mark.skipif(not (os.path.isfile(_BINARY) and os.path.isfile(_DEFAULT_MGW)), reason="no matchgs binary / default model")
-def test_mgw_matcher_reports_pixel_positions():
+def test_mgw_matcher_reports_pixel_positions(matchgs_bin):
     """The default model through MgwMatcher on a photo and its OpenCV similarity warp (scale
     1.12, rotation 6 degrees about the centre; cv2.warpAffine samples with pixel centres at
     integers, the OpenCV convention): no offset to add, median error < 0.5 px, inlier mean error
@@ -363,7 +356,7 @@ def test_mgw_matcher_reports_pixel_positions():
     img0 = cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)
     A = cv2.getRotationMatrix2D(((w - 1) / 2, (h - 1) / 2), -6.0, 1.12)
     img1 = cv2.warpAffine(img0, A, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
-    k0, k1, _ = MgwMatcher(_DEFAULT_MGW, binary=_BINARY, threads=1).match(img0, img1)
+    k0, k1, _ = MgwMatcher(_DEFAULT_MGW, binary=matchgs_bin, threads=1).match(img0, img1)
     assert len(k0) > 100
     err = k1 - (k0 @ A[:, :2].T + A[:, 2])
     norm = np.linalg.norm(err, axis=1)

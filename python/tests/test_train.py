@@ -1,19 +1,14 @@
 """Trainer checks (development only; CI never runs Python): ground truth, the InfoNCE loss,
 the voxel encoder, and that a resumed run is the same run."""
 import json
-import os
-import sys
 
 import numpy as np
 import pytest
-import torch
 
-sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+torch = pytest.importorskip("torch")
 
 from matchgs_train import data as D  # noqa: E402
 from matchgs_train.voxel import VoxelEncoder, info_nce, voxel_keys  # noqa: E402
-
-_BINARY = os.path.join(os.path.dirname(__file__), "..", "..", "target", "release", "matchgs")
 
 TINY = dict(num_blocks=[1, 1, 1], block_dims=[16, 16, 32], nhead=2, layer_names=["self", "cross"],
             npe=[832, 832, 832, 832], head=dict(d2=16, d3=8, embed_dim=16, out_dim=16, lam=0.5))
@@ -187,23 +182,22 @@ def test_inference_stage2_equals_training_expectation(centred, temperature):
     assert (alt - want).abs().max() > 1e-2
 
 
-@pytest.mark.skipif(not os.path.isfile(_BINARY), reason="no target/release/matchgs (cargo build --release)")
-def test_init_from_mgw_round_trips_and_fine_only_training_freezes_the_rest(tmp_path):
+def test_init_from_mgw_round_trips_and_fine_only_training_freezes_the_rest(tmp_path, matchgs_bin):
     from matchgs_train.arch import load_matcher
     from matchgs_train.export import to_mgw
     from matchgs_train.mgw import read_mgw
     _train(tmp_path / "base", 2, tmp_path)
     exported = tmp_path / "base.mgw"
-    to_mgw(load_matcher(str(tmp_path / "base" / "final.pt")), str(exported), binary=_BINARY)
+    to_mgw(load_matcher(str(tmp_path / "base" / "final.pt")), str(exported), binary=matchgs_bin)
     # .mgw -> trainer (fused backbone) -> .mgw gives the same bytes.
     _train(tmp_path / "init0", 0, tmp_path, ["--init", str(exported)])
     again = tmp_path / "again.mgw"
     start = load_matcher(str(tmp_path / "init0" / "final.pt"))
     assert start.arch["backbone_deploy"]
-    to_mgw(start, str(again), binary=_BINARY)
+    to_mgw(start, str(again), binary=matchgs_bin)
     assert again.read_bytes() == exported.read_bytes()
     # int8 files read back dequantised, within half a quantisation step of the f32 weights.
-    to_mgw(start, str(tmp_path / "int8.mgw"), "int8", _BINARY)
+    to_mgw(start, str(tmp_path / "int8.mgw"), "int8", matchgs_bin)
     _, f32 = read_mgw(str(exported))
     _, q = read_mgw(str(tmp_path / "int8.mgw"), verify=True)
     w = f32["loftr_coarse.layers.0.mlp.0.weight"]
