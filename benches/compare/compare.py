@@ -3,7 +3,7 @@
 
     ~/.venvs/ref/bin/python benches/compare/compare.py [--size 640x480] [--threads 2] [--repeats 5]
 
-Same seeded random weights of the released architecture (``matchgs_ref.build_model("released",
+Same seeded random weights of the released architecture (``matchgs_train.reference.build_model("released",
 seed)``: upstream init, BatchNorm calibrated on real photographs, conditioned for matching) and the
 same image pair (scikit-image's Middlebury Motorcycle stereo pair, grayscale, centre-cropped and
 resized to ``--size``) for every engine:
@@ -118,7 +118,7 @@ def torch_model(workdir, threads):
     import torch
     sys.path.insert(0, PY_DIR)
     from safetensors.torch import load_file
-    from matchgs_ref import build_model, deploy_form
+    from matchgs_train.reference import build_model, deploy_form
     torch.set_num_threads(threads)
     shell = build_model("released", 0, calibrate=False, conditioning=None)
     shell.load_state_dict(load_file(os.path.join(workdir, "weights.safetensors")), strict=True)
@@ -182,7 +182,7 @@ def setup_torch(args, dense: bool):
     silence_warnings()
     import torch
     sys.path.insert(0, PY_DIR)
-    from matchgs_ref import to_tensor
+    from matchgs_train.reference import to_tensor
     t0 = time.perf_counter()
     model = torch_model(args.workdir, args.threads)
     x0 = to_tensor(load_png(os.path.join(args.workdir, "image0.png")))
@@ -218,7 +218,7 @@ def worker_export(args):
     import torch
     import torch.nn as nn
     sys.path.insert(0, PY_DIR)
-    from matchgs_ref import to_tensor
+    from matchgs_train.reference import to_tensor
     model = torch_model(args.workdir, args.threads)
     x0 = to_tensor(load_png(os.path.join(args.workdir, "image0.png")))
     x1 = to_tensor(load_png(os.path.join(args.workdir, "image1.png")))
@@ -332,7 +332,7 @@ def worker_prepare(args):
     from PIL import Image
     from safetensors.torch import save_file
     sys.path.insert(0, PY_DIR)
-    from matchgs_ref import build_model, motorcycle_pair, state_dict_training_form, versions
+    from matchgs_train.reference import build_model, motorcycle_pair, state_dict_training_form, versions
     torch.set_num_threads(args.threads)
     h, w = parse_size(args.size)
     model = build_model("released", args.seed)

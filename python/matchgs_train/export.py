@@ -97,7 +97,7 @@ def compare(ref, k, ij):
                 within_1e3=float(np.mean(np.array(err) <= 1e-3)) if common else 1.0)
 
 
-# What `matchgs convert` reads from the safetensors metadata (python/export_state_dict.py writes
+# What `matchgs convert` reads from the safetensors metadata (tools/export_state_dict.py writes
 # the same for other checkpoints): upstream's lower-case config entries that shapes cannot show.
 CONFIG_ENTRIES = (("coarse", ("nhead", "layer_names", "agg_size0", "agg_size1", "rope", "npe")),
                   ("match_coarse", ("thr", "border_rm", "dsmax_temperature")),

@@ -1,6 +1,6 @@
 //! `matchgs convert` never guesses silently: the hyperparameters tensor shapes cannot show come
 //! from flags, else the checkpoint's safetensors metadata (`matchgs.config`, written by
-//! python/export_state_dict.py and the trainer's export), else they are assumed, one stderr line
+//! matchgs_train.tools.export_state_dict and the trainer's export), else they are assumed, one stderr line
 //! each, marked by `inspect`, and refused by `--strict`.
 //!
 //! The checkpoint: the parity fixture `small_a_motorcycle` (upstream modules with seeded random
@@ -43,7 +43,7 @@ fn with_metadata(dir: &Path, config: &Value) -> PathBuf {
     p
 }
 
-/// What python/export_state_dict.py writes for this checkpoint: upstream's lower-case LoFTR
+/// What matchgs_train.tools.export_state_dict writes for this checkpoint: upstream's lower-case LoFTR
 /// config and the `matchgs` section.
 fn exported_config() -> Value {
     let mut c = meta()["upstream_config"].clone();

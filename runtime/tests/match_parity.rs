@@ -1,5 +1,5 @@
 //! Parity of `matchgs-core` against the PyTorch reference fixtures in `fixtures/parity/<case>/`
-//! (made by `python/make_parity_fixtures.py`: upstream EfficientLoFTR, CPU fp32, seeded random
+//! (made by `python -m matchgs_train.tools.make_parity_fixtures`: upstream EfficientLoFTR, CPU fp32, seeded random
 //! small architectures, real image pairs).
 //!
 //! Metrics (issue 3): coarse transformer outputs max-abs-err / max-abs-ref <= 1e-4; coarse match
@@ -9,7 +9,7 @@
 //!
 //! Full-size parity (outside CI): make a case with the released architecture, then point the test
 //! at it, e.g.
-//! `python/make_parity_fixtures.py --variant released --pair motorcycle --size 640x480 --out /tmp/parity_full`
+//! `python -m matchgs_train.tools.make_parity_fixtures --variant released --pair motorcycle --size 640x480 --out /tmp/parity_full`
 //! and `MATCHGS_PARITY_DIR=/tmp/parity_full cargo test --release -p matchgs --test match_parity -- --nocapture`.
 
 #![allow(clippy::neg_cmp_op_on_partial_ord)] // `!(x <= tol)` also fails on NaN, on purpose
@@ -24,7 +24,7 @@ use matchgs_weights::{AlignedVec, LayerKind, WeightsFile};
 use serde_json::Value;
 
 /// `fixtures/parity`, or the directory named by `MATCHGS_PARITY_DIR` (full-size cases made
-/// outside CI, e.g. `python/make_parity_fixtures.py --variant released --out /tmp/parity_full`).
+/// outside CI, e.g. `python -m matchgs_train.tools.make_parity_fixtures --variant released --out /tmp/parity_full`).
 fn fixtures_dir() -> PathBuf {
     match std::env::var_os("MATCHGS_PARITY_DIR") {
         Some(d) => PathBuf::from(d),

@@ -345,7 +345,7 @@ fn random_models_of_any_architecture_convert_back_to_their_config() {
 }
 
 /// Compares our fusion with upstream `reparameter()` outputs written by
-/// `python/make_fusion_fixtures.py`: `<dir>/<variant>_train.safetensors` (training form) and
+/// `python -m matchgs_train.tools.make_fusion_fixtures`: `<dir>/<variant>_train.safetensors` (training form) and
 /// `<dir>/<variant>_deploy_ref.safetensors` (the fused `rbr_reparam` tensors). Returns the worst
 /// relative error, max |ours - ref| / max |ref| per tensor.
 fn fusion_error(dir: &std::path::Path, variant: &str) -> f64 {
@@ -386,7 +386,7 @@ fn fusion_matches_upstream_reparameter_on_the_committed_fixture() {
     }
 }
 
-/// Full-size check, outside CI: `python python/make_fusion_fixtures.py --variant released --out
+/// Full-size check, outside CI: `python -m matchgs_train.tools.make_fusion_fixtures --variant released --out
 /// /tmp/fusion_full`, then `MATCHGS_FUSION_DIR=/tmp/fusion_full cargo test -p matchgs-weights
 /// --test convert full_size -- --ignored --nocapture`.
 #[test]

@@ -21,7 +21,7 @@ pub enum DtypeArg {
 
 #[derive(clap::Args)]
 pub struct ConvertArgs {
-    /// Input state dict (safetensors; see python/export_state_dict.py for .ckpt/.pth files), or
+    /// Input state dict (safetensors; see matchgs_train.tools.export_state_dict for .ckpt/.pth files), or
     /// a .mgw file whose output frame --output-offset re-stamps (nothing else changes).
     pub input: PathBuf,
     /// Output weights file.
@@ -89,7 +89,7 @@ pub struct ConvertArgs {
 
 /// The safetensors metadata key holding the checkpoint's configuration as JSON: upstream's
 /// lower-case LoFTR config (`coarse`, `match_coarse`, `match_fine`) plus a `matchgs` section for
-/// what upstream has no key for (python/export_state_dict.py and the trainer's export write it).
+/// what upstream has no key for (matchgs_train.tools.export_state_dict and the trainer's export write it).
 pub const CONFIG_METADATA_KEY: &str = "matchgs.config";
 
 /// Where each value the shapes cannot show comes from: a flag, else the metadata, else an
