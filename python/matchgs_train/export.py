@@ -42,7 +42,7 @@ def fnv1a64(path: str) -> str:
 def fixture_pairs():
     """(name, image0 u8, image1 u8): small, real, not used in training."""
     import skimage.data
-    from .evaluate import homography_pair, pair_rng
+    from .eval import homography_pair, pair_rng
     left, right, _ = skimage.data.stereo_motorcycle()
     g = lambda im: cv2.cvtColor(im, cv2.COLOR_RGB2GRAY)  # noqa: E731
     moto = [cv2.resize(g(im), (352, 256), interpolation=cv2.INTER_AREA) for im in (left, right)]
@@ -52,7 +52,7 @@ def fixture_pairs():
 
 def full_pairs():
     import skimage.data
-    from .evaluate import homography_pair, pair_rng
+    from .eval import homography_pair, pair_rng
     left, right, _ = skimage.data.stereo_motorcycle()
     g = lambda im: cv2.cvtColor(im, cv2.COLOR_RGB2GRAY)  # noqa: E731
     moto = [cv2.resize(g(im), (704, 480), interpolation=cv2.INTER_AREA) for im in (left, right)]
@@ -97,7 +97,7 @@ def compare(ref, k, ij):
                 within_1e3=float(np.mean(np.array(err) <= 1e-3)) if common else 1.0)
 
 
-# What `matchgs convert` reads from the safetensors metadata (python/export_state_dict.py writes
+# What `matchgs convert` reads from the safetensors metadata (tools/export_state_dict.py writes
 # the same for other checkpoints): upstream's lower-case config entries that shapes cannot show.
 CONFIG_ENTRIES = (("coarse", ("nhead", "layer_names", "agg_size0", "agg_size1", "rope", "npe")),
                   ("match_coarse", ("thr", "border_rm", "dsmax_temperature")),
