@@ -317,9 +317,9 @@ fn infer(dict: &StateDict, opts: &ConvertOptions) -> Result<(ModelConfig, Vec<Ve
     // The full expected key set for this architecture.
     let mut exp = Expect::default();
     let mut cin = 1usize;
-    for stage in 0..4 {
+    for (stage, forms) in deploy_blocks.iter().enumerate() {
         let cout = cfg.backbone_widths[stage] as usize;
-        for (b, &deploy) in deploy_blocks[stage].iter().enumerate() {
+        for (b, &deploy) in forms.iter().enumerate() {
             let p = block_prefix(stage, b);
             let ci = if b == 0 { cin } else { cout };
             if deploy {

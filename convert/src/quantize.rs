@@ -16,7 +16,7 @@ pub fn to_f16(values: &[f32]) -> Vec<f16> {
 /// Returns `None` if `channels` is zero or does not divide the length, or `qmax` is not in 1..=127,
 /// or a value is not finite.
 pub fn to_i8_per_channel(values: &[f32], channels: usize, qmax: i8) -> Option<(Vec<i8>, Vec<f32>)> {
-    if channels == 0 || values.len() % channels != 0 || qmax < 1 || values.iter().any(|v| !v.is_finite()) {
+    if channels == 0 || !values.len().is_multiple_of(channels) || qmax < 1 || values.iter().any(|v| !v.is_finite()) {
         return None;
     }
     let per = values.len() / channels;

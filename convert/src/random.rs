@@ -45,19 +45,19 @@ pub fn training_form(config: &ModelConfig, seed: u64, prefix: &str) -> StateDict
     let mut g = Gen { rng: Lcg(seed ^ 0x9E37_79B9_7F4A_7C15), dict: StateDict::new(), prefix: prefix.into() };
     let w = config.backbone_widths.map(|v| v as usize);
     let mut cin = 1;
-    for stage in 0..4 {
+    for (stage, &width) in w.iter().enumerate() {
         for b in 0..config.backbone_blocks[stage] as usize {
             let p = block_prefix(stage, b);
-            let ci = if b == 0 { cin } else { w[stage] };
-            g.weight(&format!("{p}.rbr_dense.conv.weight"), &[w[stage], ci, 3, 3]);
-            g.bn(&format!("{p}.rbr_dense.bn"), w[stage]);
-            g.weight(&format!("{p}.rbr_1x1.conv.weight"), &[w[stage], ci, 1, 1]);
-            g.bn(&format!("{p}.rbr_1x1.bn"), w[stage]);
-            if ci == w[stage] && block_stride(stage, b) == 1 {
-                g.bn(&format!("{p}.rbr_identity"), w[stage]);
+            let ci = if b == 0 { cin } else { width };
+            g.weight(&format!("{p}.rbr_dense.conv.weight"), &[width, ci, 3, 3]);
+            g.bn(&format!("{p}.rbr_dense.bn"), width);
+            g.weight(&format!("{p}.rbr_1x1.conv.weight"), &[width, ci, 1, 1]);
+            g.bn(&format!("{p}.rbr_1x1.bn"), width);
+            if ci == width && block_stride(stage, b) == 1 {
+                g.bn(&format!("{p}.rbr_identity"), width);
             }
         }
-        cin = w[stage];
+        cin = width;
     }
     let (d, h, a) = (config.d_model as usize, config.mlp_hidden as usize, config.agg_size0 as usize);
     for i in 0..config.layer_count as usize {
@@ -97,7 +97,7 @@ pub fn training_form(config: &ModelConfig, seed: u64, prefix: &str) -> StateDict
     g.dict
 }
 
-/// The options that make [`convert_eloftr`] reproduce `config` from [`training_form`].
+/// The options that make [`convert_eloftr`](crate::convert_eloftr) reproduce `config` from [`training_form`].
 pub fn options_for(config: &ModelConfig) -> ConvertOptions {
     ConvertOptions {
         nhead: Some(config.nhead),

@@ -112,7 +112,7 @@ impl std::str::FromStr for Resize {
         if let Some((w, h)) = s.split_once(['x', 'X']) {
             let w: usize = w.parse().map_err(|_| format!("--resize WxH: {w:?} is not a number"))?;
             let h: usize = h.parse().map_err(|_| format!("--resize WxH: {h:?} is not a number"))?;
-            if w < 32 || h < 32 || w % 32 != 0 || h % 32 != 0 {
+            if w < 32 || h < 32 || !w.is_multiple_of(32) || !h.is_multiple_of(32) {
                 return Err(format!("--resize {w}x{h}: both sides must be multiples of 32, at least 32"));
             }
             return Ok(Resize::Exact(w, h));
@@ -130,7 +130,7 @@ pub fn target_size(w: usize, h: usize, mode: Resize) -> Result<(usize, usize), S
     let (tw, th) = match mode {
         Resize::Floor32 => (floor32(w), floor32(h)),
         Resize::None => {
-            if w % 32 != 0 || h % 32 != 0 {
+            if !w.is_multiple_of(32) || !h.is_multiple_of(32) {
                 return Err(format!(
                     "image is {w}x{h}; with --resize none both sides must be multiples of 32 (use the default resize)"
                 ));

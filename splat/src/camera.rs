@@ -1,7 +1,7 @@
 //! Pinhole cameras, the 3DGS `cameras.json` reader/writer and the COLMAP `cameras`/`images` readers
 //! (`.bin` and `.txt`).
 //!
-//! Convention (see the module docs of [`crate::splat`]): `cx`, `cy` are in pixel-*index* coordinates
+//! Convention (see the module docs of [`crate`]): `cx`, `cy` are in pixel-*index* coordinates
 //! (pixel j's centre is at u = j). `cameras.json` stores no principal point: like the INRIA
 //! rasterizer we put it at the image centre, `cx = W/2 − 0.5`. COLMAP stores the principal point in
 //! its continuous convention (pixel centre at j + 0.5), so we subtract 0.5 (INRIA discards COLMAP's

@@ -1,7 +1,7 @@
 //! Ground-truth correspondences (back-projection, reprojection, depth-consistency check) and the
 //! annotation-error metrics of paper Table I.
 //!
-//! Pixel `(x, y)` of view i (index coordinates, see the module docs of [`crate::splat`]) with depth
+//! Pixel `(x, y)` of view i (index coordinates, see the module docs of [`crate`]) with depth
 //! `d = D_i[y, x] > 0` back-projects to `X_i = d K_i⁻¹ (x, y, 1)ᵀ`, moves to `X_j = R_ji X_i + t_ji`
 //! and reprojects to `p_j ~ K_j X_j`. It is a valid ground-truth match when `z_j > 0`, `p_j` rounds
 //! to a pixel inside image j, that pixel has depth `d' > 0`, and `|d' − z_j| < ε·d'` (relative depth

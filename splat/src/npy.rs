@@ -116,7 +116,7 @@ mod tests {
     fn round_trip_shapes_and_types() {
         let v: Vec<f32> = (0..12).map(|i| i as f32 * 0.5).collect();
         let b = to_bytes(&v, &[3, 4]);
-        assert_eq!(b.len() % 64, (12 * 4) % 64);
+        assert_eq!(b.len() % 64, (12 * 4));
         let (back, shape) = parse::<f32>(&b).unwrap();
         assert_eq!((back, shape), (v, vec![3, 4]));
         let ids: Vec<i64> = vec![-1, 5, 7];

@@ -348,7 +348,7 @@ impl ModelConfig {
         if self.d_model != self.backbone_widths[3] {
             return bad("coarse.d_model must equal the 1/8 backbone width");
         }
-        if self.nhead == 0 || self.d_model % self.nhead != 0 {
+        if self.nhead == 0 || !self.d_model.is_multiple_of(self.nhead) {
             return bad("coarse.nhead must divide coarse.d_model");
         }
         if self.layer_count == 0 || self.layer_count as usize > MAX_COARSE_LAYERS {
@@ -366,13 +366,13 @@ impl ModelConfig {
         if self.mlp_hidden == 0 || self.mlp_hidden > 65536 {
             return bad("coarse.mlp_hidden must be in 1..=65536");
         }
-        if self.rope && (self.d_model / self.nhead) % 4 != 0 {
+        if self.rope && !(self.d_model / self.nhead).is_multiple_of(4) {
             return bad("RoPE needs a head dimension divisible by 4");
         }
-        if self.rope && self.d_model % 4 != 0 {
+        if self.rope && !self.d_model.is_multiple_of(4) {
             return bad("RoPE needs coarse.d_model divisible by 4");
         }
-        if self.npe.iter().any(|&n| n == 0) {
+        if self.npe.contains(&0) {
             return bad("coarse.npe entries must be positive");
         }
         if self.fine_window != 8 {

@@ -396,7 +396,7 @@ impl<'a> WeightsFile<'a> {
     /// Checks one region against the running cursor; returns the new cursor (region end).
     fn check_region(&self, cursor: u64, offset: u64, len: u64) -> Result<u64, TensorFault> {
         let file_len = self.header.file_len;
-        if offset % ALIGN != 0 {
+        if !offset.is_multiple_of(ALIGN) {
             return Err(TensorFault::Misaligned { offset });
         }
         if offset < cursor {

@@ -34,7 +34,10 @@ fn shapes() -> Vec<(&'static str, Vec<usize>)> {
     ]
 }
 
-fn build(dtype: &str) -> (Vec<u8>, Vec<(&'static str, Vec<usize>, Vec<f32>)>) {
+/// Each tensor written: name, shape, the f32 values it was made from.
+type Written = Vec<(&'static str, Vec<usize>, Vec<f32>)>;
+
+fn build(dtype: &str) -> (Vec<u8>, Written) {
     let mut w = Writer::new(ModelConfig::released_eloftr()).unwrap();
     let mut kept = Vec::new();
     for (i, (name, shape)) in shapes().into_iter().enumerate() {

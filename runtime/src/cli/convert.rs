@@ -330,7 +330,7 @@ pub fn run(args: ConvertArgs) -> CliResult {
         "upstream-trained",
     )?;
     let output_offset = offset.unwrap_or(0.0);
-    if !(output_offset.abs() <= 64.0) {
+    if output_offset.is_nan() || output_offset.abs() > 64.0 {
         return Err(cli_err!(
             "output offset {output_offset} must be a finite number of pixels, at most 64 in magnitude"
         ));
