@@ -1,4 +1,4 @@
-"""The MatchGS patch-embedding head (our definition, DESIGN.md section 3) and the joint coarse
+"""The MatchGS patch-embedding head (our definition, docs/architecture.md section 2) and the joint coarse
 similarity, as PyTorch modules. This file is the parity reference for the Rust head.
 
 Head, on the coarse transformer output F [N, C, H, W] (C = d_model):

@@ -283,7 +283,7 @@ pub fn bench_pair(w: usize, h: usize) -> Result<(Vec<u8>, Vec<u8>, String), Stri
 }
 
 // ---------------------------------------------------------------------------------------------
-// Analytic work of a pair (research/eloftr-reference.md §4; MACs, FLOPs = 2 x MAC)
+// Analytic work of a pair (docs/research/eloftr-reference.md §4; MACs, FLOPs = 2 x MAC)
 // ---------------------------------------------------------------------------------------------
 
 /// FLOPs of each phase of one pair of `w x h` images (deploy form).
@@ -385,7 +385,7 @@ mod tests {
     #[test]
     fn released_640x480_is_about_436_gflop() {
         let f = pair_flops(&released_config(), 640, 480, 3000);
-        // research/eloftr-reference.md §4: backbone 107.7, transformer 32.3, coarse 5.90, FPN 71.1,
+        // docs/research/eloftr-reference.md §4: backbone 107.7, transformer 32.3, coarse 5.90, FPN 71.1,
         // fine 1.08 GMAC (M = 3000); total ~218 GMAC.
         let gmac = |x: f64| x / 2e9;
         assert!((gmac(f.backbone) - 107.7).abs() < 0.2, "{}", gmac(f.backbone));

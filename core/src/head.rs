@@ -1,4 +1,4 @@
-//! The MatchGS patch-embedding head (DESIGN.md §3; parity reference `python/patch_head.py`).
+//! The MatchGS patch-embedding head (docs/architecture.md §2; parity reference `python/patch_head.py`).
 //!
 //! On the coarse transformer output `F` (`[L, C]`, before any `1/sqrt(C)` scaling):
 //! `F' = F W_t^T + b_t` per cell, `E = LeakyReLU_0.01(conv3x3(F') + b_c)` with zero padding,

@@ -1,4 +1,4 @@
-//! The parallelism seam (DESIGN.md §4): `core` cuts work into independent tasks, an executor
+//! The parallelism seam (docs/architecture.md §3): `core` cuts work into independent tasks, an executor
 //! that the caller provides runs them.
 //!
 //! `core` has no threads of its own. [`Sequential`] runs every task in order on the calling

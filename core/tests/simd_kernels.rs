@@ -1,5 +1,5 @@
 //! Every SIMD kernel against its scalar twin, on every SIMD path this CPU supports (the others
-//! are reported and skipped; NEON runs under emulation, see `shared/tools/aarch64`). Shapes are
+//! are reported and skipped; NEON runs under emulation, see `tools/aarch64/README.md`). Shapes are
 //! awkward on purpose: odd channel counts, widths that are not multiples of any vector width,
 //! strides 1 and 2, one-pixel maps, row windows. Tolerance: max |simd - scalar| / max |scalar|
 //! <= 1e-5 (fused multiply-adds and lane-wise summation round differently from the scalar order).

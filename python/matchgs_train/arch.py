@@ -2,7 +2,7 @@
 in a small architecture, with the MatchGS patch-embedding head (``python/patch_head.py``).
 
 The architecture is a plain dict (stored in every checkpoint), so a user can train any size the
-Rust side reads (DESIGN.md section 3): RepVGG blocks per stage, widths, heads, layer order.
+Rust side reads (docs/architecture.md section 2): RepVGG blocks per stage, widths, heads, layer order.
 """
 from __future__ import annotations
 

@@ -2,7 +2,7 @@
 patch-voxel alignment (III-C (3)).
 
 The paper runs Point Transformer V3 over the pair's Gaussian point cloud. Here the encoder is a
-CPU-friendly per-voxel PointNet pyramid (research/eval-protocols.md section 4.3 (a)): a shared
+CPU-friendly per-voxel PointNet pyramid (docs/research/eval-protocols.md section 4.3 (a)): a shared
 point MLP over the 59-d features, max-pooled into the voxels of scales 1, 1/2, 1/4, 1/8 (the
 generator's ``gaussian_voxels.npy``), one linear layer per scale; a query point reads its voxel
 at every scale (zero where empty), and the voxel embedding head maps the concatenation to a unit

@@ -182,7 +182,7 @@ pub enum LayerKind {
     CrossAttention,
 }
 
-/// The MatchGS patch-embedding head (DESIGN.md §3).
+/// The MatchGS patch-embedding head (docs/architecture.md §2).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct HeadConfig {
     /// Channels of the transformed map F' (d2 + d3).

@@ -55,7 +55,7 @@ pub struct ConvertOptions {
     pub fine_centred_window: bool,
     /// Mutual-nearest-neighbour stage-1 pick (see `ModelConfig::fine_mutual_pick`).
     pub fine_mutual_pick: bool,
-    /// Informational split of the head's transformed channels (DESIGN.md §3 default 128).
+    /// Informational split of the head's transformed channels (docs/architecture.md §2; the default model uses 128).
     pub head_d2: Option<u32>,
     /// The model's output frame (see `ModelConfig::output_offset`): 0 for upstream-trained
     /// checkpoints, 3.5 for models trained by `python/matchgs_train`. Always recorded.

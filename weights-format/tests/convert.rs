@@ -327,8 +327,9 @@ fn random_models_of_any_architecture_convert_back_to_their_config() {
     assert_eq!(conv.tensors.len(), 145);
     let params: usize = conv.tensors.values().map(|t| t.values.len()).sum();
     // Deploy backbone 8,557,312 (21 fused 3x3 blocks) + coarse 5,283,840 + fine 1,213,184
-    // learnable, plus 768 fine BN running statistics. (research/eloftr-reference.md §3 says
-    // 8,557,120 for the backbone, 192 short: layer0 alone is 64*9 + 64 = 640.)
+    // learnable, plus 768 fine BN running statistics. (A count from the constructors gave
+    // 8,557,120 for the backbone, 192 short: layer0 alone is 64*9 + 64 = 640;
+    // docs/research/eloftr-reference.md §3.)
     assert_eq!(params, 8_557_312 + 5_283_840 + 1_213_184 + 768);
 
     let mut small = released;

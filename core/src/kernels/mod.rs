@@ -2,7 +2,7 @@
 //!
 //! Every kernel has a public entry point that takes a [`Backend`] and dispatches to an
 //! implementation: the portable scalar reference (written so that the compiler can auto-vectorise
-//! its inner loops) or a SIMD variant (AVX2+FMA, AVX-512F, NEON; DESIGN.md §5). The scalar
+//! its inner loops) or a SIMD variant (AVX2+FMA, AVX-512F, NEON; docs/architecture.md §4). The scalar
 //! implementations fix the accumulation order, so results do not depend on how work is split;
 //! each SIMD variant fixes its own order (per output: FMA chains in a fixed lane pattern, then a
 //! fixed reduction tree), so its results do not depend on blocking, row bands or thread splits

@@ -1,4 +1,4 @@
-//! The training-time Gaussian feature export (paper §III-A, DESIGN.md §7): a 59-d vector per Gaussian
+//! The training-time Gaussian feature export (paper §III-A; docs/architecture.md §8): a 59-d vector per Gaussian
 //! and its voxel indices at scales 1, 1/2, 1/4, 1/8.
 //!
 //! Layout of the 59 features (f32):

@@ -1,5 +1,5 @@
 //! The splat data generator: trained 3D Gaussian Splatting scenes in, matcher training data out
-//! (DESIGN.md §7, paper §III-B).
+//! (docs/architecture.md §8, paper §III-B).
 //!
 //! * [`ply`]: the INRIA PLY layout (reader, validated, never panics; writer).
 //! * [`camera`]: pinhole cameras and the 3DGS `cameras.json` / COLMAP `cameras`+`images` readers.

@@ -1,4 +1,4 @@
-//! The INRIA 3DGS PLY layout (`research/splat-reference.md` §1.1-1.3).
+//! The INRIA 3DGS PLY layout (`docs/research/splat-reference.md` §1.1-1.3).
 //!
 //! Reading: binary little-endian only, properties looked up by name (any order, any scalar type),
 //! SH degree 0-3 derived from the number of `f_rest_*` properties, `red/green/blue` accepted in place

@@ -1,5 +1,5 @@
 //! A loaded 3DGS scene with the per-Gaussian quantities every view needs, computed once
-//! (`research/splat-reference.md` §1.2, §8.1 item 1): activated opacity, exp scales, normalised
+//! (`docs/research/splat-reference.md` §1.2, §8.1 item 1): activated opacity, exp scales, normalised
 //! quaternions, the 3D covariance and the PGSR plane normal (the rotation column of the smallest scale).
 //! All in f32, as the INRIA rasterizer computes them.
 

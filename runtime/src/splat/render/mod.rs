@@ -1,4 +1,4 @@
-//! The CPU renderer with INRIA forward semantics (`research/splat-reference.md` §2.1-2.2, §8.1).
+//! The CPU renderer with INRIA forward semantics (`docs/research/splat-reference.md` §2.1-2.2, §8.1).
 //!
 //! One pass gives colour, alpha, alpha-blended depth `Σ w z`, dominant-Gaussian depth (the `z` of the
 //! first blended Gaussian with α ≥ τ), the PGSR plane maps `N = Σ w n`, `D = Σ w d` and plane depth
