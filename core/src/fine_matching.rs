@@ -33,8 +33,9 @@
 
 use crate::error::{internal, Error};
 use crate::fine_preprocess::fine_pixel;
+use crate::kernels::dot::dot;
 use crate::kernels::softmax::{self, exp, max};
-use crate::kernels::{dot, Backend};
+use crate::kernels::Backend;
 use crate::workspace::ImageDims;
 use crate::{CoarseMatch, Match};
 

@@ -1,6 +1,6 @@
 //! Pointwise activations.
 
-use super::Backend;
+use super::backend::Backend;
 
 /// Activation applied by a kernel after its accumulation.
 #[derive(Clone, Copy, Debug, PartialEq)]

@@ -3,7 +3,7 @@
 //! `y = x * alpha + beta`. Mathematically `(x - mean) / sqrt(var + eps) * w + b`.
 
 use super::activation::Act;
-use super::Backend;
+use super::backend::Backend;
 use crate::error::{internal, Error};
 use crate::tensor::SlabMut;
 

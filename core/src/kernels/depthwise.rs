@@ -3,7 +3,7 @@
 //! `y[i][j][c] = sum over (ky, kx) in row-major order of w[c][ky][kx] * x[a*i+ky][a*j+kx][c]`.
 //! SIMD variants vectorise over channels with the same unfused order (identical results).
 
-use super::Backend;
+use super::backend::Backend;
 use crate::error::{internal, Error};
 
 /// `x` is `[h][w][c]`; `weight` is `[c][1][a][a]`; `y` gets `[h/a][w/a][c]`.
@@ -48,6 +48,6 @@ pub fn aggregate(
             }
             Ok(())
         }
-        be => super::simd::aggregate(be, x, h, w, c, weight, a, y),
+        be => super::pool_simd::aggregate(be, x, h, w, c, weight, a, y),
     }
 }

@@ -1,7 +1,7 @@
 //! `a x a` max pooling with stride `a` on a token grid (`[H][W][C]`), the key/value aggregation.
 //! SIMD variants vectorise over channels with the same order and NaN rule (identical results).
 
-use super::Backend;
+use super::backend::Backend;
 use crate::error::{internal, Error};
 
 /// `x` is `[h][w][c]`; `y` gets `[h/a][w/a][c]`. The maximum is taken in row-major window order
@@ -32,6 +32,6 @@ pub fn maxpool(be: Backend, x: &[f32], h: usize, w: usize, c: usize, a: usize, y
             }
             Ok(())
         }
-        be => super::simd::maxpool(be, x, h, w, c, a, y),
+        be => super::pool_simd::maxpool(be, x, h, w, c, a, y),
     }
 }

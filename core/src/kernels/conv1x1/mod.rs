@@ -2,9 +2,12 @@
 //! w[co][ci] * x[ci][p]` (PyTorch weight layout `[cout][cin][1][1]`). SIMD variants: the same
 //! order with fused multiply-adds, a register tile of output channels by vectors of columns.
 
-use super::simd::{self, Conv1Row};
-use super::Backend;
+#[allow(unsafe_code)]
+mod simd;
+
+use self::simd::Conv1Row;
 use crate::error::{internal, Error};
+use crate::kernels::backend::Backend;
 use crate::tensor::{Slab, SlabMut};
 
 /// Output channels computed together.

@@ -12,9 +12,12 @@
 //! SIMD ([`row_nested`] at factor 2): the interior columns vectorised with the same unfused
 //! multiplications and additions in the same order, so every backend gives the scalar bits.
 
-use super::simd::Up2;
-use super::Backend;
+#[allow(unsafe_code)]
+mod simd;
+
+use self::simd::Up2;
 use crate::error::{internal, Error};
+use crate::kernels::backend::Backend;
 
 /// Taps and weights of one output index.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -71,7 +74,7 @@ pub fn row_nested(
     let (te, to) = (taps(2, iw, 2), taps(1, iw, 2));
     if be.resolve() != Backend::Scalar && factor == 2 && iw >= 3 && (te.i0, te.i1, to.i0, to.i1) == (0, 1, 0, 1) {
         let w = Up2 { le: (te.l0, te.l1), lo: (to.l0, to.l1), h: (h0, h1) };
-        let k = super::simd::up2_row(be, r0, r1, w, out);
+        let k = simd::up2_row(be, r0, r1, w, out);
         // Columns 0 and 1, then 2k.. that the vectors did not cover.
         for x in (0..2).chain(2 * k..2 * iw) {
             if let Some(o) = out.get_mut(x) {

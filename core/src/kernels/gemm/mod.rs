@@ -14,9 +14,16 @@
 //!
 //! Then `+ b[n]` and the activation, in that order.
 
-use super::activation::Act;
-use super::{dot, Backend};
+#[allow(unsafe_code)]
+mod dot;
+#[allow(unsafe_code)]
+pub(crate) mod packed;
+
+use self::packed::{PACK_M, PANEL_N};
 use crate::error::{internal, Error};
+use crate::kernels::activation::Act;
+use crate::kernels::backend::Backend;
+use crate::kernels::dot::dot;
 
 /// Rows of `w` processed per tile (kept in cache while all rows of `x` pass over them).
 const N_TILE: usize = 64;
@@ -49,13 +56,13 @@ pub fn linear(
             scalar(x, m, k, w, n, bias, act, y, ldy);
             Ok(())
         }
-        be => super::simd::linear(be, x, m, k, w, n, bias, act, y, ldy),
+        be => dot::linear(be, x, m, k, w, n, bias, act, y, ldy),
     }
 }
 
 /// f32 elements of scratch [`linear_with`] needs for `m` rows of length `k` (every backend).
 pub fn scratch_len(m: usize, k: usize) -> usize {
-    m.div_ceil(super::simd::PACK_M) * super::simd::PACK_M * k
+    m.div_ceil(PACK_M) * PACK_M * k
 }
 
 /// [`linear`] with packing scratch of at least [`scratch_len`] elements (an error otherwise, for a
@@ -81,7 +88,7 @@ pub fn linear_with(
 
 /// f32 elements [`pack_weights`] writes for an `n x k` matrix (every backend).
 pub fn packed_weights_len(n: usize, k: usize) -> usize {
-    n.div_ceil(super::simd::PANEL_N) * super::simd::PANEL_N * k
+    n.div_ceil(PANEL_N) * PANEL_N * k
 }
 
 /// `w` (`n x k`) in the layout [`linear_prepacked`] reads on backend `be` (SIMD: column panels
@@ -93,7 +100,7 @@ pub fn pack_weights(be: Backend, w: &[f32], n: usize, k: usize, out: &mut [f32])
             dst.copy_from_slice(w.get(..n * k).ok_or(internal("pack_weights input"))?);
             Ok(())
         }
-        be => super::simd::pack_w(be, w, n, k, out),
+        be => packed::pack_w(be, w, n, k, out),
     }
 }
 
@@ -139,7 +146,7 @@ fn packed_product(
             if scratch.len() < scratch_len(m, k) {
                 return Err(internal("linear scratch smaller than scratch_len"));
             }
-            super::simd::linear_packed(be, x, m, k, w, w_panels, n, bias, act, y, ldy, scratch)
+            packed::linear_packed(be, x, m, k, w, w_panels, n, bias, act, y, ldy, scratch)
         }
     }
 }

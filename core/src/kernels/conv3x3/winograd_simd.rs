@@ -1,4 +1,4 @@
-//! The vector pieces of the Winograd F(2x2, 3x3) convolution (`kernels::winograd`): the input
+//! The vector pieces of the Winograd F(2x2, 3x3) convolution (`conv3x3::winograd`): the input
 //! transform `V = B^T d B` of one channel over a row of 4x4 tiles, and the output transform
 //! `Y = A^T M A` (+ bias, activation) of one output channel over a row of tiles. Vectors run
 //! along tiles; the 16 products in between are [`super::gemm_packed_x`] calls.
@@ -7,9 +7,11 @@
 //! a tile reads transformed rows 0..=2 only (input rows 0..=2), row 1 reads rows 1..=3: a tile
 //! whose top (bottom) input row is unavailable still gives its bottom (top) output row exactly.
 
-use super::{Backend, Simd};
 use crate::error::{internal, Error};
 use crate::kernels::activation::Act;
+use crate::kernels::backend::Backend;
+use crate::kernels::gemm::packed::pack_rows;
+use crate::kernels::simd::{lanes, Simd};
 
 /// Input transform of one channel over `tiles` tiles (a multiple of the lane count).
 pub(crate) struct WinoIn {
@@ -138,7 +140,7 @@ pub(crate) fn input(
     ci: usize,
     cin: usize,
 ) -> Result<(), Error> {
-    let (l, mb) = (super::lanes(be), super::pack_rows(be));
+    let (l, mb) = (lanes(be), pack_rows(be));
     let rows_fit = rows.iter().all(|r| r.len() >= 2 * tiles + 2 * l);
     let v_fits = 16usize.checked_mul(m_pad).and_then(|x| x.checked_mul(cin)).is_some_and(|x| x <= v.len());
     let aligned = l > 1 && tiles % l == 0 && m0 % l == 0 && mb % l == 0 && m_pad % mb == 0;
@@ -161,13 +163,13 @@ pub(crate) fn input(
         // component c of tile t < tiles is stored at c * m_pad * cin + (u / mb) * cin * mb + ci *
         // mb + u % mb with u = m0 + t < m_pad, below 16 * m_pad * cin (checked), and a vector of
         // lanes never crosses a block (m0, t multiples of the lanes, which divide mb).
-        Backend::Avx512 => unsafe { super::x86::wino_in_avx512(&p) },
+        Backend::Avx512 => unsafe { x86::wino_in_avx512(&p) },
         #[cfg(target_arch = "x86_64")]
         // SAFETY: as above, with AVX2 and FMA detected.
-        Backend::Avx2Fma => unsafe { super::x86::wino_in_avx2(&p) },
+        Backend::Avx2Fma => unsafe { x86::wino_in_avx2(&p) },
         #[cfg(target_arch = "aarch64")]
         // SAFETY: as above, with NEON detected.
-        Backend::Neon => unsafe { super::neon::wino_in_neon(&p) },
+        Backend::Neon => unsafe { neon::wino_in_neon(&p) },
         _ => return Err(internal("winograd without a SIMD backend")),
     }
     Ok(())
@@ -187,7 +189,7 @@ pub(crate) fn output(
     out: [Option<&mut [f32]>; 2],
     ow: usize,
 ) -> Result<(), Error> {
-    let l = super::lanes(be);
+    let l = lanes(be);
     let m_fits = 15usize.checked_mul(comp_stride).and_then(|x| x.checked_add(tiles)).is_some_and(|x| x <= m.len());
     let out_fits = out.iter().all(|r| r.as_ref().is_none_or(|r| r.len() >= ow));
     if l <= 1 || tiles % l != 0 || !m_fits || !out_fits || 2 * tiles < ow {
@@ -206,14 +208,56 @@ pub(crate) fn output(
         #[cfg(target_arch = "x86_64")]
         // SAFETY: AVX-512F detected (resolve). Loads reach m[15 * comp_stride + tiles - 1]
         // (checked); stores stay below `ow` in each given row (checked to hold `ow`).
-        Backend::Avx512 => unsafe { super::x86::wino_out_avx512(&p) },
+        Backend::Avx512 => unsafe { x86::wino_out_avx512(&p) },
         #[cfg(target_arch = "x86_64")]
         // SAFETY: as above, with AVX2 and FMA detected.
-        Backend::Avx2Fma => unsafe { super::x86::wino_out_avx2(&p) },
+        Backend::Avx2Fma => unsafe { x86::wino_out_avx2(&p) },
         #[cfg(target_arch = "aarch64")]
         // SAFETY: as above, with NEON detected.
-        Backend::Neon => unsafe { super::neon::wino_out_neon(&p) },
+        Backend::Neon => unsafe { neon::wino_out_neon(&p) },
         _ => return Err(internal("winograd without a SIMD backend")),
     }
     Ok(())
+}
+
+// Entry points. Safety (all of them): the caller has checked that the CPU has the enabled
+// features and that the arguments satisfy the bounds the generic body documents.
+#[cfg(target_arch = "x86_64")]
+mod x86 {
+    use crate::kernels::simd::x86::{Avx2, Avx512};
+
+    #[target_feature(enable = "avx512f,avx2,fma")]
+    pub(super) unsafe fn wino_in_avx512(p: &super::WinoIn) {
+        super::input_body::<Avx512>(p)
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn wino_in_avx2(p: &super::WinoIn) {
+        super::input_body::<Avx2>(p)
+    }
+
+    #[target_feature(enable = "avx512f,avx2,fma")]
+    pub(super) unsafe fn wino_out_avx512(p: &super::WinoOut) {
+        super::output_body::<Avx512>(p)
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn wino_out_avx2(p: &super::WinoOut) {
+        super::output_body::<Avx2>(p)
+    }
+}
+
+#[cfg(target_arch = "aarch64")]
+mod neon {
+    use crate::kernels::simd::neon::Neon;
+
+    #[target_feature(enable = "neon")]
+    pub(super) unsafe fn wino_in_neon(p: &super::WinoIn) {
+        super::input_body::<Neon>(p)
+    }
+
+    #[target_feature(enable = "neon")]
+    pub(super) unsafe fn wino_out_neon(p: &super::WinoOut) {
+        super::output_body::<Neon>(p)
+    }
 }

@@ -18,11 +18,13 @@
 //! rounding differs from the direct kernels (`kernels::conv3x3`; the transforms add and subtract
 //! inputs and products before summing), within the SIMD tolerance against the scalar reference.
 
-use super::activation::Act;
-use super::conv3x3::Conv3x3;
-use super::simd::{self, winograd as wk, LANES_MAX, PACK_M, PANEL_N};
-use super::Backend;
+use super::layer::Conv3x3;
+use super::winograd_simd as wk;
 use crate::error::{internal, Error};
+use crate::kernels::activation::Act;
+use crate::kernels::backend::Backend;
+use crate::kernels::gemm::packed::{gemm_packed_x, pack_rows, panel_cols, PACK_M, PANEL_N};
+use crate::kernels::simd::{lanes, LANES_MAX};
 use crate::parallel::{run_row_bands, task_count, Band, Parallel, SharedRows};
 use crate::tensor::{Slab, SlabMut};
 
@@ -112,7 +114,7 @@ pub(crate) fn task_len(cin: usize, cout: usize, w: usize) -> usize {
 /// rounded up to it; zero past `cout`).
 pub(crate) fn pack(be: Backend, conv: &Conv3x3, out: &mut [f32]) -> Result<(), Error> {
     let (cin, cout) = (conv.cin, conv.cout);
-    let nr = simd::panel_cols(be);
+    let nr = panel_cols(be);
     let np = cout.div_ceil(nr) * nr;
     let comp = np * cin;
     if conv.weight.len() != cout * cin * 9 || out.len() < 16 * comp {
@@ -185,7 +187,7 @@ pub(crate) fn rows_packed(
     if packed.len() < packed_len(conv.cin, conv.cout) {
         return Err(internal("winograd packed weights"));
     }
-    let geo = Geometry::new(out.w, conv.cin, conv.cout, simd::lanes(be), simd::pack_rows(be));
+    let geo = Geometry::new(out.w, conv.cin, conv.cout, lanes(be), pack_rows(be));
     let slot = task_len(conv.cin, conv.cout, out.w);
     let n = task_count(par, b - a);
     if scratch.len() < n * slot {
@@ -217,8 +219,8 @@ fn task(
     let (stage, rest) = slot.split_at_mut(STAGED_MAX * geo.staged);
     let (v, rest) = rest.split_at_mut(16 * geo.m_pad * cin);
     let m = rest.get_mut(..16 * geo.m_pad * cout).ok_or(internal("winograd scratch"))?;
-    let mb = simd::pack_rows(be);
-    let wcomp = cout.div_ceil(simd::panel_cols(be)) * simd::panel_cols(be) * cin;
+    let mb = pack_rows(be);
+    let wcomp = cout.div_ceil(panel_cols(be)) * panel_cols(be) * cin;
     let (ty_end, mut ty) = (y1.div_ceil(2), y0 / 2);
     while ty < ty_end {
         let rows = geo.rows.min(ty_end - ty);
@@ -241,7 +243,7 @@ fn task(
             let vc = &v[c * geo.m_pad * cin..(c + 1) * geo.m_pad * cin];
             let mc = &mut m[c * geo.m_pad * cout..(c + 1) * geo.m_pad * cout];
             let uc = packed.get(c * wcomp..(c + 1) * wcomp).ok_or(internal("winograd packed weights"))?;
-            simd::gemm_packed_x(be, vc, used, cin, uc, cout, mc, geo.m_pad)?;
+            gemm_packed_x(be, vc, used, cin, uc, cout, mc, geo.m_pad)?;
         }
         // Output transform into the band's rows.
         for r in 0..rows {

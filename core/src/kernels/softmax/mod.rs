@@ -9,10 +9,13 @@
 //! with a fixed reduction tree. Every element's value depends only on its own inputs, never on
 //! its position in the row, so recomputing a row (or part of one) reproduces it bit for bit.
 
-use super::Backend;
-use crate::error::{internal, Error};
+#[allow(unsafe_code)]
+mod rows;
 
-pub use super::simd::exp_poly;
+use crate::error::{internal, Error};
+use crate::kernels::backend::Backend;
+
+pub use crate::kernels::simd::exp_poly;
 
 /// Maximum of `x` (`-inf` for an empty slice; NaN propagates).
 #[inline]
@@ -32,7 +35,7 @@ pub fn row_max(be: Backend, x: &[f32], nan: bool) -> f32 {
     match be.resolve() {
         Backend::Scalar if nan => max(x),
         Backend::Scalar => x.iter().fold(f32::NEG_INFINITY, |m, &v| if v > m { v } else { m }),
-        be => super::simd::row_max(be, x, nan),
+        be => rows::row_max(be, x, nan),
     }
 }
 
@@ -58,7 +61,7 @@ pub fn softmax_inplace(be: Backend, x: &mut [f32]) {
             }
             s
         }
-        be => super::simd::exp_shift_sum(be, x, m),
+        be => rows::exp_shift_sum(be, x, m),
     };
     let inv = 1.0 / s;
     x.iter_mut().for_each(|v| *v *= inv);
@@ -74,7 +77,7 @@ pub fn sum_exp(be: Backend, x: &[f32], m: f32) -> f32 {
             }
             s
         }
-        be => super::simd::sum_exp(be, x, m),
+        be => rows::sum_exp(be, x, m),
     }
 }
 
@@ -90,7 +93,7 @@ pub fn add_exp_cols(be: Backend, acc: &mut [f32], x: &[f32], shift: &[f32]) -> R
             }
             Ok(())
         }
-        be => super::simd::add_exp_cols(be, acc, x, shift),
+        be => rows::add_exp_cols(be, acc, x, shift),
     }
 }
 
@@ -140,7 +143,7 @@ fn dual_softmax(
             }
             Ok(())
         }
-        be => super::simd::dual_softmax(be, x, m, inv, cmax, csum, floor),
+        be => rows::dual_softmax(be, x, m, inv, cmax, csum, floor),
     }
 }
 
@@ -158,7 +161,7 @@ pub fn max_into(be: Backend, acc: &mut [f32], x: &[f32]) -> Result<(), Error> {
             }
             Ok(())
         }
-        be => super::simd::max_into(be, acc, x),
+        be => rows::max_into(be, acc, x),
     }
 }
 
@@ -166,6 +169,6 @@ pub fn max_into(be: Backend, acc: &mut [f32], x: &[f32]) -> Result<(), Error> {
 pub fn exp_inplace(be: Backend, x: &mut [f32]) {
     match be.resolve() {
         Backend::Scalar => x.iter_mut().for_each(|v| *v = exp(be, *v)),
-        be => super::simd::exp_in_place(be, x),
+        be => rows::exp_in_place(be, x),
     }
 }

@@ -3,8 +3,12 @@
 //! SIMD variants: the same formulas with lane-wise partial sums (one vector of lanes and a fixed
 //! reduction tree) for the two moments.
 
-use super::Backend;
+#[allow(unsafe_code)]
+mod simd;
+
 use crate::error::{internal, Error};
+use crate::kernels::backend::Backend;
+use crate::kernels::dot::hsum8;
 
 pub const LN_EPS: f32 = 1e-5;
 
@@ -25,7 +29,7 @@ pub fn layernorm(be: Backend, x: &mut [f32], d: usize, gamma: &[f32], beta: &[f3
                         acc[l] += c[l];
                     }
                 }
-                let mut s = super::hsum8(acc);
+                let mut s = hsum8(acc);
                 tail.iter().for_each(|v| s += v);
                 let mean = s / d as f32;
                 let mut acc = [0.0f32; 8];
@@ -37,7 +41,7 @@ pub fn layernorm(be: Backend, x: &mut [f32], d: usize, gamma: &[f32], beta: &[f3
                         acc[l] += t * t;
                     }
                 }
-                let mut s = super::hsum8(acc);
+                let mut s = hsum8(acc);
                 tail.iter().for_each(|v| s += (v - mean) * (v - mean));
                 let var = s / d as f32;
                 let rstd = 1.0 / libm::sqrtf(var + LN_EPS);
@@ -48,6 +52,6 @@ pub fn layernorm(be: Backend, x: &mut [f32], d: usize, gamma: &[f32], beta: &[f3
             }
             Ok(())
         }
-        be => super::simd::layernorm(be, x, d, gamma, beta, LN_EPS),
+        be => simd::layernorm(be, x, d, gamma, beta, LN_EPS),
     }
 }

@@ -4,8 +4,8 @@
 //! portable build (Rust never contracts a multiply and an add into an FMA), so every path gives
 //! the same bits. aarch64 has NEON in its baseline, so the portable build is its vector build.
 
-use super::Backend;
 use crate::kernels::activation::Act;
+use crate::kernels::backend::Backend;
 
 /// One activation quantized: `x * inv + z + 0.5` clamped to `[0, 255]` (NaN to 0) and truncated
 /// (what `clamp(..) as u8` gives, written so that it vectorises: the saturating `as` does not).
@@ -113,10 +113,10 @@ pub(crate) fn quantize_quads(be: Backend, src: [&[f32]; 4], inv: f32, z: f32, ds
     match be.resolve() {
         #[cfg(target_arch = "x86_64")]
         // SAFETY: AVX-512F/AVX2/FMA detected (resolve); the body is safe, bounds-checked code.
-        Backend::Avx512 => unsafe { super::x86::quantize_quads_avx512(src, inv, z, dst) },
+        Backend::Avx512 => unsafe { x86::quantize_quads_avx512(src, inv, z, dst) },
         #[cfg(target_arch = "x86_64")]
         // SAFETY: AVX2 and FMA detected; the body is safe, bounds-checked code.
-        Backend::Avx2Fma => unsafe { super::x86::quantize_quads_avx2(src, inv, z, dst) },
+        Backend::Avx2Fma => unsafe { x86::quantize_quads_avx2(src, inv, z, dst) },
         _ => quantize_quads_body(src, inv, z, dst),
     }
 }
@@ -126,10 +126,10 @@ pub(crate) fn min_max(be: Backend, row: &[f32], mins: &mut [f32; 16], maxs: &mut
     match be.resolve() {
         #[cfg(target_arch = "x86_64")]
         // SAFETY: AVX-512F/AVX2/FMA detected (resolve); the body is safe, bounds-checked code.
-        Backend::Avx512 => unsafe { super::x86::min_max_avx512(row, mins, maxs) },
+        Backend::Avx512 => unsafe { x86::min_max_avx512(row, mins, maxs) },
         #[cfg(target_arch = "x86_64")]
         // SAFETY: AVX2 and FMA detected; the body is safe, bounds-checked code.
-        Backend::Avx2Fma => unsafe { super::x86::min_max_avx2(row, mins, maxs) },
+        Backend::Avx2Fma => unsafe { x86::min_max_avx2(row, mins, maxs) },
         _ => min_max_body(row, mins, maxs),
     }
 }
@@ -139,10 +139,10 @@ pub(crate) fn epilogue(be: Backend, src: &[f32], diag: Option<(f32, &[f32])>, ac
     match be.resolve() {
         #[cfg(target_arch = "x86_64")]
         // SAFETY: AVX-512F/AVX2/FMA detected (resolve); the body is safe, bounds-checked code.
-        Backend::Avx512 => unsafe { super::x86::epilogue_avx512(src, diag, act, dst) },
+        Backend::Avx512 => unsafe { x86::epilogue_avx512(src, diag, act, dst) },
         #[cfg(target_arch = "x86_64")]
         // SAFETY: AVX2 and FMA detected; the body is safe, bounds-checked code.
-        Backend::Avx2Fma => unsafe { super::x86::epilogue_avx2(src, diag, act, dst) },
+        Backend::Avx2Fma => unsafe { x86::epilogue_avx2(src, diag, act, dst) },
         _ => epilogue_body(src, diag, act, dst),
     }
 }
@@ -152,10 +152,10 @@ pub(crate) fn quantize_words(be: Backend, row: &[f32], inv: f32, z: f32, dst: &m
     match be.resolve() {
         #[cfg(target_arch = "x86_64")]
         // SAFETY: AVX-512F/AVX2/FMA detected (resolve); the body is safe, bounds-checked code.
-        Backend::Avx512 => unsafe { super::x86::quantize_words_avx512(row, inv, z, dst) },
+        Backend::Avx512 => unsafe { x86::quantize_words_avx512(row, inv, z, dst) },
         #[cfg(target_arch = "x86_64")]
         // SAFETY: AVX2 and FMA detected; the body is safe, bounds-checked code.
-        Backend::Avx2Fma => unsafe { super::x86::quantize_words_avx2(row, inv, z, dst) },
+        Backend::Avx2Fma => unsafe { x86::quantize_words_avx2(row, inv, z, dst) },
         _ => quantize_words_body(row, inv, z, dst),
     }
 }
@@ -165,10 +165,10 @@ pub(crate) fn quantize_columns(be: Backend, src: &[f32], inv: &[f32], z: &[f32],
     match be.resolve() {
         #[cfg(target_arch = "x86_64")]
         // SAFETY: AVX-512F/AVX2/FMA detected (resolve); the body is safe, bounds-checked code.
-        Backend::Avx512 => unsafe { super::x86::quantize_columns_avx512(src, inv, z, shift, dst) },
+        Backend::Avx512 => unsafe { x86::quantize_columns_avx512(src, inv, z, shift, dst) },
         #[cfg(target_arch = "x86_64")]
         // SAFETY: AVX2 and FMA detected; the body is safe, bounds-checked code.
-        Backend::Avx2Fma => unsafe { super::x86::quantize_columns_avx2(src, inv, z, shift, dst) },
+        Backend::Avx2Fma => unsafe { x86::quantize_columns_avx2(src, inv, z, shift, dst) },
         _ => quantize_columns_body(src, inv, z, shift, dst),
     }
 }
@@ -178,10 +178,10 @@ pub(crate) fn min_max_columns(be: Backend, src: &[f32], mins: &mut [f32], maxs: 
     match be.resolve() {
         #[cfg(target_arch = "x86_64")]
         // SAFETY: AVX-512F/AVX2/FMA detected (resolve); the body is safe, bounds-checked code.
-        Backend::Avx512 => unsafe { super::x86::min_max_columns_avx512(src, mins, maxs) },
+        Backend::Avx512 => unsafe { x86::min_max_columns_avx512(src, mins, maxs) },
         #[cfg(target_arch = "x86_64")]
         // SAFETY: AVX2 and FMA detected; the body is safe, bounds-checked code.
-        Backend::Avx2Fma => unsafe { super::x86::min_max_columns_avx2(src, mins, maxs) },
+        Backend::Avx2Fma => unsafe { x86::min_max_columns_avx2(src, mins, maxs) },
         _ => min_max_columns_body(src, mins, maxs),
     }
 }
@@ -191,12 +191,109 @@ pub(crate) fn token_epilogue(be: Backend, row: &mut [f32], c: ChannelScale, scal
     match be.resolve() {
         #[cfg(target_arch = "x86_64")]
         // SAFETY: AVX-512F/AVX2/FMA detected (resolve); the body is safe, bounds-checked code.
-        Backend::Avx512 => unsafe { super::x86::token_epilogue_avx512(row, c, scale, zero, act) },
+        Backend::Avx512 => unsafe { x86::token_epilogue_avx512(row, c, scale, zero, act) },
         #[cfg(target_arch = "x86_64")]
         // SAFETY: AVX2 and FMA detected; the body is safe, bounds-checked code.
-        Backend::Avx2Fma => unsafe { super::x86::token_epilogue_avx2(row, c, scale, zero, act) },
+        Backend::Avx2Fma => unsafe { x86::token_epilogue_avx2(row, c, scale, zero, act) },
         _ => token_epilogue_body(row, c, scale, zero, act),
     }
+}
+
+// Entry points. Safety (all of them): the caller has checked that the CPU has the enabled
+// features and that the arguments satisfy the bounds the generic body documents.
+#[cfg(target_arch = "x86_64")]
+mod x86 {
+    use super::*;
+
+    #[target_feature(enable = "avx512f,avx512bw,avx2,fma")]
+    pub(super) unsafe fn quantize_quads_avx512(src: [&[f32]; 4], inv: f32, z: f32, dst: &mut [u32]) {
+        super::quantize_quads_body(src, inv, z, dst)
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn quantize_quads_avx2(src: [&[f32]; 4], inv: f32, z: f32, dst: &mut [u32]) {
+        super::quantize_quads_body(src, inv, z, dst)
+    }
+
+    #[target_feature(enable = "avx512f,avx512bw,avx2,fma")]
+    pub(super) unsafe fn min_max_avx512(row: &[f32], mins: &mut [f32; 16], maxs: &mut [f32; 16]) {
+        super::min_max_body(row, mins, maxs)
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn min_max_avx2(row: &[f32], mins: &mut [f32; 16], maxs: &mut [f32; 16]) {
+        super::min_max_body(row, mins, maxs)
+    }
+
+    #[target_feature(enable = "avx512f,avx512bw,avx2,fma")]
+    pub(super) unsafe fn epilogue_avx512(src: &[f32], diag: Option<(f32, &[f32])>, act: Act, dst: &mut [f32]) {
+        super::epilogue_body(src, diag, act, dst)
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn epilogue_avx2(src: &[f32], diag: Option<(f32, &[f32])>, act: Act, dst: &mut [f32]) {
+        super::epilogue_body(src, diag, act, dst)
+    }
+
+    #[target_feature(enable = "avx512f,avx512bw,avx2,fma")]
+    pub(super) unsafe fn quantize_words_avx512(row: &[f32], inv: f32, z: f32, dst: &mut [u32]) {
+        super::quantize_words_body(row, inv, z, dst)
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn quantize_words_avx2(row: &[f32], inv: f32, z: f32, dst: &mut [u32]) {
+        super::quantize_words_body(row, inv, z, dst)
+    }
+
+    #[target_feature(enable = "avx512f,avx512bw,avx2,fma")]
+    pub(super) unsafe fn quantize_columns_avx512(src: &[f32], inv: &[f32], z: &[f32], shift: u32, dst: &mut [u32]) {
+        super::quantize_columns_body(src, inv, z, shift, dst)
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn quantize_columns_avx2(src: &[f32], inv: &[f32], z: &[f32], shift: u32, dst: &mut [u32]) {
+        super::quantize_columns_body(src, inv, z, shift, dst)
+    }
+
+    #[target_feature(enable = "avx512f,avx512bw,avx2,fma")]
+    pub(super) unsafe fn min_max_columns_avx512(src: &[f32], mins: &mut [f32], maxs: &mut [f32]) {
+        super::min_max_columns_body(src, mins, maxs)
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn min_max_columns_avx2(src: &[f32], mins: &mut [f32], maxs: &mut [f32]) {
+        super::min_max_columns_body(src, mins, maxs)
+    }
+
+    #[target_feature(enable = "avx512f,avx512bw,avx2,fma")]
+    pub(super) unsafe fn token_epilogue_avx512(
+        row: &mut [f32],
+        c: super::ChannelScale,
+        scale: &[f32],
+        zero: &[f32],
+        act: Act,
+    ) {
+        super::token_epilogue_body(row, c, scale, zero, act)
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn token_epilogue_avx2(
+        row: &mut [f32],
+        c: super::ChannelScale,
+        scale: &[f32],
+        zero: &[f32],
+        act: Act,
+    ) {
+        super::token_epilogue_body(row, c, scale, zero, act)
+    }
+}
+
+/// Scale and zero point of the range `[min, max]` (`min <= 0 <= max`): asymmetric, onto 0..=255
+/// with 0.0 at the integer `z`, so that a skewed range (LeakyReLU outputs, say) keeps all 8 bits;
+/// `None` for an empty or infinite range.
+pub(crate) fn asymmetric(min: f32, max: f32) -> Option<(f32, u8)> {
+    let s = (max - min) / 255.0;
+    (s > 0.0 && s.is_finite()).then(|| (s, (-min / s + 0.5).clamp(0.0, 255.0) as u8))
 }
 
 #[cfg(test)]

@@ -7,56 +7,35 @@
 //!
 //! SIMD backends compute the same sum with fused multiply-adds in the order bias, (ky, ci, kx)
 //! (kernel rows outermost), vectorised along output columns, from a register tile of output
-//! channels and columns (AVX-512: 8 channels x 3 vectors of 16; `kernels::simd`). They
+//! channels and columns (AVX-512: 8 channels x 3 vectors of 16; [`direct`]). They
 //! need caller scratch of [`scratch_len`] f32s ([`conv3x3_rows_with`]): the weights packed into
 //! panels of 8 output channels (`[cout/PK][cin][9][PK]`, once per call, shared by the tasks) and,
 //! per task, a ring of three staged input rows per channel, zero padded at both ends (stride 2:
 //! split into even and odd columns), so that every tap of every column reads contiguous, in-bounds
 //! lanes, plus one output row of every channel. Each output row is computed from its three input
 //! rows alone, so results do not depend on how rows are banded or split into tasks
-//! ([`crate::parallel`]). `kernels::conv3x3_int8` is the int8 variant.
+//! ([`crate::parallel`]). `kernels::int8::conv3x3` is the int8 variant.
 //!
 //! Stride-1 convolutions with enough channels ([`uses_winograd`]) run by Winograd F(2x2, 3x3)
-//! instead (`kernels::winograd`; [`Algo`] forces either), with its own packing and scratch
+//! instead (`conv3x3::winograd`; [`Algo`] forces either), with its own packing and scratch
 //! (both within [`scratch_len`]).
 
-use super::activation::Act;
-use super::simd::{self, Conv3Row, LANES_MAX, PK};
-use super::{winograd, Backend};
+#[allow(unsafe_code)]
+mod direct;
+pub(crate) mod layer;
+mod winograd;
+#[allow(unsafe_code)]
+mod winograd_simd;
+
+use self::direct::{conv3x3_row, Conv3Row};
+pub use self::layer::Conv3x3;
+use self::layer::{check_rows, stage_geometry, StageRing};
 use crate::error::{internal, Error};
+use crate::kernels::activation::Act;
+use crate::kernels::backend::Backend;
+use crate::kernels::simd::PK;
 use crate::parallel::{run_row_bands, task_count, Band, Parallel, Sequential, SharedRows, MAX_TASKS};
 use crate::tensor::{Slab, SlabMut};
-
-/// Weights of one 3x3 convolution, PyTorch layout `[cout][cin][3][3]`.
-#[derive(Clone, Copy, Debug)]
-pub struct Conv3x3<'w> {
-    pub weight: &'w [f32],
-    pub bias: Option<&'w [f32]>,
-    pub cin: usize,
-    pub cout: usize,
-    pub stride: usize,
-}
-
-impl Conv3x3<'_> {
-    /// Output size along one axis of input size `n`.
-    pub fn out_size(&self, n: usize) -> usize {
-        if n == 0 {
-            0
-        } else {
-            (n - 1) / self.stride + 1
-        }
-    }
-
-    /// Input rows `[lo, hi)` (clipped to the map of height `h`) that output rows `[a, b)` read.
-    pub fn input_rows(&self, a: usize, b: usize, h: usize) -> (usize, usize) {
-        if a >= b {
-            return (0, 0);
-        }
-        let lo = (a * self.stride).saturating_sub(1);
-        let hi = ((b - 1) * self.stride + 2).min(h);
-        (lo, hi)
-    }
-}
 
 /// Computes output rows `[out.row0, out.row0 + out.rows)` of `conv` applied to `input`, with the
 /// portable kernel (see [`conv3x3_rows`]).
@@ -97,7 +76,7 @@ pub(crate) fn task_len_any(cin: usize, cout: usize, in_w: usize, stride: usize) 
 /// order of [`reference()`]).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Algo {
-    /// Winograd F(2x2, 3x3) (`kernels::winograd`) for the stride-1 convolutions where it pays
+    /// Winograd F(2x2, 3x3) (`conv3x3::winograd`) for the stride-1 convolutions where it pays
     /// off ([`uses_winograd`]), the direct kernel otherwise.
     Auto,
     /// The direct kernel for both strides (to compare the two; benches and tests).
@@ -131,20 +110,6 @@ fn packed_len(cin: usize, cout: usize) -> usize {
 fn task_len(cin: usize, cout: usize, in_w: usize, stride: usize) -> usize {
     let out_w = if in_w == 0 { 0 } else { (in_w - 1) / stride.max(1) + 1 };
     3 * cin * stage_geometry(in_w, stride).0 + cout * out_w
-}
-
-/// Staged row length and the three tap offsets for input width `w` (in elements: f32 here,
-/// 4-byte channel quads in the int8 kernel).
-pub(crate) fn stage_geometry(w: usize, stride: usize) -> (usize, [usize; 3]) {
-    let round = |n: usize| n.div_ceil(LANES_MAX) * LANES_MAX;
-    if stride == 2 {
-        // [even columns | odd columns shifted by one (column -1 first)].
-        let ne = round(w.div_ceil(2));
-        (2 * ne + LANES_MAX, [ne, 0, ne + 1])
-    } else {
-        // [0, row, 0...]: tap kx of column x is element x + kx.
-        (round(w) + LANES_MAX, [0, 1, 2])
-    }
 }
 
 /// Computes absolute output rows `[a, b)` (which `out` must hold) with the portable (scalar)
@@ -315,86 +280,12 @@ fn simd_rows(
             Ok(())
         })?;
         let args = Conv3Row { packed, stage, cin, cout, ow, cs: rs, offs, rows, ky0, ky1, bias: conv.bias, act };
-        simd::conv3x3_row(be, &args, row, 0, ow)?;
+        conv3x3_row(be, &args, row, 0, ow)?;
         for (co, src) in row.chunks_exact(ow.max(1)).enumerate().take(cout) {
             band.row_mut(co, y).ok_or(internal("conv3x3 output row"))?.copy_from_slice(src);
         }
     }
     Ok(())
-}
-
-/// The ring of three staged input rows of the SIMD drivers (f32 and int8).
-pub(crate) struct StageRing {
-    held: [usize; 3],
-}
-
-impl StageRing {
-    pub(crate) fn new() -> StageRing {
-        StageRing { held: [usize::MAX; 3] }
-    }
-
-    /// For output row `y` of a stride-`s` convolution over `ih` input rows: stages every input
-    /// row it reads that the ring does not hold yet (`stage(slot, iy)`, slot = iy mod 3), and
-    /// returns the slot offsets (`slot * slot_len`) per kernel row and the used kernel rows
-    /// `[ky0, ky1)` (those inside the map).
-    pub(crate) fn rows(
-        &mut self,
-        y: usize,
-        s: usize,
-        ih: usize,
-        slot_len: usize,
-        stage: &mut dyn FnMut(usize, usize) -> Result<(), Error>,
-    ) -> Result<([usize; 3], usize, usize), Error> {
-        let mut rows = [0usize; 3];
-        let (mut ky0, mut ky1) = (3, 0);
-        for (ky, r) in rows.iter_mut().enumerate() {
-            let iy = (y * s + ky) as isize - 1;
-            if iy < 0 || iy as usize >= ih {
-                continue;
-            }
-            let iy = iy as usize;
-            ky0 = ky0.min(ky);
-            ky1 = ky + 1;
-            let slot = iy % 3;
-            *r = slot * slot_len;
-            if self.held[slot] != iy {
-                stage(slot, iy)?;
-                self.held[slot] = iy;
-            }
-        }
-        if ky0 >= ky1 {
-            (ky0, ky1) = (0, 0);
-        }
-        Ok((rows, ky0, ky1))
-    }
-}
-
-/// The checks every 3x3 driver makes: stride, shapes, bias, output rows `[a, b)` inside `out`
-/// and the input rows they read inside `input`. `Ok(false)` when there is nothing to compute.
-pub(crate) fn check_rows(conv: &Conv3x3, input: &Slab, out: &SlabMut, a: usize, b: usize) -> Result<bool, Error> {
-    if conv.stride != 1 && conv.stride != 2 {
-        return Err(internal("conv3x3 stride must be 1 or 2"));
-    }
-    if input.c != conv.cin || out.c != conv.cout {
-        return Err(internal("conv3x3 channel mismatch"));
-    }
-    if out.w != conv.out_size(input.w) || out.h != conv.out_size(input.h) {
-        return Err(internal("conv3x3 output size mismatch"));
-    }
-    if conv.bias.is_some_and(|bias| bias.len() != conv.cout) {
-        return Err(internal("conv3x3 bias length"));
-    }
-    if a >= b {
-        return Ok(false);
-    }
-    if a < out.row0 || b > out.row0 + out.rows || b > out.h {
-        return Err(internal("conv3x3 output rows outside the output slab"));
-    }
-    let (lo, hi) = conv.input_rows(a, b, input.h);
-    if !input.holds(lo as isize, hi as isize) {
-        return Err(internal("conv3x3 input rows outside the input slab"));
-    }
-    Ok(true)
 }
 
 /// Writes one staged row: stride 1 `[0, src..., 0...]`; stride 2 `[src[0], src[2], ..., 0... |

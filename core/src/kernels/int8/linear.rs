@@ -3,7 +3,7 @@
 //!
 //! Weights are symmetric int8 per output channel (`W[o][c] = q[o][c] * s_w[o]`, as stored in
 //! `.mgw` files). Each token `t` (one input row) is quantized on its own, asymmetrically as in
-//! [`conv3x3_int8`](super::conv3x3_int8): the range `[min(0, min x_t), max(0, max x_t)]` onto
+//! [`int8::conv3x3`](super::conv3x3): the range `[min(0, min x_t), max(0, max x_t)]` onto
 //! 0..=255, `u = round(x / s_t) + z_t`. Per-token scales follow each token's own range, so one
 //! large token does not coarsen the others, and no result depends on how tokens are tiled or split
 //! into tasks. The integer sums `acc[o][t] = sum_c q[o][c] * u[t][c]` are exact, then
@@ -19,12 +19,12 @@
 //! so tap `kx` reads columns `kx * cq * owp + t`: one kernel row, three taps, the kernel unchanged.
 //! Its weight panels keep room for nine taps, of which this uses three.
 
-use super::activation::Act;
-use super::conv3x3_int8::{asymmetric, run_row, Int8Kernel};
-use super::simd::autovec::ChannelScale;
-use super::simd::{self, Conv3RowI8, LANES_MAX, PK};
-use super::Backend;
+use super::quantize::{self, asymmetric, ChannelScale};
+use super::row::{run_row, Conv3RowI8, Int8Kernel};
 use crate::error::{internal, Error};
+use crate::kernels::activation::Act;
+use crate::kernels::backend::Backend;
+use crate::kernels::simd::{LANES_MAX, PK};
 
 /// A linear layer `[n][k]` with int8 weights and per-output-channel scales.
 #[derive(Clone, Copy, Debug)]
@@ -202,7 +202,7 @@ pub fn tile<'s>(
         let ws = p.wsum.get(o * 3 + 1).copied().ok_or(internal("int8 linear sums"))? as f32;
         let sw = p.scales.get(o).copied().ok_or(internal("int8 linear scales"))?;
         let b = bias.and_then(|b| b.get(o).copied()).unwrap_or(0.0);
-        simd::autovec::token_epilogue(be, row, ChannelScale { ws, sw, b }, scale, zero, act);
+        quantize::token_epilogue(be, row, ChannelScale { ws, sw, b }, scale, zero, act);
     }
     Ok((out, owp))
 }
@@ -231,7 +231,7 @@ fn quantize_tokens(
             let xs = xs.get(..nt * k).ok_or(internal("int8 linear input"))?;
             for ((row, mn), mx) in xs.chunks_exact(k).zip(mins.iter_mut()).zip(maxs.iter_mut()) {
                 let (mut m16, mut x16) = ([0.0f32; 16], [0.0f32; 16]);
-                simd::autovec::min_max(be, row, &mut m16, &mut x16);
+                quantize::min_max(be, row, &mut m16, &mut x16);
                 *mn = m16.iter().fold(0.0f32, |m, &v| if v < m { v } else { m });
                 *mx = x16.iter().fold(0.0f32, |m, &v| if v > m { v } else { m });
             }
@@ -241,7 +241,7 @@ fn quantize_tokens(
                 return Err(internal("int8 linear input"));
             }
             for row in xs.chunks(ld).take(k) {
-                simd::autovec::min_max_columns(be, row.get(..nt).unwrap_or(&[]), mins, maxs);
+                quantize::min_max_columns(be, row.get(..nt).unwrap_or(&[]), mins, maxs);
             }
         }
     }
@@ -257,11 +257,11 @@ fn quantize_tokens(
             for (t, row) in xs.chunks_exact(k).take(nt).enumerate() {
                 let (iv, z) = (inv[t], zero[t]);
                 token.iter_mut().for_each(|w| *w = 0);
-                simd::autovec::quantize_words(be, row, iv, z, token);
+                quantize::quantize_words(be, row, iv, z, token);
                 // The last partial quad.
                 let tail = row.get(4 * whole..).unwrap_or(&[]);
                 if let (Some(d), false) = (token.get_mut(whole), tail.is_empty()) {
-                    *d = tail.iter().enumerate().fold(0, |w, (l, &v)| w | simd::autovec::quantize(v, iv, z) << (8 * l));
+                    *d = tail.iter().enumerate().fold(0, |w, (l, &v)| w | quantize::quantize(v, iv, z) << (8 * l));
                 }
                 for (j, &w) in token.iter().enumerate().take(k.div_ceil(4)) {
                     *words.get_mut(j * owp + t).ok_or(internal("int8 linear stage"))? = w;
@@ -273,7 +273,7 @@ fn quantize_tokens(
                 let (j, l) = (c / 4, c % 4);
                 let dst = words.get_mut(j * owp..j * owp + nt).ok_or(internal("int8 linear stage"))?;
                 let src = row.get(..nt).unwrap_or(&[]);
-                simd::autovec::quantize_columns(be, src, inv, zero, 8 * l as u32, dst);
+                quantize::quantize_columns(be, src, inv, zero, 8 * l as u32, dst);
             }
         }
     }

@@ -14,11 +14,11 @@
 //! every backend gives the same bits: the scalar twin here, AVX-512 VNNI (`vpdpbusd`, 64
 //! multiply-adds per instruction), AVX-VNNI (the 256-bit form), plain AVX2 and NEON with the
 //! dot-product extension (`sdot` by element, on the activations offset by -128) in
-//! `kernels::simd`. Plain AVX2 multiplies with `vpmaddubsw`, which adds two u8 x s8 products in
+//! `int8::x86`, `int8::neon`. Plain AVX2 multiplies with `vpmaddubsw`, which adds two u8 x s8 products in
 //! a saturating 16-bit lane, so there each weight is split as `w = 2 * (w >> 1) + (w & 1)` and
 //! the two halves multiply apart (no pair sum saturates): the same exact sums, twice the
 //! multiplies. The staging, activation range and epilogue loops are compiled per backend
-//! (`simd::autovec`).
+//! (`int8::quantize`).
 //!
 //! The input rows are staged per channel quad, `[ci / 4][column][ci % 4]` bytes, in the column
 //! geometry of the f32 kernel (stride 2: even and odd columns apart), so a vector of 16 columns x
@@ -28,11 +28,15 @@
 //! or A72) does not come here: the model runs such files with their weights widened to f32
 //! ([`supported`]); a widening multiply would be no faster than the f32 kernel there.
 
-use super::activation::Act;
-use super::conv3x3::{check_rows, stage_geometry, Conv3x3, StageRing};
-use super::simd::{self, Conv3RowI8, LANES_MAX, PK};
-use super::Backend;
+use super::quantize::{self, asymmetric};
+use super::row::{run_row, Conv3RowI8};
+pub use super::row::{supported, Int8Kernel};
 use crate::error::{internal, Error};
+use crate::kernels::activation::Act;
+use crate::kernels::backend::Backend;
+use crate::kernels::conv3x3::layer::{check_rows, stage_geometry, Conv3x3, StageRing};
+use crate::kernels::conv3x3::{self as conv_f32};
+use crate::kernels::simd::{LANES_MAX, PK};
 use crate::parallel::{run_row_bands, run_tasks, split, task_count, Band, Parallel, SharedRows, MAX_TASKS};
 use crate::tensor::{Slab, SlabMut};
 
@@ -49,7 +53,7 @@ pub struct QuantConv3x3<'w> {
 }
 
 /// Runs the int8 convolution `q` when given and `be` has an integer kernel ([`supported`]), else
-/// the f32 convolution `conv` ([`conv3x3_rows_with`](super::conv3x3::conv3x3_rows_with)); `scratch`
+/// the f32 convolution `conv` ([`conv3x3_rows_with`](conv_f32::conv3x3_rows_with)); `scratch`
 /// must fit both ([`scratch_len`] and the f32 one).
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn conv3x3_any(
@@ -66,14 +70,14 @@ pub(crate) fn conv3x3_any(
 ) -> Result<(), Error> {
     match q {
         Some(q) if supported(be) => conv3x3_int8_rows(be, par, q, input, out, act, a, b, scratch),
-        _ => super::conv3x3::conv3x3_rows_with(be, par, conv, input, out, act, a, b, scratch),
+        _ => conv_f32::conv3x3_rows_with(be, par, conv, input, out, act, a, b, scratch),
     }
 }
 
 /// A convolution's weights packed once for whichever kernel [`conv3x3_any`] would run, so that a
 /// caller running many row ranges (the streamed FPN bands) packs once.
 pub(crate) enum PackedAny<'s> {
-    F32(super::conv3x3::Packed<'s>),
+    F32(conv_f32::Packed<'s>),
     Int8(PackedI8<'s>),
 }
 
@@ -88,8 +92,7 @@ pub(crate) fn pack_any<'s>(
 ) -> Result<(PackedAny<'s>, &'s mut [f32]), Error> {
     match q {
         Some(q) if supported(be) => pack(q, scratch).map(|(p, rest)| (PackedAny::Int8(p), rest)),
-        _ => super::conv3x3::pack(be, super::conv3x3::Algo::Auto, conv, scratch)
-            .map(|(p, rest)| (PackedAny::F32(p), rest)),
+        _ => conv_f32::pack(be, conv_f32::Algo::Auto, conv, scratch).map(|(p, rest)| (PackedAny::F32(p), rest)),
     }
 }
 
@@ -97,7 +100,7 @@ pub(crate) fn pack_any<'s>(
 /// buffer and then running them one at a time with up to `tasks` tasks: every packing (for
 /// either kernel) plus the largest task scratch.
 pub(crate) fn scratch_len_packed_together(convs: &[(usize, usize, usize, usize)], tasks: usize) -> usize {
-    use super::conv3x3::{packed_len_any, task_len_any};
+    use conv_f32::{packed_len_any, task_len_any};
     let packs: usize = convs.iter().map(|&(ci, co, _, s)| packed_len_any(ci, co, s).max(shared_len(ci, co))).sum();
     let task = convs.iter().map(|&(ci, co, w, s)| task_len_any(ci, co, w, s).max(task_len(ci, co, w, s))).max();
     packs + tasks.clamp(1, MAX_TASKS) * task.unwrap_or(0)
@@ -120,7 +123,7 @@ pub(crate) fn conv3x3_any_packed(
 ) -> Result<(), Error> {
     match (packed, q) {
         (PackedAny::Int8(p), Some(q)) => conv3x3_int8_rows_packed(be, par, q, p, input, out, act, a, b, scratch),
-        (PackedAny::F32(p), _) => super::conv3x3::conv3x3_rows_packed(be, par, conv, p, input, out, act, a, b, scratch),
+        (PackedAny::F32(p), _) => conv_f32::conv3x3_rows_packed(be, par, conv, p, input, out, act, a, b, scratch),
         (PackedAny::Int8(_), None) => Err(internal("int8 packing without int8 weights")),
     }
 }
@@ -135,26 +138,6 @@ pub(crate) fn quant_of<'w>(
         matchgs_weights::TensorData::I8 { values, scales } => Some(QuantConv3x3 { conv, values, scales, diag }),
         _ => None,
     }
-}
-
-/// Whether backend `be` (as resolved on this CPU) has an integer 3x3 kernel.
-pub fn supported(be: Backend) -> bool {
-    match be.resolve() {
-        Backend::Scalar => true,
-        Backend::Avx512 => simd::has_avx512_vnni(),
-        // AVX-VNNI, else `vpmaddubsw` on split weights.
-        Backend::Avx2Fma => true,
-        Backend::Neon => simd::has_neon_dotprod(),
-    }
-}
-
-/// Which integer kernel runs on the AVX2 backend.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Int8Kernel {
-    /// AVX-VNNI where the CPU has it, else the plain AVX2 kernel (every other backend: its one).
-    Auto,
-    /// The plain AVX2 kernel even where AVX-VNNI is present (tests, benches); the same bits.
-    PlainAvx2,
 }
 
 /// Output columns per row buffer, rounded up so that the vector kernels store whole vectors.
@@ -188,7 +171,7 @@ fn min_max(be: Backend, input: &Slab, c0: usize, c1: usize, lo: usize, hi: usize
     for ch in c0..c1 {
         for y in lo..hi {
             let row = input.row(ch, y).ok_or(internal("int8 conv input row"))?;
-            simd::autovec::min_max(be, row, &mut mins, &mut maxs);
+            quantize::min_max(be, row, &mut mins, &mut maxs);
         }
     }
     let min = mins.iter().fold(0.0f32, |m, &v| if v < m { v } else { m });
@@ -225,14 +208,6 @@ fn activation_quant(
         max = if s[1] > max { s[1] } else { max };
     }
     Ok(asymmetric(min, max).map_or((0, 1.0), |(s, z)| (z, s)))
-}
-
-/// Scale and zero point of the range `[min, max]` (`min <= 0 <= max`): asymmetric, onto 0..=255
-/// with 0.0 at the integer `z`, so that a skewed range (LeakyReLU outputs, say) keeps all 8 bits;
-/// `None` for an empty or infinite range.
-pub(crate) fn asymmetric(min: f32, max: f32) -> Option<(f32, u8)> {
-    let s = (max - min) / 255.0;
-    (s > 0.0 && s.is_finite()).then(|| (s, (-min / s + 0.5).clamp(0.0, 255.0) as u8))
 }
 
 /// Computes absolute output rows `[a, b)` of `q` on `input` into `out` with backend `be` (which
@@ -426,14 +401,14 @@ fn band_rows(be: Backend, c: &Rows, band: &mut Band, act: Act, stage: &mut [u8],
                     let d = diag.get(co).copied().ok_or(internal("int8 conv diag"))?;
                     let x = c.input.row(co, y * s).ok_or(internal("int8 conv centre row"))?;
                     if s == 1 {
-                        simd::autovec::epilogue(be, src, Some((d, x)), act, dst);
+                        quantize::epilogue(be, src, Some((d, x)), act, dst);
                     } else {
                         for ((o, &v), &xv) in dst.iter_mut().zip(src).zip(x.iter().step_by(s)) {
                             *o = act.apply(v + d * xv);
                         }
                     }
                 }
-                None => simd::autovec::epilogue(be, src, None, act, dst),
+                None => quantize::epilogue(be, src, None, act, dst),
             }
         }
     }
@@ -444,7 +419,7 @@ fn band_rows(be: Backend, c: &Rows, band: &mut Band, act: Act, stage: &mut [u8],
 fn stage_row(c: &Rows, iy: usize, dst: &mut [u8]) -> Result<(), Error> {
     dst.iter_mut().for_each(|v| *v = c.z);
     let (z, inv) = (c.z as f32, c.inv);
-    let quant = |x: f32| simd::autovec::quantize(x, inv, z);
+    let quant = |x: f32| quantize::quantize(x, inv, z);
     let conv = &c.q.conv;
     let w = c.input.w;
     let words: &mut [u32] = bytemuck::try_cast_slice_mut(dst).map_err(|_| internal("int8 stage alignment"))?;
@@ -481,53 +456,11 @@ fn stage_row(c: &Rows, iy: usize, dst: &mut [u8]) -> Result<(), Error> {
         } else if full {
             // The hot case, written so that it vectorises.
             let d = quad.get_mut(1..1 + w).ok_or(internal("int8 stage row"))?;
-            simd::autovec::quantize_quads(c.be, src, inv, z, d);
+            quantize::quantize_quads(c.be, src, inv, z, d);
         } else {
             for (k, d) in quad.iter_mut().skip(1).take(w).enumerate() {
                 *d = word(k);
             }
-        }
-    }
-    Ok(())
-}
-
-/// One output row of the integer kernel of `be` (which must be [`supported`]) or its scalar twin.
-pub(crate) fn run_row(be: Backend, a: &Conv3RowI8, out: &mut [f32]) -> Result<(), Error> {
-    match be.resolve() {
-        Backend::Scalar => row_scalar(a, out),
-        _ => simd::conv3x3_row_i8(be, a, out),
-    }
-}
-
-/// The scalar twin of the vector row kernels (same integer sums, same float epilogue).
-fn row_scalar(a: &Conv3RowI8, out: &mut [f32]) -> Result<(), Error> {
-    let bad = || internal("int8 conv scalar bounds");
-    for co in 0..a.cout {
-        let (cb, m) = (co / PK, co % PK);
-        let mut zw = 0i32;
-        for ky in a.ky0..a.ky1 {
-            zw += a.z * a.wsum.get(co * 3 + ky).copied().ok_or(bad())?;
-        }
-        let cs = a.cscale.get(co).copied().ok_or(bad())?;
-        let bias = a.bias.and_then(|b| b.get(co).copied()).unwrap_or(0.0);
-        let orow = out.get_mut(co * a.owp..(co + 1) * a.owp).ok_or(bad())?;
-        for (x, o) in orow.iter_mut().enumerate() {
-            let mut acc = 0i32;
-            for ky in a.ky0..a.ky1 {
-                for kx in 0..3 {
-                    let tap = ky * 3 + kx;
-                    for g in 0..a.cq {
-                        let w0 = (((cb * 9 + tap) * a.cq + g) * PK + m) * 4;
-                        let s0 = a.rows[ky] + g * a.cs + (a.offs[kx] + x) * 4;
-                        let w = a.packed.get(w0..w0 + 4).ok_or(bad())?;
-                        let u = a.stage.get(s0..s0 + 4).ok_or(bad())?;
-                        for l in 0..4 {
-                            acc += w[l] as i32 * u[l] as i32;
-                        }
-                    }
-                }
-            }
-            *o = (acc - zw) as f32 * cs + bias;
         }
     }
     Ok(())

@@ -1,0 +1,148 @@
+//! The int8 3x3 row kernel shared by the int8 convolution and the int8 linear layers: argument
+//! checks and the dispatch to the per-ISA integer kernels.
+
+use crate::error::{internal, Error};
+use crate::kernels::backend::{has_avx512_vnni, has_avx_vnni, has_neon_dotprod, Backend};
+use crate::kernels::simd::PK;
+
+#[cfg(target_arch = "aarch64")]
+use super::neon;
+#[cfg(target_arch = "x86_64")]
+use super::x86;
+
+/// `stage`, every output channel's row of `owp` (a multiple of 16) values into `out`.
+pub(crate) struct Conv3RowI8<'a> {
+    /// Weight panels `[ceil(cout/PK)][9][cq][PK][4]`.
+    pub packed: &'a [i8],
+    /// Staged rows, `[cq][column][4]` bytes each.
+    pub stage: &'a [u8],
+    /// Input channel quads.
+    pub cq: usize,
+    pub cout: usize,
+    /// Output columns computed (a multiple of 16).
+    pub owp: usize,
+    /// Bytes between the staged rows of consecutive channel quads.
+    pub cs: usize,
+    /// Tap `kx` of output column `x` reads column group `offs[kx] + x`.
+    pub offs: [usize; 3],
+    /// Byte offset of the staged row of kernel row `ky` (only `ky0..ky1` are used).
+    pub rows: [usize; 3],
+    pub ky0: usize,
+    pub ky1: usize,
+    /// Activation zero point.
+    pub z: i32,
+    /// `[padded cout][3]`: the sum of every weight of kernel row `ky`.
+    pub wsum: &'a [i32],
+    /// `s_x * s_w[co]`, padded to whole panels.
+    pub cscale: &'a [f32],
+    pub bias: Option<&'a [f32]>,
+    /// The plain AVX2 kernel even where AVX-VNNI is present ([`Int8Kernel::PlainAvx2`](Int8Kernel)).
+    #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
+    pub plain_avx2: bool,
+}
+/// Runs the integer row kernel of backend `be` after checking every access it makes.
+pub(crate) fn conv3x3_row_i8(be: Backend, a: &Conv3RowI8, out: &mut [f32]) -> Result<(), Error> {
+    let bad = || internal("int8 conv simd bounds");
+    if a.cout == 0 || a.owp == 0 {
+        return Ok(());
+    }
+    let blocks = a.cout.div_ceil(PK);
+    if a.owp % 16 != 0 || a.ky0 > a.ky1 || a.ky1 > 3 || a.cq == 0 {
+        return Err(bad());
+    }
+    if a.packed.len() < blocks * 9 * a.cq * PK * 4 || a.wsum.len() < blocks * PK * 3 || a.cscale.len() < blocks * PK {
+        return Err(bad());
+    }
+    if a.bias.is_some_and(|b| b.len() < a.cout) || out.len() < a.cout * a.owp {
+        return Err(bad());
+    }
+    // The last byte any load of any used row touches.
+    let reach = (a.cq - 1) * a.cs + (a.offs.iter().copied().max().unwrap_or(0) + a.owp) * 4;
+    for ky in a.ky0..a.ky1 {
+        if a.rows[ky].checked_add(reach).is_none_or(|end| end > a.stage.len()) {
+            return Err(bad());
+        }
+    }
+    match be.resolve() {
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: has_avx512_vnni() confirmed AVX-512F/BW/VNNI; every staged byte, weight and output
+        // element the body touches was bounds-checked above.
+        Backend::Avx512 if has_avx512_vnni() => unsafe { x86::conv3x3_row_i8_avx512(a, out.as_mut_ptr()) },
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: has_avx_vnni() confirmed AVX2, FMA and AVX-VNNI; the same checked bounds.
+        Backend::Avx2Fma if has_avx_vnni() && !a.plain_avx2 => unsafe {
+            x86::conv3x3_row_i8_avxvnni(a, out.as_mut_ptr())
+        },
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: AVX2 and FMA detected (resolve); the same checked bounds.
+        Backend::Avx2Fma => unsafe { x86::conv3x3_row_i8_avx2(a, out.as_mut_ptr()) },
+        #[cfg(target_arch = "aarch64")]
+        // SAFETY: has_neon_dotprod() confirmed NEON and the dot-product extension; the same
+        // checked bounds.
+        Backend::Neon if has_neon_dotprod() => unsafe { neon::conv3x3_row_i8_neon(a, out.as_mut_ptr()) },
+        _ => return Err(internal("int8 conv simd without an integer kernel")),
+    }
+    Ok(())
+}
+
+/// Whether backend `be` (as resolved on this CPU) has an integer 3x3 kernel.
+pub fn supported(be: Backend) -> bool {
+    match be.resolve() {
+        Backend::Scalar => true,
+        Backend::Avx512 => has_avx512_vnni(),
+        // AVX-VNNI, else `vpmaddubsw` on split weights.
+        Backend::Avx2Fma => true,
+        Backend::Neon => has_neon_dotprod(),
+    }
+}
+
+/// Which integer kernel runs on the AVX2 backend.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Int8Kernel {
+    /// AVX-VNNI where the CPU has it, else the plain AVX2 kernel (every other backend: its one).
+    Auto,
+    /// The plain AVX2 kernel even where AVX-VNNI is present (tests, benches); the same bits.
+    PlainAvx2,
+}
+
+/// One output row of the integer kernel of `be` (which must be [`supported`]) or its scalar twin.
+pub(crate) fn run_row(be: Backend, a: &Conv3RowI8, out: &mut [f32]) -> Result<(), Error> {
+    match be.resolve() {
+        Backend::Scalar => row_scalar(a, out),
+        _ => conv3x3_row_i8(be, a, out),
+    }
+}
+
+/// The scalar twin of the vector row kernels (same integer sums, same float epilogue).
+fn row_scalar(a: &Conv3RowI8, out: &mut [f32]) -> Result<(), Error> {
+    let bad = || internal("int8 conv scalar bounds");
+    for co in 0..a.cout {
+        let (cb, m) = (co / PK, co % PK);
+        let mut zw = 0i32;
+        for ky in a.ky0..a.ky1 {
+            zw += a.z * a.wsum.get(co * 3 + ky).copied().ok_or(bad())?;
+        }
+        let cs = a.cscale.get(co).copied().ok_or(bad())?;
+        let bias = a.bias.and_then(|b| b.get(co).copied()).unwrap_or(0.0);
+        let orow = out.get_mut(co * a.owp..(co + 1) * a.owp).ok_or(bad())?;
+        for (x, o) in orow.iter_mut().enumerate() {
+            let mut acc = 0i32;
+            for ky in a.ky0..a.ky1 {
+                for kx in 0..3 {
+                    let tap = ky * 3 + kx;
+                    for g in 0..a.cq {
+                        let w0 = (((cb * 9 + tap) * a.cq + g) * PK + m) * 4;
+                        let s0 = a.rows[ky] + g * a.cs + (a.offs[kx] + x) * 4;
+                        let w = a.packed.get(w0..w0 + 4).ok_or(bad())?;
+                        let u = a.stage.get(s0..s0 + 4).ok_or(bad())?;
+                        for l in 0..4 {
+                            acc += w[l] as i32 * u[l] as i32;
+                        }
+                    }
+                }
+            }
+            *o = (acc - zw) as f32 * cs + bias;
+        }
+    }
+    Ok(())
+}
