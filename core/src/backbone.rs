@@ -12,6 +12,7 @@
 use matchgs_weights::{ModelConfig, WeightsFile};
 
 use crate::error::{internal, Error};
+use crate::geometry::{ImageDims, BAND};
 use crate::kernels::activation::Act;
 use crate::kernels::conv3x3::{conv3x3_rows_packed, pack, Algo, Conv3x3};
 use crate::kernels::conv3x3_int8::{self as int8, conv3x3_any, quant_of, QuantConv3x3};
@@ -19,7 +20,6 @@ use crate::kernels::Backend;
 use crate::parallel::{Parallel, Sequential};
 use crate::tensor::{Slab, SlabMut};
 use crate::weights::{name, Loader};
-use crate::workspace::{ImageDims, BAND};
 
 /// One backbone block.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]

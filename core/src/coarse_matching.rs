@@ -33,6 +33,8 @@
 //! and column maxima of `S`, decided the same way.
 
 use crate::error::{internal, Error};
+use crate::geometry::SIM_ROWS;
+use crate::interface::{CoarseMatch, Inspector, MatchMode};
 use crate::kernels::activation::Act;
 use crate::kernels::gemm::{linear, linear_with, scratch_len};
 use crate::kernels::softmax::{
@@ -40,8 +42,6 @@ use crate::kernels::softmax::{
 };
 use crate::kernels::Backend;
 use crate::parallel::{run_chunks2, run_chunks3, task_count, Parallel, MAX_TASKS};
-use crate::workspace::SIM_ROWS;
-use crate::{CoarseMatch, Inspector, MatchMode};
 
 /// Candidate columns kept per row in the one-pass full mode (see the module docs).
 pub const CANDIDATES: usize = 8;

@@ -33,11 +33,11 @@
 
 use crate::error::{internal, Error};
 use crate::fine_preprocess::fine_pixel;
+use crate::geometry::ImageDims;
+use crate::interface::{CoarseMatch, Match};
 use crate::kernels::dot::dot;
 use crate::kernels::softmax::{self, exp, max};
 use crate::kernels::Backend;
-use crate::workspace::ImageDims;
-use crate::{CoarseMatch, Match};
 
 /// The two fine maps and settings.
 #[derive(Clone, Copy, Debug)]

@@ -19,6 +19,7 @@ use matchgs_weights::ModelConfig;
 
 use crate::backbone::LineBuffer;
 use crate::error::{internal, Error};
+use crate::geometry::{ImageDims, BAND, MLP_TILE};
 use crate::kernels::activation::{Act, LEAKY_SLOPE};
 use crate::kernels::batchnorm::{batchnorm_rows, BatchNorm};
 use crate::kernels::conv1x1::conv1x1_rows;
@@ -31,7 +32,6 @@ use crate::kernels::Backend;
 use crate::parallel::Parallel;
 use crate::tensor::{Slab, SlabMut};
 use crate::weights::{name, Loader};
-use crate::workspace::{ImageDims, BAND, MLP_TILE};
 
 /// One FPN level: lateral 1x1 conv, then conv3x3 -> BN -> LeakyReLU -> conv3x3.
 #[derive(Clone, Copy, Debug)]

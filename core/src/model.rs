@@ -2,17 +2,19 @@
 
 use matchgs_weights::{ModelConfig, WeightsFile};
 
+use crate::backbone;
 use crate::coarse_matching::{self, MatchSetup, SimInputs};
 use crate::error::{internal, Error};
 use crate::fine_matching::{self, FineInputs, FineScratch};
 use crate::fine_preprocess::{self, FpnScratch};
+use crate::geometry::check_size;
 use crate::head::{self, HeadScratch};
+pub use crate::interface::{CoarseMatch, Inspector, Match, MatchMode, MatchOptions, MatchStats, NoInspector, Phase};
 use crate::kernels::Backend;
 use crate::parallel::{run_chunks2, run_tasks, task_count, Parallel, Sequential};
 use crate::transformer::{self, Grid};
 use crate::weights::Loader;
 use crate::workspace::{Arena, Plan};
-use crate::{backbone, rope};
 
 /// Stage-1 index marking a match the mutual pick dropped.
 const DROPPED: u32 = u32::MAX;
@@ -32,126 +34,6 @@ impl<'a> GrayImage<'a> {
     pub fn new(pixels: &'a [u8], width: usize, height: usize) -> GrayImage<'a> {
         GrayImage { pixels, width, height, stride: width }
     }
-}
-
-/// How coarse confidences are computed and thresholded.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum MatchMode {
-    /// Dual-softmax probability, `conf > threshold` (upstream "full" model, default 0.2).
-    Full,
-    /// Raw logit `S`, `S > threshold` (upstream "opt" model, default 25).
-    Opt,
-}
-
-/// Matching settings.
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct MatchOptions {
-    pub mode: MatchMode,
-    /// Strict lower bound on the coarse confidence (`0` keeps every mutual nearest neighbour
-    /// whose confidence is positive).
-    pub threshold: f32,
-    /// Coarse cells removed at each border of both images before mutual-nearest matching.
-    pub border_rm: u32,
-}
-
-impl MatchOptions {
-    /// The defaults a weights file records for `mode`.
-    pub fn from_config(config: &ModelConfig, mode: MatchMode) -> MatchOptions {
-        let threshold = match mode {
-            MatchMode::Full => config.threshold,
-            MatchMode::Opt => config.opt_threshold,
-        };
-        MatchOptions { mode, threshold, border_rm: config.border_rm }
-    }
-}
-
-/// One correspondence, as pixel positions of the two images given to the matcher, in the OpenCV
-/// convention: `(x, y)` with x right and y down, the centre of pixel (row r, column c) at
-/// `(c, r)`, so the top-left pixel covers `[-0.5, 0.5]^2`. This holds for every model: the core
-/// adds the file's [`ModelConfig::output_offset`] to the network's raw fine frame ("pixel index
-/// - 3.5", which `--dump` and the parity fixtures keep). For an image resized from `W x H` to
-/// `w x h` before matching, the original position is `(x + 0.5) * W / w - 0.5` (and likewise in
-/// y): the inverse of a resize with half-pixel centres such as OpenCV's `INTER_LINEAR` and
-/// `INTER_AREA` (`matchgs::image_io::to_original` does this).
-/// `repr(C)`: the C ABI hands caller arrays of its identical `MatchgsMatch` to the core.
-#[derive(Clone, Copy, Debug, PartialEq)]
-#[repr(C)]
-pub struct Match {
-    pub x0: f32,
-    pub y0: f32,
-    pub x1: f32,
-    pub y1: f32,
-    /// Coarse confidence: the dual-softmax probability (full) or the logit (opt).
-    pub confidence: f32,
-    /// Coarse cell of image 0 (`y * w/8 + x`) and of image 1.
-    pub i: u32,
-    pub j: u32,
-}
-
-/// A coarse match before fine refinement. Its coarse points are `8 * (i % (w/8), i / (w/8))`.
-#[derive(Clone, Copy, Debug, PartialEq, bytemuck::Pod, bytemuck::Zeroable)]
-#[repr(C)]
-pub struct CoarseMatch {
-    pub i: u32,
-    pub j: u32,
-    pub conf: f32,
-}
-
-impl CoarseMatch {
-    /// The coarse points `(x0, y0, x1, y1)` (`mkpts0_c`, `mkpts1_c` upstream) for coarse grid
-    /// widths `w0c` and `w1c`: `8 * (i % w0c, i / w0c)` and `8 * (j % w1c, j / w1c)`.
-    pub fn points(&self, w0c: usize, w1c: usize) -> [f32; 4] {
-        let (w0, w1) = (w0c.max(1), w1c.max(1));
-        let (i, j) = (self.i as usize, self.j as usize);
-        [(i % w0) as f32 * 8.0, (i / w0) as f32 * 8.0, (j % w1) as f32 * 8.0, (j / w1) as f32 * 8.0]
-    }
-}
-
-/// What a call found.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub struct MatchStats {
-    /// Every match found (may exceed the output capacity); with `fine.mutual_pick`, those that
-    /// pass its check (the matches past the capacity are then refined too, to count them).
-    pub total: usize,
-    /// Matches written (`min(total, out.len())`: the first ones in ascending `i`, refined).
-    pub written: usize,
-    /// Coarse grids `(rows, cols)` of both images.
-    pub grid0: (usize, usize),
-    pub grid1: (usize, usize),
-}
-
-/// Phases of one call, reported to [`Inspector::phase_done`].
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Phase {
-    Backbone,
-    Transformer,
-    Head,
-    CoarseMatching,
-    FineFpn,
-    FineMatching,
-}
-
-/// Observes intermediate results of [`Model::match_pair_inspect`]. Every method has a no-op
-/// default; implement only what you need (debug dumps, timing, visualisation).
-pub trait Inspector {
-    /// Coarse transformer output of `image` (0 or 1), `[l, c]` row-major, before any scaling.
-    fn coarse_features(&mut self, _image: usize, _feat: &[f32], _l: usize, _c: usize) {}
-    /// Patch embeddings of `image`, `[l, dim]` (models with a head only).
-    fn patch_embeddings(&mut self, _image: usize, _q: &[f32], _l: usize, _dim: usize) {}
-    /// Return `true` to receive the confidence matrix through [`Inspector::conf_rows`]
-    /// (the materialising debug path: the caller stores `L0 x L1` values).
-    fn wants_conf_matrix(&self) -> bool {
-        false
-    }
-    /// Rows `first_row ..` of the confidence matrix (`rows.len() / l1` rows of `l1` values), in
-    /// order; in "opt" mode these are the logits.
-    fn conf_rows(&mut self, _first_row: usize, _rows: &[f32], _l1: usize) {}
-    /// All coarse matches (ascending `i`) before fine refinement, with both coarse grid widths.
-    fn coarse_matches(&mut self, _matches: &[CoarseMatch], _w0c: usize, _w1c: usize) {}
-    /// Stage-1 fine indices of match `k`: image-0 window pixel `l`, image-1 inner pixel `q`.
-    fn fine_stage1(&mut self, _k: usize, _l: usize, _q: usize) {}
-    /// A phase finished.
-    fn phase_done(&mut self, _phase: Phase) {}
 }
 
 /// One image's buffers in a phase that can run the two images side by side.
@@ -194,34 +76,12 @@ fn both_images(
     }
 }
 
-/// An inspector that observes nothing.
-pub struct NoInspector;
-impl Inspector for NoInspector {}
-
 /// A validated model borrowing its weights.
 #[derive(Clone, Copy, Debug)]
 pub struct Model<'a> {
     file: WeightsFile<'a>,
     config: ModelConfig,
     backend: Backend,
-}
-
-/// Checks one image size against the model's size rules.
-pub(crate) fn check_size(config: &ModelConfig, image: u8, width: usize, height: usize) -> Result<(), Error> {
-    if width < 32 || height < 32 {
-        return Err(Error::ImageTooSmall { image, width, height });
-    }
-    let multiple = 8 * config.agg_size0.max(1) as usize;
-    if width % multiple != 0 || height % multiple != 0 {
-        return Err(Error::SizeNotMultipleOf32 { image, width, height });
-    }
-    if config.rope {
-        let max = rope::MAX_GRID * multiple;
-        if width > max || height > max {
-            return Err(Error::ImageTooLarge { image, width, height, max });
-        }
-    }
-    Ok(())
 }
 
 impl<'a> Model<'a> {

@@ -21,6 +21,7 @@
 use matchgs_weights::{LayerKind, ModelConfig, WeightsFile};
 
 use crate::error::{internal, Error};
+use crate::geometry::{ATTENTION_ROWS, MLP_TILE};
 use crate::kernels::activation::{Act, LEAKY_SLOPE};
 use crate::kernels::conv3x3_int8::supported;
 use crate::kernels::depthwise::aggregate;
@@ -34,7 +35,6 @@ use crate::kernels::Backend;
 use crate::parallel::{run_chunks, task_count, Parallel};
 use crate::rope;
 use crate::weights::{name, Loader};
-use crate::workspace::{ATTENTION_ROWS, MLP_TILE};
 
 /// Weights of one encoder layer.
 #[derive(Clone, Copy, Debug)]

@@ -23,58 +23,10 @@
 use matchgs_weights::ModelConfig;
 
 use crate::error::{internal, Error};
+use crate::geometry::check_size;
+pub use crate::geometry::{ImageDims, ATTENTION_ROWS, BAND, MLP_TILE, SIM_ROWS};
 
-/// Output rows per band of the streamed (line-buffered) convolutions.
-pub const BAND: usize = 16;
-/// Rows of similarity computed per block in coarse matching.
-pub const SIM_ROWS: usize = 32;
-/// Tokens per MLP tile in the coarse transformer.
-pub const MLP_TILE: usize = 64;
-/// Query rows per block of attention scores in the coarse transformer.
-pub const ATTENTION_ROWS: usize = 8;
 const ALIGN: usize = 64;
-
-/// Sizes derived from one image's height and width.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub struct ImageDims {
-    pub h: usize,
-    pub w: usize,
-    /// 1/2, 1/4, 1/8 resolution.
-    pub h2: usize,
-    pub w2: usize,
-    pub h4: usize,
-    pub w4: usize,
-    pub hc: usize,
-    pub wc: usize,
-    /// Coarse cells `hc * wc`.
-    pub l: usize,
-    /// Aggregated grid.
-    pub ha: usize,
-    pub wa: usize,
-}
-
-impl ImageDims {
-    pub fn new(h: usize, w: usize, agg: usize) -> ImageDims {
-        let agg = agg.max(1);
-        ImageDims {
-            h,
-            w,
-            h2: h / 2,
-            w2: w / 2,
-            h4: h / 4,
-            w4: w / 4,
-            hc: h / 8,
-            wc: w / 8,
-            l: (h / 8) * (w / 8),
-            ha: h / 8 / agg,
-            wa: w / 8 / agg,
-        }
-    }
-
-    pub fn la(&self) -> usize {
-        self.ha * self.wa
-    }
-}
 
 /// Element counts (f32 unless noted) of every region, for one pair of sizes.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -476,8 +428,8 @@ pub fn workspace_len_tasks(
     size1: (usize, usize),
     tasks: usize,
 ) -> Result<usize, Error> {
-    crate::model::check_size(config, 0, size0.1, size0.0)?;
-    crate::model::check_size(config, 1, size1.1, size1.0)?;
+    check_size(config, 0, size0.1, size0.0)?;
+    check_size(config, 1, size1.1, size1.0)?;
     Plan::new(config, [size0, size1], tasks)?.total_bytes()
 }
 

@@ -7,6 +7,8 @@ use crate::error::{internal, Error};
 use crate::kernels::backend::Backend;
 use crate::kernels::simd::Simd;
 
+/// `a x a` max pooling with stride `a` on a `[h][w][c]` grid (shapes checked by
+/// `maxpool::maxpool`): the scalar kernel's order and NaN rule, vectorised over channels, so the
 /// result is the scalar one bit for bit.
 pub(crate) fn maxpool(
     be: Backend,

@@ -10,6 +10,7 @@ mod neon;
 pub(crate) mod quantize;
 #[allow(unsafe_code)]
 pub(crate) mod row;
+mod row_args;
 #[cfg(target_arch = "x86_64")]
 #[allow(unsafe_code)]
 mod x86;

@@ -2,7 +2,7 @@
 
 use core::arch::aarch64::*;
 
-use super::row::Conv3RowI8;
+use super::row_args::Conv3RowI8;
 use crate::kernels::simd::tile_vectors;
 
 /// `acc += sdot(x, w.4b[LANE])`: four dot products of 4 signed bytes of `x` with the 4-byte group

@@ -5,41 +5,13 @@ use crate::error::{internal, Error};
 use crate::kernels::backend::{has_avx512_vnni, has_avx_vnni, has_neon_dotprod, Backend};
 use crate::kernels::simd::PK;
 
+pub(crate) use super::row_args::Conv3RowI8;
+
 #[cfg(target_arch = "aarch64")]
 use super::neon;
 #[cfg(target_arch = "x86_64")]
 use super::x86;
 
-/// `stage`, every output channel's row of `owp` (a multiple of 16) values into `out`.
-pub(crate) struct Conv3RowI8<'a> {
-    /// Weight panels `[ceil(cout/PK)][9][cq][PK][4]`.
-    pub packed: &'a [i8],
-    /// Staged rows, `[cq][column][4]` bytes each.
-    pub stage: &'a [u8],
-    /// Input channel quads.
-    pub cq: usize,
-    pub cout: usize,
-    /// Output columns computed (a multiple of 16).
-    pub owp: usize,
-    /// Bytes between the staged rows of consecutive channel quads.
-    pub cs: usize,
-    /// Tap `kx` of output column `x` reads column group `offs[kx] + x`.
-    pub offs: [usize; 3],
-    /// Byte offset of the staged row of kernel row `ky` (only `ky0..ky1` are used).
-    pub rows: [usize; 3],
-    pub ky0: usize,
-    pub ky1: usize,
-    /// Activation zero point.
-    pub z: i32,
-    /// `[padded cout][3]`: the sum of every weight of kernel row `ky`.
-    pub wsum: &'a [i32],
-    /// `s_x * s_w[co]`, padded to whole panels.
-    pub cscale: &'a [f32],
-    pub bias: Option<&'a [f32]>,
-    /// The plain AVX2 kernel even where AVX-VNNI is present ([`Int8Kernel::PlainAvx2`](Int8Kernel)).
-    #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
-    pub plain_avx2: bool,
-}
 /// Runs the integer row kernel of backend `be` after checking every access it makes.
 pub(crate) fn conv3x3_row_i8(be: Backend, a: &Conv3RowI8, out: &mut [f32]) -> Result<(), Error> {
     let bad = || internal("int8 conv simd bounds");

@@ -2,7 +2,7 @@
 
 use core::arch::x86_64::*;
 
-use super::row::Conv3RowI8;
+use super::row_args::Conv3RowI8;
 use crate::kernels::simd::tile_vectors;
 
 /// The int8 3x3 row kernel: tiles of 8 output channels x 3 vectors of 16 columns (24 zmm i32

@@ -82,8 +82,6 @@ pub(crate) unsafe fn layernorm_body<S: Simd>(p: &LnArgs) {
     }
 }
 
-/// `a x a` max pooling with stride `a` on a `[h][w][c]` grid (shapes checked by
-
 // Entry points. Safety (all of them): the caller has checked that the CPU has the enabled
 // features and that the arguments satisfy the bounds the generic body documents.
 #[cfg(target_arch = "x86_64")]
