@@ -178,6 +178,7 @@ pub(crate) fn has_avx512_vnni() -> bool {
 }
 
 /// Whether the CPU runs the AVX-VNNI (256-bit) integer kernels.
+#[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
 pub(crate) fn has_avx_vnni() -> bool {
     #[cfg(all(target_arch = "x86_64", feature = "std"))]
     {

@@ -2,7 +2,9 @@
 //! checks and the dispatch to the per-ISA integer kernels.
 
 use crate::error::{internal, Error};
-use crate::kernels::backend::{has_avx512_vnni, has_avx_vnni, has_neon_dotprod, Backend};
+#[cfg(target_arch = "x86_64")]
+use crate::kernels::backend::has_avx_vnni;
+use crate::kernels::backend::{has_avx512_vnni, has_neon_dotprod, Backend};
 use crate::kernels::simd::PK;
 
 pub(crate) use super::row_args::Conv3RowI8;
