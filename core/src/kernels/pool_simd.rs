@@ -1,7 +1,7 @@
 //! Max pooling and the depthwise aggregation on channels-last token grids, SIMD (the scalar
 //! order, so the scalar bits).
 
-#![allow(clippy::too_many_arguments)]
+#![allow(clippy::too_many_arguments, clippy::needless_range_loop)]
 
 use crate::error::{internal, Error};
 use crate::kernels::backend::Backend;

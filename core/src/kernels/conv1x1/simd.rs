@@ -1,5 +1,7 @@
 //! The SIMD row kernel of the 1x1 convolution on channel-major rows.
 
+#![allow(clippy::too_many_arguments, clippy::needless_range_loop)]
+
 use crate::error::{internal, Error};
 use crate::kernels::backend::Backend;
 use crate::kernels::simd::{tile_vectors, Simd};

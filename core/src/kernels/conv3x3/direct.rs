@@ -1,6 +1,8 @@
 //! The direct SIMD row kernel of the 3x3 convolution: one output row of every output channel
 //! from staged input rows, FMA chains in the order bias, (ky, ci, kx).
 
+#![allow(clippy::too_many_arguments, clippy::needless_range_loop)]
+
 use crate::error::{internal, Error};
 use crate::kernels::activation::Act;
 use crate::kernels::backend::Backend;

@@ -7,6 +7,8 @@
 //! a tile reads transformed rows 0..=2 only (input rows 0..=2), row 1 reads rows 1..=3: a tile
 //! whose top (bottom) input row is unavailable still gives its bottom (top) output row exactly.
 
+#![allow(clippy::too_many_arguments, clippy::needless_range_loop)]
+
 use crate::error::{internal, Error};
 use crate::kernels::activation::Act;
 use crate::kernels::backend::Backend;

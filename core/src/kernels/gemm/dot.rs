@@ -1,6 +1,8 @@
 //! Row-major products in the `nn.Linear` layout, dot-product form (both operands are contiguous
 //! along k, so no packing is needed): `y[i][j] = act(sum_k x[i][k] w[j][k] + b[j])`.
 
+#![allow(clippy::too_many_arguments, clippy::needless_range_loop)]
+
 use crate::error::{internal, Error};
 use crate::kernels::activation::Act;
 use crate::kernels::backend::Backend;

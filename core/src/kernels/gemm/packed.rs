@@ -3,6 +3,8 @@
 //! of w, read in place), so there is no horizontal reduction and each output is one FMA chain
 //! over k in order, then `+ b`, then the activation.
 
+#![allow(clippy::too_many_arguments, clippy::needless_range_loop)]
+
 use super::dot::{linear_operands_fit, Gemm};
 use crate::error::{internal, Error};
 use crate::kernels::activation::Act;

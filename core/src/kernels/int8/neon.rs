@@ -1,5 +1,7 @@
 //! The int8 row kernel on aarch64 with the dot-product extension.
 
+#![allow(clippy::too_many_arguments, clippy::needless_range_loop)]
+
 use core::arch::aarch64::*;
 
 use super::row_args::Conv3RowI8;

@@ -1,5 +1,7 @@
 //! The int8 row kernels on x86-64: AVX-512 VNNI, AVX-VNNI and plain AVX2.
 
+#![allow(clippy::too_many_arguments, clippy::needless_range_loop)]
+
 use core::arch::x86_64::*;
 
 use super::row_args::Conv3RowI8;

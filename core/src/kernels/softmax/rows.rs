@@ -1,5 +1,7 @@
 //! Softmax pieces over rows (the tiled coarse matching and the fine matching), SIMD.
 
+#![allow(clippy::too_many_arguments, clippy::needless_range_loop)]
+
 use crate::error::{internal, Error};
 use crate::kernels::backend::Backend;
 use crate::kernels::simd::Simd;

@@ -2,6 +2,8 @@
 //! multiplications and additions in the same order, vectorised over input columns, with the even
 //! and odd output columns interleaved.
 
+#![allow(clippy::too_many_arguments, clippy::needless_range_loop)]
+
 use crate::kernels::backend::Backend;
 use crate::kernels::simd::Simd;
 
