@@ -53,7 +53,7 @@ pub const COLUMN_GROUPS: usize = 32;
 /// candidates' values (logits, then confidences).
 pub const ROW_F32: usize = 3 + CANDIDATES;
 
-/// u32 entries per row in [`Scratch::row_ids`]: the candidate count (or [`RECOMPUTE`]), then the
+/// u32 entries per row in [`Scratch::row_ids`]: the candidate count (or `RECOMPUTE`), then the
 /// candidates' columns in ascending order.
 pub const ROW_U32: usize = 1 + CANDIDATES;
 

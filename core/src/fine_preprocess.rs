@@ -222,7 +222,7 @@ fn level(
                     for y in fresh..ihi {
                         let x = skip.get(y * w..).ok_or(internal("fpn skip row"))?;
                         let (o, ld) =
-                            linear_int8::tile(be, packed, Tokens::Columns(x, h * w), w, None, Act::None, &mut **tile)?;
+                            linear_int8::tile(be, packed, Tokens::Columns(x, h * w), w, None, Act::None, tile)?;
                         for (ch, src) in o.chunks_exact(ld).enumerate().take(cmid) {
                             let d = dst.row_mut(ch, y).ok_or(internal("fpn line row"))?;
                             d.iter_mut().zip(src).for_each(|(d, &v)| *d += v);

@@ -63,7 +63,7 @@ pub(crate) fn check_size(config: &ModelConfig, image: u8, width: usize, height: 
         return Err(Error::ImageTooSmall { image, width, height });
     }
     let multiple = 8 * config.agg_size0.max(1) as usize;
-    if width % multiple != 0 || height % multiple != 0 {
+    if !width.is_multiple_of(multiple) || !height.is_multiple_of(multiple) {
         return Err(Error::SizeNotMultipleOf32 { image, width, height });
     }
     if config.rope {

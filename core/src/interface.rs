@@ -37,8 +37,8 @@ impl MatchOptions {
 /// One correspondence, as pixel positions of the two images given to the matcher, in the OpenCV
 /// convention: `(x, y)` with x right and y down, the centre of pixel (row r, column c) at
 /// `(c, r)`, so the top-left pixel covers `[-0.5, 0.5]^2`. This holds for every model: the core
-/// adds the file's [`ModelConfig::output_offset`] to the network's raw fine frame ("pixel index
-/// - 3.5", which `--dump` and the parity fixtures keep). For an image resized from `W x H` to
+/// adds the file's [`ModelConfig::output_offset`] to the network's raw fine frame (upstream's
+/// "pixel index minus 3.5", which `--dump` and the parity fixtures keep). For an image resized from `W x H` to
 /// `w x h` before matching, the original position is `(x + 0.5) * W / w - 0.5` (and likewise in
 /// y): the inverse of a resize with half-pixel centres such as OpenCV's `INTER_LINEAR` and
 /// `INTER_AREA` (`matchgs::image_io::to_original` does this).
@@ -100,7 +100,7 @@ pub enum Phase {
     FineMatching,
 }
 
-/// Observes intermediate results of [`Model::match_pair_inspect`]. Every method has a no-op
+/// Observes intermediate results of [`Model::match_pair_inspect`](crate::Model::match_pair_inspect). Every method has a no-op
 /// default; implement only what you need (debug dumps, timing, visualisation).
 pub trait Inspector {
     /// Coarse transformer output of `image` (0 or 1), `[l, c]` row-major, before any scaling.

@@ -12,6 +12,9 @@
 //! (the contract of the `unsafe` trait [`Parallel`]) and the parts of different tasks never
 //! overlap (checked where they are made).
 #![allow(unsafe_code)]
+// The task closures' signatures are the contract of each helper: spelled out where they are used
+// rather than hidden behind one alias per shape.
+#![allow(clippy::type_complexity)]
 
 use core::cell::UnsafeCell;
 use core::marker::PhantomData;

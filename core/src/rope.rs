@@ -113,7 +113,7 @@ pub fn position(i: usize, train: u32, test: u32) -> f32 {
 /// `(cos, sin)` of channel pair `p`, rounded to f16 and widened back.
 pub fn table_entry(pos_y: f32, pos_x: f32, p: usize, d: usize) -> (f32, f32) {
     let f = p / 2;
-    let pos = if p % 2 == 0 { pos_y } else { pos_x };
+    let pos = if p.is_multiple_of(2) { pos_y } else { pos_x };
     let theta = pos * frequency(f, d);
     let round = |v: f32| f16::from_f32(v).to_f32();
     let (c, s) = cos_sin(theta);
@@ -123,7 +123,7 @@ pub fn table_entry(pos_y: f32, pos_x: f32, p: usize, d: usize) -> (f32, f32) {
 /// Rotates every token of a `gh x gw` grid (`x` is `[gh*gw][d]`) in place.
 /// `npe = [train_h, train_w, test_h, test_w]`.
 pub fn apply(x: &mut [f32], gh: usize, gw: usize, d: usize, npe: [u32; 4], freqs: &mut [f32]) -> Result<(), Error> {
-    if d % 4 != 0 || x.len() < gh * gw * d || freqs.len() < d / 4 {
+    if !d.is_multiple_of(4) || x.len() < gh * gw * d || freqs.len() < d / 4 {
         return Err(internal("rope shapes"));
     }
     for (f, v) in freqs.iter_mut().enumerate().take(d / 4) {

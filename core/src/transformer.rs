@@ -249,7 +249,7 @@ pub fn update(
     let a = config.agg_size0 as usize;
     let nhead = config.nhead as usize;
     let hd = config.mlp_hidden as usize;
-    if nhead == 0 || d % nhead != 0 || a == 0 {
+    if nhead == 0 || !d.is_multiple_of(nhead) || a == 0 {
         return Err(internal("transformer dims"));
     }
     let dh = d / nhead;

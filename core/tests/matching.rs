@@ -302,7 +302,7 @@ fn naive_fine_pick(
             csum[r] += libm::expf(sim[l][r] - cmax[r]);
         }
     }
-    let ring = |r: usize| r / 10 == 0 || r % 10 == 0 || r / 10 == 9 || r % 10 == 9;
+    let ring = |r: usize| r / 10 == 0 || r.is_multiple_of(10) || r / 10 == 9 || r % 10 == 9;
     let first_max = |v: &mut dyn Iterator<Item = f32>| {
         let (mut b, mut a) = (f32::NEG_INFINITY, 0);
         for (k, x) in v.enumerate() {

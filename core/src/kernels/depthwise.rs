@@ -19,8 +19,8 @@ pub fn aggregate(
     y: &mut [f32],
 ) -> Result<(), Error> {
     if a == 0
-        || h % a != 0
-        || w % a != 0
+        || !h.is_multiple_of(a)
+        || !w.is_multiple_of(a)
         || x.len() < h * w * c
         || weight.len() != c * a * a
         || y.len() < (h / a) * (w / a) * c

@@ -7,7 +7,8 @@ use crate::error::{internal, Error};
 /// `x` is `[h][w][c]`; `y` gets `[h/a][w/a][c]`. The maximum is taken in row-major window order
 /// (a NaN input propagates, as in PyTorch).
 pub fn maxpool(be: Backend, x: &[f32], h: usize, w: usize, c: usize, a: usize, y: &mut [f32]) -> Result<(), Error> {
-    if a == 0 || h % a != 0 || w % a != 0 || x.len() < h * w * c || y.len() < (h / a) * (w / a) * c {
+    if a == 0 || !h.is_multiple_of(a) || !w.is_multiple_of(a) || x.len() < h * w * c || y.len() < (h / a) * (w / a) * c
+    {
         return Err(internal("maxpool shapes"));
     }
     match be.resolve() {

@@ -7,7 +7,7 @@
 //!
 //! SIMD backends compute the same sum with fused multiply-adds in the order bias, (ky, ci, kx)
 //! (kernel rows outermost), vectorised along output columns, from a register tile of output
-//! channels and columns (AVX-512: 8 channels x 3 vectors of 16; [`direct`]). They
+//! channels and columns (AVX-512: 8 channels x 3 vectors of 16; `direct`). They
 //! need caller scratch of [`scratch_len`] f32s ([`conv3x3_rows_with`]): the weights packed into
 //! panels of 8 output channels (`[cout/PK][cin][9][PK]`, once per call, shared by the tasks) and,
 //! per task, a ring of three staged input rows per channel, zero padded at both ends (stride 2:

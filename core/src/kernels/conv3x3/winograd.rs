@@ -151,8 +151,8 @@ fn transform_filter(g: &[f32]) -> [f32; 16] {
     let mut t = [[0.0f64; 3]; 4];
     for col in 0..3 {
         let v = apply(gd(0, col), gd(1, col), gd(2, col));
-        for i in 0..4 {
-            t[i][col] = v[i];
+        for (row, &vi) in t.iter_mut().zip(&v) {
+            row[col] = vi;
         }
     }
     let mut u = [0.0f32; 16];

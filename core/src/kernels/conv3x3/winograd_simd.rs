@@ -145,7 +145,7 @@ pub(crate) fn input(
     let (l, mb) = (lanes(be), pack_rows(be));
     let rows_fit = rows.iter().all(|r| r.len() >= 2 * tiles + 2 * l);
     let v_fits = 16usize.checked_mul(m_pad).and_then(|x| x.checked_mul(cin)).is_some_and(|x| x <= v.len());
-    let aligned = l > 1 && tiles % l == 0 && m0 % l == 0 && mb % l == 0 && m_pad % mb == 0;
+    let aligned = l > 1 && tiles.is_multiple_of(l) && m0.is_multiple_of(l) && mb % l == 0 && m_pad.is_multiple_of(mb);
     if !rows_fit || !v_fits || !aligned || m0 + tiles > m_pad || ci >= cin {
         return Err(internal("winograd input transform bounds"));
     }
@@ -194,7 +194,7 @@ pub(crate) fn output(
     let l = lanes(be);
     let m_fits = 15usize.checked_mul(comp_stride).and_then(|x| x.checked_add(tiles)).is_some_and(|x| x <= m.len());
     let out_fits = out.iter().all(|r| r.as_ref().is_none_or(|r| r.len() >= ow));
-    if l <= 1 || tiles % l != 0 || !m_fits || !out_fits || 2 * tiles < ow {
+    if l <= 1 || !tiles.is_multiple_of(l) || !m_fits || !out_fits || 2 * tiles < ow {
         return Err(internal("winograd output transform bounds"));
     }
     let p = WinoOut {

@@ -182,6 +182,7 @@ fn min_max(be: Backend, input: &Slab, c0: usize, c1: usize, lo: usize, hi: usize
 /// Zero point and scale of the activations in `input` rows `[lo, hi)`, the channels split into
 /// `n` tasks (each leaves its minimum and maximum at the start of its scratch slot; merged in
 /// task order, which cannot change a minimum or a maximum).
+#[allow(clippy::too_many_arguments)]
 fn activation_quant(
     be: Backend,
     par: &dyn Parallel,

@@ -155,7 +155,7 @@ pub enum Tokens<'a> {
 
 /// The product for `nt` tokens: returns `(out, owp)`, the output channel-major in `scratch`
 /// (`out[o * owp + t]`; the padding tokens `nt..owp` hold `act(b[o])`); `scratch` of [`tile_len`].
-/// `be` must have an integer kernel ([`supported`](super::conv3x3_int8::supported)).
+/// `be` must have an integer kernel ([`supported`](super::row::supported)).
 pub fn tile<'s>(
     be: Backend,
     p: &PackedLinear,

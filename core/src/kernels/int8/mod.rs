@@ -1,5 +1,5 @@
 //! int8 kernels: the 3x3 convolution and the linear layers on 8-bit weights, both running the
-//! same integer row kernel ([`row`]) on activations quantized per call ([`quantize`]).
+//! same integer row kernel (`row`) on activations quantized per call (`quantize`).
 
 pub mod conv3x3;
 pub mod linear;

@@ -21,7 +21,7 @@ pub(crate) fn conv3x3_row_i8(be: Backend, a: &Conv3RowI8, out: &mut [f32]) -> Re
         return Ok(());
     }
     let blocks = a.cout.div_ceil(PK);
-    if a.owp % 16 != 0 || a.ky0 > a.ky1 || a.ky1 > 3 || a.cq == 0 {
+    if !a.owp.is_multiple_of(16) || a.ky0 > a.ky1 || a.ky1 > 3 || a.cq == 0 {
         return Err(bad());
     }
     if a.packed.len() < blocks * 9 * a.cq * PK * 4 || a.wsum.len() < blocks * PK * 3 || a.cscale.len() < blocks * PK {

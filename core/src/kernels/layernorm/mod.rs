@@ -14,7 +14,7 @@ pub const LN_EPS: f32 = 1e-5;
 
 /// Normalises each of the `x.len() / d` rows of `x` in place.
 pub fn layernorm(be: Backend, x: &mut [f32], d: usize, gamma: &[f32], beta: &[f32]) -> Result<(), Error> {
-    if d == 0 || x.len() % d != 0 || gamma.len() != d || beta.len() != d {
+    if d == 0 || !x.len().is_multiple_of(d) || gamma.len() != d || beta.len() != d {
         return Err(internal("layernorm shapes"));
     }
     match be.resolve() {
