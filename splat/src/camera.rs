@@ -11,8 +11,8 @@ use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
-use super::math::{self, M3, V3};
 use super::{serr, Result, SplatError};
+use glam::{DMat3, DQuat, DVec3};
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Camera {
@@ -25,9 +25,43 @@ pub struct Camera {
     pub cx: f64,
     pub cy: f64,
     /// World→camera rotation, row-major (x right, y down, z forward).
-    pub rotation: M3,
+    pub rotation: [[f64; 3]; 3],
     /// World→camera translation: `X_cam = R X_world + t`.
-    pub translation: V3,
+    pub translation: [f64; 3],
+}
+
+/// Row-major `m[r][c]` (our `Camera`, `cameras.json` and `.npy` layout) to glam's column-major matrix.
+pub fn from_rows(m: &[[f64; 3]; 3]) -> DMat3 {
+    DMat3::from_cols_array_2d(m).transpose()
+}
+
+/// glam matrix to row-major `m[r][c]`.
+pub fn to_rows(m: DMat3) -> [[f64; 3]; 3] {
+    m.transpose().to_cols_array_2d()
+}
+
+/// A rotation whose third row is `forward` (camera z) and whose second row is as close as possible
+/// to `down` (camera y): the world→camera rotation of a camera looking along `forward`. (glam's
+/// `look_to_*` exist for `DMat4` only and have no fallback for `down ∥ forward`.)
+pub fn look_rotation(forward: DVec3, down: DVec3) -> DMat3 {
+    let z = forward.normalize_or(forward);
+    let down = [down, DVec3::X].into_iter().find(|d| d.cross(z).length() >= 1e-9).unwrap_or(DVec3::Y);
+    let x = down.cross(z).normalize_or(DVec3::ZERO);
+    DMat3::from_rows(x, z.cross(x), z)
+}
+
+/// Largest deviation of `m·mᵀ` from the identity and `det(m) − 1` (orthonormality check; glam has
+/// no such measure).
+pub fn orthonormality_error(m: &DMat3) -> f64 {
+    let e = (*m * m.transpose() - DMat3::IDENTITY).abs().to_cols_array().into_iter().fold(0.0, f64::max);
+    e.max((m.determinant() - 1.0).abs())
+}
+
+/// Unit quaternion `(w, x, y, z)` with `w >= 0` of a rotation matrix.
+pub fn mat_to_quat(m: &DMat3) -> [f64; 4] {
+    let q = DQuat::from_mat3(m).normalize();
+    let q = if q.w < 0.0 { -q } else { q };
+    [q.w, q.x, q.y, q.z]
 }
 
 /// The largest image side we accept from a camera file.
@@ -35,7 +69,15 @@ pub const MAX_SIDE: u64 = 1 << 15;
 
 impl Camera {
     /// A camera at the image-centre principal point (`cx = W/2 − 0.5`).
-    pub fn centered(name: &str, width: u32, height: u32, fx: f64, fy: f64, rotation: M3, translation: V3) -> Camera {
+    pub fn centered(
+        name: &str,
+        width: u32,
+        height: u32,
+        fx: f64,
+        fy: f64,
+        rotation: [[f64; 3]; 3],
+        translation: [f64; 3],
+    ) -> Camera {
         Camera {
             name: name.to_string(),
             width,
@@ -50,37 +92,65 @@ impl Camera {
     }
 
     /// A camera at `center` looking at `target`, with image "down" as close to `down` as possible.
-    pub fn look_at(name: &str, width: u32, height: u32, focal: f64, center: V3, target: V3, down: V3) -> Camera {
-        let r = math::look_rotation(math::sub(target, center), down);
-        let t = math::scale(math::mat_vec(&r, center), -1.0);
-        Camera::centered(name, width, height, focal, focal, r, t)
+    pub fn look_at(
+        name: &str,
+        width: u32,
+        height: u32,
+        focal: f64,
+        center: [f64; 3],
+        target: [f64; 3],
+        down: [f64; 3],
+    ) -> Camera {
+        let (center, target) = (DVec3::from(center), DVec3::from(target));
+        let r = look_rotation(target - center, down.into());
+        Camera::centered(name, width, height, focal, focal, to_rows(r), (-(r * center)).into())
+    }
+
+    /// The world→camera rotation as a glam matrix.
+    pub fn r(&self) -> DMat3 {
+        from_rows(&self.rotation)
+    }
+
+    /// The world→camera translation as a glam vector.
+    pub fn t(&self) -> DVec3 {
+        self.translation.into()
     }
 
     /// The camera centre in world coordinates: `C = −Rᵀ t`.
-    pub fn center(&self) -> V3 {
-        math::scale(math::mat_t_vec(&self.rotation, self.translation), -1.0)
+    pub fn c(&self) -> DVec3 {
+        -(self.r().transpose() * self.t())
     }
 
-    pub fn world_to_cam(&self, x: V3) -> V3 {
-        math::add(math::mat_vec(&self.rotation, x), self.translation)
+    /// [`Camera::c`] as an array.
+    pub fn center(&self) -> [f64; 3] {
+        self.c().into()
     }
 
-    pub fn cam_to_world(&self, x: V3) -> V3 {
-        math::mat_t_vec(&self.rotation, math::sub(x, self.translation))
+    pub fn world_to_cam(&self, x: DVec3) -> DVec3 {
+        self.r() * x + self.t()
+    }
+
+    pub fn cam_to_world(&self, x: DVec3) -> DVec3 {
+        self.r().transpose() * (x - self.t())
     }
 
     /// Projects a camera-frame point to index coordinates.
-    pub fn project_cam(&self, x: V3) -> (f64, f64) {
-        (self.fx * x[0] / x[2] + self.cx, self.fy * x[1] / x[2] + self.cy)
+    pub fn project_cam(&self, x: DVec3) -> (f64, f64) {
+        (self.fx * x.x / x.z + self.cx, self.fy * x.y / x.z + self.cy)
     }
 
     /// Camera-frame point at index coordinates (u, v) and z-depth `z`.
-    pub fn unproject(&self, u: f64, v: f64, z: f64) -> V3 {
-        [(u - self.cx) / self.fx * z, (v - self.cy) / self.fy * z, z]
+    pub fn unproject(&self, u: f64, v: f64, z: f64) -> DVec3 {
+        DVec3::new((u - self.cx) / self.fx * z, (v - self.cy) / self.fy * z, z)
     }
 
-    /// The intrinsic matrix in pixel-index convention.
-    pub fn k(&self) -> M3 {
+    /// Camera-frame direction of the ray through index coordinates (u, v) (z = 1).
+    pub fn ray(&self, u: f64, v: f64) -> DVec3 {
+        DVec3::new((u - self.cx) / self.fx, (v - self.cy) / self.fy, 1.0)
+    }
+
+    /// The intrinsic matrix in pixel-index convention, row-major.
+    pub fn k(&self) -> [[f64; 3]; 3] {
         [[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]]
     }
 
@@ -115,10 +185,9 @@ impl Camera {
     }
 
     /// Relative pose `(R, t)` taking this camera's frame to `other`'s: `X_o = R X_s + t`.
-    pub fn relative_to(&self, other: &Camera) -> (M3, V3) {
-        let r = math::mat_mul(&other.rotation, &math::transpose(&self.rotation));
-        let t = math::sub(other.translation, math::mat_vec(&r, self.translation));
-        (r, t)
+    pub fn relative_to(&self, other: &Camera) -> (DMat3, DVec3) {
+        let r = other.r() * self.r().transpose();
+        (r, other.t() - r * self.t())
     }
 
     fn validate(&self, what: &str) -> Result<()> {
@@ -140,7 +209,7 @@ impl Camera {
         if self.rotation.iter().flatten().chain(self.translation.iter()).any(|v| !v.is_finite()) {
             return Err(serr!("{what}: pose has a non-finite value"));
         }
-        let e = math::orthonormality_error(&self.rotation);
+        let e = orthonormality_error(&self.r());
         if e > 1e-3 {
             return Err(serr!("{what}: rotation is not a rotation matrix (orthonormality error {e:.2e})"));
         }
@@ -178,9 +247,9 @@ pub fn parse_cameras_json(bytes: &[u8]) -> Result<Vec<Camera>> {
         if c.width == 0 || c.height == 0 || c.width > MAX_SIDE || c.height > MAX_SIDE {
             return Err(serr!("{what}: image size {}x{} is out of range (1..={MAX_SIDE})", c.width, c.height));
         }
-        let r = math::transpose(&c.rotation);
-        let t = math::scale(math::mat_vec(&r, c.position), -1.0);
-        let cam = Camera::centered(&name, c.width as u32, c.height as u32, c.fx, c.fy, r, t);
+        let r = from_rows(&c.rotation).transpose();
+        let t = -(r * DVec3::from(c.position));
+        let cam = Camera::centered(&name, c.width as u32, c.height as u32, c.fx, c.fy, to_rows(r), t.into());
         cam.validate(&what)?;
         out.push(cam);
     }
@@ -202,7 +271,7 @@ pub fn to_cameras_json(cams: &[Camera]) -> String {
             width: c.width as u64,
             height: c.height as u64,
             position: c.center(),
-            rotation: math::transpose(&c.rotation),
+            rotation: to_rows(c.r().transpose()),
             fx: c.fx,
             fy: c.fy,
         })
@@ -449,7 +518,7 @@ pub fn colmap_to_cameras(cams: &[ColmapCamera], images: &[ColmapImage]) -> Resul
             fy,
             cx: cx - 0.5,
             cy: cy - 0.5,
-            rotation: math::quat_to_mat(q),
+            rotation: to_rows(DMat3::from_quat(DQuat::from_xyzw(q[1], q[2], q[3], q[0]))),
             translation: im.t,
         };
         c.validate(&format!("COLMAP image {} ({})", im.id, im.name))?;
@@ -539,6 +608,6 @@ pub fn to_colmap(c: &Camera, id: i64) -> (ColmapCamera, ColmapImage) {
             height: c.height as u64,
             params: vec![c.fx, c.fy, c.cx + 0.5, c.cy + 0.5],
         },
-        ColmapImage { id, q: math::mat_to_quat(&c.rotation), t: c.translation, camera_id: id, name: c.name.clone() },
+        ColmapImage { id, q: mat_to_quat(&c.r()), t: c.translation, camera_id: id, name: c.name.clone() },
     )
 }

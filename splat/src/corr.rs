@@ -10,7 +10,7 @@
 use serde::{Deserialize, Serialize};
 
 use super::camera::Camera;
-use super::math::{self, M3, V3};
+use glam::{DMat3, DVec3, Mat3, Vec3};
 
 /// A view with its depth map (H x W, 0 = invalid).
 #[derive(Clone, Copy)]
@@ -45,8 +45,8 @@ pub struct Warp {
 pub struct Pair<'a> {
     pub a: DepthView<'a>,
     pub b: DepthView<'a>,
-    r: M3,
-    t: V3,
+    r: DMat3,
+    t: DVec3,
 }
 
 impl<'a> Pair<'a> {
@@ -61,8 +61,8 @@ impl<'a> Pair<'a> {
             return Err(Miss::NoDepth);
         }
         let xa = self.a.cam.unproject(x, y, d);
-        let xb = math::add(math::mat_vec(&self.r, xa), self.t);
-        if !(xb[2] > 1e-9) {
+        let xb = self.r * xa + self.t;
+        if !(xb.z > 1e-9) {
             return Err(Miss::Behind);
         }
         let (u, v) = self.b.cam.project_cam(xb);
@@ -75,7 +75,7 @@ impl<'a> Pair<'a> {
         if !(dt > 0.0) {
             return Err(Miss::NoTargetDepth);
         }
-        Ok(Warp { u, v, z: xb[2], target_depth: dt })
+        Ok(Warp { u, v, z: xb.z, target_depth: dt })
     }
 
     /// Warps pixel (x, y) of view a with its own depth, then applies the consistency check.
@@ -112,8 +112,10 @@ impl<'a> Pair<'a> {
     }
 
     /// The essential matrix `E = [t]× R` of the pair (normalised coordinates, a → b).
-    pub fn essential(&self) -> M3 {
-        math::mat_mul(&math::skew(self.t), &self.r)
+    pub fn essential(&self) -> DMat3 {
+        // [t]× applied to each column of R.
+        let r = self.r;
+        DMat3::from_cols(self.t.cross(r.x_axis), self.t.cross(r.y_axis), self.t.cross(r.z_axis))
     }
 
     /// The trainer's warp of pixel (x, y) of view a: LoFTR / EfficientLoFTR `warp_kpts`, in f32 as the
@@ -130,12 +132,9 @@ impl<'a> Pair<'a> {
             return None;
         }
         // Unproject (K0⁻¹ · (x d, y d, d)), rigid transform, project with K1 and divide by z + 1e-4.
-        let xh = [x * d, y * d, d];
-        let x0 = mat_vec_f32(&lw.k0_inv, xh);
-        let rx = mat_vec_f32(&lw.r, x0);
-        let x1 = [rx[0] + lw.t[0], rx[1] + lw.t[1], rx[2] + lw.t[2]];
-        let p = mat_vec_f32(&lw.k1, x1);
-        let (u, v) = (p[0] / (p[2] + lw.z_eps), p[1] / (p[2] + lw.z_eps));
+        let x1 = lw.r * (lw.k0_inv * Vec3::new(x * d, y * d, d)) + lw.t;
+        let p = lw.k1 * x1;
+        let (u, v) = (p.x / (p.z + lw.z_eps), p.y / (p.z + lw.z_eps));
         let (wb, hb) = (self.b.cam.width as f32, self.b.cam.height as f32);
         if !(u > 0.0 && u < wb - 1.0 && v > 0.0 && v < hb - 1.0) {
             return None;
@@ -143,7 +142,7 @@ impl<'a> Pair<'a> {
         // The target depth is read at the truncated coordinates (torch `.long()`), not the rounded ones.
         let d1 = self.b.depth[v as usize * self.b.cam.width as usize + u as usize];
         // d1 = 0 gives ±inf or NaN here: both fail, as in torch.
-        (((d1 - x1[2]) / d1).abs() < lw.eps).then_some((u, v))
+        (((d1 - x1.z) / d1).abs() < lw.eps).then_some((u, v))
     }
 }
 
@@ -151,10 +150,10 @@ impl<'a> Pair<'a> {
 /// way the LoFTR / EfficientLoFTR MegaDepth and ScanNet loaders build them: `T_0to1 = T1 · T0⁻¹` in
 /// f64 cast to f32, `K` cast to f32 and inverted in f32 (depth maps are stored in f32 already).
 pub struct LoftrWarp {
-    k0_inv: [[f32; 3]; 3],
-    k1: [[f32; 3]; 3],
-    r: [[f32; 3]; 3],
-    t: [f32; 3],
+    k0_inv: Mat3,
+    k1: Mat3,
+    r: Mat3,
+    t: Vec3,
     /// Added to the projected z before the division (LoFTR: 1e-4, "to avoid zero depth").
     pub z_eps: f32,
     /// Relative depth-consistency threshold (LoFTR hard-codes 0.2).
@@ -168,28 +167,27 @@ impl LoftrWarp {
     }
 
     pub fn with_constants(pair: &Pair, z_eps: f32, eps: f32) -> LoftrWarp {
-        let f = |m: &M3| m.map(|row| row.map(|v| v as f32));
         let (a, b) = (pair.a.cam, pair.b.cam);
         let (fx, fy, cx, cy) = (a.fx as f32, a.fy as f32, a.cx as f32, a.cy as f32);
-        let k0_inv = [[1.0 / fx, 0.0, -cx / fx], [0.0, 1.0 / fy, -cy / fy], [0.0, 0.0, 1.0]];
-        LoftrWarp { k0_inv, k1: f(&b.k()), r: f(&pair.r), t: pair.t.map(|v| v as f32), z_eps, eps }
+        let k0_inv = Mat3::from_cols(
+            Vec3::new(1.0 / fx, 0.0, 0.0),
+            Vec3::new(0.0, 1.0 / fy, 0.0),
+            Vec3::new(-cx / fx, -cy / fy, 1.0),
+        );
+        let k1 = super::camera::from_rows(&b.k()).as_mat3();
+        LoftrWarp { k0_inv, k1, r: pair.r.as_mat3(), t: pair.t.as_vec3(), z_eps, eps }
     }
-}
-
-fn mat_vec_f32(m: &[[f32; 3]; 3], v: [f32; 3]) -> [f32; 3] {
-    m.map(|row| row[0] * v[0] + row[1] * v[1] + row[2] * v[2])
 }
 
 /// Symmetric epipolar error (paper Table I) of the match (pa in a, pb in b), in normalised image
 /// coordinates: ½(|x̃bᵀE x̃a| / ‖(E x̃a)₁,₂‖ + |x̃aᵀEᵀ x̃b| / ‖(Eᵀ x̃b)₁,₂‖).
-pub fn symmetric_epipolar(e: &M3, ka: &Camera, kb: &Camera, pa: (f64, f64), pb: (f64, f64)) -> f64 {
-    let xa = [(pa.0 - ka.cx) / ka.fx, (pa.1 - ka.cy) / ka.fy, 1.0];
-    let xb = [(pb.0 - kb.cx) / kb.fx, (pb.1 - kb.cy) / kb.fy, 1.0];
-    let l = math::mat_vec(e, xa);
-    let lt = math::mat_t_vec(e, xb);
-    let num = math::dot(xb, l).abs();
-    let n1 = (l[0] * l[0] + l[1] * l[1]).sqrt();
-    let n2 = (lt[0] * lt[0] + lt[1] * lt[1]).sqrt();
+pub fn symmetric_epipolar(e: &DMat3, ka: &Camera, kb: &Camera, pa: (f64, f64), pb: (f64, f64)) -> f64 {
+    let (xa, xb) = (ka.ray(pa.0, pa.1), kb.ray(pb.0, pb.1));
+    let l = *e * xa;
+    let lt = e.transpose() * xb;
+    let num = xb.dot(l).abs();
+    let n1 = l.truncate().length();
+    let n2 = lt.truncate().length();
     if n1 == 0.0 || n2 == 0.0 {
         return 0.0;
     }

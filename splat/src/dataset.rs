@@ -22,15 +22,16 @@ use super::camera::{self, Camera};
 use super::corr::{self, DepthView, Pair, TableI, TableISum};
 use super::features;
 use super::image_io::{self, write_atomic, Rgb8};
-use super::math;
 use super::ply;
 use super::render::{DepthMode, Frame, RenderOptions, Renderer};
 use super::rng::Rng;
 use super::scene::{self, Scene};
-use super::synth::Geometry;
 use super::views::{self, CheckConfig, CheckReference, CheckStats, SamplingConfig};
 use super::{serr, Result, SplatError};
 use crate::npy;
+
+mod eval;
+pub use eval::{evaluate, read_geometry, AnalyticErrors, EvalReport, EvalRow};
 
 /// Which pixels get a depth (all others are exactly 0).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -198,10 +199,7 @@ fn read_json<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<T> {
 /// `.npy` output through [`write_atomic`] (a temporary name unique to this process, so shards that
 /// race on the shared plan arrays never interleave; `npy::write` uses one fixed temporary name).
 fn npy_write<T: npy::NpyElement>(path: &Path, data: &[T], shape: &[usize]) -> Result<()> {
-    if shape.iter().product::<usize>() != data.len() {
-        return Err(serr!("{}: shape {shape:?} does not hold {} values", path.display(), data.len()));
-    }
-    write_atomic(path, &npy::to_bytes(data, shape))
+    write_atomic(path, &npy::to_bytes(data, shape).map_err(|e| serr!("{}: {e}", path.display()))?)
 }
 
 /// Loads the scene (PLY) and the training cameras of a configuration.
@@ -229,7 +227,7 @@ pub fn valid_mask(frame: &Frame, cam: &Camera, v: &Validity) -> Vec<bool> {
             if nl / a < v.coherence_min {
                 continue;
             }
-            let r = math::normalize([(x as f64 - cam.cx) / cam.fx, (y as f64 - cam.cy) / cam.fy, 1.0]);
+            let r = cam.ray(x as f64, y as f64).normalize();
             let c = (ns[0] as f64 * r[0] + ns[1] as f64 * r[1] + ns[2] as f64 * r[2]).abs() / nl;
             out[p] = c >= cos_max;
         }
@@ -810,187 +808,4 @@ fn contact_sheet(out: &Path, plan: &Plan, pairs: &[(usize, usize, f32)], cfg: &D
         y += r.height + 4;
     }
     sheet.write_png(&out.join("contact_sheet.png"))
-}
-
-// ---------------------------------------------------------------------------------------------
-// Evaluation
-
-/// Errors against the exact geometry of a procedural scene.
-#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
-pub struct AnalyticErrors {
-    /// Pixels with a depth.
-    pub depth_pixels: u64,
-    pub depth_rel_median: f64,
-    pub depth_rel_p90: f64,
-    /// Ground-truth matches (ε = the dataset's gt_eps) whose analytic counterpart is visible, away
-    /// from exact silhouettes and creases by the margin.
-    pub matches: u64,
-    pub match_px_median: f64,
-    pub match_px_p99: f64,
-    /// Fraction of matches within 0.1 px of the analytic correspondence.
-    pub within_0_1px: f64,
-    /// The same on planar surfaces only, and on curved ones only.
-    pub planar_matches: u64,
-    pub planar_within_0_1px: f64,
-    pub curved_matches: u64,
-    pub curved_within_0_1px: f64,
-    pub curved_px_median: f64,
-    /// Silhouette margin in projected Gaussian σ.
-    pub margin_sigma: f64,
-}
-
-#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
-pub struct EvalRow {
-    pub depth: String,
-    pub table_i: TableI,
-    pub analytic: Option<AnalyticErrors>,
-}
-
-#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
-pub struct EvalReport {
-    pub pairs: usize,
-    pub stride: usize,
-    pub rows: Vec<EvalRow>,
-}
-
-fn percentile(v: &mut [f64], q: f64) -> f64 {
-    if v.is_empty() {
-        return 0.0;
-    }
-    v.sort_by(f64::total_cmp);
-    v[((v.len() - 1) as f64 * q).round() as usize]
-}
-
-/// Table I (and, with `geometry`, errors against the exact geometry) for every depth kind stored in
-/// `dir`, over at most `max_pairs` pairs, every `stride`-th pixel, both directions of each pair.
-pub fn evaluate(
-    dir: &Path,
-    geometry: Option<&Geometry>,
-    max_pairs: usize,
-    stride: usize,
-    margin_sigma: f64,
-) -> Result<EvalReport> {
-    let cfg: DatasetConfig = read_json(&dir.join("config.json"))?;
-    let plan: Plan = read_json(&dir.join("views.json"))?;
-    let (pairs, shape) = npy::read::<i64>(&dir.join("pairs.npy")).map_err(SplatError)?;
-    if shape.len() != 2 || shape[1] != 2 {
-        return Err(serr!("pairs.npy has shape {shape:?}, expected [P, 2]"));
-    }
-    let pairs: Vec<(usize, usize)> =
-        pairs.chunks_exact(2).take(max_pairs).map(|p| (p[0] as usize, p[1] as usize)).collect();
-    if pairs.iter().any(|p| p.0 >= plan.views.len() || p.1 >= plan.views.len()) {
-        return Err(serr!("pairs.npy refers to views that views.json does not have"));
-    }
-    let mut sources: Vec<(String, String)> = Vec::new();
-    for m in DepthMode::ALL {
-        let d = format!("depths_{}", m.name());
-        if dir.join(&d).exists() {
-            sources.push((m.name().to_string(), d));
-        }
-    }
-    if sources.is_empty() {
-        sources.push((cfg.depth.name().to_string(), "depths".to_string()));
-    }
-    let mut analytic_depth: BTreeMap<usize, Vec<f32>> = BTreeMap::new();
-    let mut interior: BTreeMap<usize, Vec<bool>> = BTreeMap::new();
-    if let Some(g) = geometry {
-        for &(i, j) in &pairs {
-            for v in [i, j] {
-                let cam = &plan.views[v].camera;
-                if let std::collections::btree_map::Entry::Vacant(e) = analytic_depth.entry(v) {
-                    interior.insert(v, g.interior_mask(cam, margin_sigma));
-                    e.insert(g.depth_map(cam));
-                }
-            }
-        }
-    }
-    let mut rows = Vec::new();
-    for (name, d) in &sources {
-        let mut sum = TableISum::default();
-        let mut depth_rel = Vec::new();
-        let mut px_err = Vec::new();
-        let mut planar = Vec::new();
-        let mut curved = Vec::new();
-        let mut cache: BTreeMap<usize, Vec<f32>> = BTreeMap::new();
-        for &(i, j) in &pairs {
-            for v in [i, j] {
-                if let std::collections::btree_map::Entry::Vacant(e) = cache.entry(v) {
-                    e.insert(load_depth(dir, d, v)?);
-                }
-            }
-            for (a, b) in [(i, j), (j, i)] {
-                let (ca, cb) = (&plan.views[a].camera, &plan.views[b].camera);
-                let pair =
-                    Pair::new(DepthView { cam: ca, depth: &cache[&a] }, DepthView { cam: cb, depth: &cache[&b] });
-                sum.add(corr::table_i_pair(&pair, 0.2, stride));
-                if let Some(g) = geometry {
-                    let (ta, tb) = (&analytic_depth[&a], &analytic_depth[&b]);
-                    let exact = Pair::new(DepthView { cam: ca, depth: ta }, DepthView { cam: cb, depth: tb });
-                    let w = ca.width as usize;
-                    let wb = cb.width as usize;
-                    let (ia, ib) = (&interior[&a], &interior[&b]);
-                    for y in (0..ca.height as usize).step_by(stride) {
-                        for x in (0..w).step_by(stride) {
-                            let dv = cache[&a][y * w + x] as f64;
-                            let dt = ta[y * w + x] as f64;
-                            if dv > 0.0 && dt > 0.0 && a == i {
-                                depth_rel.push((dv - dt).abs() / dt);
-                            }
-                            if !ia[y * w + x] {
-                                continue;
-                            }
-                            if let (Ok(m), true) = (pair.warp(x, y, cfg.gt_eps), dt > 0.0) {
-                                // The analytic correspondence, if the exact surface point is visible in b
-                                // and away from b's silhouettes too.
-                                if let Ok(e) = exact.warp_with_depth(x as f64, y as f64, dt) {
-                                    let vis = g.depth_at(cb, e.u, e.v).is_some_and(|z| (z - e.z).abs() < 1e-4 * e.z);
-                                    let pb = (e.v.round() as usize).min(cb.height as usize - 1) * wb
-                                        + (e.u.round() as usize).min(wb - 1);
-                                    if vis && ib[pb] {
-                                        let err = ((m.u - e.u).powi(2) + (m.v - e.v).powi(2)).sqrt();
-                                        px_err.push(err);
-                                        let sid = g.surface_at(ca, x as f64, y as f64);
-                                        if sid.is_some_and(|k| g.is_curved(k)) {
-                                            curved.push(err);
-                                        } else {
-                                            planar.push(err);
-                                        }
-                                    }
-                                }
-                            }
-                        }
-                    }
-                }
-            }
-            if cache.len() > 32 {
-                cache.clear();
-            }
-        }
-        let analytic = geometry.map(|_| {
-            let frac = |v: &[f64]| v.iter().filter(|&&e| e <= 0.1).count() as f64 / v.len().max(1) as f64;
-            let within = frac(&px_err);
-            AnalyticErrors {
-                planar_matches: planar.len() as u64,
-                planar_within_0_1px: frac(&planar),
-                curved_matches: curved.len() as u64,
-                curved_within_0_1px: frac(&curved),
-                curved_px_median: percentile(&mut curved, 0.5),
-                margin_sigma,
-                depth_pixels: depth_rel.len() as u64,
-                depth_rel_median: percentile(&mut depth_rel, 0.5),
-                depth_rel_p90: percentile(&mut depth_rel, 0.9),
-                matches: px_err.len() as u64,
-                match_px_median: percentile(&mut px_err, 0.5),
-                match_px_p99: percentile(&mut px_err, 0.99),
-                within_0_1px: within,
-            }
-        });
-        rows.push(EvalRow { depth: name.clone(), table_i: sum.finish(), analytic });
-    }
-    Ok(EvalReport { pairs: pairs.len(), stride, rows })
-}
-
-/// Reads the geometry JSON written by `matchgs datagen synth`.
-pub fn read_geometry(path: &Path) -> Result<Geometry> {
-    read_json(path)
 }

@@ -32,7 +32,6 @@ pub mod corr;
 pub mod dataset;
 pub mod features;
 pub mod image_io;
-pub mod math;
 pub mod npy;
 pub mod ply;
 pub mod render;

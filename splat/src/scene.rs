@@ -4,8 +4,8 @@
 //! All in f32, as the INRIA rasterizer computes them.
 
 use super::camera::Camera;
-use super::math;
 use super::ply::Gaussians;
+use glam::DVec3;
 
 #[derive(Clone, Debug, Default)]
 pub struct Scene {
@@ -112,12 +112,8 @@ pub fn camera_extent(cams: &[Camera]) -> f64 {
     if cams.is_empty() {
         return 1.0;
     }
-    let mut mean = [0.0; 3];
-    for c in cams {
-        mean = math::add(mean, c.center());
-    }
-    mean = math::scale(mean, 1.0 / cams.len() as f64);
-    let r = cams.iter().map(|c| math::norm(math::sub(c.center(), mean))).fold(0.0, f64::max);
+    let mean = cams.iter().fold(DVec3::ZERO, |m, c| m + c.c()) * (1.0 / cams.len() as f64);
+    let r = cams.iter().map(|c| (c.c() - mean).length()).fold(0.0, f64::max);
     let e = r * 1.1;
     if e > 0.0 && e.is_finite() {
         e

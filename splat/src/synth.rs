@@ -17,7 +17,9 @@ use serde::{Deserialize, Serialize};
 
 use super::camera::Camera;
 use super::image_io::Texture;
-use super::math::{self, M3, V3};
+use glam::{DMat3, DVec3};
+
+use super::camera::mat_to_quat;
 use super::ply::{sh_coeffs, Gaussians, SH_C0};
 use super::rng::Rng;
 use super::{serr, Result};
@@ -28,14 +30,14 @@ use super::{serr, Result};
 pub enum Surface {
     /// A rectangle `center + a·u + b·v`, `|a| ≤ half[0]`, `|b| ≤ half[1]`; u ⟂ v unit vectors.
     Rect {
-        center: V3,
-        u: V3,
-        v: V3,
+        center: DVec3,
+        u: DVec3,
+        v: DVec3,
         half: [f64; 2],
         texture: usize,
     },
     Sphere {
-        center: V3,
+        center: DVec3,
         radius: f64,
         texture: usize,
     },
@@ -58,39 +60,39 @@ impl Surface {
     }
 
     /// Distance from `p` to the nearest point of the surface.
-    fn distance(&self, p: V3) -> f64 {
+    fn distance(&self, p: DVec3) -> f64 {
         match self {
             Surface::Rect { center, u, v, half, .. } => {
-                let d = math::sub(p, *center);
-                let a = math::dot(d, *u).clamp(-half[0], half[0]);
-                let b = math::dot(d, *v).clamp(-half[1], half[1]);
-                math::norm(math::sub(d, math::add(math::scale(*u, a), math::scale(*v, b))))
+                let d = p - *center;
+                let a = d.dot(*u).clamp(-half[0], half[0]);
+                let b = d.dot(*v).clamp(-half[1], half[1]);
+                (d - (*u * a + *v * b)).length()
             }
-            Surface::Sphere { center, radius, .. } => (math::norm(math::sub(p, *center)) - radius).abs(),
+            Surface::Sphere { center, radius, .. } => ((p - *center).length() - radius).abs(),
         }
     }
 
     /// Nearest hit `t > tmin` of the ray `o + t·d`.
-    fn intersect(&self, o: V3, d: V3, tmin: f64) -> Option<f64> {
+    fn intersect(&self, o: DVec3, d: DVec3, tmin: f64) -> Option<f64> {
         match self {
             Surface::Rect { center, u, v, half, .. } => {
-                let n = math::cross(*u, *v);
-                let den = math::dot(n, d);
+                let n = u.cross(*v);
+                let den = n.dot(d);
                 if den.abs() < 1e-15 {
                     return None;
                 }
-                let t = math::dot(n, math::sub(*center, o)) / den;
+                let t = n.dot(*center - o) / den;
                 if t <= tmin {
                     return None;
                 }
-                let p = math::sub(math::add(o, math::scale(d, t)), *center);
-                (math::dot(p, *u).abs() <= half[0] && math::dot(p, *v).abs() <= half[1]).then_some(t)
+                let p = o + d * t - *center;
+                (p.dot(*u).abs() <= half[0] && p.dot(*v).abs() <= half[1]).then_some(t)
             }
             Surface::Sphere { center, radius, .. } => {
-                let oc = math::sub(o, *center);
-                let a = math::dot(d, d);
-                let b = math::dot(oc, d);
-                let c = math::dot(oc, oc) - radius * radius;
+                let oc = o - *center;
+                let a = d.dot(d);
+                let b = oc.dot(d);
+                let c = oc.dot(oc) - radius * radius;
                 let disc = b * b - a * c;
                 if disc < 0.0 {
                     return None;
@@ -125,13 +127,13 @@ pub struct Geometry {
 
 impl Geometry {
     /// Adds an oriented box as six rectangles: `rotation` columns are the box axes.
-    pub fn add_box(&mut self, center: V3, rotation: M3, half: V3, texture: usize) {
-        let axis = |k: usize| [rotation[0][k], rotation[1][k], rotation[2][k]];
+    pub fn add_box(&mut self, center: DVec3, rotation: DMat3, half: DVec3, texture: usize) {
+        let axis = |k: usize| rotation.col(k);
         for k in 0..3 {
             let (a, b) = ((k + 1) % 3, (k + 2) % 3);
             for sgn in [-1.0, 1.0] {
                 self.surfaces.push(Surface::Rect {
-                    center: math::add(center, math::scale(axis(k), sgn * half[k])),
+                    center: center + axis(k) * (sgn * half[k]),
                     u: axis(a),
                     v: axis(b),
                     half: [half[a], half[b]],
@@ -142,12 +144,12 @@ impl Geometry {
     }
 
     /// Distance along `d` (not necessarily unit) to the nearest surface.
-    pub fn raycast(&self, o: V3, d: V3) -> Option<f64> {
+    pub fn raycast(&self, o: DVec3, d: DVec3) -> Option<f64> {
         self.hit(o, d).map(|h| h.0)
     }
 
     /// Nearest hit: distance along `d` and the surface index.
-    pub fn hit(&self, o: V3, d: V3) -> Option<(f64, usize)> {
+    pub fn hit(&self, o: DVec3, d: DVec3) -> Option<(f64, usize)> {
         let mut best: Option<(f64, usize)> = None;
         for (k, s) in self.surfaces.iter().enumerate() {
             if let Some(t) = s.intersect(o, d, 1e-9) {
@@ -171,15 +173,13 @@ impl Geometry {
 
     /// Surface index seen at index coordinates (u, v) of `cam`.
     pub fn surface_at(&self, cam: &Camera, u: f64, v: f64) -> Option<usize> {
-        let dc = [(u - cam.cx) / cam.fx, (v - cam.cy) / cam.fy, 1.0];
-        self.hit(cam.center(), math::mat_t_vec(&cam.rotation, dc)).map(|h| h.1)
+        self.hit(cam.c(), cam.r().transpose() * cam.ray(u, v)).map(|h| h.1)
     }
 
     /// Exact z-depth at index coordinates (u, v) of `cam` (None: no surface).
     pub fn depth_at(&self, cam: &Camera, u: f64, v: f64) -> Option<f64> {
-        let dc = [(u - cam.cx) / cam.fx, (v - cam.cy) / cam.fy, 1.0];
         // With d = Rᵀ dc the ray parameter equals the camera z.
-        self.raycast(cam.center(), math::mat_t_vec(&cam.rotation, dc))
+        self.raycast(cam.c(), cam.r().transpose() * cam.ray(u, v))
     }
 
     /// Exact z-depth map (H x W, 0 where the ray hits nothing).
@@ -203,8 +203,7 @@ impl Geometry {
         let mut z = vec![0f64; w * h];
         for p in 0..w * h {
             let (u, v) = ((p % w) as f64, (p / w) as f64);
-            let dc = [(u - cam.cx) / cam.fx, (v - cam.cy) / cam.fy, 1.0];
-            if let Some((t, k)) = self.hit(cam.center(), math::mat_t_vec(&cam.rotation, dc)) {
+            if let Some((t, k)) = self.hit(cam.c(), cam.r().transpose() * cam.ray(u, v)) {
                 ids[p] = k;
                 z[p] = t;
             }
@@ -313,26 +312,20 @@ pub struct SynthScene {
 pub fn room_geometry(with_sphere: bool) -> Geometry {
     let mut g = Geometry::default();
     let (hx, hy, hz) = (4.0, 4.0, 1.5);
-    g.surfaces.push(Surface::Rect {
-        center: [0.0, 0.0, 0.0],
-        u: [1.0, 0.0, 0.0],
-        v: [0.0, 1.0, 0.0],
-        half: [hx, hy],
-        texture: 1,
-    });
+    g.surfaces.push(Surface::Rect { center: DVec3::ZERO, u: DVec3::X, v: DVec3::Y, half: [hx, hy], texture: 1 });
     for (c, u) in [
-        ([hx, 0.0, hz], [0.0, 1.0, 0.0]),
-        ([-hx, 0.0, hz], [0.0, -1.0, 0.0]),
-        ([0.0, hy, hz], [-1.0, 0.0, 0.0]),
-        ([0.0, -hy, hz], [1.0, 0.0, 0.0]),
+        (DVec3::new(hx, 0.0, hz), DVec3::Y),
+        (DVec3::new(-hx, 0.0, hz), DVec3::NEG_Y),
+        (DVec3::new(0.0, hy, hz), DVec3::NEG_X),
+        (DVec3::new(0.0, -hy, hz), DVec3::X),
     ] {
-        g.surfaces.push(Surface::Rect { center: c, u, v: [0.0, 0.0, 1.0], half: [hx, hz], texture: 0 });
+        g.surfaces.push(Surface::Rect { center: c, u, v: DVec3::Z, half: [hx, hz], texture: 0 });
     }
-    let rz = |deg: f64| math::axis_angle([0.0, 0.0, 1.0], deg.to_radians());
-    g.add_box([-1.0, 0.6, 0.5], rz(30.0), [0.5, 0.5, 0.5], 1);
-    g.add_box([0.3, -1.2, 0.7], rz(-15.0), [0.3, 0.4, 0.7], 0);
+    let rz = |deg: f64| DMat3::from_axis_angle(DVec3::Z, deg.to_radians());
+    g.add_box(DVec3::new(-1.0, 0.6, 0.5), rz(30.0), DVec3::splat(0.5), 1);
+    g.add_box(DVec3::new(0.3, -1.2, 0.7), rz(-15.0), DVec3::new(0.3, 0.4, 0.7), 0);
     if with_sphere {
-        g.surfaces.push(Surface::Sphere { center: [1.2, 0.6, 0.6], radius: 0.6, texture: 1 });
+        g.surfaces.push(Surface::Sphere { center: DVec3::new(1.2, 0.6, 0.6), radius: 0.6, texture: 1 });
     }
     g
 }
@@ -402,7 +395,7 @@ pub fn sizing(geometry: &Geometry, cameras: &[Camera], cfg: &SynthConfig) -> Res
     let uniform = cfg.overlap * (area / n).sqrt();
     let focal = cfg.focal * cfg.width as f64;
     // The largest σ that keeps σ²κ·f / z ≤ b, z the nearest training camera's distance.
-    let z_near = |s: &Surface| cameras.iter().map(|c| s.distance(c.center())).fold(f64::INFINITY, f64::min).max(NEAR);
+    let z_near = |s: &Surface| cameras.iter().map(|c| s.distance(c.c())).fold(f64::INFINITY, f64::min).max(NEAR);
     let mut sigmas: Vec<f64> = geometry
         .surfaces
         .iter()
@@ -469,14 +462,13 @@ pub fn gaussians_on(
             textures[tex % textures.len()].sample(u, v)
         }
     };
-    let push = |g: &mut Gaussians, rng: &mut Rng, sigma_t: f64, p: V3, t: [V3; 3], rgb: [f32; 3]| {
+    let push = |g: &mut Gaussians, rng: &mut Rng, sigma_t: f64, p: DVec3, t: [DVec3; 3], rgb: [f32; 3]| {
         let [t1, t2, n] = t;
         let sigma_n = sigma_t * cfg.flatness;
-        g.positions.push([p[0] as f32, p[1] as f32, p[2] as f32]);
+        g.positions.push(p.as_vec3().to_array());
         g.opacity_logits.push(logit(cfg.opacity));
         g.log_scales.push([sigma_t.ln() as f32, sigma_t.ln() as f32, sigma_n.ln() as f32]);
-        let r = [[t1[0], t2[0], n[0]], [t1[1], t2[1], n[1]], [t1[2], t2[2], n[2]]];
-        let q = math::mat_to_quat(&r);
+        let q = mat_to_quat(&DMat3::from_cols(t1, t2, n));
         g.rotations.push([q[0] as f32, q[1] as f32, q[2] as f32, q[3] as f32]);
         for c in rgb {
             g.sh.push((c - 0.5) / SH_C0);
@@ -494,14 +486,14 @@ pub fn gaussians_on(
                 let nu = ((2.0 * half[0] / spacing).round() as usize).max(1);
                 let nv = ((2.0 * half[1] / spacing).round() as usize).max(1);
                 let (du, dv) = (2.0 * half[0] / nu as f64, 2.0 * half[1] / nv as f64);
-                let n = math::cross(*u, *v);
+                let n = u.cross(*v);
                 for a in 0..nu {
                     for b in 0..nv {
                         let ja = rng.range(-0.25, 0.25);
                         let jb = rng.range(-0.25, 0.25);
                         let x = -half[0] + (a as f64 + 0.5 + ja) * du;
                         let y = -half[1] + (b as f64 + 0.5 + jb) * dv;
-                        let p = math::add(*center, math::add(math::scale(*u, x), math::scale(*v, y)));
+                        let p = *center + (*u * x + *v * y);
                         let tc = color_of(
                             *texture,
                             (x + half[0]) / cfg.texture_size,
@@ -518,12 +510,11 @@ pub fn gaussians_on(
                     let z = 1.0 - 2.0 * (i as f64 + 0.5) / count as f64;
                     let r = (1.0 - z * z).sqrt();
                     let phi = golden * i as f64;
-                    let n = [r * phi.cos(), r * phi.sin(), z];
-                    let p = math::add(*center, math::scale(n, *radius));
-                    let t1 = math::normalize(math::cross([0.0, 0.0, 1.0], n));
-                    let t1 = if math::norm(t1) < 0.5 { [1.0, 0.0, 0.0] } else { t1 };
-                    let t2 = math::cross(n, t1);
-                    let tu = (n[1].atan2(n[0]) / (2.0 * std::f64::consts::PI) + 0.5) * 2.0;
+                    let n = DVec3::new(r * phi.cos(), r * phi.sin(), z);
+                    let p = *center + n * *radius;
+                    let t1 = DVec3::Z.cross(n).normalize_or(DVec3::X);
+                    let t2 = n.cross(t1);
+                    let tu = (n.y.atan2(n.x) / (2.0 * std::f64::consts::PI) + 0.5) * 2.0;
                     let tv = z.acos() / std::f64::consts::PI;
                     push(&mut g, &mut rng, sigma, p, [t1, t2, n], color_of(*texture, tu, tv));
                 }

@@ -14,7 +14,9 @@
 use serde::{Deserialize, Serialize};
 
 use super::camera::Camera;
-use super::math;
+use glam::{DMat3, DVec3};
+
+use super::camera;
 use super::render::{DepthMode, Frame};
 use super::rng::Rng;
 
@@ -37,21 +39,28 @@ pub fn mean_translation(cams: &[Camera]) -> f64 {
     if cams.is_empty() {
         return 0.0;
     }
-    cams.iter().map(|c| math::norm(c.translation)).sum::<f64>() / cams.len() as f64
+    cams.iter().map(|c| c.t().length()).sum::<f64>() / cams.len() as f64
 }
 
 /// One perturbed copy of `base`.
 pub fn sample_novel(base: &Camera, cfg: &SamplingConfig, mean_t: f64, rng: &mut Rng, name: &str) -> Camera {
     let axis = rng.unit_vector();
     let angle = rng.range(0.0, cfg.max_rotation_deg.to_radians());
-    let dr = math::axis_angle(axis, angle);
+    let dr = DMat3::from_axis_angle(DVec3::from(axis).normalize_or_zero(), angle);
     let dir = rng.unit_vector();
     let dist = rng.range(0.0, cfg.translation_factor * mean_t);
     let s = rng.range(cfg.focal_min, cfg.focal_max);
-    let center = math::add(base.center(), math::scale(dir, dist));
-    let rotation = math::mat_mul(&dr, &base.rotation);
-    let translation = math::scale(math::mat_vec(&rotation, center), -1.0);
-    Camera { name: name.to_string(), fx: base.fx * s, fy: base.fy * s, rotation, translation, ..base.clone() }
+    let center = base.c() + DVec3::from(dir) * dist;
+    let rotation = dr * base.r();
+    let translation = -(rotation * center);
+    Camera {
+        name: name.to_string(),
+        fx: base.fx * s,
+        fy: base.fy * s,
+        rotation: camera::to_rows(rotation),
+        translation: translation.into(),
+        ..base.clone()
+    }
 }
 
 /// Who defines "normal" for the 2σ test.

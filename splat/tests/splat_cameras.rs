@@ -1,7 +1,7 @@
 //! Camera readers: 3DGS cameras.json and COLMAP cameras/images in .bin and .txt.
 
+use glam::DVec3;
 use matchgs_splat::camera::{self, Camera, ColmapCamera, ColmapImage};
-use matchgs_splat::math;
 use matchgs_splat::rng::Rng;
 
 fn cams() -> Vec<Camera> {
@@ -50,13 +50,13 @@ fn cameras_json_round_trip_and_conventions() {
     let c = &camera::parse_cameras_json(j.as_bytes()).unwrap()[0];
     assert_eq!(c.center(), [1.0, 2.0, 3.0]);
     // The camera's forward axis (third column of camera->world) is world +x, its right axis +y.
-    let fwd = math::mat_t_vec(&c.rotation, [0.0, 0.0, 1.0]);
+    let fwd = c.r().transpose() * DVec3::Z;
     assert!((fwd[0] - 1.0).abs() < 1e-12);
-    let (u, v) = c.project_cam(c.world_to_cam([5.0, 2.0, 3.0]));
+    let (u, v) = c.project_cam(c.world_to_cam(DVec3::new(5.0, 2.0, 3.0)));
     assert!((u - 49.5).abs() < 1e-12 && (v - 24.5).abs() < 1e-12);
-    let (u, _) = c.project_cam(c.world_to_cam([5.0, 3.0, 3.0]));
+    let (u, _) = c.project_cam(c.world_to_cam(DVec3::new(5.0, 3.0, 3.0)));
     assert!((u - (49.5 + 80.0 / 4.0)).abs() < 1e-9);
-    let (u, v) = c.project_cam(c.world_to_cam([5.0, 2.0, 3.0]));
+    let (u, v) = c.project_cam(c.world_to_cam(DVec3::new(5.0, 2.0, 3.0)));
     assert!((u - 49.5).abs() < 1e-12 && (v - 24.5).abs() < 1e-12);
 }
 

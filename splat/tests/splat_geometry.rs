@@ -5,12 +5,14 @@ use matchgs_splat::camera::Camera;
 use matchgs_splat::corr::{self, DepthView, Pair};
 use matchgs_splat::dataset::{masked_depth, valid_mask, Validity};
 use matchgs_splat::features;
-use matchgs_splat::math;
 use matchgs_splat::render::{DepthMode, RenderOptions, Renderer};
 use matchgs_splat::rng::Rng;
 use matchgs_splat::scene::Scene;
 use matchgs_splat::synth::{room, SynthConfig, SynthScene};
 use matchgs_splat::views::{self, CheckStats, SamplingConfig};
+
+/// The identity rotation, row-major.
+const I3: [[f64; 3]; 3] = glam::DMat3::IDENTITY.to_cols_array_2d();
 
 fn scene(gaussians: usize, sphere: bool, w: u32, h: u32, views: usize) -> (SynthScene, Scene) {
     let cfg = SynthConfig { gaussians, views, width: w, height: h, sphere, sh_degree: 0, ..Default::default() };
@@ -138,8 +140,8 @@ fn correspondences_match_the_analytic_ones() {
 #[test]
 fn loftr_warp_follows_warp_kpts() {
     // Two cameras side by side (baseline 1 along x), a fronto-parallel plane at z = 4.
-    let a = Camera::centered("a", 100, 80, 50.0, 50.0, math::identity(), [0.0; 3]);
-    let b = Camera::centered("b", 100, 80, 50.0, 50.0, math::identity(), [-1.0, 0.0, 0.0]);
+    let a = Camera::centered("a", 100, 80, 50.0, 50.0, I3, [0.0; 3]);
+    let b = Camera::centered("b", 100, 80, 50.0, 50.0, I3, [-1.0, 0.0, 0.0]);
     let depth = vec![4.0f32; 100 * 80];
     let pair = Pair::new(DepthView { cam: &a, depth: &depth }, DepthView { cam: &b, depth: &depth });
     let e = pair.essential();
@@ -158,7 +160,7 @@ fn loftr_warp_follows_warp_kpts() {
     assert!((epi - predicted).abs() < 0.05 * predicted, "{epi} vs {predicted}");
     // The same scene 10 times larger (depth and baseline): 10 times smaller error.
     let far = vec![40.0f32; 100 * 80];
-    let b10 = Camera::centered("b", 100, 80, 50.0, 50.0, math::identity(), [-10.0, 0.0, 0.0]);
+    let b10 = Camera::centered("b", 100, 80, 50.0, 50.0, I3, [-10.0, 0.0, 0.0]);
     let p10 = Pair::new(DepthView { cam: &a, depth: &far }, DepthView { cam: &b10, depth: &far });
     let (u, v) = p10.warp_loftr(&corr::LoftrWarp::new(&p10), 30.0, 20.0).unwrap();
     let epi10 = corr::symmetric_epipolar(&p10.essential(), &a, &b10, (30.0, 20.0), (u as f64, v as f64));
@@ -215,8 +217,8 @@ fn curved_surfaces_get_gaussians_sized_from_their_curvature() {
 #[test]
 fn epipolar_error_measures_distance_to_the_epipolar_line() {
     // Two cameras side by side (baseline along x): epipolar lines are rows.
-    let a = Camera::centered("a", 100, 80, 50.0, 50.0, math::identity(), [0.0; 3]);
-    let b = Camera::centered("b", 100, 80, 50.0, 50.0, math::identity(), [-1.0, 0.0, 0.0]);
+    let a = Camera::centered("a", 100, 80, 50.0, 50.0, I3, [0.0; 3]);
+    let b = Camera::centered("b", 100, 80, 50.0, 50.0, I3, [-1.0, 0.0, 0.0]);
     let depth = vec![4.0f32; 100 * 80];
     let pair = Pair::new(DepthView { cam: &a, depth: &depth }, DepthView { cam: &b, depth: &depth });
     let m = pair.warp(30, 20, 0.01).unwrap();
@@ -240,20 +242,20 @@ fn epipolar_error_measures_distance_to_the_epipolar_line() {
 fn novel_views_respect_the_bounds_and_the_seed() {
     let base = Camera::look_at("b", 320, 240, 250.0, [2.0, 0.0, 1.0], [0.0, 0.0, 0.5], [0.0, 0.0, -1.0]);
     let cfg = SamplingConfig::default();
-    let mean_t = math::norm(base.translation);
+    let mean_t = base.t().length();
     let mut rng = Rng::derive(7, 1, 2);
     let mut max_angle: f64 = 0.0;
     for _ in 0..500 {
         let n = views::sample_novel(&base, &cfg, mean_t, &mut rng, "n");
-        let rel = math::mat_mul(&n.rotation, &math::transpose(&base.rotation));
-        let angle = math::rotation_angle(&rel).to_degrees();
+        let rel = n.r() * base.r().transpose();
+        let angle = ((rel.x_axis.x + rel.y_axis.y + rel.z_axis.z - 1.0) * 0.5).clamp(-1.0, 1.0).acos().to_degrees();
         max_angle = max_angle.max(angle);
         assert!(angle <= 45.0 + 1e-9);
-        assert!(math::norm(math::sub(n.center(), base.center())) <= 0.3 * mean_t + 1e-9);
+        assert!((n.c() - base.c()).length() <= 0.3 * mean_t + 1e-9);
         let s = n.fx / base.fx;
         assert!((0.85..=1.25).contains(&s) && (n.fy / base.fy - s).abs() < 1e-12);
         assert_eq!((n.cx, n.cy, n.width, n.height), (base.cx, base.cy, base.width, base.height));
-        assert!(math::orthonormality_error(&n.rotation) < 1e-12);
+        assert!(matchgs_splat::camera::orthonormality_error(&n.r()) < 1e-12);
     }
     assert!(max_angle > 40.0, "the whole range is used");
     let a = views::sample_novel(&base, &cfg, mean_t, &mut Rng::derive(7, 1, 3), "n");

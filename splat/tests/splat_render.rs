@@ -97,7 +97,7 @@ fn one_gaussian(pos: [f32; 3], scales: [f32; 3], opacity: f32, rgb: [f32; 3]) ->
 #[test]
 fn single_gaussian_matches_the_inria_formulas() {
     let (w, h, f) = (64u32, 32u32, 100.0);
-    let cam = Camera::centered("c", w, h, f, f, matchgs_splat::math::identity(), [0.0; 3]);
+    let cam = Camera::centered("c", w, h, f, f, glam::DMat3::IDENTITY.to_cols_array_2d(), [0.0; 3]);
     let z = 5.0f32;
     let mx = 3.0f32;
     let s = (15.7f32).sqrt() * z / f as f32;
@@ -158,7 +158,7 @@ fn single_gaussian_matches_the_inria_formulas() {
 fn saturation_stops_before_the_gaussian_that_would_cross_1e_4() {
     // Ten opaque (α = 0.99 after the cap) fronto-parallel Gaussians in a row: T goes 1, 0.01, 1e-4...
     use matchgs_splat::ply::Gaussians;
-    let cam = Camera::centered("c", 16, 16, 50.0, 50.0, matchgs_splat::math::identity(), [0.0; 3]);
+    let cam = Camera::centered("c", 16, 16, 50.0, 50.0, glam::DMat3::IDENTITY.to_cols_array_2d(), [0.0; 3]);
     let mut g = Gaussians { sh_degree: 0, ..Default::default() };
     for k in 0..10 {
         g.positions.push([0.0, 0.0, 1.0 + k as f32 * 0.1]);
