@@ -8,6 +8,8 @@
 
 use std::path::Path;
 
+use matchgs_splat::draw::Rgb8;
+
 use crate::image_io::Gray;
 
 /// A match to draw, in each image's own pixel coordinates (OpenCV convention).
@@ -143,101 +145,6 @@ pub fn parse_matrix3(text: &str) -> Result<[f64; 9], String> {
     Ok(m)
 }
 
-struct Canvas {
-    w: usize,
-    h: usize,
-    rgb: Vec<u8>,
-}
-
-impl Canvas {
-    fn blend(&mut self, x: i64, y: i64, c: [u8; 3], a: f32) {
-        if x < 0 || y < 0 || x as usize >= self.w || y as usize >= self.h {
-            return;
-        }
-        let at = (y as usize * self.w + x as usize) * 3;
-        for (px, &ck) in self.rgb[at..at + 3].iter_mut().zip(c.iter()) {
-            let old = *px as f32;
-            *px = (old + (ck as f32 - old) * a).round() as u8;
-        }
-    }
-
-    /// Anti-aliased line (Xiaolin Wu) at opacity `a`.
-    fn line(&mut self, mut x0: f32, mut y0: f32, mut x1: f32, mut y1: f32, c: [u8; 3], a: f32) {
-        if ![x0, y0, x1, y1].iter().all(|v| v.is_finite() && v.abs() < 1e6) {
-            return;
-        }
-        let steep = (y1 - y0).abs() > (x1 - x0).abs();
-        if steep {
-            std::mem::swap(&mut x0, &mut y0);
-            std::mem::swap(&mut x1, &mut y1);
-        }
-        if x0 > x1 {
-            std::mem::swap(&mut x0, &mut x1);
-            std::mem::swap(&mut y0, &mut y1);
-        }
-        let dx = x1 - x0;
-        let grad = if dx == 0.0 { 1.0 } else { (y1 - y0) / dx };
-        let (xs, xe) = (x0.round() as i64, x1.round() as i64);
-        let mut y = y0 + grad * (xs as f32 - x0);
-        for x in xs..=xe {
-            let yf = y.floor();
-            let frac = y - yf;
-            let (p, q) = (yf as i64, yf as i64 + 1);
-            if steep {
-                self.blend(p, x, c, a * (1.0 - frac));
-                self.blend(q, x, c, a * frac);
-            } else {
-                self.blend(x, p, c, a * (1.0 - frac));
-                self.blend(x, q, c, a * frac);
-            }
-            y += grad;
-        }
-    }
-
-    /// A filled disc of radius 2 with a dark rim, centred on the pixel nearest `(x, y)`.
-    fn dot(&mut self, x: f32, y: f32, c: [u8; 3]) {
-        if !(x.is_finite() && y.is_finite() && x.abs() < 1e6 && y.abs() < 1e6) {
-            return;
-        }
-        let (cx, cy) = (x.round() as i64, y.round() as i64);
-        for dy in -2i64..=2 {
-            for dx in -2i64..=2 {
-                let r2 = dx * dx + dy * dy;
-                if r2 <= 2 {
-                    self.blend(cx + dx, cy + dy, c, 1.0);
-                } else if r2 <= 5 {
-                    self.blend(cx + dx, cy + dy, [0, 0, 0], 0.6);
-                }
-            }
-        }
-    }
-
-    fn rect(&mut self, x: usize, y: usize, w: usize, h: usize, c: [u8; 3]) {
-        for yy in y..(y + h).min(self.h) {
-            for xx in x..(x + w).min(self.w) {
-                self.blend(xx as i64, yy as i64, c, 1.0);
-            }
-        }
-    }
-
-    /// Draws `text` (ASCII, 8x8 font) with its top-left at `(x, y)`; returns the x after it.
-    fn text(&mut self, x: usize, y: usize, text: &str, c: [u8; 3]) -> usize {
-        let mut at = x;
-        for ch in text.chars() {
-            let glyph = font8x8::legacy::BASIC_LEGACY.get(ch as usize).copied().unwrap_or([0; 8]);
-            for (row, bits) in glyph.iter().enumerate() {
-                for col in 0..8 {
-                    if bits >> col & 1 == 1 {
-                        self.blend((at + col) as i64, (y + row) as i64, c, 1.0);
-                    }
-                }
-            }
-            at += 8;
-        }
-        at
-    }
-}
-
 /// Renders the visualisation as an RGB buffer `(width, height, rgb)`: at most `max_lines` of
 /// `lines` (see [`spread`]), coloured as `colouring` says, with the legend strip below.
 pub fn render(
@@ -249,13 +156,13 @@ pub fn render(
 ) -> (usize, usize, Vec<u8>) {
     let (w, h_img) = (img0.width + img1.width, img0.height.max(img1.height));
     let h = h_img + LEGEND_H;
-    let mut cv = Canvas { w, h, rgb: vec![0u8; w * h * 3] };
+    let mut cv = Rgb8::new(w, h, [0; 3]);
     for (img, off) in [(img0, 0usize), (img1, img0.width)] {
         for y in 0..img.height {
             for x in 0..img.width {
                 let v = img.pixels[y * img.width + x];
                 let at = (y * w + off + x) * 3;
-                cv.rgb[at..at + 3].copy_from_slice(&[v, v, v]);
+                cv.data[at..at + 3].copy_from_slice(&[v, v, v]);
             }
         }
     }
@@ -279,18 +186,18 @@ pub fn render(
     let off = img0.width as f32;
     for &k in &shown {
         let l = &lines[k];
-        cv.line(l.x0, l.y0, l.x1 + off, l.y1, colour(k), 0.7);
+        cv.line((l.x0, l.y0), (l.x1 + off, l.y1), colour(k), 0.7);
     }
     for &k in &shown {
         let l = &lines[k];
-        cv.dot(l.x0, l.y0, colour(k));
-        cv.dot(l.x1 + off, l.y1, colour(k));
+        cv.dot((l.x0, l.y0), colour(k));
+        cv.dot((l.x1 + off, l.y1), colour(k));
     }
     legend(&mut cv, h_img, shown.len(), lines.len(), colouring);
-    (w, h, cv.rgb)
+    (w, h, cv.data)
 }
 
-fn legend(cv: &mut Canvas, top: usize, shown: usize, total: usize, colouring: &Colouring) {
+fn legend(cv: &mut Rgb8, top: usize, shown: usize, total: usize, colouring: &Colouring) {
     let y = top + (LEGEND_H - 8) / 2;
     let white = [235, 235, 235];
     let mut x = cv.text(6, y, &format!("{shown} of {total} matches shown"), white) + 16;

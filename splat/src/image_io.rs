@@ -1,5 +1,5 @@
-//! Atomic file writes, PNG output of rendered frames, texture loading and the few drawing helpers the
-//! contact sheet needs.
+//! Atomic file writes, PNG output of rendered frames (drawing is in [`crate::draw`]), texture
+//! loading and the depth colour ramp.
 
 use std::path::Path;
 
@@ -10,96 +10,12 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     crate::atomic_file::write(path, bytes).map_err(|e| serr!("cannot write {}: {e}", path.display()))
 }
 
-/// An 8-bit RGB image.
-#[derive(Clone, Debug, PartialEq)]
-pub struct Rgb8 {
-    pub width: usize,
-    pub height: usize,
-    pub data: Vec<u8>,
-}
+pub use crate::draw::Rgb8;
 
 impl Rgb8 {
-    pub fn new(width: usize, height: usize, fill: [u8; 3]) -> Rgb8 {
-        let mut data = Vec::with_capacity(width * height * 3);
-        for _ in 0..width * height {
-            data.extend_from_slice(&fill);
-        }
-        Rgb8 { width, height, data }
-    }
-
     /// Quantises a float RGB image (H x W x 3) clamped to [0, 1].
     pub fn from_f32(width: usize, height: usize, rgb: &[f32]) -> Rgb8 {
         Rgb8 { width, height, data: rgb.iter().map(|&v| quantize(v)).collect() }
-    }
-
-    pub fn put(&mut self, x: i64, y: i64, c: [u8; 3]) {
-        if x >= 0 && y >= 0 && (x as usize) < self.width && (y as usize) < self.height {
-            let o = (y as usize * self.width + x as usize) * 3;
-            self.data[o..o + 3].copy_from_slice(&c);
-        }
-    }
-
-    pub fn get(&self, x: usize, y: usize) -> [u8; 3] {
-        let o = (y * self.width + x) * 3;
-        [self.data[o], self.data[o + 1], self.data[o + 2]]
-    }
-
-    /// Copies `src` with its top-left corner at (x0, y0), clipped.
-    pub fn blit(&mut self, src: &Rgb8, x0: usize, y0: usize) {
-        for y in 0..src.height {
-            for x in 0..src.width {
-                self.put((x0 + x) as i64, (y0 + y) as i64, src.get(x, y));
-            }
-        }
-    }
-
-    /// A straight line (Bresenham), clipped.
-    pub fn line(&mut self, p0: (f64, f64), p1: (f64, f64), c: [u8; 3]) {
-        let (mut x0, mut y0) = (p0.0.round() as i64, p0.1.round() as i64);
-        let (x1, y1) = (p1.0.round() as i64, p1.1.round() as i64);
-        let dx = (x1 - x0).abs();
-        let dy = -(y1 - y0).abs();
-        let sx = if x0 < x1 { 1 } else { -1 };
-        let sy = if y0 < y1 { 1 } else { -1 };
-        let mut err = dx + dy;
-        for _ in 0..100_000 {
-            self.put(x0, y0, c);
-            if x0 == x1 && y0 == y1 {
-                break;
-            }
-            let e2 = 2 * err;
-            if e2 >= dy {
-                err += dy;
-                x0 += sx;
-            }
-            if e2 <= dx {
-                err += dx;
-                y0 += sy;
-            }
-        }
-    }
-
-    /// A filled square dot of half-size `r`.
-    pub fn dot(&mut self, p: (f64, f64), r: i64, c: [u8; 3]) {
-        let (x, y) = (p.0.round() as i64, p.1.round() as i64);
-        for yy in y - r..=y + r {
-            for xx in x - r..=x + r {
-                self.put(xx, yy, c);
-            }
-        }
-    }
-
-    /// Nearest-neighbour resize.
-    pub fn resize(&self, width: usize, height: usize) -> Rgb8 {
-        let mut out = Rgb8::new(width, height, [0; 3]);
-        for y in 0..height {
-            for x in 0..width {
-                let sx = (x * self.width / width.max(1)).min(self.width.saturating_sub(1));
-                let sy = (y * self.height / height.max(1)).min(self.height.saturating_sub(1));
-                out.put(x as i64, y as i64, self.get(sx, sy));
-            }
-        }
-        out
     }
 
     pub fn png_bytes(&self) -> Result<Vec<u8>> {

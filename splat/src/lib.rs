@@ -30,6 +30,7 @@ pub mod atomic_file;
 pub mod camera;
 pub mod corr;
 pub mod dataset;
+pub mod draw;
 pub mod features;
 pub mod image_io;
 pub mod npy;
