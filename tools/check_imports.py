@@ -1,5 +1,6 @@
 #!/usr/bin/env python3
-"""Reports module-level import cycles and over-long files in core/src; exit 1 on any.
+"""Reports module-level import cycles in core/src, and files over 800 lines in the library crates'
+sources (core, weights-format, convert, splat, runtime); exit 1 on any.
 
 Each .rs file is one module (`a/mod.rs` is `a`). An edge `m -> n` is a `use crate::..`,
 `use super::..` or `use self::..` or `use child::..` in `m` (nested `{..}` groups included) or an inline
@@ -14,7 +15,9 @@ import sys
 from pathlib import Path
 
 MAX_LINES = 800
-ROOT = Path(__file__).resolve().parent.parent / "core" / "src"
+REPO = Path(__file__).resolve().parent.parent
+ROOT = REPO / "core" / "src"
+SIZE_CHECKED = [REPO / d / "src" for d in ("core", "weights-format", "convert", "splat", "runtime")]
 
 
 def module_of(path):
@@ -144,12 +147,13 @@ def main():
         print("cycle:", " <-> ".join(sorted(name(m) for m in comp)))
         for m in sorted(comp):
             print("   ", name(m), "->", ", ".join(sorted(name(d) for d in edges[m] if d in comp)))
-    for f in files:
+    sized = sorted(f for d in SIZE_CHECKED for f in d.rglob("*.rs"))
+    for f in sized:
         n = len(f.read_text().splitlines())
         if n > MAX_LINES:
             bad = True
-            print(f"too long: {f.relative_to(ROOT.parent.parent)} has {n} lines (max {MAX_LINES})")
-    print(f"{len(modules)} modules, {sum(len(e) for e in edges.values())} edges: "
+            print(f"too long: {f.relative_to(REPO)} has {n} lines (max {MAX_LINES})")
+    print(f"core: {len(modules)} modules, {sum(len(e) for e in edges.values())} edges; {len(sized)} files sized: "
           + ("FAILED" if bad else "no cycles, no file over %d lines" % MAX_LINES))
     return 1 if bad else 0
 
