@@ -29,6 +29,7 @@ import numpy as np
 import torch
 
 from .arch import OUTPUT_OFFSET, load_matcher
+from .tools.export_state_dict import CONFIG_KEY, json_line, select
 
 
 def fnv1a64(path: str) -> str:
@@ -97,18 +98,12 @@ def compare(ref, k, ij):
                 within_1e3=float(np.mean(np.array(err) <= 1e-3)) if common else 1.0)
 
 
-# What `matchgs convert` reads from the safetensors metadata (tools/export_state_dict.py writes
-# the same for other checkpoints): upstream's lower-case config entries that shapes cannot show.
-CONFIG_ENTRIES = (("coarse", ("nhead", "layer_names", "agg_size0", "agg_size1", "rope", "npe")),
-                  ("match_coarse", ("thr", "border_rm", "dsmax_temperature")),
-                  ("match_fine", ("local_regress_temperature", "local_regress_slicedim")))
-
-
 def convert_config(matcher) -> dict:
     """The configuration `matchgs convert` needs for ``matcher``, as its ``matchgs.config``
-    metadata: the upstream config the model was built with, and our ``matchgs`` section."""
-    cfg = matcher.loftr.config
-    out = {sec: {k: cfg[sec][k] for k in keys if k in cfg.get(sec, {})} for sec, keys in CONFIG_ENTRIES}
+    metadata: the entries of the upstream config the model was built with that shapes cannot
+    show (``tools.export_state_dict.select``, as for any other checkpoint), and our ``matchgs``
+    section."""
+    out = select(matcher.loftr.config)
     ours = {"fine_centred_window": bool(matcher.centred), "fine_mutual_pick": bool(matcher.mutual_pick),
             "output_offset": OUTPUT_OFFSET, "opt_threshold": 25.0}
     if matcher.arch.get("head"):
@@ -124,7 +119,7 @@ def to_mgw(matcher, path: str, dtype: str = "f32", binary: str = "target/release
 
     with tempfile.TemporaryDirectory() as d:
         st = os.path.join(d, "model.safetensors")
-        save_file(matcher.export_state_dict(), st, metadata={"matchgs.config": json.dumps(convert_config(matcher))})
+        save_file(matcher.export_state_dict(), st, metadata={CONFIG_KEY: json_line(convert_config(matcher))})
         subprocess.run([binary, "convert", st, path, "--dtype", dtype, "--strict"], check=True,
                        stdout=subprocess.DEVNULL)
 

@@ -69,17 +69,20 @@ pub fn spread(lines: &[Line], width: usize, height: usize, max: usize) -> Vec<us
     }
     let cell = ((width.max(1) * height.max(1)) as f64 / max as f64).sqrt().max(1.0);
     let cols = (width as f64 / cell).ceil().max(1.0) as usize;
-    let cell_of = |l: &Line| {
-        let cx = ((l.x0.max(0.0) as f64 / cell) as usize).min(cols - 1);
-        let cy = (l.y0.max(0.0) as f64 / cell) as usize;
-        cy * cols + cx
-    };
+    let cells: Vec<usize> = lines
+        .iter()
+        .map(|l| {
+            let cx = ((l.x0.max(0.0) as f64 / cell) as usize).min(cols - 1);
+            let cy = (l.y0.max(0.0) as f64 / cell) as usize;
+            cy * cols + cx
+        })
+        .collect();
     let conf = |k: usize| if lines[k].confidence.is_finite() { lines[k].confidence } else { f32::NEG_INFINITY };
     let mut order: Vec<usize> = (0..lines.len()).collect();
-    order.sort_by(|&a, &b| cell_of(&lines[a]).cmp(&cell_of(&lines[b])).then(conf(b).total_cmp(&conf(a))));
+    order.sort_by(|&a, &b| cells[a].cmp(&cells[b]).then(conf(b).total_cmp(&conf(a))));
     let mut rank = vec![0usize; lines.len()];
     for w in 1..order.len() {
-        if cell_of(&lines[order[w]]) == cell_of(&lines[order[w - 1]]) {
+        if cells[order[w]] == cells[order[w - 1]] {
             rank[order[w]] = rank[order[w - 1]] + 1;
         }
     }

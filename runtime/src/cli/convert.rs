@@ -92,70 +92,81 @@ pub struct ConvertArgs {
 /// what upstream has no key for (matchgs_train.tools.export_state_dict and the trainer's export write it).
 pub const CONFIG_METADATA_KEY: &str = "matchgs.config";
 
+/// A value neither a flag nor the metadata gave: the converter's default is used (or, for the
+/// shape-dependent ones, its rule), and said.
+struct Assumption {
+    key: Key,
+    flag: &'static str,
+    why: &'static str,
+}
+
 /// Where each value the shapes cannot show comes from: a flag, else the metadata, else an
-/// assumption that is reported (and refused with `--strict`).
+/// [`Assumption`].
 struct Resolver {
     meta: serde_json::Value,
-    strict: bool,
-    assumed: u64,
-    lines: Vec<String>,
+    assumed: Vec<Assumption>,
 }
 
 impl Resolver {
-    /// `given` (a flag), else the metadata at `path`, else `default` (value and how to print
-    /// it; `None`: the conversion decides from the shapes), which is an assumption.
-    #[allow(clippy::too_many_arguments)]
+    /// `given` (a flag), else the metadata at `path`; `None` (recorded as an assumption) when
+    /// neither has it.
     fn pick<T>(
         &mut self,
         key: Key,
-        flag: &str,
+        flag: &'static str,
         given: Option<T>,
         path: &[&str],
         read: impl Fn(&serde_json::Value) -> Option<T>,
-        default: Option<(T, String)>,
-        why: &str,
+        why: &'static str,
     ) -> Result<Option<T>, super::CliError> {
         if given.is_some() {
             return Ok(given);
         }
-        if let Some(v) = path.iter().try_fold(&self.meta, |v, k| v.get(k)) {
-            return match read(v) {
-                Some(t) => Ok(Some(t)),
-                None => Err(cli_err!(
-                    "metadata {CONFIG_METADATA_KEY}: {} = {v} is not a valid {}",
-                    path.join("."),
-                    key.name()
-                )),
-            };
-        }
-        let (value, text) = match default {
-            Some((v, t)) => (Some(v), Some(t)),
-            None => (None, None),
+        let Some(v) = path.iter().try_fold(&self.meta, |v, k| v.get(k)) else {
+            self.assumed.push(Assumption { key, flag, why });
+            return Ok(None);
         };
-        self.assume(key, flag, text, why)?;
-        Ok(value)
-    }
-
-    /// Records an assumption; `value` None when only the conversion knows it (filled in later).
-    fn assume(&mut self, key: Key, flag: &str, value: Option<String>, why: &str) -> Result<(), super::CliError> {
-        let name = if key == Key::Npe0 { "coarse.npe" } else { key.name() };
-        if self.strict {
-            self.lines.push(format!("{name} ({flag})"));
-            return Ok(());
+        match read(v) {
+            Some(t) => Ok(Some(t)),
+            None => {
+                Err(cli_err!("metadata {CONFIG_METADATA_KEY}: {} = {v} is not a valid {}", path.join("."), key.name()))
+            }
         }
-        let value = value.unwrap_or_else(|| "?".into());
-        self.lines.push(format!("{name} = {value} ({why}); not in the checkpoint's metadata: pass {flag} to set it"));
-        if let Some(i) = ASSUMABLE.iter().position(|k| *k == key) {
-            self.assumed |= 1 << i;
-        }
-        Ok(())
     }
 }
 
-/// A default and its printed form.
-fn d<T: std::fmt::Display>(v: T) -> Option<(T, String)> {
-    let text = v.to_string();
-    Some((v, text))
+/// How an assumed value is named to the user (the four `coarse.npe` keys count as one).
+fn assumed_name(key: Key) -> &'static str {
+    if key == Key::Npe0 {
+        "coarse.npe"
+    } else {
+        key.name()
+    }
+}
+
+/// The value `config` holds for an assumable `key`, as `convert` reports it.
+fn assumed_value(c: &ModelConfig, key: Key) -> String {
+    match key {
+        Key::NHead => c.nhead.to_string(),
+        Key::LayerKinds => (0..c.layer_count as usize)
+            .map(|i| if c.layer_kind(i) == LayerKind::CrossAttention { "cross" } else { "self" })
+            .collect::<Vec<_>>()
+            .join(","),
+        Key::AggSize1 => c.agg_size1.to_string(),
+        Key::Rope => c.rope.to_string(),
+        Key::Npe0 => format!("{:?}", c.npe),
+        Key::DsmaxTemperature => c.dsmax_temperature.to_string(),
+        Key::RegressSliceDim => c.regress_slice_dim.to_string(),
+        Key::RegressTemperature => c.regress_temperature.to_string(),
+        Key::FineCentredWindow => c.fine_centred_window.to_string(),
+        Key::FineMutualPick => c.fine_mutual_pick.to_string(),
+        Key::Threshold => c.threshold.to_string(),
+        Key::OptThreshold => c.opt_threshold.to_string(),
+        Key::BorderRm => c.border_rm.to_string(),
+        Key::HeadD2 => c.head.map_or(0, |h| h.d2).to_string(),
+        Key::OutputOffset => c.output_offset().to_string(),
+        _ => String::new(),
+    }
 }
 
 fn as_u32(v: &serde_json::Value) -> Option<u32> {
@@ -196,8 +207,7 @@ pub fn run(args: ConvertArgs) -> CliResult {
         return restamp(&args, &bytes);
     }
     let dict = import(&bytes).map_err(|e| cli_err!("{}: {e}", args.input.display()))?;
-    let mut r =
-        Resolver { meta: metadata_config(&bytes, &args.input)?, strict: args.strict, assumed: 0, lines: Vec::new() };
+    let mut r = Resolver { meta: metadata_config(&bytes, &args.input)?, assumed: Vec::new() };
     let up = ModelConfig::released_eloftr();
     let layers_flag = match &args.layers {
         None => None,
@@ -223,34 +233,18 @@ pub fn run(args: ConvertArgs) -> CliResult {
         _ => None,
     };
     let c = |k: &'static str| ["coarse", k];
-    let nhead =
-        r.pick(Key::NHead, "--nhead", args.nhead, &c("nhead"), as_u32, None, "d_model / 32, upstream's rule")?;
-    let layer_kinds = r.pick(
-        Key::LayerKinds,
-        "--layers",
-        layers_flag,
-        &c("layer_names"),
-        read_layers,
-        None,
-        "alternating from self",
-    )?;
-    let agg_size1 = r.pick(
-        Key::AggSize1,
-        "--agg-size1",
-        args.agg_size1,
-        &c("agg_size1"),
-        as_u32,
-        None,
-        "the query aggregation size",
-    )?;
-    let rope = r.pick(Key::Rope, "--rope", args.rope, &c("rope"), |v| v.as_bool(), d(up.rope), "upstream's")?;
+    let nhead = r.pick(Key::NHead, "--nhead", args.nhead, &c("nhead"), as_u32, "d_model / 32, upstream's rule")?;
+    let layer_kinds =
+        r.pick(Key::LayerKinds, "--layers", layers_flag, &c("layer_names"), read_layers, "alternating from self")?;
+    let agg_size1 =
+        r.pick(Key::AggSize1, "--agg-size1", args.agg_size1, &c("agg_size1"), as_u32, "the query aggregation size")?;
+    let rope = r.pick(Key::Rope, "--rope", args.rope, &c("rope"), |v| v.as_bool(), "upstream's")?;
     let npe = r.pick(
         Key::Npe0,
         "--npe",
         npe_flag.map(|a| a.to_vec()),
         &c("npe"),
         |v| read_npe(v).map(|a| a.to_vec()),
-        None,
         "upstream's",
     )?;
     let mc = |k: &'static str| ["match_coarse", k];
@@ -262,7 +256,6 @@ pub fn run(args: ConvertArgs) -> CliResult {
         args.dsmax_temperature,
         &mc("dsmax_temperature"),
         as_f32,
-        d(up.dsmax_temperature),
         "upstream's",
     )?;
     let slice = r.pick(
@@ -271,7 +264,6 @@ pub fn run(args: ConvertArgs) -> CliResult {
         args.regress_slice_dim,
         &mf("local_regress_slicedim"),
         as_u32,
-        d(up.regress_slice_dim),
         "upstream's",
     )?;
     let rtemp = r.pick(
@@ -280,7 +272,6 @@ pub fn run(args: ConvertArgs) -> CliResult {
         args.regress_temperature,
         &mf("local_regress_temperature"),
         as_f32,
-        d(up.regress_temperature),
         "upstream's",
     )?;
     let centred = r.pick(
@@ -289,7 +280,6 @@ pub fn run(args: ConvertArgs) -> CliResult {
         args.fine_centred_window,
         &ours("fine_centred_window"),
         |v| v.as_bool(),
-        d(false),
         "upstream's window",
     )?;
     let mutual = r.pick(
@@ -298,25 +288,15 @@ pub fn run(args: ConvertArgs) -> CliResult {
         args.fine_mutual_pick,
         &ours("fine_mutual_pick"),
         |v| v.as_bool(),
-        d(false),
         "upstream's pick",
     )?;
-    let thr =
-        r.pick(Key::Threshold, "--threshold", args.threshold, &mc("thr"), as_f32, d(up.threshold), "upstream's")?;
-    let opt_thr = r.pick(
-        Key::OptThreshold,
-        "--opt-threshold",
-        args.opt_threshold,
-        &ours("opt_threshold"),
-        as_f32,
-        d(up.opt_threshold),
-        "upstream's",
-    )?;
-    let border =
-        r.pick(Key::BorderRm, "--border", args.border, &mc("border_rm"), as_u32, d(up.border_rm), "upstream's")?;
+    let thr = r.pick(Key::Threshold, "--threshold", args.threshold, &mc("thr"), as_f32, "upstream's")?;
+    let opt_thr =
+        r.pick(Key::OptThreshold, "--opt-threshold", args.opt_threshold, &ours("opt_threshold"), as_f32, "upstream's")?;
+    let border = r.pick(Key::BorderRm, "--border", args.border, &mc("border_rm"), as_u32, "upstream's")?;
     let has_head = dict.keys().any(|k| k.starts_with("patch_head.") || k.starts_with("matcher.patch_head."));
     let head_d2 = if has_head {
-        r.pick(Key::HeadD2, "--head-d2", args.head_d2, &ours("head_d2"), as_u32, None, "unknown, informational")?
+        r.pick(Key::HeadD2, "--head-d2", args.head_d2, &ours("head_d2"), as_u32, "unknown, informational")?
     } else {
         None
     };
@@ -326,19 +306,15 @@ pub fn run(args: ConvertArgs) -> CliResult {
         args.output_offset,
         &ours("output_offset"),
         as_f32,
-        d(0.0),
         "upstream-trained",
     )?;
+    // Its range is checked with the rest of the config when the file is written.
     let output_offset = offset.unwrap_or(0.0);
-    if output_offset.is_nan() || output_offset.abs() > 64.0 {
-        return Err(cli_err!(
-            "output offset {output_offset} must be a finite number of pixels, at most 64 in magnitude"
-        ));
-    }
-    if args.strict && !r.lines.is_empty() {
+    if args.strict && !r.assumed.is_empty() {
+        let missing: Vec<String> = r.assumed.iter().map(|a| format!("{} ({})", assumed_name(a.key), a.flag)).collect();
         return Err(cli_err!(
             "--strict: neither a flag nor the checkpoint's metadata ({CONFIG_METADATA_KEY}) gives {}",
-            r.lines.join(", ")
+            missing.join(", ")
         ));
     }
     let opts = ConvertOptions {
@@ -359,28 +335,16 @@ pub fn run(args: ConvertArgs) -> CliResult {
         output_offset,
     };
     let mut conv = convert_eloftr(&dict, &opts).map_err(|e| cli_err!("{}: {e}", args.input.display()))?;
-    conv.config.assumed = r.assumed;
-    // Values only the conversion knows (they depend on the shapes).
-    let c = &conv.config;
-    let known = |k: Key| match k {
-        Key::NHead => c.nhead.to_string(),
-        Key::AggSize1 => c.agg_size1.to_string(),
-        Key::LayerKinds => (0..c.layer_count as usize)
-            .map(|i| if c.layer_kind(i) == LayerKind::CrossAttention { "cross" } else { "self" })
-            .collect::<Vec<_>>()
-            .join(","),
-        Key::HeadD2 => c.head.map_or(0, |h| h.d2).to_string(),
-        Key::Npe0 => format!("{:?}", c.npe),
-        _ => String::new(),
-    };
-    for line in &r.lines {
-        let (name, rest) = line.split_once(" = ").unwrap_or((line, ""));
-        let key = if name == "coarse.npe" { Some(&Key::Npe0) } else { ASSUMABLE.iter().find(|k| k.name() == name) };
-        let line = match (rest.strip_prefix('?'), key) {
-            (Some(tail), Some(k)) => format!("{name} = {}{tail}", known(*k)),
-            _ => line.clone(),
-        };
-        eprintln!("convert: assumed {line}");
+    conv.config.assumed =
+        r.assumed.iter().filter_map(|a| ASSUMABLE.iter().position(|k| *k == a.key)).fold(0, |mask, i| mask | 1 << i);
+    for a in &r.assumed {
+        eprintln!(
+            "convert: assumed {} = {} ({}); not in the checkpoint's metadata: pass {} to set it",
+            assumed_name(a.key),
+            assumed_value(&conv.config, a.key),
+            a.why,
+            a.flag
+        );
     }
     let dtype = match args.dtype {
         DtypeArg::F32 => TargetDtype::F32,

@@ -240,21 +240,15 @@ pub fn run(args: MatchArgs) -> CliResult {
     out.truncate(stats.written);
 
     // Pixel positions in the original images (the core's are in the network inputs).
-    let orig: Vec<[f32; 4]> = out
+    let lines: Vec<viz::Line> = out
         .iter()
-        .map(|m| {
-            [
-                image_io::to_original(m.x0, n0.width, p0.original.width),
-                image_io::to_original(m.y0, n0.height, p0.original.height),
-                image_io::to_original(m.x1, n1.width, p1.original.width),
-                image_io::to_original(m.y1, n1.height, p1.original.height),
-            ]
+        .map(|m| viz::Line {
+            x0: image_io::to_original(m.x0, n0.width, p0.original.width),
+            y0: image_io::to_original(m.y0, n0.height, p0.original.height),
+            x1: image_io::to_original(m.x1, n1.width, p1.original.width),
+            y1: image_io::to_original(m.y1, n1.height, p1.original.height),
+            confidence: m.confidence,
         })
-        .collect();
-    let lines: Vec<viz::Line> = orig
-        .iter()
-        .zip(&out)
-        .map(|(p, m)| viz::Line { x0: p[0], y0: p[1], x1: p[2], y1: p[3], confidence: m.confidence })
         .collect();
     let geometry = match (&homography, &fundamental) {
         (Some(h), _) => Some((viz::homography_errors(h, &lines), "homography")),
@@ -288,11 +282,11 @@ pub fn run(args: MatchArgs) -> CliResult {
         };
         let matches: Vec<serde_json::Value> = out
             .iter()
-            .zip(&orig)
+            .zip(&lines)
             .enumerate()
             .map(|(k, (m, p))| {
                 let mut v = serde_json::json!({
-                    "x0": p[0], "y0": p[1], "x1": p[2], "y1": p[3],
+                    "x0": p.x0, "y0": p.y0, "x1": p.x1, "y1": p.y1,
                     "confidence": m.confidence, "i": m.i, "j": m.j,
                 });
                 if let Some((errors, _)) = &geometry {
@@ -358,11 +352,11 @@ pub fn run(args: MatchArgs) -> CliResult {
         let inliers = errors.iter().filter(|&&e| e < args.viz_threshold).count();
         crate::outln!("{inliers} of {} matches within {} px of the given {what}", errors.len(), args.viz_threshold);
     }
-    if !orig.is_empty() {
-        let shown = orig.len().min(3);
+    if !lines.is_empty() {
+        let shown = lines.len().min(3);
         crate::outln!("first {shown} matches, x0 y0 -> x1 y1 ({COORDINATES}):");
-        for p in &orig[..shown] {
-            crate::outln!("  {:.2} {:.2} -> {:.2} {:.2}", p[0], p[1], p[2], p[3]);
+        for p in &lines[..shown] {
+            crate::outln!("  {:.2} {:.2} -> {:.2} {:.2}", p.x0, p.y0, p.x1, p.y1);
         }
     }
     if out.is_empty() {
