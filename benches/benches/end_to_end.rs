@@ -243,7 +243,7 @@ fn main() {
         let dense = pair_flops(&cfg, w, h, 0);
         for be in backends() {
             let mut m = model;
-            m.set_backend(be);
+            m.set_kernels(be);
             let mut s = Setup {
                 model: m,
                 img: [(p0.clone(), w, h), (p1.clone(), w, h)],

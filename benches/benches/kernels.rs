@@ -53,8 +53,7 @@ use matchgs_core::kernels::batchnorm::{batchnorm_rows, BatchNorm};
 use matchgs_core::kernels::conv1x1::conv1x1_rows;
 use matchgs_core::kernels::conv3x3::{conv3x3_rows_algo, conv3x3_rows_with, scratch_len, Algo, Conv3x3};
 use matchgs_core::kernels::conv3x3_int8::{
-    conv3x3_int8_rows, conv3x3_int8_rows_with, scratch_len as int8_scratch_len, supported as int8_supported,
-    Int8Kernel, QuantConv3x3,
+    conv3x3_int8_rows, scratch_len as int8_scratch_len, supported as int8_supported, QuantConv3x3,
 };
 use matchgs_core::kernels::depthwise::aggregate;
 use matchgs_core::kernels::gemm::{
@@ -65,7 +64,7 @@ use matchgs_core::kernels::linear_int8::{self, QuantLinear, Tokens};
 use matchgs_core::kernels::maxpool::maxpool;
 use matchgs_core::kernels::softmax::softmax_inplace;
 use matchgs_core::kernels::upsample::{row_nested, taps, token_channels_last};
-use matchgs_core::kernels::Backend;
+use matchgs_core::kernels::Kernels;
 use matchgs_core::tensor::{Slab, SlabMut};
 use matchgs_core::workspace::{MLP_TILE, SIM_ROWS};
 use matchgs_core::Sequential;
@@ -106,7 +105,7 @@ struct Row {
 struct Bench<'c> {
     c: &'c mut Criterion,
     rows: Vec<Row>,
-    backends: Vec<Backend>,
+    backends: Vec<Kernels>,
     time: Duration,
 }
 
@@ -131,7 +130,7 @@ impl Bench<'_> {
         flops: f64,
         bytes: f64,
         bound: Bound,
-        f: impl FnMut(Backend),
+        f: impl FnMut(Kernels),
     ) {
         self.case_on(family, label, flops, bytes, bound, |_| true, f)
     }
@@ -145,8 +144,8 @@ impl Bench<'_> {
         flops: f64,
         bytes: f64,
         bound: Bound,
-        on: impl Fn(Backend) -> bool,
-        mut f: impl FnMut(Backend),
+        on: impl Fn(Kernels) -> bool,
+        mut f: impl FnMut(Kernels),
     ) {
         let mut g = self.c.benchmark_group(family);
         g.sample_size(10)
@@ -265,9 +264,8 @@ fn conv3x3_cases(b: &mut Bench) {
         // On AVX2, the `vpmaddubsw` kernel of CPUs without AVX-VNNI, forced (the same bits).
         b.case_on("conv3x3_int8_plain_avx2", &label, flops, bytes / 4.0, Bound::Compute, int8_supported, |be| {
             let mut out = SlabMut::rows(&mut y, cout, oh, ow, a, rows).expect("output slab");
-            let r = conv3x3_int8_rows_with(
-                be,
-                Int8Kernel::PlainAvx2,
+            let r = conv3x3_int8_rows(
+                be.with_plain_avx2_int8(),
                 &Sequential,
                 &q,
                 &input,

@@ -10,7 +10,7 @@ use std::time::Duration;
 
 use matchgs_convert::random::{options_for, training_form};
 use matchgs_convert::{convert_eloftr, to_mgw, ConvertOptions, TargetDtype};
-use matchgs_core::Backend;
+use matchgs_core::{Backend, Kernels};
 use matchgs_weights::{AlignedVec, ModelConfig};
 
 // ---------------------------------------------------------------------------------------------
@@ -49,19 +49,19 @@ pub fn env_secs(name: &str, default: f64) -> Duration {
 
 /// Name of a backend as `MATCHGS_KERNELS` spells it (`scalar`, `avx2`, `avx512`, `neon`), as
 /// printed and as matched by `MATCHGS_BENCH_BACKENDS`.
-pub fn backend_name(be: Backend) -> String {
+pub fn backend_name(be: Kernels) -> String {
     be.name().to_string()
 }
 
-/// The backends to bench side by side: every [`Backend`] this CPU supports, scalar first and best
-/// last, optionally filtered by `MATCHGS_BENCH_BACKENDS=scalar,avx512` (comma-separated names of
+/// The kernels to bench side by side: those of every [`Backend`] this CPU supports, scalar first
+/// and best last, optionally filtered by `MATCHGS_BENCH_BACKENDS=scalar,avx512` (comma-separated names of
 /// [`backend_name`], case-insensitive).
 ///
 /// ADAPT HERE if the `Backend` API changes (this is the only place that enumerates backends).
-pub fn backends() -> Vec<Backend> {
-    let mut v: Vec<Backend> = Backend::ALL.into_iter().filter(|b| b.is_supported()).collect();
-    if !v.contains(&Backend::Scalar) {
-        v.insert(0, Backend::Scalar);
+pub fn backends() -> Vec<Kernels> {
+    let mut v: Vec<Kernels> = Backend::ALL.into_iter().filter(|b| b.is_supported()).map(Kernels::new).collect();
+    if !v.contains(&Kernels::SCALAR) {
+        v.insert(0, Kernels::SCALAR);
     }
     if let Ok(filter) = std::env::var("MATCHGS_BENCH_BACKENDS") {
         let want: Vec<String> =
@@ -122,10 +122,10 @@ impl Peak {
 fn widest_fma() -> (&'static str, u32) {
     #[cfg(target_arch = "x86_64")]
     {
-        if std::is_x86_feature_detected!("avx512f") {
+        if Backend::Avx512.is_supported() {
             return ("AVX-512F", 16);
         }
-        if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+        if Backend::Avx2Fma.is_supported() {
             return ("AVX2+FMA", 8);
         }
         ("x86-64 without FMA", 1)
@@ -419,7 +419,7 @@ mod tests {
     #[test]
     fn scalar_is_always_benched() {
         if std::env::var("MATCHGS_BENCH_BACKENDS").is_err() {
-            assert!(backends().contains(&Backend::Scalar));
+            assert!(backends().contains(&Kernels::SCALAR));
         }
     }
 }

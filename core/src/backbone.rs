@@ -16,7 +16,7 @@ use crate::geometry::{ImageDims, BAND};
 use crate::kernels::activation::Act;
 use crate::kernels::conv3x3::{conv3x3_rows_packed, pack, Algo, Conv3x3};
 use crate::kernels::conv3x3_int8::{self as int8, conv3x3_any, quant_of, QuantConv3x3};
-use crate::kernels::Backend;
+use crate::kernels::Kernels;
 use crate::parallel::{Parallel, Sequential};
 use crate::tensor::{Slab, SlabMut};
 use crate::weights::{name, Loader};
@@ -101,7 +101,7 @@ pub struct BackboneBuffers<'b> {
 
 /// Runs the backbone on the input plane already in `buf.image`.
 pub fn run(
-    be: Backend,
+    be: Kernels,
     par: &dyn Parallel,
     file: &WeightsFile,
     config: &ModelConfig,
@@ -213,7 +213,7 @@ impl<'b> LineBuffer<'b> {
 /// [`conv3x3_in_place_with`] runs the SIMD kernels.
 #[allow(clippy::too_many_arguments)]
 pub fn conv3x3_in_place(
-    be: Backend,
+    be: Kernels,
     conv: &Conv3x3,
     x: &mut [f32],
     c: usize,
@@ -223,14 +223,14 @@ pub fn conv3x3_in_place(
     act: Act,
 ) -> Result<(), Error> {
     let _ = be;
-    conv3x3_in_place_with(Backend::Scalar, &Sequential, conv, x, c, h, w, line, &mut [], act)
+    conv3x3_in_place_with(Kernels::SCALAR, &Sequential, conv, x, c, h, w, line, &mut [], act)
 }
 
 /// [`conv3x3_in_place`] with backend `be`, each band's rows split into tasks run by `par`, and
 /// the convolution scratch (see [`conv3x3_rows_with`](crate::kernels::conv3x3::conv3x3_rows_with); the weights are packed once).
 #[allow(clippy::too_many_arguments)]
 pub fn conv3x3_in_place_with(
-    be: Backend,
+    be: Kernels,
     par: &dyn Parallel,
     conv: &Conv3x3,
     x: &mut [f32],
@@ -251,7 +251,7 @@ pub fn conv3x3_in_place_with(
 /// kernel; each band's activations are quantized from the band's input rows).
 #[allow(clippy::too_many_arguments)]
 fn in_place(
-    be: Backend,
+    be: Kernels,
     par: &dyn Parallel,
     conv: &Conv3x3,
     q: Option<&QuantConv3x3>,

@@ -40,7 +40,7 @@ use crate::kernels::gemm::{linear, linear_with, scratch_len};
 use crate::kernels::softmax::{
     add_exp_cols, dual_softmax_row, dual_softmax_row_above, exp, exp_inplace, max_into, row_max, sum_exp,
 };
-use crate::kernels::Backend;
+use crate::kernels::Kernels;
 use crate::parallel::{run_chunks2, run_chunks3, task_count, Parallel, MAX_TASKS};
 
 /// Candidate columns kept per row in the one-pass full mode (see the module docs).
@@ -140,7 +140,7 @@ fn group_rows(l0: usize) -> usize {
 /// (the choice depends only on the scratch size, so it is the same in every pass).
 #[allow(clippy::too_many_arguments)]
 fn product(
-    be: Backend,
+    be: Kernels,
     a: &[f32],
     m: usize,
     k: usize,
@@ -158,7 +158,7 @@ fn product(
 
 /// Rows `[i0, i1)` of S into `tile` (`(i1 - i0) x L1`).
 fn sim_block(
-    be: Backend,
+    be: Kernels,
     s: &SimInputs,
     pack: &mut [f32],
     i0: usize,
@@ -172,7 +172,7 @@ fn sim_block(
 /// values as [`sim_block`] (every entry is one product in a fixed order).
 #[allow(clippy::too_many_arguments)]
 fn sim_block_cols(
-    be: Backend,
+    be: Kernels,
     s: &SimInputs,
     pack: &mut [f32],
     i0: usize,
@@ -234,7 +234,7 @@ fn is_border(cell: usize, grid: (usize, usize), b: usize) -> bool {
 /// on the order). So the result is the same for any task count.
 #[allow(clippy::too_many_arguments)]
 pub fn find_matches(
-    be: Backend,
+    be: Kernels,
     par: &dyn Parallel,
     s: &SimInputs,
     setup: &MatchSetup,
@@ -446,7 +446,7 @@ pub fn find_matches(
 /// One row's max and `1/sum exp` into `st[0..2]`, and its candidates: the columns (ascending)
 /// whose logit reaches the row's [`floor`], into `id[1..]` with their logits in `st[3..]`, and
 /// their count into `id[0]` ([`RECOMPUTE`] when more than [`CANDIDATES`]).
-fn row_candidates(be: Backend, row: &[f32], threshold: f32, st: &mut [f32], id: &mut [u32]) {
+fn row_candidates(be: Kernels, row: &[f32], threshold: f32, st: &mut [f32], id: &mut [u32]) {
     let m = row_max(be, row, true);
     let inv = 1.0 / sum_exp(be, row, m);
     (st[0], st[1]) = (m, inv);
@@ -476,7 +476,7 @@ fn row_candidates(be: Backend, row: &[f32], threshold: f32, st: &mut [f32], id: 
 /// Turns every row's candidate logits into their confidences, sets the row best (`-inf` without
 /// candidates) and the column maxima `cbest` over all candidates.
 fn candidate_confidences(
-    be: Backend,
+    be: Kernels,
     rows: &mut [f32],
     ids: &[u32],
     cmax: &[f32],
@@ -507,7 +507,7 @@ fn candidate_confidences(
 
 /// Row maximum (NaN never replacing), and where it is above `threshold` (only such rows can
 /// match) its first index and whether it occurs again; `(best, 0, false)` otherwise.
-fn row_best(be: Backend, row: &[f32], threshold: f32) -> (f32, u32, bool) {
+fn row_best(be: Kernels, row: &[f32], threshold: f32) -> (f32, u32, bool) {
     let best = row_max(be, row, false);
     // Strictly above (a NaN threshold admits nothing).
     #[allow(clippy::neg_cmp_op_on_partial_ord)]

@@ -37,7 +37,7 @@ use crate::geometry::ImageDims;
 use crate::interface::{CoarseMatch, Match};
 use crate::kernels::dot::dot;
 use crate::kernels::softmax::{self, exp, max};
-use crate::kernels::Backend;
+use crate::kernels::Kernels;
 
 /// The two fine maps and settings.
 #[derive(Clone, Copy, Debug)]
@@ -82,7 +82,7 @@ pub struct Stage1 {
 
 /// Refines one coarse match; `None` when the mutual pick (`FineInputs::mutual`) drops it.
 pub fn refine(
-    be: Backend,
+    be: Kernels,
     inp: &FineInputs,
     m: &CoarseMatch,
     s: &mut FineScratch,
@@ -248,7 +248,7 @@ fn first_argmax(values: impl Iterator<Item = f32>) -> usize {
 /// inner pixels' best are within a rounding margin; then with `P` itself, as in the stage-1 loop.
 #[allow(clippy::too_many_arguments)]
 fn peaks_on_ring(
-    be: Backend,
+    be: Kernels,
     row: &[f32],
     cmax: &[f32],
     csum: &[f32],

@@ -28,7 +28,7 @@ use crate::kernels::conv3x3_int8::{conv3x3_any_packed, pack_any, quant_of, suppo
 use crate::kernels::gemm::linear_with;
 use crate::kernels::linear_int8::{self, PackedLinear, QuantLinear, Tokens};
 use crate::kernels::upsample::{row_nested, taps, Taps};
-use crate::kernels::Backend;
+use crate::kernels::Kernels;
 use crate::parallel::Parallel;
 use crate::tensor::{Slab, SlabMut};
 use crate::weights::{name, Loader};
@@ -119,7 +119,7 @@ pub fn int8_len(config: &ModelConfig, w4: usize, w2: usize) -> usize {
 /// 1/2-resolution map whose x2 upsampling is the fine feature map.
 #[allow(clippy::too_many_arguments)]
 pub fn run(
-    be: Backend,
+    be: Kernels,
     par: &dyn Parallel,
     fw: &FpnWeights,
     config: &ModelConfig,
@@ -170,7 +170,7 @@ fn pack_lateral<'s>(q: &QuantLinear, scratch: &'s mut [f32]) -> Result<(PackedLi
 /// `conv_b(LReLU(BN(conv_a(lateral(skip) + up2(coarse)))))`.
 #[allow(clippy::too_many_arguments)]
 fn level(
-    be: Backend,
+    be: Kernels,
     par: &dyn Parallel,
     lv: &Level,
     coarse: &Slab,

@@ -11,7 +11,7 @@ use crate::error::{internal, Error};
 use crate::kernels::activation::{Act, LEAKY_SLOPE};
 use crate::kernels::conv3x3::{conv3x3_rows_with, Conv3x3};
 use crate::kernels::gemm::linear;
-use crate::kernels::Backend;
+use crate::kernels::Kernels;
 use crate::parallel::Parallel;
 use crate::tensor::{Slab, SlabMut};
 use crate::weights::{name, Loader};
@@ -59,7 +59,7 @@ pub struct HeadScratch<'b> {
 /// Computes `q` (`[L, Q]`, L2-normalised rows) of one image from its tokens `feat` (`[L, C]`).
 #[allow(clippy::too_many_arguments)]
 pub fn embed(
-    be: Backend,
+    be: Kernels,
     par: &dyn Parallel,
     hw: &HeadWeights,
     hc: &HeadConfig,

@@ -40,7 +40,7 @@ pub(crate) mod weights;
 pub mod workspace;
 
 pub use error::{Error, ShapeBuf};
-pub use kernels::Backend;
+pub use kernels::{Backend, Kernels};
 pub use model::{
     CoarseMatch, GrayImage, Inspector, Match, MatchMode, MatchOptions, MatchStats, Model, NoInspector, Phase,
 };

@@ -10,7 +10,7 @@ use crate::fine_preprocess::{self, FpnScratch};
 use crate::geometry::check_size;
 use crate::head::{self, HeadScratch};
 pub use crate::interface::{CoarseMatch, Inspector, Match, MatchMode, MatchOptions, MatchStats, NoInspector, Phase};
-use crate::kernels::Backend;
+use crate::kernels::{Backend, Kernels};
 use crate::parallel::{run_chunks2, run_tasks, task_count, Parallel, Sequential};
 use crate::transformer::{self, Grid};
 use crate::weights::Loader;
@@ -81,7 +81,7 @@ fn both_images(
 pub struct Model<'a> {
     file: WeightsFile<'a>,
     config: ModelConfig,
-    backend: Backend,
+    kernels: Kernels,
 }
 
 impl<'a> Model<'a> {
@@ -99,23 +99,35 @@ impl<'a> Model<'a> {
         if let Some(hc) = config.head {
             head::load(&mut Loader::check(file), &config, &hc)?;
         }
-        Ok(Model { file: *file, config, backend: Backend::detect() })
+        Ok(Model { file: *file, config, kernels: Kernels::detect() })
     }
 
     pub fn config(&self) -> &ModelConfig {
         &self.config
     }
 
-    /// Forces a kernel backend (tests compare variants on one host). A backend this CPU cannot
-    /// run executes the best supported one below it ([`Backend::resolve`]), never faulting;
-    /// [`Backend::force`] turns that case into an error value first. The default is
-    /// [`Backend::detect`] (with `std`, `MATCHGS_KERNELS=scalar|avx2|avx512|neon` overrides it).
+    /// Forces a kernel backend (tests compare variants on one host): the kernels become
+    /// [`Kernels::new`]`(backend)`, so a backend this CPU cannot run executes the best supported
+    /// one below it, never faulting; [`Backend::force`] turns that case into an error value first.
+    /// The default is [`Kernels::detect`] (with `std`, `MATCHGS_KERNELS=scalar|avx2|avx512|neon`
+    /// overrides it), resolved once when the model is built.
     pub fn set_backend(&mut self, backend: Backend) {
-        self.backend = backend;
+        self.kernels = Kernels::new(backend);
     }
 
+    /// Runs exactly `kernels` (for example [`Kernels::with_plain_avx2_int8`]).
+    pub fn set_kernels(&mut self, kernels: Kernels) {
+        self.kernels = kernels;
+    }
+
+    /// The backend the model runs (after any fallback).
     pub fn backend(&self) -> Backend {
-        self.backend
+        self.kernels.backend()
+    }
+
+    /// The kernels the model runs.
+    pub fn kernels(&self) -> Kernels {
+        self.kernels
     }
 
     /// Matches two images. See [`Model::match_pair_inspect`].
@@ -163,7 +175,7 @@ impl<'a> Model<'a> {
         inspector: &mut dyn Inspector,
         par: &dyn Parallel,
     ) -> Result<MatchStats, Error> {
-        let be = self.backend;
+        let be = self.kernels;
         let cfg = &self.config;
         for (k, im) in [img0, img1].iter().enumerate() {
             check_size(cfg, k as u8, im.width, im.height)?;

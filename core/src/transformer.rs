@@ -31,7 +31,7 @@ use crate::kernels::linear_int8::{self, PackedLinear, QuantLinear, Tokens};
 use crate::kernels::maxpool::maxpool;
 use crate::kernels::softmax;
 use crate::kernels::upsample::{taps, token_channels_last};
-use crate::kernels::Backend;
+use crate::kernels::Kernels;
 use crate::parallel::{run_chunks, task_count, Parallel};
 use crate::rope;
 use crate::weights::{name, Loader};
@@ -137,7 +137,7 @@ pub fn tile_scratch_len(d: usize, hidden: usize) -> usize {
 }
 
 /// Whether the layer's MLP runs in integers: both matrices stored as int8 and an integer kernel.
-fn int8_mlp(be: Backend, lw: &LayerWeights) -> bool {
+fn int8_mlp(be: Kernels, lw: &LayerWeights) -> bool {
     lw.mlp0_q.is_some() && lw.mlp2_q.is_some() && supported(be)
 }
 
@@ -146,7 +146,7 @@ fn int8_mlp(be: Backend, lw: &LayerWeights) -> bool {
 /// a fixed order, so the split does not change any bit).
 #[allow(clippy::too_many_arguments)]
 fn linear_rows(
-    be: Backend,
+    be: Kernels,
     par: &dyn Parallel,
     x: &[f32],
     m: usize,
@@ -188,7 +188,7 @@ impl Grid {
 /// Runs all layers on the two token grids in place.
 #[allow(clippy::too_many_arguments)]
 pub fn run(
-    be: Backend,
+    be: Kernels,
     par: &dyn Parallel,
     file: &WeightsFile,
     config: &ModelConfig,
@@ -219,7 +219,7 @@ pub fn run(
 }
 
 /// Packs `lw`'s two MLP matrices into `wpack` ([`wpack_len`]) for [`update`], once per layer.
-pub fn pack_mlp(be: Backend, config: &ModelConfig, lw: &LayerWeights, wpack: &mut [f32]) -> Result<(), Error> {
+pub fn pack_mlp(be: Kernels, config: &ModelConfig, lw: &LayerWeights, wpack: &mut [f32]) -> Result<(), Error> {
     let (d, hd) = (config.d_model as usize, config.mlp_hidden as usize);
     if let (Some(q0), Some(q2), true) = (&lw.mlp0_q, &lw.mlp2_q, int8_mlp(be, lw)) {
         let (w0p, w2p) = wpack.split_at_mut(linear_int8::packed_len(hd, 2 * d).min(wpack.len()));
@@ -235,7 +235,7 @@ pub fn pack_mlp(be: Backend, config: &ModelConfig, lw: &LayerWeights, wpack: &mu
 /// matrices as [`pack_mlp`] wrote them.
 #[allow(clippy::too_many_arguments)]
 pub fn update(
-    be: Backend,
+    be: Kernels,
     par: &dyn Parallel,
     config: &ModelConfig,
     lw: &LayerWeights,

@@ -4,8 +4,8 @@
 use matchgs_convert::quantize::{dequantize_i8, to_i8_per_channel};
 use matchgs_core::kernels::activation::Act;
 use matchgs_core::kernels::conv3x3::{reference, Conv3x3};
-use matchgs_core::kernels::conv3x3_int8::{conv3x3_int8_rows_with, scratch_len, supported, Int8Kernel, QuantConv3x3};
-use matchgs_core::kernels::Backend;
+use matchgs_core::kernels::conv3x3_int8::{conv3x3_int8_rows, scratch_len, supported, QuantConv3x3};
+use matchgs_core::kernels::{Backend, Kernels};
 use matchgs_core::tensor::{Slab, SlabMut};
 use matchgs_core::Sequential;
 
@@ -17,33 +17,31 @@ impl Lcg {
     }
 }
 
+/// Every supported backend with an integer kernel, and AVX2's plain (no AVX-VNNI) kernel forced
+/// where AVX-VNNI would run.
+fn integer_kernels() -> Vec<Kernels> {
+    let mut v: Vec<Kernels> =
+        Backend::ALL.into_iter().filter(|b| b.is_supported()).map(Kernels::new).filter(|&k| supported(k)).collect();
+    v.extend(v.clone().into_iter().map(Kernels::with_plain_avx2_int8).filter(|k| !v.contains(k)).collect::<Vec<_>>());
+    v
+}
+
 #[allow(clippy::too_many_arguments)]
-fn run(
-    be: Backend,
-    kernel: Int8Kernel,
-    q: &QuantConv3x3,
-    x: &[f32],
-    h: usize,
-    w: usize,
-    act: Act,
-    a: usize,
-    b: usize,
-) -> Vec<f32> {
+fn run(be: Kernels, q: &QuantConv3x3, x: &[f32], h: usize, w: usize, act: Act, a: usize, b: usize) -> Vec<f32> {
     let c = &q.conv;
     let (oh, ow) = (c.out_size(h), c.out_size(w));
     let mut out = vec![f32::NAN; c.cout * oh * ow];
     let input = Slab::full(x, c.cin, h, w).unwrap();
     let mut o = SlabMut::full(&mut out, c.cout, oh, ow).unwrap();
     let mut scratch = vec![f32::NAN; scratch_len(c.cin, c.cout, w, c.stride, 1)];
-    conv3x3_int8_rows_with(be, kernel, &Sequential, q, &input, &mut o, act, a, b, &mut scratch).unwrap();
+    conv3x3_int8_rows(be, &Sequential, q, &input, &mut o, act, a, b, &mut scratch).unwrap();
     out
 }
 
 #[test]
 fn vector_kernels_match_the_scalar_twin_and_stay_near_f32() {
     let mut rng = Lcg(3);
-    let backends: Vec<Backend> =
-        Backend::ALL.into_iter().filter(|&b| b != Backend::Scalar && b.is_supported() && supported(b)).collect();
+    let backends: Vec<Kernels> = integer_kernels().into_iter().filter(|&k| k != Kernels::SCALAR).collect();
     eprintln!("int8 backends besides scalar: {backends:?}");
     // (cin, cout, h, w, stride, signed input): odd channel counts, stride 2, narrow and wide rows.
     for &(cin, cout, h, w, stride, signed) in &[
@@ -73,15 +71,12 @@ fn vector_kernels_match_the_scalar_twin_and_stay_near_f32() {
         let q = QuantConv3x3 { conv, values: &values, scales: &scales, diag: diag.as_deref() };
         let (oh, ow) = (conv.out_size(h), conv.out_size(w));
         for act in [Act::None, Act::Relu] {
-            let scalar = run(Backend::Scalar, Int8Kernel::Auto, &q, &x, h, w, act, 0, oh);
+            let scalar = run(Kernels::SCALAR, &q, &x, h, w, act, 0, oh);
             assert!(scalar.iter().all(|v| v.is_finite()));
             for &be in &backends {
-                // Each backend's kernel, and AVX2's plain (no AVX-VNNI) kernel forced.
-                for kernel in [Int8Kernel::Auto, Int8Kernel::PlainAvx2] {
-                    let got = run(be, kernel, &q, &x, h, w, act, 0, oh);
-                    let same = got.iter().zip(&scalar).all(|(a, b)| a.to_bits() == b.to_bits());
-                    assert!(same, "{be:?} {kernel:?} differs from the scalar twin ({cin}x{cout} {h}x{w} s{stride})");
-                }
+                let got = run(be, &q, &x, h, w, act, 0, oh);
+                let same = got.iter().zip(&scalar).all(|(a, b)| a.to_bits() == b.to_bits());
+                assert!(same, "{be:?} differs from the scalar twin ({cin}x{cout} {h}x{w} s{stride})");
             }
             // Against f32 on the dequantized weights: the activation step is max|x| / 127 (or 255);
             // each output sums cin * 9 terms with independent rounding errors of at most half a step.
@@ -115,7 +110,7 @@ fn full_range_weights_give_exact_sums_on_every_kernel() {
     let (oh, ow) = (conv.out_size(h), conv.out_size(w));
     // With a zero point of 0 the outputs are the integer sums times one scale: check them exactly.
     let step = 2.5f32 / 255.0;
-    let scalar = run(Backend::Scalar, Int8Kernel::Auto, &q, &x, h, w, Act::None, 0, oh);
+    let scalar = run(Kernels::SCALAR, &q, &x, h, w, Act::None, 0, oh);
     for co in 0..cout {
         for y in 0..oh {
             for xo in 0..ow {
@@ -134,10 +129,8 @@ fn full_range_weights_give_exact_sums_on_every_kernel() {
             }
         }
     }
-    for be in Backend::ALL.into_iter().filter(|&b| b.is_supported() && supported(b)) {
-        for kernel in [Int8Kernel::Auto, Int8Kernel::PlainAvx2] {
-            let got = run(be, kernel, &q, &x, h, w, Act::None, 0, oh);
-            assert!(got.iter().zip(&scalar).all(|(a, b)| a.to_bits() == b.to_bits()), "{be:?} {kernel:?}");
-        }
+    for be in integer_kernels() {
+        let got = run(be, &q, &x, h, w, Act::None, 0, oh);
+        assert!(got.iter().zip(&scalar).all(|(a, b)| a.to_bits() == b.to_bits()), "{be:?}");
     }
 }

@@ -4,9 +4,9 @@
 
 use matchgs_convert::quantize::to_i8_per_channel;
 use matchgs_core::kernels::activation::Act;
-use matchgs_core::kernels::conv3x3_int8::{supported, Int8Kernel};
+use matchgs_core::kernels::conv3x3_int8::supported;
 use matchgs_core::kernels::linear_int8::{pack, packed_len, tile, tile_len, PackedLinear, QuantLinear, Tokens};
-use matchgs_core::kernels::Backend;
+use matchgs_core::kernels::{Backend, Kernels};
 
 struct Lcg(u64);
 impl Lcg {
@@ -48,8 +48,13 @@ fn reference(
     y
 }
 
-fn backends() -> Vec<Backend> {
-    Backend::ALL.into_iter().filter(|&b| b.is_supported() && supported(b)).collect()
+/// Every supported backend with an integer kernel, and AVX2's plain (no AVX-VNNI) kernel forced
+/// where AVX-VNNI would run.
+fn backends() -> Vec<Kernels> {
+    let mut v: Vec<Kernels> =
+        Backend::ALL.into_iter().filter(|b| b.is_supported()).map(Kernels::new).filter(|&k| supported(k)).collect();
+    v.extend(v.clone().into_iter().map(Kernels::with_plain_avx2_int8).filter(|k| !v.contains(k)).collect::<Vec<_>>());
+    v
 }
 
 #[test]
@@ -80,9 +85,8 @@ fn every_backend_gives_the_reference_bits_and_stays_near_f32() {
         let q = QuantLinear { values: &values, scales: &scales, n, k };
         let mut words = vec![f32::NAN; packed_len(n, k)];
         pack(&q, &mut words).unwrap();
-        // Each backend's kernel, and AVX2's plain (no AVX-VNNI) kernel forced.
-        for kernel in [Int8Kernel::Auto, Int8Kernel::PlainAvx2] {
-            let p = PackedLinear::view(&words, n, k).unwrap().with_kernel(kernel);
+        {
+            let p = PackedLinear::view(&words, n, k).unwrap();
             for act in [Act::None, Act::LeakyRelu(0.01)] {
                 let want = reference(&values, &scales, n, k, &x, nt, &bias, act);
                 for be in backends() {
@@ -96,7 +100,7 @@ fn every_backend_gives_the_reference_bits_and_stays_near_f32() {
                                 assert_eq!(
                                     g.to_bits(),
                                     w.to_bits(),
-                                    "{be:?} n {n} k {k} t {t} o {o} {kernel:?} cols {cols}: {g} vs {w}"
+                                    "{be:?} n {n} k {k} t {t} o {o} cols {cols}: {g} vs {w}"
                                 );
                             }
                         }
@@ -139,10 +143,10 @@ fn bad_sizes_are_errors_not_panics() {
     let x = vec![1.0f32; 3 * 4];
     // Scratch one word short; input shorter than its tokens.
     assert!(
-        tile(Backend::Scalar, &p, Tokens::Rows(&x), 4, None, Act::None, &mut vec![0.0; tile_len(2, 3, 4) - 1]).is_err()
+        tile(Kernels::SCALAR, &p, Tokens::Rows(&x), 4, None, Act::None, &mut vec![0.0; tile_len(2, 3, 4) - 1]).is_err()
     );
-    assert!(tile(Backend::Scalar, &p, Tokens::Rows(&x), 5, None, Act::None, &mut vec![0.0; tile_len(2, 3, 5)]).is_err());
-    assert!(tile(Backend::Scalar, &p, Tokens::Columns(&x, 3), 4, None, Act::None, &mut vec![0.0; tile_len(2, 3, 4)])
+    assert!(tile(Kernels::SCALAR, &p, Tokens::Rows(&x), 5, None, Act::None, &mut vec![0.0; tile_len(2, 3, 5)]).is_err());
+    assert!(tile(Kernels::SCALAR, &p, Tokens::Columns(&x, 3), 4, None, Act::None, &mut vec![0.0; tile_len(2, 3, 4)])
         .is_err());
 }
 
@@ -160,15 +164,15 @@ fn full_range_weights_give_exact_sums_on_every_kernel() {
     let mut words = vec![f32::NAN; packed_len(n, k)];
     pack(&q, &mut words).unwrap();
     let want = reference(&values, &scales, n, k, &x, nt, &bias, Act::None);
-    for kernel in [Int8Kernel::Auto, Int8Kernel::PlainAvx2] {
-        let p = PackedLinear::view(&words, n, k).unwrap().with_kernel(kernel);
+    {
+        let p = PackedLinear::view(&words, n, k).unwrap();
         for be in backends() {
             let mut scratch = vec![f32::NAN; tile_len(n, k, nt)];
             let (out, owp) = tile(be, &p, Tokens::Rows(&x), nt, Some(&bias), Act::None, &mut scratch).unwrap();
             for t in 0..nt {
                 for o in 0..n {
                     let (g, w) = (out[o * owp + t], want[t * n + o]);
-                    assert_eq!(g.to_bits(), w.to_bits(), "{be:?} {kernel:?} t {t} o {o}: {g} vs {w}");
+                    assert_eq!(g.to_bits(), w.to_bits(), "{be:?} t {t} o {o}: {g} vs {w}");
                 }
             }
         }

@@ -11,11 +11,11 @@ use matchgs_core::kernels::layernorm::layernorm;
 use matchgs_core::kernels::maxpool::maxpool;
 use matchgs_core::kernels::softmax::softmax_inplace;
 use matchgs_core::kernels::upsample::{pixel_nested, row_nested, taps, token_channels_last, Taps};
-use matchgs_core::kernels::Backend;
+use matchgs_core::kernels::Kernels;
 use matchgs_core::rope;
 use matchgs_core::tensor::{Slab, SlabMut};
 
-const BE: Backend = Backend::Scalar;
+const BE: Kernels = Kernels::SCALAR;
 
 struct Rng(u64);
 impl Rng {

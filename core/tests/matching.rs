@@ -9,12 +9,12 @@ use matchgs_core::fine_matching::{refine, stats_len, FineInputs, FineScratch};
 use matchgs_core::kernels::activation::Act;
 use matchgs_core::kernels::gemm::linear;
 use matchgs_core::kernels::upsample::{pixel_nested, taps};
-use matchgs_core::kernels::Backend;
+use matchgs_core::kernels::Kernels;
 use matchgs_core::workspace::ImageDims;
 use matchgs_core::{CoarseMatch, Inspector, MatchMode};
 use matchgs_core::{Parallel, Sequential};
 
-const BE: Backend = Backend::Scalar;
+const BE: Kernels = Kernels::SCALAR;
 
 struct Rng(u64);
 impl Rng {

@@ -6,7 +6,7 @@ use matchgs_convert::random::{options_for, training_form};
 use matchgs_convert::{convert_eloftr, to_mgw, TargetDtype};
 use matchgs_core::kernels::conv3x3_int8::supported as int8_supported;
 use matchgs_core::{
-    workspace_len, workspace_len_pair, Backend, Error, GrayImage, Match, MatchMode, MatchOptions, Model, Plan,
+    workspace_len, workspace_len_pair, Backend, Error, GrayImage, Kernels, Match, MatchMode, MatchOptions, Model, Plan,
 };
 use matchgs_weights::writer::{OwnedData, Writer};
 use matchgs_weights::{AlignedVec, HeadConfig, ModelConfig, TensorData, WeightsFile};
@@ -238,7 +238,7 @@ fn reduced_precision_runs_the_values_it_stores() {
                 out.iter().map(|m| [m.x0, m.y0, m.x1, m.y1, m.confidence].map(f32::to_bits)).collect::<Vec<_>>()
             };
             let (got, want) = (run(&file), run(&wide_file));
-            if dtype == TargetDtype::Int8 && int8_supported(be) {
+            if dtype == TargetDtype::Int8 && int8_supported(Kernels::new(be)) {
                 // The integer kernels quantize the activations too: no longer the f32 result.
                 assert!(!got.is_empty() && got != want, "{dtype:?} on {be:?}: the integer path did not run");
             } else {

@@ -13,7 +13,7 @@ use matchgs_core::kernels::conv3x3::{
 use matchgs_core::kernels::gemm::{
     linear, linear_prepacked, linear_with, pack_weights, packed_weights_len, scratch_len as gemm_scratch_len,
 };
-use matchgs_core::kernels::Backend;
+use matchgs_core::kernels::{Backend, Kernels};
 use matchgs_core::tensor::{Slab, SlabMut};
 use matchgs_core::Sequential;
 
@@ -31,11 +31,11 @@ impl Rng {
 }
 
 /// The SIMD paths this CPU runs (each is tested), after reporting the others.
-pub fn simd_paths() -> Vec<Backend> {
+pub fn simd_paths() -> Vec<Kernels> {
     let mut v = Vec::new();
     for be in [Backend::Avx2Fma, Backend::Avx512, Backend::Neon] {
         if be.is_supported() {
-            v.push(be);
+            v.push(Kernels::new(be));
         } else {
             eprintln!("{}: not supported on this CPU, not tested here", be.name());
         }
@@ -247,7 +247,7 @@ fn conv1x1_simd_equals_scalar() {
         for accumulate in [false, true] {
             let mut want = base.clone();
             conv1x1_rows(
-                Backend::Scalar,
+                Kernels::SCALAR,
                 &wt,
                 &input,
                 &mut SlabMut::full(&mut want, cout, h, w).unwrap(),
@@ -271,7 +271,7 @@ fn conv1x1_simd_equals_scalar() {
     let wt = r.vec(cout * cin);
     let input = Slab::full(&x, cin, h, w).unwrap();
     let mut want = vec![0.0; cout * 4 * w];
-    conv1x1_rows(Backend::Scalar, &wt, &input, &mut SlabMut::rows(&mut want, cout, h, w, 3, 4).unwrap(), 3, 7, false)
+    conv1x1_rows(Kernels::SCALAR, &wt, &input, &mut SlabMut::rows(&mut want, cout, h, w, 3, 4).unwrap(), 3, 7, false)
         .unwrap();
     for be in simd_paths() {
         let mut got = vec![0.0; cout * 4 * w];
@@ -295,7 +295,7 @@ fn linear_simd_equals_scalar_and_rows_are_independent() {
         let act = ACTS[t % 3];
         let ldy = n + t % 3;
         let mut want = vec![0.0; m * ldy];
-        linear(Backend::Scalar, &x, m, k, &w, n, bias, act, &mut want, ldy).unwrap();
+        linear(Kernels::SCALAR, &x, m, k, &w, n, bias, act, &mut want, ldy).unwrap();
         for be in simd_paths() {
             let mut got = vec![0.0; m * ldy];
             linear(be, &x, m, k, &w, n, bias, act, &mut got, ldy).unwrap();
@@ -332,7 +332,7 @@ fn packed_linear_simd_equals_scalar_and_rows_are_independent() {
         let act = ACTS[t % 3];
         let ldy = n + t % 2;
         let mut want = vec![0.0; m * ldy];
-        linear(Backend::Scalar, &x, m, k, &w, n, bias, act, &mut want, ldy).unwrap();
+        linear(Kernels::SCALAR, &x, m, k, &w, n, bias, act, &mut want, ldy).unwrap();
         let mut scratch = vec![f32::NAN; gemm_scratch_len(m, k)];
         for be in simd_paths() {
             let mut got = vec![0.0; m * ldy];
@@ -348,7 +348,7 @@ fn packed_linear_simd_equals_scalar_and_rows_are_independent() {
             assert!(linear_with(be, &x, m, k, &w, n, bias, act, &mut got, ldy, &mut scratch[..short]).is_err());
         }
         // Prepacked weights give the same bits as linear_with on every path, scalar included.
-        for be in [Backend::Scalar].into_iter().chain(simd_paths()) {
+        for be in [Kernels::SCALAR].into_iter().chain(simd_paths()) {
             let mut want = vec![0.0; m * ldy];
             linear_with(be, &x, m, k, &w, n, bias, act, &mut want, ldy, &mut scratch).unwrap();
             let mut wp = vec![f32::NAN; packed_weights_len(n, k)];
@@ -372,10 +372,16 @@ fn forcing_paths_never_faults() {
         assert!(be.resolve().is_supported());
         assert_eq!(be.force().is_ok(), be.is_supported());
         assert_eq!(Backend::from_name(be.name()), Some(be));
+        // The token resolves once, to a supported backend; the plain-AVX2 integer knob keeps it.
+        let k = Kernels::new(be);
+        assert_eq!(k.backend(), be.resolve());
+        assert!(k.backend().is_supported());
+        assert_eq!(k.with_plain_avx2_int8().backend(), k.backend());
+        assert_eq!(k.with_plain_avx2_int8().has_int8(), k.has_int8());
         let x = [1.0f32, 2.0, 3.0];
         let w = [0.5f32, 0.25, 0.125];
         let mut y = [0.0f32];
-        linear(be, &x, 1, 3, &w, 1, None, Act::None, &mut y, 1).unwrap();
+        linear(Kernels::new(be), &x, 1, 3, &w, 1, None, Act::None, &mut y, 1).unwrap();
         assert_eq!(y[0], 1.375);
     }
     assert_eq!(Backend::from_name(" AVX512 "), Some(Backend::Avx512));
@@ -440,17 +446,17 @@ fn softmax_rows_simd_equal_scalar() {
         let shift: Vec<f32> = r.vec(n).iter().map(|v| v * 40.0 + 40.0).collect();
         let base: Vec<f32> = r.vec(n).iter().map(|v| v.abs() + 0.5).collect();
         let m = max(&row);
-        let want_sum = sum_exp(Backend::Scalar, &row, m);
+        let want_sum = sum_exp(Kernels::SCALAR, &row, m);
         let mut want_acc = base.clone();
-        add_exp_cols(Backend::Scalar, &mut want_acc, &row, &shift).unwrap();
+        add_exp_cols(Kernels::SCALAR, &mut want_acc, &row, &shift).unwrap();
         let mut want_conf = row.clone();
-        dual_softmax_row(Backend::Scalar, &mut want_conf, m, 1.0 / want_sum, &shift, &base).unwrap();
+        dual_softmax_row(Kernels::SCALAR, &mut want_conf, m, 1.0 / want_sum, &shift, &base).unwrap();
         let mut with_nan = row.clone();
         with_nan[n / 2] = f32::NAN;
         let mut want_max = shift.clone();
         want_max[n - 1] = f32::NAN;
         let mut wm = want_max.clone();
-        max_into(Backend::Scalar, &mut wm, &with_nan).unwrap();
+        max_into(Kernels::SCALAR, &mut wm, &with_nan).unwrap();
         for be in simd_paths() {
             let s = sum_exp(be, &row, m);
             assert!(((s - want_sum) / want_sum).abs() <= 1e-5_f32, "{} sum_exp n {n}: {s} vs {want_sum}", be.name());
@@ -487,7 +493,7 @@ fn row_max_simd_equals_scalar_nan_handling_included() {
         let all_nan = vec![f32::NAN; n];
         for x in [&row, &nan_in_body, &nan_in_tail, &all_nan] {
             for nan in [false, true] {
-                let want = row_max(Backend::Scalar, x, nan);
+                let want = row_max(Kernels::SCALAR, x, nan);
                 for be in simd_paths() {
                     let got = row_max(be, x, nan);
                     assert_eq!(got.to_bits(), want.to_bits(), "{} n {n} nan {nan}: {got} vs {want}", be.name());
@@ -509,7 +515,7 @@ fn dual_softmax_above_is_exact_or_zero_and_exact_above_the_threshold() {
         let cmax: Vec<f32> = row.iter().map(|v| v.max(0.0) + 1.0).collect();
         let csum: Vec<f32> = r.vec(n).iter().map(|v| 1.0 + v.abs() * 3.0).collect();
         let m = max(&row);
-        for be in [Backend::Scalar].into_iter().chain(simd_paths()) {
+        for be in [Kernels::SCALAR].into_iter().chain(simd_paths()) {
             let inv = 1.0 / sum_exp(be, &row, m);
             let mut full = row.clone();
             dual_softmax_row(be, &mut full, m, inv, &cmax, &csum).unwrap();
@@ -547,7 +553,7 @@ fn bilinear_rows_simd_equal_scalar_bit_for_bit() {
             let (a, b) = (r.vec(iw), r.vec(iw));
             let (h0, h1) = (0.25f32, 0.75f32);
             let mut want = vec![0.0; iw * factor];
-            row_nested(Backend::Scalar, &a, &b, h0, h1, factor, &mut want).unwrap();
+            row_nested(Kernels::SCALAR, &a, &b, h0, h1, factor, &mut want).unwrap();
             for be in simd_paths() {
                 let mut got = vec![f32::NAN; iw * factor];
                 row_nested(be, &a, &b, h0, h1, factor, &mut got).unwrap();
@@ -567,10 +573,10 @@ fn layernorm_and_softmax_simd_equal_scalar() {
         let x: Vec<f32> = r.vec(rows * d).iter().map(|v| v * 3.0 + 0.7).collect();
         let (g, b) = (r.vec(d), r.vec(d));
         let mut want = x.clone();
-        layernorm(Backend::Scalar, &mut want, d, &g, &b).unwrap();
+        layernorm(Kernels::SCALAR, &mut want, d, &g, &b).unwrap();
         let mut want_sm = x.clone();
         for row in want_sm.chunks_mut(d) {
-            softmax_inplace(Backend::Scalar, row);
+            softmax_inplace(Kernels::SCALAR, row);
         }
         for be in simd_paths() {
             let mut got = x.clone();
@@ -598,8 +604,8 @@ fn maxpool_and_aggregation_simd_equal_scalar_bit_for_bit() {
         let wt = r.vec(c * a * a);
         let n = (h / a) * (w / a) * c;
         let (mut want_p, mut want_a) = (vec![0.0; n], vec![0.0; n]);
-        maxpool(Backend::Scalar, &x, h, w, c, a, &mut want_p).unwrap();
-        aggregate(Backend::Scalar, &x, h, w, c, &wt, a, &mut want_a).unwrap();
+        maxpool(Kernels::SCALAR, &x, h, w, c, a, &mut want_p).unwrap();
+        aggregate(Kernels::SCALAR, &x, h, w, c, &wt, a, &mut want_a).unwrap();
         for be in simd_paths() {
             let (mut got_p, mut got_a) = (vec![0.0; n], vec![0.0; n]);
             maxpool(be, &x, h, w, c, a, &mut got_p).unwrap();

@@ -7,7 +7,7 @@ use matchgs_core::coarse_matching::{
     cols_len, find_matches, groups_len, row_ids_len, rows_len, task_len, MatchSetup, Scratch, SimInputs,
 };
 use matchgs_core::kernels::gemm::scratch_len;
-use matchgs_core::kernels::Backend;
+use matchgs_core::kernels::{Backend, Kernels};
 use matchgs_core::workspace::SIM_ROWS;
 use matchgs_core::Sequential;
 use matchgs_core::{CoarseMatch, Inspector, MatchMode};
@@ -31,7 +31,7 @@ impl Inspector for ConfRows {
     }
 }
 
-fn run(be: Backend, s: &SimInputs, setup: &MatchSetup, packed: bool) -> (Vec<CoarseMatch>, Vec<f32>) {
+fn run(be: Kernels, s: &SimInputs, setup: &MatchSetup, packed: bool) -> (Vec<CoarseMatch>, Vec<f32>) {
     let (l0, l1) = (s.l0, s.l1);
     let heads = 1 + s.q.is_some() as usize;
     let pack = if packed { scratch_len(SIM_ROWS, s.c.max(s.q.map_or(0, |q| q.2))) } else { 0 };
@@ -77,8 +77,11 @@ fn decide(conf: &[f32], l1: usize, setup: &MatchSetup) -> Vec<CoarseMatch> {
 #[test]
 fn tiled_coarse_matching_on_simd_paths() {
     let mut r = Rng(21);
-    let paths: Vec<Backend> =
-        [Backend::Avx2Fma, Backend::Avx512, Backend::Neon].into_iter().filter(|b| b.is_supported()).collect();
+    let paths: Vec<Kernels> = [Backend::Avx2Fma, Backend::Avx512, Backend::Neon]
+        .into_iter()
+        .filter(|b| b.is_supported())
+        .map(Kernels::new)
+        .collect();
     // (grid0, grid1, c, head, duplicated rows for ties)
     for &(g0, g1, c, head, dup) in
         &[((6, 8), (5, 7), 24, false, false), ((9, 10), (8, 8), 33, true, true), ((4, 12), (12, 4), 16, false, true)]
@@ -114,7 +117,7 @@ fn tiled_coarse_matching_on_simd_paths() {
         };
         for (mode, threshold) in [(MatchMode::Full, 0.01), (MatchMode::Full, 0.2), (MatchMode::Opt, 0.5)] {
             let setup = MatchSetup { grid0: g0, grid1: g1, mode, threshold, border: 1 };
-            let (want, _) = run(Backend::Scalar, &s, &setup, false);
+            let (want, _) = run(Kernels::SCALAR, &s, &setup, false);
             for &be in &paths {
                 for packed in [true, false] {
                     let (got, conf) = run(be, &s, &setup, packed);

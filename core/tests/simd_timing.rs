@@ -15,7 +15,9 @@ use std::time::Instant;
 use matchgs_convert::random::{options_for, training_form};
 use matchgs_convert::{convert_eloftr, to_mgw, TargetDtype};
 use matchgs_core::Sequential;
-use matchgs_core::{workspace_len, Backend, GrayImage, Inspector, Match, MatchMode, MatchOptions, Model, Phase};
+use matchgs_core::{
+    workspace_len, Backend, GrayImage, Inspector, Kernels, Match, MatchMode, MatchOptions, Model, Phase,
+};
 use matchgs_weights::{AlignedVec, ModelConfig, WeightsFile};
 
 fn image(w: usize, h: usize, shift: usize) -> Vec<u8> {
@@ -163,7 +165,18 @@ fn conv3x3_gflops_per_path() {
             let (mut reps, t0) = (0usize, cpu_time());
             while reps == 0 || cpu_time() - t0 < 0.5 {
                 let mut out = SlabMut::full(&mut y, cout, oh, ow).unwrap();
-                conv3x3_rows_with(be, &Sequential, &conv, &input, &mut out, Act::Relu, 0, rows, &mut scratch).unwrap();
+                conv3x3_rows_with(
+                    Kernels::new(be),
+                    &Sequential,
+                    &conv,
+                    &input,
+                    &mut out,
+                    Act::Relu,
+                    0,
+                    rows,
+                    &mut scratch,
+                )
+                .unwrap();
                 reps += 1;
             }
             let best = (cpu_time() - t0) / reps as f64;
@@ -286,9 +299,10 @@ fn linear_gflops_per_path() {
             let (mut reps, t0) = (0usize, cpu_time());
             while reps == 0 || cpu_time() - t0 < 0.3 {
                 if packed {
-                    linear_with(be, &x, m, k, &w, n, None, Act::LeakyRelu(0.01), &mut y, n, &mut scratch).unwrap();
+                    linear_with(Kernels::new(be), &x, m, k, &w, n, None, Act::LeakyRelu(0.01), &mut y, n, &mut scratch)
+                        .unwrap();
                 } else {
-                    linear(be, &x, m, k, &w, n, None, Act::LeakyRelu(0.01), &mut y, n).unwrap();
+                    linear(Kernels::new(be), &x, m, k, &w, n, None, Act::LeakyRelu(0.01), &mut y, n).unwrap();
                 }
                 reps += 1;
             }

@@ -1,6 +1,6 @@
 //! Pointwise activations.
 
-use super::backend::Backend;
+use super::backend::{Backend, Kernels};
 
 /// Activation applied by a kernel after its accumulation.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -38,8 +38,8 @@ impl Act {
 pub const LEAKY_SLOPE: f32 = 0.01;
 
 /// Applies `act` in place.
-pub fn apply(be: Backend, act: Act, x: &mut [f32]) {
-    match be {
+pub fn apply(be: Kernels, act: Act, x: &mut [f32]) {
+    match be.backend() {
         // No SIMD variant of this kernel: every backend runs the portable one.
         Backend::Scalar | Backend::Avx2Fma | Backend::Avx512 | Backend::Neon => match act {
             Act::None => {}

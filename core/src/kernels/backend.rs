@@ -1,5 +1,7 @@
-//! The kernel families' backend switch and the CPU feature detection behind it: the only place
-//! in the crate that asks what the CPU can run.
+//! Kernel selection: the [`Backend`] a caller asks for, the [`Kernels`] token it resolves to once
+//! (when a [`Model`](crate::Model) is built), and the CPU feature detection behind both. This is
+//! the only place in the crate that asks what the CPU can run; every kernel dispatches on the
+//! token it is handed and detects nothing.
 
 /// Which implementation family runs the kernels.
 ///
@@ -51,9 +53,8 @@ impl Backend {
     }
 
     /// `self` when supported, else the best supported backend below it (AVX-512 -> AVX2+FMA ->
-    /// scalar, NEON -> scalar). Every kernel dispatches on this, so forcing an unsupported path
-    /// falls back instead of faulting.
-    #[inline]
+    /// scalar, NEON -> scalar): what [`Kernels::new`] runs, so forcing an unsupported path falls
+    /// back instead of faulting.
     pub fn resolve(self) -> Backend {
         match self {
             Backend::Scalar => Backend::Scalar,
@@ -78,7 +79,7 @@ impl Backend {
         Backend::ALL.into_iter().rev().find(|b| b.is_supported()).unwrap_or(Backend::Scalar)
     }
 
-    /// The backend a new [`Model`](crate::Model) uses: with `std`, the environment variable
+    /// The backend a new [`Model`](crate::Model) asks for: with `std`, the environment variable
     /// `MATCHGS_KERNELS=scalar|avx2|avx512|neon` when set and not empty (read once per process; an
     /// unsupported path falls back as [`Backend::resolve`] says, an unknown name is reported on
     /// stderr and ignored), otherwise [`Backend::best`].
@@ -101,6 +102,104 @@ impl Backend {
             }
         }
         Backend::best()
+    }
+}
+
+/// The integer 3x3 kernel a [`Kernels`] token runs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(crate) enum Int8Path {
+    /// The scalar twin (the scalar backend).
+    Scalar,
+    /// `vpmaddubsw` on split weights (AVX2 without AVX-VNNI, or forced).
+    Avx2,
+    /// 256-bit AVX-VNNI.
+    AvxVnni,
+    /// AVX-512 VNNI.
+    Avx512Vnni,
+    /// NEON `sdot`.
+    NeonDot,
+    /// No integer kernel on this backend (int8 weights are widened to f32 instead).
+    None,
+}
+
+/// The kernels one model runs: a [`Backend`] resolved against this CPU, with its integer
+/// kernel, decided once.
+///
+/// A token can only be made by [`Kernels::new`] (or [`Kernels::detect`], or the always-valid
+/// [`Kernels::SCALAR`]), which checks the CPU, so a token never names an instruction set the
+/// CPU lacks: every kernel dispatches on it with a plain `match` and no feature detection (the
+/// SIMD entry points' `// SAFETY:` lines rest on this). Copy it freely; it is two bytes.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Kernels {
+    backend: Backend,
+    int8: Int8Path,
+}
+
+impl Default for Kernels {
+    fn default() -> Kernels {
+        Kernels::SCALAR
+    }
+}
+
+impl From<Backend> for Kernels {
+    fn from(backend: Backend) -> Kernels {
+        Kernels::new(backend)
+    }
+}
+
+impl Kernels {
+    /// The portable scalar kernels (valid on every CPU, no detection needed).
+    pub const SCALAR: Kernels = Kernels { backend: Backend::Scalar, int8: Int8Path::Scalar };
+
+    /// `requested` resolved against this CPU ([`Backend::resolve`]: an unsupported backend falls
+    /// back to the best supported one below it), with the best integer kernel of that backend.
+    pub fn new(requested: Backend) -> Kernels {
+        let backend = requested.resolve();
+        let int8 = match backend {
+            Backend::Scalar => Int8Path::Scalar,
+            Backend::Avx512 if has_avx512_vnni() => Int8Path::Avx512Vnni,
+            Backend::Avx512 => Int8Path::None,
+            Backend::Avx2Fma if has_avx_vnni() => Int8Path::AvxVnni,
+            Backend::Avx2Fma => Int8Path::Avx2,
+            Backend::Neon if has_neon_dotprod() => Int8Path::NeonDot,
+            Backend::Neon => Int8Path::None,
+        };
+        Kernels { backend, int8 }
+    }
+
+    /// The kernels of [`Backend::detect`] (`MATCHGS_KERNELS`, else the best this CPU runs).
+    pub fn detect() -> Kernels {
+        Kernels::new(Backend::detect())
+    }
+
+    /// The same kernels with the plain AVX2 integer kernel where AVX-VNNI would run (tests and
+    /// benches compare the two; they give the same bits). Any other token is returned as is.
+    pub fn with_plain_avx2_int8(self) -> Kernels {
+        match self.int8 {
+            Int8Path::AvxVnni => Kernels { int8: Int8Path::Avx2, ..self },
+            _ => self,
+        }
+    }
+
+    /// The backend these kernels run (always one this CPU supports).
+    #[inline]
+    pub fn backend(self) -> Backend {
+        self.backend
+    }
+
+    /// The backend's name ([`Backend::name`]).
+    pub fn name(self) -> &'static str {
+        self.backend.name()
+    }
+
+    /// Whether int8 weights run on an integer kernel (else they are widened to f32).
+    pub fn has_int8(self) -> bool {
+        self.int8 != Int8Path::None
+    }
+
+    #[inline]
+    pub(crate) fn int8(self) -> Int8Path {
+        self.int8
     }
 }
 
@@ -160,7 +259,7 @@ fn has_neon() -> bool {
 }
 
 /// Whether the CPU runs the AVX-512 VNNI integer kernels.
-pub(crate) fn has_avx512_vnni() -> bool {
+fn has_avx512_vnni() -> bool {
     #[cfg(all(target_arch = "x86_64", feature = "std"))]
     {
         Backend::Avx512.is_supported()
@@ -178,8 +277,7 @@ pub(crate) fn has_avx512_vnni() -> bool {
 }
 
 /// Whether the CPU runs the AVX-VNNI (256-bit) integer kernels.
-#[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
-pub(crate) fn has_avx_vnni() -> bool {
+fn has_avx_vnni() -> bool {
     #[cfg(all(target_arch = "x86_64", feature = "std"))]
     {
         Backend::Avx2Fma.is_supported() && std::is_x86_feature_detected!("avxvnni")
@@ -195,7 +293,7 @@ pub(crate) fn has_avx_vnni() -> bool {
 }
 
 /// Whether the CPU runs the NEON dot-product (`sdot`) integer kernels.
-pub(crate) fn has_neon_dotprod() -> bool {
+fn has_neon_dotprod() -> bool {
     #[cfg(all(target_arch = "aarch64", feature = "std"))]
     {
         Backend::Neon.is_supported() && std::arch::is_aarch64_feature_detected!("dotprod")

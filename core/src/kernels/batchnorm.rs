@@ -3,7 +3,7 @@
 //! `y = x * alpha + beta`. Mathematically `(x - mean) / sqrt(var + eps) * w + b`.
 
 use super::activation::Act;
-use super::backend::Backend;
+use super::backend::{Backend, Kernels};
 use crate::error::{internal, Error};
 use crate::tensor::SlabMut;
 
@@ -31,7 +31,7 @@ impl BatchNorm<'_> {
 
 /// Applies `bn` then `act` to absolute rows `[lo, hi)` of `x` in place.
 pub fn batchnorm_rows(
-    be: Backend,
+    be: Kernels,
     bn: &BatchNorm,
     act: Act,
     x: &mut SlabMut,
@@ -41,7 +41,7 @@ pub fn batchnorm_rows(
     if bn.weight.len() < x.c || bn.bias.len() < x.c || bn.mean.len() < x.c || bn.var.len() < x.c {
         return Err(internal("batchnorm parameters shorter than the channel count"));
     }
-    match be {
+    match be.backend() {
         // No SIMD variant of this kernel: every backend runs the portable one.
         Backend::Scalar | Backend::Avx2Fma | Backend::Avx512 | Backend::Neon => {
             for ch in 0..x.c {

@@ -3,13 +3,13 @@
 //! `y[i][j][c] = sum over (ky, kx) in row-major order of w[c][ky][kx] * x[a*i+ky][a*j+kx][c]`.
 //! SIMD variants vectorise over channels with the same unfused order (identical results).
 
-use super::backend::Backend;
+use super::backend::{Backend, Kernels};
 use crate::error::{internal, Error};
 
 /// `x` is `[h][w][c]`; `weight` is `[c][1][a][a]`; `y` gets `[h/a][w/a][c]`.
 #[allow(clippy::too_many_arguments)]
 pub fn aggregate(
-    be: Backend,
+    be: Kernels,
     x: &[f32],
     h: usize,
     w: usize,
@@ -27,7 +27,7 @@ pub fn aggregate(
     {
         return Err(internal("aggregate shapes"));
     }
-    match be.resolve() {
+    match be.backend() {
         Backend::Scalar => {
             let (oh, ow) = (h / a, w / a);
             for i in 0..oh {
@@ -48,6 +48,6 @@ pub fn aggregate(
             }
             Ok(())
         }
-        be => super::pool_simd::aggregate(be, x, h, w, c, weight, a, y),
+        _ => super::pool_simd::aggregate(be, x, h, w, c, weight, a, y),
     }
 }

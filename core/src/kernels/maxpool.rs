@@ -1,17 +1,17 @@
 //! `a x a` max pooling with stride `a` on a token grid (`[H][W][C]`), the key/value aggregation.
 //! SIMD variants vectorise over channels with the same order and NaN rule (identical results).
 
-use super::backend::Backend;
+use super::backend::{Backend, Kernels};
 use crate::error::{internal, Error};
 
 /// `x` is `[h][w][c]`; `y` gets `[h/a][w/a][c]`. The maximum is taken in row-major window order
 /// (a NaN input propagates, as in PyTorch).
-pub fn maxpool(be: Backend, x: &[f32], h: usize, w: usize, c: usize, a: usize, y: &mut [f32]) -> Result<(), Error> {
+pub fn maxpool(be: Kernels, x: &[f32], h: usize, w: usize, c: usize, a: usize, y: &mut [f32]) -> Result<(), Error> {
     if a == 0 || !h.is_multiple_of(a) || !w.is_multiple_of(a) || x.len() < h * w * c || y.len() < (h / a) * (w / a) * c
     {
         return Err(internal("maxpool shapes"));
     }
-    match be.resolve() {
+    match be.backend() {
         Backend::Scalar => {
             let (oh, ow) = (h / a, w / a);
             for i in 0..oh {
@@ -33,6 +33,6 @@ pub fn maxpool(be: Backend, x: &[f32], h: usize, w: usize, c: usize, a: usize, y
             }
             Ok(())
         }
-        be => super::pool_simd::maxpool(be, x, h, w, c, a, y),
+        _ => super::pool_simd::maxpool(be, x, h, w, c, a, y),
     }
 }

@@ -1,6 +1,6 @@
 //! Numerical kernels, one module per family.
 //!
-//! Every kernel has a public entry point that takes a [`Backend`] and dispatches to an
+//! Every kernel has a public entry point that takes a [`Kernels`] token and dispatches to an
 //! implementation: the portable scalar reference (written so that the compiler can auto-vectorise
 //! its inner loops) or a SIMD variant (AVX2+FMA, AVX-512F, NEON; docs/architecture.md §4). The scalar
 //! implementations fix the accumulation order, so results do not depend on how work is split;
@@ -11,9 +11,10 @@
 //! Each family lives in its own module (`conv3x3/`, `gemm/`, `int8/`, ...): the public API and the
 //! scalar twin, then one generic SIMD body per kernel over the `simd::Simd` trait, instantiated in
 //! thin `#[target_feature]` entry points per instruction set (the `matrixmultiply` pattern). `unsafe`
-//! lives only in those SIMD modules (crate-private, each marked `allow(unsafe_code)`). A kernel
-//! called with a backend the CPU cannot run executes the best supported one below it
-//! ([`Backend::resolve`]): nothing ever executes an instruction the CPU lacks.
+//! lives only in those SIMD modules (crate-private, each marked `allow(unsafe_code)`). The token is
+//! resolved once ([`Kernels::new`]: a requested [`Backend`] the CPU cannot run becomes the best
+//! supported one below it) and is the only way to name a backend to a kernel, so nothing detects
+//! CPU features per call and nothing ever executes an instruction the CPU lacks.
 
 pub mod activation;
 pub(crate) mod backend;
@@ -33,7 +34,7 @@ pub(crate) mod simd;
 pub mod softmax;
 pub mod upsample;
 
-pub use backend::Backend;
+pub use backend::{Backend, Kernels};
 // The int8 kernels' paths before they became one family.
 pub use int8::conv3x3 as conv3x3_int8;
 pub use int8::linear as linear_int8;

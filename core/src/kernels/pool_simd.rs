@@ -4,14 +4,14 @@
 #![allow(clippy::too_many_arguments, clippy::needless_range_loop)]
 
 use crate::error::{internal, Error};
-use crate::kernels::backend::Backend;
+use crate::kernels::backend::{Backend, Kernels};
 use crate::kernels::simd::Simd;
 
 /// `a x a` max pooling with stride `a` on a `[h][w][c]` grid (shapes checked by
 /// `maxpool::maxpool`): the scalar kernel's order and NaN rule, vectorised over channels, so the
 /// result is the scalar one bit for bit.
 pub(crate) fn maxpool(
-    be: Backend,
+    be: Kernels,
     x: &[f32],
     h: usize,
     w: usize,
@@ -25,9 +25,9 @@ pub(crate) fn maxpool(
         return Err(internal("maxpool simd shapes"));
     }
     let p = PoolArgs { x: x.as_ptr(), w: core::ptr::null(), h, wd: w, c, a, y: y.as_mut_ptr() };
-    match be.resolve() {
+    match be.backend() {
         #[cfg(target_arch = "x86_64")]
-        // SAFETY: AVX-512F/AVX2/FMA detected (resolve); grid extents checked above.
+        // SAFETY: AVX-512F/AVX2/FMA present (the `Kernels` token); grid extents checked above.
         Backend::Avx512 => unsafe { x86::pool_avx512(&p, false) },
         #[cfg(target_arch = "x86_64")]
         // SAFETY: as above, with AVX2 and FMA detected.
@@ -45,7 +45,7 @@ pub(crate) fn maxpool(
 /// from zero with an unfused multiply and add, as the scalar kernel, so the result is the scalar
 /// one bit for bit.
 pub(crate) fn aggregate(
-    be: Backend,
+    be: Kernels,
     x: &[f32],
     h: usize,
     w: usize,
@@ -64,9 +64,9 @@ pub(crate) fn aggregate(
         return Err(internal("aggregate simd shapes"));
     }
     let p = PoolArgs { x: x.as_ptr(), w: weight.as_ptr(), h, wd: w, c, a, y: y.as_mut_ptr() };
-    match be.resolve() {
+    match be.backend() {
         #[cfg(target_arch = "x86_64")]
-        // SAFETY: AVX-512F/AVX2/FMA detected (resolve); grid and weight extents checked above.
+        // SAFETY: AVX-512F/AVX2/FMA present (the `Kernels` token); grid and weight extents checked above.
         Backend::Avx512 => unsafe { x86::pool_avx512(&p, true) },
         #[cfg(target_arch = "x86_64")]
         // SAFETY: as above, with AVX2 and FMA detected.

@@ -4,6 +4,41 @@
 
 use super::{exp, exp_f32, Features, RenderOptions, Scratch, Splat, View, CH_FIXED, LANES, TILE, TILE_PX};
 
+/// The blend implementation a frame runs. The CPU is asked once, when a
+/// [`Renderer`](super::Renderer) is made (the renderer's only feature check); each frame then
+/// picks between that and the portable kernel ([`RenderOptions::scalar_kernel`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(super) enum BlendKernel {
+    /// The portable lane-array loop.
+    Portable,
+    /// The AVX2 twin (only ever made where the CPU has AVX2).
+    Avx2,
+}
+
+impl Default for BlendKernel {
+    /// The best kernel this CPU runs.
+    fn default() -> BlendKernel {
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::is_x86_feature_detected!("avx2") {
+                return BlendKernel::Avx2;
+            }
+        }
+        BlendKernel::Portable
+    }
+}
+
+impl BlendKernel {
+    /// This kernel, or the portable one when `portable` is asked for.
+    pub(super) fn for_frame(self, portable: bool) -> BlendKernel {
+        if portable {
+            BlendKernel::Portable
+        } else {
+            self
+        }
+    }
+}
+
 /// Renders one tile into its staging chunk (channel-major, 256 pixels per channel).
 #[allow(clippy::too_many_arguments)]
 pub(super) fn render_tile(
@@ -13,7 +48,7 @@ pub(super) fn render_tile(
     features: Option<Features>,
     view: &View,
     opts: &RenderOptions,
-    scalar: bool,
+    kernel: BlendKernel,
     sc: &mut Scratch,
     out: &mut [f32],
 ) {
@@ -60,7 +95,7 @@ pub(super) fn render_tile(
                 lanes,
                 opts.tau_dominant,
                 &mut sc.used,
-                scalar,
+                kernel,
             );
             blended += acc.blended;
             let p0 = row * TILE + half * LANES;
@@ -112,17 +147,18 @@ fn blend_block(
     lanes: usize,
     tau: f32,
     used: &mut [bool],
-    scalar: bool,
+    kernel: BlendKernel,
 ) -> BlockAcc {
     #[cfg(target_arch = "x86_64")]
     {
-        if !scalar && std::is_x86_feature_detected!("avx2") {
-            // SAFETY: the CPU supports AVX2 (checked just above), the only requirement of
-            // `blend_block_avx2`; its memory accesses are bounds-checked slices.
+        if kernel == BlendKernel::Avx2 {
+            // SAFETY: `BlendKernel::Avx2` is only made where the CPU supports AVX2 (its
+            // `Default`), the only requirement of `blend_block_avx2`; its memory accesses are
+            // bounds-checked slices.
             return unsafe { blend_block_avx2(splats, feats, facc, x0, y, lanes, tau, used) };
         }
     }
-    let _ = scalar;
+    let _ = kernel;
     blend_block_generic(splats, feats, facc, x0, y, lanes, tau, used)
 }
 

@@ -37,7 +37,7 @@ use serde::{Deserialize, Serialize};
 
 use super::camera::Camera;
 use super::scene::Scene;
-use blend::render_tile;
+use blend::{render_tile, BlendKernel};
 
 pub use exp::exp_f32;
 pub use project::{eval_sh, project, Splat, View};
@@ -247,6 +247,8 @@ pub struct Renderer {
     staging: Vec<f32>,
     scratch: Vec<Scratch>,
     frame: Frame,
+    /// The blend kernel this CPU runs, detected once.
+    blend: BlendKernel,
 }
 
 impl Renderer {
@@ -385,7 +387,8 @@ impl Renderer {
 
         lap(&mut self.frame, 2);
         // 4. Rasterise tiles into tile-major staging.
-        let scalar = opts.scalar_kernel || std::env::var_os("MATCHGS_SPLAT_SCALAR").is_some_and(|v| v == "1");
+        let portable = opts.scalar_kernel || std::env::var_os("MATCHGS_SPLAT_SCALAR").is_some_and(|v| v == "1");
+        let kernel = self.blend.for_frame(portable);
         let nch = CH_FIXED + fdim;
         self.staging.resize(ntiles * TILE_PX * nch, 0.0);
         let words = n.div_ceil(64);
@@ -406,7 +409,7 @@ impl Renderer {
                             let job = jobs.lock().ok().and_then(|mut it| it.next());
                             let Some((tile, out)) = job else { break };
                             let list = &tile_entries[tile_offsets[tile] as usize..tile_offsets[tile + 1] as usize];
-                            render_tile(tile, list, splats, features, view, opts, scalar, sc, out);
+                            render_tile(tile, list, splats, features, view, opts, kernel, sc, out);
                         }
                     });
                 }

@@ -7,7 +7,7 @@ mod simd;
 
 use self::simd::Conv1Row;
 use crate::error::{internal, Error};
-use crate::kernels::backend::Backend;
+use crate::kernels::backend::{Backend, Kernels};
 use crate::tensor::{Slab, SlabMut};
 
 /// Output channels computed together.
@@ -18,7 +18,7 @@ const CHUNK: usize = 64;
 /// When `accumulate` is set the result is added to what `out` holds (`out + conv(x)`, the sum
 /// computed as `conv(x) + out` like upstream's `outconv(x) + upsampled`).
 pub fn conv1x1_rows(
-    be: Backend,
+    be: Kernels,
     weight: &[f32],
     input: &Slab,
     out: &mut SlabMut,
@@ -36,9 +36,9 @@ pub fn conv1x1_rows(
     if a < input.row0 || b > input.row0 + input.rows || a < out.row0 || b > out.row0 + out.rows {
         return Err(internal("conv1x1 rows outside slabs"));
     }
-    match be.resolve() {
+    match be.backend() {
         Backend::Scalar => scalar(weight, input, out, a, b, accumulate),
-        be => {
+        _ => {
             let (ci, co, w) = (input.c, out.c, out.w);
             for y in a..b {
                 let args = Conv1Row {

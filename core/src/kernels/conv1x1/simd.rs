@@ -3,7 +3,7 @@
 #![allow(clippy::too_many_arguments, clippy::needless_range_loop)]
 
 use crate::error::{internal, Error};
-use crate::kernels::backend::Backend;
+use crate::kernels::backend::{Backend, Kernels};
 use crate::kernels::simd::{tile_vectors, Simd};
 
 /// One row `y` of a 1x1 convolution: `out[co][x] = sum_ci w[co][ci] * inp[ci][x]` (plus the
@@ -22,7 +22,7 @@ pub(crate) struct Conv1Row<'a> {
 }
 
 /// Computes the row into `out`: channel `co` at `out[obase + co * ocs ..][..w]`.
-pub(crate) fn conv1x1_row(be: Backend, a: &Conv1Row, out: &mut [f32], obase: usize, ocs: usize) -> Result<(), Error> {
+pub(crate) fn conv1x1_row(be: Kernels, a: &Conv1Row, out: &mut [f32], obase: usize, ocs: usize) -> Result<(), Error> {
     let bad = || internal("conv1x1 simd bounds");
     if a.cout == 0 || a.w == 0 {
         return Ok(());
@@ -48,9 +48,9 @@ pub(crate) fn conv1x1_row(be: Backend, a: &Conv1Row, out: &mut [f32], obase: usi
     if oend > out.len() {
         return Err(bad());
     }
-    match be.resolve() {
+    match be.backend() {
         #[cfg(target_arch = "x86_64")]
-        // SAFETY: AVX-512F/AVX2/FMA detected (resolve); input, weight and output ranges checked above
+        // SAFETY: AVX-512F/AVX2/FMA present (the `Kernels` token); input, weight and output ranges checked above
         // (partial vectors use masked loads and stores that touch only the first `w % LANES` lanes).
         Backend::Avx512 => unsafe { x86::conv1x1_row_avx512(a, out.as_mut_ptr(), obase, ocs) },
         #[cfg(target_arch = "x86_64")]

@@ -5,7 +5,7 @@
 
 use crate::error::{internal, Error};
 use crate::kernels::activation::Act;
-use crate::kernels::backend::Backend;
+use crate::kernels::backend::{Backend, Kernels};
 use crate::kernels::simd::{lanes, tile_vectors, Simd, PK};
 
 /// One output row of a 3x3 convolution, from input rows staged by `conv3x3` (zero padded, and
@@ -32,7 +32,7 @@ pub(crate) struct Conv3Row<'a> {
 }
 
 /// Computes the row into `out`: channel `co`, column `x` at `out[obase + co * ocs + x]`.
-pub(crate) fn conv3x3_row(be: Backend, a: &Conv3Row, out: &mut [f32], obase: usize, ocs: usize) -> Result<(), Error> {
+pub(crate) fn conv3x3_row(be: Kernels, a: &Conv3Row, out: &mut [f32], obase: usize, ocs: usize) -> Result<(), Error> {
     let l = lanes(be);
     let bad = || internal("conv3x3 simd bounds");
     if a.cout == 0 || a.ow == 0 {
@@ -69,9 +69,9 @@ pub(crate) fn conv3x3_row(be: Backend, a: &Conv3Row, out: &mut [f32], obase: usi
     if oend > out.len() {
         return Err(bad());
     }
-    match be.resolve() {
+    match be.backend() {
         #[cfg(target_arch = "x86_64")]
-        // SAFETY: resolve() returned Avx512 only because the CPU has AVX-512F, AVX2 and FMA; every
+        // SAFETY: a `Kernels` token holds Avx512 only where the CPU has AVX-512F, AVX2 and FMA; every
         // staged row, weight panel and output row the body touches was bounds-checked above.
         Backend::Avx512 => unsafe { x86::conv3x3_row_avx512(a, out.as_mut_ptr(), obase, ocs) },
         #[cfg(target_arch = "x86_64")]

@@ -32,7 +32,7 @@ pub use self::layer::Conv3x3;
 use self::layer::{check_rows, stage_geometry, StageRing};
 use crate::error::{internal, Error};
 use crate::kernels::activation::Act;
-use crate::kernels::backend::Backend;
+use crate::kernels::backend::{Backend, Kernels};
 use crate::kernels::simd::PK;
 use crate::parallel::{run_row_bands, task_count, Band, Parallel, Sequential, SharedRows, MAX_TASKS};
 use crate::tensor::{Slab, SlabMut};
@@ -88,13 +88,13 @@ pub enum Algo {
 /// Whether [`Algo::Auto`] runs `conv` by Winograd on backend `be`: stride 1, a SIMD backend, and
 /// `cin * cout / (cin + cout) >= 40`, where the 16 products outweigh the per-tile transforms
 /// (measured here: 64->64 is 25 % slower than direct, 128->64 13 % faster, 256->256 1.9x).
-pub fn uses_winograd(be: Backend, conv: &Conv3x3) -> bool {
+pub fn uses_winograd(be: Kernels, conv: &Conv3x3) -> bool {
     winograd_for(be, Algo::Auto, conv)
 }
 
-fn winograd_for(be: Backend, algo: Algo, conv: &Conv3x3) -> bool {
+fn winograd_for(be: Kernels, algo: Algo, conv: &Conv3x3) -> bool {
     let pays = conv.cin * conv.cout >= 40 * (conv.cin + conv.cout);
-    conv.stride == 1 && be.resolve() != Backend::Scalar && (algo == Algo::Winograd || algo == Algo::Auto && pays)
+    conv.stride == 1 && be.backend() != Backend::Scalar && (algo == Algo::Winograd || algo == Algo::Auto && pays)
 }
 
 /// Weights packed by [`pack`] for one backend and algorithm.
@@ -122,7 +122,7 @@ pub fn conv3x3_rows(
     a: usize,
     b: usize,
 ) -> Result<(), Error> {
-    conv3x3_rows_with(Backend::Scalar, &Sequential, conv, input, out, act, a, b, &mut [])
+    conv3x3_rows_with(Kernels::SCALAR, &Sequential, conv, input, out, act, a, b, &mut [])
 }
 
 /// Computes absolute output rows `[a, b)` with backend `be`, the rows split into tasks run by
@@ -130,7 +130,7 @@ pub fn conv3x3_rows(
 /// tasks (an error otherwise); the scalar one ignores it.
 #[allow(clippy::too_many_arguments)]
 pub fn conv3x3_rows_with(
-    be: Backend,
+    be: Kernels,
     par: &dyn Parallel,
     conv: &Conv3x3,
     input: &Slab,
@@ -146,7 +146,7 @@ pub fn conv3x3_rows_with(
 /// [`conv3x3_rows_with`] with the SIMD algorithm chosen by `algo`.
 #[allow(clippy::too_many_arguments)]
 pub fn conv3x3_rows_algo(
-    be: Backend,
+    be: Kernels,
     algo: Algo,
     par: &dyn Parallel,
     conv: &Conv3x3,
@@ -165,12 +165,12 @@ pub fn conv3x3_rows_algo(
 /// rest (the tasks' scratch), so that a caller running many row ranges of one convolution packs
 /// once.
 pub(crate) fn pack<'s>(
-    be: Backend,
+    be: Kernels,
     algo: Algo,
     conv: &Conv3x3,
     scratch: &'s mut [f32],
 ) -> Result<(Packed<'s>, &'s mut [f32]), Error> {
-    if be.resolve() == Backend::Scalar {
+    if be.backend() == Backend::Scalar {
         return Ok((Packed { w: &[], winograd: false }, scratch));
     }
     if conv.weight.len() != conv.cout * conv.cin * 9 {
@@ -207,7 +207,7 @@ pub(crate) fn pack<'s>(
 /// [`conv3x3_rows_with`] with the weights already packed by [`pack`] and `scratch` its rest.
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn conv3x3_rows_packed(
-    be: Backend,
+    be: Kernels,
     par: &dyn Parallel,
     conv: &Conv3x3,
     packed: &Packed,
@@ -230,9 +230,9 @@ pub(crate) fn conv3x3_rows_packed(
     let packed = packed.w;
     let n = task_count(par, b - a);
     let shared = SharedRows::new(out);
-    match be.resolve() {
+    match be.backend() {
         Backend::Scalar => run_row_bands(par, n, &shared, a, b, &mut [], 0, &|_, band| scalar(conv, input, band, act)),
-        be => {
+        _ => {
             if packed.len() < packed_len(conv.cin, conv.cout) {
                 return Err(internal("conv3x3 packed weights"));
             }
@@ -253,7 +253,7 @@ pub(crate) fn conv3x3_rows_packed(
 /// once, into a ring of three), runs the register-tiled row kernel into `row` and copies it out.
 #[allow(clippy::too_many_arguments)]
 fn simd_rows(
-    be: Backend,
+    be: Kernels,
     conv: &Conv3x3,
     packed: &[f32],
     input: &Slab,

@@ -22,7 +22,7 @@ use super::layer::Conv3x3;
 use super::winograd_simd as wk;
 use crate::error::{internal, Error};
 use crate::kernels::activation::Act;
-use crate::kernels::backend::Backend;
+use crate::kernels::backend::{Backend, Kernels};
 use crate::kernels::gemm::packed::{gemm_packed_x, pack_rows, panel_cols, PACK_M, PANEL_N};
 use crate::kernels::simd::{lanes, LANES_MAX};
 use crate::parallel::{run_row_bands, task_count, Band, Parallel, SharedRows};
@@ -112,7 +112,7 @@ pub(crate) fn task_len(cin: usize, cout: usize, w: usize) -> usize {
 /// component `c = 4i + j`, output channel `co`, input channel `ci` at
 /// `c * np * cin + (co / nr) * cin * nr + ci * nr + co % nr` (`nr` = panel width, `np` = `cout`
 /// rounded up to it; zero past `cout`).
-pub(crate) fn pack(be: Backend, conv: &Conv3x3, out: &mut [f32]) -> Result<(), Error> {
+pub(crate) fn pack(be: Kernels, conv: &Conv3x3, out: &mut [f32]) -> Result<(), Error> {
     let (cin, cout) = (conv.cin, conv.cout);
     let nr = panel_cols(be);
     let np = cout.div_ceil(nr) * nr;
@@ -170,7 +170,7 @@ fn transform_filter(g: &[f32]) -> [f32; 16] {
 /// and rows (`conv3x3::check_rows`).
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn rows_packed(
-    be: Backend,
+    be: Kernels,
     par: &dyn Parallel,
     conv: &Conv3x3,
     packed: &[f32],
@@ -181,7 +181,7 @@ pub(crate) fn rows_packed(
     b: usize,
     scratch: &mut [f32],
 ) -> Result<(), Error> {
-    if conv.stride != 1 || be.resolve() == Backend::Scalar {
+    if conv.stride != 1 || be.backend() == Backend::Scalar {
         return Err(internal("winograd needs stride 1 and a SIMD backend"));
     }
     if packed.len() < packed_len(conv.cin, conv.cout) {
@@ -202,7 +202,7 @@ pub(crate) fn rows_packed(
 /// One task: the tile rows covering its band, a chunk at a time.
 #[allow(clippy::too_many_arguments)]
 fn task(
-    be: Backend,
+    be: Kernels,
     conv: &Conv3x3,
     packed: &[f32],
     input: &Slab,

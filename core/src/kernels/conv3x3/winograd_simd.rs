@@ -11,7 +11,7 @@
 
 use crate::error::{internal, Error};
 use crate::kernels::activation::Act;
-use crate::kernels::backend::Backend;
+use crate::kernels::backend::{Backend, Kernels};
 use crate::kernels::gemm::packed::pack_rows;
 use crate::kernels::simd::{lanes, Simd};
 
@@ -133,7 +133,7 @@ pub(crate) unsafe fn output_body<S: Simd>(p: &WinoOut) {
 /// `rows` the four zero-padded input rows. Backend `be` must be a SIMD one.
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn input(
-    be: Backend,
+    be: Kernels,
     rows: [&[f32]; 4],
     tiles: usize,
     v: &mut [f32],
@@ -158,9 +158,9 @@ pub(crate) fn input(
         block_stride: cin * mb,
         mb,
     };
-    match be.resolve() {
+    match be.backend() {
         #[cfg(target_arch = "x86_64")]
-        // SAFETY: AVX-512F detected (resolve). Loads reach padded index `2 * tiles + 2 * LANES - 1`
+        // SAFETY: AVX-512F present (the `Kernels` token). Loads reach padded index `2 * tiles + 2 * LANES - 1`
         // (checked);
         // component c of tile t < tiles is stored at c * m_pad * cin + (u / mb) * cin * mb + ci *
         // mb + u % mb with u = m0 + t < m_pad, below 16 * m_pad * cin (checked), and a vector of
@@ -182,7 +182,7 @@ pub(crate) fn input(
 /// 0 and 1 of the tile row (`None`: not wanted) of width `ow`.
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn output(
-    be: Backend,
+    be: Kernels,
     m: &[f32],
     comp_stride: usize,
     tiles: usize,
@@ -206,9 +206,9 @@ pub(crate) fn output(
         out: out.map(|r| r.map_or(core::ptr::null_mut(), |r| r.as_mut_ptr())),
         ow,
     };
-    match be.resolve() {
+    match be.backend() {
         #[cfg(target_arch = "x86_64")]
-        // SAFETY: AVX-512F detected (resolve). Loads reach m[15 * comp_stride + tiles - 1]
+        // SAFETY: AVX-512F present (the `Kernels` token). Loads reach m[15 * comp_stride + tiles - 1]
         // (checked); stores stay below `ow` in each given row (checked to hold `ow`).
         Backend::Avx512 => unsafe { x86::wino_out_avx512(&p) },
         #[cfg(target_arch = "x86_64")]

@@ -5,13 +5,13 @@
 
 use crate::error::{internal, Error};
 use crate::kernels::activation::Act;
-use crate::kernels::backend::Backend;
+use crate::kernels::backend::{Backend, Kernels};
 use crate::kernels::simd::Simd;
 
 /// Checked by the caller (`gemm::linear`): `x` holds `m * k`, `w` holds `n * k`, `y` holds
 /// `(m - 1) * ldy + n`, `bias` (when given) holds `n`, `k > 0`.
 pub(crate) fn linear(
-    be: Backend,
+    be: Kernels,
     x: &[f32],
     m: usize,
     k: usize,
@@ -41,9 +41,9 @@ pub(crate) fn linear(
         ldy,
         y_cols: false,
     };
-    match be.resolve() {
+    match be.backend() {
         #[cfg(target_arch = "x86_64")]
-        // SAFETY: AVX-512F/AVX2/FMA detected (resolve); the operand extents were checked above and
+        // SAFETY: AVX-512F/AVX2/FMA present (the `Kernels` token); the operand extents were checked above and
         // the k tail uses masked loads.
         Backend::Avx512 => unsafe { x86::linear_avx512(&g) },
         #[cfg(target_arch = "x86_64")]

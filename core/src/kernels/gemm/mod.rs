@@ -22,7 +22,7 @@ pub(crate) mod packed;
 use self::packed::{PACK_M, PANEL_N};
 use crate::error::{internal, Error};
 use crate::kernels::activation::Act;
-use crate::kernels::backend::Backend;
+use crate::kernels::backend::{Backend, Kernels};
 use crate::kernels::dot::dot;
 
 /// Rows of `w` processed per tile (kept in cache while all rows of `x` pass over them).
@@ -31,7 +31,7 @@ const N_TILE: usize = 64;
 /// `y[M][N] = act(x[M][K] * w[N][K]^T + b)`, with `ldy` the row stride of `y` (>= N).
 #[allow(clippy::too_many_arguments)]
 pub fn linear(
-    be: Backend,
+    be: Kernels,
     x: &[f32],
     m: usize,
     k: usize,
@@ -50,13 +50,13 @@ pub fn linear(
             return Err(internal("linear bias length"));
         }
     }
-    match be.resolve() {
+    match be.backend() {
         // An empty reduction (k = 0) is the bias alone: the scalar loop covers it.
-        be if be == Backend::Scalar || k == 0 => {
+        b if b == Backend::Scalar || k == 0 => {
             scalar(x, m, k, w, n, bias, act, y, ldy);
             Ok(())
         }
-        be => dot::linear(be, x, m, k, w, n, bias, act, y, ldy),
+        _ => dot::linear(be, x, m, k, w, n, bias, act, y, ldy),
     }
 }
 
@@ -71,7 +71,7 @@ pub fn scratch_len(m: usize, k: usize) -> usize {
 /// the blocking (so rows computed alone or in any block give the same bits).
 #[allow(clippy::too_many_arguments)]
 pub fn linear_with(
-    be: Backend,
+    be: Kernels,
     x: &[f32],
     m: usize,
     k: usize,
@@ -93,14 +93,14 @@ pub fn packed_weights_len(n: usize, k: usize) -> usize {
 
 /// `w` (`n x k`) in the layout [`linear_prepacked`] reads on backend `be` (SIMD: column panels
 /// read as one stream; scalar: `w` as is). Pack once, multiply many row blocks by it.
-pub fn pack_weights(be: Backend, w: &[f32], n: usize, k: usize, out: &mut [f32]) -> Result<(), Error> {
-    match be.resolve() {
+pub fn pack_weights(be: Kernels, w: &[f32], n: usize, k: usize, out: &mut [f32]) -> Result<(), Error> {
+    match be.backend() {
         Backend::Scalar => {
             let dst = out.get_mut(..n * k).ok_or(internal("pack_weights output"))?;
             dst.copy_from_slice(w.get(..n * k).ok_or(internal("pack_weights input"))?);
             Ok(())
         }
-        be => packed::pack_w(be, w, n, k, out),
+        _ => packed::pack_w(be, w, n, k, out),
     }
 }
 
@@ -108,7 +108,7 @@ pub fn pack_weights(be: Backend, w: &[f32], n: usize, k: usize, out: &mut [f32])
 /// [`linear_with`] on the unpacked `w` (each output is the same FMA chain).
 #[allow(clippy::too_many_arguments)]
 pub fn linear_prepacked(
-    be: Backend,
+    be: Kernels,
     x: &[f32],
     m: usize,
     k: usize,
@@ -127,7 +127,7 @@ pub fn linear_prepacked(
 /// on the scalar backend is the rows).
 #[allow(clippy::too_many_arguments)]
 fn packed_product(
-    be: Backend,
+    be: Kernels,
     x: &[f32],
     m: usize,
     k: usize,
@@ -140,9 +140,9 @@ fn packed_product(
     ldy: usize,
     scratch: &mut [f32],
 ) -> Result<(), Error> {
-    match be.resolve() {
-        be if be == Backend::Scalar || k == 0 => linear(Backend::Scalar, x, m, k, w, n, bias, act, y, ldy),
-        be => {
+    match be.backend() {
+        b if b == Backend::Scalar || k == 0 => linear(Kernels::SCALAR, x, m, k, w, n, bias, act, y, ldy),
+        _ => {
             if scratch.len() < scratch_len(m, k) {
                 return Err(internal("linear scratch smaller than scratch_len"));
             }

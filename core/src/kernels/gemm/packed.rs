@@ -8,12 +8,12 @@
 use super::dot::{linear_operands_fit, Gemm};
 use crate::error::{internal, Error};
 use crate::kernels::activation::Act;
-use crate::kernels::backend::Backend;
+use crate::kernels::backend::{Backend, Kernels};
 use crate::kernels::simd::Simd;
 
 /// Rows of `x` per packed block for each backend (all divide [`PACK_M`]).
-pub(crate) fn pack_rows(be: Backend) -> usize {
-    match be.resolve() {
+pub(crate) fn pack_rows(be: Kernels) -> usize {
+    match be.backend() {
         Backend::Avx512 => 32,
         _ => 16,
     }
@@ -23,8 +23,8 @@ pub(crate) fn pack_rows(be: Backend) -> usize {
 pub(crate) const PACK_M: usize = 32;
 
 /// Columns of `w` per panel for each backend (all divide [`PANEL_N`]).
-pub(crate) fn panel_cols(be: Backend) -> usize {
-    match be.resolve() {
+pub(crate) fn panel_cols(be: Kernels) -> usize {
+    match be.backend() {
         Backend::Avx512 => 12,
         _ => 6,
     }
@@ -35,7 +35,7 @@ pub(crate) const PANEL_N: usize = 12;
 
 /// `w` (`n x k`, rows contiguous) into column panels of [`panel_cols`]: panel `p`, step `kk`,
 /// lane `j` holds `w[min(p*nr + j, n - 1)][kk]`, so the packed product reads `w` as one stream.
-pub(crate) fn pack_w(be: Backend, w: &[f32], n: usize, k: usize, out: &mut [f32]) -> Result<(), Error> {
+pub(crate) fn pack_w(be: Kernels, w: &[f32], n: usize, k: usize, out: &mut [f32]) -> Result<(), Error> {
     let nr = panel_cols(be);
     let panels = n.div_ceil(nr);
     if w.len() < n * k || out.len() < panels * nr * k {
@@ -56,7 +56,7 @@ pub(crate) fn pack_w(be: Backend, w: &[f32], n: usize, k: usize, out: &mut [f32]
 /// `round_up(m, PACK_M) * k`. With `w_panels`, `w` is [`pack_w`]'s output for this backend.
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn linear_packed(
-    be: Backend,
+    be: Kernels,
     x: &[f32],
     m: usize,
     k: usize,
@@ -103,7 +103,7 @@ pub(crate) fn linear_packed(
 /// `m` rounded up to the block).
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn gemm_packed_x(
-    be: Backend,
+    be: Kernels,
     xp: &[f32],
     m: usize,
     k: usize,
@@ -140,10 +140,10 @@ pub(crate) fn gemm_packed_x(
     run_packed(be, &g)
 }
 
-fn run_packed(be: Backend, g: &Gemm) -> Result<(), Error> {
-    match be.resolve() {
+fn run_packed(be: Kernels, g: &Gemm) -> Result<(), Error> {
+    match be.backend() {
         #[cfg(target_arch = "x86_64")]
-        // SAFETY: AVX-512F/AVX2/FMA detected (resolve); the callers checked that x holds whole
+        // SAFETY: AVX-512F/AVX2/FMA present (the `Kernels` token); the callers checked that x holds whole
         // packed blocks of 32 rows by k, w its rows or panels of 12, and y and bias their extents.
         Backend::Avx512 => unsafe { x86::linear_packed_avx512(g) },
         #[cfg(target_arch = "x86_64")]

@@ -29,11 +29,11 @@
 //! ([`supported`]); a widening multiply would be no faster than the f32 kernel there.
 
 use super::quantize::{self, asymmetric};
+pub use super::row::supported;
 use super::row::{run_row, Conv3RowI8};
-pub use super::row::{supported, Int8Kernel};
 use crate::error::{internal, Error};
 use crate::kernels::activation::Act;
-use crate::kernels::backend::Backend;
+use crate::kernels::backend::Kernels;
 use crate::kernels::conv3x3::layer::{check_rows, stage_geometry, Conv3x3, StageRing};
 use crate::kernels::conv3x3::{self as conv_f32};
 use crate::kernels::simd::{LANES_MAX, PK};
@@ -57,7 +57,7 @@ pub struct QuantConv3x3<'w> {
 /// must fit both ([`scratch_len`] and the f32 one).
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn conv3x3_any(
-    be: Backend,
+    be: Kernels,
     par: &dyn Parallel,
     conv: &Conv3x3,
     q: Option<&QuantConv3x3>,
@@ -85,7 +85,7 @@ pub(crate) enum PackedAny<'s> {
 /// packing and the rest. A caller packing several convolutions into one scratch needs the sum
 /// of their [`scratch_len`]s (and the f32 ones), each with its tasks.
 pub(crate) fn pack_any<'s>(
-    be: Backend,
+    be: Kernels,
     conv: &Conv3x3,
     q: Option<&QuantConv3x3>,
     scratch: &'s mut [f32],
@@ -109,7 +109,7 @@ pub(crate) fn scratch_len_packed_together(convs: &[(usize, usize, usize, usize)]
 /// [`conv3x3_any`] with weights from [`pack_any`] (for the same `conv`, `q` and `be`).
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn conv3x3_any_packed(
-    be: Backend,
+    be: Kernels,
     par: &dyn Parallel,
     conv: &Conv3x3,
     q: Option<&QuantConv3x3>,
@@ -165,7 +165,7 @@ pub fn scratch_len(cin: usize, cout: usize, in_w: usize, stride: usize, tasks: u
 }
 
 /// Minimum and maximum (both starting at 0) of channels `[c0, c1)` of `input` rows `[lo, hi)`.
-fn min_max(be: Backend, input: &Slab, c0: usize, c1: usize, lo: usize, hi: usize) -> Result<(f32, f32), Error> {
+fn min_max(be: Kernels, input: &Slab, c0: usize, c1: usize, lo: usize, hi: usize) -> Result<(f32, f32), Error> {
     // 16 running minima and maxima (vectorisable; the order does not matter for min and max).
     let (mut mins, mut maxs) = ([0.0f32; 16], [0.0f32; 16]);
     for ch in c0..c1 {
@@ -184,7 +184,7 @@ fn min_max(be: Backend, input: &Slab, c0: usize, c1: usize, lo: usize, hi: usize
 /// task order, which cannot change a minimum or a maximum).
 #[allow(clippy::too_many_arguments)]
 fn activation_quant(
-    be: Backend,
+    be: Kernels,
     par: &dyn Parallel,
     n: usize,
     input: &Slab,
@@ -215,7 +215,7 @@ fn activation_quant(
 /// must be [`supported`]), the rows split into tasks run by `par`; `scratch` of [`scratch_len`].
 #[allow(clippy::too_many_arguments)]
 pub fn conv3x3_int8_rows(
-    be: Backend,
+    be: Kernels,
     par: &dyn Parallel,
     q: &QuantConv3x3,
     input: &Slab,
@@ -225,25 +225,7 @@ pub fn conv3x3_int8_rows(
     b: usize,
     scratch: &mut [f32],
 ) -> Result<(), Error> {
-    conv3x3_int8_rows_with(be, Int8Kernel::Auto, par, q, input, out, act, a, b, scratch)
-}
-
-/// [`conv3x3_int8_rows`] on the integer kernel chosen by `kernel`.
-#[allow(clippy::too_many_arguments)]
-pub fn conv3x3_int8_rows_with(
-    be: Backend,
-    kernel: Int8Kernel,
-    par: &dyn Parallel,
-    q: &QuantConv3x3,
-    input: &Slab,
-    out: &mut SlabMut,
-    act: Act,
-    a: usize,
-    b: usize,
-    scratch: &mut [f32],
-) -> Result<(), Error> {
-    let (mut packed, rest) = pack(q, scratch)?;
-    packed.plain_avx2 = kernel == Int8Kernel::PlainAvx2;
+    let (packed, rest) = pack(q, scratch)?;
     conv3x3_int8_rows_packed(be, par, q, &packed, input, out, act, a, b, rest)
 }
 
@@ -254,8 +236,6 @@ pub(crate) struct PackedI8<'s> {
     wq: &'s [i8],
     wsum: &'s [i32],
     scales: &'s [f32],
-    /// Run by the plain AVX2 kernel ([`Int8Kernel::PlainAvx2`]).
-    plain_avx2: bool,
 }
 
 /// Packs `q` into the front of `scratch`; returns the packing and the rest (the tasks' scratch).
@@ -298,13 +278,13 @@ pub(crate) fn pack<'s>(q: &QuantConv3x3, scratch: &'s mut [f32]) -> Result<(Pack
             *d = s;
         }
     }
-    Ok((PackedI8 { wq, wsum, scales, plain_avx2: false }, rest))
+    Ok((PackedI8 { wq, wsum, scales }, rest))
 }
 
 /// [`conv3x3_int8_rows`] with the weights already packed by [`pack`] and `scratch` its rest.
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn conv3x3_int8_rows_packed(
-    be: Backend,
+    be: Kernels,
     par: &dyn Parallel,
     q: &QuantConv3x3,
     packed: &PackedI8,
@@ -347,7 +327,7 @@ pub(crate) fn conv3x3_int8_rows_packed(
 }
 
 struct Rows<'a> {
-    be: Backend,
+    be: Kernels,
     q: &'a QuantConv3x3<'a>,
     input: &'a Slab<'a>,
     packed: &'a PackedI8<'a>,
@@ -361,7 +341,7 @@ struct Rows<'a> {
 /// One task's band: per output row, stage (quantize) the input rows it needs into a ring of
 /// three, run the row kernel into `row` (`[cout][padded ow]`, before the activation), then apply
 /// the activation while copying out.
-fn band_rows(be: Backend, c: &Rows, band: &mut Band, act: Act, stage: &mut [u8], row: &mut [f32]) -> Result<(), Error> {
+fn band_rows(be: Kernels, c: &Rows, band: &mut Band, act: Act, stage: &mut [u8], row: &mut [f32]) -> Result<(), Error> {
     let conv = &c.q.conv;
     let (cin, cout, s) = (conv.cin, conv.cout, conv.stride);
     let (ih, ow) = (c.input.h, conv.out_size(c.input.w));
@@ -391,7 +371,6 @@ fn band_rows(be: Backend, c: &Rows, band: &mut Band, act: Act, stage: &mut [u8],
             wsum: c.packed.wsum,
             cscale: c.cscale,
             bias: conv.bias,
-            plain_avx2: c.packed.plain_avx2,
         };
         run_row(be, &args, row)?;
         for (co, src) in row.chunks_exact(owp.max(1)).enumerate().take(cout) {

@@ -20,10 +20,10 @@
 //! Its weight panels keep room for nine taps, of which this uses three.
 
 use super::quantize::{self, asymmetric, ChannelScale};
-use super::row::{run_row, Conv3RowI8, Int8Kernel};
+use super::row::{run_row, Conv3RowI8};
 use crate::error::{internal, Error};
 use crate::kernels::activation::Act;
-use crate::kernels::backend::Backend;
+use crate::kernels::backend::Kernels;
 use crate::kernels::simd::{LANES_MAX, PK};
 
 /// A linear layer `[n][k]` with int8 weights and per-output-channel scales.
@@ -116,7 +116,6 @@ pub struct PackedLinear<'p> {
     ones: &'p [f32],
     n: usize,
     k: usize,
-    plain_avx2: bool,
 }
 
 impl<'p> PackedLinear<'p> {
@@ -127,20 +126,7 @@ impl<'p> PackedLinear<'p> {
         let (wq, meta) = words.split_at(blocks * 9 * quads(k) * PK);
         let (wsum, meta) = meta.split_at(blocks * PK * 3);
         let (scales, ones) = meta.split_at(blocks * PK);
-        Ok(PackedLinear {
-            wq: bytemuck::cast_slice(wq),
-            wsum: bytemuck::cast_slice(wsum),
-            scales,
-            ones,
-            n,
-            k,
-            plain_avx2: false,
-        })
-    }
-
-    /// The same packing, run by the integer kernel `kernel` picks (tests, benches).
-    pub fn with_kernel(self, kernel: Int8Kernel) -> PackedLinear<'p> {
-        PackedLinear { plain_avx2: kernel == Int8Kernel::PlainAvx2, ..self }
+        Ok(PackedLinear { wq: bytemuck::cast_slice(wq), wsum: bytemuck::cast_slice(wsum), scales, ones, n, k })
     }
 }
 
@@ -157,7 +143,7 @@ pub enum Tokens<'a> {
 /// (`out[o * owp + t]`; the padding tokens `nt..owp` hold `act(b[o])`); `scratch` of [`tile_len`].
 /// `be` must have an integer kernel ([`supported`](super::row::supported)).
 pub fn tile<'s>(
-    be: Backend,
+    be: Kernels,
     p: &PackedLinear,
     x: Tokens,
     nt: usize,
@@ -195,7 +181,6 @@ pub fn tile<'s>(
         wsum: p.wsum,
         cscale: p.ones,
         bias: None,
-        plain_avx2: p.plain_avx2,
     };
     run_row(be, &args, out)?;
     for (o, row) in out.chunks_exact_mut(owp).enumerate() {
@@ -213,7 +198,7 @@ pub fn tile<'s>(
 /// holds one token's `3 cq` quads.
 #[allow(clippy::too_many_arguments)]
 fn quantize_tokens(
-    be: Backend,
+    be: Kernels,
     x: Tokens,
     nt: usize,
     k: usize,

@@ -5,7 +5,7 @@
 //! the same bits. aarch64 has NEON in its baseline, so the portable build is its vector build.
 
 use crate::kernels::activation::Act;
-use crate::kernels::backend::Backend;
+use crate::kernels::backend::{Backend, Kernels};
 
 /// One activation quantized: `x * inv + z + 0.5` clamped to `[0, 255]` (NaN to 0) and truncated
 /// (what `clamp(..) as u8` gives, written so that it vectorises: the saturating `as` does not).
@@ -109,10 +109,10 @@ pub(crate) struct ChannelScale {
 }
 
 /// [`quantize_quads_body`] for backend `be`.
-pub(crate) fn quantize_quads(be: Backend, src: [&[f32]; 4], inv: f32, z: f32, dst: &mut [u32]) {
-    match be.resolve() {
+pub(crate) fn quantize_quads(be: Kernels, src: [&[f32]; 4], inv: f32, z: f32, dst: &mut [u32]) {
+    match be.backend() {
         #[cfg(target_arch = "x86_64")]
-        // SAFETY: AVX-512F/AVX2/FMA detected (resolve); the body is safe, bounds-checked code.
+        // SAFETY: AVX-512F/AVX2/FMA present (the `Kernels` token); the body is safe, bounds-checked code.
         Backend::Avx512 => unsafe { x86::quantize_quads_avx512(src, inv, z, dst) },
         #[cfg(target_arch = "x86_64")]
         // SAFETY: AVX2 and FMA detected; the body is safe, bounds-checked code.
@@ -122,10 +122,10 @@ pub(crate) fn quantize_quads(be: Backend, src: [&[f32]; 4], inv: f32, z: f32, ds
 }
 
 /// [`min_max_body`] for backend `be`.
-pub(crate) fn min_max(be: Backend, row: &[f32], mins: &mut [f32; 16], maxs: &mut [f32; 16]) {
-    match be.resolve() {
+pub(crate) fn min_max(be: Kernels, row: &[f32], mins: &mut [f32; 16], maxs: &mut [f32; 16]) {
+    match be.backend() {
         #[cfg(target_arch = "x86_64")]
-        // SAFETY: AVX-512F/AVX2/FMA detected (resolve); the body is safe, bounds-checked code.
+        // SAFETY: AVX-512F/AVX2/FMA present (the `Kernels` token); the body is safe, bounds-checked code.
         Backend::Avx512 => unsafe { x86::min_max_avx512(row, mins, maxs) },
         #[cfg(target_arch = "x86_64")]
         // SAFETY: AVX2 and FMA detected; the body is safe, bounds-checked code.
@@ -135,10 +135,10 @@ pub(crate) fn min_max(be: Backend, row: &[f32], mins: &mut [f32; 16], maxs: &mut
 }
 
 /// [`epilogue_body`] for backend `be`.
-pub(crate) fn epilogue(be: Backend, src: &[f32], diag: Option<(f32, &[f32])>, act: Act, dst: &mut [f32]) {
-    match be.resolve() {
+pub(crate) fn epilogue(be: Kernels, src: &[f32], diag: Option<(f32, &[f32])>, act: Act, dst: &mut [f32]) {
+    match be.backend() {
         #[cfg(target_arch = "x86_64")]
-        // SAFETY: AVX-512F/AVX2/FMA detected (resolve); the body is safe, bounds-checked code.
+        // SAFETY: AVX-512F/AVX2/FMA present (the `Kernels` token); the body is safe, bounds-checked code.
         Backend::Avx512 => unsafe { x86::epilogue_avx512(src, diag, act, dst) },
         #[cfg(target_arch = "x86_64")]
         // SAFETY: AVX2 and FMA detected; the body is safe, bounds-checked code.
@@ -148,10 +148,10 @@ pub(crate) fn epilogue(be: Backend, src: &[f32], diag: Option<(f32, &[f32])>, ac
 }
 
 /// [`quantize_words_body`] for backend `be`.
-pub(crate) fn quantize_words(be: Backend, row: &[f32], inv: f32, z: f32, dst: &mut [u32]) {
-    match be.resolve() {
+pub(crate) fn quantize_words(be: Kernels, row: &[f32], inv: f32, z: f32, dst: &mut [u32]) {
+    match be.backend() {
         #[cfg(target_arch = "x86_64")]
-        // SAFETY: AVX-512F/AVX2/FMA detected (resolve); the body is safe, bounds-checked code.
+        // SAFETY: AVX-512F/AVX2/FMA present (the `Kernels` token); the body is safe, bounds-checked code.
         Backend::Avx512 => unsafe { x86::quantize_words_avx512(row, inv, z, dst) },
         #[cfg(target_arch = "x86_64")]
         // SAFETY: AVX2 and FMA detected; the body is safe, bounds-checked code.
@@ -161,10 +161,10 @@ pub(crate) fn quantize_words(be: Backend, row: &[f32], inv: f32, z: f32, dst: &m
 }
 
 /// [`quantize_columns_body`] for backend `be`.
-pub(crate) fn quantize_columns(be: Backend, src: &[f32], inv: &[f32], z: &[f32], shift: u32, dst: &mut [u32]) {
-    match be.resolve() {
+pub(crate) fn quantize_columns(be: Kernels, src: &[f32], inv: &[f32], z: &[f32], shift: u32, dst: &mut [u32]) {
+    match be.backend() {
         #[cfg(target_arch = "x86_64")]
-        // SAFETY: AVX-512F/AVX2/FMA detected (resolve); the body is safe, bounds-checked code.
+        // SAFETY: AVX-512F/AVX2/FMA present (the `Kernels` token); the body is safe, bounds-checked code.
         Backend::Avx512 => unsafe { x86::quantize_columns_avx512(src, inv, z, shift, dst) },
         #[cfg(target_arch = "x86_64")]
         // SAFETY: AVX2 and FMA detected; the body is safe, bounds-checked code.
@@ -174,10 +174,10 @@ pub(crate) fn quantize_columns(be: Backend, src: &[f32], inv: &[f32], z: &[f32],
 }
 
 /// [`min_max_columns_body`] for backend `be`.
-pub(crate) fn min_max_columns(be: Backend, src: &[f32], mins: &mut [f32], maxs: &mut [f32]) {
-    match be.resolve() {
+pub(crate) fn min_max_columns(be: Kernels, src: &[f32], mins: &mut [f32], maxs: &mut [f32]) {
+    match be.backend() {
         #[cfg(target_arch = "x86_64")]
-        // SAFETY: AVX-512F/AVX2/FMA detected (resolve); the body is safe, bounds-checked code.
+        // SAFETY: AVX-512F/AVX2/FMA present (the `Kernels` token); the body is safe, bounds-checked code.
         Backend::Avx512 => unsafe { x86::min_max_columns_avx512(src, mins, maxs) },
         #[cfg(target_arch = "x86_64")]
         // SAFETY: AVX2 and FMA detected; the body is safe, bounds-checked code.
@@ -187,10 +187,10 @@ pub(crate) fn min_max_columns(be: Backend, src: &[f32], mins: &mut [f32], maxs: 
 }
 
 /// [`token_epilogue_body`] for backend `be`.
-pub(crate) fn token_epilogue(be: Backend, row: &mut [f32], c: ChannelScale, scale: &[f32], zero: &[f32], act: Act) {
-    match be.resolve() {
+pub(crate) fn token_epilogue(be: Kernels, row: &mut [f32], c: ChannelScale, scale: &[f32], zero: &[f32], act: Act) {
+    match be.backend() {
         #[cfg(target_arch = "x86_64")]
-        // SAFETY: AVX-512F/AVX2/FMA detected (resolve); the body is safe, bounds-checked code.
+        // SAFETY: AVX-512F/AVX2/FMA present (the `Kernels` token); the body is safe, bounds-checked code.
         Backend::Avx512 => unsafe { x86::token_epilogue_avx512(row, c, scale, zero, act) },
         #[cfg(target_arch = "x86_64")]
         // SAFETY: AVX2 and FMA detected; the body is safe, bounds-checked code.

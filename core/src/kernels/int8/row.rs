@@ -2,9 +2,7 @@
 //! checks and the dispatch to the per-ISA integer kernels.
 
 use crate::error::{internal, Error};
-#[cfg(target_arch = "x86_64")]
-use crate::kernels::backend::has_avx_vnni;
-use crate::kernels::backend::{has_avx512_vnni, has_neon_dotprod, Backend};
+use crate::kernels::backend::{Int8Path, Kernels};
 use crate::kernels::simd::PK;
 
 pub(crate) use super::row_args::Conv3RowI8;
@@ -15,7 +13,7 @@ use super::neon;
 use super::x86;
 
 /// Runs the integer row kernel of backend `be` after checking every access it makes.
-pub(crate) fn conv3x3_row_i8(be: Backend, a: &Conv3RowI8, out: &mut [f32]) -> Result<(), Error> {
+pub(crate) fn conv3x3_row_i8(be: Kernels, a: &Conv3RowI8, out: &mut [f32]) -> Result<(), Error> {
     let bad = || internal("int8 conv simd bounds");
     if a.cout == 0 || a.owp == 0 {
         return Ok(());
@@ -37,52 +35,36 @@ pub(crate) fn conv3x3_row_i8(be: Backend, a: &Conv3RowI8, out: &mut [f32]) -> Re
             return Err(bad());
         }
     }
-    match be.resolve() {
+    match be.int8() {
         #[cfg(target_arch = "x86_64")]
-        // SAFETY: has_avx512_vnni() confirmed AVX-512F/BW/VNNI; every staged byte, weight and output
-        // element the body touches was bounds-checked above.
-        Backend::Avx512 if has_avx512_vnni() => unsafe { x86::conv3x3_row_i8_avx512(a, out.as_mut_ptr()) },
+        // SAFETY: the token holds Avx512Vnni only where the CPU has AVX-512F/BW/VNNI
+        // (`Kernels::new`); every staged byte, weight and output element the body touches was
+        // bounds-checked above.
+        Int8Path::Avx512Vnni => unsafe { x86::conv3x3_row_i8_avx512(a, out.as_mut_ptr()) },
         #[cfg(target_arch = "x86_64")]
-        // SAFETY: has_avx_vnni() confirmed AVX2, FMA and AVX-VNNI; the same checked bounds.
-        Backend::Avx2Fma if has_avx_vnni() && !a.plain_avx2 => unsafe {
-            x86::conv3x3_row_i8_avxvnni(a, out.as_mut_ptr())
-        },
+        // SAFETY: AvxVnni only with AVX2, FMA and AVX-VNNI (`Kernels::new`); the same checked bounds.
+        Int8Path::AvxVnni => unsafe { x86::conv3x3_row_i8_avxvnni(a, out.as_mut_ptr()) },
         #[cfg(target_arch = "x86_64")]
-        // SAFETY: AVX2 and FMA detected (resolve); the same checked bounds.
-        Backend::Avx2Fma => unsafe { x86::conv3x3_row_i8_avx2(a, out.as_mut_ptr()) },
+        // SAFETY: Avx2 only with AVX2 and FMA (`Kernels::new`); the same checked bounds.
+        Int8Path::Avx2 => unsafe { x86::conv3x3_row_i8_avx2(a, out.as_mut_ptr()) },
         #[cfg(target_arch = "aarch64")]
-        // SAFETY: has_neon_dotprod() confirmed NEON and the dot-product extension; the same
+        // SAFETY: NeonDot only with NEON and the dot-product extension (`Kernels::new`); the same
         // checked bounds.
-        Backend::Neon if has_neon_dotprod() => unsafe { neon::conv3x3_row_i8_neon(a, out.as_mut_ptr()) },
+        Int8Path::NeonDot => unsafe { neon::conv3x3_row_i8_neon(a, out.as_mut_ptr()) },
         _ => return Err(internal("int8 conv simd without an integer kernel")),
     }
     Ok(())
 }
 
-/// Whether backend `be` (as resolved on this CPU) has an integer 3x3 kernel.
-pub fn supported(be: Backend) -> bool {
-    match be.resolve() {
-        Backend::Scalar => true,
-        Backend::Avx512 => has_avx512_vnni(),
-        // AVX-VNNI, else `vpmaddubsw` on split weights.
-        Backend::Avx2Fma => true,
-        Backend::Neon => has_neon_dotprod(),
-    }
-}
-
-/// Which integer kernel runs on the AVX2 backend.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Int8Kernel {
-    /// AVX-VNNI where the CPU has it, else the plain AVX2 kernel (every other backend: its one).
-    Auto,
-    /// The plain AVX2 kernel even where AVX-VNNI is present (tests, benches); the same bits.
-    PlainAvx2,
+/// Whether kernels `be` have an integer 3x3 kernel ([`Kernels::has_int8`]).
+pub fn supported(be: Kernels) -> bool {
+    be.has_int8()
 }
 
 /// One output row of the integer kernel of `be` (which must be [`supported`]) or its scalar twin.
-pub(crate) fn run_row(be: Backend, a: &Conv3RowI8, out: &mut [f32]) -> Result<(), Error> {
-    match be.resolve() {
-        Backend::Scalar => row_scalar(a, out),
+pub(crate) fn run_row(be: Kernels, a: &Conv3RowI8, out: &mut [f32]) -> Result<(), Error> {
+    match be.int8() {
+        Int8Path::Scalar => row_scalar(a, out),
         _ => conv3x3_row_i8(be, a, out),
     }
 }

@@ -28,7 +28,4 @@ pub(crate) struct Conv3RowI8<'a> {
     /// `s_x * s_w[co]`, padded to whole panels.
     pub cscale: &'a [f32],
     pub bias: Option<&'a [f32]>,
-    /// The plain AVX2 kernel even where AVX-VNNI is present ([`Int8Kernel::PlainAvx2`](super::row::Int8Kernel)).
-    #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
-    pub plain_avx2: bool,
 }

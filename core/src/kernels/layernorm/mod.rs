@@ -7,17 +7,17 @@
 mod simd;
 
 use crate::error::{internal, Error};
-use crate::kernels::backend::Backend;
+use crate::kernels::backend::{Backend, Kernels};
 use crate::kernels::dot::hsum8;
 
 pub const LN_EPS: f32 = 1e-5;
 
 /// Normalises each of the `x.len() / d` rows of `x` in place.
-pub fn layernorm(be: Backend, x: &mut [f32], d: usize, gamma: &[f32], beta: &[f32]) -> Result<(), Error> {
+pub fn layernorm(be: Kernels, x: &mut [f32], d: usize, gamma: &[f32], beta: &[f32]) -> Result<(), Error> {
     if d == 0 || !x.len().is_multiple_of(d) || gamma.len() != d || beta.len() != d {
         return Err(internal("layernorm shapes"));
     }
-    match be.resolve() {
+    match be.backend() {
         Backend::Scalar => {
             for row in x.chunks_exact_mut(d) {
                 // Two-pass moments, each with 8 interleaved partial sums.
@@ -52,6 +52,6 @@ pub fn layernorm(be: Backend, x: &mut [f32], d: usize, gamma: &[f32], beta: &[f3
             }
             Ok(())
         }
-        be => simd::layernorm(be, x, d, gamma, beta, LN_EPS),
+        _ => simd::layernorm(be, x, d, gamma, beta, LN_EPS),
     }
 }

@@ -3,14 +3,14 @@
 #![allow(clippy::too_many_arguments, clippy::needless_range_loop)]
 
 use crate::error::{internal, Error};
-use crate::kernels::backend::Backend;
+use crate::kernels::backend::{Backend, Kernels};
 use crate::kernels::simd::Simd;
 
 /// Normalises each `d`-row of `x` in place (`x.len()` a multiple of `d`, `gamma`, `beta` of
 /// length `d`: checked by `layernorm::layernorm`). Moments: lane-wise partial sums in two passes
 /// and a fixed tree; then `(x * rstd + shift) * gamma + beta` unfused, as the scalar kernel.
 pub(crate) fn layernorm(
-    be: Backend,
+    be: Kernels,
     x: &mut [f32],
     d: usize,
     gamma: &[f32],
@@ -21,9 +21,9 @@ pub(crate) fn layernorm(
         return Err(internal("layernorm simd shapes"));
     }
     let p = LnArgs { x: x.as_mut_ptr(), rows: x.len() / d, d, g: gamma.as_ptr(), b: beta.as_ptr(), eps };
-    match be.resolve() {
+    match be.backend() {
         #[cfg(target_arch = "x86_64")]
-        // SAFETY: AVX-512F/AVX2/FMA detected (resolve); rows * d elements of x and d of gamma and
+        // SAFETY: AVX-512F/AVX2/FMA present (the `Kernels` token); rows * d elements of x and d of gamma and
         // beta checked above, tails masked.
         Backend::Avx512 => unsafe { x86::layernorm_avx512(&p) },
         #[cfg(target_arch = "x86_64")]

@@ -6,8 +6,8 @@
 //! writes one generic body over [`Simd`] (`#[inline(always)]`) and instantiates it inside thin
 //! `#[target_feature]` entry points per instruction set, so the intrinsics inline into code compiled
 //! for that set. The family's safe entry point checks every bound the body relies on and dispatches
-//! on [`Backend::resolve`](crate::kernels::Backend::resolve), which only yields a backend whose
-//! instructions the CPU has.
+//! on the [`Kernels`](crate::kernels::Kernels) token it is handed, which only ever holds a backend
+//! whose instructions the CPU has (it is resolved once, when the model is built).
 //!
 //! Numerics: every output is computed in a fixed order that depends only on the operation's shape,
 //! never on its position in a tile, a row band or a thread's share, so SIMD results are
@@ -28,7 +28,7 @@
 #![allow(clippy::too_many_arguments, clippy::needless_range_loop)]
 
 use super::activation::Act;
-use super::backend::Backend;
+use super::backend::{Backend, Kernels};
 
 #[cfg(target_arch = "aarch64")]
 pub(crate) mod neon;
@@ -45,7 +45,7 @@ pub(crate) const LANES_MAX: usize = 16;
 /// # Safety
 ///
 /// Every method may only run on a CPU that has the instruction set (callers are the
-/// `#[target_feature]` functions reached after [`Backend::resolve`]); pointer arguments must be
+/// `#[target_feature]` functions reached from a [`Kernels`](crate::kernels::Kernels) token); pointer arguments must be
 /// valid for the lanes they access: `LANES` elements, or the first `n` of them for the `_part`
 /// variants (which never touch the others).
 pub(crate) trait Simd: Copy {
@@ -152,8 +152,8 @@ pub(crate) const EXP_LN2_LO: f32 = -2.121_944_4e-4;
 pub(crate) const EXP_C: [f32; 6] = [1.987_569_1e-4, 1.398_199_9e-3, 8.333_452e-3, 4.166_579_6e-2, 0.166_666_65, 0.5];
 
 /// f32 lanes of a backend's vectors (1 for scalar).
-pub(crate) fn lanes(be: Backend) -> usize {
-    match be.resolve() {
+pub(crate) fn lanes(be: Kernels) -> usize {
+    match be.backend() {
         Backend::Scalar => 1,
         Backend::Avx2Fma => 8,
         Backend::Avx512 => 16,

@@ -13,7 +13,7 @@
 mod rows;
 
 use crate::error::{internal, Error};
-use crate::kernels::backend::Backend;
+use crate::kernels::backend::{Backend, Kernels};
 
 pub use crate::kernels::simd::exp_poly;
 
@@ -31,18 +31,18 @@ pub fn max(x: &[f32]) -> f32 {
 
 /// [`max`] on the backend (`nan`: a NaN propagates, as [`max`]; else a NaN never replaces, and
 /// an all-NaN row gives `-inf`). Exact, so every backend returns the same value.
-pub fn row_max(be: Backend, x: &[f32], nan: bool) -> f32 {
-    match be.resolve() {
+pub fn row_max(be: Kernels, x: &[f32], nan: bool) -> f32 {
+    match be.backend() {
         Backend::Scalar if nan => max(x),
         Backend::Scalar => x.iter().fold(f32::NEG_INFINITY, |m, &v| if v > m { v } else { m }),
-        be => rows::row_max(be, x, nan),
+        _ => rows::row_max(be, x, nan),
     }
 }
 
 /// `exp(x)` of the backend.
 #[inline(always)]
-pub fn exp(be: Backend, x: f32) -> f32 {
-    match be {
+pub fn exp(be: Kernels, x: f32) -> f32 {
+    match be.backend() {
         // No SIMD variant of this kernel: every backend runs the portable one.
         Backend::Scalar | Backend::Avx2Fma | Backend::Avx512 | Backend::Neon => libm::expf(x),
     }
@@ -50,9 +50,9 @@ pub fn exp(be: Backend, x: f32) -> f32 {
 
 /// In-place softmax over the whole slice, multiplying by the reciprocal of the sum (SIMD: the
 /// vector exponential and lane-wise partial sums).
-pub fn softmax_inplace(be: Backend, x: &mut [f32]) {
+pub fn softmax_inplace(be: Kernels, x: &mut [f32]) {
     let m = row_max(be, x, true);
-    let s = match be.resolve() {
+    let s = match be.backend() {
         Backend::Scalar => {
             let mut s = 0.0f32;
             for v in x.iter_mut() {
@@ -61,15 +61,15 @@ pub fn softmax_inplace(be: Backend, x: &mut [f32]) {
             }
             s
         }
-        be => rows::exp_shift_sum(be, x, m),
+        _ => rows::exp_shift_sum(be, x, m),
     };
     let inv = 1.0 / s;
     x.iter_mut().for_each(|v| *v *= inv);
 }
 
 /// `sum_j exp(x[j] - m)`.
-pub fn sum_exp(be: Backend, x: &[f32], m: f32) -> f32 {
-    match be.resolve() {
+pub fn sum_exp(be: Kernels, x: &[f32], m: f32) -> f32 {
+    match be.backend() {
         Backend::Scalar => {
             let mut s = 0.0f32;
             for &v in x {
@@ -77,30 +77,30 @@ pub fn sum_exp(be: Backend, x: &[f32], m: f32) -> f32 {
             }
             s
         }
-        be => rows::sum_exp(be, x, m),
+        _ => rows::sum_exp(be, x, m),
     }
 }
 
 /// `acc[j] += exp(x[j] - shift[j])` (column sums of a softmax over rows).
-pub fn add_exp_cols(be: Backend, acc: &mut [f32], x: &[f32], shift: &[f32]) -> Result<(), Error> {
+pub fn add_exp_cols(be: Kernels, acc: &mut [f32], x: &[f32], shift: &[f32]) -> Result<(), Error> {
     if acc.len() < x.len() || shift.len() < x.len() {
         return Err(internal("add_exp_cols lengths"));
     }
-    match be.resolve() {
+    match be.backend() {
         Backend::Scalar => {
             for ((c, &m), &v) in acc.iter_mut().zip(shift).zip(x) {
                 *c += exp(be, v - m);
             }
             Ok(())
         }
-        be => rows::add_exp_cols(be, acc, x, shift),
+        _ => rows::add_exp_cols(be, acc, x, shift),
     }
 }
 
 /// The dual-softmax confidences of one row in place:
 /// `x[j] = (exp(x[j] - cmax[j]) / csum[j]) * (exp(x[j] - m) * inv)`, with the row's maximum `m`
 /// and reciprocal sum `inv` and the columns' maxima and sums.
-pub fn dual_softmax_row(be: Backend, x: &mut [f32], m: f32, inv: f32, cmax: &[f32], csum: &[f32]) -> Result<(), Error> {
+pub fn dual_softmax_row(be: Kernels, x: &mut [f32], m: f32, inv: f32, cmax: &[f32], csum: &[f32]) -> Result<(), Error> {
     dual_softmax(be, x, m, inv, cmax, csum, None)
 }
 
@@ -111,7 +111,7 @@ pub fn dual_softmax_row(be: Backend, x: &mut [f32], m: f32, inv: f32, cmax: &[f3
 /// (counted from the row's start) whose lanes all lie below their floors is 0.
 #[allow(clippy::too_many_arguments)]
 pub fn dual_softmax_row_above(
-    be: Backend,
+    be: Kernels,
     x: &mut [f32],
     m: f32,
     inv: f32,
@@ -124,7 +124,7 @@ pub fn dual_softmax_row_above(
 }
 
 fn dual_softmax(
-    be: Backend,
+    be: Kernels,
     x: &mut [f32],
     m: f32,
     inv: f32,
@@ -135,7 +135,7 @@ fn dual_softmax(
     if cmax.len() < x.len() || csum.len() < x.len() || floor.is_some_and(|(f, _)| f.len() < x.len()) {
         return Err(internal("dual softmax lengths"));
     }
-    match be.resolve() {
+    match be.backend() {
         Backend::Scalar => {
             for (j, ((v, &cm), &cs)) in x.iter_mut().zip(cmax).zip(csum).enumerate() {
                 let above = floor.is_none_or(|(f, fr)| *v >= f.get(j).copied().unwrap_or(0.0) && *v >= fr);
@@ -143,16 +143,16 @@ fn dual_softmax(
             }
             Ok(())
         }
-        be => rows::dual_softmax(be, x, m, inv, cmax, csum, floor),
+        _ => rows::dual_softmax(be, x, m, inv, cmax, csum, floor),
     }
 }
 
 /// `acc[j] = x[j] > acc[j] ? x[j] : acc[j]` (running column maxima; a NaN never replaces).
-pub fn max_into(be: Backend, acc: &mut [f32], x: &[f32]) -> Result<(), Error> {
+pub fn max_into(be: Kernels, acc: &mut [f32], x: &[f32]) -> Result<(), Error> {
     if acc.len() < x.len() {
         return Err(internal("max_into lengths"));
     }
-    match be.resolve() {
+    match be.backend() {
         Backend::Scalar => {
             for (c, &v) in acc.iter_mut().zip(x) {
                 if v > *c {
@@ -161,14 +161,14 @@ pub fn max_into(be: Backend, acc: &mut [f32], x: &[f32]) -> Result<(), Error> {
             }
             Ok(())
         }
-        be => rows::max_into(be, acc, x),
+        _ => rows::max_into(be, acc, x),
     }
 }
 
 /// `x[j] = exp(x[j])` in place.
-pub fn exp_inplace(be: Backend, x: &mut [f32]) {
-    match be.resolve() {
+pub fn exp_inplace(be: Kernels, x: &mut [f32]) {
+    match be.backend() {
         Backend::Scalar => x.iter_mut().for_each(|v| *v = exp(be, *v)),
-        be => rows::exp_in_place(be, x),
+        _ => rows::exp_in_place(be, x),
     }
 }

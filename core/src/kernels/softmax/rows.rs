@@ -3,7 +3,7 @@
 #![allow(clippy::too_many_arguments, clippy::needless_range_loop)]
 
 use crate::error::{internal, Error};
-use crate::kernels::backend::Backend;
+use crate::kernels::backend::{Backend, Kernels};
 use crate::kernels::simd::Simd;
 
 /// One of the row operations of [`super::softmax`].
@@ -30,24 +30,24 @@ pub(crate) enum RowOp {
 }
 
 /// `sum_j e^(x[j] - m)`.
-pub(crate) fn sum_exp(be: Backend, x: &[f32], m: f32) -> f32 {
+pub(crate) fn sum_exp(be: Kernels, x: &[f32], m: f32) -> f32 {
     dispatch_row(be, RowOp::SumExp { m }, &Rows::read(x))
 }
 
 /// Maximum of `x`; `nan`: a NaN propagates (as `softmax::max`), else it never replaces.
-pub(crate) fn row_max(be: Backend, x: &[f32], nan: bool) -> f32 {
+pub(crate) fn row_max(be: Kernels, x: &[f32], nan: bool) -> f32 {
     dispatch_row(be, if nan { RowOp::MaxNan } else { RowOp::Max }, &Rows::read(x))
 }
 
 /// `x[j] = e^x[j]`.
-pub(crate) fn exp_in_place(be: Backend, x: &mut [f32]) {
+pub(crate) fn exp_in_place(be: Kernels, x: &mut [f32]) {
     if let Some(r) = Rows::in_place(x, &[], &[]) {
         dispatch_row(be, RowOp::Exp, &r);
     }
 }
 
 /// `x[j] = e^(x[j] - m)`, returns their sum.
-pub(crate) fn exp_shift_sum(be: Backend, x: &mut [f32], m: f32) -> f32 {
+pub(crate) fn exp_shift_sum(be: Kernels, x: &mut [f32], m: f32) -> f32 {
     match Rows::in_place(x, &[], &[]) {
         Some(r) => dispatch_row(be, RowOp::ExpShiftSum { m }, &r),
         None => 0.0,
@@ -57,7 +57,7 @@ pub(crate) fn exp_shift_sum(be: Backend, x: &mut [f32], m: f32) -> f32 {
 /// `x[j] = (e^(x[j] - cmax[j]) / csum[j]) * (e^(x[j] - m) * inv)`; with `floor = (f, fr)`, 0 for
 /// a vector of lanes all below `max(f[j], fr)`.
 pub(crate) fn dual_softmax(
-    be: Backend,
+    be: Kernels,
     x: &mut [f32],
     m: f32,
     inv: f32,
@@ -77,14 +77,14 @@ pub(crate) fn dual_softmax(
 }
 
 /// `acc[j] = x[j] > acc[j] ? x[j] : acc[j]`.
-pub(crate) fn max_into(be: Backend, acc: &mut [f32], x: &[f32]) -> Result<(), Error> {
+pub(crate) fn max_into(be: Kernels, acc: &mut [f32], x: &[f32]) -> Result<(), Error> {
     let r = Rows::into_acc(x, acc, &[]).ok_or(internal("max_into lengths"))?;
     dispatch_row(be, RowOp::MaxInto, &r);
     Ok(())
 }
 
 /// `acc[j] += e^(x[j] - shift[j])`.
-pub(crate) fn add_exp_cols(be: Backend, acc: &mut [f32], x: &[f32], shift: &[f32]) -> Result<(), Error> {
+pub(crate) fn add_exp_cols(be: Kernels, acc: &mut [f32], x: &[f32], shift: &[f32]) -> Result<(), Error> {
     if shift.len() < x.len() {
         return Err(internal("add_exp_cols lengths"));
     }
@@ -94,10 +94,10 @@ pub(crate) fn add_exp_cols(be: Backend, acc: &mut [f32], x: &[f32], shift: &[f32
 }
 
 /// Runs `op` (the pointers of `r` come from the constructor matching it, see the wrappers above).
-fn dispatch_row(be: Backend, op: RowOp, r: &Rows) -> f32 {
-    match be.resolve() {
+fn dispatch_row(be: Kernels, op: RowOp, r: &Rows) -> f32 {
+    match be.backend() {
         #[cfg(target_arch = "x86_64")]
-        // SAFETY: AVX-512F/AVX2/FMA detected (resolve); each wrapper above builds `r` with the
+        // SAFETY: AVX-512F/AVX2/FMA present (the `Kernels` token); each wrapper above builds `r` with the
         // constructor its operation needs, whose checks make every pointer used cover `n` elements;
         // tails use masked accesses.
         Backend::Avx512 => unsafe { x86::row_op_avx512(op, r) },

@@ -17,7 +17,7 @@ mod simd;
 
 use self::simd::Up2;
 use crate::error::{internal, Error};
-use crate::kernels::backend::Backend;
+use crate::kernels::backend::{Backend, Kernels};
 
 /// Taps and weights of one output index.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -50,7 +50,7 @@ pub fn taps(d: usize, n: usize, factor: usize) -> Taps {
 /// One output row of a channel-major plane, nested order: `out[x]` for all `x` of an output
 /// width `ow = factor * iw`, from input rows `r0`, `r1` with row weights `h0`, `h1`.
 pub fn row_nested(
-    be: Backend,
+    be: Kernels,
     r0: &[f32],
     r1: &[f32],
     h0: f32,
@@ -72,7 +72,7 @@ pub fn row_nested(
     };
     // SIMD: factor 2, where the interior columns follow one even and one odd pattern.
     let (te, to) = (taps(2, iw, 2), taps(1, iw, 2));
-    if be.resolve() != Backend::Scalar && factor == 2 && iw >= 3 && (te.i0, te.i1, to.i0, to.i1) == (0, 1, 0, 1) {
+    if be.backend() != Backend::Scalar && factor == 2 && iw >= 3 && (te.i0, te.i1, to.i0, to.i1) == (0, 1, 0, 1) {
         let w = Up2 { le: (te.l0, te.l1), lo: (to.l0, to.l1), h: (h0, h1) };
         let k = simd::up2_row(be, r0, r1, w, out);
         // Columns 0 and 1, then 2k.. that the vectors did not cover.
@@ -99,7 +99,7 @@ pub fn pixel_nested(plane: &[f32], w: usize, ty: Taps, tx: Taps) -> f32 {
 
 /// One output token of a channels-last grid (`grid` is `[h][w][c]`), channels-last order.
 pub fn token_channels_last(
-    be: Backend,
+    be: Kernels,
     grid: &[f32],
     w: usize,
     c: usize,
@@ -116,7 +116,7 @@ pub fn token_channels_last(
         return Err(internal("upsample token length"));
     }
     let (w00, w01, w10, w11) = (ty.l0 * tx.l0, ty.l0 * tx.l1, ty.l1 * tx.l0, ty.l1 * tx.l1);
-    match be {
+    match be.backend() {
         // No SIMD variant of this kernel: every backend runs the portable one.
         Backend::Scalar | Backend::Avx2Fma | Backend::Avx512 | Backend::Neon => {
             for ((((o, &a), &b), &cc), &d) in out.iter_mut().zip(p00).zip(p01).zip(p10).zip(p11) {

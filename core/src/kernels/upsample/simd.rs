@@ -4,7 +4,7 @@
 
 #![allow(clippy::too_many_arguments, clippy::needless_range_loop)]
 
-use crate::kernels::backend::Backend;
+use crate::kernels::backend::{Backend, Kernels};
 use crate::kernels::simd::Simd;
 
 /// Weights of the interior even and odd output columns and the row weights.
@@ -17,15 +17,15 @@ pub(crate) struct Up2 {
 
 /// Output columns `2k, 2k+1` for `k` in `[1, kend)` (`kend <= n - 1`); returns the first `k` not
 /// written (the caller computes the rest, and columns 0, 1, 2n-2, 2n-1, with the scalar formula).
-pub(crate) fn up2_row(be: Backend, r0: &[f32], r1: &[f32], w: Up2, out: &mut [f32]) -> usize {
+pub(crate) fn up2_row(be: Kernels, r0: &[f32], r1: &[f32], w: Up2, out: &mut [f32]) -> usize {
     let n = r0.len();
     if n < 3 || r1.len() != n || out.len() != 2 * n {
         return 1;
     }
     let p = Up2Row { r0: r0.as_ptr(), r1: r1.as_ptr(), n, w, out: out.as_mut_ptr() };
-    match be.resolve() {
+    match be.backend() {
         #[cfg(target_arch = "x86_64")]
-        // SAFETY: AVX-512F/AVX2/FMA detected (resolve); the body reads input columns
+        // SAFETY: AVX-512F/AVX2/FMA present (the `Kernels` token); the body reads input columns
         // `k - 1 ..= k + 1 < n` and writes output columns `2k, 2k + 1 < 2n` for full vectors of
         // `k` inside `[1, n - 1)` only (lengths checked above).
         Backend::Avx512 => unsafe { x86::up2_avx512(&p) },
