@@ -11,10 +11,12 @@
 
 use matchgs_weights::{ModelConfig, WeightsFile};
 
+use crate::arena::{mul, scratch_layout};
 use crate::error::{internal, Error};
-use crate::geometry::{ImageDims, BAND};
+use crate::geometry::{max_of, ImageDims, BAND};
+use crate::interface::GrayImage;
 use crate::kernels::activation::Act;
-use crate::kernels::conv3x3::{conv3x3_rows_packed, pack, Algo, Conv3x3};
+use crate::kernels::conv3x3::{self, conv3x3_rows_packed, pack, Algo, Conv3x3};
 use crate::kernels::conv3x3_int8::{self as int8, conv3x3_any, quant_of, QuantConv3x3};
 use crate::kernels::Kernels;
 use crate::parallel::{Parallel, Sequential};
@@ -77,40 +79,97 @@ pub fn validate(file: &WeightsFile, config: &ModelConfig) -> Result<(), Error> {
     Ok(())
 }
 
-/// Buffers of one image's backbone pass.
-pub struct BackboneBuffers<'b> {
-    /// f32 input plane `h x w`.
-    pub image: &'b mut [f32],
-    /// Stage-0 output when its width differs from stage 1's (else unused).
-    pub stem: &'b mut [f32],
-    /// 1/2 map `c1 x h/2 x w/2` (output).
+scratch_layout! {
+    /// Element counts of one image's backbone scratch ([`plan`]).
+    pub struct ScratchSizes;
+    /// One image's backbone scratch.
+    struct Scratch {
+        /// f32 input plane `h x w`.
+        image: f32,
+        /// 1/8 map `c3 x h/8 x w/8`, channel-major.
+        c3: f32,
+        /// Line buffer for in-place blocks.
+        line: f32,
+        /// Stage-0 output when its width differs from stage 1's (else empty).
+        stem: f32,
+        /// Scratch of the SIMD convolutions: the largest block's
+        /// [`conv3x3::scratch_len`](crate::kernels::conv3x3::scratch_len) (or the int8 kernel's).
+        conv: f32,
+        /// Room for one block's weights widened to f32 (f16 and int8 files).
+        dequant: f32,
+    }
+}
+
+/// The scratch of one image's pass, for the larger of the two images and `tasks` tasks.
+pub fn plan(config: &ModelConfig, dims: &[ImageDims; 2], tasks: usize) -> Result<ScratchSizes, Error> {
+    let wd = config.backbone_widths.map(|v| v as usize);
+    let (c0, c1, c2, d) = (wd[0], wd[1], wd[2], wd[3]);
+    let most = |f: fn(&ImageDims) -> usize| max_of(dims, f);
+    // Lines for the in-place stride-1 blocks of stages 1..3.
+    let mut line_row = 0usize;
+    for (s, (c, w)) in [(c1, most(|x| x.w2)), (c2, most(|x| x.w4)), (d, most(|x| x.wc))].into_iter().enumerate() {
+        let blocks = config.backbone_blocks[s + 1] as usize;
+        if blocks > 1 || (s == 0 && c0 == c1) {
+            line_row = line_row.max(mul(c, w)?);
+        }
+    }
+    // Either kernel may run a convolution (int8 files on backends with an integer kernel).
+    let conv = blocks(config)
+        .map(|b| {
+            let in_w = match (b.stage, b.index) {
+                (0, _) => most(|x| x.w),
+                (1, _) | (2, 0) => most(|x| x.w2),
+                (2, _) | (3, 0) => most(|x| x.w4),
+                _ => most(|x| x.wc),
+            };
+            conv3x3::scratch_len(b.cin, b.cout, in_w, b.stride, tasks)
+                .max(int8::scratch_len(b.cin, b.cout, in_w, b.stride, tasks))
+        })
+        .max()
+        .unwrap_or(0);
+    Ok(ScratchSizes {
+        image: most(|x| x.h * x.w),
+        c3: mul(d, most(|x| x.l))?,
+        line: mul(line_row, BAND + 2)?,
+        stem: if c0 != c1 { mul(c0, most(|x| x.h2 * x.w2))? } else { 0 },
+        conv,
+        dequant: blocks(config).map(|b| b.cout * b.cin * 9).max().unwrap_or(0),
+    })
+}
+
+/// One image's backbone outputs (persistent: the later phases read them).
+pub struct Outputs<'b> {
+    /// 1/2 map `c1 x h/2 x w/2`.
     pub x1: &'b mut [f32],
-    /// 1/4 map `c2 x h/4 x w/4` (output).
+    /// 1/4 map `c2 x h/4 x w/4`.
     pub x2: &'b mut [f32],
-    /// 1/8 map `c3 x h/8 x w/8`, channel-major.
-    pub c3: &'b mut [f32],
-    /// Line buffer for in-place blocks.
-    pub line: &'b mut [f32],
-    /// Scratch of the SIMD convolutions ([`conv3x3::scratch_len`](crate::kernels::conv3x3::scratch_len)).
-    pub conv: &'b mut [f32],
-    /// Room for one block's weights widened to f32 (f16 and int8 files).
-    pub dequant: &'b mut [f32],
-    /// Coarse tokens `[h/8 * w/8][c3]` (output).
+    /// Coarse tokens `[h/8 * w/8][c3]`.
     pub tokens: &'b mut [f32],
 }
 
-/// Runs the backbone on the input plane already in `buf.image`.
+/// Runs the backbone on `image` (its pixels over 255, no other normalisation).
+#[allow(clippy::too_many_arguments)]
 pub fn run(
     be: Kernels,
     par: &dyn Parallel,
     file: &WeightsFile,
     config: &ModelConfig,
     dims: &ImageDims,
-    buf: BackboneBuffers,
+    image: &GrayImage,
+    out: Outputs,
+    s: Scratch,
 ) -> Result<(), Error> {
+    let Scratch { image: plane, c3, line, stem, conv: cs, dequant } = s;
+    for (y, row) in plane.chunks_exact_mut(image.width).take(image.height).enumerate() {
+        let src = image.row(y).ok_or(internal("image row"))?;
+        for (d, &p) in row.iter_mut().zip(src) {
+            *d = p as f32 / 255.0;
+        }
+    }
+    let image = plane;
+    let Outputs { x1, x2, tokens } = out;
     let wd = config.backbone_widths.map(|v| v as usize);
     let (c0, c1, c2, d) = (wd[0], wd[1], wd[2], wd[3]);
-    let BackboneBuffers { image, stem, x1, x2, c3, line, conv: cs, dequant, tokens } = buf;
     for b in blocks(config) {
         let (conv, q) = load_block(&mut Loader::new(file, &mut *dequant).int8_kernels(int8::supported(be)), &b)?;
         let q = q.as_ref();

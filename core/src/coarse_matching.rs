@@ -32,6 +32,7 @@
 //! the end and scanned in order, so ties resolve as upstream does. Opt mode is one pass for the row
 //! and column maxima of `S`, decided the same way.
 
+use crate::arena::{mul, region_bytes, sum, Arena};
 use crate::error::{internal, Error};
 use crate::geometry::SIM_ROWS;
 use crate::interface::{CoarseMatch, Inspector, MatchMode};
@@ -85,7 +86,7 @@ pub struct MatchSetup {
     pub border: usize,
 }
 
-/// Scratch (see `workspace::CoarseScratch`); the `*_len` functions give each length.
+/// Scratch ([`plan`] sizes it); the `*_len` functions give each length.
 pub struct Scratch<'b> {
     /// Task scratch: up to [`MAX_TASKS`] chunks of [`task_len`]`(L0, L1, heads, pack)` (the
     /// number of chunks that fit is the most tasks used).
@@ -103,6 +104,60 @@ pub struct Scratch<'b> {
     pub cols: &'b mut [f32],
     /// `[groups][2][L1]` ([`groups_len`]): the row groups' column max and sum.
     pub groups: &'b mut [f32],
+}
+
+/// Element counts of [`Scratch`] for one pair of sizes ([`plan`]; the stage's one layout).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub struct ScratchSizes {
+    /// Every task's scratch ([`task_len`] per task).
+    pub tasks: usize,
+    /// [`Scratch::pack`].
+    pub pack: usize,
+    pub rows: usize,
+    /// u32 elements.
+    pub row_ids: usize,
+    pub cols: usize,
+    pub groups: usize,
+}
+
+/// The scratch for `l0 x l1` cells, `c` channels, the head's `embed` channels (if any) and
+/// `tasks` tasks, with the packed SIMD products.
+pub fn plan(l0: usize, l1: usize, c: usize, embed: Option<usize>, tasks: usize) -> Result<ScratchSizes, Error> {
+    let heads = 1 + embed.is_some() as usize;
+    let pack = scratch_len(SIM_ROWS, c.max(embed.unwrap_or(0)));
+    Ok(ScratchSizes {
+        tasks: mul(task_len(l0, l1, heads, pack), tasks)?,
+        pack,
+        rows: mul(ROW_F32, l0)?,
+        row_ids: mul(ROW_U32, l0)?,
+        cols: mul(4, l1)?,
+        groups: groups_len(l0, l1),
+    })
+}
+
+impl ScratchSizes {
+    /// Bytes of the regions, each rounded up to the workspace alignment.
+    pub fn bytes(&self) -> Result<usize, Error> {
+        sum(&[
+            region_bytes::<f32>(self.tasks)?,
+            region_bytes::<f32>(self.rows)?,
+            region_bytes::<u32>(self.row_ids)?,
+            region_bytes::<f32>(self.cols)?,
+            region_bytes::<f32>(self.groups)?,
+        ])
+    }
+
+    /// Cuts the regions off the front of `a`.
+    pub(crate) fn carve<'a>(&self, a: &mut Arena<'a>) -> Result<Scratch<'a>, Error> {
+        Ok(Scratch {
+            tasks: a.take(self.tasks)?,
+            pack: self.pack,
+            rows: a.take(self.rows)?,
+            row_ids: a.take(self.row_ids)?,
+            cols: a.take(self.cols)?,
+            groups: a.take(self.groups)?,
+        })
+    }
 }
 
 /// f32 scratch of one task: a block of similarity rows (`heads` = 2 with the patch head), the

@@ -31,13 +31,15 @@
 //! `output.offset` to report pixel positions, see `Match`): `p0 = 8*(xc0, yc0) + (l%W, l/W) - W/2 + 0.5`,
 //! `p1 = 8*(xc1, yc1) + (c, r) - W/2 + 0.5 + E`.
 
+use crate::arena::{mul, region_bytes, sum, Arena};
 use crate::error::{internal, Error};
 use crate::fine_preprocess::fine_pixel;
 use crate::geometry::ImageDims;
-use crate::interface::{CoarseMatch, Match};
+use crate::interface::{CoarseMatch, Inspector, Match};
 use crate::kernels::dot::dot;
 use crate::kernels::softmax::{self, exp, max};
 use crate::kernels::Kernels;
+use crate::parallel::{run_chunks2, task_count, Parallel};
 
 /// The two fine maps and settings.
 #[derive(Clone, Copy, Debug)]
@@ -65,12 +67,150 @@ pub fn stats_len(window: usize) -> usize {
     3 * (window + 2) * (window + 2)
 }
 
-/// Scratch of one match (see `workspace::FineScratch`).
+/// Scratch of one match (one [`SlotSizes`] slot).
 pub struct FineScratch<'b> {
     pub win0: &'b mut [f32],
     pub win1: &'b mut [f32],
     pub sim: &'b mut [f32],
     pub stats: &'b mut [f32],
+}
+
+/// f32 elements of one task's [`FineScratch`]: the windows, similarities and statistics of one
+/// match.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub struct SlotSizes {
+    pub win0: usize,
+    pub win1: usize,
+    pub sim: usize,
+    pub stats: usize,
+}
+
+impl SlotSizes {
+    /// For an image-0 window side `window` and `c` fine channels.
+    pub fn new(window: usize, c: usize) -> Result<SlotSizes, Error> {
+        let (n0, n1) = (mul(window, window)?, mul(window + 2, window + 2)?);
+        Ok(SlotSizes { win0: mul(n0, c)?, win1: mul(n1, c)?, sim: mul(n0, n1)?, stats: stats_len(window) })
+    }
+
+    /// f32 elements of one slot.
+    pub fn elements(&self) -> usize {
+        self.win0 + self.win1 + self.sim + self.stats
+    }
+
+    /// Splits one slot (at least [`SlotSizes::elements`] elements) into its regions.
+    pub fn split<'a>(&self, slot: &'a mut [f32]) -> Result<FineScratch<'a>, Error> {
+        let slot = slot.get_mut(..self.elements()).ok_or(internal("fine slot"))?;
+        let (win0, rest) = slot.split_at_mut(self.win0);
+        let (win1, rest) = rest.split_at_mut(self.win1);
+        let (sim, stats) = rest.split_at_mut(self.sim);
+        Ok(FineScratch { win0, win1, sim, stats })
+    }
+}
+
+/// Element counts of the fine phase's scratch ([`plan`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub struct ScratchSizes {
+    /// One task's slot (the matches are refined in parallel, one slot per task).
+    pub slot: SlotSizes,
+    /// Tasks the slots are made for.
+    pub tasks: usize,
+    /// Stage-1 indices of every match (u32, two per image-0 token), for the inspector.
+    pub stage1: usize,
+}
+
+/// The fine phase's regions.
+pub struct Scratch<'a> {
+    /// `tasks` slots.
+    pub slots: &'a mut [f32],
+    pub stage1: &'a mut [u32],
+}
+
+/// The scratch for `l0` image-0 cells, an image-0 window side `window`, `c` fine channels and
+/// `tasks` tasks.
+pub fn plan(l0: usize, window: usize, c: usize, tasks: usize) -> Result<ScratchSizes, Error> {
+    Ok(ScratchSizes { slot: SlotSizes::new(window, c)?, tasks, stage1: mul(2, l0)? })
+}
+
+impl ScratchSizes {
+    /// Bytes of the regions, each rounded up to the workspace alignment.
+    pub fn bytes(&self) -> Result<usize, Error> {
+        sum(&[region_bytes::<f32>(mul(self.slot.elements(), self.tasks)?)?, region_bytes::<u32>(self.stage1)?])
+    }
+
+    /// Cuts the regions off the front of `a`.
+    pub(crate) fn carve<'a>(&self, a: &mut Arena<'a>) -> Result<Scratch<'a>, Error> {
+        Ok(Scratch { slots: a.take(mul(self.slot.elements(), self.tasks)?)?, stage1: a.take(self.stage1)? })
+    }
+}
+
+/// Stage-1 index marking a match the mutual pick dropped.
+const DROPPED: u32 = u32::MAX;
+
+/// Refines the first `out.len()` of the `coarse` matches into `out`, the matches split into
+/// tasks that `par` runs (each match is refined on its own, so the split changes no bit), and
+/// reports each match's stage-1 pick to `inspector`. Returns `(total, written)`: without the
+/// mutual pick, `(coarse.len(), out.len())`; with it, the dropped matches leave `out` (the kept
+/// ones move up, in order), the freed slots take the next coarse matches that pass, and `total`
+/// counts every coarse match that passes, so that `written = min(total, out.len())` still holds.
+#[allow(clippy::too_many_arguments)]
+pub fn refine_all(
+    be: Kernels,
+    par: &dyn Parallel,
+    inputs: &FineInputs,
+    coarse: &[CoarseMatch],
+    sizes: &ScratchSizes,
+    s: Scratch,
+    out: &mut [Match],
+    inspector: &mut dyn Inspector,
+) -> Result<(usize, usize), Error> {
+    let written = out.len();
+    let slot_len = sizes.slot.elements();
+    let stage1 = s.stage1.get_mut(..2 * written).ok_or(internal("stage-1 indices"))?;
+    let n = task_count(par, written).min(sizes.tasks);
+    run_chunks2(par, n, out, 1, stage1, 2, written, s.slots, slot_len, &|first, outs, st1, slot| {
+        let mut fs = sizes.slot.split(slot)?;
+        for ((o, st), m) in outs.iter_mut().zip(st1.chunks_exact_mut(2)).zip(coarse.iter().skip(first)) {
+            match refine(be, inputs, m, &mut fs)? {
+                Some((r, s1)) => {
+                    *o = r;
+                    (st[0], st[1]) = (s1.l as u32, s1.q as u32);
+                }
+                None => st[0] = DROPPED,
+            }
+        }
+        Ok(())
+    })?;
+    if !inputs.mutual {
+        for (k, st) in stage1.chunks_exact(2).enumerate() {
+            inspector.fine_stage1(k, st[0] as usize, st[1] as usize);
+        }
+        return Ok((coarse.len(), written));
+    }
+    let mut fs = sizes.slot.split(s.slots)?;
+    let mut found = 0;
+    for (k, m) in coarse.iter().enumerate() {
+        let kept = if k < written {
+            let (Some(&l), Some(&q)) = (stage1.get(2 * k), stage1.get(2 * k + 1)) else {
+                return Err(internal("stage-1 indices"));
+            };
+            let r = *out.get(k).ok_or(internal("match output"))?;
+            (l != DROPPED).then_some((r, l, q))
+        } else {
+            refine(be, inputs, m, &mut fs)?.map(|(r, s1)| (r, s1.l as u32, s1.q as u32))
+        };
+        let Some((r, l, q)) = kept else { continue };
+        // `found <= k`: the slot written was already read.
+        if let Some(o) = out.get_mut(found) {
+            *o = r;
+            stage1.get_mut(2 * found..2 * found + 2).ok_or(internal("stage-1 indices"))?.copy_from_slice(&[l, q]);
+        }
+        found += 1;
+    }
+    let written = found.min(written);
+    for (k, st) in stage1.chunks_exact(2).take(written).enumerate() {
+        inspector.fine_stage1(k, st[0] as usize, st[1] as usize);
+    }
+    Ok((found, written))
 }
 
 /// Stage-1 result, also useful to tests: image-0 window pixel and image-1 inner pixel.

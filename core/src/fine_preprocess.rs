@@ -17,15 +17,18 @@
 
 use matchgs_weights::ModelConfig;
 
+use crate::arena::{mul, scratch_layout};
 use crate::backbone::LineBuffer;
 use crate::error::{internal, Error};
-use crate::geometry::{ImageDims, BAND, MLP_TILE};
+use crate::geometry::{max_of, ImageDims, BAND, MLP_TILE};
 use crate::kernels::activation::{Act, LEAKY_SLOPE};
 use crate::kernels::batchnorm::{batchnorm_rows, BatchNorm};
 use crate::kernels::conv1x1::conv1x1_rows;
 use crate::kernels::conv3x3::Conv3x3;
-use crate::kernels::conv3x3_int8::{conv3x3_any_packed, pack_any, quant_of, supported, QuantConv3x3};
-use crate::kernels::gemm::linear_with;
+use crate::kernels::conv3x3_int8::{
+    conv3x3_any_packed, pack_any, quant_of, scratch_len_packed_together, supported, QuantConv3x3,
+};
+use crate::kernels::gemm::{self, linear_with};
 use crate::kernels::linear_int8::{self, PackedLinear, QuantLinear, Tokens};
 use crate::kernels::upsample::{row_nested, taps, Taps};
 use crate::kernels::Kernels;
@@ -91,18 +94,41 @@ pub(crate) fn load<'s>(ld: &mut Loader<'s>, config: &ModelConfig) -> Result<FpnW
     })
 }
 
-/// Scratch of one image's FPN pass.
-pub struct FpnScratch<'b> {
-    /// `d x h/8 x w/8`.
-    pub lateral: &'b mut [f32],
-    pub line_in: &'b mut [f32],
-    pub line_mid: &'b mut [f32],
-    /// Scratch of the SIMD convolutions.
-    pub conv: &'b mut [f32],
-    /// Packing scratch of the SIMD product of the lateral 1x1 convolution on the tokens.
-    pub pack: &'b mut [f32],
-    /// The int8 lateral convolutions' packed weights and tile ([`int8_len`]).
-    pub int8: &'b mut [f32],
+scratch_layout! {
+    /// Element counts of one image's FPN scratch ([`plan`]).
+    pub struct ScratchSizes;
+    /// Scratch of one image's FPN pass.
+    struct FpnScratch {
+        /// `d x h/8 x w/8`.
+        lateral: f32,
+        line_in: f32,
+        line_mid: f32,
+        /// Scratch of the SIMD convolutions of the larger level (both its convolutions).
+        conv: f32,
+        /// Packing scratch of the SIMD product of the lateral 1x1 convolution on the tokens.
+        pack: f32,
+        /// The int8 lateral convolutions' packed weights and tile ([`int8_len`]).
+        int8: f32,
+    }
+}
+
+/// The scratch of one image's pass (the larger image) with `tasks` tasks.
+pub fn plan(config: &ModelConfig, dims: &[ImageDims; 2], tasks: usize) -> Result<ScratchSizes, Error> {
+    let wd = config.backbone_widths.map(|v| v as usize);
+    let (c1, c2, d) = (wd[1], wd[2], wd[3]);
+    let (w4, w2) = (max_of(dims, |x| x.w4), max_of(dims, |x| x.w2));
+    // The 1/4 level mixes d channels at width w4, the 1/2 level c2 channels at width w2.
+    let mid_row = mul(d, w4)?.max(mul(c2, w2)?);
+    // Each level packs both its convolutions once, then runs them with the rest.
+    let level = [(&[(d, d, w4, 1), (d, c2, w4, 1)]), (&[(c2, c2, w2, 1), (c2, c1, w2, 1)])];
+    Ok(ScratchSizes {
+        lateral: mul(d, max_of(dims, |x| x.l))?,
+        line_in: mul(mid_row, BAND + 4)?,
+        line_mid: mul(mid_row, BAND + 2)?,
+        conv: level.into_iter().map(|convs| scratch_len_packed_together(convs, tasks)).max().unwrap_or(0),
+        pack: gemm::scratch_len(d, d),
+        int8: int8_len(config, w4, w2),
+    })
 }
 
 /// f32 words of [`FpnScratch::int8`]: the largest lateral's packing and tile (the token lateral

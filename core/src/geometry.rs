@@ -57,6 +57,11 @@ impl ImageDims {
     }
 }
 
+/// The larger of the two images' `f` (the workspace is planned for both).
+pub fn max_of(dims: &[ImageDims; 2], f: impl Fn(&ImageDims) -> usize) -> usize {
+    f(&dims[0]).max(f(&dims[1]))
+}
+
 /// Checks one image size against the model's size rules.
 pub(crate) fn check_size(config: &ModelConfig, image: u8, width: usize, height: usize) -> Result<(), Error> {
     if width < 32 || height < 32 {

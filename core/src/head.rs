@@ -7,9 +7,11 @@
 
 use matchgs_weights::{HeadConfig, ModelConfig};
 
+use crate::arena::{mul, scratch_layout};
 use crate::error::{internal, Error};
+use crate::geometry::{max_of, ImageDims};
 use crate::kernels::activation::{Act, LEAKY_SLOPE};
-use crate::kernels::conv3x3::{conv3x3_rows_with, Conv3x3};
+use crate::kernels::conv3x3::{self, conv3x3_rows_with, Conv3x3};
 use crate::kernels::gemm::linear;
 use crate::kernels::Kernels;
 use crate::parallel::Parallel;
@@ -44,16 +46,37 @@ pub(crate) fn load<'s>(ld: &mut Loader<'s>, config: &ModelConfig, hc: &HeadConfi
     })
 }
 
-/// Scratch of one image's head pass.
-pub struct HeadScratch<'b> {
-    /// `F'` channel-major `[T][L]`.
-    pub transformed: &'b mut [f32],
-    /// Conv output channel-major `[E][L]`.
-    pub conv: &'b mut [f32],
-    /// Conv output as tokens `[L][E]`.
-    pub tokens: &'b mut [f32],
-    /// The convolution's packed weights and per-task staging.
-    pub conv_scratch: &'b mut [f32],
+scratch_layout! {
+    /// Element counts of one image's head scratch ([`plan`]).
+    pub struct ScratchSizes;
+    /// Scratch of one image's head pass.
+    struct HeadScratch {
+        /// `F'` channel-major `[T][L]`.
+        transformed: f32,
+        /// Conv output channel-major `[E][L]`.
+        conv: f32,
+        /// Conv output as tokens `[L][E]`.
+        tokens: f32,
+        /// The convolution's packed weights and per-task staging.
+        conv_scratch: f32,
+    }
+}
+
+/// The scratch of one image's pass (the larger image) with `tasks` tasks.
+pub fn plan(hc: &HeadConfig, dims: &[ImageDims; 2], tasks: usize) -> Result<ScratchSizes, Error> {
+    let lmax = max_of(dims, |x| x.l);
+    let (t, e) = (hc.transformed_dim as usize, hc.hidden_dim as usize);
+    Ok(ScratchSizes {
+        transformed: mul(lmax, t)?,
+        conv: mul(lmax, e)?,
+        tokens: mul(lmax, e)?,
+        conv_scratch: conv3x3::scratch_len(t, e, max_of(dims, |x| x.wc), 1, tasks),
+    })
+}
+
+/// f32 elements of each image's patch embeddings `q` (`[L, Q]`).
+pub fn embeddings_len(hc: &HeadConfig, dims: &[ImageDims; 2]) -> Result<[usize; 2], Error> {
+    Ok([mul(dims[0].l, hc.embed_dim as usize)?, mul(dims[1].l, hc.embed_dim as usize)?])
 }
 
 /// Computes `q` (`[L, Q]`, L2-normalised rows) of one image from its tokens `feat` (`[L, C]`).

@@ -3,6 +3,42 @@
 
 use matchgs_weights::ModelConfig;
 
+/// A grayscale 8-bit image: row `y` is `pixels[y * stride .. y * stride + width]`.
+/// The network input is `pixel / 255` in f32, with no other normalisation.
+#[derive(Clone, Copy, Debug)]
+pub struct GrayImage<'a> {
+    pub pixels: &'a [u8],
+    pub width: usize,
+    pub height: usize,
+    pub stride: usize,
+}
+
+impl<'a> GrayImage<'a> {
+    /// A tightly packed image (`stride == width`).
+    pub fn new(pixels: &'a [u8], width: usize, height: usize) -> GrayImage<'a> {
+        GrayImage { pixels, width, height, stride: width }
+    }
+
+    /// Row `y` (`width` pixels), if the buffer holds it.
+    pub fn row(&self, y: usize) -> Option<&'a [u8]> {
+        let start = y.checked_mul(self.stride)?;
+        self.pixels.get(start..start.checked_add(self.width)?)
+    }
+
+    /// Checks that the buffer holds every row (image `image` of the pair, for the error).
+    pub(crate) fn check_buffer(&self, image: u8) -> Result<(), crate::Error> {
+        let needed = self
+            .stride
+            .checked_mul(self.height.saturating_sub(1))
+            .and_then(|v| v.checked_add(self.width))
+            .ok_or(crate::Error::SizeOverflow)?;
+        if self.stride < self.width || self.pixels.len() < needed {
+            return Err(crate::Error::BadImageBuffer { image, needed, found: self.pixels.len() });
+        }
+        Ok(())
+    }
+}
+
 /// How coarse confidences are computed and thresholded.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum MatchMode {

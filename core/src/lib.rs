@@ -22,6 +22,7 @@
 #![cfg_attr(not(feature = "std"), no_std)]
 #![deny(unsafe_code)]
 
+pub(crate) mod arena;
 pub mod backbone;
 pub mod coarse_matching;
 pub mod error;

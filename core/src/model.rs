@@ -2,43 +2,25 @@
 
 use matchgs_weights::{ModelConfig, WeightsFile};
 
+use crate::arena::Arena;
 use crate::backbone;
 use crate::coarse_matching::{self, MatchSetup, SimInputs};
 use crate::error::{internal, Error};
-use crate::fine_matching::{self, FineInputs, FineScratch};
-use crate::fine_preprocess::{self, FpnScratch};
+use crate::fine_matching::{self, FineInputs};
+use crate::fine_preprocess;
 use crate::geometry::check_size;
-use crate::head::{self, HeadScratch};
-pub use crate::interface::{CoarseMatch, Inspector, Match, MatchMode, MatchOptions, MatchStats, NoInspector, Phase};
+use crate::head;
+pub use crate::interface::{
+    CoarseMatch, GrayImage, Inspector, Match, MatchMode, MatchOptions, MatchStats, NoInspector, Phase,
+};
 use crate::kernels::{Backend, Kernels};
-use crate::parallel::{run_chunks2, run_tasks, task_count, Parallel, Sequential};
+use crate::parallel::{run_tasks, Parallel, Sequential};
 use crate::transformer::{self, Grid};
 use crate::weights::Loader;
-use crate::workspace::{Arena, Plan};
-
-/// Stage-1 index marking a match the mutual pick dropped.
-const DROPPED: u32 = u32::MAX;
-
-/// A grayscale 8-bit image: row `y` is `pixels[y * stride .. y * stride + width]`.
-/// The network input is `pixel / 255` in f32, with no other normalisation.
-#[derive(Clone, Copy, Debug)]
-pub struct GrayImage<'a> {
-    pub pixels: &'a [u8],
-    pub width: usize,
-    pub height: usize,
-    pub stride: usize,
-}
-
-impl<'a> GrayImage<'a> {
-    /// A tightly packed image (`stride == width`).
-    pub fn new(pixels: &'a [u8], width: usize, height: usize) -> GrayImage<'a> {
-        GrayImage { pixels, width, height, stride: width }
-    }
-}
+use crate::workspace::{Persistent, Plan};
 
 /// One image's buffers in a phase that can run the two images side by side.
-struct ImageJob<'j, 'p> {
-    image: &'j GrayImage<'p>,
+struct ImageJob<'j> {
     x1: &'j mut [f32],
     x2: &'j mut [f32],
     feat: &'j mut [f32],
@@ -175,111 +157,106 @@ impl<'a> Model<'a> {
         inspector: &mut dyn Inspector,
         par: &dyn Parallel,
     ) -> Result<MatchStats, Error> {
-        let be = self.kernels;
         let cfg = &self.config;
-        for (k, im) in [img0, img1].iter().enumerate() {
+        for (k, im) in [img0, img1].into_iter().enumerate() {
             check_size(cfg, k as u8, im.width, im.height)?;
-            let needed = im
-                .stride
-                .checked_mul(im.height - 1)
-                .and_then(|v| v.checked_add(im.width))
-                .ok_or(Error::SizeOverflow)?;
-            if im.stride < im.width || im.pixels.len() < needed {
-                return Err(Error::BadImageBuffer { image: k as u8, needed, found: im.pixels.len() });
-            }
+            im.check_buffer(k as u8)?;
         }
         let plan = Plan::new(cfg, [(img0.height, img0.width), (img1.height, img1.width)], par.tasks())?;
         let needed = plan.total_bytes()?;
         if workspace.len() < needed {
             return Err(Error::WorkspaceTooSmall { needed, found: workspace.len() });
         }
-        let wd = cfg.backbone_widths.map(|v| v as usize);
-        let d = wd[3];
+        let (mut p, scratch) = plan.carve(workspace)?;
         let dims = plan.dims;
 
-        let mut arena = Arena::new(workspace);
-        let x1_0 = arena.f32s(plan.x1[0])?;
-        let x1_1 = arena.f32s(plan.x1[1])?;
-        let x2_0 = arena.f32s(plan.x2[0])?;
-        let x2_1 = arena.f32s(plan.x2[1])?;
-        let feat0 = arena.f32s(plan.feat[0])?;
-        let feat1 = arena.f32s(plan.feat[1])?;
-        let coarse_list = arena.matches(plan.matches)?;
-        let dequant = arena.f32s(plan.dequant)?;
-        let scratch = arena.rest();
-
-        // 1. Backbone: with exactly two tasks the two images run side by side, each on one task
-        // (no synchronisation inside); otherwise one after the other, their rows split into tasks.
-        let backbone_one = |k: usize, job: &mut ImageJob, scratch: &mut [u8], par: &dyn Parallel| {
-            let mut a = Arena::new(scratch);
-            let b = &plan.backbone;
-            let image = a.f32s(b.image)?;
-            let c3 = a.f32s(b.c3)?;
-            let line = a.f32s(b.line)?;
-            let stem = a.f32s(b.stem)?;
-            let conv = a.f32s(b.conv)?;
-            let dequant = a.f32s(b.dequant)?;
-            let dk = dims.get(k).ok_or(internal("dims"))?;
-            let im = job.image;
-            for (y, row) in image.chunks_exact_mut(im.width).take(im.height).enumerate() {
-                let src = im.pixels.get(y * im.stride..y * im.stride + im.width).ok_or(internal("image row"))?;
-                for (d, &p) in row.iter_mut().zip(src) {
-                    *d = p as f32 / 255.0;
-                }
-            }
-            let (x1, x2, tokens) = (&mut *job.x1, &mut *job.x2, &mut *job.feat);
-            let buffers = backbone::BackboneBuffers { image, stem, x1, x2, c3, line, conv, dequant, tokens };
-            backbone::run(be, par, &self.file, cfg, dk, buffers)
-        };
-        let mut jobs = [
-            ImageJob { image: img0, x1: &mut *x1_0, x2: &mut *x2_0, feat: &mut *feat0 },
-            ImageJob { image: img1, x1: &mut *x1_1, x2: &mut *x2_1, feat: &mut *feat1 },
-        ];
-        let per_image = plan.side_by_side().then(|| plan.backbone_image_bytes()).transpose()?;
-        both_images(par, per_image, &mut *scratch, &mut jobs, &backbone_one)?;
+        self.backbone(&plan, [img0, img1], &mut p, scratch, par)?;
         inspector.phase_done(Phase::Backbone);
 
-        // 2. Coarse transformer.
-        let g0 = Grid { h: dims[0].hc, w: dims[0].wc };
-        let g1 = Grid { h: dims[1].hc, w: dims[1].wc };
-        {
-            let mut a = Arena::new(&mut *scratch);
-            let t = &plan.transformer;
-            let mut s = transformer::Scratch {
-                qa: a.f32s(t.qa)?,
-                ka: a.f32s(t.ka)?,
-                q: a.f32s(t.q)?,
-                k: a.f32s(t.k)?,
-                v: a.f32s(t.v)?,
-                o: a.f32s(t.o)?,
-                scores: a.f32s(t.scores)?,
-                freqs: a.f32s(t.freqs)?,
-                tiles: a.f32s(t.tiles)?,
-                wpack: a.f32s(t.wpack)?,
-            };
-            transformer::run(be, par, &self.file, cfg, feat0, g0, feat1, g1, &mut s, &mut *dequant)?;
-        }
-        inspector.coarse_features(0, feat0, dims[0].l, d);
-        inspector.coarse_features(1, feat1, dims[1].l, d);
+        self.transformer(&plan, &mut p, scratch, par)?;
+        let d = cfg.backbone_widths[3] as usize;
+        inspector.coarse_features(0, p.feat[0], dims[0].l, d);
+        inspector.coarse_features(1, p.feat[1], dims[1].l, d);
         inspector.phase_done(Phase::Transformer);
 
-        // 3. Patch head (q0, q1 stay at the start of the scratch through coarse matching).
-        let mut a = Arena::new(&mut *scratch);
-        let hs = &plan.head;
-        let q0 = a.f32s(hs.q[0])?;
-        let q1 = a.f32s(hs.q[1])?;
+        let total = self.head_and_coarse_matching(&plan, &mut p, scratch, opts, par, inspector)?;
+        let written = total.min(out.len());
+        let stats = MatchStats { total, written, grid0: (dims[0].hc, dims[0].wc), grid1: (dims[1].hc, dims[1].wc) };
+        // (With the mutual pick, a call without room still refines every match to count them.)
+        if written == 0 && (total == 0 || !cfg.fine_mutual_pick) {
+            return Ok(stats);
+        }
+
+        self.fine_fpn(&plan, &mut p, scratch, par)?;
+        inspector.phase_done(Phase::FineFpn);
+
+        let out = out.get_mut(..written).ok_or(internal("match output"))?;
+        let (total, written) = self.fine_matching(&plan, &p, total, scratch, out, par, inspector)?;
+        to_pixel_frame(out.get_mut(..written).ok_or(internal("match output"))?, cfg.output_offset());
+        inspector.phase_done(Phase::FineMatching);
+        Ok(MatchStats { total, written, ..stats })
+    }
+
+    /// Phase 1, the backbone: with exactly two tasks the two images run side by side, each on
+    /// one task (no synchronisation inside); otherwise one after the other, their rows split
+    /// into tasks.
+    fn backbone(
+        &self,
+        plan: &Plan,
+        images: [&GrayImage; 2],
+        p: &mut Persistent,
+        scratch: &mut [u8],
+        par: &dyn Parallel,
+    ) -> Result<(), Error> {
+        let one = |k: usize, job: &mut ImageJob, scratch: &mut [u8], par: &dyn Parallel| {
+            let s = plan.backbone.carve(&mut Arena::new(scratch))?;
+            let dims = plan.dims.get(k).ok_or(internal("dims"))?;
+            let out = backbone::Outputs { x1: &mut *job.x1, x2: &mut *job.x2, tokens: &mut *job.feat };
+            let image = images.get(k).ok_or(internal("image"))?;
+            backbone::run(self.kernels, par, &self.file, &self.config, dims, image, out, s)
+        };
+        let per_image = plan.side_by_side().then(|| plan.backbone.bytes()).transpose()?;
+        both_images(par, per_image, scratch, &mut image_jobs(&mut p.x1, &mut p.x2, &mut p.feat), &one)
+    }
+
+    /// Phase 2, the coarse transformer on both images' tokens.
+    fn transformer(
+        &self,
+        plan: &Plan,
+        p: &mut Persistent,
+        scratch: &mut [u8],
+        par: &dyn Parallel,
+    ) -> Result<(), Error> {
+        let mut s = plan.transformer.carve(&mut Arena::new(scratch))?;
+        let [g0, g1] = plan.dims.map(|x| Grid { h: x.hc, w: x.wc });
+        let [f0, f1] = &mut p.feat;
+        transformer::run(self.kernels, par, &self.file, &self.config, f0, g0, f1, g1, &mut s, &mut *p.dequant)
+    }
+
+    /// Phases 3 to 5: the patch head (its embeddings `q0`, `q1` stay at the start of the scratch
+    /// through coarse matching), the tokens scaled once by `1 / sqrt(C)` (coarse matching and
+    /// the FPN use the same `F / sqrt(C)`), and coarse matching into `p.matches`. Returns the
+    /// number of coarse matches.
+    fn head_and_coarse_matching(
+        &self,
+        plan: &Plan,
+        p: &mut Persistent,
+        scratch: &mut [u8],
+        opts: &MatchOptions,
+        par: &dyn Parallel,
+        inspector: &mut dyn Inspector,
+    ) -> Result<usize, Error> {
+        let (be, cfg, dims) = (self.kernels, &self.config, plan.dims);
+        let d = cfg.backbone_widths[3] as usize;
+        let mut a = Arena::new(scratch);
+        let q0 = a.f32s(plan.q[0])?;
+        let q1 = a.f32s(plan.q[1])?;
         let after_q = a.rest();
         let head_w = match cfg.head {
             Some(hc) => {
-                let hw = head::load(&mut Loader::new(&self.file, &mut *dequant), cfg, &hc)?;
-                for (k, (feat, q)) in [(&*feat0, &mut *q0), (&*feat1, &mut *q1)].into_iter().enumerate() {
-                    let mut b = Arena::new(&mut *after_q);
-                    let s = HeadScratch {
-                        transformed: b.f32s(hs.transformed)?,
-                        conv: b.f32s(hs.conv)?,
-                        tokens: b.f32s(hs.tokens)?,
-                        conv_scratch: b.f32s(hs.conv_scratch)?,
-                    };
+                let hw = head::load(&mut Loader::new(&self.file, &mut *p.dequant), cfg, &hc)?;
+                for (k, (feat, q)) in [(&*p.feat[0], &mut *q0), (&*p.feat[1], &mut *q1)].into_iter().enumerate() {
+                    let s = plan.head.carve(&mut Arena::new(&mut *after_q))?;
                     let dk = dims.get(k).ok_or(internal("dims"))?;
                     head::embed(be, par, &hw, &hc, d, feat, dk.hc, dk.wc, s, q)?;
                     inspector.patch_embeddings(k, q, dk.l, hc.embed_dim as usize);
@@ -290,157 +267,92 @@ impl<'a> Model<'a> {
             None => None,
         };
 
-        // 4. Scale the tokens once (coarse matching and the FPN use the same F / sqrt(C)).
         let sqrt_c = libm::sqrt(d as f64) as f32;
-        feat0.iter_mut().chain(feat1.iter_mut()).for_each(|v| *v /= sqrt_c);
+        p.feat.iter_mut().flat_map(|f| f.iter_mut()).for_each(|v| *v /= sqrt_c);
 
-        // 5. Coarse matching.
-        let total = {
-            let mut b = Arena::new(&mut *after_q);
-            let c = &plan.coarse;
-            let sc = coarse_matching::Scratch {
-                tasks: b.f32s(c.tasks)?,
-                pack: c.pack,
-                rows: b.f32s(c.rows)?,
-                row_ids: b.u32s(c.row_ids)?,
-                cols: b.f32s(c.cols)?,
-                groups: b.f32s(c.groups)?,
-            };
-            let q = head_w.map(|(hw, hc)| (&*q0, &*q1, hc.embed_dim as usize, hw.lambda * hw.lambda));
-            let inputs = SimInputs {
-                f0: feat0,
-                f1: feat1,
-                c: d,
-                l0: dims[0].l,
-                l1: dims[1].l,
-                q,
-                temperature: cfg.dsmax_temperature,
-            };
-            let setup = MatchSetup {
-                grid0: (dims[0].hc, dims[0].wc),
-                grid1: (dims[1].hc, dims[1].wc),
-                mode: opts.mode,
-                threshold: opts.threshold,
-                border: opts.border_rm as usize,
-            };
-            coarse_matching::find_matches(be, par, &inputs, &setup, sc, coarse_list, inspector)?
+        let sc = plan.coarse.carve(&mut Arena::new(after_q))?;
+        let q = head_w.map(|(hw, hc)| (&*q0, &*q1, hc.embed_dim as usize, hw.lambda * hw.lambda));
+        let inputs = SimInputs {
+            f0: p.feat[0],
+            f1: p.feat[1],
+            c: d,
+            l0: dims[0].l,
+            l1: dims[1].l,
+            q,
+            temperature: cfg.dsmax_temperature,
         };
-        let coarse = coarse_list.get(..total).ok_or(internal("coarse list"))?;
+        let setup = MatchSetup {
+            grid0: (dims[0].hc, dims[0].wc),
+            grid1: (dims[1].hc, dims[1].wc),
+            mode: opts.mode,
+            threshold: opts.threshold,
+            border: opts.border_rm as usize,
+        };
+        let total = coarse_matching::find_matches(be, par, &inputs, &setup, sc, &mut *p.matches, inspector)?;
+        let coarse = p.matches.get(..total).ok_or(internal("coarse list"))?;
         inspector.coarse_matches(coarse, dims[0].wc, dims[1].wc);
         inspector.phase_done(Phase::CoarseMatching);
+        Ok(total)
+    }
 
-        let written = total.min(out.len());
-        let stats = MatchStats { total, written, grid0: (dims[0].hc, dims[0].wc), grid1: (dims[1].hc, dims[1].wc) };
-        // (With the mutual pick, a call without room still refines every match to count them.)
-        if written == 0 && (total == 0 || !cfg.fine_mutual_pick) {
-            return Ok(stats);
-        }
-
-        // 6. Fine FPN (x2 and x1 are overwritten in place), the images side by side or one after
-        // the other as the backbone.
-        let int8 = crate::kernels::conv3x3_int8::supported(be);
-        let fpn_w = fine_preprocess::load(&mut Loader::new(&self.file, &mut *dequant).int8_kernels(int8), cfg)?;
-        let fpn_one = |k: usize, job: &mut ImageJob, scratch: &mut [u8], par: &dyn Parallel| {
-            let mut a = Arena::new(scratch);
-            let f = &plan.fpn;
-            let s = FpnScratch {
-                lateral: a.f32s(f.lateral)?,
-                line_in: a.f32s(f.line_in)?,
-                line_mid: a.f32s(f.line_mid)?,
-                conv: a.f32s(f.conv)?,
-                pack: a.f32s(f.pack)?,
-                int8: a.f32s(f.int8)?,
-            };
-            let dk = dims.get(k).ok_or(internal("dims"))?;
-            fine_preprocess::run(be, par, &fpn_w, cfg, dk, job.feat, job.x2, job.x1, s)
+    /// Phase 6, the fine FPN (x2 and x1 are overwritten in place), the images side by side or
+    /// one after the other as the backbone.
+    fn fine_fpn(&self, plan: &Plan, p: &mut Persistent, scratch: &mut [u8], par: &dyn Parallel) -> Result<(), Error> {
+        let int8 = crate::kernels::conv3x3_int8::supported(self.kernels);
+        let fpn_w =
+            fine_preprocess::load(&mut Loader::new(&self.file, &mut *p.dequant).int8_kernels(int8), &self.config)?;
+        let one = |k: usize, job: &mut ImageJob, scratch: &mut [u8], par: &dyn Parallel| {
+            let s = plan.fpn.carve(&mut Arena::new(scratch))?;
+            let dk = plan.dims.get(k).ok_or(internal("dims"))?;
+            fine_preprocess::run(self.kernels, par, &fpn_w, &self.config, dk, job.feat, job.x2, job.x1, s)
         };
-        let mut jobs = [
-            ImageJob { image: img0, x1: &mut *x1_0, x2: &mut *x2_0, feat: &mut *feat0 },
-            ImageJob { image: img1, x1: &mut *x1_1, x2: &mut *x2_1, feat: &mut *feat1 },
-        ];
-        let per_image = plan.side_by_side().then(|| plan.fpn_image_bytes()).transpose()?;
-        both_images(par, per_image, &mut *scratch, &mut jobs, &fpn_one)?;
-        inspector.phase_done(Phase::FineFpn);
+        let per_image = plan.side_by_side().then(|| plan.fpn.bytes()).transpose()?;
+        both_images(par, per_image, scratch, &mut image_jobs(&mut p.x1, &mut p.x2, &mut p.feat), &one)
+    }
 
-        // 7. Fine matching of the first `written` coarse matches, split into tasks (each match
-        // is refined on its own, so the split changes no bit).
-        let mut a = Arena::new(&mut *scratch);
-        let fs = &plan.fine;
-        let slots = a.f32s(fs.slot() * fs.tasks)?;
-        let stage1 = a.u32s(fs.stage1)?.get_mut(..2 * written).ok_or(internal("stage-1 indices"))?;
+    /// Phase 7, fine matching of the first `out.len()` of the `total` coarse matches. Returns
+    /// `(total, written)` ([`fine_matching::refine_all`]).
+    #[allow(clippy::too_many_arguments)]
+    fn fine_matching(
+        &self,
+        plan: &Plan,
+        p: &Persistent,
+        total: usize,
+        scratch: &mut [u8],
+        out: &mut [Match],
+        par: &dyn Parallel,
+        inspector: &mut dyn Inspector,
+    ) -> Result<(usize, usize), Error> {
+        let cfg = &self.config;
+        let coarse = p.matches.get(..total).ok_or(internal("coarse list"))?;
         let inputs = FineInputs {
-            half0: x1_0,
-            half1: x1_1,
-            dims0: dims[0],
-            dims1: dims[1],
-            c: wd[1],
+            half0: p.x1[0],
+            half1: p.x1[1],
+            dims0: plan.dims[0],
+            dims1: plan.dims[1],
+            c: cfg.backbone_widths[1] as usize,
             slice: cfg.regress_slice_dim as usize,
             temperature: cfg.regress_temperature,
             window: cfg.fine_window as usize,
             centred: cfg.fine_centred_window,
             mutual: cfg.fine_mutual_pick,
         };
-        let out = out.get_mut(..written).ok_or(internal("match output"))?;
-        let n = task_count(par, written).min(fs.tasks);
-        run_chunks2(par, n, out, 1, stage1, 2, written, slots, fs.slot(), &|first, outs, st1, slot| {
-            let (win0, rest) = slot.split_at_mut(fs.win0);
-            let (win1, rest) = rest.split_at_mut(fs.win1);
-            let (sim, stats) = rest.split_at_mut(fs.sim);
-            let mut s = FineScratch { win0, win1, sim, stats };
-            for ((o, st), m) in outs.iter_mut().zip(st1.chunks_exact_mut(2)).zip(coarse.iter().skip(first)) {
-                match fine_matching::refine(be, &inputs, m, &mut s)? {
-                    Some((r, s1)) => {
-                        *o = r;
-                        (st[0], st[1]) = (s1.l as u32, s1.q as u32);
-                    }
-                    None => st[0] = DROPPED,
-                }
-            }
-            Ok(())
-        })?;
-        if !inputs.mutual {
-            for (k, st) in stage1.chunks_exact(2).enumerate() {
-                inspector.fine_stage1(k, st[0] as usize, st[1] as usize);
-            }
-            to_pixel_frame(out, cfg.output_offset());
-            inspector.phase_done(Phase::FineMatching);
-            return Ok(stats);
-        }
-        // The mutual pick drops some: the kept ones move up (in order), the freed slots take the
-        // next coarse matches that pass, and `total` counts every match that passes, so that
-        // `written = min(total, out.len())` still holds.
-        let slot = slots.get_mut(..fs.slot()).ok_or(internal("fine slot"))?;
-        let (win0, rest) = slot.split_at_mut(fs.win0);
-        let (win1, rest) = rest.split_at_mut(fs.win1);
-        let (sim, stats_buf) = rest.split_at_mut(fs.sim);
-        let mut s = FineScratch { win0, win1, sim, stats: stats_buf };
-        let mut found = 0;
-        for (k, m) in coarse.iter().enumerate() {
-            let kept = if k < written {
-                let (Some(&l), Some(&q)) = (stage1.get(2 * k), stage1.get(2 * k + 1)) else {
-                    return Err(internal("stage-1 indices"));
-                };
-                let r = *out.get(k).ok_or(internal("match output"))?;
-                (l != DROPPED).then_some((r, l, q))
-            } else {
-                fine_matching::refine(be, &inputs, m, &mut s)?.map(|(r, s1)| (r, s1.l as u32, s1.q as u32))
-            };
-            let Some((r, l, q)) = kept else { continue };
-            // `found <= k`: the slot written was already read.
-            if let Some(o) = out.get_mut(found) {
-                *o = r;
-                stage1.get_mut(2 * found..2 * found + 2).ok_or(internal("stage-1 indices"))?.copy_from_slice(&[l, q]);
-            }
-            found += 1;
-        }
-        let written = found.min(written);
-        for (k, st) in stage1.chunks_exact(2).take(written).enumerate() {
-            inspector.fine_stage1(k, st[0] as usize, st[1] as usize);
-        }
-        to_pixel_frame(out.get_mut(..written).ok_or(internal("match output"))?, cfg.output_offset());
-        inspector.phase_done(Phase::FineMatching);
-        Ok(MatchStats { total: found, written, ..stats })
+        let s = plan.fine.carve(&mut Arena::new(scratch))?;
+        fine_matching::refine_all(self.kernels, par, &inputs, coarse, &plan.fine, s, out, inspector)
     }
+}
+
+/// Both images' jobs over the persistent maps (taken apart, leaving the rest of [`Persistent`]
+/// free).
+fn image_jobs<'j>(
+    x1: &'j mut [&mut [f32]; 2],
+    x2: &'j mut [&mut [f32]; 2],
+    feat: &'j mut [&mut [f32]; 2],
+) -> [ImageJob<'j>; 2] {
+    let [x1_0, x1_1] = x1;
+    let [x2_0, x2_1] = x2;
+    let [f0, f1] = feat;
+    [ImageJob { x1: x1_0, x2: x2_0, feat: f0 }, ImageJob { x1: x1_1, x2: x2_1, feat: f1 }]
 }
 
 /// Moves matches from the network's raw fine frame to pixel positions: `raw + offset`

@@ -20,8 +20,9 @@
 
 use matchgs_weights::{LayerKind, ModelConfig, WeightsFile};
 
+use crate::arena::{mul, scratch_layout};
 use crate::error::{internal, Error};
-use crate::geometry::{ATTENTION_ROWS, MLP_TILE};
+use crate::geometry::{max_of, ImageDims, ATTENTION_ROWS, MLP_TILE};
 use crate::kernels::activation::{Act, LEAKY_SLOPE};
 use crate::kernels::conv3x3_int8::supported;
 use crate::kernels::depthwise::aggregate;
@@ -102,21 +103,45 @@ pub fn validate(file: &WeightsFile, config: &ModelConfig) -> Result<(), Error> {
     Ok(())
 }
 
-/// Scratch of one layer update (see `workspace::TransformerScratch`).
-pub struct Scratch<'b> {
-    pub qa: &'b mut [f32],
-    pub ka: &'b mut [f32],
-    pub q: &'b mut [f32],
-    pub k: &'b mut [f32],
-    pub v: &'b mut [f32],
-    pub o: &'b mut [f32],
-    /// Attention scores, `la` per task.
-    pub scores: &'b mut [f32],
-    pub freqs: &'b mut [f32],
-    /// MLP tiles, [`tile_scratch_len`] per task.
-    pub tiles: &'b mut [f32],
-    /// [`wpack_len`]: the layer's two MLP matrices packed once for all tiles.
-    pub wpack: &'b mut [f32],
+scratch_layout! {
+    /// Element counts of the transformer's scratch ([`plan`]).
+    pub struct ScratchSizes;
+    /// Scratch of one layer update.
+    struct Scratch {
+        qa: f32,
+        ka: f32,
+        q: f32,
+        k: f32,
+        v: f32,
+        o: f32,
+        /// Attention scores, [`ATTENTION_ROWS`] query rows of `la` per task.
+        scores: f32,
+        freqs: f32,
+        /// MLP tiles (and the projections' packing scratch), [`tile_scratch_len`] per task.
+        tiles: f32,
+        /// [`wpack_len`]: the layer's two MLP matrices packed once for all tiles.
+        wpack: f32,
+    }
+}
+
+/// The scratch for the pair's aggregated grids and `tasks` tasks.
+pub fn plan(config: &ModelConfig, dims: &[ImageDims; 2], tasks: usize) -> Result<ScratchSizes, Error> {
+    let d = config.backbone_widths[3] as usize;
+    let hidden = config.mlp_hidden as usize;
+    let la = max_of(dims, |x| x.la());
+    let tokens = mul(la, d)?;
+    Ok(ScratchSizes {
+        qa: tokens,
+        ka: tokens,
+        q: tokens,
+        k: tokens,
+        v: tokens,
+        o: tokens,
+        scores: mul(mul(la, ATTENTION_ROWS)?, tasks)?,
+        freqs: d / 4 + 1,
+        tiles: mul(tile_scratch_len(d, hidden), tasks)?,
+        wpack: wpack_len(d, hidden),
+    })
 }
 
 /// f32 scratch of the packed MLP matrices (`hidden x 2d` and `d x hidden`), f32 or int8.
