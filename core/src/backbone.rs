@@ -93,7 +93,7 @@ scratch_layout! {
         /// Stage-0 output when its width differs from stage 1's (else empty).
         stem: f32,
         /// Scratch of the SIMD convolutions: the largest block's
-        /// [`conv3x3::scratch_len`](crate::kernels::conv3x3::scratch_len) (or the int8 kernel's).
+        /// [`conv3x3::scratch_len`] (or the int8 kernel's).
         conv: f32,
         /// Room for one block's weights widened to f32 (f16 and int8 files).
         dequant: f32,

@@ -15,10 +15,12 @@
 //! reference (`efficientloftr-inference` 0.1.1, CPU fp32) operation by operation; see the module
 //! docs for the exact formulas.
 //!
-//! Module map: [`tensor`] (map views), [`kernels`] (one module per kernel family behind a backend
-//! switch), [`backbone`], [`transformer`] + [`rope`], [`head`], [`coarse_matching`],
-//! [`fine_preprocess`], [`fine_matching`], [`model`] (the entry point), [`workspace`] (sizing and
-//! carving the caller's buffer), [`parallel`] (the seam to the caller's threads), [`error`].
+//! Module map: [`tensor`] (map views), [`kernels`] (one module per kernel family, dispatched on a
+//! [`Kernels`] token resolved once per model), the stages [`backbone`], [`transformer`] +
+//! [`rope`], [`head`], [`coarse_matching`], [`fine_preprocess`], [`fine_matching`] (each plans and
+//! declares its own scratch), [`model`] (the entry point, the phases in order), [`workspace`]
+//! (the stages' plans composed with the persistent regions), [`parallel`] (the seam to the
+//! caller's threads), [`interface`] and [`geometry`] (shared vocabulary), [`error`].
 #![cfg_attr(not(feature = "std"), no_std)]
 #![deny(unsafe_code)]
 
