@@ -56,18 +56,24 @@ pub enum Key {
     Threshold = REQ | 0x41,
     BorderRm = REQ | 0x42,
     OptThreshold = 0x43,
+    LoftrMatchType = REQ | 0x44,
     HeadPresent = REQ | 0x50,
     HeadTransformedDim = REQ | 0x51,
     HeadHiddenDim = REQ | 0x52,
     HeadEmbedDim = REQ | 0x53,
     HeadD2 = 0x54,
+    LoftrPeTempBugFix = REQ | 0x70,
+    LoftrFineNHead = REQ | 0x71,
+    LoftrFineLayerCount = REQ | 0x72,
+    LoftrFineLayerKinds = REQ | 0x73,
+    LoftrFineConcatCoarse = REQ | 0x74,
     OutputOffset = 0x60,
     ConvertAssumed = 0x61,
 }
 
 impl Key {
     /// Every key of this format version, in ascending key order.
-    pub const ALL: [Key; 37] = [
+    pub const ALL: [Key; 43] = [
         Key::OptThreshold,
         Key::HeadD2,
         Key::OutputOffset,
@@ -101,10 +107,16 @@ impl Key {
         Key::DsmaxTemperature,
         Key::Threshold,
         Key::BorderRm,
+        Key::LoftrMatchType,
         Key::HeadPresent,
         Key::HeadTransformedDim,
         Key::HeadHiddenDim,
         Key::HeadEmbedDim,
+        Key::LoftrPeTempBugFix,
+        Key::LoftrFineNHead,
+        Key::LoftrFineLayerCount,
+        Key::LoftrFineLayerKinds,
+        Key::LoftrFineConcatCoarse,
     ];
 
     pub fn from_u32(raw: u32) -> Option<Key> {
@@ -150,12 +162,18 @@ impl Key {
             Key::HeadD2 => "head.d2",
             Key::OutputOffset => "output.offset",
             Key::ConvertAssumed => "convert.assumed",
+            Key::LoftrMatchType => "loftr.match_type",
+            Key::LoftrPeTempBugFix => "loftr.pe_temp_bug_fix",
+            Key::LoftrFineNHead => "loftr.fine.nhead",
+            Key::LoftrFineLayerCount => "loftr.fine.layer_count",
+            Key::LoftrFineLayerKinds => "loftr.fine.layer_kinds",
+            Key::LoftrFineConcatCoarse => "loftr.fine.concat_coarse",
         }
     }
 
     fn kind(self) -> u32 {
         match self {
-            Key::LayerKinds | Key::ConvertAssumed => KIND_U64,
+            Key::LayerKinds | Key::ConvertAssumed | Key::LoftrFineLayerKinds => KIND_U64,
             Key::RegressTemperature
             | Key::DsmaxTemperature
             | Key::Threshold
@@ -171,6 +189,57 @@ impl Key {
 pub enum Arch {
     /// EfficientLoFTR (RepVGG backbone, aggregated-attention coarse transformer, two-stage fine).
     EfficientLoftr = 1,
+    /// The original LoFTR (ResNet-FPN 8/2 backbone, additive sine position encoding, linear-
+    /// attention coarse and fine transformers, one-stage expectation fine matching).
+    Loftr = 2,
+}
+
+/// How LoFTR's coarse confidence is computed (`match_coarse.match_type` upstream).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum LoftrMatchType {
+    /// `softmax(S, 0) * softmax(S, 1)` of `S = f0 . f1 / (C * temperature)`, the only one this
+    /// format version defines (upstream's optimal-transport variant is not supported).
+    DualSoftmax = 1,
+}
+
+/// What a LoFTR file ([`Arch::Loftr`]) adds to the shared keys. In an EfficientLoFTR file these
+/// keys are absent and the struct holds [`LoftrConfig::UPSTREAM`].
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct LoftrConfig {
+    /// Upstream's `coarse.temp_bug_fix`: `true` uses the intended frequencies
+    /// `exp(-k ln(1e4) / (C/2))`, `false` the original (buggy) `exp(-k)` that the released
+    /// `outdoor_ds`/`indoor_ds` checkpoints were trained with.
+    pub pe_temp_bug_fix: bool,
+    /// Heads of the fine transformer (its width is `backbone.width.1`).
+    pub fine_nhead: u32,
+    pub fine_layer_count: u32,
+    /// Bit i set: fine layer i is a cross layer.
+    pub fine_layer_kinds: u64,
+    /// Upstream's `fine_concat_coarse_feat`: the fine windows are merged with the projected
+    /// coarse feature of their cell (`down_proj`, `merge_feat`).
+    pub concat_coarse: bool,
+    pub match_type: LoftrMatchType,
+}
+
+impl LoftrConfig {
+    /// Upstream's defaults (`outdoor_ds`): buggy PE, fine 8 heads, self + cross, concatenation.
+    pub const UPSTREAM: LoftrConfig = LoftrConfig {
+        pe_temp_bug_fix: false,
+        fine_nhead: 8,
+        fine_layer_count: 2,
+        fine_layer_kinds: 0b10,
+        concat_coarse: true,
+        match_type: LoftrMatchType::DualSoftmax,
+    };
+
+    /// Kind of fine layer `i`.
+    pub fn fine_layer_kind(&self, i: usize) -> LayerKind {
+        if i < 64 && (self.fine_layer_kinds >> i) & 1 == 1 {
+            LayerKind::CrossAttention
+        } else {
+            LayerKind::SelfAttention
+        }
+    }
 }
 
 /// Kind of one coarse transformer layer.
@@ -250,6 +319,8 @@ pub struct ModelConfig {
     /// Which of [`ASSUMABLE`] the converter had to assume (bit i: `ASSUMABLE[i]`) because neither
     /// a flag nor the checkpoint's metadata gave it. Informational: `matchgs inspect` marks them.
     pub assumed: u64,
+    /// The LoFTR-only settings (meaningful when `arch` is [`Arch::Loftr`]).
+    pub loftr: LoftrConfig,
 }
 
 /// The config values that tensor shapes cannot show, which a converter may have to assume
@@ -300,7 +371,58 @@ impl ModelConfig {
             head: None,
             output_offset: Some(0.0),
             assumed: 0,
+            loftr: LoftrConfig::UPSTREAM,
         }
+    }
+
+    /// The released LoFTR architecture (`outdoor_ds.ckpt`, kornia `outdoor`): ResNet-FPN with
+    /// `initial_dim` 128 and `block_dims` [128, 196, 256] (here `backbone.blocks` [1, 2, 2, 2]:
+    /// the stem and two BasicBlocks per stage), d_model 256, 8 heads, self/cross x 4, fine width
+    /// 128 with a self and a cross layer, window 5, upstream's thresholds. The keys LoFTR does not
+    /// use (aggregation, RoPE, stage-2 regression) hold EfficientLoFTR's values and are not
+    /// written.
+    pub const fn released_loftr() -> ModelConfig {
+        let e = ModelConfig::released_eloftr();
+        ModelConfig {
+            arch: Arch::Loftr,
+            backbone_blocks: [1, 2, 2, 2],
+            backbone_widths: [128, 128, 196, 256],
+            rope: false,
+            fine_window: 5,
+            ..e
+        }
+    }
+
+    /// Whether a key belongs to EfficientLoFTR only (absent from LoFTR files).
+    fn eloftr_only(key: Key) -> bool {
+        matches!(
+            key,
+            Key::AggSize0
+                | Key::AggSize1
+                | Key::Rope
+                | Key::Npe0
+                | Key::Npe1
+                | Key::Npe2
+                | Key::Npe3
+                | Key::RegressSliceDim
+                | Key::RegressTemperature
+                | Key::FineCentredWindow
+                | Key::FineMutualPick
+                | Key::OptThreshold
+        )
+    }
+
+    /// Whether a key belongs to LoFTR only (absent from EfficientLoFTR files).
+    fn loftr_only(key: Key) -> bool {
+        matches!(
+            key,
+            Key::LoftrMatchType
+                | Key::LoftrPeTempBugFix
+                | Key::LoftrFineNHead
+                | Key::LoftrFineLayerCount
+                | Key::LoftrFineLayerKinds
+                | Key::LoftrFineConcatCoarse
+        )
     }
 
     /// Whether the converter assumed `key` (see [`ModelConfig::assumed`]; `coarse.npe.1..3`
@@ -335,6 +457,87 @@ impl ModelConfig {
 
     /// Checks the relations the network relies on. Called by the reader; writers call it too.
     pub fn validate(&self) -> Result<(), Error> {
+        match self.arch {
+            Arch::EfficientLoftr => self.validate_eloftr(),
+            Arch::Loftr => self.validate_loftr(),
+        }
+    }
+
+    /// The relations of a LoFTR file (upstream `ResNetFPN_8_2`, `LocalFeatureTransformer`).
+    fn validate_loftr(&self) -> Result<(), Error> {
+        let bad = |reason: &'static str| Err(Error::InvalidConfig { reason });
+        let l = &self.loftr;
+        if self.backbone_blocks != [1, 2, 2, 2] {
+            return bad("LoFTR: backbone.blocks must be [1, 2, 2, 2] (stem, two BasicBlocks per stage)");
+        }
+        if self.backbone_widths.iter().any(|&w| w == 0 || w > 8192) {
+            return bad("backbone widths must be in 1..=8192");
+        }
+        if self.backbone_widths[0] != self.backbone_widths[1] {
+            return bad("LoFTR: initial_dim (backbone.width.0) must equal block_dims[0] (backbone.width.1)");
+        }
+        if self.d_model != self.backbone_widths[3] {
+            return bad("coarse.d_model must equal the 1/8 backbone width");
+        }
+        if !self.d_model.is_multiple_of(4) {
+            return bad("LoFTR: the sine position encoding needs coarse.d_model divisible by 4");
+        }
+        if self.nhead == 0 || !self.d_model.is_multiple_of(self.nhead) {
+            return bad("coarse.nhead must divide coarse.d_model");
+        }
+        if self.layer_count == 0 || self.layer_count as usize > MAX_COARSE_LAYERS {
+            return bad("coarse.layer_count must be in 1..=64");
+        }
+        if self.layer_count < 64 && self.layer_kinds >> self.layer_count != 0 {
+            return bad("coarse.layer_kinds has bits set beyond coarse.layer_count");
+        }
+        if self.mlp_hidden != 2 * self.d_model {
+            return bad("LoFTR: coarse.mlp_hidden must be 2 * coarse.d_model");
+        }
+        if self.rope || self.head.is_some() {
+            return bad("LoFTR: no RoPE and no patch head");
+        }
+        if self.fine_window.is_multiple_of(2) || self.fine_window > 15 {
+            return bad("LoFTR: fine.window must be odd and at most 15");
+        }
+        let fd = self.backbone_widths[1];
+        if l.fine_nhead == 0 || !fd.is_multiple_of(l.fine_nhead) {
+            return bad("loftr.fine.nhead must divide the fine width (backbone.width.1)");
+        }
+        if l.fine_layer_count == 0 || l.fine_layer_count as usize > MAX_COARSE_LAYERS {
+            return bad("loftr.fine.layer_count must be in 1..=64");
+        }
+        if l.fine_layer_count < 64 && l.fine_layer_kinds >> l.fine_layer_count != 0 {
+            return bad("loftr.fine.layer_kinds has bits set beyond loftr.fine.layer_count");
+        }
+        if !(self.dsmax_temperature.is_finite() && self.dsmax_temperature > 0.0) {
+            return bad("temperatures must be finite and positive");
+        }
+        if !self.threshold.is_finite() {
+            return bad("thresholds must be finite");
+        }
+        if self.border_rm > 1024 {
+            return bad("match.border_rm must be at most 1024");
+        }
+        self.validate_common()
+    }
+
+    /// The checks of the keys both architectures share the meaning of.
+    fn validate_common(&self) -> Result<(), Error> {
+        let bad = |reason: &'static str| Err(Error::InvalidConfig { reason });
+        if self.assumed >> ASSUMABLE.len() != 0 {
+            return bad("convert.assumed has bits set beyond the assumable keys");
+        }
+        if let Some(o) = self.output_offset {
+            if !o.is_finite() || o.abs() > 64.0 {
+                return bad("output.offset must be finite and at most 64 px in magnitude");
+            }
+        }
+        Ok(())
+    }
+
+    /// The relations of an EfficientLoFTR file.
+    fn validate_eloftr(&self) -> Result<(), Error> {
         let bad = |reason: &'static str| Err(Error::InvalidConfig { reason });
         if self.backbone_blocks[0] != 1 {
             return bad("backbone stage 0 must have exactly one block");
@@ -417,6 +620,13 @@ impl ModelConfig {
     pub fn to_records(&self, out: &mut [(u32, u32, u64); Key::ALL.len()]) -> usize {
         let mut n = 0;
         for key in Key::ALL {
+            let skip = match self.arch {
+                Arch::EfficientLoftr => ModelConfig::loftr_only(key),
+                Arch::Loftr => ModelConfig::eloftr_only(key),
+            };
+            if skip {
+                continue;
+            }
             let value = match self.value(key) {
                 Some(v) => v,
                 None => continue,
@@ -468,6 +678,12 @@ impl ModelConfig {
             Key::HeadD2 => self.head.map(|h| h.d2 as u64),
             Key::OutputOffset => self.output_offset.map(|o| o.to_bits() as u64),
             Key::ConvertAssumed => (self.assumed != 0).then_some(self.assumed),
+            Key::LoftrMatchType => u(self.loftr.match_type as u32),
+            Key::LoftrPeTempBugFix => u(self.loftr.pe_temp_bug_fix as u32),
+            Key::LoftrFineNHead => u(self.loftr.fine_nhead),
+            Key::LoftrFineLayerCount => u(self.loftr.fine_layer_count),
+            Key::LoftrFineLayerKinds => Some(self.loftr.fine_layer_kinds),
+            Key::LoftrFineConcatCoarse => u(self.loftr.concat_coarse as u32),
         }
     }
 
@@ -524,7 +740,36 @@ impl ModelConfig {
         };
         let arch = match get_u32(Key::Arch)? {
             1 => Arch::EfficientLoftr,
+            2 => Arch::Loftr,
             _ => return Err(Error::ConfigBadValue { key: Key::Arch.name() }),
+        };
+        // Keys of the other architecture are refused; the ones this architecture does not use
+        // read as EfficientLoFTR's released values.
+        let foreign = |k: &Key| match arch {
+            Arch::EfficientLoftr => ModelConfig::loftr_only(*k),
+            Arch::Loftr => ModelConfig::eloftr_only(*k),
+        };
+        if let Some(k) = Key::ALL.iter().zip(values.iter()).find(|(k, v)| v.is_some() && foreign(k)).map(|p| p.0) {
+            return Err(Error::ConfigBadValue { key: k.name() });
+        }
+        let e = ModelConfig::released_eloftr();
+        let unused_u32 = |k: Key, default: u32| if arch == Arch::Loftr { Ok(default) } else { get_u32(k) };
+        let unused_f32 = |k: Key, default: f32| if arch == Arch::Loftr { Ok(default) } else { get_f32(k) };
+        let unused_bool = |k: Key, default: bool| if arch == Arch::Loftr { Ok(default) } else { get_bool(k) };
+        let loftr = if arch == Arch::Loftr {
+            LoftrConfig {
+                pe_temp_bug_fix: get_bool(Key::LoftrPeTempBugFix)?,
+                fine_nhead: get_u32(Key::LoftrFineNHead)?,
+                fine_layer_count: get_u32(Key::LoftrFineLayerCount)?,
+                fine_layer_kinds: get(Key::LoftrFineLayerKinds)?,
+                concat_coarse: get_bool(Key::LoftrFineConcatCoarse)?,
+                match_type: match get_u32(Key::LoftrMatchType)? {
+                    1 => LoftrMatchType::DualSoftmax,
+                    _ => return Err(Error::ConfigBadValue { key: Key::LoftrMatchType.name() }),
+                },
+            }
+        } else {
+            LoftrConfig::UPSTREAM
         };
         let head = if get_bool(Key::HeadPresent)? {
             Some(HeadConfig {
@@ -554,14 +799,19 @@ impl ModelConfig {
             nhead: get_u32(Key::NHead)?,
             layer_count: get_u32(Key::LayerCount)?,
             layer_kinds: get(Key::LayerKinds)?,
-            agg_size0: get_u32(Key::AggSize0)?,
-            agg_size1: get_u32(Key::AggSize1)?,
+            agg_size0: unused_u32(Key::AggSize0, e.agg_size0)?,
+            agg_size1: unused_u32(Key::AggSize1, e.agg_size1)?,
             mlp_hidden: get_u32(Key::MlpHidden)?,
-            rope: get_bool(Key::Rope)?,
-            npe: [get_u32(Key::Npe0)?, get_u32(Key::Npe1)?, get_u32(Key::Npe2)?, get_u32(Key::Npe3)?],
+            rope: unused_bool(Key::Rope, false)?,
+            npe: [
+                unused_u32(Key::Npe0, e.npe[0])?,
+                unused_u32(Key::Npe1, e.npe[1])?,
+                unused_u32(Key::Npe2, e.npe[2])?,
+                unused_u32(Key::Npe3, e.npe[3])?,
+            ],
             fine_window: get_u32(Key::FineWindow)?,
-            regress_slice_dim: get_u32(Key::RegressSliceDim)?,
-            regress_temperature: get_f32(Key::RegressTemperature)?,
+            regress_slice_dim: unused_u32(Key::RegressSliceDim, e.regress_slice_dim)?,
+            regress_temperature: unused_f32(Key::RegressTemperature, e.regress_temperature)?,
             fine_centred_window: get(Key::FineCentredWindow).is_ok() && get_bool(Key::FineCentredWindow)?,
             fine_mutual_pick: get(Key::FineMutualPick).is_ok() && get_bool(Key::FineMutualPick)?,
             dsmax_temperature: get_f32(Key::DsmaxTemperature)?,
@@ -571,6 +821,7 @@ impl ModelConfig {
             head,
             output_offset: get_f32(Key::OutputOffset).ok(),
             assumed: get(Key::ConvertAssumed).unwrap_or(0),
+            loftr,
         };
         config.validate()?;
         Ok(config)

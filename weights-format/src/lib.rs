@@ -24,7 +24,7 @@ pub mod writer;
 pub use aligned::AlignedBytes;
 #[cfg(feature = "std")]
 pub use aligned::AlignedVec;
-pub use config::{Arch, HeadConfig, LayerKind, ModelConfig};
+pub use config::{Arch, HeadConfig, LayerKind, LoftrConfig, LoftrMatchType, ModelConfig};
 pub use error::{Error, NameBuf, TensorFault};
 pub use format::Dtype;
 pub use half::f16;

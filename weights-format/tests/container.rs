@@ -518,3 +518,30 @@ fn fuzz_seeds_parse() {
     }
     assert!(n >= 4, "seed corpus missing in {}", dir.display());
 }
+
+/// A LoFTR config round-trips; its file holds none of the EfficientLoFTR-only keys, and an
+/// EfficientLoFTR file none of the LoFTR ones (so files written before LoFTR are unchanged).
+#[test]
+fn loftr_config_round_trips_without_the_other_architectures_keys() {
+    let mut cfg = ModelConfig::released_loftr();
+    cfg.loftr.pe_temp_bug_fix = true;
+    let bytes = Writer::new(cfg).unwrap().to_bytes();
+    let buf = AlignedVec::from_bytes(&bytes);
+    assert_eq!(*WeightsFile::parse(&buf).unwrap().config(), cfg);
+    let has = |b: &[u8], key: u32| b.windows(4).any(|w| w == key.to_le_bytes());
+    for key in [0x8000_0024u32, 0x8000_0027, 0x8000_0031, 0x8000_0032, 0x0000_0043] {
+        assert!(!has(&bytes, key), "{key:#x} in a LoFTR file");
+    }
+    let e = Writer::new(ModelConfig::released_eloftr()).unwrap().to_bytes();
+    for key in [0x8000_0044u32, 0x8000_0070, 0x8000_0071, 0x8000_0072, 0x8000_0073, 0x8000_0074] {
+        assert!(!has(&e, key), "{key:#x} in an EfficientLoFTR file");
+        assert!(has(&bytes, key), "{key:#x} missing from a LoFTR file");
+    }
+    // LoFTR-specific relations are checked.
+    let mut bad = ModelConfig::released_loftr();
+    bad.fine_window = 4;
+    assert!(Writer::new(bad).is_err());
+    let mut bad = ModelConfig::released_loftr();
+    bad.backbone_widths[0] = 64;
+    assert!(Writer::new(bad).is_err());
+}
