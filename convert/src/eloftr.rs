@@ -127,7 +127,7 @@ impl std::fmt::Display for ConvertError {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         match self {
             ConvertError::Keys { missing, unexpected, wrong_shape } => {
-                write!(f, "not an EfficientLoFTR state dict of a consistent architecture:")?;
+                write!(f, "not an EfficientLoFTR or LoFTR state dict of a consistent architecture:")?;
                 let mut sep = " ";
                 if !missing.is_empty() {
                     write!(f, "{sep}{} missing key(s): {}", missing.len(), missing.join(", "))?;
