@@ -293,8 +293,8 @@ pub fn convert_loftr(dict: &StateDict, opts: &LoftrOptions) -> Result<Converted,
         put_folded(&mut tensors, &format!("{p}.0.weight"), &format!("{p}.1"), &format!("{p}.0"));
     }
     for (k, v) in &d {
-        let folded_elsewhere = k.starts_with("backbone.")
-            && !(k.ends_with("_outconv.weight") || k.ends_with("_outconv2.3.weight"));
+        let folded_elsewhere =
+            k.starts_with("backbone.") && !(k.ends_with("_outconv.weight") || k.ends_with("_outconv2.3.weight"));
         if !folded_elsewhere {
             tensors.insert(k.clone(), v.clone());
         }

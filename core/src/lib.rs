@@ -34,6 +34,7 @@ pub mod geometry;
 pub mod head;
 pub mod interface;
 pub mod kernels;
+pub mod loftr;
 pub mod model;
 pub mod parallel;
 pub mod rope;

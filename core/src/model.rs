@@ -1,6 +1,6 @@
 //! The matcher: building a [`Model`] from a weights file and running [`Model::match_pair`].
 
-use matchgs_weights::{ModelConfig, WeightsFile};
+use matchgs_weights::{Arch, ModelConfig, WeightsFile};
 
 use crate::arena::Arena;
 use crate::backbone;
@@ -70,6 +70,10 @@ impl<'a> Model<'a> {
     /// Checks every tensor the config implies (presence, f32 dtype, shape) and builds the model.
     pub fn from_weights(file: &WeightsFile<'a>) -> Result<Model<'a>, Error> {
         let config = *file.config();
+        if config.arch == Arch::Loftr {
+            crate::loftr::validate(file, &config)?;
+            return Ok(Model { file: *file, config, kernels: Kernels::detect() });
+        }
         if 8 * config.agg_size0 as usize != 32 {
             return Err(Error::UnsupportedConfig {
                 reason: "the aggregation size must be 4 (images in multiples of 32)",
@@ -158,6 +162,20 @@ impl<'a> Model<'a> {
         par: &dyn Parallel,
     ) -> Result<MatchStats, Error> {
         let cfg = &self.config;
+        if cfg.arch == Arch::Loftr {
+            let images = [img0, img1];
+            return crate::loftr::match_pair(
+                self.kernels,
+                par,
+                &self.file,
+                cfg,
+                images,
+                opts,
+                workspace,
+                out,
+                inspector,
+            );
+        }
         for (k, im) in [img0, img1].into_iter().enumerate() {
             check_size(cfg, k as u8, im.width, im.height)?;
             im.check_buffer(k as u8)?;

@@ -209,5 +209,8 @@ pub fn workspace_len_tasks(
 ) -> Result<usize, Error> {
     check_size(config, 0, size0.1, size0.0)?;
     check_size(config, 1, size1.1, size1.0)?;
+    if config.arch == matchgs_weights::Arch::Loftr {
+        return crate::loftr::Plan::new(config, [size0, size1], tasks)?.total_bytes();
+    }
     Plan::new(config, [size0, size1], tasks)?.total_bytes()
 }

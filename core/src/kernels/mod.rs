@@ -21,6 +21,7 @@ pub(crate) mod backend;
 pub mod batchnorm;
 pub mod conv1x1;
 pub mod conv3x3;
+pub mod conv7x7;
 pub mod depthwise;
 pub(crate) mod dot;
 pub mod gemm;
@@ -29,6 +30,7 @@ pub mod layernorm;
 pub mod maxpool;
 #[allow(unsafe_code)]
 mod pool_simd;
+pub mod resize;
 #[allow(unsafe_code)]
 pub(crate) mod simd;
 pub mod softmax;

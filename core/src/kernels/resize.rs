@@ -1,0 +1,54 @@
+//! x2 bilinear upsampling with `align_corners=True` (LoFTR's FPN), PyTorch CPU semantics: along
+//! each axis `scale = (n - 1) / (2n - 1)` and `src = scale * dst` in f32, `i0 = floor(src)`,
+//! `i1 = min(i0 + 1, n - 1)`, `l1 = src - i0`, `l0 = 1 - l1`; the value is the height lerp of
+//! width lerps `h0 * (w0 * a + w1 * b) + h1 * (w0 * c + w1 * d)`.
+
+use crate::error::{internal, Error};
+use crate::kernels::backend::{Backend, Kernels};
+
+/// One output coordinate's taps.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Tap {
+    pub i0: usize,
+    pub i1: usize,
+    pub l0: f32,
+    pub l1: f32,
+}
+
+/// The tap of output index `o` when `n` samples are upsampled to `2n`.
+pub fn tap_align_corners(o: usize, n: usize) -> Tap {
+    let m = 2 * n;
+    let scale = if m > 1 { (n as f32 - 1.0) / (m as f32 - 1.0) } else { 0.0 };
+    let src = scale * o as f32;
+    let i0 = (src as usize).min(n.saturating_sub(1));
+    let l1 = (src - i0 as f32).clamp(0.0, 1.0);
+    let i1 = if i0 + 1 < n { i0 + 1 } else { i0 };
+    Tap { i0, i1, l0: 1.0 - l1, l1 }
+}
+
+/// `dst[c][2h][2w]` = `src[c][h][w]` upsampled x2 (overwritten).
+pub fn up2_align_corners(be: Kernels, src: &[f32], c: usize, h: usize, w: usize, dst: &mut [f32]) -> Result<(), Error> {
+    let (oh, ow) = (2 * h, 2 * w);
+    if src.len() < c * h * w || dst.len() < c * oh * ow {
+        return Err(internal("upsample shapes"));
+    }
+    match be.backend() {
+        // No SIMD variant of this kernel: every backend runs the portable one.
+        Backend::Scalar | Backend::Avx2Fma | Backend::Avx512 | Backend::Neon => {
+            for (sp, dp) in src.chunks_exact(h * w).zip(dst.chunks_exact_mut(oh * ow)).take(c) {
+                for (oy, drow) in dp.chunks_exact_mut(ow).enumerate() {
+                    let ty = tap_align_corners(oy, h);
+                    let r0 = &sp[ty.i0 * w..ty.i0 * w + w];
+                    let r1 = &sp[ty.i1 * w..ty.i1 * w + w];
+                    for (ox, d) in drow.iter_mut().enumerate() {
+                        let tx = tap_align_corners(ox, w);
+                        let top = tx.l0 * r0[tx.i0] + tx.l1 * r0[tx.i1];
+                        let bottom = tx.l0 * r1[tx.i0] + tx.l1 * r1[tx.i1];
+                        *d = ty.l0 * top + ty.l1 * bottom;
+                    }
+                }
+            }
+            Ok(())
+        }
+    }
+}

@@ -1,0 +1,190 @@
+//! LoFTR's fine stage (upstream `FinePreprocess`, the fine `LocalFeatureTransformer`,
+//! `FineMatching`), for the coarse matches in batches of [`BATCH`]:
+//!
+//! * windows: `W x W` pixels of the 1/2 fine map centred on 1/2-resolution pixel `4 * (x, y)` of
+//!   the coarse cell (`F.unfold(kernel W, stride 4, padding W // 2)`, zero outside), token
+//!   `ky * W + kx`, both images;
+//! * with `concat_coarse`: each token becomes `merge_feat(cat[token, down_proj(coarse feature of
+//!   its cell)])` (the projections are computed once per cell beforehand, [`super`]);
+//! * the fine transformer layers on the window pair;
+//! * the centre token of window 0 against the 25 of window 1: `softmax(f0c . f1 * (1/sqrt(C)))`
+//!   as a `W x W` heatmap, its expectation `(ex, ey)` over the grid `linspace(-1, 1, W)` and
+//!   `std = sqrt(max(var_x, 1e-10)) + sqrt(max(var_y, 1e-10))`;
+//! * points: image 0 the coarse point `8 * (x, y)`, image 1 its coarse point
+//!   `+ (ex, ey) * (W // 2) * 2`.
+
+use matchgs_weights::{ModelConfig, WeightsFile};
+
+use super::transformer::{layer_len, layer_pair, load_layer, scratch_len as layer_scratch_len};
+use crate::error::{internal, Error};
+use crate::geometry::ImageDims;
+use crate::interface::{CoarseMatch, Inspector, Match};
+use crate::kernels::activation::Act;
+use crate::kernels::gemm::linear;
+use crate::kernels::softmax::softmax_inplace;
+use crate::kernels::Kernels;
+use crate::weights::{name, Loader};
+
+/// Matches refined together (their windows are held at once, so that each fine layer's weights
+/// are widened once per batch).
+pub const BATCH: usize = 32;
+
+/// f32 elements of the fine stage's scratch.
+pub fn scratch_len(config: &ModelConfig) -> usize {
+    let (c, ww) = (config.backbone_widths[1] as usize, (config.fine_window * config.fine_window) as usize);
+    BATCH * 2 * ww * c + 2 * ww * c + layer_scratch_len(ww, c, config.loftr.fine_nhead as usize) + ww
+}
+
+/// f32 elements of the weights the stage widens at once (f16, int8 files).
+pub fn dequant_len(config: &ModelConfig) -> usize {
+    let (c, d) = (config.backbone_widths[1] as usize, config.d_model as usize);
+    layer_len(c).max(2 * c * c + c).max(c * d + c)
+}
+
+/// Checks the fine tensors.
+pub fn validate(file: &WeightsFile, config: &ModelConfig) -> Result<(), Error> {
+    let mut ld = Loader::check(file);
+    let (c, d) = (config.backbone_widths[1] as usize, config.d_model as usize);
+    for i in 0..config.loftr.fine_layer_count as usize {
+        load_layer(&mut ld, "loftr_fine", i, c)?;
+    }
+    if config.loftr.concat_coarse {
+        ld.get(&name!("fine_preprocess.down_proj.weight"), &[c, d])?;
+        ld.get(&name!("fine_preprocess.down_proj.bias"), &[c])?;
+        ld.get(&name!("fine_preprocess.merge_feat.weight"), &[c, 2 * c])?;
+        ld.get(&name!("fine_preprocess.merge_feat.bias"), &[c])?;
+    }
+    Ok(())
+}
+
+/// What the stage reads.
+pub struct FineInputs<'a> {
+    /// Fine maps `[C][h2][w2]`.
+    pub maps: [&'a [f32]; 2],
+    /// Projected coarse features `[L, C]` (empty without `concat_coarse`).
+    pub proj: [&'a [f32]; 2],
+    pub dims: [ImageDims; 2],
+}
+
+/// Copies the `W x W` window of cell `cell` (zero padded) into `out [WW][C]`.
+fn window(map: &[f32], d: &ImageDims, c: usize, wsz: usize, cell: usize, out: &mut [f32]) {
+    let (cy, cx) = ((cell / d.wc.max(1)) as isize, (cell % d.wc.max(1)) as isize);
+    let r = (wsz / 2) as isize;
+    let plane = d.h2 * d.w2;
+    for ky in 0..wsz {
+        for kx in 0..wsz {
+            let (y, x) = (4 * cy - r + ky as isize, 4 * cx - r + kx as isize);
+            let t = &mut out[(ky * wsz + kx) * c..(ky * wsz + kx + 1) * c];
+            if y < 0 || x < 0 || y >= d.h2 as isize || x >= d.w2 as isize {
+                t.iter_mut().for_each(|v| *v = 0.0);
+            } else {
+                let at = y as usize * d.w2 + x as usize;
+                for (ch, v) in t.iter_mut().enumerate() {
+                    *v = map[ch * plane + at];
+                }
+            }
+        }
+    }
+}
+
+/// Refines `coarse` into `out` (same length).
+#[allow(clippy::too_many_arguments)]
+pub fn refine(
+    be: Kernels,
+    file: &WeightsFile,
+    config: &ModelConfig,
+    inputs: &FineInputs,
+    coarse: &[CoarseMatch],
+    scratch: &mut [f32],
+    dequant: &mut [f32],
+    out: &mut [Match],
+    inspector: &mut dyn Inspector,
+) -> Result<(), Error> {
+    let c = config.backbone_widths[1] as usize;
+    let wsz = config.fine_window as usize;
+    let ww = wsz * wsz;
+    let nh = config.loftr.fine_nhead as usize;
+    let need = scratch_len(config);
+    let s = scratch.get_mut(..need).ok_or(internal("loftr fine scratch"))?;
+    let (wins, s) = s.split_at_mut(BATCH * 2 * ww * c);
+    let (cat, s) = s.split_at_mut(2 * ww * c);
+    let (heat, lscr) = s.split_at_mut(ww);
+    // linspace(-1, 1, W) as torch computes it.
+    let mut grid = [0.0f32; 15];
+    let step = if wsz > 1 { 2.0 / (wsz as f32 - 1.0) } else { 0.0 };
+    for (i, g) in grid.iter_mut().enumerate().take(wsz) {
+        *g = if i < wsz / 2 { -1.0 + step * i as f32 } else { 1.0 - step * (wsz - 1 - i) as f32 };
+    }
+    let temp = (1.0 / libm::sqrt(c as f64)) as f32;
+    let [w0c, w1c] = [inputs.dims[0].wc, inputs.dims[1].wc];
+    for (bi, (batch, outs)) in coarse.chunks(BATCH).zip(out.chunks_mut(BATCH)).enumerate() {
+        // Windows, merged with the coarse projections.
+        let mut ld = Loader::new(file, &mut *dequant);
+        let merge = if config.loftr.concat_coarse {
+            Some((
+                ld.get(&name!("fine_preprocess.merge_feat.weight"), &[c, 2 * c])?,
+                ld.get(&name!("fine_preprocess.merge_feat.bias"), &[c])?,
+            ))
+        } else {
+            None
+        };
+        for (b, m) in batch.iter().enumerate() {
+            for (k, cell) in [(0usize, m.i as usize), (1, m.j as usize)] {
+                let w = &mut wins[(2 * b + k) * ww * c..(2 * b + k + 1) * ww * c];
+                window(inputs.maps[k], &inputs.dims[k], c, wsz, cell, w);
+                if let Some((mw, mb)) = merge {
+                    let p = inputs.proj[k].get(cell * c..cell * c + c).ok_or(internal("coarse projection"))?;
+                    for t in 0..ww {
+                        cat[t * 2 * c..t * 2 * c + c].copy_from_slice(&w[t * c..t * c + c]);
+                        cat[t * 2 * c + c..(t + 1) * 2 * c].copy_from_slice(p);
+                    }
+                    linear(be, cat, ww, 2 * c, mw, c, Some(mb), Act::None, w, c)?;
+                }
+            }
+        }
+        for i in 0..config.loftr.fine_layer_count as usize {
+            let mut ld = Loader::new(file, &mut *dequant);
+            let lw = load_layer(&mut ld, "loftr_fine", i, c)?;
+            for b in 0..batch.len() {
+                let pair = &mut wins[2 * b * ww * c..(2 * b + 2) * ww * c];
+                let (f0, f1) = pair.split_at_mut(ww * c);
+                layer_pair(be, &lw, config.loftr.fine_layer_kind(i), f0, ww, f1, ww, c, nh, lscr)?;
+            }
+        }
+        for (b, (m, o)) in batch.iter().zip(outs.iter_mut()).enumerate() {
+            let f0 = &wins[2 * b * ww * c..(2 * b + 1) * ww * c];
+            let f1 = &wins[(2 * b + 1) * ww * c..(2 * b + 2) * ww * c];
+            let centre = &f0[(ww / 2) * c..(ww / 2 + 1) * c];
+            for (r, h) in heat.iter_mut().enumerate() {
+                let mut acc = 0.0f32;
+                for (a, &v) in centre.iter().zip(&f1[r * c..r * c + c]) {
+                    acc += a * v;
+                }
+                *h = temp * acc;
+            }
+            softmax_inplace(be, heat);
+            let (mut ex, mut ey, mut sx, mut sy) = (0.0f32, 0.0f32, 0.0f32, 0.0f32);
+            for (r, &h) in heat.iter().enumerate() {
+                let (gx, gy) = (grid[r % wsz], grid[r / wsz]);
+                ex += gx * h;
+                ey += gy * h;
+                sx += gx * gx * h;
+                sy += gy * gy * h;
+            }
+            let std = libm::sqrtf((sx - ex * ex).max(1e-10)) + libm::sqrtf((sy - ey * ey).max(1e-10));
+            let [x0, y0, x1, y1] = m.points(w0c, w1c);
+            let half = (wsz / 2) as f32;
+            *o = Match {
+                x0,
+                y0,
+                x1: x1 + ex * half * 2.0,
+                y1: y1 + ey * half * 2.0,
+                confidence: m.conf,
+                i: m.i,
+                j: m.j,
+            };
+            inspector.fine_expectation(bi * BATCH + b, [ex, ey], std);
+        }
+    }
+    Ok(())
+}

@@ -1,0 +1,78 @@
+//! LoFTR end to end on a seeded random model: runs within the exact workspace, the same on every
+//! kernel path, and reports the fine expectation through the inspector.
+
+use matchgs_convert::random::{loftr_options_for, loftr_training_form};
+use matchgs_convert::{convert_loftr, to_mgw, TargetDtype};
+use matchgs_core::{workspace_len_pair, Backend, GrayImage, Inspector, Match, MatchMode, MatchOptions, Model};
+use matchgs_weights::{AlignedVec, ModelConfig, WeightsFile};
+
+fn small() -> ModelConfig {
+    let mut c = ModelConfig::released_loftr();
+    c.backbone_widths = [16, 16, 24, 32];
+    c.d_model = 32;
+    c.mlp_hidden = 64;
+    c.nhead = 4;
+    c.layer_count = 2;
+    c.layer_kinds = 0b10;
+    c.loftr.fine_nhead = 2;
+    c.threshold = 0.0;
+    c
+}
+
+fn image(w: usize, h: usize, shift: usize) -> Vec<u8> {
+    (0..w * h)
+        .map(|p| {
+            let (x, y) = ((p % w + shift) as f32, (p / w) as f32);
+            (128.0 + 60.0 * (x * 0.21).sin() * (y * 0.13).cos() + 50.0 * ((x * y) * 0.003).sin()) as u8
+        })
+        .collect()
+}
+
+#[derive(Default)]
+struct Std(Vec<f32>);
+impl Inspector for Std {
+    fn fine_expectation(&mut self, _k: usize, _c: [f32; 2], std: f32) {
+        self.0.push(std);
+    }
+}
+
+#[test]
+fn random_loftr_matches_in_its_exact_workspace_on_every_path() {
+    let cfg = small();
+    let conv = convert_loftr(&loftr_training_form(&cfg, 11, "matcher."), &loftr_options_for(&cfg)).unwrap();
+    let buf = AlignedVec::from_bytes(&to_mgw(&conv, TargetDtype::F32).unwrap());
+    let file = WeightsFile::parse(&buf).unwrap();
+    let (w0, h0, w1, h1) = (128, 96, 160, 96);
+    let (a, b) = (image(w0, h0, 0), image(w1, h1, 3));
+    let (i0, i1) = (GrayImage::new(&a, w0, h0), GrayImage::new(&b, w1, h1));
+    let n = workspace_len_pair(&cfg, (h0, w0), (h1, w1)).unwrap();
+    let opts = MatchOptions::from_config(&cfg, MatchMode::Full);
+    let mut reference: Option<Vec<Match>> = None;
+    for be in [Backend::Scalar, Backend::Avx2Fma, Backend::Avx512, Backend::Neon] {
+        let mut model = Model::from_weights(&file).unwrap();
+        model.set_backend(be);
+        let mut ws = vec![0u8; n];
+        let mut out = vec![Match { x0: 0.0, y0: 0.0, x1: 0.0, y1: 0.0, confidence: 0.0, i: 0, j: 0 }; 512];
+        let mut std = Std::default();
+        let stats = model.match_pair_inspect(&i0, &i1, &opts, &mut ws, &mut out, &mut std).unwrap();
+        assert!(stats.written > 0);
+        assert_eq!(std.0.len(), stats.written);
+        assert!(std.0.iter().all(|s| s.is_finite() && *s > 0.0));
+        let got = out[..stats.written].to_vec();
+        for m in &got {
+            assert!((m.x1 - 8.0 * (m.j % 20) as f32).abs() <= 4.0 + 1e-4);
+        }
+        match &reference {
+            None => reference = Some(got),
+            Some(r) => {
+                assert_eq!(r.len(), got.len(), "{be:?}");
+                for (x, y) in r.iter().zip(&got) {
+                    assert_eq!((x.i, x.j), (y.i, y.j));
+                    assert!((x.x1 - y.x1).abs() < 1e-3 && (x.y1 - y.y1).abs() < 1e-3, "{be:?}");
+                }
+            }
+        }
+        let mut short = vec![0u8; n - 1];
+        assert!(model.match_pair(&i0, &i1, &opts, &mut short, &mut out).is_err());
+    }
+}
