@@ -16,6 +16,7 @@ pub mod config;
 pub mod crc32c;
 pub mod error;
 pub mod format;
+pub mod loftr_config;
 mod reader;
 
 #[cfg(feature = "std")]
