@@ -155,11 +155,11 @@ pub trait Inspector {
     fn coarse_matches(&mut self, _matches: &[CoarseMatch], _w0c: usize, _w1c: usize) {}
     /// Stage-1 fine indices of match `k`: image-0 window pixel `l`, image-1 inner pixel `q`.
     fn fine_stage1(&mut self, _k: usize, _l: usize, _q: usize) {}
-    /// A phase finished.
     /// LoFTR only: match `k`'s fine expectation `(ex, ey)` in the window's normalised [-1, 1]
     /// frame and its standard deviation (`sqrt(var_x) + sqrt(var_y)`, upstream's `expec_f`), a
     /// confidence of the sub-pixel offset (smaller is sharper).
     fn fine_expectation(&mut self, _k: usize, _coords: [f32; 2], _std: f32) {}
+    /// A phase finished.
     fn phase_done(&mut self, _phase: Phase) {}
 }
 
