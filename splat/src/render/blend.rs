@@ -12,6 +12,7 @@ pub(super) enum BlendKernel {
     /// The portable lane-array loop.
     Portable,
     /// The AVX2 twin (only ever made where the CPU has AVX2).
+    #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
     Avx2,
 }
 
