@@ -5,7 +5,9 @@
 //! the same bits. aarch64 has NEON in its baseline, so the portable build is its vector build.
 
 use crate::kernels::activation::Act;
-use crate::kernels::backend::{Backend, Kernels};
+#[cfg(target_arch = "x86_64")]
+use crate::kernels::backend::Backend;
+use crate::kernels::backend::Kernels;
 
 /// One activation quantized: `x * inv + z + 0.5` clamped to `[0, 255]` (NaN to 0) and truncated
 /// (what `clamp(..) as u8` gives, written so that it vectorises: the saturating `as` does not).
