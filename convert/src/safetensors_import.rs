@@ -36,10 +36,39 @@ impl std::fmt::Display for ImportError {
 
 impl std::error::Error for ImportError {}
 
+/// A safetensors library error as a sentence (its variant names mean little to a user).
+pub fn describe(e: &safetensors::SafeTensorError) -> String {
+    use safetensors::SafeTensorError as E;
+    match e {
+        E::InvalidHeader => "its JSON header is not valid UTF-8 text".into(),
+        E::InvalidHeaderStart => "its header does not start with '{' (is this a safetensors file?)".into(),
+        E::InvalidHeaderDeserialization => "its header is not valid JSON".into(),
+        E::HeaderTooLarge => {
+            "the first 8 bytes declare a header larger than 100 MB: this is not a safetensors file (or it is damaged)"
+                .into()
+        }
+        E::HeaderTooSmall => "the file is shorter than the 8-byte header length".into(),
+        E::InvalidHeaderLength => "the declared header length runs past the end of the file (truncated?)".into(),
+        E::TensorNotFound(n) => format!("tensor {n:?} is not in the file"),
+        E::TensorInvalidInfo => "a tensor's dtype, shape and byte offsets disagree".into(),
+        E::InvalidOffset(n) => format!("the byte offsets of tensor {n:?} are invalid (overlapping or out of order)"),
+        E::IoError(e) => format!("read error: {e}"),
+        E::JsonError(e) => format!("its header is not valid JSON: {e}"),
+        E::InvalidTensorView(d, shape, len) => {
+            format!("a {d:?} tensor of shape {shape:?} does not fit its {len} bytes")
+        }
+        E::MetadataIncompleteBuffer => {
+            "the tensors do not cover the data section exactly (the file is truncated, or has bytes after the last tensor)"
+                .into()
+        }
+        E::ValidationOverflow => "a tensor's shape is so large that its size overflows (damaged header)".into(),
+    }
+}
+
 /// Parses safetensors bytes. Float tensors are widened to f32 exactly (F16, BF16) or rounded (F64).
 /// Integer tensors named `*num_batches_tracked` are dropped; any other non-float tensor is an error.
 pub fn import(bytes: &[u8]) -> Result<StateDict, ImportError> {
-    let st = SafeTensors::deserialize(bytes).map_err(|e| ImportError::Format(e.to_string()))?;
+    let st = SafeTensors::deserialize(bytes).map_err(|e| ImportError::Format(describe(&e)))?;
     let mut out = StateDict::new();
     for (name, view) in st.tensors() {
         let data = view.data();
@@ -60,7 +89,7 @@ pub fn import(bytes: &[u8]) -> Result<StateDict, ImportError> {
 
 /// The string metadata of a safetensors file (its header's `__metadata__`; empty when absent).
 pub fn metadata(bytes: &[u8]) -> Result<BTreeMap<String, String>, ImportError> {
-    let (_, meta) = SafeTensors::read_metadata(bytes).map_err(|e| ImportError::Format(e.to_string()))?;
+    let (_, meta) = SafeTensors::read_metadata(bytes).map_err(|e| ImportError::Format(describe(&e)))?;
     Ok(meta.metadata().iter().flatten().map(|(k, v)| (k.clone(), v.clone())).collect())
 }
 

@@ -34,8 +34,11 @@ pub fn load_gray(path: &Path) -> Result<Gray, String> {
 }
 
 /// Decodes PNG or JPEG bytes to 8-bit grayscale, refusing images over [`MAX_DECODE_SIDE`] or
-/// needing more than [`MAX_DECODE_BYTES`]. Never panics; errors are one-line messages.
+/// needing more than [`MAX_DECODE_BYTES`], and truncated or structurally corrupt files (a JPEG
+/// decoder returns a partial image for a truncated file: see
+/// [`matchgs_splat::image_io::check_complete`]). Never panics; errors are one-line messages.
 pub fn decode_gray(bytes: &[u8]) -> Result<Gray, String> {
+    matchgs_splat::image_io::check_complete(bytes)?;
     let mut reader = image::ImageReader::new(std::io::Cursor::new(bytes))
         .with_guessed_format()
         .map_err(|e| format!("cannot read image: {e}"))?;
@@ -46,6 +49,16 @@ pub fn decode_gray(bytes: &[u8]) -> Result<Gray, String> {
     reader.limits(limits);
     let img = reader.decode().map_err(|e| format!("cannot decode image: {e}"))?;
     Ok(to_gray(&img))
+}
+
+/// The width and height of PNG or JPEG bytes, read from the header only (no pixel is decoded), so
+/// that sizes can be checked before any large allocation.
+pub fn dimensions(bytes: &[u8]) -> Result<(usize, usize), String> {
+    let reader = image::ImageReader::new(std::io::Cursor::new(bytes))
+        .with_guessed_format()
+        .map_err(|e| format!("cannot read image: {e}"))?;
+    let (w, h) = reader.into_dimensions().map_err(|e| format!("cannot decode image: {e}"))?;
+    Ok((w as usize, h as usize))
 }
 
 /// OpenCV's fixed-point BT.601 luma of one 8-bit RGB pixel.

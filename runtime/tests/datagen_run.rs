@@ -69,8 +69,8 @@ fn files(dir: &Path) -> Vec<(String, Vec<u8>)> {
                 stack.push(p);
             } else {
                 let rel = p.strip_prefix(dir).unwrap().to_string_lossy().to_string();
-                // Timings differ between runs.
-                if rel.starts_with("meta") || rel == "report.json" {
+                // Timings differ between runs (and the manifest records the checksums of those files).
+                if rel.starts_with("meta") || rel == "report.json" || rel == "manifest.json" {
                     continue;
                 }
                 out.push((rel, std::fs::read(&p).unwrap()));
@@ -79,6 +79,14 @@ fn files(dir: &Path) -> Vec<(String, Vec<u8>)> {
     }
     out.sort();
     out
+}
+
+/// Asserts two file lists are equal, naming the files that differ (not dumping their bytes).
+fn assert_same(a: &[(String, Vec<u8>)], b: &[(String, Vec<u8>)], what: &str) {
+    let names = |v: &[(String, Vec<u8>)]| v.iter().map(|f| f.0.clone()).collect::<Vec<_>>();
+    assert_eq!(names(a), names(b), "{what}: the file lists differ");
+    let differ: Vec<&str> = a.iter().zip(b).filter(|(x, y)| x.1 != y.1).map(|(x, _)| x.0.as_str()).collect();
+    assert!(differ.is_empty(), "{what}: these files differ: {differ:?}");
 }
 
 #[test]
@@ -138,7 +146,7 @@ fn dataset_layout_resume_shards_and_eval() {
     // Re-running renders nothing and changes nothing.
     let again = dataset::run(&cfg, &a, &ro).unwrap();
     assert_eq!((again.views_rendered, again.views_skipped), (0, n));
-    assert_eq!(files(&a), original);
+    assert_same(&files(&a), &original, "a re-run");
 
     // An interrupted run: view 3 lost its marker and has a truncated depth, a stray temporary file.
     std::fs::remove_file(a.join("meta/000003.json")).unwrap();
@@ -146,8 +154,8 @@ fn dataset_layout_resume_shards_and_eval() {
     std::fs::write(a.join("images/000004.png.tmp"), b"partial").unwrap();
     let resumed = dataset::run(&cfg, &a, &ro).unwrap();
     assert_eq!(resumed.views_rendered, 1);
-    std::fs::remove_file(a.join("images/000004.png.tmp")).unwrap();
-    assert_eq!(files(&a), original, "the resumed dataset is identical");
+    assert!(!a.join("images/000004.png.tmp").exists(), "the stray temporary file is removed");
+    assert_same(&files(&a), &original, "the resumed dataset is identical");
 
     // A different configuration into the same folder is refused.
     let mut other = cfg.clone();
@@ -162,7 +170,7 @@ fn dataset_layout_resume_shards_and_eval() {
     }
     let fin = dataset::run(&cfg, &b, &ro).unwrap();
     assert_eq!(fin.views_rendered, 0);
-    assert_eq!(files(&b), original, "sharded == single run, byte for byte");
+    assert_same(&files(&b), &original, "sharded == single run, byte for byte");
 
     // eval: Table I and the comparison with exact geometry.
     let rep =

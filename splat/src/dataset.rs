@@ -11,28 +11,46 @@
 //!
 //! Every file is written to a temporary name and renamed, so an interrupted run leaves either the
 //! old state or the new file, never a partial one.
+//!
+//! Reliability (docs/reliability.md): the configuration is validated and the memory estimated
+//! before anything is written; the folder is locked ([`lock`]); every view's files are recorded
+//! with size and CRC-32 in its `meta/` file, and the finished dataset in `manifest.json`
+//! ([`manifest`]); a resume re-checks what it skips and renders damaged views again; [`verify`]
+//! checks a whole dataset.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
-use std::time::Instant;
 
 use serde::{Deserialize, Serialize};
 
 use super::camera::{self, Camera};
-use super::corr::{self, DepthView, Pair, TableI, TableISum};
-use super::features;
-use super::image_io::{write_atomic, Rgb8};
+use super::image_io::write_atomic;
 use super::ply;
 use super::render::{DepthMode, Frame, RenderOptions, Renderer};
 use super::rng::Rng;
 use super::scene::{self, Scene};
 use super::views::{self, CheckConfig, CheckReference, CheckStats, SamplingConfig};
-use super::{serr, Result, SplatError};
-use crate::npy;
+use super::{serr, Result};
+use crate::{features, npy};
 
 mod eval;
+pub mod lock;
+pub mod manifest;
+mod pairs;
 mod sheet;
+pub mod validate;
+pub mod verify;
+mod view;
 pub use eval::{evaluate, read_geometry, AnalyticErrors, EvalReport, EvalRow};
+pub use lock::{DatasetLock, LockMode};
+pub use manifest::{FileRecord, Manifest};
+use pairs::load_depth;
+pub use pairs::Report;
+pub use validate::{estimate_memory, MemoryEstimate};
+pub use verify::{verify, VerifyReport};
+pub use view::{view_done, view_files, view_state, ViewMeta, ViewState};
+
+use manifest::MANIFEST_FILE;
 
 /// Which pixels get a depth (all others are exactly 0).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -168,6 +186,8 @@ pub struct RunOptions {
     /// Show progress bars.
     pub progress: bool,
     pub threads: usize,
+    /// Refuse to start when the estimated peak memory ([`estimate_memory`]) exceeds this many bytes.
+    pub memory_limit: Option<u64>,
 }
 
 /// Summary returned by [`run`].
@@ -177,6 +197,15 @@ pub struct RunSummary {
     pub views_rendered: usize,
     pub views_skipped: usize,
     pub pairs: Option<usize>,
+    /// Finished views whose files did not match their records, rendered again (one line each).
+    #[serde(default)]
+    pub repaired: Vec<String>,
+    /// Temporary files of an interrupted run, removed.
+    #[serde(default)]
+    pub temporaries_removed: Vec<String>,
+    /// The estimated peak memory.
+    #[serde(default)]
+    pub estimated_memory: u64,
 }
 
 pub fn view_name(i: usize) -> String {
@@ -200,15 +229,76 @@ fn read_json<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<T> {
 /// `.npy` output through [`write_atomic`] (a temporary name unique to this process, so shards that
 /// race on the shared plan arrays never interleave; `npy::write` uses one fixed temporary name).
 fn npy_write<T: npy::NpyElement>(path: &Path, data: &[T], shape: &[usize]) -> Result<()> {
-    write_atomic(path, &npy::to_bytes(data, shape).map_err(|e| serr!("{}: {e}", path.display()))?)
+    write_atomic(path, &npy_bytes(path, data, shape)?)
+}
+
+fn npy_bytes<T: npy::NpyElement>(path: &Path, data: &[T], shape: &[usize]) -> Result<Vec<u8>> {
+    npy::to_bytes(data, shape).map_err(|e| serr!("{}: {e}", path.display()))
+}
+
+/// Writes `bytes` unless the file already holds exactly them (a resume repairs, never rewrites).
+fn write_if_changed(path: &Path, bytes: &[u8]) -> Result<()> {
+    match std::fs::read(path) {
+        Ok(old) if old == bytes => Ok(()),
+        _ => write_atomic(path, bytes),
+    }
+}
+
+fn npy_write_if_changed<T: npy::NpyElement>(path: &Path, data: &[T], shape: &[usize]) -> Result<()> {
+    write_if_changed(path, &npy_bytes(path, data, shape)?)
+}
+
+/// Writes the file `rel` of `out` and records its size and checksum.
+fn put(out: &Path, rel: String, bytes: &[u8], records: &mut Vec<FileRecord>) -> Result<()> {
+    write_atomic(&out.join(&rel), bytes)?;
+    records.push(FileRecord::of_bytes(&rel, bytes));
+    Ok(())
+}
+
+/// Canonical absolute form of an input path (a missing file is an error naming `flag`).
+fn canonical(flag: &str, p: &Path) -> Result<PathBuf> {
+    p.canonicalize().map_err(|e| serr!("{flag} {}: {e}", p.display()))
+}
+
+impl DatasetConfig {
+    /// The configuration with its input paths made canonical and absolute (so the same files given
+    /// by different relative paths are the same configuration, and the dataset can be used from any
+    /// working directory). Fails, naming the option, when an input does not exist.
+    pub fn resolved(&self) -> Result<DatasetConfig> {
+        let mut c = self.clone();
+        c.scene = canonical("--scene", &self.scene)?;
+        c.cameras = canonical("--cameras", &self.cameras)?;
+        c.geometry = self.geometry.as_deref().map(|g| canonical("--geometry", g)).transpose()?;
+        Ok(c)
+    }
+
+    /// A recorded configuration's paths resolved where they can be: relative ones against the
+    /// working directory, then against `dir` (the dataset folder); unresolvable ones unchanged.
+    pub fn resolved_lenient(&self, dir: &Path) -> DatasetConfig {
+        let fix = |p: &Path| -> PathBuf {
+            p.canonicalize().or_else(|_| dir.join(p).canonicalize()).unwrap_or_else(|_| p.to_path_buf())
+        };
+        let mut c = self.clone();
+        c.scene = fix(&self.scene);
+        c.cameras = fix(&self.cameras);
+        c.geometry = self.geometry.as_deref().map(fix);
+        c
+    }
 }
 
 /// Loads the scene (PLY) and the training cameras of a configuration.
 pub fn load_inputs(cfg: &DatasetConfig) -> Result<(Scene, Vec<Camera>)> {
+    let cams = load_cameras(cfg)?;
     let g = ply::read(&cfg.scene)?;
+    Ok((Scene::from_gaussians(g), cams))
+}
+
+/// The training cameras of a configuration at its `--scale`, their sizes checked after scaling.
+pub fn load_cameras(cfg: &DatasetConfig) -> Result<Vec<Camera>> {
     let cams = camera::load_cameras(&cfg.cameras)?;
     let cams = if cfg.image_scale != 1.0 { cams.iter().map(|c| c.resized(cfg.image_scale)).collect() } else { cams };
-    Ok((Scene::from_gaussians(g), cams))
+    cfg.check_cameras(&cams)?;
+    Ok(cams)
 }
 
 /// The per-view validity mask applied to every depth kind.
@@ -353,7 +443,7 @@ pub fn make_plan(scene: &Scene, train: &[Camera], cfg: &DatasetConfig, threads: 
     plan
 }
 
-fn progress_bar(show: bool, len: u64, what: &str) -> indicatif::ProgressBar {
+pub(crate) fn progress_bar(show: bool, len: u64, what: &str) -> indicatif::ProgressBar {
     if !show {
         return indicatif::ProgressBar::hidden();
     }
@@ -367,20 +457,64 @@ fn progress_bar(show: bool, len: u64, what: &str) -> indicatif::ProgressBar {
     b
 }
 
-/// Checks `config.json` against `cfg` (refusing a different configuration) or writes it.
+/// Checks `config.json` against `cfg` (refusing a different configuration) or creates it. The
+/// creation is atomic and create-if-absent (a hard link of a complete temporary file), so of two
+/// shards racing with different configurations exactly one writes it and the other is refused.
 fn ensure_config(out: &Path, cfg: &DatasetConfig) -> Result<()> {
     let p = out.join("config.json");
-    if p.exists() {
-        let old: DatasetConfig = read_json(&p)?;
-        if old != *cfg {
-            return Err(serr!(
-                "{} was made with a different configuration (see its config.json): use another --out folder, or delete it",
-                out.display()
-            ));
+    if !p.exists() {
+        let bytes = serde_json::to_vec_pretty(cfg).map_err(|e| serr!("JSON encoding failed: {e}"))?;
+        let tmp = crate::atomic_file::tmp_path(&p);
+        write_atomic(&tmp, &bytes)?;
+        let linked = std::fs::hard_link(&tmp, &p);
+        std::fs::remove_file(&tmp).ok();
+        match linked {
+            Ok(()) => return Ok(()),
+            Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => {}
+            // No hard links on this file system: an exclusive create (still never two writers).
+            Err(_) => match std::fs::OpenOptions::new().write(true).create_new(true).open(&p) {
+                Ok(mut f) => {
+                    use std::io::Write;
+                    return f.write_all(&bytes).map_err(|e| serr!("cannot write {}: {e}", p.display()));
+                }
+                Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => {}
+                Err(e) => return Err(serr!("cannot create {}: {e}", p.display())),
+            },
         }
-        return Ok(());
     }
-    write_json(&p, cfg)
+    let old: DatasetConfig = read_json(&p)?;
+    let old = old.resolved_lenient(out);
+    if old != *cfg {
+        let (a, b) = (serde_json::to_value(&old).unwrap_or_default(), serde_json::to_value(cfg).unwrap_or_default());
+        let differ: Vec<String> = match (a.as_object(), b.as_object()) {
+            (Some(a), Some(b)) => a
+                .iter()
+                .filter(|(k, v)| b.get(*k) != Some(*v))
+                .map(|(k, v)| format!("{k}: {} there, {} here", v, b.get(k).cloned().unwrap_or_default()))
+                .collect(),
+            _ => Vec::new(),
+        };
+        return Err(serr!(
+            "{} was made with a different configuration ({}; see its config.json): use another --out folder, or delete it",
+            out.display(),
+            differ.join("; ")
+        ));
+    }
+    Ok(())
+}
+
+/// Whether the plan arrays exist and parse with consistent shapes.
+fn plan_arrays_valid(out: &Path) -> bool {
+    let shape = |name: &str| npy::read::<f64>(&out.join(name)).ok().map(|(_, s)| s);
+    match (shape("intrinsics.npy"), shape("poses.npy"), shape("check_stats.npy")) {
+        (Some(k), Some(p), Some(c)) => {
+            k.len() == 3 && k[1..] == [3, 3] && p.len() == 3 && p[1..] == [4, 4] && c.len() == 2 && c[1] == 4 && {
+                let n = k[0];
+                p[0] == n && c[0] == n
+            }
+        }
+        _ => false,
+    }
 }
 
 fn write_plan_arrays(out: &Path, plan: &Plan) -> Result<()> {
@@ -393,119 +527,100 @@ fn write_plan_arrays(out: &Path, plan: &Plan) -> Result<()> {
         poses.extend(v.camera.pose().iter().flatten());
         stats.extend(v.check.as_array());
     }
-    npy_write(&out.join("intrinsics.npy"), &k, &[n, 3, 3])?;
-    npy_write(&out.join("poses.npy"), &poses, &[n, 4, 4])?;
-    npy_write(&out.join("check_stats.npy"), &stats, &[n, 4])
-}
-
-/// Per-view metadata, written last (its presence marks the view finished).
-#[derive(Clone, Debug, Serialize, Deserialize)]
-pub struct ViewMeta {
-    pub index: usize,
-    pub name: String,
-    pub source: String,
-    pub width: usize,
-    pub height: usize,
-    pub valid_fraction: f64,
-    pub stats: super::render::FrameStats,
-    pub render_seconds: f64,
-}
-
-/// The files of view `i` that must exist for it to count as finished.
-fn view_files(out: &Path, i: usize, cfg: &DatasetConfig) -> Vec<PathBuf> {
-    let n = view_name(i);
-    let mut v = vec![
-        out.join("images").join(format!("{n}.png")),
-        out.join("depths").join(format!("{n}.npy")),
-        out.join("visible").join(format!("{n}.npy")),
-    ];
-    if cfg.all_depths {
-        for m in DepthMode::ALL {
-            v.push(out.join(format!("depths_{}", m.name())).join(format!("{n}.npy")));
-        }
-    }
-    if cfg.extras {
-        v.push(out.join("normals").join(format!("{n}.npy")));
-        v.push(out.join("alpha").join(format!("{n}.npy")));
-    }
-    v.push(out.join("meta").join(format!("{n}.json")));
-    v
-}
-
-pub fn view_done(out: &Path, i: usize, cfg: &DatasetConfig) -> bool {
-    view_files(out, i, cfg).iter().all(|p| p.exists())
-}
-
-fn render_view(
-    r: &mut Renderer,
-    scene: &Scene,
-    v: &ViewPlan,
-    cfg: &DatasetConfig,
-    opts: &RenderOptions,
-    out: &Path,
-) -> Result<()> {
-    let t0 = Instant::now();
-    let cam = &v.camera;
-    let frame = r.render(scene, cam, opts, None);
-    let secs = t0.elapsed().as_secs_f64();
-    let (w, h) = (frame.width, frame.height);
-    let n = view_name(v.index);
-    let mask = valid_mask(frame, cam, &cfg.validity);
-    let depth = masked_depth(frame, cfg.depth, &mask);
-    Rgb8::from_f32(w, h, &frame.color).write_png(&out.join("images").join(format!("{n}.png")))?;
-    npy_write(&out.join("depths").join(format!("{n}.npy")), &depth, &[h, w])?;
-    if cfg.all_depths {
-        for m in DepthMode::ALL {
-            let d = masked_depth(frame, m, &mask);
-            npy_write(&out.join(format!("depths_{}", m.name())).join(format!("{n}.npy")), &d, &[h, w])?;
-        }
-    }
-    if cfg.extras {
-        npy_write(&out.join("normals").join(format!("{n}.npy")), &frame.normals(), &[h, w, 3])?;
-        npy_write(&out.join("alpha").join(format!("{n}.npy")), &frame.alpha, &[h, w])?;
-    }
-    let ids: Vec<i32> = frame.contributing_ids().into_iter().map(|g| g as i32).collect();
-    npy_write(&out.join("visible").join(format!("{n}.npy")), &ids, &[ids.len()])?;
-    let meta = ViewMeta {
-        index: v.index,
-        name: cam.name.clone(),
-        source: v.source.clone(),
-        width: w,
-        height: h,
-        valid_fraction: depth.iter().filter(|&&d| d > 0.0).count() as f64 / (w * h).max(1) as f64,
-        stats: frame.stats,
-        render_seconds: secs,
-    };
-    write_json(&out.join("meta").join(format!("{n}.json")), &meta)
+    npy_write_if_changed(&out.join("intrinsics.npy"), &k, &[n, 3, 3])?;
+    npy_write_if_changed(&out.join("poses.npy"), &poses, &[n, 4, 4])?;
+    npy_write_if_changed(&out.join("check_stats.npy"), &stats, &[n, 4])
 }
 
 /// Runs (or resumes) the dataset generation into `out`.
+///
+/// Before anything is written: the configuration is validated ([`DatasetConfig::validate`]), its
+/// inputs resolved ([`DatasetConfig::resolved`]), the scaled camera sizes checked and the memory
+/// estimated against [`RunOptions::memory_limit`]. Then the folder is locked ([`DatasetLock`]:
+/// exclusive, or shared for a shard), the temporary files of a killed run removed (exclusive
+/// only), the inputs read, and only then `config.json` written or compared. Finished views are
+/// re-checked against their records and rendered again when damaged; the run that completes the
+/// dataset writes `manifest.json` last.
 pub fn run(cfg: &DatasetConfig, out: &Path, ro: &RunOptions) -> Result<RunSummary> {
-    mkdir(out)?;
-    ensure_config(out, cfg)?;
-    let (scene, train) = load_inputs(cfg)?;
-    if scene.is_empty() {
-        return Err(serr!("{}: the scene has no Gaussians", cfg.scene.display()));
+    cfg.validate()?;
+    let cfg = &cfg.resolved()?;
+    let train = load_cameras(cfg)?;
+    let gaussians = ply::header_vertex_count(&cfg.scene)?;
+    let ply_bytes = std::fs::metadata(&cfg.scene).map(|m| m.len()).unwrap_or(0);
+    let est = estimate_memory(cfg, &train, gaussians, ply_bytes);
+    if let Some(limit) = ro.memory_limit {
+        if est.total > limit {
+            return Err(serr!(
+                "this run needs about {est} of memory, above the limit of {} (--memory-limit): lower --scale, \
+                 --novel-per-view or the scene size, or raise --memory-limit",
+                validate::human_bytes(limit)
+            ));
+        }
     }
-    let plan_path = out.join("views.json");
-    let plan: Plan = if plan_path.exists() {
-        read_json(&plan_path)?
-    } else {
-        let p = make_plan(&scene, &train, cfg, ro.threads, ro.progress);
-        write_plan_arrays(out, &p)?;
-        write_json(&plan_path, &p)?;
-        p
-    };
-    let n = plan.views.len();
-    let mut range = 0..n;
     if let Some((i, k)) = ro.shard {
         if k == 0 || i >= k {
             return Err(serr!("bad shard {i}/{k}: need 0 <= i < n"));
         }
+    }
+    if let Some(r) = &ro.views {
+        if r.end < r.start {
+            return Err(serr!("bad view range {}..{}: end before start", r.start, r.end));
+        }
+    }
+    let partial = ro.shard.is_some() || ro.views.is_some();
+    mkdir(out)?;
+    let mode = if partial { LockMode::Shared } else { LockMode::Exclusive };
+    let _lock = DatasetLock::acquire(out, mode, "write the dataset")?;
+    let mut summary = RunSummary { estimated_memory: est.total, ..Default::default() };
+    if mode == LockMode::Exclusive {
+        summary.temporaries_removed = manifest::remove_temporaries(out)?;
+    }
+    let scene = Scene::from_gaussians(ply::read(&cfg.scene)?);
+    if scene.is_empty() {
+        return Err(serr!("{}: the scene has no Gaussians", cfg.scene.display()));
+    }
+    if cfg.features {
+        let (lo, hi) = scene.bounds();
+        let side = (0..3).map(|k| hi[k] - lo[k]).fold(0.0, f64::max);
+        validate::check_voxel_size(cfg.voxel_size.unwrap_or_else(|| features::default_voxel_size(&scene)), side)?;
+    }
+    ensure_config(out, cfg)?;
+    // The plan files of a finished dataset are checked against its manifest before it is removed:
+    // the dataset is unfinished from here until this run (or a later one) completes it.
+    let old_manifest = Manifest::read(out).ok().flatten();
+    let plan_files = ["views.json", "intrinsics.npy", "poses.npy", "check_stats.npy"];
+    let plan_damaged = match &old_manifest {
+        Some(m) => plan_files.iter().any(|f| m.get(f).is_some_and(|r| r.problem(out).is_some())),
+        None => false,
+    };
+    match std::fs::remove_file(out.join(MANIFEST_FILE)) {
+        Err(e) if e.kind() != std::io::ErrorKind::NotFound => {
+            return Err(serr!("cannot remove {}: {e}", out.join(MANIFEST_FILE).display()))
+        }
+        _ => {}
+    }
+    let plan_path = out.join("views.json");
+    let existing: Option<Plan> = match std::fs::read(&plan_path) {
+        Ok(b) if !plan_damaged && plan_arrays_valid(out) => serde_json::from_slice(&b).ok(),
+        _ => None,
+    };
+    let plan: Plan = match existing {
+        Some(p) => p,
+        None => {
+            // Missing or damaged: the plan is deterministic, so computing it again is a repair.
+            let p = make_plan(&scene, &train, cfg, ro.threads, ro.progress);
+            write_plan_arrays(out, &p)?;
+            write_json(&plan_path, &p)?;
+            p
+        }
+    };
+    let n = plan.views.len();
+    let mut range = 0..n;
+    if let Some((i, k)) = ro.shard {
         range = (i * n / k)..((i + 1) * n / k);
     }
     if let Some(r) = &ro.views {
-        range = r.start.max(range.start)..r.end.min(range.end);
+        range = r.start.max(range.start)..r.end.min(range.end).max(r.start.max(range.start));
     }
     let mut dirs = vec!["images", "depths", "visible", "meta"];
     if cfg.extras {
@@ -521,220 +636,58 @@ pub fn run(cfg: &DatasetConfig, out: &Path, ro: &RunOptions) -> Result<RunSummar
     }
     let opts = RenderOptions { threads: ro.threads, ..cfg.render.clone() };
     let mut r = Renderer::new();
-    let mut summary = RunSummary { views_total: n, ..Default::default() };
-    let todo: Vec<usize> = range.clone().filter(|&i| !view_done(out, i, cfg)).collect();
+    summary.views_total = n;
+    let mut records: BTreeMap<String, FileRecord> = BTreeMap::new();
+    let mut todo = Vec::new();
+    for i in range.clone() {
+        match view_state(out, i, cfg) {
+            ViewState::Done(recs) => records.extend(recs.into_iter().map(|r| (r.path.clone(), r))),
+            ViewState::Missing => todo.push(i),
+            ViewState::Damaged(why) => {
+                summary.repaired.push(format!("view {}: {why}", view_name(i)));
+                todo.push(i);
+            }
+        }
+    }
     summary.views_skipped = range.len() - todo.len();
     let bar = progress_bar(ro.progress, todo.len() as u64, "render");
     for &i in &todo {
-        render_view(&mut r, &scene, &plan.views[i], cfg, &opts, out)?;
+        let recs = view::render_view(&mut r, &scene, &plan.views[i], cfg, &opts, out)?;
+        records.extend(recs.into_iter().map(|r| (r.path.clone(), r)));
         summary.views_rendered += 1;
         bar.inc(1);
     }
     bar.finish_and_clear();
-    let partial = ro.shard.is_some() || ro.views.is_some();
     if ro.views_only || partial {
         return Ok(summary);
     }
-    let missing = (0..n).filter(|&i| !view_done(out, i, cfg)).count();
-    if missing > 0 {
-        return Err(serr!("{missing} of {n} views are not finished: run the remaining shards first"));
-    }
-    summary.pairs = Some(pairs_stage(&scene, &plan, cfg, out, ro)?);
+    summary.pairs = Some(pairs::pairs_stage(&scene, &plan, cfg, out, ro)?);
+    write_manifest(out, &records)?;
     Ok(summary)
 }
 
-fn load_depth(out: &Path, dir: &str, i: usize) -> Result<Vec<f32>> {
-    let p = out.join(dir).join(format!("{}.npy", view_name(i)));
-    npy::read::<f32>(&p).map(|(d, _)| d).map_err(SplatError)
-}
-
-/// A depth map and camera at 1/`s` resolution (nearest samples), for cheap overlap estimates.
-fn low_res(cam: &Camera, depth: &[f32], s: usize) -> (Camera, Vec<f32>) {
-    let (w, h) = (cam.width as usize, cam.height as usize);
-    let (lw, lh) = ((w / s).max(1), (h / s).max(1));
-    let mut d = vec![0f32; lw * lh];
-    for y in 0..lh {
-        for x in 0..lw {
-            d[y * lw + x] = depth[((y * s + s / 2).min(h - 1)) * w + (x * s + s / 2).min(w - 1)];
-        }
-    }
-    let c = Camera {
-        width: lw as u32,
-        height: lh as u32,
-        fx: cam.fx / s as f64,
-        fy: cam.fy / s as f64,
-        cx: (cam.cx + 0.5) / s as f64 - 0.5,
-        cy: (cam.cy + 0.5) / s as f64 - 0.5,
-        ..cam.clone()
-    };
-    (c, d)
-}
-
-/// The scene report (`report.json`).
-#[derive(Clone, Debug, Serialize, Deserialize)]
-pub struct Report {
-    pub scene: String,
-    pub gaussians: usize,
-    pub sh_degree: u32,
-    pub extent: f64,
-    pub views: usize,
-    pub train_views: usize,
-    pub novel_views: usize,
-    pub candidates: usize,
-    pub rejected: usize,
-    pub rejected_on: BTreeMap<String, usize>,
-    pub slots_failed: usize,
-    pub check_reference_mean: [f64; 4],
-    pub check_reference_sd: [f64; 4],
-    pub mean_valid_fraction: f64,
-    pub mean_render_seconds: f64,
-    pub pairs: usize,
-    pub overlap_histogram: Vec<(f64, usize)>,
-    pub voxel_size: Option<f64>,
-    pub voxel_origin: Option<[f64; 3]>,
-    /// Table I of the stored depth over all pairs (both directions, every 4th pixel).
-    pub table_i: TableI,
-}
-
-fn pairs_stage(scene: &Scene, plan: &Plan, cfg: &DatasetConfig, out: &Path, ro: &RunOptions) -> Result<usize> {
-    let n = plan.views.len();
-    let words = scene.len().div_ceil(64);
-    // Co-visibility from the contributing-Gaussian sets.
-    let mut sets: Vec<Vec<u64>> = Vec::with_capacity(n);
-    let mut counts = Vec::with_capacity(n);
-    for i in 0..n {
-        let p = out.join("visible").join(format!("{}.npy", view_name(i)));
-        let (ids, _) = npy::read::<i32>(&p).map_err(SplatError)?;
-        let mut b = vec![0u64; words];
-        for &g in &ids {
-            let g = g as usize;
-            if g < scene.len() {
-                b[g >> 6] |= 1 << (g & 63);
-            }
-        }
-        counts.push(ids.len());
-        sets.push(b);
-    }
-    let mut cand: Vec<(f64, usize, usize)> = Vec::new();
-    for i in 0..n {
-        for j in i + 1..n {
-            let inter: u32 = sets[i].iter().zip(&sets[j]).map(|(a, b)| (a & b).count_ones()).sum();
-            let c = inter as f64 / counts[i].min(counts[j]).max(1) as f64;
-            if c >= cfg.pairs.covisibility_min {
-                cand.push((c, i, j));
-            }
-        }
-    }
-    cand.sort_by(|a, b| b.0.total_cmp(&a.0).then(a.1.cmp(&b.1)).then(a.2.cmp(&b.2)));
-    let lows: Vec<(Camera, Vec<f32>)> = (0..n)
-        .map(|i| load_depth(out, "depths", i).map(|d| low_res(&plan.views[i].camera, &d, 4)))
-        .collect::<Result<_>>()?;
-    let mut per_view = vec![0usize; n];
-    let mut pairs: Vec<(usize, usize, f32)> = Vec::new();
-    let bar = progress_bar(ro.progress, cand.len() as u64, "pairs");
-    for &(_, i, j) in &cand {
-        bar.inc(1);
-        if per_view[i] >= cfg.pairs.per_view || per_view[j] >= cfg.pairs.per_view {
+/// Writes `manifest.json`: every file of `out`, with the records in `known` taken as they are
+/// (checked or written by this run) and every other file checksummed.
+fn write_manifest(out: &Path, known: &BTreeMap<String, FileRecord>) -> Result<()> {
+    let mut files = Vec::new();
+    for rel in manifest::list_files(out)? {
+        if rel == MANIFEST_FILE {
             continue;
         }
-        let a = DepthView { cam: &lows[i].0, depth: &lows[i].1 };
-        let b = DepthView { cam: &lows[j].0, depth: &lows[j].1 };
-        let o = Pair::new(a, b).overlap(cfg.gt_eps, 1).min(Pair::new(b, a).overlap(cfg.gt_eps, 1));
-        if o >= cfg.pairs.overlap_min && o <= cfg.pairs.overlap_max {
-            per_view[i] += 1;
-            per_view[j] += 1;
-            pairs.push((i, j, o as f32));
-        }
+        files.push(match known.get(&rel) {
+            Some(r) => r.clone(),
+            None => manifest::record_file(out, &rel)?,
+        });
     }
-    bar.finish_and_clear();
-    let flat: Vec<i64> = pairs.iter().flat_map(|p| [p.0 as i64, p.1 as i64]).collect();
-    npy_write(&out.join("pairs.npy"), &flat, &[pairs.len(), 2])?;
-    let ov: Vec<f32> = pairs.iter().map(|p| p.2).collect();
-    npy_write(&out.join("overlaps.npy"), &ov, &[pairs.len()])?;
+    write_atomic(&out.join(MANIFEST_FILE), &Manifest::new(files).to_bytes()?)
+}
 
-    // Gaussian features.
-    let (mut vsize, mut vorigin) = (None, None);
-    if cfg.features {
-        let fpath = out.join("gaussians.npy");
-        if !fpath.exists() {
-            let f = features::gaussian_features(scene, plan.extent);
-            npy_write(&fpath, &f, &[scene.len(), features::FEATURE_DIM])?;
-        }
-        let size = cfg.voxel_size.unwrap_or_else(|| features::default_voxel_size(scene));
-        let (vox, origin) = features::voxel_indices(scene, size);
-        let vpath = out.join("gaussian_voxels.npy");
-        if !vpath.exists() {
-            npy_write(&vpath, &vox, &[scene.len(), features::VOXEL_SCALES, 3])?;
-        }
-        vsize = Some(size);
-        vorigin = Some(origin);
-        mkdir(&out.join("pair_gaussians"))?;
-        for (k, &(i, j, _)) in pairs.iter().enumerate() {
-            let p = out.join("pair_gaussians").join(format!("{}.npy", view_name(k)));
-            if p.exists() {
-                continue;
-            }
-            let mut ids = Vec::new();
-            for (w, (a, b)) in sets[i].iter().zip(&sets[j]).enumerate() {
-                let mut bits = a | b;
-                while bits != 0 {
-                    ids.push((w * 64) as i32 + bits.trailing_zeros() as i32);
-                    bits &= bits - 1;
-                }
-            }
-            npy_write(&p, &ids, &[ids.len()])?;
-        }
-    }
-
-    // Report: Table I of the stored depth, contact sheet.
-    let mut sum = TableISum::default();
-    let mut full: BTreeMap<usize, Vec<f32>> = BTreeMap::new();
-    let get = |i: usize, full: &mut BTreeMap<usize, Vec<f32>>| -> Result<()> {
-        if let std::collections::btree_map::Entry::Vacant(e) = full.entry(i) {
-            e.insert(load_depth(out, "depths", i)?);
-        }
-        Ok(())
-    };
-    for &(i, j, _) in pairs.iter().take(64) {
-        get(i, &mut full)?;
-        get(j, &mut full)?;
-        let a = DepthView { cam: &plan.views[i].camera, depth: &full[&i] };
-        let b = DepthView { cam: &plan.views[j].camera, depth: &full[&j] };
-        sum.add(corr::table_i_pair(&Pair::new(a, b), 0.2, 4));
-        sum.add(corr::table_i_pair(&Pair::new(b, a), 0.2, 4));
-        if full.len() > 16 {
-            full.clear();
-        }
-    }
-    let metas: Vec<ViewMeta> =
-        (0..n).map(|i| read_json(&out.join("meta").join(format!("{}.json", view_name(i))))).collect::<Result<_>>()?;
-    let mut hist = [0usize; 10];
-    for p in &pairs {
-        hist[((p.2 * 10.0) as usize).min(9)] += 1;
-    }
-    let report = Report {
-        scene: cfg.scene.display().to_string(),
-        gaussians: scene.len(),
-        sh_degree: scene.sh_degree,
-        extent: plan.extent,
-        views: n,
-        train_views: plan.views.iter().filter(|v| v.source == "train").count(),
-        novel_views: plan.views.iter().filter(|v| v.source == "novel").count(),
-        candidates: plan.candidates,
-        rejected: plan.rejected,
-        rejected_on: plan.rejected_on.clone(),
-        slots_failed: plan.slots_failed,
-        check_reference_mean: plan.reference_mean,
-        check_reference_sd: plan.reference_sd,
-        mean_valid_fraction: metas.iter().map(|m| m.valid_fraction).sum::<f64>() / n.max(1) as f64,
-        mean_render_seconds: metas.iter().map(|m| m.render_seconds).sum::<f64>() / n.max(1) as f64,
-        pairs: pairs.len(),
-        overlap_histogram: hist.iter().enumerate().map(|(k, &c)| (k as f64 / 10.0, c)).collect(),
-        voxel_size: vsize,
-        voxel_origin: vorigin,
-        table_i: sum.finish(),
-    };
-    write_json(&out.join("report.json"), &report)?;
-    sheet::contact_sheet(out, plan, &pairs, cfg)?;
-    Ok(pairs.len())
+/// Adds (or updates) the record of the file `rel` in the manifest of the finished dataset `out`
+/// (`eval` records its `eval.json` this way). The caller holds the exclusive lock.
+pub fn add_to_manifest(out: &Path, rel: &str) -> Result<()> {
+    let mut m = Manifest::read(out)?.ok_or_else(|| serr!("{} has no {MANIFEST_FILE}", out.display()))?;
+    let rec = manifest::record_file(out, rel)?;
+    m.files.retain(|r| r.path != rel);
+    m.files.push(rec);
+    write_atomic(&out.join(MANIFEST_FILE), &Manifest::new(m.files).to_bytes()?)
 }

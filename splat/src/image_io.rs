@@ -12,6 +12,90 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
 
 pub use crate::draw::Rgb8;
 
+/// Checks that PNG or JPEG bytes are structurally complete, since decoders can return a partial
+/// image without an error (the JPEG decoder fills a truncated scan with grey). PNG: the chunk
+/// sequence must reach `IEND`. JPEG: the marker segments must lead to a scan, and the scans to the
+/// `EOI` marker (APPn segments, embedded thumbnails included, are skipped by their lengths). Other
+/// formats pass. Bytes after the end marker are allowed. Never panics.
+pub fn check_complete(bytes: &[u8]) -> std::result::Result<(), String> {
+    const PNG_SIG: &[u8] = b"\x89PNG\r\n\x1a\n";
+    if let Some(mut rest) = bytes.strip_prefix(PNG_SIG) {
+        loop {
+            if rest.len() < 12 {
+                return Err("truncated PNG: the file ends before its IEND chunk".into());
+            }
+            let len = u32::from_be_bytes([rest[0], rest[1], rest[2], rest[3]]) as usize;
+            let kind = &rest[4..8];
+            let Some(next) = len.checked_add(12).and_then(|n| rest.get(n..)) else {
+                return Err(format!(
+                    "truncated PNG: chunk {} needs {len} bytes, the file ends first",
+                    String::from_utf8_lossy(kind)
+                ));
+            };
+            if kind == b"IEND" {
+                return Ok(());
+            }
+            rest = next;
+        }
+    }
+    if bytes.starts_with(&[0xFF, 0xD8]) {
+        let truncated = || Err("truncated JPEG: the file ends before its end-of-image marker".to_string());
+        let mut i = 2;
+        let mut in_scan = false;
+        loop {
+            if in_scan {
+                // Entropy-coded data: 0xFF is followed by 0x00 (a stuffed byte), a restart marker
+                // or fill bytes; any other marker ends the scan.
+                match bytes[i..].iter().position(|&b| b == 0xFF) {
+                    None => return truncated(),
+                    Some(k) => i += k,
+                }
+                match bytes.get(i + 1) {
+                    None => return truncated(),
+                    Some(0x00) | Some(0xD0..=0xD7) => {
+                        i += 2;
+                        continue;
+                    }
+                    Some(0xFF) => {
+                        i += 1;
+                        continue;
+                    }
+                    Some(_) => in_scan = false,
+                }
+            }
+            // At a marker.
+            while bytes.get(i) == Some(&0xFF) && bytes.get(i + 1) == Some(&0xFF) {
+                i += 1;
+            }
+            let (Some(&0xFF), Some(&m)) = (bytes.get(i), bytes.get(i + 1)) else {
+                return if i >= bytes.len().saturating_sub(1) {
+                    truncated()
+                } else {
+                    Err(format!("corrupt JPEG: no marker at byte {i}"))
+                };
+            };
+            i += 2;
+            match m {
+                0xD9 => return Ok(()),
+                0x01 | 0xD0..=0xD7 => continue,
+                _ => {
+                    let (Some(&a), Some(&b)) = (bytes.get(i), bytes.get(i + 1)) else { return truncated() };
+                    let len = u16::from_be_bytes([a, b]) as usize;
+                    if len < 2 {
+                        return Err(format!("corrupt JPEG: segment length {len} at byte {i}"));
+                    }
+                    if i + len > bytes.len() {
+                        return truncated();
+                    }
+                    i += len;
+                    in_scan = m == 0xDA;
+                }
+            }
+        }
+    }
+    Ok(())
+}
+
 impl Rgb8 {
     /// Quantises a float RGB image (H x W x 3) clamped to [0, 1].
     pub fn from_f32(width: usize, height: usize, rgb: &[f32]) -> Rgb8 {
@@ -52,6 +136,7 @@ pub struct Texture {
 
 impl Texture {
     pub fn from_bytes(bytes: &[u8], what: &str) -> Result<Texture> {
+        check_complete(bytes).map_err(|e| serr!("cannot decode image {what}: {e}"))?;
         let img = image::load_from_memory(bytes).map_err(|e| serr!("cannot decode image {what}: {e}"))?.to_rgb8();
         let (w, h) = img.dimensions();
         if w == 0 || h == 0 {
@@ -117,6 +202,27 @@ pub fn colorize_depth(depth: &[f32], width: usize, height: usize) -> Rgb8 {
         }
     }
     img
+}
+
+#[cfg(test)]
+mod tests {
+    use super::check_complete;
+
+    #[test]
+    fn truncated_images_are_incomplete() {
+        for (name, b) in [
+            ("chelsea.jpg", &include_bytes!("../assets/chelsea.jpg")[..]),
+            ("coffee.jpg", &include_bytes!("../assets/coffee.jpg")[..]),
+        ] {
+            assert_eq!(check_complete(b), Ok(()), "{name}");
+            for cut in [b.len() / 2, b.len() - 2, 100, 3] {
+                assert!(check_complete(&b[..cut]).is_err(), "{name} cut at {cut}");
+            }
+        }
+        let png = super::Rgb8::new(5, 4, [9, 8, 7]).png_bytes().unwrap();
+        assert_eq!(check_complete(&png), Ok(()));
+        assert!(check_complete(&png[..png.len() - 6]).is_err());
+    }
 }
 
 fn ramp(t: f32) -> [u8; 3] {

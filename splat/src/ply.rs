@@ -427,6 +427,17 @@ pub fn read(path: &Path) -> Result<Gaussians> {
     parse(&bytes).map_err(|e| SplatError(format!("{}: {e}", path.display())))
 }
 
+/// The number of vertices (Gaussians) a PLY file's header declares, reading only the header (for
+/// sizing a run before loading the scene).
+pub fn header_vertex_count(path: &Path) -> Result<u64> {
+    use std::io::Read;
+    let f = std::fs::File::open(path).map_err(|e| serr!("cannot read {}: {e}", path.display()))?;
+    let mut head = Vec::new();
+    f.take(MAX_HEADER as u64).read_to_end(&mut head).map_err(|e| serr!("cannot read {}: {e}", path.display()))?;
+    let h = parse_header(&head).map_err(|e| SplatError(format!("{}: {e}", path.display())))?;
+    Ok(h.elements.iter().find(|e| e.name == "vertex").map_or(0, |e| e.count))
+}
+
 /// Serialises in the exact INRIA layout (`x y z nx ny nz f_dc_* f_rest_* opacity scale_* rot_*`).
 pub fn to_bytes(g: &Gaussians) -> Result<Vec<u8>> {
     g.check_consistent()?;

@@ -300,6 +300,60 @@ impl Default for SynthConfig {
     }
 }
 
+/// Most Gaussians `synth` makes (each costs about [`SynthConfig::BYTES_PER_GAUSSIAN`] while it is built).
+pub const MAX_SYNTH_GAUSSIANS: usize = 200_000_000;
+/// Most training cameras `synth` makes.
+pub const MAX_SYNTH_VIEWS: usize = 10_000;
+
+impl SynthConfig {
+    /// Peak bytes per Gaussian while a scene is built and written (its arrays, their PLY bytes).
+    pub const BYTES_PER_GAUSSIAN: u64 = 640;
+
+    /// Checks every value (finite, in range); messages name the `matchgs datagen synth` option.
+    pub fn validate(&self) -> Result<()> {
+        let max_side = crate::camera::MAX_SIDE as u32;
+        if !(1..=MAX_SYNTH_GAUSSIANS).contains(&self.gaussians) {
+            return Err(serr!("--gaussians {}: must be in 1..={MAX_SYNTH_GAUSSIANS}", self.gaussians));
+        }
+        if !(1..=MAX_SYNTH_VIEWS).contains(&self.views) {
+            return Err(serr!("--views {}: must be in 1..={MAX_SYNTH_VIEWS}", self.views));
+        }
+        for (flag, v) in [("--width", self.width), ("--height", self.height)] {
+            if !(8..=max_side).contains(&v) {
+                return Err(serr!("{flag} {v}: must be in 8..={max_side} pixels"));
+            }
+        }
+        if self.sh_degree > 3 {
+            return Err(serr!("--sh-degree {}: must be 0..=3", self.sh_degree));
+        }
+        let ranges: [(&str, f64, f64, f64, bool); 7] = [
+            ("--focal", self.focal, 0.0, 100.0, false),
+            ("--sh-noise", self.sh_noise, 0.0, 10.0, true),
+            ("--overlap", self.overlap, 0.0, 100.0, false),
+            ("--flatness", self.flatness, 0.0, 1.0, false),
+            ("--opacity", self.opacity, 0.0, 1.0, false),
+            ("--texture-size", self.texture_size, 0.0, 1e6, false),
+            ("--curvature-bias-px", self.curvature_bias_px, 0.0, 1e6, true),
+        ];
+        for (flag, v, lo, hi, lo_ok) in ranges {
+            let ok = v.is_finite() && (v > lo || (lo_ok && v == lo)) && v <= hi;
+            if !ok {
+                let open = if lo_ok { "[" } else { "(" };
+                return Err(serr!("{flag} {v}: must be a finite number in {open}{lo}, {hi}]"));
+            }
+        }
+        if self.opacity >= 1.0 {
+            return Err(serr!("--opacity {}: must be below 1 (a PLY stores its logit)", self.opacity));
+        }
+        Ok(())
+    }
+
+    /// The estimated peak memory of building this scene.
+    pub fn memory_estimate(&self) -> u64 {
+        (self.gaussians as u64).saturating_mul(Self::BYTES_PER_GAUSSIAN).saturating_add(64 << 20)
+    }
+}
+
 /// A procedural scene: Gaussians, training cameras and the exact geometry.
 pub struct SynthScene {
     pub gaussians: Gaussians,

@@ -201,7 +201,70 @@ fn metadata_config(bytes: &[u8], input: &std::path::Path) -> Result<serde_json::
     }
 }
 
+/// Whether `a` and `b` name the same file (compared as files: canonical paths, and device and
+/// inode where both exist, so hard links and `./x` versus `x` count as the same).
+pub fn same_file(a: &std::path::Path, b: &std::path::Path) -> bool {
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::MetadataExt;
+        if let (Ok(x), Ok(y)) = (std::fs::metadata(a), std::fs::metadata(b)) {
+            return x.dev() == y.dev() && x.ino() == y.ino();
+        }
+    }
+    let canon = |p: &std::path::Path| -> Option<PathBuf> {
+        if let Ok(c) = p.canonicalize() {
+            return Some(c);
+        }
+        // A file that does not exist yet: its folder's canonical path and its name.
+        let parent = match p.parent() {
+            Some(d) if !d.as_os_str().is_empty() => d.canonicalize().ok()?,
+            _ => std::env::current_dir().ok()?,
+        };
+        Some(parent.join(p.file_name()?))
+    };
+    matches!((canon(a), canon(b)), (Some(x), Some(y)) if x == y)
+}
+
+/// Checks the numeric flags before anything is read.
+fn check_args(args: &ConvertArgs) -> CliResult {
+    let positive =
+        [("--dsmax-temperature", args.dsmax_temperature), ("--regress-temperature", args.regress_temperature)];
+    for (flag, v) in positive {
+        if let Some(v) = v {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(cli_err!("{flag} {v}: must be a positive finite number"));
+            }
+        }
+    }
+    for (flag, v) in [
+        ("--threshold", args.threshold),
+        ("--opt-threshold", args.opt_threshold),
+        ("--output-offset", args.output_offset),
+    ] {
+        if let Some(v) = v {
+            if !v.is_finite() {
+                return Err(cli_err!("{flag} {v}: must be a finite number"));
+            }
+        }
+    }
+    if args.nhead == Some(0) {
+        return Err(cli_err!("--nhead 0: at least one attention head"));
+    }
+    if same_file(&args.input, &args.output) {
+        return Err(cli_err!(
+            "the output {} is the input {}: convert never overwrites its input; write to another file",
+            args.output.display(),
+            args.input.display()
+        ));
+    }
+    if args.output.is_dir() {
+        return Err(cli_err!("the output {} is a folder; give a file name", args.output.display()));
+    }
+    Ok(())
+}
+
 pub fn run(args: ConvertArgs) -> CliResult {
+    check_args(&args)?;
     let bytes = std::fs::read(&args.input).map_err(|e| cli_err!("cannot read {}: {e}", args.input.display()))?;
     if bytes.starts_with(&matchgs_weights::format::MAGIC) {
         return restamp(&args, &bytes);

@@ -1,4 +1,6 @@
-//! `matchgs datagen synth | render | run | eval`: the splat data generator (docs/datagen.md).
+//! `matchgs datagen synth | render | run | eval | verify`: the splat data generator
+//! (docs/datagen.md). Every numeric option is checked, and the memory estimated against
+//! `--memory-limit`, before any work or file write (docs/reliability.md).
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -48,6 +50,22 @@ pub enum DatagenCommand {
     Run(Box<RunArgs>),
     /// Table I metrics of a dataset (and errors against exact geometry for procedural scenes).
     Eval(EvalArgs),
+    /// Check a whole dataset: every file against manifest.json (size, CRC-32), its structure, no
+    /// stray or temporary files. Exit status 0 only for a finished, intact dataset.
+    Verify(VerifyArgs),
+}
+
+#[derive(clap::Args)]
+pub struct VerifyArgs {
+    #[arg(long)]
+    pub dataset: PathBuf,
+}
+
+/// Most worker threads accepted by `--threads`.
+pub const MAX_THREADS: usize = 4096;
+
+fn parse_memory_limit(s: &str) -> Result<u64, String> {
+    super::limits::parse_bytes(s)
 }
 
 #[derive(clap::Args)]
@@ -96,6 +114,9 @@ pub struct SynthArgs {
     pub curvature_bias_px: f64,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Refuse to start above this estimated memory (e.g. 16G; default: half the machine's memory).
+    #[arg(long, value_parser = parse_memory_limit)]
+    pub memory_limit: Option<u64>,
 }
 
 #[derive(clap::Args)]
@@ -130,6 +151,9 @@ pub struct RenderArgs {
     /// Worker threads (0: all).
     #[arg(long, default_value_t = 0)]
     pub threads: usize,
+    /// Refuse to start above this estimated memory (e.g. 16G; default: half the machine's memory).
+    #[arg(long, value_parser = parse_memory_limit)]
+    pub memory_limit: Option<u64>,
 }
 
 #[derive(clap::Args)]
@@ -237,6 +261,10 @@ pub struct RunArgs {
     /// No progress bars.
     #[arg(long)]
     pub quiet: bool,
+    /// Refuse to start above this estimated peak memory (e.g. 16G, none; default: half the
+    /// machine's memory).
+    #[arg(long, value_parser = parse_memory_limit)]
+    pub memory_limit: Option<u64>,
 }
 
 #[derive(clap::Args)]
@@ -264,18 +292,19 @@ pub fn run(cmd: DatagenCommand) -> CliResult {
         DatagenCommand::Render(a) => render_cmd(a),
         DatagenCommand::Run(a) => run_cmd(*a),
         DatagenCommand::Eval(a) => eval_cmd(a),
+        DatagenCommand::Verify(a) => verify_cmd(a),
     }
 }
 
-fn e(e: SplatError) -> super::CliError {
-    super::CliError(e.0)
+fn check_threads(threads: usize) -> CliResult {
+    if threads > MAX_THREADS {
+        return Err(cli_err!("--threads {threads}: at most {MAX_THREADS} (0: all cores)"));
+    }
+    Ok(())
 }
 
-fn mkdir(p: &Path) -> CliResult {
-    std::fs::create_dir_all(p).map_err(|er| cli_err!("cannot create {}: {er}", p.display()))
-}
-
-fn synth_cmd(a: SynthArgs) -> CliResult {
+/// The synth configuration of `a`, every value checked (no I/O).
+pub fn synth_config(a: &SynthArgs) -> Result<SynthConfig, super::CliError> {
     let cfg = SynthConfig {
         gaussians: a.gaussians,
         views: a.views,
@@ -292,6 +321,27 @@ fn synth_cmd(a: SynthArgs) -> CliResult {
         curvature_bias_px: a.curvature_bias_px,
         seed: a.seed,
     };
+    cfg.validate().map_err(e)?;
+    Ok(cfg)
+}
+
+fn e(e: SplatError) -> super::CliError {
+    super::CliError(e.0)
+}
+
+fn mkdir(p: &Path) -> CliResult {
+    std::fs::create_dir_all(p).map_err(|er| cli_err!("cannot create {}: {er}", p.display()))
+}
+
+fn synth_cmd(a: SynthArgs) -> CliResult {
+    let cfg = synth_config(&a)?;
+    super::limits::check(
+        &format!("synth --gaussians {}", cfg.gaussians),
+        cfg.memory_estimate(),
+        &format!(" ({} bytes per Gaussian)", SynthConfig::BYTES_PER_GAUSSIAN),
+        super::limits::limit(a.memory_limit),
+        "use fewer --gaussians, or raise --memory-limit",
+    )?;
     let textures = if a.texture.is_empty() {
         None
     } else {
@@ -331,16 +381,54 @@ fn synth_cmd(a: SynthArgs) -> CliResult {
     Ok(())
 }
 
+/// Checks the numeric options of `render` (no I/O).
+pub fn check_render_args(a: &RenderArgs) -> CliResult {
+    if !(a.scale.is_finite() && a.scale > 0.0 && a.scale <= 64.0) {
+        return Err(cli_err!("--scale {}: must be a finite number in (0, 64]", a.scale));
+    }
+    if !(a.tau.is_finite() && (0.0..=1.0).contains(&a.tau)) {
+        return Err(cli_err!("--tau {}: must be a finite number in [0, 1]", a.tau));
+    }
+    if let Some(b) = a.background.iter().find(|b| !(b.is_finite() && (0.0..=1.0).contains(*b))) {
+        return Err(cli_err!("--background {b}: every component must be a finite number in [0, 1]"));
+    }
+    check_threads(a.threads)
+}
+
 fn render_cmd(a: RenderArgs) -> CliResult {
+    check_render_args(&a)?;
     let t0 = Instant::now();
-    let g = ply::read(&a.scene).map_err(e)?;
-    let n = g.len();
-    let scene = Scene::from_gaussians(g);
     let cams = camera::load_cameras(&a.cameras).map_err(e)?;
     let cam = cams.get(a.view).ok_or_else(|| {
         cli_err!("--view {} is out of range: {} has {} cameras", a.view, a.cameras.display(), cams.len())
     })?;
     let cam = if a.scale != 1.0 { cam.resized(a.scale) } else { cam.clone() };
+    let max_side = camera::MAX_SIDE;
+    if cam.width as u64 > max_side || cam.height as u64 > max_side {
+        return Err(cli_err!(
+            "--scale {}: view {} would be {}x{}; sides must be within 1..={max_side}",
+            a.scale,
+            a.view,
+            cam.width,
+            cam.height
+        ));
+    }
+    let mut cfg = DatasetConfig::new(a.scene.clone(), a.cameras.clone());
+    cfg.novel_per_view = 0;
+    cfg.features = false;
+    let gaussians = ply::header_vertex_count(&a.scene).map_err(e)?;
+    let ply_bytes = std::fs::metadata(&a.scene).map(|m| m.len()).unwrap_or(0);
+    let est = dataset::estimate_memory(&cfg, std::slice::from_ref(&cam), gaussians, ply_bytes);
+    super::limits::check(
+        &format!("rendering {}x{}", cam.width, cam.height),
+        est.scene + est.render,
+        "",
+        super::limits::limit(a.memory_limit),
+        "lower --scale, or raise --memory-limit",
+    )?;
+    let g = ply::read(&a.scene).map_err(e)?;
+    let n = g.len();
+    let scene = Scene::from_gaussians(g);
     let load = t0.elapsed().as_secs_f64();
     let opts = RenderOptions {
         background: [a.background[0], a.background[1], a.background[2]],
@@ -405,7 +493,9 @@ fn parse_range(s: &str) -> Result<std::ops::Range<usize>, super::CliError> {
     Ok(a..b)
 }
 
-fn run_cmd(a: RunArgs) -> CliResult {
+/// The dataset configuration and run options of `a`, every value checked (no I/O besides reading
+/// the machine's memory size for the default `--memory-limit`).
+pub fn run_config(a: &RunArgs) -> Result<(DatasetConfig, RunOptions), super::CliError> {
     let mut cfg = DatasetConfig::new(a.scene.clone(), a.cameras.clone());
     cfg.image_scale = a.scale;
     cfg.novel_per_view = a.novel_per_view;
@@ -440,26 +530,35 @@ fn run_cmd(a: RunArgs) -> CliResult {
     cfg.extras = a.extras;
     cfg.seed = a.seed;
     cfg.geometry = a.geometry.clone();
-    if !(a.focal_min > 0.0 && a.focal_min <= a.focal_max) {
-        return Err(cli_err!("need 0 < --focal-min <= --focal-max"));
-    }
-    if !(a.scale > 0.0 && a.check_scale > 0.0) {
-        return Err(cli_err!("--scale and --check-scale must be positive"));
-    }
+    cfg.validate().map_err(e)?;
+    check_threads(a.threads)?;
     let ro = RunOptions {
         views: a.views.as_deref().map(parse_range).transpose()?,
         shard: a.shard.as_deref().map(parse_shard).transpose()?,
         views_only: a.views_only,
         progress: !a.quiet,
         threads: a.threads,
+        memory_limit: Some(super::limits::limit(a.memory_limit)),
     };
+    Ok((cfg, ro))
+}
+
+fn run_cmd(a: RunArgs) -> CliResult {
+    let (cfg, ro) = run_config(&a)?;
     let t0 = Instant::now();
     let s = dataset::run(&cfg, &a.out, &ro).map_err(e)?;
+    for t in &s.temporaries_removed {
+        eprintln!("removed {t}, a temporary file of an interrupted run");
+    }
+    for r in &s.repaired {
+        eprintln!("{r}: rendered again");
+    }
     crate::outln!(
-        "{}: {} views ({} rendered, {} already done){} in {:.1} s",
+        "{}: {} views ({} rendered{}, {} already done and checked){} in {:.1} s",
         a.out.display(),
         s.views_total,
         s.views_rendered,
+        if s.repaired.is_empty() { String::new() } else { format!(" ({} of them damaged)", s.repaired.len()) },
         s.views_skipped,
         s.pairs.map(|p| format!(", {p} pairs")).unwrap_or_default(),
         t0.elapsed().as_secs_f64()
@@ -468,15 +567,44 @@ fn run_cmd(a: RunArgs) -> CliResult {
 }
 
 fn eval_cmd(a: EvalArgs) -> CliResult {
+    if a.pairs == 0 {
+        return Err(cli_err!("--pairs 0: evaluate at least one pair"));
+    }
+    if a.stride == 0 || a.stride > 1 << 16 {
+        return Err(cli_err!("--stride {}: must be in 1..=65536", a.stride));
+    }
+    if !(a.margin_sigma.is_finite() && (0.0..=1000.0).contains(&a.margin_sigma)) {
+        return Err(cli_err!("--margin-sigma {}: must be a finite number in [0, 1000]", a.margin_sigma));
+    }
+    let cfg_path = a.dataset.join("config.json");
+    if !a.dataset.is_dir() {
+        return Err(cli_err!("--dataset {}: no such folder", a.dataset.display()));
+    }
+    if !cfg_path.exists() {
+        return Err(cli_err!(
+            "{} not found: {} is not a dataset made by `matchgs datagen run`",
+            cfg_path.display(),
+            a.dataset.display()
+        ));
+    }
+    // eval writes eval.json into the dataset: it is a writer.
+    let _lock = dataset::DatasetLock::acquire(&a.dataset, dataset::LockMode::Exclusive, "evaluate").map_err(e)?;
     let geo_path = match &a.geometry {
         Some(p) => Some(p.clone()),
         None => {
             let cfg: serde_json::Value = serde_json::from_slice(
-                &std::fs::read(a.dataset.join("config.json"))
-                    .map_err(|er| cli_err!("{}: {er}", a.dataset.display()))?,
+                &std::fs::read(&cfg_path).map_err(|er| cli_err!("cannot read {}: {er}", cfg_path.display()))?,
             )
-            .map_err(|er| cli_err!("config.json: {er}"))?;
-            cfg.get("geometry").and_then(|g| g.as_str()).map(PathBuf::from)
+            .map_err(|er| cli_err!("{}: {er}", cfg_path.display()))?;
+            // Datasets written before paths were recorded absolute: relative to the working
+            // directory, else to the dataset folder.
+            cfg.get("geometry").and_then(|g| g.as_str()).map(PathBuf::from).map(|g| {
+                if g.is_relative() && !g.exists() && a.dataset.join(&g).exists() {
+                    a.dataset.join(g)
+                } else {
+                    g
+                }
+            })
         }
     };
     let geometry = geo_path.as_deref().map(dataset::read_geometry).transpose().map_err(e)?;
@@ -515,6 +643,39 @@ fn eval_cmd(a: EvalArgs) -> CliResult {
     }
     let json = serde_json::to_string_pretty(&rep).map_err(|er| cli_err!("{er}"))?;
     write_atomic(&a.dataset.join("eval.json"), json.as_bytes()).map_err(e)?;
+    dataset::add_to_manifest(&a.dataset, "eval.json").map_err(e)?;
     crate::outln!("wrote {} in {:.1} s", a.dataset.join("eval.json").display(), t0.elapsed().as_secs_f64());
+    Ok(())
+}
+
+fn verify_cmd(a: VerifyArgs) -> CliResult {
+    let rep = dataset::verify(&a.dataset).map_err(e)?;
+    for p in &rep.problems {
+        crate::outln!("damaged: {p}");
+    }
+    if !rep.finished {
+        return Err(cli_err!(
+            "{} is not finished: {} of {} views done and intact, no manifest.json (finish it with `matchgs datagen run`){}",
+            a.dataset.display(),
+            rep.views_done,
+            rep.views,
+            if rep.problems.is_empty() { String::new() } else { format!("; {} problems", rep.problems.len()) }
+        ));
+    }
+    if !rep.problems.is_empty() {
+        return Err(cli_err!(
+            "{}: {} problems (first: {}); `matchgs datagen run` with the dataset's options repairs it",
+            a.dataset.display(),
+            rep.problems.len(),
+            rep.problems[0]
+        ));
+    }
+    crate::outln!(
+        "{}: intact: {} views, {} files, {} checked (size and CRC-32)",
+        a.dataset.display(),
+        rep.views,
+        rep.files,
+        super::limits::human(rep.bytes)
+    );
     Ok(())
 }

@@ -87,6 +87,72 @@ pub struct MatchArgs {
     /// benchmark's warm-up round) rather than including the workspace's first-touch page faults.
     #[arg(long, default_value_t = 0)]
     pub warmup: usize,
+    /// Skip the check of the weights' CRC32C checksums (on by default; it reads the file once).
+    #[arg(long)]
+    pub no_verify: bool,
+    /// Refuse to start when the estimated peak memory (workspace, decoded and resized images)
+    /// exceeds this (e.g. 4G, none; default: half the machine's memory).
+    #[arg(long, value_parser = super::limits::parse_bytes)]
+    pub memory_limit: Option<u64>,
+    /// Report each finished phase on stderr (default: only when stderr is a terminal and the
+    /// network inputs exceed 1 megapixel together).
+    #[arg(long)]
+    pub progress: bool,
+}
+
+/// Most `--warmup` rounds.
+pub const MAX_WARMUP: usize = 1000;
+/// Most `--threads`.
+pub const MAX_THREADS: usize = 4096;
+
+/// Checks every option that needs no file (before anything is read or written): numbers finite
+/// and in range, `--dump` a folder, `--resize` well-formed. Returns the parsed resize mode.
+pub fn check_args(args: &MatchArgs) -> Result<Resize, super::CliError> {
+    let resize: Resize = args.resize.parse().map_err(|e: String| cli_err!("{e}"))?;
+    if let Resize::Exact(w, h) | Resize::Long(w @ h) = resize {
+        let max = image_io::MAX_DECODE_SIDE as usize;
+        if w > max || h > max {
+            return Err(cli_err!("--resize {}: sides above {max} are not supported", args.resize));
+        }
+    }
+    if args.dump_conf && args.dump.is_none() {
+        return Err(cli_err!("--dump-conf needs --dump DIR"));
+    }
+    if !(args.viz_threshold.is_finite() && args.viz_threshold > 0.0) {
+        return Err(cli_err!("--viz-threshold {}: must be a positive number of pixels", args.viz_threshold));
+    }
+    if let Some(t) = args.threshold {
+        if !t.is_finite() {
+            return Err(cli_err!("--threshold {t}: must be a finite number"));
+        }
+    }
+    if args.viz_max == Some(0) {
+        return Err(cli_err!("--viz-max 0: draw at least one match (or leave out --viz)"));
+    }
+    match args.threads {
+        Some(0) => return Err(cli_err!("--threads must be at least 1")),
+        Some(n) if n > MAX_THREADS => return Err(cli_err!("--threads {n}: at most {MAX_THREADS}")),
+        _ => {}
+    }
+    if args.warmup > MAX_WARMUP {
+        return Err(cli_err!("--warmup {}: at most {MAX_WARMUP}", args.warmup));
+    }
+    if let Some(d) = &args.dump {
+        if d.exists() && !d.is_dir() {
+            return Err(cli_err!(
+                "--dump {}: this is an existing file; --dump takes a folder to write the .npy files into",
+                d.display()
+            ));
+        }
+    }
+    for (flag, p) in [("--json", &args.json), ("--viz", &args.viz)] {
+        if let Some(p) = p {
+            if p.is_dir() {
+                return Err(cli_err!("{flag} {}: this is a folder; {flag} takes a file name", p.display()));
+            }
+        }
+    }
+    Ok(resize)
 }
 
 /// What the reported coordinates are (printed, and recorded in `--json`).
@@ -103,6 +169,8 @@ struct Recorder {
     coarse: Vec<CoarseMatch>,
     w_c: (usize, usize),
     conf: Option<Vec<f32>>,
+    /// Print each finished phase on stderr.
+    progress: bool,
 }
 
 impl Inspector for Recorder {
@@ -135,6 +203,13 @@ impl Inspector for Recorder {
             Phase::FineMatching => "fine_matching",
         };
         self.phases.push((name, now.duration_since(self.last).as_secs_f64() * 1e3));
+        if self.progress {
+            eprintln!(
+                "match: {name} done ({:.1} s, {:.1} s in all)",
+                now.duration_since(self.last).as_secs_f64(),
+                now.duration_since(self.start).as_secs_f64()
+            );
+        }
         self.last = now;
     }
 }
@@ -145,24 +220,45 @@ struct Prepared {
     net: Gray,
 }
 
-fn prepare(path: &Path, resize: Resize) -> Result<Prepared, super::CliError> {
-    let original = image_io::load_gray(path).map_err(|e| cli_err!("{e}"))?;
-    let (tw, th) = image_io::target_size(original.width, original.height, resize)
-        .map_err(|e| cli_err!("{}: {e}", path.display()))?;
-    let net = image_io::resize(&original, tw, th);
-    Ok(Prepared { path: path.to_path_buf(), original, net })
+/// An image's bytes and sizes, read before any pixel is decoded.
+struct Sized {
+    path: PathBuf,
+    bytes: Vec<u8>,
+    size: (usize, usize),
+    net: (usize, usize),
+}
+
+fn read_sized(path: &Path, resize: Resize) -> Result<Sized, super::CliError> {
+    let bytes = std::fs::read(path).map_err(|e| cli_err!("cannot open image {}: {e}", path.display()))?;
+    let (w, h) = image_io::dimensions(&bytes).map_err(|e| cli_err!("{}: {e}", path.display()))?;
+    let net = image_io::target_size(w, h, resize).map_err(|e| cli_err!("{}: {e}", path.display()))?;
+    Ok(Sized { path: path.to_path_buf(), bytes, size: (w, h), net })
+}
+
+fn prepare(s: Sized) -> Result<Prepared, super::CliError> {
+    let original = image_io::decode_gray(&s.bytes).map_err(|e| cli_err!("{}: {e}", s.path.display()))?;
+    if (original.width, original.height) != s.size {
+        return Err(cli_err!("{}: the decoded size differs from the header's", s.path.display()));
+    }
+    let net = image_io::resize(&original, s.net.0, s.net.1);
+    Ok(Prepared { path: s.path, original, net })
 }
 
 pub fn run(args: MatchArgs) -> CliResult {
     let t_start = Instant::now();
-    let resize: Resize = args.resize.parse().map_err(|e: String| cli_err!("{e}"))?;
-    if args.dump_conf && args.dump.is_none() {
-        return Err(cli_err!("--dump-conf needs --dump DIR"));
-    }
+    let resize = check_args(&args)?;
     let bytes = AlignedVec::read_file(&args.weights)
         .map_err(|e| cli_err!("cannot read weights {}: {e}", args.weights.display()))?;
     let file = WeightsFile::parse(&bytes)
         .map_err(|e| cli_err!("{}: not a valid weights file: {e}", args.weights.display()))?;
+    if !args.no_verify {
+        file.verify_checksums().map_err(|e| {
+            cli_err!(
+                "{}: the weights are damaged: {e} (convert or download the file again; --no-verify skips this check)",
+                args.weights.display()
+            )
+        })?;
+    }
     let model = Model::from_weights(&file).map_err(|e| cli_err!("{}: {e}", args.weights.display()))?;
     let cfg = *model.config();
     if cfg.output_offset.is_none() {
@@ -174,9 +270,6 @@ pub fn run(args: MatchArgs) -> CliResult {
             args.weights.display()
         );
     }
-    if !(args.viz_threshold.is_finite() && args.viz_threshold > 0.0) {
-        return Err(cli_err!("--viz-threshold must be a positive number of pixels"));
-    }
     let read_matrix = |p: &Path| -> Result<[f64; 9], super::CliError> {
         let text = std::fs::read_to_string(p).map_err(|e| cli_err!("cannot read {}: {e}", p.display()))?;
         viz::parse_matrix3(&text).map_err(|e| cli_err!("{}: {e}", p.display()))
@@ -184,8 +277,39 @@ pub fn run(args: MatchArgs) -> CliResult {
     let homography = args.viz_homography.as_deref().map(read_matrix).transpose()?;
     let fundamental = args.viz_fundamental.as_deref().map(read_matrix).transpose()?;
 
-    let p0 = prepare(&args.img0, resize)?;
-    let p1 = prepare(&args.img1, resize)?;
+    let s0 = read_sized(&args.img0, resize)?;
+    let s1 = read_sized(&args.img1, resize)?;
+    let threads = args.threads.unwrap_or_else(ScopedThreads::available);
+    let executor = ScopedThreads::new(threads);
+    // Sizes and memory before any pixel is decoded or resized.
+    let ws_len = matchgs_core::workspace_len_tasks(&cfg, (s0.net.1, s0.net.0), (s1.net.1, s1.net.0), executor.tasks())
+        .map_err(|e| cli_err!("{e}"))?;
+    let peak = peak_memory(&args, ws_len, &s0, &s1);
+    super::limits::check(
+        &format!("matching {}x{} with {}x{}", s0.net.0, s0.net.1, s1.net.0, s1.net.1),
+        peak,
+        &format!(
+            " (workspace {}, images and outputs {})",
+            super::limits::human(ws_len as u64),
+            super::limits::human(peak - ws_len as u64)
+        ),
+        super::limits::limit(args.memory_limit),
+        "match smaller images (--resize long=N), or raise --memory-limit",
+    )?;
+    let net_pixels = s0.net.0 * s0.net.1 + s1.net.0 * s1.net.1;
+    let progress = args.progress || (std::io::IsTerminal::is_terminal(&std::io::stderr()) && net_pixels > 1 << 20);
+    if progress {
+        eprintln!(
+            "match: {}x{} and {}x{}, workspace {}, {threads} threads",
+            s0.net.0,
+            s0.net.1,
+            s1.net.0,
+            s1.net.1,
+            super::limits::human(ws_len as u64)
+        );
+    }
+    let p0 = prepare(s0)?;
+    let p1 = prepare(s1)?;
     let t_loaded = Instant::now();
 
     let mode = match args.mode {
@@ -194,24 +318,12 @@ pub fn run(args: MatchArgs) -> CliResult {
     };
     let mut opts = MatchOptions::from_config(&cfg, mode);
     if let Some(t) = args.threshold {
-        if !t.is_finite() {
-            return Err(cli_err!("--threshold must be a finite number"));
-        }
         opts.threshold = t;
     }
     if let Some(b) = args.border {
         opts.border_rm = b;
     }
     let (n0, n1) = (&p0.net, &p1.net);
-    let threads = match args.threads {
-        Some(0) => return Err(cli_err!("--threads must be at least 1")),
-        Some(n) => n,
-        None => ScopedThreads::available(),
-    };
-    let executor = ScopedThreads::new(threads);
-    let ws_len =
-        matchgs_core::workspace_len_tasks(&cfg, (n0.height, n0.width), (n1.height, n1.width), executor.tasks())
-            .map_err(|e| cli_err!("{e}"))?;
     let mut workspace = vec![0u8; ws_len];
     let capacity = (n0.height / 8) * (n0.width / 8);
     let mut out = vec![Match { x0: 0.0, y0: 0.0, x1: 0.0, y1: 0.0, confidence: 0.0, i: 0, j: 0 }; capacity];
@@ -232,6 +344,7 @@ pub fn run(args: MatchArgs) -> CliResult {
         coarse: Vec::new(),
         w_c: (0, 0),
         conf: if args.dump_conf { Some(Vec::new()) } else { None },
+        progress,
     };
     let stats = model
         .match_pair_with(&g0, &g1, &opts, &mut workspace, &mut out, &mut rec, &executor)
@@ -366,6 +479,25 @@ pub fn run(args: MatchArgs) -> CliResult {
         );
     }
     Ok(())
+}
+
+/// The peak bytes of a match: the workspace, each image's encoded bytes, its decoded pixels (at most
+/// 8 bytes each: 16-bit RGBA), its grayscale and network copies, the matches, the optional
+/// confidence matrix of `--dump-conf` and the `--viz` picture.
+fn peak_memory(args: &MatchArgs, ws_len: usize, s0: &Sized, s1: &Sized) -> u64 {
+    let img = |s: &Sized| {
+        let px = (s.size.0 * s.size.1) as u64;
+        s.bytes.len() as u64 + px * 9 + (s.net.0 * s.net.1) as u64
+    };
+    let cells = |s: &Sized| ((s.net.0 / 8) * (s.net.1 / 8)) as u64;
+    let mut total = ws_len as u64 + img(s0) + img(s1) + cells(s0) * 64;
+    if args.dump_conf {
+        total += cells(s0) * cells(s1) * 4;
+    }
+    if args.viz.is_some() {
+        total += ((s0.size.0 + s1.size.0) * s0.size.1.max(s1.size.1) * 3) as u64;
+    }
+    total
 }
 
 /// Creates the parent directory of an output file (so `--viz out/matches.png` works on a fresh tree).

@@ -3,6 +3,7 @@
 pub mod convert;
 pub mod datagen;
 pub mod inspect;
+pub mod limits;
 pub mod match_cmd;
 
 /// A one-line, user-facing error.

@@ -6,7 +6,8 @@ use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
-use super::{load_depth, read_json, DatasetConfig, Plan};
+use super::manifest::{Manifest, MANIFEST_FILE};
+use super::{load_depth, read_json, view_name, DatasetConfig, Plan};
 use crate::corr::{self, DepthView, Pair, TableI, TableISum};
 use crate::npy;
 use crate::render::DepthMode;
@@ -61,6 +62,9 @@ fn percentile(v: &mut [f64], q: f64) -> f64 {
 
 /// Table I (and, with `geometry`, errors against the exact geometry) for every depth kind stored in
 /// `dir`, over at most `max_pairs` pairs, every `stride`-th pixel, both directions of each pair.
+///
+/// `dir` must be a finished dataset (with `manifest.json`); every file read is checked against the
+/// manifest first, and a missing or damaged one is named in the error.
 pub fn evaluate(
     dir: &Path,
     geometry: Option<&Geometry>,
@@ -68,6 +72,37 @@ pub fn evaluate(
     stride: usize,
     margin_sigma: f64,
 ) -> Result<EvalReport> {
+    if stride == 0 {
+        return Err(serr!("--stride 0: the pixel stride must be at least 1"));
+    }
+    if !(margin_sigma.is_finite() && margin_sigma >= 0.0) {
+        return Err(serr!("--margin-sigma {margin_sigma}: must be a finite number >= 0"));
+    }
+    if !dir.join("config.json").exists() {
+        return Err(serr!(
+            "{} has no config.json: it is not a dataset made by `matchgs datagen run`",
+            dir.join("config.json").display()
+        ));
+    }
+    let manifest = Manifest::read(dir)?.ok_or_else(|| {
+        serr!(
+            "{} has no {MANIFEST_FILE}: the dataset is not finished (run `matchgs datagen run` on it again to finish it)",
+            dir.display()
+        )
+    })?;
+    let damaged = |paths: &[String]| -> Result<()> {
+        let problems = manifest.check(dir, Some(paths));
+        if problems.is_empty() {
+            Ok(())
+        } else {
+            Err(serr!(
+                "{} is damaged: {} (`matchgs datagen run` with the same options repairs it)",
+                dir.display(),
+                problems.join("; ")
+            ))
+        }
+    };
+    damaged(&["config.json".into(), "views.json".into(), "pairs.npy".into()])?;
     let cfg: DatasetConfig = read_json(&dir.join("config.json"))?;
     let plan: Plan = read_json(&dir.join("views.json"))?;
     let (pairs, shape) = npy::read::<i64>(&dir.join("pairs.npy")).map_err(SplatError)?;
@@ -89,6 +124,16 @@ pub fn evaluate(
     if sources.is_empty() {
         sources.push((cfg.depth.name().to_string(), "depths".to_string()));
     }
+    let mut used: Vec<String> = Vec::new();
+    for (_, d) in &sources {
+        for &(i, j) in &pairs {
+            used.push(format!("{d}/{}.npy", view_name(i)));
+            used.push(format!("{d}/{}.npy", view_name(j)));
+        }
+    }
+    used.sort();
+    used.dedup();
+    damaged(&used)?;
     let mut analytic_depth: BTreeMap<usize, Vec<f32>> = BTreeMap::new();
     let mut interior: BTreeMap<usize, Vec<bool>> = BTreeMap::new();
     if let Some(g) = geometry {
