@@ -536,9 +536,10 @@ fn write_plan_arrays(out: &Path, plan: &Plan) -> Result<()> {
 ///
 /// Before anything is written: the configuration is validated ([`DatasetConfig::validate`]), its
 /// inputs resolved ([`DatasetConfig::resolved`]), the scaled camera sizes checked and the memory
-/// estimated against [`RunOptions::memory_limit`]. Then the folder is locked ([`DatasetLock`]:
-/// exclusive, or shared for a shard), the temporary files of a killed run removed (exclusive
-/// only), the inputs read, and only then `config.json` written or compared. Finished views are
+/// estimated against [`RunOptions::memory_limit`], the scene read and the voxel size checked
+/// against it. Then the folder is locked ([`DatasetLock`]: exclusive, or shared for a shard), the
+/// temporary files of a killed run removed (exclusive only), and only then `config.json` written
+/// or compared. Finished views are
 /// re-checked against their records and rendered again when damaged; the run that completes the
 /// dataset writes `manifest.json` last.
 pub fn run(cfg: &DatasetConfig, out: &Path, ro: &RunOptions) -> Result<RunSummary> {
@@ -567,14 +568,8 @@ pub fn run(cfg: &DatasetConfig, out: &Path, ro: &RunOptions) -> Result<RunSummar
             return Err(serr!("bad view range {}..{}: end before start", r.start, r.end));
         }
     }
-    let partial = ro.shard.is_some() || ro.views.is_some();
-    mkdir(out)?;
-    let mode = if partial { LockMode::Shared } else { LockMode::Exclusive };
-    let _lock = DatasetLock::acquire(out, mode, "write the dataset")?;
-    let mut summary = RunSummary { estimated_memory: est.total, ..Default::default() };
-    if mode == LockMode::Exclusive {
-        summary.temporaries_removed = manifest::remove_temporaries(out)?;
-    }
+    // Every input is read (and the voxel size checked against the scene) before anything is
+    // written; a second writer pays for this read before it is refused, never with a mixed dataset.
     let scene = Scene::from_gaussians(ply::read(&cfg.scene)?);
     if scene.is_empty() {
         return Err(serr!("{}: the scene has no Gaussians", cfg.scene.display()));
@@ -583,6 +578,14 @@ pub fn run(cfg: &DatasetConfig, out: &Path, ro: &RunOptions) -> Result<RunSummar
         let (lo, hi) = scene.bounds();
         let side = (0..3).map(|k| hi[k] - lo[k]).fold(0.0, f64::max);
         validate::check_voxel_size(cfg.voxel_size.unwrap_or_else(|| features::default_voxel_size(&scene)), side)?;
+    }
+    let partial = ro.shard.is_some() || ro.views.is_some();
+    mkdir(out)?;
+    let mode = if partial { LockMode::Shared } else { LockMode::Exclusive };
+    let _lock = DatasetLock::acquire(out, mode, "write the dataset")?;
+    let mut summary = RunSummary { estimated_memory: est.total, ..Default::default() };
+    if mode == LockMode::Exclusive {
+        summary.temporaries_removed = manifest::remove_temporaries(out)?;
     }
     ensure_config(out, cfg)?;
     // The plan files of a finished dataset are checked against its manifest before it is removed:
