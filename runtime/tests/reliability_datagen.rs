@@ -109,50 +109,79 @@ fn assert_same(a: &[(String, Vec<u8>)], b: &[(String, Vec<u8>)], what: &str) {
     assert!(differ.is_empty(), "{what}: these files differ: {differ:?}");
 }
 
-/// Rows 2, 3 and 4: `--scale`, `--voxel-size`, `--max-rotation` (and the other numbers) are
-/// checked before any work or file write, with a message naming the option; the memory of a run
-/// is estimated and refused above `--memory-limit`.
-#[test]
-fn rows02_03_04_run_arguments_are_checked_first() {
-    let root = tmp("args");
+/// Refuses each case (the scene's own run options plus `extra`) with a message naming `needle`,
+/// quickly, and before anything is written.
+fn assert_cases_refused(name: &str, cases: &[(&[&str], &str)]) {
+    let root = tmp(name);
     let s = scene(&root);
     let out = root.join("ds");
-    let cases: &[(&[&str], &str)] = &[
-        (&["--scale", "1000"], "--scale"),
-        (&["--scale", "NaN"], "--scale"),
-        (&["--scale", "30", "--memory-limit", "50M"], "--memory-limit"),
-        (&["--voxel-size", "0"], "--voxel-size"),
-        (&["--voxel-size", "1e-9"], "--voxel-size"),
-        (&["--voxel-size=-1"], "--voxel-size"),
-        (&["--max-rotation", "NaN"], "--max-rotation"),
-        (&["--max-rotation", "inf"], "--max-rotation"),
-        (&["--max-rotation", "400"], "--max-rotation"),
-        (&["--translation-factor", "NaN"], "--translation-factor"),
-        (&["--gt-eps", "0"], "--gt-eps"),
-        (&["--overlap-min", "0.8", "--overlap-max", "0.2"], "--overlap-min"),
-        (&["--alpha-min", "2"], "--alpha-min"),
-        (&["--background", "0", "NaN", "0"], "--background"),
-        (&["--tau", "NaN"], "--tau"),
-        (&["--check-sigma", "0"], "--check-sigma"),
-        (&["--pairs-per-view", "0"], "--pairs-per-view"),
-        (&["--threads", "100000"], "--threads"),
-        (&["--novel-per-view", "1000000"], "--novel-per-view"),
-    ];
     for (extra, needle) in cases {
         let r = run(&s, &out, extra);
         assert_refused(&r, &[needle]);
         assert!(r.secs < 10.0, "{extra:?} took {:.1} s", r.secs);
-        // 1e-9 needs the scene's size, read before the folder is created or anything written.
         assert!(!out.exists(), "{extra:?}: nothing may be written before the arguments are checked");
     }
-    let r = run(&s, &out, &["--scale", "30", "--memory-limit", "50M"]);
+}
+
+/// Row 2: `--scale` is checked (with the scaled sizes) and the run's memory estimated against
+/// `--memory-limit` before any work (`--scale 1000` was killed by the OOM killer at 24 GB).
+#[test]
+fn row02_scale_and_memory_are_checked_first() {
+    assert_cases_refused(
+        "row02",
+        &[
+            (&["--scale", "1000"], "--scale"),
+            (&["--scale", "NaN"], "--scale"),
+            (&["--scale", "30", "--memory-limit", "50M"], "--memory-limit"),
+        ],
+    );
+    let root = tmp("row02b");
+    let s = scene(&root);
+    let r = run(&s, &root.join("ds"), &["--scale", "30", "--memory-limit", "50M"]);
     assert!(r.stderr.contains("needs about") && r.stderr.contains("MB"), "the numbers: {}", r.stderr);
+}
+
+/// Row 3: `--voxel-size 0` or `1e-9` (which saturated the voxel indices) is refused, the latter
+/// against the scene's size, before anything is written.
+#[test]
+fn row03_voxel_size_is_checked_first() {
+    assert_cases_refused(
+        "row03",
+        &[
+            (&["--voxel-size", "0"], "--voxel-size"),
+            (&["--voxel-size", "1e-9"], "--voxel-size"),
+            (&["--voxel-size=-1"], "--voxel-size"),
+        ],
+    );
+}
+
+/// Row 4: `--max-rotation NaN` (and every other number of `run`) is checked first.
+#[test]
+fn row04_every_run_number_is_checked_first() {
+    assert_cases_refused(
+        "row04",
+        &[
+            (&["--max-rotation", "NaN"], "--max-rotation"),
+            (&["--max-rotation", "inf"], "--max-rotation"),
+            (&["--max-rotation", "400"], "--max-rotation"),
+            (&["--translation-factor", "NaN"], "--translation-factor"),
+            (&["--gt-eps", "0"], "--gt-eps"),
+            (&["--overlap-min", "0.8", "--overlap-max", "0.2"], "--overlap-min"),
+            (&["--alpha-min", "2"], "--alpha-min"),
+            (&["--background", "0", "NaN", "0"], "--background"),
+            (&["--tau", "NaN"], "--tau"),
+            (&["--check-sigma", "0"], "--check-sigma"),
+            (&["--pairs-per-view", "0"], "--pairs-per-view"),
+            (&["--threads", "100000"], "--threads"),
+            (&["--novel-per-view", "1000000"], "--novel-per-view"),
+        ],
+    );
 }
 
 /// Row 12: `synth` checks its arguments (0 width, 0 views, 10^10 Gaussians) before writing.
 #[test]
 fn row12_synth_arguments_are_checked_first() {
-    let root = tmp("synth");
+    let root = tmp("row12");
     let out = root.join("s");
     let o = out.to_str().unwrap();
     let cases: &[(&[&str], &str)] = &[
@@ -180,10 +209,9 @@ fn row12_synth_arguments_are_checked_first() {
 
 /// Row 10: a typo in an input path writes nothing; the same files by another relative path are
 /// the same configuration; the dataset works from any working directory (`eval` included).
-/// Row 11: `eval` on a folder that is no dataset names the missing config.json.
 #[test]
-fn rows10_11_inputs_before_config_and_paths_as_files() {
-    let root = tmp("paths");
+fn row10_inputs_before_config_and_paths_as_files() {
+    let root = tmp("row10");
     let s = scene(&root);
     let out = root.join("ds");
     let r = dg_in(
@@ -213,7 +241,12 @@ fn rows10_11_inputs_before_config_and_paths_as_files() {
     assert!(r.stdout.contains("within 0.1 px") && !r.stdout.contains("| - |"), "with the geometry: {}", r.stdout);
     let r = verify(&out);
     assert!(r.ok, "eval.json is recorded: {}", r.stdout);
-    // Row 11.
+}
+
+/// Row 11: `eval` (and `verify`) on a folder that is no dataset names the missing config.json.
+#[test]
+fn row11_eval_on_an_empty_folder() {
+    let root = tmp("row11");
     let empty = root.join("empty");
     std::fs::create_dir_all(&empty).unwrap();
     let r = dg(&["eval".as_ref(), "--dataset".as_ref(), empty.as_os_str()]);
@@ -222,18 +255,23 @@ fn rows10_11_inputs_before_config_and_paths_as_files() {
     assert_refused(&r, &["config.json"]);
 }
 
-/// Row 8: a temporary file of a killed run (here: in the feature export) is removed by the next
-/// run. Row 9: a truncated image or depth in a finished dataset is found by `verify` and `eval`,
-/// and the resume renders it again, giving the original bytes.
-#[test]
-fn rows08_09_temporaries_removed_and_damage_repaired() {
-    let root = tmp("damage");
+/// A finished dataset of the small scene: (scene, dataset, its files).
+fn finished(name: &str) -> (PathBuf, PathBuf, PathBuf, Vec<(String, Vec<u8>)>) {
+    let root = tmp(name);
     let s = scene(&root);
     let out = root.join("ds");
     let r = run(&s, &out, &[]);
     assert!(r.ok, "{}", r.stderr);
     assert!(verify(&out).ok, "a finished dataset verifies");
     let original = files(&out);
+    (root, s, out, original)
+}
+
+/// Row 8: a temporary file of a killed run (here: in the feature export) is removed by the next
+/// run.
+#[test]
+fn row08_temporaries_of_a_killed_run_are_removed() {
+    let (root, s, out, _) = finished("row08");
 
     // Row 8: what a SIGKILL during the feature export leaves (its run had removed the manifest).
     let orphan = out.join("gaussians.npy.4242.7.tmp");
@@ -245,6 +283,14 @@ fn rows08_09_temporaries_removed_and_damage_repaired() {
     assert!(!orphan.exists(), "the orphan temporary file is removed");
     assert!(r.stderr.contains("gaussians.npy.4242.7.tmp"), "and reported: {}", r.stderr);
     assert!(verify(&out).ok);
+    std::fs::remove_dir_all(&root).ok();
+}
+
+/// Row 9: a truncated image or depth (or a flipped bit) in a finished dataset is found by
+/// `verify` and `eval`, and the resume renders it again, giving the original bytes.
+#[test]
+fn row09_damaged_files_are_found_and_repaired() {
+    let (root, s, out, original) = finished("row09");
 
     // Row 9: a truncated image.
     let img = out.join("images/000005.png");

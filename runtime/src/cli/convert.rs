@@ -232,7 +232,7 @@ fn check_args(args: &ConvertArgs) -> CliResult {
     for (flag, v) in positive {
         if let Some(v) = v {
             if !(v.is_finite() && v > 0.0) {
-                return Err(cli_err!("{flag} {v}: must be a positive finite number"));
+                return Err(cli_err!("{flag} {v}: temperatures must be finite and positive"));
             }
         }
     }

@@ -231,6 +231,14 @@ struct Sized {
 fn read_sized(path: &Path, resize: Resize) -> Result<Sized, super::CliError> {
     let bytes = std::fs::read(path).map_err(|e| cli_err!("cannot open image {}: {e}", path.display()))?;
     let (w, h) = image_io::dimensions(&bytes).map_err(|e| cli_err!("{}: {e}", path.display()))?;
+    let max = image_io::MAX_DECODE_SIDE as usize;
+    if w > max || h > max || (w * h) as u64 > image_io::MAX_DECODE_BYTES {
+        return Err(cli_err!(
+            "{}: cannot decode image: it is {w}x{h}; images above {max} pixels a side or {} MB decoded are refused",
+            path.display(),
+            image_io::MAX_DECODE_BYTES >> 20
+        ));
+    }
     let net = image_io::target_size(w, h, resize).map_err(|e| cli_err!("{}: {e}", path.display()))?;
     Ok(Sized { path: path.to_path_buf(), bytes, size: (w, h), net })
 }
