@@ -225,8 +225,8 @@ pub fn same_file(a: &std::path::Path, b: &std::path::Path) -> bool {
     matches!((canon(a), canon(b)), (Some(x), Some(y)) if x == y)
 }
 
-/// Checks the numeric flags before anything is read.
-fn check_args(args: &ConvertArgs) -> CliResult {
+/// Checks the numeric flags and the output path before anything is read.
+pub fn check_args(args: &ConvertArgs) -> CliResult {
     let positive =
         [("--dsmax-temperature", args.dsmax_temperature), ("--regress-temperature", args.regress_temperature)];
     for (flag, v) in positive {

@@ -296,6 +296,31 @@ pub fn run(cmd: DatagenCommand) -> CliResult {
     }
 }
 
+/// The argument checks of a `datagen` command that need no input file (see [`super::check`]).
+pub fn check(cmd: &DatagenCommand) -> CliResult {
+    match cmd {
+        DatagenCommand::Synth(a) => synth_config(a).map(|_| ()),
+        DatagenCommand::Render(a) => check_render_args(a),
+        DatagenCommand::Run(a) => run_config(a).map(|_| ()),
+        DatagenCommand::Eval(a) => check_eval_args(a),
+        DatagenCommand::Verify(_) => Ok(()),
+    }
+}
+
+/// Checks the numeric options of `eval`.
+pub fn check_eval_args(a: &EvalArgs) -> CliResult {
+    if a.pairs == 0 {
+        return Err(cli_err!("--pairs 0: evaluate at least one pair"));
+    }
+    if a.stride == 0 || a.stride > 1 << 16 {
+        return Err(cli_err!("--stride {}: must be in 1..=65536", a.stride));
+    }
+    if !(a.margin_sigma.is_finite() && (0.0..=1000.0).contains(&a.margin_sigma)) {
+        return Err(cli_err!("--margin-sigma {}: must be a finite number in [0, 1000]", a.margin_sigma));
+    }
+    Ok(())
+}
+
 fn check_threads(threads: usize) -> CliResult {
     if threads > MAX_THREADS {
         return Err(cli_err!("--threads {threads}: at most {MAX_THREADS} (0: all cores)"));
@@ -567,15 +592,7 @@ fn run_cmd(a: RunArgs) -> CliResult {
 }
 
 fn eval_cmd(a: EvalArgs) -> CliResult {
-    if a.pairs == 0 {
-        return Err(cli_err!("--pairs 0: evaluate at least one pair"));
-    }
-    if a.stride == 0 || a.stride > 1 << 16 {
-        return Err(cli_err!("--stride {}: must be in 1..=65536", a.stride));
-    }
-    if !(a.margin_sigma.is_finite() && (0.0..=1000.0).contains(&a.margin_sigma)) {
-        return Err(cli_err!("--margin-sigma {}: must be a finite number in [0, 1000]", a.margin_sigma));
-    }
+    check_eval_args(&a)?;
     let cfg_path = a.dataset.join("config.json");
     if !a.dataset.is_dir() {
         return Err(cli_err!("--dataset {}: no such folder", a.dataset.display()));
