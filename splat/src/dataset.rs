@@ -15,7 +15,7 @@
 //! Reliability (docs/reliability.md): the configuration is validated and the memory estimated
 //! before anything is written; the folder is locked ([`lock`]); every view's files are recorded
 //! with size and CRC-32 in its `meta/` file, and the finished dataset in `manifest.json`
-//! ([`manifest`]); a resume re-checks what it skips and renders damaged views again; [`verify`]
+//! ([`manifest`]); a resume re-checks what it skips and renders damaged views again; [`verify()`]
 //! checks a whole dataset.
 
 use std::collections::BTreeMap;

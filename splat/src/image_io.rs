@@ -204,6 +204,20 @@ pub fn colorize_depth(depth: &[f32], width: usize, height: usize) -> Rgb8 {
     img
 }
 
+fn ramp(t: f32) -> [u8; 3] {
+    // Piecewise-linear blue -> cyan -> green -> yellow -> red.
+    let stops: [[f32; 3]; 5] =
+        [[0.19, 0.07, 0.23], [0.1, 0.6, 0.9], [0.2, 0.85, 0.4], [0.95, 0.8, 0.1], [0.8, 0.1, 0.05]];
+    let x = t * 4.0;
+    let i = (x.floor() as usize).min(3);
+    let a = x - i as f32;
+    let mut c = [0u8; 3];
+    for k in 0..3 {
+        c[k] = quantize(stops[i][k] * (1.0 - a) + stops[i + 1][k] * a);
+    }
+    c
+}
+
 #[cfg(test)]
 mod tests {
     use super::check_complete;
@@ -223,18 +237,4 @@ mod tests {
         assert_eq!(check_complete(&png), Ok(()));
         assert!(check_complete(&png[..png.len() - 6]).is_err());
     }
-}
-
-fn ramp(t: f32) -> [u8; 3] {
-    // Piecewise-linear blue -> cyan -> green -> yellow -> red.
-    let stops: [[f32; 3]; 5] =
-        [[0.19, 0.07, 0.23], [0.1, 0.6, 0.9], [0.2, 0.85, 0.4], [0.95, 0.8, 0.1], [0.8, 0.1, 0.05]];
-    let x = t * 4.0;
-    let i = (x.floor() as usize).min(3);
-    let a = x - i as f32;
-    let mut c = [0u8; 3];
-    for k in 0..3 {
-        c[k] = quantize(stops[i][k] * (1.0 - a) + stops[i + 1][k] * a);
-    }
-    c
 }
