@@ -463,6 +463,9 @@ fn render_cmd(a: RenderArgs) -> CliResult {
         ..RenderOptions::default()
     };
     let mut r = Renderer::new();
+    if std::io::IsTerminal::is_terminal(&std::io::stderr()) {
+        eprintln!("render: {} ({}x{}), {n} Gaussians ...", cam.name, cam.width, cam.height);
+    }
     let t1 = Instant::now();
     let f = r.render(&scene, &cam, &opts, None);
     let secs = t1.elapsed().as_secs_f64();

@@ -38,6 +38,7 @@ pub struct DatasetLock {
     file: File,
     path: PathBuf,
     mode: LockMode,
+    writable: bool,
 }
 
 impl DatasetLock {
@@ -46,13 +47,16 @@ impl DatasetLock {
     /// process id when another process holds it in a conflicting mode.
     pub fn acquire(dir: &Path, mode: LockMode, what: &str) -> Result<DatasetLock> {
         let path = dir.join(LOCK_FILE);
-        let mut file = OpenOptions::new()
-            .read(true)
-            .write(true)
-            .create(true)
-            .truncate(false)
-            .open(&path)
-            .map_err(|e| serr!("cannot open the dataset lock {}: {e}", path.display()))?;
+        let opened = OpenOptions::new().read(true).write(true).create(true).truncate(false).open(&path);
+        // A reader (`verify`) of a read-only dataset locks a read-only descriptor instead.
+        let (mut file, writable) = match opened {
+            Ok(f) => (f, true),
+            Err(e) if mode == LockMode::Shared => match File::open(&path) {
+                Ok(f) => (f, false),
+                Err(_) => return Err(serr!("cannot open the dataset lock {}: {e}", path.display())),
+            },
+            Err(e) => return Err(serr!("cannot open the dataset lock {}: {e}", path.display())),
+        };
         let r = match mode {
             LockMode::Exclusive => file.try_lock(),
             LockMode::Shared => file.try_lock_shared(),
@@ -78,10 +82,10 @@ impl DatasetLock {
         }
         // Only the holder writes its id; shared holders overwrite each other (any one is named).
         let id = format!("pid {}", std::process::id());
-        if file.set_len(0).is_ok() && file.seek(SeekFrom::Start(0)).is_ok() {
+        if writable && file.set_len(0).is_ok() && file.seek(SeekFrom::Start(0)).is_ok() {
             file.write_all(id.as_bytes()).ok();
         }
-        Ok(DatasetLock { file, path, mode })
+        Ok(DatasetLock { file, path, mode, writable })
     }
 
     pub fn mode(&self) -> LockMode {
@@ -97,9 +101,34 @@ impl Drop for DatasetLock {
     fn drop(&mut self) {
         // Empty the file when no other holder remains (an exclusive holder, or the last shard:
         // converting to exclusive succeeds only then), so a finished folder's lock file is empty.
-        if self.mode == LockMode::Exclusive || self.file.try_lock().is_ok() {
+        if self.writable && (self.mode == LockMode::Exclusive || self.file.try_lock().is_ok()) {
             self.file.set_len(0).ok();
         }
         self.file.unlock().ok();
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn exclusive_and_shared_holders_exclude_each_other() {
+        let dir = std::env::temp_dir().join(format!("matchgs_lock_{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let a = DatasetLock::acquire(&dir, LockMode::Exclusive, "write").unwrap();
+        let e = DatasetLock::acquire(&dir, LockMode::Shared, "verify").unwrap_err();
+        assert!(e.0.contains(&format!("pid {}", std::process::id())) && e.0.contains("cannot verify"), "{e}");
+        drop(a);
+        let (b, c) = (
+            DatasetLock::acquire(&dir, LockMode::Shared, "write").unwrap(),
+            DatasetLock::acquire(&dir, LockMode::Shared, "write").unwrap(),
+        );
+        assert!(DatasetLock::acquire(&dir, LockMode::Exclusive, "write").is_err());
+        drop((b, c));
+        let d = DatasetLock::acquire(&dir, LockMode::Exclusive, "write").unwrap();
+        drop(d);
+        assert_eq!(std::fs::read(dir.join(LOCK_FILE)).unwrap(), b"", "released: the lock file is empty");
+        std::fs::remove_dir_all(&dir).ok();
     }
 }
