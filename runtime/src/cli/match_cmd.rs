@@ -291,7 +291,7 @@ pub fn run(args: MatchArgs) -> CliResult {
     let executor = ScopedThreads::new(threads);
     // Sizes and memory before any pixel is decoded or resized.
     let ws_len = matchgs_core::workspace_len_tasks(&cfg, (s0.net.1, s0.net.0), (s1.net.1, s1.net.0), executor.tasks())
-        .map_err(|e| cli_err!("{e}"))?;
+        .map_err(|e| cli_err!("{} and {}: {e}", s0.path.display(), s1.path.display()))?;
     let peak = peak_memory(&args, ws_len, &s0, &s1);
     super::limits::check(
         &format!("matching {}x{} with {}x{}", s0.net.0, s0.net.1, s1.net.0, s1.net.1),
