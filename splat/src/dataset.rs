@@ -539,9 +539,8 @@ fn write_plan_arrays(out: &Path, plan: &Plan) -> Result<()> {
 /// estimated against [`RunOptions::memory_limit`], the scene read and the voxel size checked
 /// against it. Then the folder is locked ([`DatasetLock`]: exclusive, or shared for a shard), the
 /// temporary files of a killed run removed (exclusive only), and only then `config.json` written
-/// or compared. Finished views are
-/// re-checked against their records and rendered again when damaged; the run that completes the
-/// dataset writes `manifest.json` last.
+/// or compared. Finished views are re-checked against their records and rendered again when
+/// damaged; the run that completes the dataset writes `manifest.json` last.
 pub fn run(cfg: &DatasetConfig, out: &Path, ro: &RunOptions) -> Result<RunSummary> {
     cfg.validate()?;
     let cfg = &cfg.resolved()?;
