@@ -33,6 +33,7 @@ pub mod dataset;
 pub mod draw;
 pub mod features;
 pub mod image_io;
+pub mod mesh;
 pub mod npy;
 pub mod ply;
 pub mod render;

@@ -1,4 +1,4 @@
-//! `matchgs datagen synth | render | run | eval | verify`: the splat data generator
+//! `matchgs datagen synth | render | run | eval | verify | mesh2splat`: the splat data generator
 //! (docs/datagen.md). Every numeric option is checked, and the memory estimated against
 //! `--memory-limit`, before any work or file write (docs/reliability.md).
 
@@ -53,6 +53,9 @@ pub enum DatagenCommand {
     /// Check a whole dataset: every file against manifest.json (size, CRC-32), its structure, no
     /// stray or temporary files. Exit status 0 only for a finished, intact dataset.
     Verify(VerifyArgs),
+    /// Convert a textured triangle mesh (.obj with .mtl, .gltf, .glb) to a 3DGS PLY of plane
+    /// Gaussians tiling its surfaces at a chosen pixel footprint.
+    Mesh2splat(super::mesh2splat::Mesh2SplatArgs),
 }
 
 #[derive(clap::Args)]
@@ -293,6 +296,7 @@ pub fn run(cmd: DatagenCommand) -> CliResult {
         DatagenCommand::Run(a) => run_cmd(*a),
         DatagenCommand::Eval(a) => eval_cmd(a),
         DatagenCommand::Verify(a) => verify_cmd(a),
+        DatagenCommand::Mesh2splat(a) => super::mesh2splat::run(a),
     }
 }
 
@@ -304,6 +308,7 @@ pub fn check(cmd: &DatagenCommand) -> CliResult {
         DatagenCommand::Run(a) => run_config(a).map(|_| ()),
         DatagenCommand::Eval(a) => check_eval_args(a),
         DatagenCommand::Verify(_) => Ok(()),
+        DatagenCommand::Mesh2splat(a) => super::mesh2splat::check(a),
     }
 }
 

@@ -5,6 +5,7 @@ pub mod datagen;
 pub mod inspect;
 pub mod limits;
 pub mod match_cmd;
+pub mod mesh2splat;
 
 /// A one-line, user-facing error.
 #[derive(Debug)]

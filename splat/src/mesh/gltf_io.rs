@@ -1,0 +1,122 @@
+//! glTF 2.0 through the `gltf` crate: every triangle primitive of every node of the default scene
+//! (or of all scenes when none is marked), node transforms applied, the PBR base colour and its
+//! texture (texture coordinate set 0) as the material.
+
+use std::path::Path;
+
+use glam::{DMat4, DVec3};
+
+use super::{Material, TriMesh, Triangle};
+use crate::image_io::Texture;
+use crate::{serr, Result};
+
+pub(super) fn load(path: &Path) -> Result<TriMesh> {
+    let (doc, buffers, images) =
+        gltf::import(path).map_err(|e| serr!("{}: cannot read the glTF file: {e}", path.display()))?;
+    let mut mesh = TriMesh::default();
+    for m in doc.materials() {
+        let pbr = m.pbr_metallic_roughness();
+        let f = pbr.base_color_factor();
+        let texture = match pbr.base_color_texture() {
+            Some(info) => {
+                let k = info.texture().source().index();
+                let img = images.get(k).ok_or_else(|| serr!("{}: image {k} is missing", path.display()))?;
+                Some(texture_of(img).map_err(|e| serr!("{}: image {k}: {e}", path.display()))?)
+            }
+            None => None,
+        };
+        let name = m.name().unwrap_or("unnamed").to_string();
+        mesh.materials.push(Material { name, base_color: [f[0], f[1], f[2]], texture });
+    }
+    let fallback = mesh.materials.len() as u32;
+    mesh.materials.push(Material::default());
+    let scenes: Vec<gltf::Scene> = match doc.default_scene() {
+        Some(s) => vec![s],
+        None => doc.scenes().collect(),
+    };
+    for scene in scenes {
+        for node in scene.nodes() {
+            add_node(&mut mesh, &node, DMat4::IDENTITY, &buffers, fallback, path)?;
+        }
+    }
+    Ok(mesh)
+}
+
+fn add_node(
+    mesh: &mut TriMesh,
+    node: &gltf::Node,
+    parent: DMat4,
+    buffers: &[gltf::buffer::Data],
+    fallback: u32,
+    path: &Path,
+) -> Result<()> {
+    let local = DMat4::from_cols_array_2d(&node.transform().matrix().map(|c| c.map(|v| v as f64)));
+    let world = parent * local;
+    if let Some(m) = node.mesh() {
+        for prim in m.primitives() {
+            if prim.mode() != gltf::mesh::Mode::Triangles {
+                continue;
+            }
+            let reader = prim.reader(|b| buffers.get(b.index()).map(|d| &d.0[..]));
+            let Some(positions) = reader.read_positions() else { continue };
+            let v0 = mesh.positions.len() as u32;
+            mesh.positions
+                .extend(positions.map(|p| world.transform_point3(DVec3::new(p[0] as f64, p[1] as f64, p[2] as f64))));
+            let n = mesh.positions.len() as u32 - v0;
+            let t0 = mesh.uvs.len() as u32;
+            // glTF's v points down the image; ours up.
+            let uvs: Vec<[f64; 2]> = reader
+                .read_tex_coords(0)
+                .map(|t| t.into_f32().map(|t| [t[0] as f64, 1.0 - t[1] as f64]).collect())
+                .unwrap_or_default();
+            let has_uv = uvs.len() as u32 == n;
+            if has_uv {
+                mesh.uvs.extend(uvs);
+            }
+            let indices: Vec<u32> = match reader.read_indices() {
+                Some(i) => i.into_u32().collect(),
+                None => (0..n).collect(),
+            };
+            if let Some(&bad) = indices.iter().find(|&&i| i >= n) {
+                return Err(serr!("{}: a primitive indexes vertex {bad} of {n}", path.display()));
+            }
+            let material = prim.material().index().map_or(fallback, |i| i as u32);
+            for f in indices.chunks_exact(3) {
+                let uv = has_uv.then(|| [t0 + f[0], t0 + f[1], t0 + f[2]]);
+                mesh.triangles.push(Triangle { v: [v0 + f[0], v0 + f[1], v0 + f[2]], uv, material });
+            }
+        }
+    }
+    for child in node.children() {
+        add_node(mesh, &child, world, buffers, fallback, path)?;
+    }
+    Ok(())
+}
+
+fn texture_of(img: &gltf::image::Data) -> std::result::Result<Texture, String> {
+    use gltf::image::Format;
+    let channels = match img.format {
+        Format::R8 => 1,
+        Format::R8G8 => 2,
+        Format::R8G8B8 => 3,
+        Format::R8G8B8A8 => 4,
+        f => return Err(format!("pixel format {f:?} is not read here (8-bit textures only)")),
+    };
+    let (w, h) = (img.width as usize, img.height as usize);
+    if w == 0 || h == 0 || img.pixels.len() < w * h * channels {
+        return Err(format!("{w}x{h} texture with {} bytes", img.pixels.len()));
+    }
+    let data = img
+        .pixels
+        .chunks_exact(channels)
+        .take(w * h)
+        .flat_map(|p| {
+            let g = p[0] as f32 / 255.0;
+            match channels {
+                1 | 2 => [g, g, g],
+                _ => [g, p[1] as f32 / 255.0, p[2] as f32 / 255.0],
+            }
+        })
+        .collect();
+    Ok(Texture { width: w, height: h, data })
+}
