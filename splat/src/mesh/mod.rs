@@ -3,9 +3,9 @@
 //! [`load`] reads Wavefront OBJ (with its MTL materials and `map_Kd` textures) and glTF 2.0
 //! (`.gltf` with its buffers and images, or a binary `.glb`; node transforms applied); other
 //! formats convert to one of these first (for example `assimp export in.fbx out.glb`, from
-//! Debian's `assimp-utils`). [`to_gaussians`](splat::to_gaussians) tiles every triangle with
+//! Debian's `assimp-utils`). [`to_gaussians`] tiles every triangle with
 //! plane Gaussians at a density chosen from a target pixel footprint; the result is an ordinary
-//! 3DGS PLY ([`crate::ply::write`]). [`Raycaster`](raycast::Raycaster) intersects rays with the
+//! 3DGS PLY ([`crate::ply::write`]). [`Raycaster`] intersects rays with the
 //! mesh itself, the reference the conversion is checked against.
 
 mod gltf_io;
