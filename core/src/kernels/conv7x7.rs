@@ -26,39 +26,52 @@ pub fn conv7x7_s2(
     if weight.len() != cout * 49 || bias.len() != cout || input.len() < h * w || out.len() < cout * oh * ow {
         return Err(internal("conv7x7 shapes"));
     }
+    if oh == 0 || ow == 0 {
+        return Err(internal("conv7x7 input under 2x2"));
+    }
     match be.backend() {
         Backend::Scalar | Backend::Avx2Fma | Backend::Avx512 | Backend::Neon => {
-            scalar(weight, bias, cout, input, h, w, act, out);
-            Ok(())
+            scalar(weight, bias, input, h, w, act, out)
         }
     }
 }
 
-#[allow(clippy::too_many_arguments)]
-fn scalar(weight: &[f32], bias: &[f32], cout: usize, input: &[f32], h: usize, w: usize, act: Act, out: &mut [f32]) {
+fn scalar(
+    weight: &[f32],
+    bias: &[f32],
+    input: &[f32],
+    h: usize,
+    w: usize,
+    act: Act,
+    out: &mut [f32],
+) -> Result<(), Error> {
     let (oh, ow) = (h / 2, w / 2);
-    for (co, plane) in out.chunks_exact_mut(oh * ow).take(cout).enumerate() {
-        let k = &weight[co * 49..co * 49 + 49];
+    for ((plane, k), &b) in out.chunks_exact_mut(oh * ow).zip(weight.chunks_exact(49)).zip(bias) {
         for (oy, row) in plane.chunks_exact_mut(ow).enumerate() {
             row.iter_mut().for_each(|v| *v = 0.0);
-            for ky in 0..7 {
+            for (ky, krow) in k.chunks_exact(7).enumerate() {
                 let iy = (2 * oy + ky) as isize - 3;
                 if iy < 0 || iy >= h as isize {
                     continue;
                 }
-                let src = &input[iy as usize * w..iy as usize * w + w];
-                for kx in 0..7 {
-                    let wv = k[ky * 7 + kx];
+                let src = input.get(iy as usize * w..(iy as usize + 1) * w).ok_or(internal("conv7x7 input row"))?;
+                for (kx, &wv) in krow.iter().enumerate() {
                     // Columns whose tap 2x + kx - 3 is inside the row.
                     let x_lo = (3usize.saturating_sub(kx)).div_ceil(2);
                     let x_hi = ((w + 3 - kx).div_ceil(2)).min(ow);
-                    for ox in x_lo..x_hi {
-                        row[ox] += wv * src[2 * ox + kx - 3];
+                    if x_lo >= x_hi {
+                        continue;
+                    }
+                    let first = (2 * x_lo + kx).checked_sub(3).ok_or(internal("conv7x7 tap"))?;
+                    let taps = src.get(first..).ok_or(internal("conv7x7 tap"))?.iter().step_by(2);
+                    let outs = row.get_mut(x_lo..x_hi).ok_or(internal("conv7x7 output row"))?;
+                    for (o, &x) in outs.iter_mut().zip(taps) {
+                        *o += wv * x;
                     }
                 }
             }
-            let b = bias[co];
             row.iter_mut().for_each(|v| *v = act.apply(*v + b));
         }
     }
+    Ok(())
 }

@@ -32,18 +32,22 @@ pub fn up2_align_corners(be: Kernels, src: &[f32], c: usize, h: usize, w: usize,
     if src.len() < c * h * w || dst.len() < c * oh * ow {
         return Err(internal("upsample shapes"));
     }
+    if h == 0 || w == 0 {
+        return Err(internal("upsample of an empty map"));
+    }
     match be.backend() {
         // No SIMD variant of this kernel: every backend runs the portable one.
         Backend::Scalar | Backend::Avx2Fma | Backend::Avx512 | Backend::Neon => {
             for (sp, dp) in src.chunks_exact(h * w).zip(dst.chunks_exact_mut(oh * ow)).take(c) {
                 for (oy, drow) in dp.chunks_exact_mut(ow).enumerate() {
                     let ty = tap_align_corners(oy, h);
-                    let r0 = &sp[ty.i0 * w..ty.i0 * w + w];
-                    let r1 = &sp[ty.i1 * w..ty.i1 * w + w];
+                    let r0 = sp.get(ty.i0 * w..(ty.i0 + 1) * w).ok_or(internal("upsample row"))?;
+                    let r1 = sp.get(ty.i1 * w..(ty.i1 + 1) * w).ok_or(internal("upsample row"))?;
                     for (ox, d) in drow.iter_mut().enumerate() {
                         let tx = tap_align_corners(ox, w);
-                        let top = tx.l0 * r0[tx.i0] + tx.l1 * r0[tx.i1];
-                        let bottom = tx.l0 * r1[tx.i0] + tx.l1 * r1[tx.i1];
+                        let at = |r: &[f32], i: usize| r.get(i).copied().ok_or(internal("upsample column"));
+                        let top = tx.l0 * at(r0, tx.i0)? + tx.l1 * at(r0, tx.i1)?;
+                        let bottom = tx.l0 * at(r1, tx.i0)? + tx.l1 * at(r1, tx.i1)?;
                         *d = ty.l0 * top + ty.l1 * bottom;
                     }
                 }

@@ -15,7 +15,7 @@
 use matchgs_weights::{ModelConfig, WeightsFile};
 
 use crate::arena::{mul, scratch_layout};
-use crate::error::Error;
+use crate::error::{internal, Error};
 use crate::geometry::ImageDims;
 use crate::interface::GrayImage;
 use crate::kernels::activation::{Act, LEAKY_SLOPE};
@@ -232,6 +232,9 @@ impl Ctx<'_, '_> {
         if bias {
             let bn = Name::new(format_args!("{}.bias", wname.as_str().trim_end_matches(".weight")));
             let b = ld.get(&bn, &[cout])?;
+            if h * w == 0 {
+                return Err(internal("conv1x1 empty map"));
+            }
             for (plane, &bv) in out.chunks_exact_mut(h * w).zip(b) {
                 plane.iter_mut().for_each(|v| *v += bv);
             }
@@ -267,8 +270,9 @@ pub fn run(
     let d = dims;
     let p2 = d.h2 * d.w2;
     for y in 0..d.h {
-        let row = image.row(y).ok_or(crate::error::internal("image row"))?;
-        for (v, &px) in s.plane[y * d.w..y * d.w + d.w].iter_mut().zip(row) {
+        let row = image.row(y).ok_or(internal("image row"))?;
+        let plane = s.plane.get_mut(y * d.w..(y + 1) * d.w).ok_or(internal("image plane"))?;
+        for (v, &px) in plane.iter_mut().zip(row) {
             *v = px as f32 / 255.0;
         }
     }
@@ -425,8 +429,10 @@ fn down_stage(
     // The 1x1 stride-2 downsample reads the even rows and columns.
     for c in 0..cin {
         for y in 0..oh {
-            for xx in 0..ow {
-                sub[(c * oh + y) * ow + xx] = x[(c * h + 2 * y) * w + 2 * xx];
+            let src = x.get((c * h + 2 * y) * w..(c * h + 2 * y + 1) * w).ok_or(internal("downsample input"))?;
+            let dst = sub.get_mut((c * oh + y) * ow..(c * oh + y + 1) * ow).ok_or(internal("downsample scratch"))?;
+            for (o, &v) in dst.iter_mut().zip(src.iter().step_by(2)) {
+                *o = v;
             }
         }
     }

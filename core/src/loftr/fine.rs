@@ -66,25 +66,25 @@ pub struct FineInputs<'a> {
     pub dims: [ImageDims; 2],
 }
 
-/// Copies the `W x W` window of cell `cell` (zero padded) into `out [WW][C]`.
-fn window(map: &[f32], d: &ImageDims, c: usize, wsz: usize, cell: usize, out: &mut [f32]) {
+/// Copies the `W x W` window of cell `cell` (zero padded) into `out [WW][C]` (`c > 0`).
+fn window(map: &[f32], d: &ImageDims, c: usize, wsz: usize, cell: usize, out: &mut [f32]) -> Result<(), Error> {
     let (cy, cx) = ((cell / d.wc.max(1)) as isize, (cell % d.wc.max(1)) as isize);
     let r = (wsz / 2) as isize;
     let plane = d.h2 * d.w2;
-    for ky in 0..wsz {
-        for kx in 0..wsz {
-            let (y, x) = (4 * cy - r + ky as isize, 4 * cx - r + kx as isize);
-            let t = &mut out[(ky * wsz + kx) * c..(ky * wsz + kx + 1) * c];
-            if y < 0 || x < 0 || y >= d.h2 as isize || x >= d.w2 as isize {
-                t.iter_mut().for_each(|v| *v = 0.0);
-            } else {
-                let at = y as usize * d.w2 + x as usize;
-                for (ch, v) in t.iter_mut().enumerate() {
-                    *v = map[ch * plane + at];
-                }
+    let out = out.get_mut(..wsz * wsz * c).ok_or(internal("fine window"))?;
+    for (t, kk) in out.chunks_exact_mut(c).zip(0..) {
+        let (ky, kx) = (kk / wsz, kk % wsz);
+        let (y, x) = (4 * cy - r + ky as isize, 4 * cx - r + kx as isize);
+        if y < 0 || x < 0 || y >= d.h2 as isize || x >= d.w2 as isize {
+            t.iter_mut().for_each(|v| *v = 0.0);
+        } else {
+            let at = y as usize * d.w2 + x as usize;
+            for (ch, v) in t.iter_mut().enumerate() {
+                *v = *map.get(ch * plane + at).ok_or(internal("fine map"))?;
             }
         }
     }
+    Ok(())
 }
 
 /// Refines `coarse` into `out` (same length).
@@ -104,19 +104,26 @@ pub fn refine(
     let wsz = config.fine_window as usize;
     let ww = wsz * wsz;
     let nh = config.loftr.fine_nhead as usize;
-    let need = scratch_len(config);
-    let s = scratch.get_mut(..need).ok_or(internal("loftr fine scratch"))?;
-    let (wins, s) = s.split_at_mut(BATCH * 2 * ww * c);
-    let (cat, s) = s.split_at_mut(2 * ww * c);
-    let (heat, lscr) = s.split_at_mut(ww);
     // linspace(-1, 1, W) as torch computes it.
     let mut grid = [0.0f32; 15];
+    if c == 0 || wsz == 0 || wsz > grid.len() {
+        return Err(Error::UnsupportedConfig {
+            reason: "LoFTR fine stage needs a width > 0 and an odd window of 1 to 15",
+        });
+    }
+    let need = scratch_len(config);
+    let s = scratch.get_mut(..need).ok_or(internal("loftr fine scratch"))?;
+    let (wins, s) = s.split_at_mut_checked(BATCH * 2 * ww * c).ok_or(internal("loftr fine windows"))?;
+    let (cat, s) = s.split_at_mut_checked(2 * ww * c).ok_or(internal("loftr fine concatenation"))?;
+    let (heat, lscr) = s.split_at_mut_checked(ww).ok_or(internal("loftr fine heatmap"))?;
     let step = if wsz > 1 { 2.0 / (wsz as f32 - 1.0) } else { 0.0 };
     for (i, g) in grid.iter_mut().enumerate().take(wsz) {
         *g = if i < wsz / 2 { -1.0 + step * i as f32 } else { 1.0 - step * (wsz - 1 - i) as f32 };
     }
+    let grid = grid.get(..wsz).ok_or(internal("fine grid"))?;
     let temp = (1.0 / libm::sqrt(c as f64)) as f32;
     let [w0c, w1c] = [inputs.dims[0].wc, inputs.dims[1].wc];
+    let pair_len = 2 * ww * c;
     for (bi, (batch, outs)) in coarse.chunks(BATCH).zip(out.chunks_mut(BATCH)).enumerate() {
         // Windows, merged with the coarse projections.
         let mut ld = Loader::new(file, &mut *dequant);
@@ -128,15 +135,20 @@ pub fn refine(
         } else {
             None
         };
-        for (b, m) in batch.iter().enumerate() {
-            for (k, cell) in [(0usize, m.i as usize), (1, m.j as usize)] {
-                let w = &mut wins[(2 * b + k) * ww * c..(2 * b + k + 1) * ww * c];
-                window(inputs.maps[k], &inputs.dims[k], c, wsz, cell, w);
+        for (m, pair) in batch.iter().zip(wins.chunks_exact_mut(pair_len)) {
+            let (w0, w1) = pair.split_at_mut(ww * c);
+            for (k, cell, w) in [(0usize, m.i as usize, w0), (1, m.j as usize, w1)] {
+                let (map, dims, proj) = match k {
+                    0 => (inputs.maps[0], &inputs.dims[0], inputs.proj[0]),
+                    _ => (inputs.maps[1], &inputs.dims[1], inputs.proj[1]),
+                };
+                window(map, dims, c, wsz, cell, w)?;
                 if let Some((mw, mb)) = merge {
-                    let p = inputs.proj[k].get(cell * c..cell * c + c).ok_or(internal("coarse projection"))?;
-                    for t in 0..ww {
-                        cat[t * 2 * c..t * 2 * c + c].copy_from_slice(&w[t * c..t * c + c]);
-                        cat[t * 2 * c + c..(t + 1) * 2 * c].copy_from_slice(p);
+                    let p = proj.get(cell * c..cell * c + c).ok_or(internal("coarse projection"))?;
+                    for (ct, wt) in cat.chunks_exact_mut(2 * c).zip(w.chunks_exact(c)) {
+                        let (c0, c1) = ct.split_at_mut(c);
+                        c0.copy_from_slice(wt);
+                        c1.copy_from_slice(p);
                     }
                     linear(be, cat, ww, 2 * c, mw, c, Some(mb), Act::None, w, c)?;
                 }
@@ -145,27 +157,24 @@ pub fn refine(
         for i in 0..config.loftr.fine_layer_count as usize {
             let mut ld = Loader::new(file, &mut *dequant);
             let lw = load_layer(&mut ld, "loftr_fine", i, c)?;
-            for b in 0..batch.len() {
-                let pair = &mut wins[2 * b * ww * c..(2 * b + 2) * ww * c];
+            for pair in wins.chunks_exact_mut(pair_len).take(batch.len()) {
                 let (f0, f1) = pair.split_at_mut(ww * c);
                 layer_pair(be, &lw, config.loftr.fine_layer_kind(i), f0, ww, f1, ww, c, nh, lscr)?;
             }
         }
-        for (b, (m, o)) in batch.iter().zip(outs.iter_mut()).enumerate() {
-            let f0 = &wins[2 * b * ww * c..(2 * b + 1) * ww * c];
-            let f1 = &wins[(2 * b + 1) * ww * c..(2 * b + 2) * ww * c];
-            let centre = &f0[(ww / 2) * c..(ww / 2 + 1) * c];
-            for (r, h) in heat.iter_mut().enumerate() {
+        for (b, ((m, o), pair)) in batch.iter().zip(outs.iter_mut()).zip(wins.chunks_exact(pair_len)).enumerate() {
+            let (f0, f1) = pair.split_at(ww * c);
+            let centre = f0.get((ww / 2) * c..(ww / 2 + 1) * c).ok_or(internal("fine centre token"))?;
+            for (h, f1r) in heat.iter_mut().zip(f1.chunks_exact(c)) {
                 let mut acc = 0.0f32;
-                for (a, &v) in centre.iter().zip(&f1[r * c..r * c + c]) {
+                for (a, &v) in centre.iter().zip(f1r) {
                     acc += a * v;
                 }
                 *h = temp * acc;
             }
             softmax_inplace(be, heat);
             let (mut ex, mut ey, mut sx, mut sy) = (0.0f32, 0.0f32, 0.0f32, 0.0f32);
-            for (r, &h) in heat.iter().enumerate() {
-                let (gx, gy) = (grid[r % wsz], grid[r / wsz]);
+            for (&h, (gy, gx)) in heat.iter().zip(grid.iter().flat_map(|gy| grid.iter().map(move |gx| (gy, gx)))) {
                 ex += gx * h;
                 ey += gy * h;
                 sx += gx * gx * h;

@@ -138,9 +138,9 @@ pub fn match_pair(
         return Err(Error::WorkspaceTooSmall { needed, found: workspace.len() });
     }
     let mut a = Arena::new(workspace);
-    let maps = [a.f32s(plan.fine_maps[0])?, a.f32s(plan.fine_maps[1])?];
+    let mut maps = [a.f32s(plan.fine_maps[0])?, a.f32s(plan.fine_maps[1])?];
     let mut tokens = [a.f32s(plan.tokens[0])?, a.f32s(plan.tokens[1])?];
-    let proj = [a.f32s(plan.proj[0])?, a.f32s(plan.proj[1])?];
+    let mut proj = [a.f32s(plan.proj[0])?, a.f32s(plan.proj[1])?];
     let matches: &mut [CoarseMatch] = a.take(plan.matches)?;
     let dequant = a.f32s(plan.dequant)?;
     let scratch = a.rest();
@@ -148,9 +148,9 @@ pub fn match_pair(
     let d = cfg.d_model as usize;
     let c1 = cfg.backbone_widths[1] as usize;
 
-    for k in 0..2 {
-        let o = backbone::Outputs { tokens: &mut *tokens[k], fine: &mut *maps[k] };
-        backbone::run(be, par, file, cfg, &dims[k], images[k], o, &plan.backbone, &mut *scratch)?;
+    for (((t, m), dk), im) in tokens.iter_mut().zip(maps.iter_mut()).zip(&dims).zip(images) {
+        let o = backbone::Outputs { tokens: &mut **t, fine: &mut **m };
+        backbone::run(be, par, file, cfg, dk, im, o, &plan.backbone, &mut *scratch)?;
     }
     inspector.phase_done(Phase::Backbone);
 
@@ -182,8 +182,8 @@ pub fn match_pair(
         let mut ld = Loader::new(file, &mut *dequant);
         let w = ld.get(&name!("fine_preprocess.down_proj.weight"), &[c1, d])?;
         let b = ld.get(&name!("fine_preprocess.down_proj.bias"), &[c1])?;
-        for k in 0..2 {
-            linear(be, tokens[k], dims[k].l, d, w, c1, Some(b), Act::None, proj[k], c1)?;
+        for ((t, p), dk) in tokens.iter().zip(proj.iter_mut()).zip(&dims) {
+            linear(be, t, dk.l, d, w, c1, Some(b), Act::None, p, c1)?;
         }
     }
     let sqrt_c = libm::sqrt(d as f64) as f32;

@@ -81,14 +81,19 @@ fn carve(s: &mut [f32], l: usize, d: usize, nh: usize) -> Result<Bufs<'_>, Error
     let hd = d / nh.max(1);
     let need = scratch_len(l, d, nh);
     let s = s.get_mut(..need).ok_or(internal("loftr layer scratch"))?;
-    let (q, s) = s.split_at_mut(l * d);
-    let (k, s) = s.split_at_mut(l * d);
-    let (v, s) = s.split_at_mut(l * d);
-    let (msg, s) = s.split_at_mut(l * d);
-    let (cat, s) = s.split_at_mut(2 * l * d);
-    let (hidden, s) = s.split_at_mut(2 * l * d);
-    let (kv, ksum) = s.split_at_mut(nh * hd * hd);
+    let (q, s) = cut(s, l * d)?;
+    let (k, s) = cut(s, l * d)?;
+    let (v, s) = cut(s, l * d)?;
+    let (msg, s) = cut(s, l * d)?;
+    let (cat, s) = cut(s, 2 * l * d)?;
+    let (hidden, s) = cut(s, 2 * l * d)?;
+    let (kv, ksum) = cut(s, nh * hd * hd)?;
     Ok(Bufs { q, k, v, msg, cat, hidden, kv, ksum })
+}
+
+/// `s` cut at `n`, or an error naming the layer scratch.
+fn cut(s: &mut [f32], n: usize) -> Result<(&mut [f32], &mut [f32]), Error> {
+    s.split_at_mut_checked(n).ok_or(internal("loftr layer scratch"))
 }
 
 /// `elu(x) + 1` in place.
@@ -98,7 +103,17 @@ fn elu1(x: &mut [f32]) {
     }
 }
 
-/// The message of `x` (`lx` tokens) attending to `src` (`ls` tokens), into `b.msg` (before the
+/// Head width `d / nh`, refusing widths the loops below cannot cut (zero, or not divisible).
+fn head_dim(d: usize, nh: usize) -> Result<usize, Error> {
+    if nh == 0 || d == 0 || !d.is_multiple_of(nh) {
+        return Err(Error::UnsupportedConfig {
+            reason: "LoFTR attention width is not a positive multiple of its heads",
+        });
+    }
+    Ok(d / nh)
+}
+
+/// The message of `x` (`lx` tokens) attending to `src` (`ls` tokens), into `b.q` (before the
 /// MLP): everything up to and including `norm1`.
 #[allow(clippy::too_many_arguments)]
 fn attend(
@@ -112,50 +127,47 @@ fn attend(
     nh: usize,
     b: &mut Bufs,
 ) -> Result<(), Error> {
-    let hd = d / nh;
+    let hd = head_dim(d, nh)?;
     linear(be, x, lx, d, w.q, d, None, Act::None, b.q, d)?;
     linear(be, src, ls, d, w.k, d, None, Act::None, b.k, d)?;
     linear(be, src, ls, d, w.v, d, None, Act::None, b.v, d)?;
-    let (q, k, v) = (&mut b.q[..lx * d], &mut b.k[..ls * d], &mut b.v[..ls * d]);
+    let q = b.q.get_mut(..lx * d).ok_or(internal("loftr attention q"))?;
+    let k = b.k.get_mut(..ls * d).ok_or(internal("loftr attention k"))?;
+    let v = b.v.get_mut(..ls * d).ok_or(internal("loftr attention v"))?;
+    let kv = b.kv.get_mut(..nh * hd * hd).ok_or(internal("loftr attention kv"))?;
+    let ksum = b.ksum.get_mut(..d).ok_or(internal("loftr attention ksum"))?;
     elu1(q);
     elu1(k);
     let sl = ls as f32;
     v.iter_mut().for_each(|x| *x /= sl);
     // KV[h][i][j] = sum_s K[s][h*D+i] * V[s][h*D+j]; ksum[h*D+i] = sum_s K[s][h*D+i].
-    b.kv.iter_mut().for_each(|x| *x = 0.0);
-    b.ksum.iter_mut().for_each(|x| *x = 0.0);
-    for s in 0..ls {
-        let (kr, vr) = (&k[s * d..s * d + d], &v[s * d..s * d + d]);
-        for h in 0..nh {
-            let kvh = &mut b.kv[h * hd * hd..(h + 1) * hd * hd];
-            for i in 0..hd {
-                let ki = kr[h * hd + i];
-                let row = &mut kvh[i * hd..i * hd + hd];
-                for (o, &vj) in row.iter_mut().zip(&vr[h * hd..h * hd + hd]) {
+    kv.iter_mut().for_each(|x| *x = 0.0);
+    ksum.iter_mut().for_each(|x| *x = 0.0);
+    for (kr, vr) in k.chunks_exact(d).zip(v.chunks_exact(d)) {
+        for ((kh, vh), kvh) in kr.chunks_exact(hd).zip(vr.chunks_exact(hd)).zip(kv.chunks_exact_mut(hd * hd)) {
+            for (&ki, row) in kh.iter().zip(kvh.chunks_exact_mut(hd)) {
+                for (o, &vj) in row.iter_mut().zip(vh) {
                     *o += ki * vj;
                 }
             }
         }
-        for (o, &ki) in b.ksum.iter_mut().zip(kr) {
+        for (o, &ki) in ksum.iter_mut().zip(kr) {
             *o += ki;
         }
     }
     // out[l][h*D+j] = (sum_i Q[l][h*D+i] KV[h][i][j]) * Z[l][h] * S, into msg.
-    for l in 0..lx {
-        let qr = &q[l * d..l * d + d];
-        let out = &mut b.msg[l * d..l * d + d];
-        for h in 0..nh {
-            let qh = &qr[h * hd..h * hd + hd];
+    let msg = b.msg.get_mut(..lx * d).ok_or(internal("loftr attention message"))?;
+    for (qr, out) in q.chunks_exact(d).zip(msg.chunks_exact_mut(d)) {
+        let heads = qr.chunks_exact(hd).zip(out.chunks_exact_mut(hd)).zip(ksum.chunks_exact(hd));
+        for (((qh, oh), kh), kvh) in heads.zip(kv.chunks_exact(hd * hd)) {
             let mut den = 0.0f32;
-            for (a, &c) in qh.iter().zip(&b.ksum[h * hd..h * hd + hd]) {
+            for (a, &c) in qh.iter().zip(kh) {
                 den += a * c;
             }
             let z = 1.0 / (den + EPS);
-            let kvh = &b.kv[h * hd * hd..(h + 1) * hd * hd];
-            let oh = &mut out[h * hd..h * hd + hd];
             oh.iter_mut().for_each(|x| *x = 0.0);
-            for (i, &qi) in qh.iter().enumerate() {
-                for (o, &kvv) in oh.iter_mut().zip(&kvh[i * hd..i * hd + hd]) {
+            for (&qi, kvr) in qh.iter().zip(kvh.chunks_exact(hd)) {
+                for (o, &kvv) in oh.iter_mut().zip(kvr) {
                     *o += qi * kvv;
                 }
             }
@@ -163,21 +175,30 @@ fn attend(
         }
     }
     // merge, norm1 (the merged message goes to q, free now).
-    linear(be, &b.msg[..lx * d], lx, d, w.merge, d, None, Act::None, b.q, d)?;
-    layernorm(be, &mut b.q[..lx * d], d, w.norm1.0, w.norm1.1)?;
+    linear(be, msg, lx, d, w.merge, d, None, Act::None, b.q, d)?;
+    layernorm(be, b.q.get_mut(..lx * d).ok_or(internal("loftr merged message"))?, d, w.norm1.0, w.norm1.1)?;
     Ok(())
 }
 
 /// `x += norm2(mlp(cat[x, msg]))` with the message in `b.q`.
 fn finish(be: Kernels, w: &LayerWeights, x: &mut [f32], lx: usize, d: usize, b: &mut Bufs) -> Result<(), Error> {
-    for l in 0..lx {
-        b.cat[l * 2 * d..l * 2 * d + d].copy_from_slice(&x[l * d..l * d + d]);
-        b.cat[l * 2 * d + d..(l + 1) * 2 * d].copy_from_slice(&b.q[l * d..l * d + d]);
+    if d == 0 {
+        return Err(internal("loftr layer width"));
     }
-    linear(be, &b.cat[..2 * lx * d], lx, 2 * d, w.mlp0, 2 * d, None, Act::Relu, b.hidden, 2 * d)?;
-    linear(be, &b.hidden[..2 * lx * d], lx, 2 * d, w.mlp2, d, None, Act::None, b.msg, d)?;
-    layernorm(be, &mut b.msg[..lx * d], d, w.norm2.0, w.norm2.1)?;
-    for (a, &m) in x[..lx * d].iter_mut().zip(&*b.msg) {
+    let x = x.get_mut(..lx * d).ok_or(internal("loftr layer tokens"))?;
+    let m = b.q.get(..lx * d).ok_or(internal("loftr merged message"))?;
+    let cat = b.cat.get_mut(..2 * lx * d).ok_or(internal("loftr layer concatenation"))?;
+    for ((c, xr), mr) in cat.chunks_exact_mut(2 * d).zip(x.chunks_exact(d)).zip(m.chunks_exact(d)) {
+        let (c0, c1) = c.split_at_mut(d);
+        c0.copy_from_slice(xr);
+        c1.copy_from_slice(mr);
+    }
+    let hidden = b.hidden.get_mut(..2 * lx * d).ok_or(internal("loftr layer hidden"))?;
+    linear(be, cat, lx, 2 * d, w.mlp0, 2 * d, None, Act::Relu, hidden, 2 * d)?;
+    linear(be, hidden, lx, 2 * d, w.mlp2, d, None, Act::None, b.msg, d)?;
+    let msg = b.msg.get_mut(..lx * d).ok_or(internal("loftr layer message"))?;
+    layernorm(be, msg, d, w.norm2.0, w.norm2.1)?;
+    for (a, &m) in x.iter_mut().zip(&*msg) {
         *a += m;
     }
     Ok(())
@@ -232,17 +253,19 @@ pub fn tokens_with_pe(
         return Err(internal("pe shapes"));
     }
     let f = if config.loftr.pe_temp_bug_fix { (-libm::log(10000.0) / (d / 2) as f64) as f32 } else { -1.0 };
+    let wc1 = wc.max(1);
     for c in 0..d {
         let k = c / 4;
         let div = libm::expf((2 * k) as f32 * f);
-        for y in 0..hc {
-            for x in 0..wc {
-                let pos = if c % 4 < 2 { (x + 1) as f32 } else { (y + 1) as f32 };
-                let a = pos * div;
-                let pe = if c % 2 == 0 { libm::sinf(a) } else { libm::cosf(a) };
-                let at = y * wc + x;
-                tokens[at * d + c] = map[c * l + at] + pe;
-            }
+        let plane = map.get(c * l..(c + 1) * l).ok_or(internal("pe map"))?;
+        // Token `at` of channel c is tokens[at * d + c].
+        let column = tokens.get_mut(c..).ok_or(internal("pe tokens"))?.iter_mut().step_by(d);
+        for (at, (t, &m)) in column.zip(plane).enumerate() {
+            let (y, x) = (at / wc1, at % wc1);
+            let pos = if c % 4 < 2 { (x + 1) as f32 } else { (y + 1) as f32 };
+            let a = pos * div;
+            let pe = if c % 2 == 0 { libm::sinf(a) } else { libm::cosf(a) };
+            *t = m + pe;
         }
     }
     Ok(())
