@@ -278,7 +278,9 @@ pub struct ModelConfig {
 
 /// The config values that tensor shapes cannot show, which a converter may have to assume
 /// (bit i of [`ModelConfig::assumed`] is entry i). The four `coarse.npe` entries count as one.
-pub const ASSUMABLE: [Key; 15] = [
+/// New entries go at the end (the bits of files already written keep their meaning); the last
+/// four are LoFTR's.
+pub const ASSUMABLE: [Key; 19] = [
     Key::NHead,
     Key::LayerKinds,
     Key::AggSize1,
@@ -294,6 +296,10 @@ pub const ASSUMABLE: [Key; 15] = [
     Key::BorderRm,
     Key::HeadD2,
     Key::OutputOffset,
+    Key::FineWindow,
+    Key::LoftrPeTempBugFix,
+    Key::LoftrFineNHead,
+    Key::LoftrFineLayerKinds,
 ];
 
 impl ModelConfig {

@@ -1,4 +1,5 @@
-//! `matchgs convert IN.safetensors OUT.mgw`: upstream EfficientLoFTR state dict -> `.mgw`.
+//! `matchgs convert IN.safetensors OUT.mgw`: upstream EfficientLoFTR or LoFTR state dict (told
+//! apart by its keys, [`loftr`]) -> `.mgw`.
 //! `matchgs convert IN.mgw OUT.mgw --output-offset X`: the same tensors with the output frame
 //! recorded (for files written before `output.offset` existed).
 
@@ -11,6 +12,8 @@ use matchgs_weights::{LayerKind, ModelConfig};
 
 use super::CliResult;
 use crate::cli_err;
+
+mod loftr;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
 pub enum DtypeArg {
@@ -85,6 +88,21 @@ pub struct ConvertArgs {
     /// code); 3.5 for models trained by python/matchgs_train (its export records it).
     #[arg(long)]
     pub output_offset: Option<f32>,
+    /// LoFTR: heads of the fine transformer. Default: the metadata's (`fine.nhead`), else 8, assumed.
+    #[arg(long)]
+    pub fine_nhead: Option<u32>,
+    /// LoFTR: fine layer order, e.g. "self,cross". Default: the metadata's (`fine.layer_names`),
+    /// else alternating from self, assumed.
+    #[arg(long, value_delimiter = ',')]
+    pub fine_layers: Option<Vec<String>>,
+    /// LoFTR: fine window side (odd). Default: the metadata's (`fine_window_size`), else 5, assumed.
+    #[arg(long)]
+    pub fine_window: Option<u32>,
+    /// LoFTR: the `temp_bug_fix` position encoding (true/false). Default: the metadata's
+    /// (`coarse.temp_bug_fix`), else what a `pos_encoding.pe` buffer shows, else false (the
+    /// released outdoor/indoor checkpoints), assumed.
+    #[arg(long)]
+    pub pe_temp_bug_fix: Option<bool>,
 }
 
 /// The safetensors metadata key holding the checkpoint's configuration as JSON: upstream's
@@ -165,6 +183,13 @@ fn assumed_value(c: &ModelConfig, key: Key) -> String {
         Key::BorderRm => c.border_rm.to_string(),
         Key::HeadD2 => c.head.map_or(0, |h| h.d2).to_string(),
         Key::OutputOffset => c.output_offset().to_string(),
+        Key::FineWindow => c.fine_window.to_string(),
+        Key::LoftrPeTempBugFix => c.loftr.pe_temp_bug_fix.to_string(),
+        Key::LoftrFineNHead => c.loftr.fine_nhead.to_string(),
+        Key::LoftrFineLayerKinds => (0..c.loftr.fine_layer_count as usize)
+            .map(|i| if c.loftr.fine_layer_kind(i) == LayerKind::CrossAttention { "cross" } else { "self" })
+            .collect::<Vec<_>>()
+            .join(","),
         _ => String::new(),
     }
 }
@@ -208,6 +233,10 @@ pub fn run(args: ConvertArgs) -> CliResult {
     }
     let dict = import(&bytes).map_err(|e| cli_err!("{}: {e}", args.input.display()))?;
     let mut r = Resolver { meta: metadata_config(&bytes, &args.input)?, assumed: Vec::new() };
+    if matchgs_convert::is_loftr(&dict) {
+        return loftr::run(&args, &dict, r);
+    }
+    loftr::refuse_loftr_flags(&args)?;
     let up = ModelConfig::released_eloftr();
     let layers_flag = match &args.layers {
         None => None,
@@ -346,12 +375,7 @@ pub fn run(args: ConvertArgs) -> CliResult {
             a.flag
         );
     }
-    let dtype = match args.dtype {
-        DtypeArg::F32 => TargetDtype::F32,
-        DtypeArg::F16 => TargetDtype::F16,
-        DtypeArg::Int8 => TargetDtype::Int8,
-    };
-    let out = to_mgw(&conv, dtype).map_err(|e| cli_err!("{e}"))?;
+    let out = to_mgw(&conv, target_dtype(args.dtype)).map_err(|e| cli_err!("{e}"))?;
     write_atomically(&args.output, &out)?;
     let c = &conv.config;
     let form = match conv.form {
@@ -385,6 +409,14 @@ pub fn run(args: ConvertArgs) -> CliResult {
         }
     );
     Ok(())
+}
+
+fn target_dtype(d: DtypeArg) -> TargetDtype {
+    match d {
+        DtypeArg::F32 => TargetDtype::F32,
+        DtypeArg::F16 => TargetDtype::F16,
+        DtypeArg::Int8 => TargetDtype::Int8,
+    }
 }
 
 /// `.mgw` in, `.mgw` out: the same tensors, with `--output-offset` recorded. Every other option

@@ -8,6 +8,8 @@ use matchgs_weights::{AlignedVec, LayerKind, WeightsFile};
 use super::CliResult;
 use crate::cli_err;
 
+mod loftr;
+
 #[derive(clap::Args)]
 pub struct InspectArgs {
     /// The .mgw file.
@@ -95,8 +97,14 @@ fn report(args: &InspectArgs, out: &mut String) -> CliResult {
             },
         ),
     ];
+    let rows = if c.arch == matchgs_weights::Arch::Loftr {
+        loftr::rows(c).into_iter().chain(rows.into_iter().filter(|r| r.0 == Key::OutputOffset.name())).collect()
+    } else {
+        rows
+    };
     let assumed_key = |name: &str| match name {
         "coarse.layers" => Some(Key::LayerKinds),
+        loftr::FINE_LAYERS => Some(Key::LoftrFineLayerKinds),
         "coarse.npe" => Some(Key::Npe0),
         "head" => Some(Key::HeadD2),
         n => ASSUMABLE.iter().copied().find(|k| k.name() == n),
