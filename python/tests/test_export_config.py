@@ -38,6 +38,26 @@ def test_lightning_hyper_parameters_are_found_and_lowered():
     assert "d_model" not in cfg["coarse"] and "trainer" not in cfg  # only what convert reads
 
 
+# zju3dv LoFTR's yacs config (`outdoor_ds` with temp_bug_fix), as its Lightning checkpoints store it.
+_LOFTR_YACS = {"LOFTR": {"BACKBONE_TYPE": "ResNetFPN", "RESOLUTION": (8, 2), "FINE_WINDOW_SIZE": 5,
+                         "FINE_CONCAT_COARSE_FEAT": True,
+                         "COARSE": {"D_MODEL": 256, "NHEAD": 8, "LAYER_NAMES": ["self", "cross"] * 4,
+                                    "ATTENTION": "linear", "TEMP_BUG_FIX": True},
+                         "MATCH_COARSE": {"THR": 0.2, "BORDER_RM": 2, "MATCH_TYPE": "dual_softmax",
+                                          "DSMAX_TEMPERATURE": 0.1},
+                         "FINE": {"D_MODEL": 128, "NHEAD": 8, "LAYER_NAMES": ["self", "cross"]}}}
+
+
+def test_loftr_hyper_parameters_are_kept_for_convert():
+    cfg = X.select(X.find_config({"state_dict": {}, "hyper_parameters": {"config": _LOFTR_YACS}}))
+    assert cfg["fine_window_size"] == 5 and cfg["coarse"]["temp_bug_fix"] is True
+    assert cfg["fine"] == {"nhead": 8, "layer_names": ["self", "cross"]}
+    assert cfg["match_coarse"]["match_type"] == "dual_softmax"
+    assert "attention" not in cfg["coarse"] and "resolution" not in cfg  # only what convert reads
+    merged = X.merge(cfg, X.overrides(_args(output_offset=0.0)))
+    assert merged["fine_window_size"] == 5 and merged["matchgs"] == {"output_offset": 0.0}
+
+
 def test_a_config_beside_the_state_dict_and_explicit_arguments():
     ckpt = {"model": {}, "config": {"coarse": {"nhead": 2}}}
     assert X.find_config(ckpt) == {"coarse": {"nhead": 2}}

@@ -101,12 +101,16 @@ def extract_state_dict(obj, path: str):
 CONFIG_KEY = "matchgs.config"
 # Upstream's lower-case LoFTR config entries that tensor shapes cannot show, and our `matchgs`
 # section (what upstream has no key for). Anything else in a found config is left out.
+# LoFTR's own (the original architecture): ``coarse.temp_bug_fix``, the ``fine`` transformer,
+# ``match_coarse.match_type`` and the top-level ``fine_window_size`` (TOP).
 KNOWN = {
-    "coarse": ("nhead", "layer_names", "agg_size0", "agg_size1", "rope", "npe"),
-    "match_coarse": ("thr", "border_rm", "dsmax_temperature"),
+    "coarse": ("nhead", "layer_names", "agg_size0", "agg_size1", "rope", "npe", "temp_bug_fix"),
+    "fine": ("nhead", "layer_names"),
+    "match_coarse": ("thr", "border_rm", "dsmax_temperature", "match_type"),
     "match_fine": ("local_regress_temperature", "local_regress_slicedim"),
     "matchgs": ("fine_centred_window", "fine_mutual_pick", "head_d2", "output_offset", "opt_threshold"),
 }
+TOP = ("fine_window_size",)
 
 
 def _lower(obj):
@@ -141,7 +145,7 @@ def find_config(obj):
 
 def select(config):
     """The entries of ``config`` that `matchgs convert` reads (see KNOWN)."""
-    out = {}
+    out = {k: config[k] for k in TOP if k in config and not isinstance(config[k], dict)}
     for sec, keys in KNOWN.items():
         got = {k: config[sec][k] for k in keys if isinstance(config.get(sec), dict) and k in config[sec]}
         if got:
@@ -162,7 +166,7 @@ def overrides(args):
 
 
 def merge(base, extra):
-    out = {sec: dict(v) for sec, v in base.items()}
+    out = {sec: dict(v) if isinstance(v, dict) else v for sec, v in base.items()}
     for sec, v in extra.items():
         out.setdefault(sec, {}).update(v)
     return out
