@@ -553,14 +553,6 @@ impl ModelConfig {
         if self.border_rm > 1024 {
             return bad("match.border_rm must be at most 1024");
         }
-        if self.assumed >> ASSUMABLE.len() != 0 {
-            return bad("convert.assumed has bits set beyond the assumable keys");
-        }
-        if let Some(o) = self.output_offset {
-            if !o.is_finite() || o.abs() > 64.0 {
-                return bad("output.offset must be finite and at most 64 px in magnitude");
-            }
-        }
         if let Some(h) = self.head {
             if h.transformed_dim == 0 || h.hidden_dim == 0 || h.embed_dim == 0 {
                 return bad("head dimensions must be positive");
@@ -572,7 +564,7 @@ impl ModelConfig {
                 return bad("head.d2 must not exceed head.transformed_dim");
             }
         }
-        Ok(())
+        self.validate_common()
     }
 
     /// The records of this config in on-disk order (ascending key). Returns how many were written.
