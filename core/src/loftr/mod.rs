@@ -67,7 +67,7 @@ impl Plan {
             backbone: backbone::plan(config, &dims, tasks)?,
             transformer: transformer::scratch_len(lmax, d, config.nhead as usize),
             coarse: coarse_matching::plan(dims[0].l, dims[1].l, d, None, tasks)?,
-            fine: fine::scratch_len(config),
+            fine: fine::scratch_len(config, tasks),
         })
     }
 
@@ -218,7 +218,7 @@ pub fn match_pair(
     let s = Arena::new(&mut *scratch).f32s(plan.fine)?;
     let out = out.get_mut(..written).ok_or(internal("match output"))?;
     let coarse = coarse.get(..written).ok_or(internal("coarse list"))?;
-    fine::refine(be, file, cfg, &fi, coarse, s, dequant, out, inspector)?;
+    fine::refine(be, par, file, cfg, &fi, coarse, s, dequant, out, inspector)?;
     let offset = cfg.output_offset();
     if offset != 0.0 {
         for m in out.iter_mut() {
