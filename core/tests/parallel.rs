@@ -1,11 +1,11 @@
 //! The parallelism seam: matches are bit-identical for any executor, task count and task order,
-//! on every backend this CPU runs, for f32 and int8 weights, and the workspace for `tasks` tasks
-//! is exact.
+//! on every backend this CPU runs, for f32 and int8 weights, EfficientLoFTR and LoFTR, and the
+//! workspace for `tasks` tasks is exact.
 
 use std::sync::atomic::{AtomicUsize, Ordering};
 
-use matchgs_convert::random::{options_for, training_form};
-use matchgs_convert::{convert_eloftr, to_mgw, TargetDtype};
+use matchgs_convert::random::{loftr_options_for, loftr_training_form, options_for, training_form};
+use matchgs_convert::{convert_eloftr, convert_loftr, to_mgw, TargetDtype};
 use matchgs_core::{
     workspace_len_tasks, Backend, Error, GrayImage, Inspector, Match, MatchMode, MatchOptions, Model, NoInspector,
     Parallel, Sequential,
@@ -131,6 +131,48 @@ fn any_executor_gives_the_same_bits() {
                     "{be:?} {dtype:?} head {head}: matches differ with {} tasks",
                     par.tasks()
                 );
+            }
+        }
+    }
+}
+
+/// A small LoFTR (both position encodings, with and without the coarse concatenation).
+fn loftr_config(pe_fix: bool, concat: bool) -> ModelConfig {
+    let mut c = ModelConfig::released_loftr();
+    c.backbone_widths = [16, 16, 24, 32];
+    c.d_model = 32;
+    c.mlp_hidden = 64;
+    c.nhead = 4;
+    c.layer_count = 2;
+    c.layer_kinds = 0b10;
+    c.loftr.fine_nhead = 2;
+    c.loftr.pe_temp_bug_fix = pe_fix;
+    c.loftr.concat_coarse = concat;
+    c
+}
+
+#[test]
+fn loftr_any_executor_gives_the_same_bits() {
+    for (pe_fix, concat, dtype) in
+        [(false, true, TargetDtype::F32), (true, false, TargetDtype::F32), (false, true, TargetDtype::Int8)]
+    {
+        let cfg = loftr_config(pe_fix, concat);
+        let conv = convert_loftr(&loftr_training_form(&cfg, 11, "matcher."), &loftr_options_for(&cfg)).unwrap();
+        let bytes = AlignedVec::from_bytes(&to_mgw(&conv, dtype).unwrap());
+        let file = WeightsFile::parse(&bytes).unwrap();
+        for be in Backend::ALL.into_iter().filter(|b| b.is_supported()) {
+            let mut model = Model::from_weights(&file).unwrap();
+            model.set_backend(be);
+            // 640 and 672 coarse tokens: many row tiles; more than one fine batch of 32.
+            let sizes = [(256, 160), (224, 192)];
+            let (matches, feats) = run(&model, &cfg, &Sequential, sizes);
+            let reference = bits(&matches);
+            assert!(reference.len() > 32 && !feats.is_empty(), "{be:?}: {} matches", reference.len());
+            for par in [&Threads(2) as &dyn Parallel, &Threads(3), &Reversed(5), &Reversed(64), &Reversed(200)] {
+                let (m, f) = run(&model, &cfg, par, sizes);
+                let what = format!("LoFTR {be:?} {dtype:?} pe_fix {pe_fix} concat {concat}, {} tasks", par.tasks());
+                assert!(f == feats, "{what}: features differ");
+                assert!(bits(&m) == reference, "{what}: matches differ");
             }
         }
     }

@@ -23,7 +23,7 @@ use crate::kernels::activation::Act;
 use crate::kernels::gemm::linear;
 use crate::kernels::softmax::softmax_inplace;
 use crate::kernels::Kernels;
-use crate::parallel::{run_chunks, run_chunks2, task_count, Parallel};
+use crate::parallel::{run_chunks, run_chunks2, task_count, Parallel, Sequential};
 use crate::weights::{name, Loader};
 
 /// Matches refined together (their windows are held at once, so that each fine layer's weights
@@ -34,7 +34,7 @@ pub const BATCH: usize = 32;
 /// heatmap `[WW]`.
 fn slot_len(config: &ModelConfig) -> usize {
     let (c, ww) = (config.backbone_widths[1] as usize, (config.fine_window * config.fine_window) as usize);
-    2 * ww * c + layer_scratch_len(ww, c, config.loftr.fine_nhead as usize) + ww
+    2 * ww * c + layer_scratch_len(ww, c, config.loftr.fine_nhead as usize, 1) + ww
 }
 
 /// f32 elements of the fine stage's scratch for `tasks` tasks: a batch of window pairs, their
@@ -180,7 +180,7 @@ pub fn refine(
                 let lscr = slot.get_mut(2 * ww * c..slot.len() - ww).ok_or(internal("fine layer scratch"))?;
                 for pair in pairs.chunks_exact_mut(pair_len) {
                     let (f0, f1) = pair.split_at_mut(ww * c);
-                    layer_pair(be, &lw, kind, f0, ww, f1, ww, c, nh, lscr)?;
+                    layer_pair(be, &Sequential, &lw, kind, f0, ww, f1, ww, c, nh, lscr)?;
                 }
                 Ok(())
             })?;

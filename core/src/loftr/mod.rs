@@ -65,7 +65,7 @@ impl Plan {
             matches: dims[0].l,
             dequant,
             backbone: backbone::plan(config, &dims, tasks)?,
-            transformer: transformer::scratch_len(lmax, d, config.nhead as usize),
+            transformer: transformer::scratch_len(lmax, d, config.nhead as usize, tasks),
             coarse: coarse_matching::plan(dims[0].l, dims[1].l, d, None, tasks)?,
             fine: fine::scratch_len(config, tasks),
         })
@@ -162,6 +162,7 @@ pub fn match_pair(
             let [t0, t1] = &mut tokens;
             transformer::layer_pair(
                 be,
+                par,
                 &lw,
                 cfg.layer_kind(i),
                 t0,

@@ -21,6 +21,7 @@ use crate::kernels::activation::Act;
 use crate::kernels::gemm::linear;
 use crate::kernels::layernorm::layernorm;
 use crate::kernels::Kernels;
+use crate::parallel::{run_chunks, run_chunks2, task_count, Parallel};
 use crate::weights::{name, Loader};
 
 /// Upstream's `LinearAttention` eps.
@@ -58,11 +59,21 @@ pub(crate) fn load_layer<'s>(ld: &mut Loader<'s>, which: &str, i: usize, d: usiz
     })
 }
 
-/// Element counts of a layer's scratch for up to `l` tokens of width `d`, `nh` heads.
-pub fn scratch_len(l: usize, d: usize, nh: usize) -> usize {
+/// Rows of a task's per-row work (attention output, merge, MLP) computed together.
+pub const TILE: usize = 32;
+
+/// f32 elements of one task's slot: the attention output, the merged message, the
+/// concatenation and the hidden layer of [`TILE`] rows.
+fn slot_len(d: usize) -> usize {
+    6 * TILE * d
+}
+
+/// Element counts of a layer's scratch for up to `l` tokens of width `d`, `nh` heads, `tasks`
+/// tasks.
+pub fn scratch_len(l: usize, d: usize, nh: usize, tasks: usize) -> usize {
     let hd = d / nh.max(1);
-    // q, k, v, msg [l, d]; cat, hidden [l, 2d]; KV [nh, D, D]; ksum [d].
-    4 * l * d + 4 * l * d + nh * hd * hd + d
+    // q, k, v [l, d]; KV [nh, D, D]; ksum [d]; the task slots.
+    3 * l * d + nh * hd * hd + d + tasks.max(1) * slot_len(d)
 }
 
 /// A layer's scratch, carved from a slice of [`scratch_len`].
@@ -70,25 +81,21 @@ struct Bufs<'b> {
     q: &'b mut [f32],
     k: &'b mut [f32],
     v: &'b mut [f32],
-    msg: &'b mut [f32],
-    cat: &'b mut [f32],
-    hidden: &'b mut [f32],
     kv: &'b mut [f32],
     ksum: &'b mut [f32],
+    slots: &'b mut [f32],
 }
 
-fn carve(s: &mut [f32], l: usize, d: usize, nh: usize) -> Result<Bufs<'_>, Error> {
+fn carve(s: &mut [f32], l: usize, d: usize, nh: usize, tasks: usize) -> Result<Bufs<'_>, Error> {
     let hd = d / nh.max(1);
-    let need = scratch_len(l, d, nh);
+    let need = scratch_len(l, d, nh, tasks);
     let s = s.get_mut(..need).ok_or(internal("loftr layer scratch"))?;
     let (q, s) = cut(s, l * d)?;
     let (k, s) = cut(s, l * d)?;
     let (v, s) = cut(s, l * d)?;
-    let (msg, s) = cut(s, l * d)?;
-    let (cat, s) = cut(s, 2 * l * d)?;
-    let (hidden, s) = cut(s, 2 * l * d)?;
-    let (kv, ksum) = cut(s, nh * hd * hd)?;
-    Ok(Bufs { q, k, v, msg, cat, hidden, kv, ksum })
+    let (kv, s) = cut(s, nh * hd * hd)?;
+    let (ksum, slots) = cut(s, d)?;
+    Ok(Bufs { q, k, v, kv, ksum, slots })
 }
 
 /// `s` cut at `n`, or an error naming the layer scratch.
@@ -113,101 +120,139 @@ fn head_dim(d: usize, nh: usize) -> Result<usize, Error> {
     Ok(d / nh)
 }
 
-/// The message of `x` (`lx` tokens) attending to `src` (`ls` tokens), into `b.q` (before the
-/// MLP): everything up to and including `norm1`.
+/// `y = act(x w^T)` for the `rows` rows of `x` (`[rows, d]`), cut into tasks by rows (each output
+/// row is computed alone by the dot-product kernel, so the cut changes no bit), then `post` on
+/// each task's rows.
 #[allow(clippy::too_many_arguments)]
-fn attend(
+fn project(
     be: Kernels,
-    w: &LayerWeights,
+    par: &dyn Parallel,
     x: &[f32],
+    rows: usize,
+    d: usize,
+    w: &[f32],
+    y: &mut [f32],
+    post: &(dyn Fn(&mut [f32]) + Sync),
+) -> Result<(), Error> {
+    let n = task_count(par, rows.div_ceil(TILE));
+    run_chunks(par, n, y, rows, d, &mut [], 0, &|first, ys, _| {
+        let r = ys.len() / d.max(1);
+        let xr = x.get(first * d..(first + r) * d).ok_or(internal("loftr projection rows"))?;
+        linear(be, xr, r, d, w, d, None, Act::None, ys, d)?;
+        post(ys);
+        Ok(())
+    })
+}
+
+/// One layer's update of `x` (`lx` tokens) from `src` (`ls` tokens; `None`: `x` itself):
+/// `x += norm2(mlp(cat[x, norm1(merge(attention))]))`. The projections and the per-row work are
+/// cut into tasks by rows, the `K^T V` sums by heads (each sum runs over the source tokens in
+/// order), so any task count gives the same bits.
+#[allow(clippy::too_many_arguments)]
+fn update(
+    be: Kernels,
+    par: &dyn Parallel,
+    w: &LayerWeights,
+    x: &mut [f32],
     lx: usize,
-    src: &[f32],
+    src: Option<&[f32]>,
     ls: usize,
     d: usize,
     nh: usize,
     b: &mut Bufs,
 ) -> Result<(), Error> {
     let hd = head_dim(d, nh)?;
-    linear(be, x, lx, d, w.q, d, None, Act::None, b.q, d)?;
-    linear(be, src, ls, d, w.k, d, None, Act::None, b.k, d)?;
-    linear(be, src, ls, d, w.v, d, None, Act::None, b.v, d)?;
+    let x = x.get_mut(..lx * d).ok_or(internal("loftr layer tokens"))?;
     let q = b.q.get_mut(..lx * d).ok_or(internal("loftr attention q"))?;
     let k = b.k.get_mut(..ls * d).ok_or(internal("loftr attention k"))?;
     let v = b.v.get_mut(..ls * d).ok_or(internal("loftr attention v"))?;
     let kv = b.kv.get_mut(..nh * hd * hd).ok_or(internal("loftr attention kv"))?;
     let ksum = b.ksum.get_mut(..d).ok_or(internal("loftr attention ksum"))?;
-    elu1(q);
-    elu1(k);
     let sl = ls as f32;
-    v.iter_mut().for_each(|x| *x /= sl);
-    // KV[h][i][j] = sum_s K[s][h*D+i] * V[s][h*D+j]; ksum[h*D+i] = sum_s K[s][h*D+i].
-    kv.iter_mut().for_each(|x| *x = 0.0);
-    ksum.iter_mut().for_each(|x| *x = 0.0);
-    for (kr, vr) in k.chunks_exact(d).zip(v.chunks_exact(d)) {
-        for ((kh, vh), kvh) in kr.chunks_exact(hd).zip(vr.chunks_exact(hd)).zip(kv.chunks_exact_mut(hd * hd)) {
-            for (&ki, row) in kh.iter().zip(kvh.chunks_exact_mut(hd)) {
-                for (o, &vj) in row.iter_mut().zip(vh) {
-                    *o += ki * vj;
+    {
+        let src: &[f32] = match src {
+            Some(s) => s.get(..ls * d).ok_or(internal("loftr layer source"))?,
+            None => &*x,
+        };
+        project(be, par, x, lx, d, w.q, q, &|r| elu1(r))?;
+        project(be, par, src, ls, d, w.k, k, &|r| elu1(r))?;
+        project(be, par, src, ls, d, w.v, v, &|r| r.iter_mut().for_each(|x| *x /= sl))?;
+    }
+    // KV[h][i][j] = sum_s K[s][h*D+i] * V[s][h*D+j]; ksum[h*D+i] = sum_s K[s][h*D+i], by heads.
+    let (k, v) = (&*k, &*v);
+    run_chunks2(par, task_count(par, nh), kv, hd * hd, ksum, hd, nh, &mut [], 0, &|h0, kvs, ks, _| {
+        for ((h, kvh), kh) in (h0..).zip(kvs.chunks_exact_mut(hd * hd)).zip(ks.chunks_exact_mut(hd)) {
+            kvh.iter_mut().for_each(|x| *x = 0.0);
+            kh.iter_mut().for_each(|x| *x = 0.0);
+            for (kr, vr) in k.chunks_exact(d).zip(v.chunks_exact(d)) {
+                let ksh = kr.get(h * hd..(h + 1) * hd).ok_or(internal("loftr head keys"))?;
+                let vsh = vr.get(h * hd..(h + 1) * hd).ok_or(internal("loftr head values"))?;
+                for (&ki, row) in ksh.iter().zip(kvh.chunks_exact_mut(hd)) {
+                    for (o, &vj) in row.iter_mut().zip(vsh) {
+                        *o += ki * vj;
+                    }
+                }
+                for (o, &ki) in kh.iter_mut().zip(ksh) {
+                    *o += ki;
                 }
             }
         }
-        for (o, &ki) in ksum.iter_mut().zip(kr) {
-            *o += ki;
-        }
-    }
-    // out[l][h*D+j] = (sum_i Q[l][h*D+i] KV[h][i][j]) * Z[l][h] * S, into msg.
-    let msg = b.msg.get_mut(..lx * d).ok_or(internal("loftr attention message"))?;
-    for (qr, out) in q.chunks_exact(d).zip(msg.chunks_exact_mut(d)) {
-        let heads = qr.chunks_exact(hd).zip(out.chunks_exact_mut(hd)).zip(ksum.chunks_exact(hd));
-        for (((qh, oh), kh), kvh) in heads.zip(kv.chunks_exact(hd * hd)) {
-            let mut den = 0.0f32;
-            for (a, &c) in qh.iter().zip(kh) {
-                den += a * c;
-            }
-            let z = 1.0 / (den + EPS);
-            oh.iter_mut().for_each(|x| *x = 0.0);
-            for (&qi, kvr) in qh.iter().zip(kvh.chunks_exact(hd)) {
-                for (o, &kvv) in oh.iter_mut().zip(kvr) {
-                    *o += qi * kvv;
+        Ok(())
+    })?;
+    let (q, kv, ksum) = (&*q, &*kv, &*ksum);
+    let n = task_count(par, lx.div_ceil(TILE));
+    run_chunks(par, n, x, lx, d, b.slots, slot_len(d), &|first, xs, slot| {
+        for (t, xt) in xs.chunks_mut(TILE * d).enumerate() {
+            let rows = xt.len() / d;
+            let r0 = first + t * TILE;
+            let qt = q.get(r0 * d..(r0 + rows) * d).ok_or(internal("loftr tile queries"))?;
+            let (out, s) = slot.split_at_mut_checked(rows * d).ok_or(internal("loftr tile scratch"))?;
+            let (merged, s) = s.split_at_mut_checked(rows * d).ok_or(internal("loftr tile scratch"))?;
+            let (cat, s) = s.split_at_mut_checked(2 * rows * d).ok_or(internal("loftr tile scratch"))?;
+            let hidden = s.get_mut(..2 * rows * d).ok_or(internal("loftr tile scratch"))?;
+            // out[l][h*D+j] = (sum_i Q[l][h*D+i] KV[h][i][j]) * Z[l][h] * S.
+            for (qr, orow) in qt.chunks_exact(d).zip(out.chunks_exact_mut(d)) {
+                let heads = qr.chunks_exact(hd).zip(orow.chunks_exact_mut(hd)).zip(ksum.chunks_exact(hd));
+                for (((qh, oh), kh), kvh) in heads.zip(kv.chunks_exact(hd * hd)) {
+                    let mut den = 0.0f32;
+                    for (a, &c) in qh.iter().zip(kh) {
+                        den += a * c;
+                    }
+                    let z = 1.0 / (den + EPS);
+                    oh.iter_mut().for_each(|x| *x = 0.0);
+                    for (&qi, kvr) in qh.iter().zip(kvh.chunks_exact(hd)) {
+                        for (o, &kvv) in oh.iter_mut().zip(kvr) {
+                            *o += qi * kvv;
+                        }
+                    }
+                    oh.iter_mut().for_each(|x| *x = *x * z * sl);
                 }
             }
-            oh.iter_mut().for_each(|x| *x = *x * z * sl);
+            linear(be, out, rows, d, w.merge, d, None, Act::None, merged, d)?;
+            layernorm(be, merged, d, w.norm1.0, w.norm1.1)?;
+            for ((c, xr), mr) in cat.chunks_exact_mut(2 * d).zip(xt.chunks_exact(d)).zip(merged.chunks_exact(d)) {
+                let (c0, c1) = c.split_at_mut(d);
+                c0.copy_from_slice(xr);
+                c1.copy_from_slice(mr);
+            }
+            linear(be, cat, rows, 2 * d, w.mlp0, 2 * d, None, Act::Relu, hidden, 2 * d)?;
+            linear(be, hidden, rows, 2 * d, w.mlp2, d, None, Act::None, out, d)?;
+            layernorm(be, out, d, w.norm2.0, w.norm2.1)?;
+            for (a, &m) in xt.iter_mut().zip(&*out) {
+                *a += m;
+            }
         }
-    }
-    // merge, norm1 (the merged message goes to q, free now).
-    linear(be, msg, lx, d, w.merge, d, None, Act::None, b.q, d)?;
-    layernorm(be, b.q.get_mut(..lx * d).ok_or(internal("loftr merged message"))?, d, w.norm1.0, w.norm1.1)?;
-    Ok(())
+        Ok(())
+    })
 }
 
-/// `x += norm2(mlp(cat[x, msg]))` with the message in `b.q`.
-fn finish(be: Kernels, w: &LayerWeights, x: &mut [f32], lx: usize, d: usize, b: &mut Bufs) -> Result<(), Error> {
-    if d == 0 {
-        return Err(internal("loftr layer width"));
-    }
-    let x = x.get_mut(..lx * d).ok_or(internal("loftr layer tokens"))?;
-    let m = b.q.get(..lx * d).ok_or(internal("loftr merged message"))?;
-    let cat = b.cat.get_mut(..2 * lx * d).ok_or(internal("loftr layer concatenation"))?;
-    for ((c, xr), mr) in cat.chunks_exact_mut(2 * d).zip(x.chunks_exact(d)).zip(m.chunks_exact(d)) {
-        let (c0, c1) = c.split_at_mut(d);
-        c0.copy_from_slice(xr);
-        c1.copy_from_slice(mr);
-    }
-    let hidden = b.hidden.get_mut(..2 * lx * d).ok_or(internal("loftr layer hidden"))?;
-    linear(be, cat, lx, 2 * d, w.mlp0, 2 * d, None, Act::Relu, hidden, 2 * d)?;
-    linear(be, hidden, lx, 2 * d, w.mlp2, d, None, Act::None, b.msg, d)?;
-    let msg = b.msg.get_mut(..lx * d).ok_or(internal("loftr layer message"))?;
-    layernorm(be, msg, d, w.norm2.0, w.norm2.1)?;
-    for (a, &m) in x.iter_mut().zip(&*msg) {
-        *a += m;
-    }
-    Ok(())
-}
-
-/// Runs one layer on the pair: self (each on itself) or cross (0 from 1, then 1 from the new 0).
+/// Runs one layer on the pair: self (each on itself) or cross (0 from 1, then 1 from the new 0),
+/// cut into tasks of `par` (bit-identical for any task count); `scratch` holds [`scratch_len`]
+/// for `max(l0, l1)` tokens and `par.tasks()` tasks.
 #[allow(clippy::too_many_arguments)]
 pub fn layer_pair(
     be: Kernels,
+    par: &dyn Parallel,
     w: &LayerWeights,
     kind: LayerKind,
     f0: &mut [f32],
@@ -218,19 +263,19 @@ pub fn layer_pair(
     nh: usize,
     scratch: &mut [f32],
 ) -> Result<(), Error> {
-    let mut b = carve(scratch, l0.max(l1), d, nh)?;
+    if d == 0 {
+        return Err(internal("loftr layer width"));
+    }
+    let tasks = task_count(par, usize::MAX);
+    let mut b = carve(scratch, l0.max(l1), d, nh, tasks)?;
     match kind {
         LayerKind::SelfAttention => {
-            attend(be, w, f0, l0, f0, l0, d, nh, &mut b)?;
-            finish(be, w, f0, l0, d, &mut b)?;
-            attend(be, w, f1, l1, f1, l1, d, nh, &mut b)?;
-            finish(be, w, f1, l1, d, &mut b)
+            update(be, par, w, f0, l0, None, l0, d, nh, &mut b)?;
+            update(be, par, w, f1, l1, None, l1, d, nh, &mut b)
         }
         LayerKind::CrossAttention => {
-            attend(be, w, f0, l0, f1, l1, d, nh, &mut b)?;
-            finish(be, w, f0, l0, d, &mut b)?;
-            attend(be, w, f1, l1, f0, l0, d, nh, &mut b)?;
-            finish(be, w, f1, l1, d, &mut b)
+            update(be, par, w, f0, l0, Some(&*f1), l1, d, nh, &mut b)?;
+            update(be, par, w, f1, l1, Some(&*f0), l0, d, nh, &mut b)
         }
     }
 }
