@@ -56,7 +56,7 @@ fn file_config(mgw: &Path) -> ModelConfig {
 
 /// The config value of row `key` in `inspect`'s output.
 fn row<'a>(inspect: &'a str, key: &str) -> Option<&'a str> {
-    inspect.lines().find(|l| l.trim_start().split_whitespace().next() == Some(key))
+    inspect.lines().find(|l| l.split_whitespace().next() == Some(key))
 }
 
 #[test]

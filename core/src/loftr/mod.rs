@@ -149,7 +149,7 @@ pub fn match_pair(
     let c1 = cfg.backbone_widths[1] as usize;
 
     for (((t, m), dk), im) in tokens.iter_mut().zip(maps.iter_mut()).zip(&dims).zip(images) {
-        let o = backbone::Outputs { tokens: &mut **t, fine: &mut **m };
+        let o = backbone::Outputs { tokens: t, fine: m };
         backbone::run(be, par, file, cfg, dk, im, o, &plan.backbone, &mut *scratch)?;
     }
     inspector.phase_done(Phase::Backbone);
