@@ -1,5 +1,5 @@
 //! `matchgs convert IN.safetensors OUT.mgw`: upstream EfficientLoFTR or LoFTR state dict (told
-//! apart by its keys, [`loftr`]) -> `.mgw`.
+//! apart by its keys: `convert/loftr.rs`) -> `.mgw`.
 //! `matchgs convert IN.mgw OUT.mgw --output-offset X`: the same tensors with the output frame
 //! recorded (for files written before `output.offset` existed).
 
