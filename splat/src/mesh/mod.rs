@@ -124,11 +124,13 @@ pub fn load(path: &Path) -> Result<TriMesh> {
     let mesh = match ext.as_str() {
         "obj" => obj::load(path)?,
         "gltf" | "glb" => gltf_io::load(path)?,
-        _ => return Err(serr!(
+        _ => {
+            return Err(serr!(
             "{}: not a mesh format read here (.obj, .gltf, .glb); convert it first, e.g. `assimp export {} out.glb`",
             path.display(),
             path.display()
-        )),
+        ))
+        }
     };
     mesh.validate(&path.display().to_string())?;
     Ok(mesh)
