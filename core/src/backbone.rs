@@ -160,12 +160,7 @@ pub fn run(
     s: Scratch,
 ) -> Result<(), Error> {
     let Scratch { image: plane, c3, line, stem, conv: cs, dequant } = s;
-    for (y, row) in plane.chunks_exact_mut(image.width).take(image.height).enumerate() {
-        let src = image.row(y).ok_or(internal("image row"))?;
-        for (d, &p) in row.iter_mut().zip(src) {
-            *d = p as f32 / 255.0;
-        }
-    }
+    image.write_plane(plane)?;
     let image = plane;
     let Outputs { x1, x2, tokens } = out;
     let wd = config.backbone_widths.map(|v| v as usize);

@@ -25,6 +25,20 @@ impl<'a> GrayImage<'a> {
         self.pixels.get(start..start.checked_add(self.width)?)
     }
 
+    /// Writes the network input, `pixel / 255` in f32, into the first `width * height` values
+    /// of `plane` (row-major, tightly packed).
+    pub(crate) fn write_plane(&self, plane: &mut [f32]) -> Result<(), crate::Error> {
+        let n = self.width.checked_mul(self.height).ok_or(crate::Error::SizeOverflow)?;
+        let plane = plane.get_mut(..n).ok_or(crate::error::internal("image plane"))?;
+        for (y, row) in plane.chunks_exact_mut(self.width.max(1)).enumerate() {
+            let src = self.row(y).ok_or(crate::error::internal("image row"))?;
+            for (d, &p) in row.iter_mut().zip(src) {
+                *d = p as f32 / 255.0;
+            }
+        }
+        Ok(())
+    }
+
     /// Checks that the buffer holds every row (image `image` of the pair, for the error).
     pub(crate) fn check_buffer(&self, image: u8) -> Result<(), crate::Error> {
         let needed = self

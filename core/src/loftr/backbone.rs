@@ -269,13 +269,7 @@ pub fn run(
     let [w0, w1, w2, w3] = widths(config);
     let d = dims;
     let p2 = d.h2 * d.w2;
-    for y in 0..d.h {
-        let row = image.row(y).ok_or(internal("image row"))?;
-        let plane = s.plane.get_mut(y * d.w..(y + 1) * d.w).ok_or(internal("image plane"))?;
-        for (v, &px) in plane.iter_mut().zip(row) {
-            *v = px as f32 / 255.0;
-        }
-    }
+    image.write_plane(s.plane)?;
     {
         let mut ld = Loader::new(file, &mut *s.dequant);
         let w = ld.get(&name!("backbone.conv1.weight"), &[w0, 1, 7, 7])?;
