@@ -207,10 +207,22 @@ def count_parameters(module: nn.Module) -> int:
     return sum(p.numel() for p in module.parameters())
 
 
-def load_matcher(path: str) -> Matcher:
-    """The ``Matcher`` stored in a trainer checkpoint (``train.py``) or an exported ``.pt``."""
+def build_matcher(arch: dict) -> nn.Module:
+    """The trainer's model of an architecture dict: :class:`Matcher` (EfficientLoFTR), or
+    ``loftr_model.LoftrMatcher`` for a ``kind: "loftr"`` architecture (MatchGS_LoFTR)."""
+    if arch.get("kind", "eloftr") == "loftr":
+        from .loftr_model import LoftrMatcher
+        return LoftrMatcher(arch)
+    if arch.get("kind", "eloftr") != "eloftr":
+        raise ValueError(f"architecture kind {arch['kind']!r}: eloftr or loftr")
+    return Matcher(arch)
+
+
+def load_matcher(path: str) -> nn.Module:
+    """The model stored in a trainer checkpoint (``train.py``) or an exported ``.pt``: a
+    :class:`Matcher`, or a ``LoftrMatcher`` for a LoFTR run."""
     ck = torch.load(path, map_location="cpu", weights_only=False)
-    m = Matcher(ck["arch"])
+    m = build_matcher(ck["arch"])
     m.load_state_dict(ck["model"])
     return m.eval()
 

@@ -188,6 +188,19 @@ def fine_gt(s: Sample, i: np.ndarray, j: np.ndarray, wc: int):
     return row.astype(np.int64), col.astype(np.int64), resid.astype(np.float32), valid
 
 
+def loftr_fine_gt(s: Sample, i: np.ndarray, j: np.ndarray, wc: int, window: int = 5, fine_scale: int = 2):
+    """LoFTR's fine ground truth (upstream ``spvs_fine``) of coarse matches (i, j): image 0's
+    point is cell i's grid point (8x, 8y), the centre of its ``window`` x ``window`` window at
+    1/``fine_scale``; its warp into image 1, relative to cell j's grid point, in units of the
+    window radius (``window // 2`` fine pixels): (gt [M, 2] float32, valid [M] where the warp is
+    defined). Upstream's loss then keeps ``|gt|_inf < 1``."""
+    p0 = np.stack([(i % wc) * CELL, (i // wc) * CELL], 1)
+    p1, valid = warp(s, p0, True)
+    c1 = np.stack([(j % wc) * CELL, (j // wc) * CELL], 1)
+    gt = (p1 - c1) / float(fine_scale * (window // 2))
+    return np.where(valid[:, None], gt, 0.0).astype(np.float32), valid
+
+
 def world_points(s: Sample, i: np.ndarray, wc: int) -> np.ndarray:
     """World coordinates of the pixel (8x+4, 8y+4) of cells i of image 0 (by depth)."""
     pts = np.stack([(i % wc) * CELL + 4, (i // wc) * CELL + 4], 1)

@@ -69,16 +69,20 @@ def torch_matches(model, im0, im1):
     return {k: data[k].cpu().numpy() for k in ("mkpts0_f", "mkpts1_f", "mconf", "i_ids", "j_ids")}
 
 
-def cli_matches(binary, mgw, im0, im1, threads=1):
+def cli_matches(binary, mgw, im0, im1, threads=1, offset=OUTPUT_OFFSET, threshold=None):
+    """``matchgs match`` of the pair: points in the reference's raw frame (``offset`` below the
+    reported pixel positions: the EfficientLoFTR models' 3.5, a LoFTR's 0) and the cells (i, j);
+    ``threshold`` overrides the file's coarse threshold."""
+    extra = [] if threshold is None else ["--threshold", repr(float(threshold))]
     with tempfile.TemporaryDirectory() as d:
         p0, p1, js = (os.path.join(d, n) for n in ("a.png", "b.png", "m.json"))
         cv2.imwrite(p0, im0)
         cv2.imwrite(p1, im1)
         subprocess.run([binary, "match", p0, p1, "--weights", mgw, "--resize", "none", "--json", js,
-                        "--threads", str(threads)], check=True, stdout=subprocess.DEVNULL)
+                        "--threads", str(threads), *extra], check=True, stdout=subprocess.DEVNULL)
         m = json.load(open(js))["matches"]
-    # the CLI reports pixel positions; the reference's raw frame is OUTPUT_OFFSET below them
-    k = np.array([[r["x0"], r["y0"], r["x1"], r["y1"]] for r in m], np.float64).reshape(-1, 4) - OUTPUT_OFFSET
+    # the CLI reports pixel positions; the reference's raw frame is `offset` below them
+    k = np.array([[r["x0"], r["y0"], r["x1"], r["y1"]] for r in m], np.float64).reshape(-1, 4) - offset
     ij = np.array([[r["i"], r["j"]] for r in m], np.int64).reshape(-1, 2)
     return k, ij
 
@@ -102,7 +106,10 @@ def convert_config(matcher) -> dict:
     """The configuration `matchgs convert` needs for ``matcher``, as its ``matchgs.config``
     metadata: the entries of the upstream config the model was built with that shapes cannot
     show (``tools.export_state_dict.select``, as for any other checkpoint), and our ``matchgs``
-    section."""
+    section. A LoFTR model (``loftr_model.LoftrMatcher``) gives its own (upstream's LoFTR
+    names, output offset 0)."""
+    if hasattr(matcher, "convert_config"):
+        return matcher.convert_config()
     out = select(matcher.loftr.config)
     ours = {"fine_centred_window": bool(matcher.centred), "fine_mutual_pick": bool(matcher.mutual_pick),
             "output_offset": OUTPUT_OFFSET, "opt_threshold": 25.0}
@@ -151,7 +158,7 @@ def main(argv=None):
         ref = torch_matches(model, im0, im1)
         row = {}
         for dtype, path in outs.items():
-            k, ij = cli_matches(a.binary, path, im0, im1)
+            k, ij = cli_matches(a.binary, path, im0, im1, offset=getattr(model, "output_offset", OUTPUT_OFFSET))
             row[dtype] = compare(ref, k, ij)
         report["pairs"][name] = row
         print(f"{name:28} " + "  ".join(f"{k}: ref {v['ref']} ours {v['ours']} Jaccard {v['jaccard']:.4f} "

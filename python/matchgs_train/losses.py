@@ -60,3 +60,20 @@ def fine_losses(logp_f: torch.Tensor, expec: torch.Tensor, row: torch.Tensor, co
         acc = (inner[m, l].argmax(-1) == target[m, l]).float().mean()
     s2 = ((expec - resid[m_sel, l_sel]) ** 2).sum(-1).mean()
     return s1, s2, acc
+
+
+def loftr_fine_loss(expec_f: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor, correct_thr: float = 1.0):
+    """Upstream LoFTR's ``_compute_fine_loss_l2_std``: the squared error of the expectation
+    ``expec_f`` [M, 3] ((x, y) normalised to the window, std) against ``gt`` [M, 2], over the
+    matches with ``valid`` and ``|gt|_inf < correct_thr``, each weighted by its inverse std
+    relative to the mean inverse std (detached). Returns (loss, share of those matches whose
+    expectation is within a tenth of the window radius)."""
+    correct = valid & (gt.abs().amax(-1) < correct_thr)
+    inverse_std = 1.0 / expec_f[:, 2].clamp(min=1e-10)
+    weight = (inverse_std / inverse_std.mean()).detach()
+    if not bool(correct.any()):  # upstream: a virtual zero loss keeps the graph
+        return (expec_f[:1, :2] * 0.0).sum(), torch.zeros((), device=expec_f.device)
+    err = ((gt[correct] - expec_f[correct, :2]) ** 2).sum(-1)
+    with torch.no_grad():
+        acc = (err.sqrt() < 0.1).float().mean()
+    return (err * weight[correct]).mean(), acc

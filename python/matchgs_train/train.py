@@ -27,8 +27,9 @@ import torch
 import torch.distributed as dist
 
 from . import arch as arch_mod
-from .data import HomographyPhotos, SplatScenes, coarse_gt, fine_gt, overlap_weight, splat_roots, world_points
-from .losses import coarse_loss, fine_losses
+from .data import (HomographyPhotos, SplatScenes, coarse_gt, fine_gt, loftr_fine_gt, overlap_weight, splat_roots,
+                   world_points)
+from .losses import coarse_loss, fine_losses, loftr_fine_loss
 from .voxel import VoxelEncoder, info_nce, select_gaussians, snap_to_gaussians
 
 # Options that define the run (a resume with other values is refused).
@@ -47,7 +48,9 @@ def parse_args(argv=None):
                    help="splat dataset folder(s) or glob(s) (matchgs datagen run output); repeatable")
     p.add_argument("--homography-share", type=float, default=0.5,
                    help="share of pairs from photo homographies (1.0 without --data)")
-    p.add_argument("--arch", default="robot", help="robot, robot-upstream-window, robot-nohead, or a JSON architecture file")
+    p.add_argument("--arch", default="robot",
+                   help="robot, robot-upstream-window, robot-nohead (EfficientLoFTR); loftr, loftr-tiny, "
+                        "loftr-nohead (MatchGS_LoFTR, the original LoFTR); or a JSON architecture file")
     p.add_argument("--size", default="320x256", help="training size WxH (multiples of 32)")
     p.add_argument("--steps", type=int, default=3000)
     p.add_argument("--coarse-steps", type=int, default=1000, help="first steps with the coarse loss only")
@@ -60,8 +63,9 @@ def parse_args(argv=None):
     p.add_argument("--tau", type=float, default=0.1, help="InfoNCE temperature")
     p.add_argument("--lambda-v", type=float, default=0.25, help="weight of L_voxel")
     p.add_argument("--lambda-q", type=float, default=0.25, help="weight of L_patch")
-    p.add_argument("--fine-w", type=float, default=1.0, help="weight of the stage-1 fine loss")
-    p.add_argument("--fine2-w", type=float, default=1.0, help="weight of the stage-2 (sub-pixel) loss")
+    p.add_argument("--fine-w", type=float, default=1.0, help="weight of the stage-1 fine loss (EfficientLoFTR)")
+    p.add_argument("--fine2-w", type=float, default=1.0,
+                   help="weight of the stage-2 (sub-pixel) loss; for LoFTR, of its one fine loss (l2 with std weighting)")
     p.add_argument("--neg-w", type=float, default=1.0, help="weight of the coarse negative term")
     p.add_argument("--fine-matches", type=int, default=96, help="ground-truth windows per pair for the fine losses")
     p.add_argument("--overlap-weight", action="store_true",
@@ -95,6 +99,12 @@ def resolve_arch(name: str) -> dict:
     if name == "robot-nohead":
         a = dict(arch_mod.ROBOT)
         a["head"] = None
+        return a
+    if name in ("loftr", "loftr-tiny", "loftr-nohead"):  # MatchGS_LoFTR (loftr_model.py)
+        from .loftr_model import LOFTR, LOFTR_TINY
+        a = dict(LOFTR_TINY if name == "loftr-tiny" else LOFTR)
+        if name == "loftr-nohead":
+            a["head"] = None
         return a
     with open(name) as f:
         return json.load(f)
@@ -143,6 +153,10 @@ class Trainer:
         self.size = (W, H)
         self.arch = resolve_arch(a.arch)
         init_ck = None
+        self.loftr = self.arch.get("kind") == "loftr"
+        if self.loftr and a.init and a.init.endswith(".mgw"):
+            sys.exit("train: --init FILE.mgw starts EfficientLoFTR architectures only (a LoFTR .mgw holds "
+                     "folded BatchNorms); start a LoFTR run from a checkpoint or final.pt")
         if a.init and a.init.endswith(".mgw"):
             self.arch = mgw_arch(a.init, self.arch, a.arch)
         elif a.init:
@@ -160,15 +174,16 @@ class Trainer:
         self.photos = HomographyPhotos(size=self.size)
         self.share = a.homography_share if self.splat else 1.0
         torch.manual_seed(a.seed)
-        self.model = arch_mod.Matcher(self.arch).to(self.dev)
+        self.model = arch_mod.build_matcher(self.arch).to(self.dev)
         self.voxel = (VoxelEncoder(out_dim=self.arch["head"]["out_dim"]).to(self.dev)
                       if a.align != "none" else None)
         if a.init:
             self.init_from(a.init, init_ck)
         if a.train == "fine":
+            fine = getattr(self.model, "fine_prefixes", ("loftr.fine_preprocess.",))
             for name, p in self.model.named_parameters():
-                p.requires_grad_(name.startswith("loftr.fine_preprocess."))
-        params = [p for p in self.model.parameters() if p.requires_grad]
+                p.requires_grad_(name.startswith(fine))
+        params = [p for p in self.model.parameters() if p.requires_grad]  # (LoFTR: the head's unused lambda is not)
         params += list(self.voxel.parameters()) if self.voxel else []
         self.opt = torch.optim.AdamW(params, lr=a.lr, weight_decay=a.weight_decay)
         self.params = params
@@ -262,7 +277,11 @@ class Trainer:
                 lc, acc = coarse_loss(co["sim"], b, gi, gj, a.neg_w, gw)
             loss = 0.0 if fine_only else lc
             logs.update(coarse=lc.item(), coarse_acc=acc.item())
-            if full:
+            if full and self.loftr:
+                l2, facc = self.loftr_fine(samples, co, rng, wc)
+                loss = loss + a.fine2_w * l2
+                logs.update(fine2=l2.item(), fine_acc=facc.item())
+            elif full:
                 fb, fi, fj, rows, cols, res, val = [], [], [], [], [], [], []
                 for k, (s, i, j, _) in enumerate(samples):
                     pick = rng.choice(len(i), min(a.fine_matches, len(i)), replace=False)
@@ -300,6 +319,21 @@ class Trainer:
         logs.update(loss=loss.item(), lr=lr_at(self.step, a),
                     splat=sum(s.source == "splat" for s, _, _, _ in samples))
         return logs
+
+    def loftr_fine(self, samples, co, rng, wc):
+        """LoFTR's fine loss (``losses.loftr_fine_loss``) at up to ``--fine-matches`` ground-truth
+        coarse matches per pair (upstream pads its predictions with ground truth in training;
+        here the fine stage sees ground-truth matches only, as the EfficientLoFTR fine losses)."""
+        dev = self.dev
+        fb, fi, fj, gts, vals = [], [], [], [], []
+        for k, (s, i, j, _) in enumerate(samples):
+            pick = rng.choice(len(i), min(self.a.fine_matches, len(i)), replace=False)
+            gt, valid = loftr_fine_gt(s, i[pick], j[pick], wc, self.model.W)
+            fb.append(np.full(len(pick), k)); fi.append(i[pick]); fj.append(j[pick])  # noqa: E702
+            gts.append(gt); vals.append(valid)  # noqa: E702
+        t = lambda x: torch.from_numpy(np.concatenate(x)).to(dev)  # noqa: E731
+        expec = self.model.fine_expectation(co, t(fb), t(fi), t(fj))
+        return loftr_fine_loss(expec, t(gts), t(vals))
 
     def alignment(self, samples, co, rng, wc):
         """InfoNCE between voxel embeddings and the patch embeddings at ground-truth matches."""
@@ -380,11 +414,18 @@ class Trainer:
             torch.save(dict(arch=self.arch, model=self.model.state_dict(), step=self.step, wall=self.wall),
                        os.path.join(a.out, "final.pt"))
             from safetensors.torch import save_file
-            save_file(self.model.export_state_dict(), os.path.join(a.out, "model.safetensors"))
+            meta = None
+            if self.loftr:  # its configuration in the metadata: `matchgs convert --strict` needs nothing else
+                from .export import convert_config
+                from .tools.export_state_dict import CONFIG_KEY, json_line
+                meta = {CONFIG_KEY: json_line(convert_config(self.model))}
+            save_file(self.model.export_state_dict(), os.path.join(a.out, "model.safetensors"), metadata=meta)
             plot_log(a.out)
             print(f"done: {self.step} steps, {self.wall / 60:.1f} min; {a.out}/final.pt, "
                   f"{a.out}/model.safetensors (matchgs convert it"
                   + (", with --fine-centred-window)" if self.model.centred else ")"), flush=True)
+            if self.loftr:
+                print("  (LoFTR: the patch head is training-only and is not exported)", flush=True)
         return True
 
 
