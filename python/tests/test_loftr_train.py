@@ -168,9 +168,9 @@ def test_loftr_resumed_run_is_the_same_run(tmp_path):
 
 @pytest.fixture(scope="module")
 def trained_loftr(tmp_path_factory):
-    """A ``loftr-tiny`` run of a few steps (its final.pt)."""
+    """A ``loftr-tiny`` run of 40 steps with the alignment (its final.pt)."""
     out = tmp_path_factory.mktemp("loftr") / "run"
-    t = _trainer(out, 6, ["--lr", "3e-3"])
+    t = _trainer(out, 40, ["--coarse-steps", "10", "--warmup", "5"])
     assert t.run()
     return out / "final.pt"
 
@@ -179,8 +179,8 @@ def test_loftr_export_parity_with_matchgs(trained_loftr, tmp_path, matchgs_bin):
     """The trained model exported (``export.to_mgw``: ``matchgs convert --strict`` of kornia's
     state dict with the configuration in the metadata), then ``matchgs match`` against the
     PyTorch model (kornia ``LoFTR.forward``, eval, f32) on two real pairs, at upstream's
-    threshold (0.2, which a six-step model does not reach: no match on either side) and at
-    1e-4 and 1e-5 (tens of matches, above the underflow of the smallest confidences): coarse match Jaccard >= 0.99 and 99 % of the
+    threshold (0.2: none to a few matches after 40 steps) and at 1e-4 and 1e-5 (about 70 to 150,
+    above the underflow of the smallest confidences): coarse match Jaccard >= 0.99 and 99 % of the
     common matches' fine points within 1e-3 px (``runtime/tests/loftr_parity.rs``)."""
     from matchgs_train.arch import load_matcher
     from matchgs_train.export import cli_matches, compare, fixture_pairs, to_mgw, torch_matches
@@ -205,6 +205,6 @@ def test_loftr_export_parity_with_matchgs(trained_loftr, tmp_path, matchgs_bin):
         model.coarse_matching.thr = 0.2
     print(report)
     low = [r for (_, thr), r in report.items() if thr is not None]
-    assert all(r["ref"] >= 30 for r in low), report  # the comparison is not vacuous
+    assert all(r["ref"] >= 50 for r in low), report  # the comparison is not vacuous
     for key, r in report.items():
         assert r["jaccard"] >= 0.99 and r["within_1e3"] >= 0.99, (key, r)
