@@ -153,8 +153,8 @@ class Trainer:
         self.size = (W, H)
         self.arch = resolve_arch(a.arch)
         init_ck = None
-        self.loftr = self.arch.get("kind") == "loftr"
-        if self.loftr and a.init and a.init.endswith(".mgw"):
+        self.is_loftr = self.arch.get("kind") == "loftr"
+        if self.is_loftr and a.init and a.init.endswith(".mgw"):
             sys.exit("train: --init FILE.mgw starts EfficientLoFTR architectures only (a LoFTR .mgw holds "
                      "folded BatchNorms); start a LoFTR run from a checkpoint or final.pt")
         if a.init and a.init.endswith(".mgw"):
@@ -277,7 +277,7 @@ class Trainer:
                 lc, acc = coarse_loss(co["sim"], b, gi, gj, a.neg_w, gw)
             loss = 0.0 if fine_only else lc
             logs.update(coarse=lc.item(), coarse_acc=acc.item())
-            if full and self.loftr:
+            if full and self.is_loftr:
                 l2, facc = self.loftr_fine(samples, co, rng, wc)
                 loss = loss + a.fine2_w * l2
                 logs.update(fine2=l2.item(), fine_acc=facc.item())
@@ -415,7 +415,7 @@ class Trainer:
                        os.path.join(a.out, "final.pt"))
             from safetensors.torch import save_file
             meta = None
-            if self.loftr:  # its configuration in the metadata: `matchgs convert --strict` needs nothing else
+            if self.is_loftr:  # its configuration in the metadata: `matchgs convert --strict` needs nothing else
                 from .export import convert_config
                 from .tools.export_state_dict import CONFIG_KEY, json_line
                 meta = {CONFIG_KEY: json_line(convert_config(self.model))}
@@ -424,7 +424,7 @@ class Trainer:
             print(f"done: {self.step} steps, {self.wall / 60:.1f} min; {a.out}/final.pt, "
                   f"{a.out}/model.safetensors (matchgs convert it"
                   + (", with --fine-centred-window)" if self.model.centred else ")"), flush=True)
-            if self.loftr:
+            if self.is_loftr:
                 print("  (LoFTR: the patch head is training-only and is not exported)", flush=True)
         return True
 

@@ -166,6 +166,26 @@ def test_loftr_resumed_run_is_the_same_run(tmp_path):
         assert torch.equal(a["model"][k], b["model"][k]), k
 
 
+def test_loftr_fine_only_training_and_what_is_refused(tmp_path):
+    """``--init`` a LoFTR checkpoint with ``--train fine``: only ``fine_preprocess`` and
+    ``loftr_fine`` move. A ``.mgw`` start is refused for LoFTR by name."""
+    base = _trainer(tmp_path / "base", 2, ["--align", "none"])
+    base.run()
+    t = _trainer(tmp_path / "fine", 2, ["--align", "none", "--train", "fine", "--init",
+                                        str(tmp_path / "base" / "final.pt")])
+    t.run()
+    before = torch.load(tmp_path / "base" / "final.pt", weights_only=False)["model"]
+    after = torch.load(tmp_path / "fine" / "final.pt", weights_only=False)["model"]
+    fine = ("loftr.fine_preprocess.", "loftr.loftr_fine.")
+    for k in before:
+        if k.startswith(fine) and k.endswith("weight"):
+            assert not torch.equal(before[k], after[k]), k
+        elif not k.startswith(fine):
+            assert torch.equal(before[k], after[k]), k
+    with pytest.raises(SystemExit, match="EfficientLoFTR architectures only"):
+        _trainer(tmp_path / "mgw", 1, ["--align", "none", "--init", str(tmp_path / "x.mgw")])
+
+
 @pytest.fixture(scope="module")
 def trained_loftr(tmp_path_factory):
     """A ``loftr-tiny`` run of 40 steps with the alignment (its final.pt)."""
