@@ -28,6 +28,7 @@
 
 pub mod atomic_file;
 pub mod camera;
+pub mod compose;
 pub mod corr;
 pub mod dataset;
 pub mod draw;

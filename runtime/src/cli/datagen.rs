@@ -56,6 +56,12 @@ pub enum DatagenCommand {
     /// Convert a textured triangle mesh (.obj with .mtl, .gltf, .glb) to a 3DGS PLY of plane
     /// Gaussians tiling its surfaces at a chosen pixel footprint.
     Mesh2splat(super::mesh2splat::Mesh2SplatArgs),
+    /// Index an asset library (furniture models, textures, photographs, with their licences)
+    /// into ASSETS/library.json.
+    Library(super::compose::LibraryArgs),
+    /// Compose an indoor or outdoor scene from an indexed asset library: OUT/scene.ply,
+    /// OUT/cameras.json (a trajectory), OUT/sources.json (every file used and its licence).
+    Compose(super::compose::ComposeArgs),
 }
 
 #[derive(clap::Args)]
@@ -297,6 +303,8 @@ pub fn run(cmd: DatagenCommand) -> CliResult {
         DatagenCommand::Eval(a) => eval_cmd(a),
         DatagenCommand::Verify(a) => verify_cmd(a),
         DatagenCommand::Mesh2splat(a) => super::mesh2splat::run(a),
+        DatagenCommand::Library(a) => super::compose::library(a),
+        DatagenCommand::Compose(a) => super::compose::run(a),
     }
 }
 
@@ -309,6 +317,8 @@ pub fn check(cmd: &DatagenCommand) -> CliResult {
         DatagenCommand::Eval(a) => check_eval_args(a),
         DatagenCommand::Verify(_) => Ok(()),
         DatagenCommand::Mesh2splat(a) => super::mesh2splat::check(a),
+        DatagenCommand::Library(_) => Ok(()),
+        DatagenCommand::Compose(a) => super::compose::check(a),
     }
 }
 

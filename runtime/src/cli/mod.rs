@@ -1,5 +1,6 @@
 //! Subcommands of the `matchgs` binary. Each returns `Err(CliError)` with a one-line message.
 
+pub mod compose;
 pub mod convert;
 pub mod datagen;
 pub mod inspect;

@@ -83,15 +83,19 @@ fn subdivisions(c: &[DVec3; 3], s: f64) -> usize {
     ((longest / s).ceil() as usize).max(1)
 }
 
+/// How many Gaussians [`to_gaussians`] makes from `mesh` at spacing `spacing` (world units).
+pub fn gaussian_count(mesh: &TriMesh, spacing: f64) -> usize {
+    mesh.triangles.iter().fold(0usize, |n, t| {
+        let k = subdivisions(&mesh.corners(t), spacing);
+        n.saturating_add(k.saturating_mul(k))
+    })
+}
+
 /// The plane Gaussians of `mesh` (SH degree 0), which must be [`TriMesh::validate`]d.
 pub fn to_gaussians(mesh: &TriMesh, cfg: &MeshSplatConfig) -> Result<Gaussians> {
     cfg.validate()?;
     let s = cfg.spacing();
-    let mut total = 0usize;
-    for t in &mesh.triangles {
-        let k = subdivisions(&mesh.corners(t), s);
-        total = total.saturating_add(k.saturating_mul(k));
-    }
+    let total = gaussian_count(mesh, s);
     if total > cfg.max_gaussians {
         return Err(serr!(
             "a {} px footprint at distance {} (spacing {s:.3e}) would make {total} Gaussians, above the limit of {}; \
