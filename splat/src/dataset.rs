@@ -23,6 +23,7 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
+use super::appearance::{self, AppearanceConfig, Shader};
 use super::camera::{self, Camera};
 use super::image_io::write_atomic;
 use super::ply;
@@ -51,6 +52,9 @@ pub use verify::{verify, VerifyReport};
 pub use view::{view_done, view_files, view_state, ViewMeta, ViewState};
 
 use manifest::MANIFEST_FILE;
+
+/// The lighting states of a run with `--appearance`.
+pub const LIGHTS_FILE: &str = "lights.json";
 
 /// Which pixels get a depth (all others are exactly 0).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -117,6 +121,10 @@ pub struct DatasetConfig {
     pub seed: u64,
     /// Exact geometry (procedural scenes), used by `eval`.
     pub geometry: Option<PathBuf>,
+    /// Per-view lighting and camera response (`--appearance`); left out of `config.json` when it
+    /// is the default (off), so older datasets keep their bytes and resume.
+    #[serde(default, skip_serializing_if = "AppearanceConfig::is_default")]
+    pub appearance: AppearanceConfig,
 }
 
 impl DatasetConfig {
@@ -140,6 +148,7 @@ impl DatasetConfig {
             extras: false,
             seed: 0,
             geometry: None,
+            appearance: AppearanceConfig::default(),
         }
     }
 }
@@ -652,9 +661,20 @@ pub fn run(cfg: &DatasetConfig, out: &Path, ro: &RunOptions) -> Result<RunSummar
         }
     }
     summary.views_skipped = range.len() - todo.len();
+    // The lighting states are cheap and recorded by every run; the shadow maps are rendered only
+    // when there is a view to render.
+    let mut shader = None;
+    if cfg.appearance.enabled {
+        let lights = appearance::draw_lights(&cfg.appearance, cfg.seed, &scene, &train);
+        let bytes = serde_json::to_vec_pretty(&lights).map_err(|e| serr!("JSON encoding failed: {e}"))?;
+        write_if_changed(&out.join(LIGHTS_FILE), &bytes)?;
+        if !todo.is_empty() {
+            shader = Some(Shader::new(&scene, lights, &cfg.appearance, &opts));
+        }
+    }
     let bar = progress_bar(ro.progress, todo.len() as u64, "render");
     for &i in &todo {
-        let recs = view::render_view(&mut r, &scene, &plan.views[i], cfg, &opts, out)?;
+        let recs = view::render_view(&mut r, &scene, &plan.views[i], cfg, &opts, shader.as_mut(), out)?;
         records.extend(recs.into_iter().map(|r| (r.path.clone(), r)));
         summary.views_rendered += 1;
         bar.inc(1);

@@ -11,6 +11,7 @@
 //!   Table I metrics.
 //! * [`features`]: the 59-d Gaussian feature export with multi-scale voxel indices.
 //! * [`synth`]: procedural scenes on analytic surfaces with exact geometry.
+//! * [`appearance`]: per-view lighting, shadows and camera response (`datagen run --appearance`).
 //! * [`dataset`]: the dataset writer (resumable, atomic, shardable) and its reader for `eval`.
 //! * [`npy`] and [`atomic_file`]: `.npy` arrays and atomic file writes (the `matchgs` CLI uses
 //!   them too).
@@ -26,6 +27,7 @@
 // Comparisons are written `!(x > 0.0)` on purpose throughout: they also reject NaN.
 #![allow(clippy::neg_cmp_op_on_partial_ord)]
 
+pub mod appearance;
 pub mod atomic_file;
 pub mod camera;
 pub mod corr;

@@ -7,6 +7,7 @@ use std::time::Instant;
 
 use super::CliResult;
 use crate::cli_err;
+use matchgs_splat::appearance::AppearanceConfig;
 use matchgs_splat::camera::{self, to_cameras_json};
 use matchgs_splat::dataset::{self, DatasetConfig, RunOptions};
 use matchgs_splat::image_io::{write_atomic, Rgb8, Texture};
@@ -245,6 +246,37 @@ pub struct RunArgs {
     pub extras: bool,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Change the appearance between views: lighting states (sun or point light, with shadows),
+    /// exposure, white balance, gamma, blur and sensor noise, drawn per view (docs/datagen.md).
+    #[arg(long)]
+    pub appearance: bool,
+    /// Lighting states per dataset (default 4).
+    #[arg(long, requires = "appearance")]
+    pub light_states: Option<usize>,
+    /// Range of the ambient term, A,B in [0, 1] (default 0.25,0.5).
+    #[arg(long, requires = "appearance", value_delimiter = ',', num_args = 2)]
+    pub ambient_range: Option<Vec<f64>>,
+    /// Exposure gain range, drawn log-uniformly (default 0.7,1.8).
+    #[arg(long, requires = "appearance", value_delimiter = ',', num_args = 2)]
+    pub exposure_range: Option<Vec<f64>>,
+    /// Red and blue gains relative to green are exp(U(-w, w)) (default 0.15).
+    #[arg(long, requires = "appearance")]
+    pub white_balance: Option<f64>,
+    /// Gamma exponent range, drawn log-uniformly (default 0.8,1.25).
+    #[arg(long, requires = "appearance", value_delimiter = ',', num_args = 2)]
+    pub gamma_range: Option<Vec<f64>>,
+    /// Largest Gaussian blur sigma in pixels (default 1).
+    #[arg(long, requires = "appearance")]
+    pub blur_max: Option<f64>,
+    /// Largest shot-noise level on the [0, 1] scale; read noise up to a quarter of it (default 0.03).
+    #[arg(long, requires = "appearance")]
+    pub noise_max: Option<f64>,
+    /// Side of a shadow map in pixels (default 1024).
+    #[arg(long, requires = "appearance")]
+    pub shadow_map_size: Option<u32>,
+    /// Lighting without shadows.
+    #[arg(long, requires = "appearance")]
+    pub no_shadows: bool,
     #[arg(long, value_delimiter = ',', num_args = 3, default_values_t = [0.0, 0.0, 0.0])]
     pub background: Vec<f32>,
     #[arg(long)]
@@ -563,6 +595,9 @@ pub fn run_config(a: &RunArgs) -> Result<(DatasetConfig, RunOptions), super::Cli
     cfg.extras = a.extras;
     cfg.seed = a.seed;
     cfg.geometry = a.geometry.clone();
+    if a.appearance {
+        cfg.appearance = appearance_config(a);
+    }
     cfg.validate().map_err(e)?;
     check_threads(a.threads)?;
     let ro = RunOptions {
@@ -574,6 +609,23 @@ pub fn run_config(a: &RunArgs) -> Result<(DatasetConfig, RunOptions), super::Cli
         memory_limit: Some(super::limits::limit(a.memory_limit)),
     };
     Ok((cfg, ro))
+}
+
+/// `--appearance` with its knobs (each `None` keeps the default strength; the values are checked
+/// by `DatasetConfig::validate`).
+fn appearance_config(a: &RunArgs) -> AppearanceConfig {
+    let mut ap = AppearanceConfig::on();
+    let pair = |v: &Option<Vec<f64>>, d: [f64; 2]| v.as_ref().map_or(d, |v| [v[0], v.get(1).copied().unwrap_or(v[0])]);
+    ap.light_states = a.light_states.unwrap_or(ap.light_states);
+    ap.ambient = pair(&a.ambient_range, ap.ambient);
+    ap.exposure = pair(&a.exposure_range, ap.exposure);
+    ap.white_balance = a.white_balance.unwrap_or(ap.white_balance);
+    ap.gamma = pair(&a.gamma_range, ap.gamma);
+    ap.blur_max = a.blur_max.unwrap_or(ap.blur_max);
+    ap.noise_max = a.noise_max.unwrap_or(ap.noise_max);
+    ap.shadow_map_size = a.shadow_map_size.unwrap_or(ap.shadow_map_size);
+    ap.shadows = !a.no_shadows;
+    ap
 }
 
 fn run_cmd(a: RunArgs) -> CliResult {

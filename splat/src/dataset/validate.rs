@@ -85,7 +85,7 @@ impl DatasetConfig {
                 return Err(serr!("--voxel-size {vs}: must be a positive finite length (voxel_size)"));
             }
         }
-        Ok(())
+        self.appearance.validate()
     }
 
     /// The training cameras at `--scale`: every side within 1..=[`MAX_SIDE`] (checked after the
@@ -185,7 +185,10 @@ pub fn estimate_memory(cfg: &DatasetConfig, cams: &[Camera], gaussians: u64, ply
     if cfg.extras {
         per_pixel += 32;
     }
-    let render = pixels.saturating_mul(per_pixel).saturating_add(g.saturating_mul(8));
+    let render = pixels
+        .saturating_mul(per_pixel)
+        .saturating_add(g.saturating_mul(8))
+        .saturating_add(cfg.appearance.memory_estimate(g));
     // Co-visibility bit sets, quarter-resolution depths of every view, full depths of up to 17.
     let pairs =
         views.saturating_mul(g.div_ceil(64) * 8 + pixels / 16 * 4 + 64).saturating_add(pixels.saturating_mul(17 * 4));

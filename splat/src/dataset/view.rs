@@ -6,6 +6,7 @@ use std::time::Instant;
 use serde::{Deserialize, Serialize};
 
 use super::{masked_depth, put, valid_mask, view_name, DatasetConfig, FileRecord, ViewPlan};
+use crate::appearance::{self, Shader, ViewAppearance};
 use crate::image_io::Rgb8;
 use crate::npy;
 use crate::render::{DepthMode, RenderOptions, Renderer};
@@ -27,6 +28,9 @@ pub struct ViewMeta {
     /// Absent in datasets written before the records existed (such views are rendered again).
     #[serde(default)]
     pub files: Vec<FileRecord>,
+    /// What the view drew with `--appearance` (absent without it).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub appearance: Option<ViewAppearance>,
 }
 
 /// The files of view `i` (relative to the dataset folder), its `meta/` file last.
@@ -95,13 +99,29 @@ pub(super) fn render_view(
     v: &ViewPlan,
     cfg: &DatasetConfig,
     opts: &RenderOptions,
+    shader: Option<&mut Shader>,
     out: &Path,
 ) -> Result<Vec<FileRecord>> {
     let t0 = Instant::now();
     let cam = &v.camera;
-    let frame = r.render(scene, cam, opts, None);
-    let secs = t0.elapsed().as_secs_f64();
+    // With appearance: the view's own draws, the colours relit for its lighting state (the
+    // geometry, hence every output but the image, is the unlit render's).
+    let mut drawn = None;
+    let frame = match shader {
+        Some(s) => {
+            let (va, rng) = appearance::draw_view(&cfg.appearance, &s.lights, cfg.seed, v.index);
+            let sh = s.shaded_sh(scene, va.light_state, cam.c());
+            drawn = Some((va, rng));
+            r.render_sh(scene, sh, cam, opts, None)
+        }
+        None => r.render(scene, cam, opts, None),
+    };
     let (w, h) = (frame.width, frame.height);
+    let image = match &mut drawn {
+        Some((va, rng)) => Rgb8::from_f32(w, h, &appearance::photometric(&frame.color, w, h, va, rng)),
+        None => Rgb8::from_f32(w, h, &frame.color),
+    };
+    let secs = t0.elapsed().as_secs_f64();
     let n = view_name(v.index);
     let mask = valid_mask(frame, cam, &cfg.validity);
     let depth = masked_depth(frame, cfg.depth, &mask);
@@ -109,7 +129,7 @@ pub(super) fn render_view(
     let npy = |rel: &str, bytes: std::result::Result<Vec<u8>, std::io::Error>| {
         bytes.map_err(|e| serr!("{}: {e}", out.join(rel).display()))
     };
-    put(out, format!("images/{n}.png"), &Rgb8::from_f32(w, h, &frame.color).png_bytes()?, &mut recs)?;
+    put(out, format!("images/{n}.png"), &image.png_bytes()?, &mut recs)?;
     let rel = format!("depths/{n}.npy");
     put(out, rel.clone(), &npy(&rel, npy::to_bytes(&depth, &[h, w]))?, &mut recs)?;
     if cfg.all_depths {
@@ -138,6 +158,7 @@ pub(super) fn render_view(
         stats: frame.stats,
         render_seconds: secs,
         files: recs.clone(),
+        appearance: drawn.map(|d| d.0),
     };
     let bytes = serde_json::to_vec_pretty(&meta).map_err(|e| serr!("JSON encoding failed: {e}"))?;
     put(out, format!("meta/{n}.json"), &bytes, &mut recs)?;

@@ -40,7 +40,7 @@ use super::scene::Scene;
 use blend::{render_tile, BlendKernel};
 
 pub use exp::exp_f32;
-pub use project::{eval_sh, project, Splat, View};
+pub use project::{eval_sh, project, project_sh, Splat, View};
 
 /// Tile side (INRIA `BLOCK_X = BLOCK_Y = 16`).
 pub const TILE: usize = 16;
@@ -268,6 +268,20 @@ impl Renderer {
 
     /// Renders `cam` and returns the frame (valid until the next call).
     pub fn render(&mut self, scene: &Scene, cam: &Camera, opts: &RenderOptions, features: Option<Features>) -> &Frame {
+        self.render_sh(scene, &scene.sh, cam, opts, features)
+    }
+
+    /// [`Renderer::render`] with the colours from `sh` (laid out as [`Scene::sh`]; the geometry,
+    /// hence alpha, depth and normals, is the scene's): renders relit colours without a second scene.
+    pub fn render_sh(
+        &mut self,
+        scene: &Scene,
+        sh: &[f32],
+        cam: &Camera,
+        opts: &RenderOptions,
+        features: Option<Features>,
+    ) -> &Frame {
+        assert!(sh.len() >= scene.sh.len(), "SH array too small");
         let threads = if opts.threads == 0 { super::default_threads() } else { opts.threads }.max(1);
         let view = View::new(cam);
         let n = scene.len();
@@ -295,7 +309,7 @@ impl Renderer {
                 let view = &view;
                 s.spawn(move || {
                     for (k, (sp, rc)) in sp.iter_mut().zip(rc.iter_mut()).enumerate() {
-                        match project(scene, ci * chunk + k, view, opts) {
+                        match project_sh(scene, sh, ci * chunk + k, view, opts) {
                             Some((s, r)) => {
                                 *sp = s;
                                 *rc = r;

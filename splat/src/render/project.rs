@@ -131,6 +131,12 @@ fn get_rect(px: f32, py: f32, radius: i32, gx: usize, gy: usize) -> [u32; 4] {
 
 /// Preprocesses Gaussian `i` for `view` (INRIA `preprocessCUDA`): `None` if culled.
 pub fn project(scene: &Scene, i: usize, view: &View, opts: &RenderOptions) -> Option<(Splat, [u32; 4])> {
+    project_sh(scene, &scene.sh, i, view, opts)
+}
+
+/// [`project`] with the colour taken from `sh` (laid out as [`Scene::sh`]) instead of the scene's
+/// own coefficients: how a relit copy of the colours is rendered without copying the scene.
+pub fn project_sh(scene: &Scene, sh: &[f32], i: usize, view: &View, opts: &RenderOptions) -> Option<(Splat, [u32; 4])> {
     let p = scene.positions[i];
     let r = &view.r;
     let pv = [
@@ -197,7 +203,7 @@ pub fn project(scene: &Scene, i: usize, view: &View, opts: &RenderOptions) -> Op
     let dl = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
     let dir = if dl > 0.0 { [d[0] / dl, d[1] / dl, d[2] / dl] } else { [0.0, 0.0, 1.0] };
     let k = scene.sh_coeffs() * 3;
-    let color = eval_sh(scene.sh_degree, &scene.sh[i * k..(i + 1) * k], dir);
+    let color = eval_sh(scene.sh_degree, &sh[i * k..(i + 1) * k], dir);
     // PGSR plane: normal in the camera frame, flipped to face the camera; distance |n·μ_cam|.
     let nw = scene.normals[i];
     let mut n = [
