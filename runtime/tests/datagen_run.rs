@@ -280,3 +280,105 @@ fn cli_render_and_eval_commands() {
     assert!(ds.join("eval.json").exists());
     std::fs::remove_dir_all(&root).ok();
 }
+
+/// `--appearance`: only the images change (depth, visibility, pairs, features are the unlit run's),
+/// every view records its draws, and the dataset is byte-identical across thread counts, shards
+/// and a resume, as without it. Off, the images are exactly the unlit renders and `config.json`
+/// has no `appearance` key.
+#[test]
+fn appearance_changes_only_the_images_deterministically() {
+    use matchgs_splat::appearance::AppearanceConfig;
+    use matchgs_splat::image_io::Rgb8;
+    use matchgs_splat::render::Renderer;
+
+    let root = tmp("relit");
+    let s = root.join("synth");
+    cli(&[
+        "synth",
+        "--out",
+        s.to_str().unwrap(),
+        "--gaussians",
+        "20000",
+        "--views",
+        "4",
+        "--width",
+        "96",
+        "--height",
+        "72",
+        "--sh-degree",
+        "1",
+    ])
+    .unwrap();
+    let mut off = config(&s);
+    off.all_depths = false;
+    let on = DatasetConfig {
+        appearance: AppearanceConfig { shadow_map_size: 256, ..AppearanceConfig::on() },
+        ..off.clone()
+    };
+    let (a, b, c) = (root.join("off"), root.join("on"), root.join("on_shards"));
+    dataset::run(&off, &a, &RunOptions { threads: 2, ..Default::default() }).unwrap();
+    let n = dataset::run(&on, &b, &RunOptions { threads: 1, ..Default::default() }).unwrap().views_total;
+
+    // Off: config.json as before, images exactly the renderer's colours quantised.
+    let cfg_text = std::fs::read_to_string(a.join("config.json")).unwrap();
+    assert!(!cfg_text.contains("\"appearance\""), "an unlit run's config.json is unchanged");
+    assert!(std::fs::read_to_string(b.join("config.json")).unwrap().contains("\"appearance\""));
+    let plan: dataset::Plan = serde_json::from_slice(&std::fs::read(a.join("views.json")).unwrap()).unwrap();
+    let (scene, _) = dataset::load_inputs(&off.resolved().unwrap()).unwrap();
+    let mut r = Renderer::new();
+    for v in [0, n - 1] {
+        let f = r.render(&scene, &plan.views[v].camera, &off.render, None);
+        let png = Rgb8::from_f32(f.width, f.height, &f.color).png_bytes().unwrap();
+        assert_eq!(std::fs::read(a.join(format!("images/{v:06}.png"))).unwrap(), png, "view {v}");
+    }
+
+    // On: the geometry outputs are identical, the images differ, the draws are recorded.
+    let (fa, fb) = (files(&a), files(&b));
+    let geometric = |f: &[(String, Vec<u8>)]| -> Vec<(String, Vec<u8>)> {
+        f.iter()
+            .filter(|(p, _)| !p.starts_with("images") && !p.ends_with(".json") && !p.ends_with(".png"))
+            .cloned()
+            .collect()
+    };
+    assert_same(&geometric(&fa), &geometric(&fb), "appearance on vs off: depths, visible, pairs, features");
+    let images = |f: &[(String, Vec<u8>)]| -> Vec<Vec<u8>> {
+        f.iter().filter(|(p, _)| p.starts_with("images")).map(|x| x.1.clone()).collect()
+    };
+    assert!(images(&fa).iter().zip(images(&fb)).all(|(x, y)| *x != y), "every image is relit");
+    let lights: serde_json::Value = serde_json::from_slice(&std::fs::read(b.join("lights.json")).unwrap()).unwrap();
+    assert_eq!(lights["states"].as_array().unwrap().len(), 4);
+    let mut states = std::collections::BTreeSet::new();
+    for v in 0..n {
+        let m: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(b.join(format!("meta/{v:06}.json"))).unwrap()).unwrap();
+        let ap = &m["appearance"];
+        states.insert(ap["light_state"].as_u64().unwrap());
+        let e = ap["exposure"].as_f64().unwrap();
+        assert!((0.7..=1.8).contains(&e) && ap["blur_sigma"].as_f64().unwrap() <= 1.0, "{ap}");
+        let kind = &lights["states"][ap["light_state"].as_u64().unwrap() as usize]["light"]["kind"];
+        assert_eq!(ap["light_kind"], *kind);
+    }
+    assert!(states.len() > 1, "views are lit by different states: {states:?}");
+    let meta_a = std::fs::read_to_string(a.join("meta/000000.json")).unwrap();
+    assert!(!meta_a.contains("\"appearance\""));
+    assert!(dataset::verify(&b).unwrap().problems.is_empty());
+
+    // Two shards with other thread counts and a final pass: byte-identical.
+    for (i, threads) in [(1usize, 2usize), (0, 1)] {
+        dataset::run(&on, &c, &RunOptions { shard: Some((i, 2)), threads, ..Default::default() }).unwrap();
+    }
+    dataset::run(&on, &c, &RunOptions { threads: 2, ..Default::default() }).unwrap();
+    assert_same(&files(&c), &fb, "appearance: sharded == single run, threads 1 vs 2");
+
+    // A resume after a lost view renders it again to the same bytes.
+    std::fs::remove_file(b.join("meta/000002.json")).unwrap();
+    std::fs::write(b.join("images/000002.png"), b"broken").unwrap();
+    let resumed = dataset::run(&on, &b, &RunOptions { threads: 2, ..Default::default() }).unwrap();
+    assert_eq!(resumed.views_rendered, 1);
+    assert_same(&files(&b), &fb, "appearance: the resumed dataset is identical");
+    let m2 = std::fs::read_to_string(b.join("meta/000002.json")).unwrap();
+    let m2c = std::fs::read_to_string(c.join("meta/000002.json")).unwrap();
+    let draws = |m: &str| serde_json::from_str::<serde_json::Value>(m).unwrap()["appearance"].clone();
+    assert_eq!(draws(&m2), draws(&m2c), "the recorded draws agree");
+    std::fs::remove_dir_all(&root).ok();
+}

@@ -174,6 +174,13 @@ fn row04_every_run_number_is_checked_first() {
             (&["--pairs-per-view", "0"], "--pairs-per-view"),
             (&["--threads", "100000"], "--threads"),
             (&["--novel-per-view", "1000000"], "--novel-per-view"),
+            (&["--appearance", "--exposure-range", "0,2"], "--exposure-range"),
+            (&["--appearance", "--exposure-range", "2,1"], "--exposure-range"),
+            (&["--appearance", "--noise-max", "NaN"], "--noise-max"),
+            (&["--appearance", "--blur-max", "50"], "--blur-max"),
+            (&["--appearance", "--light-states", "0"], "--light-states"),
+            (&["--appearance", "--ambient-range", "0.2,1.5"], "--ambient-range"),
+            (&["--noise-max", "0.01"], "--appearance"),
         ],
     );
 }

@@ -251,31 +251,31 @@ pub struct RunArgs {
     #[arg(long)]
     pub appearance: bool,
     /// Lighting states per dataset (default 4).
-    #[arg(long, requires = "appearance")]
+    #[arg(long)]
     pub light_states: Option<usize>,
     /// Range of the ambient term, A,B in [0, 1] (default 0.25,0.5).
-    #[arg(long, requires = "appearance", value_delimiter = ',', num_args = 2)]
-    pub ambient_range: Option<Vec<f64>>,
+    #[arg(long, value_name = "A,B", value_parser = parse_pair)]
+    pub ambient_range: Option<[f64; 2]>,
     /// Exposure gain range, drawn log-uniformly (default 0.7,1.8).
-    #[arg(long, requires = "appearance", value_delimiter = ',', num_args = 2)]
-    pub exposure_range: Option<Vec<f64>>,
+    #[arg(long, value_name = "A,B", value_parser = parse_pair)]
+    pub exposure_range: Option<[f64; 2]>,
     /// Red and blue gains relative to green are exp(U(-w, w)) (default 0.15).
-    #[arg(long, requires = "appearance")]
+    #[arg(long)]
     pub white_balance: Option<f64>,
     /// Gamma exponent range, drawn log-uniformly (default 0.8,1.25).
-    #[arg(long, requires = "appearance", value_delimiter = ',', num_args = 2)]
-    pub gamma_range: Option<Vec<f64>>,
+    #[arg(long, value_name = "A,B", value_parser = parse_pair)]
+    pub gamma_range: Option<[f64; 2]>,
     /// Largest Gaussian blur sigma in pixels (default 1).
-    #[arg(long, requires = "appearance")]
+    #[arg(long)]
     pub blur_max: Option<f64>,
     /// Largest shot-noise level on the [0, 1] scale; read noise up to a quarter of it (default 0.03).
-    #[arg(long, requires = "appearance")]
+    #[arg(long)]
     pub noise_max: Option<f64>,
     /// Side of a shadow map in pixels (default 1024).
-    #[arg(long, requires = "appearance")]
+    #[arg(long)]
     pub shadow_map_size: Option<u32>,
     /// Lighting without shadows.
-    #[arg(long, requires = "appearance")]
+    #[arg(long)]
     pub no_shadows: bool,
     #[arg(long, value_delimiter = ',', num_args = 3, default_values_t = [0.0, 0.0, 0.0])]
     pub background: Vec<f32>,
@@ -595,8 +595,8 @@ pub fn run_config(a: &RunArgs) -> Result<(DatasetConfig, RunOptions), super::Cli
     cfg.extras = a.extras;
     cfg.seed = a.seed;
     cfg.geometry = a.geometry.clone();
-    if a.appearance {
-        cfg.appearance = appearance_config(a);
+    if let Some(ap) = appearance_config(a)? {
+        cfg.appearance = ap;
     }
     cfg.validate().map_err(e)?;
     check_threads(a.threads)?;
@@ -611,21 +611,44 @@ pub fn run_config(a: &RunArgs) -> Result<(DatasetConfig, RunOptions), super::Cli
     Ok((cfg, ro))
 }
 
-/// `--appearance` with its knobs (each `None` keeps the default strength; the values are checked
-/// by `DatasetConfig::validate`).
-fn appearance_config(a: &RunArgs) -> AppearanceConfig {
+/// `A,B` (two numbers; their ranges are checked by `DatasetConfig::validate`).
+fn parse_pair(s: &str) -> Result<[f64; 2], String> {
+    let (a, b) = s.split_once(',').ok_or_else(|| format!("{s:?}: expected two numbers A,B"))?;
+    let num = |x: &str| x.trim().parse::<f64>().map_err(|_| format!("{s:?}: {x:?} is not a number"));
+    Ok([num(a)?, num(b)?])
+}
+
+/// `--appearance` with its knobs (each unset one keeps the default strength; the values are
+/// checked by `DatasetConfig::validate`). A knob without `--appearance` is refused, not ignored.
+fn appearance_config(a: &RunArgs) -> Result<Option<AppearanceConfig>, super::CliError> {
+    let knobs = [
+        ("--light-states", a.light_states.is_some()),
+        ("--ambient-range", a.ambient_range.is_some()),
+        ("--exposure-range", a.exposure_range.is_some()),
+        ("--white-balance", a.white_balance.is_some()),
+        ("--gamma-range", a.gamma_range.is_some()),
+        ("--blur-max", a.blur_max.is_some()),
+        ("--noise-max", a.noise_max.is_some()),
+        ("--shadow-map-size", a.shadow_map_size.is_some()),
+        ("--no-shadows", a.no_shadows),
+    ];
+    if !a.appearance {
+        return match knobs.iter().find(|k| k.1) {
+            Some((flag, _)) => Err(cli_err!("{flag} changes the appearance between views: it needs --appearance")),
+            None => Ok(None),
+        };
+    }
     let mut ap = AppearanceConfig::on();
-    let pair = |v: &Option<Vec<f64>>, d: [f64; 2]| v.as_ref().map_or(d, |v| [v[0], v.get(1).copied().unwrap_or(v[0])]);
     ap.light_states = a.light_states.unwrap_or(ap.light_states);
-    ap.ambient = pair(&a.ambient_range, ap.ambient);
-    ap.exposure = pair(&a.exposure_range, ap.exposure);
+    ap.ambient = a.ambient_range.unwrap_or(ap.ambient);
+    ap.exposure = a.exposure_range.unwrap_or(ap.exposure);
     ap.white_balance = a.white_balance.unwrap_or(ap.white_balance);
-    ap.gamma = pair(&a.gamma_range, ap.gamma);
+    ap.gamma = a.gamma_range.unwrap_or(ap.gamma);
     ap.blur_max = a.blur_max.unwrap_or(ap.blur_max);
     ap.noise_max = a.noise_max.unwrap_or(ap.noise_max);
     ap.shadow_map_size = a.shadow_map_size.unwrap_or(ap.shadow_map_size);
     ap.shadows = !a.no_shadows;
-    ap
+    Ok(Some(ap))
 }
 
 fn run_cmd(a: RunArgs) -> CliResult {
