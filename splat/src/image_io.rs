@@ -184,27 +184,38 @@ pub fn bundled_textures() -> Vec<Texture> {
     sources.iter().filter_map(|(b, n)| Texture::from_bytes(b, n).ok()).collect()
 }
 
-/// A "turbo"-like colour map for depth pictures: 0 (invalid) is black.
+/// A "turbo"-like colour map for depth pictures: 0 (invalid) is black; the colours span the 2nd to
+/// 98th percentile of the valid depths ([`depth_range`]).
 pub fn colorize_depth(depth: &[f32], width: usize, height: usize) -> Rgb8 {
-    let mut valid: Vec<f32> = depth.iter().copied().filter(|&d| d > 0.0 && d.is_finite()).collect();
     let mut img = Rgb8::new(width, height, [0; 3]);
-    if valid.is_empty() {
-        return img;
-    }
-    valid.sort_by(f32::total_cmp);
-    let lo = valid[valid.len() / 50];
-    let hi = valid[valid.len() - 1 - valid.len() / 50].max(lo + 1e-6);
+    let Some((lo, hi)) = depth_range(depth) else { return img };
     for (i, &d) in depth.iter().enumerate() {
         if d > 0.0 && d.is_finite() {
-            let t = ((d - lo) / (hi - lo)).clamp(0.0, 1.0);
             let o = i * 3;
-            img.data[o..o + 3].copy_from_slice(&ramp(t));
+            img.data[o..o + 3].copy_from_slice(&depth_colour(d, lo, hi));
         }
     }
     img
 }
 
-fn ramp(t: f32) -> [u8; 3] {
+/// The 2nd and 98th percentiles of the valid (positive, finite) depths; None without any.
+pub fn depth_range(depth: &[f32]) -> Option<(f32, f32)> {
+    let mut valid: Vec<f32> = depth.iter().copied().filter(|&d| d > 0.0 && d.is_finite()).collect();
+    if valid.is_empty() {
+        return None;
+    }
+    valid.sort_by(f32::total_cmp);
+    let lo = valid[valid.len() / 50];
+    Some((lo, valid[valid.len() - 1 - valid.len() / 50].max(lo + 1e-6)))
+}
+
+/// The colour of depth `d` on the scale [lo, hi] of [`colorize_depth`].
+pub fn depth_colour(d: f32, lo: f32, hi: f32) -> [u8; 3] {
+    ramp(((d - lo) / (hi - lo)).clamp(0.0, 1.0))
+}
+
+/// The depth colour map at t in [0, 1] (near to far).
+pub fn ramp(t: f32) -> [u8; 3] {
     // Piecewise-linear blue -> cyan -> green -> yellow -> red.
     let stops: [[f32; 3]; 5] =
         [[0.19, 0.07, 0.23], [0.1, 0.6, 0.9], [0.2, 0.85, 0.4], [0.95, 0.8, 0.1], [0.8, 0.1, 0.05]];

@@ -54,9 +54,31 @@ pub enum DatagenCommand {
     /// Check a whole dataset: every file against manifest.json (size, CRC-32), its structure, no
     /// stray or temporary files. Exit status 0 only for a finished, intact dataset.
     Verify(VerifyArgs),
+    /// Histograms (overlap, rotation, scale ratio, depth, texture sources) as PNG plots with
+    /// stats.json, and a labelled contact sheet, of one or many finished datasets.
+    Stats(StatsArgs),
     /// Convert a textured triangle mesh (.obj with .mtl, .gltf, .glb) to a 3DGS PLY of plane
     /// Gaussians tiling its surfaces at a chosen pixel footprint.
     Mesh2splat(super::mesh2splat::Mesh2SplatArgs),
+}
+
+#[derive(clap::Args)]
+pub struct StatsArgs {
+    /// Output folder (created): the plots, contact_sheet.png and stats.json.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Dataset folders (made by `datagen run`), or folders searched for datasets below them.
+    #[arg(required = true, value_name = "DATASET")]
+    pub datasets: Vec<PathBuf>,
+    /// Pairs on the contact sheet (spread over the datasets).
+    #[arg(long, default_value_t = 8)]
+    pub pairs: usize,
+    /// Pixel stride of the scale-ratio estimate.
+    #[arg(long, default_value_t = 8)]
+    pub stride: usize,
+    /// Seed of the contact sheet's choice of pairs.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
 }
 
 #[derive(clap::Args)]
@@ -328,6 +350,7 @@ pub fn run(cmd: DatagenCommand) -> CliResult {
         DatagenCommand::Run(a) => run_cmd(*a),
         DatagenCommand::Eval(a) => eval_cmd(a),
         DatagenCommand::Verify(a) => verify_cmd(a),
+        DatagenCommand::Stats(a) => stats_cmd(a),
         DatagenCommand::Mesh2splat(a) => super::mesh2splat::run(a),
     }
 }
@@ -340,6 +363,7 @@ pub fn check(cmd: &DatagenCommand) -> CliResult {
         DatagenCommand::Run(a) => run_config(a).map(|_| ()),
         DatagenCommand::Eval(a) => check_eval_args(a),
         DatagenCommand::Verify(_) => Ok(()),
+        DatagenCommand::Stats(a) => check_stats_args(a),
         DatagenCommand::Mesh2splat(a) => super::mesh2splat::check(a),
     }
 }
@@ -776,6 +800,52 @@ fn verify_cmd(a: VerifyArgs) -> CliResult {
         rep.views,
         rep.files,
         super::limits::human(rep.bytes)
+    );
+    Ok(())
+}
+
+/// Checks the numeric options of `stats`.
+pub fn check_stats_args(a: &StatsArgs) -> CliResult {
+    if !(1..=64).contains(&a.pairs) {
+        return Err(cli_err!("--pairs {}: must be in 1..=64", a.pairs));
+    }
+    if !(1..=256).contains(&a.stride) {
+        return Err(cli_err!("--stride {}: must be in 1..=256", a.stride));
+    }
+    Ok(())
+}
+
+fn stats_cmd(a: StatsArgs) -> CliResult {
+    check_stats_args(&a)?;
+    let t0 = Instant::now();
+    let sets = dataset::find_datasets(&a.datasets).map_err(e)?;
+    let o = dataset::StatsOptions { sheet_pairs: a.pairs, stride: a.stride, seed: a.seed };
+    let rep = dataset::write_stats(&sets, &a.out, &o).map_err(e)?;
+    let med = |v: Vec<f64>| {
+        let mut v = v;
+        v.sort_by(f64::total_cmp);
+        v.get(v.len() / 2).copied().unwrap_or(f64::NAN)
+    };
+    for d in &rep.datasets {
+        crate::outln!(
+            "{}: {} views, {} pairs; median overlap {:.2}, rotation {:.1} deg, |log2 scale ratio| {:.2}, depth {:.3}; sources: {}",
+            d.name,
+            d.views,
+            d.pairs,
+            med(d.overlap.clone()),
+            med(d.rotation_deg.clone()),
+            med(d.scale_log2.iter().flatten().map(|x| x.abs()).collect()),
+            d.depth_median,
+            d.sources.by_kind.iter().map(|(k, v)| format!("{k} {v}")).collect::<Vec<_>>().join(", ")
+        );
+    }
+    crate::outln!(
+        "wrote {} files ({}, stats.json) for {} datasets to {} in {:.1} s",
+        rep.plots.len() + 1,
+        rep.plots.iter().filter(|p| !p.contains('/')).cloned().collect::<Vec<_>>().join(", "),
+        rep.datasets.len(),
+        a.out.display(),
+        t0.elapsed().as_secs_f64()
     );
     Ok(())
 }
