@@ -89,7 +89,7 @@ fn scale_ratio(ds: &Path, i: usize, j: usize, stride: usize, eps: f64) -> Option
     for y in (0..h).step_by(stride) {
         for x in (0..w).step_by(stride) {
             let z = di[y * w + x] as f64;
-            if !(z > 0.0) {
+            if z <= 0.0 || z.is_nan() {
                 continue;
             }
             let c = [(x as f64 - ki[2]) / ki[0] * z, (y as f64 - ki[5]) / ki[4] * z, z];
@@ -99,7 +99,7 @@ fn scale_ratio(ds: &Path, i: usize, j: usize, stride: usize, eps: f64) -> Option
             let cj: Vec<f64> = (0..3)
                 .map(|m| pj[4 * m] * wp[0] + pj[4 * m + 1] * wp[1] + pj[4 * m + 2] * wp[2] + pj[4 * m + 3])
                 .collect();
-            if !(cj[2] > 0.0) {
+            if cj[2] <= 0.0 {
                 continue;
             }
             let (u, v) = ((kj[0] * cj[0] / cj[2] + kj[2]).round(), (kj[4] * cj[1] / cj[2] + kj[5]).round());

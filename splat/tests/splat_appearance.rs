@@ -249,3 +249,44 @@ fn knobs_are_checked_with_the_flag_named() {
         assert!(e.starts_with(flag), "{e}");
     }
 }
+
+/// Writes `docs/img/appearance.png` (run with `--ignored`): one view of the procedural room unlit
+/// and under four lighting states with their camera responses.
+#[test]
+#[ignore]
+fn docs_picture() {
+    use matchgs_splat::image_io::Rgb8;
+    use matchgs_splat::synth::{self, SynthConfig};
+    let (tw, th) = (160u32, 120u32);
+    let cfg = SynthConfig { gaussians: 200_000, views: 12, width: tw, height: th, sh_degree: 1, ..Default::default() };
+    let s = synth::room(&cfg, None).unwrap();
+    let scene = Scene::from_gaussians(s.gaussians);
+    let ap = AppearanceConfig::on();
+    let lights = appearance::draw_lights(&ap, 0, &scene, &s.cameras);
+    let mut sh = Shader::new(&scene, lights.clone(), &ap, &opts(0));
+    let cam = &s.cameras[3];
+    let mut r = Renderer::new();
+    let (tw, th) = (tw as usize, th as usize);
+    let mut sheet = Rgb8::new(3 * tw, 2 * th, [0; 3]);
+    let f = r.render(&scene, cam, &opts(0), None);
+    let mut tile = Rgb8::from_f32(f.width, f.height, &f.color);
+    tile.text(4, 4, "unlit", [255, 255, 0]);
+    sheet.blit(&tile, 0, 0);
+    for k in 0..5 {
+        // Views 0.. of a dataset draw their own states; show the first view drawing each state.
+        let (va, mut rng) = (0..200)
+            .map(|v| appearance::draw_view(&ap, &lights, 0, v))
+            .filter(|(va, _)| va.light_state == k % lights.states.len())
+            .nth(k / lights.states.len())
+            .unwrap();
+        let shaded = sh.shaded_sh(&scene, va.light_state, cam.c()).to_vec();
+        let f = r.render_sh(&scene, &shaded, cam, &opts(0), None);
+        let mut tile =
+            Rgb8::from_f32(f.width, f.height, &appearance::photometric(&f.color, f.width, f.height, &va, &mut rng));
+        let label = format!("{} {} x{:.2} s{:.2}", va.light_state, va.light_kind, va.exposure, va.blur_sigma);
+        tile.text(4, 4, &label, [255, 255, 0]);
+        sheet.blit(&tile, ((k + 1) % 3) * tw, ((k + 1) / 3) * th);
+    }
+    let p = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../docs/img/appearance.png");
+    sheet.write_png(&p).unwrap();
+}
