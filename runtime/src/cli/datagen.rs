@@ -7,6 +7,7 @@ use std::time::Instant;
 
 use super::CliResult;
 use crate::cli_err;
+use matchgs_splat::appearance::AppearanceConfig;
 use matchgs_splat::camera::{self, to_cameras_json};
 use matchgs_splat::dataset::{self, DatasetConfig, RunOptions};
 use matchgs_splat::image_io::{write_atomic, Rgb8, Texture};
@@ -53,6 +54,9 @@ pub enum DatagenCommand {
     /// Check a whole dataset: every file against manifest.json (size, CRC-32), its structure, no
     /// stray or temporary files. Exit status 0 only for a finished, intact dataset.
     Verify(VerifyArgs),
+    /// Histograms (overlap, rotation, scale ratio, depth, texture sources) as PNG plots with
+    /// stats.json, and a labelled contact sheet, of one or many finished datasets.
+    Stats(StatsArgs),
     /// Convert a textured triangle mesh (.obj with .mtl, .gltf, .glb) to a 3DGS PLY of plane
     /// Gaussians tiling its surfaces at a chosen pixel footprint.
     Mesh2splat(super::mesh2splat::Mesh2SplatArgs),
@@ -62,6 +66,25 @@ pub enum DatagenCommand {
     /// Compose an indoor or outdoor scene from an indexed asset library: OUT/scene.ply,
     /// OUT/cameras.json (a trajectory), OUT/sources.json (every file used and its licence).
     Compose(super::compose::ComposeArgs),
+}
+
+#[derive(clap::Args)]
+pub struct StatsArgs {
+    /// Output folder (created): the plots, contact_sheet.png and stats.json.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Dataset folders (made by `datagen run`), or folders searched for datasets below them.
+    #[arg(required = true, value_name = "DATASET")]
+    pub datasets: Vec<PathBuf>,
+    /// Pairs on the contact sheet (spread over the datasets).
+    #[arg(long, default_value_t = 8)]
+    pub pairs: usize,
+    /// Pixel stride of the scale-ratio estimate.
+    #[arg(long, default_value_t = 8)]
+    pub stride: usize,
+    /// Seed of the contact sheet's choice of pairs.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
 }
 
 #[derive(clap::Args)]
@@ -251,6 +274,37 @@ pub struct RunArgs {
     pub extras: bool,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Change the appearance between views: lighting states (sun or point light, with shadows),
+    /// exposure, white balance, gamma, blur and sensor noise, drawn per view (docs/datagen.md).
+    #[arg(long)]
+    pub appearance: bool,
+    /// Lighting states per dataset (default 4).
+    #[arg(long)]
+    pub light_states: Option<usize>,
+    /// Range of the ambient term, A,B in [0, 1] (default 0.25,0.5).
+    #[arg(long, value_name = "A,B", value_parser = parse_pair)]
+    pub ambient_range: Option<[f64; 2]>,
+    /// Exposure gain range, drawn log-uniformly (default 0.7,1.8).
+    #[arg(long, value_name = "A,B", value_parser = parse_pair)]
+    pub exposure_range: Option<[f64; 2]>,
+    /// Red and blue gains relative to green are exp(U(-w, w)) (default 0.15).
+    #[arg(long)]
+    pub white_balance: Option<f64>,
+    /// Gamma exponent range, drawn log-uniformly (default 0.8,1.25).
+    #[arg(long, value_name = "A,B", value_parser = parse_pair)]
+    pub gamma_range: Option<[f64; 2]>,
+    /// Largest Gaussian blur sigma in pixels (default 1).
+    #[arg(long)]
+    pub blur_max: Option<f64>,
+    /// Largest shot-noise level on the [0, 1] scale; read noise up to a quarter of it (default 0.03).
+    #[arg(long)]
+    pub noise_max: Option<f64>,
+    /// Side of a shadow map in pixels (default 1024).
+    #[arg(long)]
+    pub shadow_map_size: Option<u32>,
+    /// Lighting without shadows.
+    #[arg(long)]
+    pub no_shadows: bool,
     #[arg(long, value_delimiter = ',', num_args = 3, default_values_t = [0.0, 0.0, 0.0])]
     pub background: Vec<f32>,
     #[arg(long)]
@@ -302,6 +356,7 @@ pub fn run(cmd: DatagenCommand) -> CliResult {
         DatagenCommand::Run(a) => run_cmd(*a),
         DatagenCommand::Eval(a) => eval_cmd(a),
         DatagenCommand::Verify(a) => verify_cmd(a),
+        DatagenCommand::Stats(a) => stats_cmd(a),
         DatagenCommand::Mesh2splat(a) => super::mesh2splat::run(a),
         DatagenCommand::Library(a) => super::compose::library(a),
         DatagenCommand::Compose(a) => super::compose::run(a),
@@ -316,6 +371,7 @@ pub fn check(cmd: &DatagenCommand) -> CliResult {
         DatagenCommand::Run(a) => run_config(a).map(|_| ()),
         DatagenCommand::Eval(a) => check_eval_args(a),
         DatagenCommand::Verify(_) => Ok(()),
+        DatagenCommand::Stats(a) => check_stats_args(a),
         DatagenCommand::Mesh2splat(a) => super::mesh2splat::check(a),
         DatagenCommand::Library(_) => Ok(()),
         DatagenCommand::Compose(a) => super::compose::check(a),
@@ -573,6 +629,9 @@ pub fn run_config(a: &RunArgs) -> Result<(DatasetConfig, RunOptions), super::Cli
     cfg.extras = a.extras;
     cfg.seed = a.seed;
     cfg.geometry = a.geometry.clone();
+    if let Some(ap) = appearance_config(a)? {
+        cfg.appearance = ap;
+    }
     cfg.validate().map_err(e)?;
     check_threads(a.threads)?;
     let ro = RunOptions {
@@ -584,6 +643,46 @@ pub fn run_config(a: &RunArgs) -> Result<(DatasetConfig, RunOptions), super::Cli
         memory_limit: Some(super::limits::limit(a.memory_limit)),
     };
     Ok((cfg, ro))
+}
+
+/// `A,B` (two numbers; their ranges are checked by `DatasetConfig::validate`).
+fn parse_pair(s: &str) -> Result<[f64; 2], String> {
+    let (a, b) = s.split_once(',').ok_or_else(|| format!("{s:?}: expected two numbers A,B"))?;
+    let num = |x: &str| x.trim().parse::<f64>().map_err(|_| format!("{s:?}: {x:?} is not a number"));
+    Ok([num(a)?, num(b)?])
+}
+
+/// `--appearance` with its knobs (each unset one keeps the default strength; the values are
+/// checked by `DatasetConfig::validate`). A knob without `--appearance` is refused, not ignored.
+fn appearance_config(a: &RunArgs) -> Result<Option<AppearanceConfig>, super::CliError> {
+    let knobs = [
+        ("--light-states", a.light_states.is_some()),
+        ("--ambient-range", a.ambient_range.is_some()),
+        ("--exposure-range", a.exposure_range.is_some()),
+        ("--white-balance", a.white_balance.is_some()),
+        ("--gamma-range", a.gamma_range.is_some()),
+        ("--blur-max", a.blur_max.is_some()),
+        ("--noise-max", a.noise_max.is_some()),
+        ("--shadow-map-size", a.shadow_map_size.is_some()),
+        ("--no-shadows", a.no_shadows),
+    ];
+    if !a.appearance {
+        return match knobs.iter().find(|k| k.1) {
+            Some((flag, _)) => Err(cli_err!("{flag} changes the appearance between views: it needs --appearance")),
+            None => Ok(None),
+        };
+    }
+    let mut ap = AppearanceConfig::on();
+    ap.light_states = a.light_states.unwrap_or(ap.light_states);
+    ap.ambient = a.ambient_range.unwrap_or(ap.ambient);
+    ap.exposure = a.exposure_range.unwrap_or(ap.exposure);
+    ap.white_balance = a.white_balance.unwrap_or(ap.white_balance);
+    ap.gamma = a.gamma_range.unwrap_or(ap.gamma);
+    ap.blur_max = a.blur_max.unwrap_or(ap.blur_max);
+    ap.noise_max = a.noise_max.unwrap_or(ap.noise_max);
+    ap.shadow_map_size = a.shadow_map_size.unwrap_or(ap.shadow_map_size);
+    ap.shadows = !a.no_shadows;
+    Ok(Some(ap))
 }
 
 fn run_cmd(a: RunArgs) -> CliResult {
@@ -711,6 +810,52 @@ fn verify_cmd(a: VerifyArgs) -> CliResult {
         rep.views,
         rep.files,
         super::limits::human(rep.bytes)
+    );
+    Ok(())
+}
+
+/// Checks the numeric options of `stats`.
+pub fn check_stats_args(a: &StatsArgs) -> CliResult {
+    if !(1..=64).contains(&a.pairs) {
+        return Err(cli_err!("--pairs {}: must be in 1..=64", a.pairs));
+    }
+    if !(1..=256).contains(&a.stride) {
+        return Err(cli_err!("--stride {}: must be in 1..=256", a.stride));
+    }
+    Ok(())
+}
+
+fn stats_cmd(a: StatsArgs) -> CliResult {
+    check_stats_args(&a)?;
+    let t0 = Instant::now();
+    let sets = dataset::find_datasets(&a.datasets).map_err(e)?;
+    let o = dataset::StatsOptions { sheet_pairs: a.pairs, stride: a.stride, seed: a.seed };
+    let rep = dataset::write_stats(&sets, &a.out, &o).map_err(e)?;
+    let med = |v: Vec<f64>| {
+        let mut v = v;
+        v.sort_by(f64::total_cmp);
+        v.get(v.len() / 2).copied().unwrap_or(f64::NAN)
+    };
+    for d in &rep.datasets {
+        crate::outln!(
+            "{}: {} views, {} pairs; median overlap {:.2}, rotation {:.1} deg, |log2 scale ratio| {:.2}, depth {:.3}; sources: {}",
+            d.name,
+            d.views,
+            d.pairs,
+            med(d.overlap.clone()),
+            med(d.rotation_deg.clone()),
+            med(d.scale_log2.iter().flatten().map(|x| x.abs()).collect()),
+            d.depth_median,
+            d.sources.by_kind.iter().map(|(k, v)| format!("{k} {v}")).collect::<Vec<_>>().join(", ")
+        );
+    }
+    crate::outln!(
+        "wrote {} files ({}, stats.json) for {} datasets to {} in {:.1} s",
+        rep.plots.len() + 1,
+        rep.plots.iter().filter(|p| !p.contains('/')).cloned().collect::<Vec<_>>().join(", "),
+        rep.datasets.len(),
+        a.out.display(),
+        t0.elapsed().as_secs_f64()
     );
     Ok(())
 }
