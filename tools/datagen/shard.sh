@@ -10,7 +10,8 @@
 #
 # Environment (all optional): SCENES (200), ASSETS (~/.cache/matchgs/assets), WIDTH (320),
 # HEIGHT (256), GAUSSIANS_INDOOR (500000), GAUSSIANS_OUTDOOR (800000: larger surfaces), VIEWS (40), INDOOR_SHARE (in percent, 60), THREADS (0 = all),
-# FEATURES (0: --no-features, the 59-d Gaussian features take ~120 MB a scene), MATCHGS_BIN.
+# FEATURES (0: --no-features, the 59-d Gaussian features take ~120 MB a scene), APPEARANCE (1:
+# --appearance, lighting and camera response changing between views), MATCHGS_BIN.
 # The Slurm and Ray launchers (slurm_array.sh, python/matchgs_train/tools/ray_datagen.py) call
 # this once per task.
 set -euo pipefail
@@ -26,7 +27,8 @@ M="${MATCHGS_BIN:-$here/target/release/matchgs}"
 [[ "$INDEX" =~ ^[0-9]+$ && "$COUNT" =~ ^[0-9]+$ && "$COUNT" -gt 0 && "$INDEX" -lt "$COUNT" ]] || {
   echo "shard.sh: INDEX COUNT must be integers with 0 <= INDEX < COUNT, got '$INDEX' '$COUNT'"; exit 1; }
 mkdir -p "$ROOT"
-features=(--no-features); [ "$FEATURES" = 1 ] && features=()
+features=(--no-features); [ "${FEATURES:-0}" = 1 ] && features=()
+[ "${APPEARANCE:-1}" = 1 ] && features+=(--appearance)
 start=$(date +%s); done_here=0
 for ((s = INDEX; s < SCENES; s += COUNT)); do
   dir="$ROOT/$(printf 'scene_%04d' "$s")"
