@@ -30,76 +30,11 @@ impl Drop for TempDir {
     }
 }
 
-fn png(path: &Path, seed: u32) {
-    let img = image::RgbImage::from_fn(32, 32, |x, y| {
-        let v = (x * 7 + y * 13 + seed * 31) % 256;
-        image::Rgb([v as u8, (255 - v) as u8, ((x * y + seed) % 256) as u8])
-    });
-    img.save(path).unwrap();
-}
-
-fn collection(root: &Path, name: &str, kind: &str, prefix: &str, copyright: &str) -> PathBuf {
-    let dir = root.join("collections").join(name);
-    std::fs::create_dir_all(dir.join("files")).unwrap();
-    std::fs::write(
-        dir.join("collection.json"),
-        format!(r#"{{"package": "pkg-{name}", "version": "1.0", "kind": "{kind}", "licence_prefix": "{prefix}"}}"#),
-    )
-    .unwrap();
-    std::fs::write(dir.join("copyright"), copyright).unwrap();
-    dir.join("files")
-}
-
-/// A tiny library: a textured cube model catalogued three times (furniture, an exterior object,
-/// a small ornament), textures of several classes (and a normal map, to be skipped), a photograph.
+/// The example library (`library::write_example`), indexed.
 fn library(name: &str) -> (TempDir, Library) {
     let tmp = TempDir::new(name);
-    let root = tmp.path();
-    let files = collection(
-        root,
-        "furn",
-        "furniture",
-        "lib/",
-        "Format: x\n\nFiles: *\nLicense: CC0\n\nFiles: lib/m/*\nCopyright: someone\nLicense: CC-BY-3.0\n",
-    );
-    std::fs::create_dir_all(files.join("m")).unwrap();
-    png(&files.join("m/cube.png"), 1);
-    std::fs::write(files.join("m/cube.mtl"), "newmtl c\nKd 1 1 1\nmap_Kd cube.png\n").unwrap();
-    let mut obj = String::from("mtllib cube.mtl\nusemtl c\n");
-    for x in [-1.0, 1.0] {
-        for y in [-1.0, 1.0] {
-            for z in [-1.0, 1.0] {
-                obj += &format!("v {x} {y} {z}\n");
-            }
-        }
-    }
-    obj += "vt 0 0\nvt 1 0\nvt 1 1\nvt 0 1\n";
-    for f in [[1, 3, 4, 2], [5, 6, 8, 7], [1, 2, 6, 5], [3, 7, 8, 4], [1, 5, 7, 3], [2, 4, 8, 6]] {
-        obj += &format!("f {}/1 {}/2 {}/3\nf {}/1 {}/3 {}/4\n", f[0], f[1], f[2], f[0], f[2], f[3]);
-    }
-    std::fs::write(files.join("m/cube.obj"), obj).unwrap();
-    std::fs::write(
-        files.join("PluginFurnitureCatalog.properties"),
-        "id=test\nlicense=CC-BY\n\
-         name#1=Cabinet\ncategory#1=Living room\nmodel#1=/m/cube.obj\nwidth#1=80\nheight#1=90\ndepth#1=40\ndropOnTopElevation#1=85\ncreator#1=A\n\
-         name#2=Bollard\ncategory#2=Exterior\nmodel#2=/m/cube.obj\nwidth#2=40\nheight#2=100\ndepth#2=40\n\
-         name#3=Vase\ncategory#3=Miscellaneous\nmodel#3=/m/cube.obj\nwidth#3=15\nheight#3=25\ndepth#3=15\n\
-         name#4=Missing\ncategory#4=Office\nmodel#4=/m/none.obj\nwidth#4=50\nheight#4=50\ndepth#4=50\n",
-    )
-    .unwrap();
-    let tex = collection(
-        root,
-        "tex",
-        "texture",
-        "",
-        "Files: *\nLicense: GPL-2+\n\nFiles: grass01.png\nLicense: public-domain\n",
-    );
-    for (i, n) in ["wall01", "floor01", "grass01", "street01", "wood01", "wall01_nm"].iter().enumerate() {
-        png(&tex.join(format!("{n}.png")), 10 + i as u32);
-    }
-    let photos = collection(root, "photo", "photo", "", "Files: *\nLicense: CC-BY-SA-4.0\n");
-    png(&photos.join("view.png"), 99);
-    let lib = Library::index(root).unwrap();
+    compose::library::write_example(tmp.path()).unwrap();
+    let lib = Library::index(tmp.path()).unwrap();
     (tmp, lib)
 }
 

@@ -13,6 +13,10 @@ pub struct LibraryArgs {
     /// The asset root (with collections/*/collection.json; tools/assets/install.sh makes one).
     #[arg(long)]
     pub assets: PathBuf,
+    /// First write a tiny example library there (a cube model, procedural textures, one
+    /// photograph): to try `compose` without installing the Debian assets.
+    #[arg(long)]
+    pub example: bool,
 }
 
 #[derive(clap::Args)]
@@ -71,6 +75,9 @@ pub fn check(a: &ComposeArgs) -> CliResult {
 }
 
 pub fn library(a: LibraryArgs) -> CliResult {
+    if a.example {
+        compose::library::write_example(&a.assets).map_err(|e| cli_err!("{}", e.0))?;
+    }
     let lib = Library::index(&a.assets).map_err(|e| cli_err!("{}", e.0))?;
     for ((kind, category), n) in lib.summary() {
         crate::outln!("{kind:?} {category}: {n}");

@@ -140,6 +140,69 @@ impl Library {
     }
 }
 
+/// Writes a tiny example library under `root` (one textured cube model catalogued as a cabinet,
+/// an exterior object and an ornament; procedural textures of six classes plus a normal map,
+/// which the index must skip; one photograph), with licences, for tests and for trying
+/// `compose` without installing the Debian assets. Index it with [`Library::index`].
+pub fn write_example(root: &Path) -> Result<()> {
+    let io = |e: std::io::Error| serr!("{}: {e}", root.display());
+    let collection = |name: &str, kind: &str, prefix: &str, copyright: &str| -> Result<PathBuf> {
+        let dir = root.join("collections").join(name);
+        std::fs::create_dir_all(dir.join("files")).map_err(io)?;
+        let info = format!(
+            r#"{{"package": "example-{name}", "version": "1.0", "kind": "{kind}", "licence_prefix": "{prefix}"}}"#
+        );
+        std::fs::write(dir.join("collection.json"), info).map_err(io)?;
+        std::fs::write(dir.join("copyright"), copyright).map_err(io)?;
+        Ok(dir.join("files"))
+    };
+    let png = |path: &Path, seed: u32| -> Result<()> {
+        let img = image::RgbImage::from_fn(32, 32, |x, y| {
+            let v = (x * 7 + y * 13 + seed * 31) % 256;
+            image::Rgb([v as u8, (255 - v) as u8, ((x * y + seed) % 256) as u8])
+        });
+        img.save(path).map_err(|e| serr!("{}: {e}", path.display()))
+    };
+    let files = collection(
+        "furn",
+        "furniture",
+        "lib/",
+        "Format: x\n\nFiles: *\nLicense: CC0\n\nFiles: lib/m/*\nCopyright: someone\nLicense: CC-BY-3.0\n",
+    )?;
+    std::fs::create_dir_all(files.join("m")).map_err(io)?;
+    png(&files.join("m/cube.png"), 1)?;
+    std::fs::write(files.join("m/cube.mtl"), "newmtl c\nKd 1 1 1\nmap_Kd cube.png\n").map_err(io)?;
+    let mut obj = String::from("mtllib cube.mtl\nusemtl c\n");
+    for x in [-1, 1] {
+        for y in [-1, 1] {
+            for z in [-1, 1] {
+                obj += &format!("v {x} {y} {z}\n");
+            }
+        }
+    }
+    obj += "vt 0 0\nvt 1 0\nvt 1 1\nvt 0 1\n";
+    for f in [[1, 3, 4, 2], [5, 6, 8, 7], [1, 2, 6, 5], [3, 7, 8, 4], [1, 5, 7, 3], [2, 4, 8, 6]] {
+        obj += &format!("f {}/1 {}/2 {}/3\nf {}/1 {}/3 {}/4\n", f[0], f[1], f[2], f[0], f[2], f[3]);
+    }
+    std::fs::write(files.join("m/cube.obj"), obj).map_err(io)?;
+    std::fs::write(
+        files.join("PluginFurnitureCatalog.properties"),
+        "id=example\nlicense=CC-BY\n\
+         name#1=Cabinet\ncategory#1=Living room\nmodel#1=/m/cube.obj\nwidth#1=80\nheight#1=90\ndepth#1=40\ndropOnTopElevation#1=85\ncreator#1=A\n\
+         name#2=Bollard\ncategory#2=Exterior\nmodel#2=/m/cube.obj\nwidth#2=40\nheight#2=100\ndepth#2=40\n\
+         name#3=Vase\ncategory#3=Miscellaneous\nmodel#3=/m/cube.obj\nwidth#3=15\nheight#3=25\ndepth#3=15\n\
+         name#4=Missing\ncategory#4=Office\nmodel#4=/m/none.obj\nwidth#4=50\nheight#4=50\ndepth#4=50\n",
+    )
+    .map_err(io)?;
+    let tex =
+        collection("tex", "texture", "", "Files: *\nLicense: GPL-2+\n\nFiles: grass01.png\nLicense: public-domain\n")?;
+    for (i, n) in ["wall01", "floor01", "grass01", "street01", "wood01", "wall01_nm"].iter().enumerate() {
+        png(&tex.join(format!("{n}.png")), 10 + i as u32)?;
+    }
+    let photos = collection("photo", "photo", "", "Files: *\nLicense: CC-BY-SA-4.0\n")?;
+    png(&photos.join("view.png"), 99)
+}
+
 fn index_collection(root: &Path, dir: &Path) -> Result<Vec<Asset>> {
     let name = dir.file_name().and_then(|n| n.to_str()).unwrap_or("?").to_string();
     let info_path = dir.join("collection.json");
