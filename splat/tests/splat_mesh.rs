@@ -129,8 +129,13 @@ struct Measured {
     gaussians: usize,
 }
 
-/// Converts `mesh` (footprint 1 px at the cameras' distance), renders both views and compares.
+/// Converts `mesh` (footprint 1.5 px at the cameras' distance), renders both views and compares.
 fn measure(mesh: &TriMesh, radius: f64) -> Measured {
+    try_measure(mesh, radius).expect("too few pixels compared")
+}
+
+/// [`measure`], or `None` when too few pixels (1000 depths, 500 matches) can be compared.
+fn try_measure(mesh: &TriMesh, radius: f64) -> Option<Measured> {
     let cfg = MeshSplatConfig { footprint_px: 1.5, distance: radius * 0.7, focal_px: FOCAL, ..Default::default() };
     let g = mesh::to_gaussians(mesh, &cfg).unwrap();
     let n = g.len();
@@ -177,9 +182,17 @@ fn measure(mesh: &TriMesh, radius: f64) -> Measured {
             }
         }
     }
-    assert!(rel.len() > 1000 && px.len() > 500, "too few pixels compared: {} depths, {} matches", rel.len(), px.len());
+    if rel.len() <= 1000 || px.len() <= 500 {
+        return None;
+    }
     let psnr = |se: f64| 10.0 * (count as f64 / se).log10();
-    Measured { depth_rel: median(rel), psnr: psnr(se[0]), psnr_shifted: psnr(se[1]), corr_px: median(px), gaussians: n }
+    Some(Measured {
+        depth_rel: median(rel),
+        psnr: psnr(se[0]),
+        psnr_shifted: psnr(se[1]),
+        corr_px: median(px),
+        gaussians: n,
+    })
 }
 
 /// Depth within 0.5 % (median), correspondences within 0.1 px (median), and colour: the splats
@@ -220,17 +233,33 @@ fn a_box_and_a_sphere_convert_to_their_own_geometry() {
 #[test]
 fn broken_meshes_are_clear_errors() {
     let d = tmp("broken");
-    let cases: [(&str, &str, &str); 4] = [
+    // (the last one, a POSITION accessor that does not exist, made the gltf crate panic: fuzzing)
+    let no_accessor = r#"{"asset": {"version": "2.0"}, "scenes": [{"nodes": [0]}], "nodes": [{"mesh": 0}],
+        "meshes": [{"primitives": [{"attributes": {"POSITION": 0}}]}]}"#;
+    // (and one whose POSITION accessor is VEC4, which its reader assumes it is not)
+    let vec4_positions = r#"{"asset": {"version": "2.0"}, "scenes": [{"nodes": [0]}], "nodes": [{"mesh": 0}],
+        "meshes": [{"primitives": [{"attributes": {"POSITION": 0}}]}],
+        "buffers": [{"byteLength": 48, "uri": "data:application/octet-stream;base64,AAAAAAAAAAAAAAAAAAAAAAAAgD8AAAAAAAAAAAAAAAAAAAAAAACAPwAAAAAAAAAA"}],
+        "bufferViews": [{"buffer": 0, "byteLength": 48}],
+        "accessors": [{"bufferView": 0, "componentType": 5126, "count": 3, "type": "VEC4", "min": [0, 0, 0, 0], "max": [1, 1, 0, 0]}]}"#;
+    let cases: [(&str, &str, &str); 6] = [
         ("bad.obj", "v 0 0 0\nv 1 0 0\nf 1 2 3\n", "vertex"),
         ("nan.obj", "v 0 0 0\nv 1 0 0\nv nan 1 0\nf 1 2 3\n", "not finite"),
         ("empty.obj", "# nothing\n", "no triangles"),
         ("x.gltf", "{ not json", "glTF"),
+        ("no_accessor.gltf", no_accessor, "accessor 0 of 0"),
+        ("vec4.gltf", vec4_positions, "POSITION (accessor 0) is Vec4"),
     ];
     for (name, text, want) in cases {
         let p = d.join(name);
         std::fs::write(&p, text).unwrap();
         let e = mesh::load(&p).unwrap_err().to_string();
         assert!(e.contains(want), "{name}: {e:?} does not mention {want:?}");
+    }
+    for (name, text, want) in cases {
+        let format = if name.ends_with(".obj") { mesh::MeshFormat::Obj } else { mesh::MeshFormat::Gltf };
+        let e = mesh::parse(format, text.as_bytes(), b"").unwrap_err().to_string();
+        assert!(e.contains(want), "{name} from memory: {e:?} does not mention {want:?}");
     }
     let e = mesh::load(&d.join("model.fbx")).unwrap_err().to_string();
     assert!(e.contains("assimp"), "{e}");
@@ -254,4 +283,40 @@ fn mesh2splat_writes_a_ply_that_reads_back() {
     assert_eq!(back.len(), g.len());
     assert_eq!(back.positions, g.positions);
     assert_eq!(back.sh, g.sh);
+}
+
+/// Real textured assets: furniture models of the Debian asset library (Sweet Home 3D's, OBJ with
+/// photographic textures), each centred and scaled to a 2-unit diagonal. Depth within 0.5 %
+/// (median) for every model; colour: a median PSNR over the models above 16 dB. Single models
+/// go lower where the splats blur fine print away (a milk carton's label: 13 dB with exact
+/// depth), and the comparison two pixels off is printed but not asserted: on models of large
+/// flat-coloured parts it is as close as the aligned one. The correspondence error is printed too
+/// (models have creases and thin parts, unlike the analytic meshes).
+#[test]
+#[ignore = "needs the Debian asset library: tools/assets/install.sh, then MATCHGS_ASSETS=DIR"]
+fn installed_furniture_converts_to_its_own_depth_and_colour() {
+    use matchgs_splat::compose::{AssetKind, Library};
+    let root = PathBuf::from(std::env::var("MATCHGS_ASSETS").expect("set MATCHGS_ASSETS to the asset library"));
+    let lib = Library::open(&root).unwrap();
+    let models = lib.select(AssetKind::Furniture, &[]);
+    let mut psnrs = Vec::new();
+    for a in models.iter().step_by(models.len() / 16 + 1) {
+        let Ok(mut m) = mesh::load(&lib.path(a)) else { continue };
+        let (lo, hi) = m.bounds();
+        let (c, s) = ((lo + hi) * 0.5, 2.0 / (hi - lo).length());
+        m.positions.iter_mut().for_each(|p| *p = (*p - c) * s);
+        let Some(r) = try_measure(&m, 2.6) else {
+            continue; // too thin to compare many pixels (a lamp stand, a rail)
+        };
+        eprintln!(
+            "{}: {} triangles -> {} Gaussians; plane depth median rel err {:.2e}, colour PSNR {:.1} dB ({:.1} dB two pixels off), correspondences median {:.3} px",
+            a.name, m.triangles.len(), r.gaussians, r.depth_rel, r.psnr, r.psnr_shifted, r.corr_px
+        );
+        assert!(r.depth_rel < 0.005, "{}: median relative depth error {}", a.file, r.depth_rel);
+        psnrs.push(r.psnr);
+    }
+    assert!(psnrs.len() >= 8, "only {} models could be compared", psnrs.len());
+    let m = median(psnrs.clone());
+    eprintln!("{} models: median colour PSNR {m:.1} dB", psnrs.len());
+    assert!(m > 16.0, "median colour PSNR {m} dB");
 }

@@ -10,9 +10,84 @@ use super::{Material, TriMesh, Triangle};
 use crate::image_io::Texture;
 use crate::{serr, Result};
 
+/// Refuses what the `gltf` crate would panic on or misread, before it reads the file (found by
+/// fuzzing gltf 1.4): its validation indexes a primitive's attribute accessors before checking
+/// that they exist, and its typed readers assume the accessor shapes the specification
+/// prescribes (POSITION: float VEC3; TEXCOORD_0: VEC2 of float or normalised u8/u16; indices:
+/// unsigned SCALAR) and a stride at least the element size.
+fn precheck(bytes: &[u8], what: &str) -> Result<()> {
+    use gltf::json::accessor::{ComponentType as C, Type as T};
+    use gltf::json::mesh::Semantic;
+    use gltf::json::validation::Checked::Valid;
+    let Ok(g) = gltf::Gltf::from_slice_without_validation(bytes) else { return Ok(()) }; // import reports it
+    let root = g.document.as_json();
+    let check = |m: usize, p: usize, role: &str, index: usize, shapes: &[(T, C)]| -> Result<()> {
+        let here = || format!("{what}: mesh {m} primitive {p}: {role}");
+        let a = root
+            .accessors
+            .get(index)
+            .ok_or_else(|| serr!("{} uses accessor {index} of {}", here(), root.accessors.len()))?;
+        let (Valid(t), Valid(c)) = (&a.type_, &a.component_type) else {
+            return Err(serr!("{} (accessor {index}) has an unknown type", here()));
+        };
+        if !shapes.iter().any(|(st, sc)| st == t && *sc == c.0) {
+            return Err(serr!("{} (accessor {index}) is {t:?} of {:?}, expected one of {shapes:?}", here(), c.0));
+        }
+        if let Some(v) = a.buffer_view.and_then(|v| root.buffer_views.get(v.value())) {
+            let size = t.multiplicity() * c.0.size();
+            if v.byte_stride.is_some_and(|st| st.0 < size) {
+                return Err(serr!("{} (accessor {index}): stride below its element size {size}", here()));
+            }
+        }
+        Ok(())
+    };
+    for (m, mesh) in root.meshes.iter().enumerate() {
+        for (p, prim) in mesh.primitives.iter().enumerate() {
+            for (semantic, accessor) in &prim.attributes {
+                let index = accessor.value();
+                match semantic {
+                    Valid(Semantic::Positions) => check(m, p, "POSITION", index, &[(T::Vec3, C::F32)])?,
+                    Valid(Semantic::TexCoords(0)) => {
+                        check(m, p, "TEXCOORD_0", index, &[(T::Vec2, C::F32), (T::Vec2, C::U8), (T::Vec2, C::U16)])?
+                    }
+                    _ if index >= root.accessors.len() => {
+                        return Err(serr!(
+                            "{what}: mesh {m} primitive {p}: an attribute uses accessor {index} of {}",
+                            root.accessors.len()
+                        ))
+                    }
+                    _ => {}
+                }
+            }
+            if let Some(ix) = prim.indices {
+                check(m, p, "indices", ix.value(), &[(T::Scalar, C::U8), (T::Scalar, C::U16), (T::Scalar, C::U32)])?;
+            }
+        }
+    }
+    Ok(())
+}
+
 pub(super) fn load(path: &Path) -> Result<TriMesh> {
+    let bytes = std::fs::read(path).map_err(|e| serr!("{}: {e}", path.display()))?;
+    precheck(&bytes, &path.display().to_string())?;
     let (doc, buffers, images) =
         gltf::import(path).map_err(|e| serr!("{}: cannot read the glTF file: {e}", path.display()))?;
+    build(doc, &buffers, &images, &path.display().to_string())
+}
+
+/// A `.glb`, or a `.gltf` whose buffers and images are embedded (data URIs), from memory.
+pub(super) fn parse(bytes: &[u8]) -> Result<TriMesh> {
+    precheck(bytes, "glTF data")?;
+    let (doc, buffers, images) = gltf::import_slice(bytes).map_err(|e| serr!("cannot read the glTF data: {e}"))?;
+    build(doc, &buffers, &images, "glTF data")
+}
+
+fn build(
+    doc: gltf::Document,
+    buffers: &[gltf::buffer::Data],
+    images: &[gltf::image::Data],
+    what: &str,
+) -> Result<TriMesh> {
     let mut mesh = TriMesh::default();
     for m in doc.materials() {
         let pbr = m.pbr_metallic_roughness();
@@ -20,8 +95,8 @@ pub(super) fn load(path: &Path) -> Result<TriMesh> {
         let texture = match pbr.base_color_texture() {
             Some(info) => {
                 let k = info.texture().source().index();
-                let img = images.get(k).ok_or_else(|| serr!("{}: image {k} is missing", path.display()))?;
-                Some(texture_of(img).map_err(|e| serr!("{}: image {k}: {e}", path.display()))?)
+                let img = images.get(k).ok_or_else(|| serr!("{what}: image {k} is missing"))?;
+                Some(texture_of(img).map_err(|e| serr!("{what}: image {k}: {e}"))?)
             }
             None => None,
         };
@@ -36,7 +111,7 @@ pub(super) fn load(path: &Path) -> Result<TriMesh> {
     };
     for scene in scenes {
         for node in scene.nodes() {
-            add_node(&mut mesh, &node, DMat4::IDENTITY, &buffers, fallback, path)?;
+            add_node(&mut mesh, &node, DMat4::IDENTITY, buffers, fallback, what)?;
         }
     }
     Ok(mesh)
@@ -48,7 +123,7 @@ fn add_node(
     parent: DMat4,
     buffers: &[gltf::buffer::Data],
     fallback: u32,
-    path: &Path,
+    what: &str,
 ) -> Result<()> {
     let local = DMat4::from_cols_array_2d(&node.transform().matrix().map(|c| c.map(|v| v as f64)));
     let world = parent * local;
@@ -78,7 +153,7 @@ fn add_node(
                 None => (0..n).collect(),
             };
             if let Some(&bad) = indices.iter().find(|&&i| i >= n) {
-                return Err(serr!("{}: a primitive indexes vertex {bad} of {n}", path.display()));
+                return Err(serr!("{what}: a primitive indexes vertex {bad} of {n}"));
             }
             let material = prim.material().index().map_or(fallback, |i| i as u32);
             for f in indices.chunks_exact(3) {
@@ -88,7 +163,7 @@ fn add_node(
         }
     }
     for child in node.children() {
-        add_node(mesh, &child, world, buffers, fallback, path)?;
+        add_node(mesh, &child, world, buffers, fallback, what)?;
     }
     Ok(())
 }

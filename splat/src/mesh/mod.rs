@@ -118,6 +118,26 @@ impl TriMesh {
     }
 }
 
+/// A mesh format [`parse`] reads from memory.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum MeshFormat {
+    /// OBJ text and the text of its one MTL file (texture files are not read).
+    Obj,
+    /// `.glb`, or `.gltf` with embedded buffers and images.
+    Gltf,
+}
+
+/// Parses a mesh from memory and validates it: `data` is the file, and for [`MeshFormat::Obj`]
+/// `mtl` its materials (empty for none).
+pub fn parse(format: MeshFormat, data: &[u8], mtl: &[u8]) -> Result<TriMesh> {
+    let mesh = match format {
+        MeshFormat::Obj => obj::parse(data, mtl)?,
+        MeshFormat::Gltf => gltf_io::parse(data)?,
+    };
+    mesh.validate("mesh data")?;
+    Ok(mesh)
+}
+
 /// Reads a mesh: `.obj` (with its `.mtl`), `.gltf` or `.glb`, by extension.
 pub fn load(path: &Path) -> Result<TriMesh> {
     let ext = path.extension().and_then(|e| e.to_str()).map(str::to_ascii_lowercase).unwrap_or_default();

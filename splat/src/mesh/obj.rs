@@ -8,20 +8,40 @@ use super::{Material, TriMesh, Triangle};
 use crate::image_io::Texture;
 use crate::{serr, Result};
 
+const OPTIONS: tobj::LoadOptions =
+    tobj::LoadOptions { triangulate: true, ignore_points: true, ignore_lines: true, single_index: false };
+
 pub(super) fn load(path: &Path) -> Result<TriMesh> {
-    let opts = tobj::LoadOptions { triangulate: true, ignore_points: true, ignore_lines: true, ..Default::default() };
     let (models, materials) =
-        tobj::load_obj(path, &opts).map_err(|e| serr!("{}: cannot read the OBJ file: {e}", path.display()))?;
+        tobj::load_obj(path, &OPTIONS).map_err(|e| serr!("{}: cannot read the OBJ file: {e}", path.display()))?;
     let dir = path.parent().unwrap_or(Path::new("."));
-    let mut mesh = TriMesh::default();
     // A missing or unreadable MTL file leaves the default material (OBJ viewers do the same).
     let materials = materials.unwrap_or_else(|e| {
         eprintln!("{}: materials not read ({e}); using a grey default", path.display());
         Vec::new()
     });
-    for m in &materials {
+    build(&models, &materials, |t| Texture::load(&dir.join(t)).map(Some))
+}
+
+/// An OBJ file and its MTL file from memory; texture files are not read (their materials keep
+/// their base colour).
+pub(super) fn parse(obj: &[u8], mtl: &[u8]) -> Result<TriMesh> {
+    let (models, materials) = tobj::load_obj_buf(&mut std::io::BufReader::new(obj), &OPTIONS, |_| {
+        tobj::load_mtl_buf(&mut std::io::BufReader::new(mtl))
+    })
+    .map_err(|e| serr!("cannot read the OBJ data: {e}"))?;
+    build(&models, &materials.unwrap_or_default(), |_| Ok(None))
+}
+
+fn build(
+    models: &[tobj::Model],
+    materials: &[tobj::Material],
+    texture: impl Fn(&str) -> Result<Option<Texture>>,
+) -> Result<TriMesh> {
+    let mut mesh = TriMesh::default();
+    for m in materials {
         let texture = match &m.diffuse_texture {
-            Some(t) if !t.trim().is_empty() => Some(Texture::load(&dir.join(t.trim()))?),
+            Some(t) if !t.trim().is_empty() => texture(t.trim())?,
             _ => None,
         };
         let base = m.diffuse.unwrap_or(if texture.is_some() { [1.0; 3] } else { [0.8; 3] });
@@ -29,7 +49,7 @@ pub(super) fn load(path: &Path) -> Result<TriMesh> {
     }
     let fallback = mesh.materials.len() as u32;
     mesh.materials.push(Material::default());
-    for model in &models {
+    for model in models {
         let m = &model.mesh;
         let v0 = mesh.positions.len() as u32;
         let t0 = mesh.uvs.len() as u32;
@@ -40,9 +60,13 @@ pub(super) fn load(path: &Path) -> Result<TriMesh> {
         for (k, f) in m.indices.chunks_exact(3).enumerate() {
             let uv = has_uv.then(|| {
                 let ti = &m.texcoord_indices[3 * k..3 * k + 3];
-                [t0 + ti[0], t0 + ti[1], t0 + ti[2]]
+                [t0.saturating_add(ti[0]), t0.saturating_add(ti[1]), t0.saturating_add(ti[2])]
             });
-            mesh.triangles.push(Triangle { v: [v0 + f[0], v0 + f[1], v0 + f[2]], uv, material });
+            mesh.triangles.push(Triangle {
+                v: f.iter().map(|&i| v0.saturating_add(i)).collect::<Vec<_>>().try_into().unwrap_or([u32::MAX; 3]),
+                uv,
+                material,
+            });
         }
     }
     Ok(mesh)
