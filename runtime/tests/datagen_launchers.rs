@@ -6,6 +6,15 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::{Duration, Instant};
 
+mod common;
+
+use common::{assert_same_files, dataset_files};
+
+/// Both folders' files agree (timings aside: [`dataset_files`]).
+fn assert_same(a: &Path, b: &Path, what: &str) {
+    assert_same_files(&dataset_files(a), &dataset_files(b), what);
+}
+
 fn repo() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap().to_path_buf()
 }
@@ -47,37 +56,6 @@ fn ok(mut c: Command) {
         String::from_utf8_lossy(&out.stdout),
         String::from_utf8_lossy(&out.stderr)
     );
-}
-
-/// Every file under `dir` but the ones with timings (per-view meta, reports, manifests), with
-/// `dir` itself replaced by ROOT in the configurations (they record absolute input paths).
-fn files(dir: &Path) -> Vec<(String, Vec<u8>)> {
-    let mut out = Vec::new();
-    let mut stack = vec![dir.to_path_buf()];
-    while let Some(d) = stack.pop() {
-        for e in std::fs::read_dir(&d).unwrap() {
-            let p = e.unwrap().path();
-            let rel = p.strip_prefix(dir).unwrap().to_string_lossy().to_string();
-            if p.is_dir() {
-                stack.push(p);
-            } else if rel.ends_with("config.json") {
-                let text = std::fs::read_to_string(&p).unwrap().replace(&dir.display().to_string(), "ROOT");
-                out.push((rel, text.into_bytes()));
-            } else if !(rel.contains("/meta/") || rel.ends_with("report.json") || rel.ends_with("manifest.json")) {
-                out.push((rel, std::fs::read(&p).unwrap()));
-            }
-        }
-    }
-    out.sort();
-    out
-}
-
-fn assert_same(a: &Path, b: &Path, what: &str) {
-    let (fa, fb) = (files(a), files(b));
-    let names = |v: &[(String, Vec<u8>)]| v.iter().map(|f| f.0.clone()).collect::<Vec<_>>();
-    assert_eq!(names(&fa), names(&fb), "{what}: the file lists differ");
-    let differ: Vec<&str> = fa.iter().zip(&fb).filter(|(x, y)| x.1 != y.1).map(|(x, _)| x.0.as_str()).collect();
-    assert!(differ.is_empty(), "{what}: these files differ: {differ:?}");
 }
 
 #[test]

@@ -1,12 +1,16 @@
 //! `matchgs datagen`: the dataset layout, resumability, atomic writes, sharding, and `eval` on a
 //! procedural scene.
 
+mod common;
+
 use std::path::{Path, PathBuf};
 
 use clap::Parser;
 use matchgs::cli::datagen::{self, DatagenCommand};
 use matchgs_splat::dataset::{self, DatasetConfig, RunOptions};
 use matchgs_splat::npy;
+
+use common::{assert_same_files, dataset_files};
 
 #[derive(Parser)]
 struct Cli {
@@ -57,36 +61,6 @@ fn config(s: &Path) -> DatasetConfig {
     c.seed = 3;
     c.pairs.per_view = 3;
     c
-}
-
-fn files(dir: &Path) -> Vec<(String, Vec<u8>)> {
-    let mut out = Vec::new();
-    let mut stack = vec![dir.to_path_buf()];
-    while let Some(d) = stack.pop() {
-        for e in std::fs::read_dir(&d).unwrap() {
-            let p = e.unwrap().path();
-            if p.is_dir() {
-                stack.push(p);
-            } else {
-                let rel = p.strip_prefix(dir).unwrap().to_string_lossy().to_string();
-                // Timings differ between runs (and the manifest records the checksums of those files).
-                if rel.starts_with("meta") || rel == "report.json" || rel == "manifest.json" {
-                    continue;
-                }
-                out.push((rel, std::fs::read(&p).unwrap()));
-            }
-        }
-    }
-    out.sort();
-    out
-}
-
-/// Asserts two file lists are equal, naming the files that differ (not dumping their bytes).
-fn assert_same(a: &[(String, Vec<u8>)], b: &[(String, Vec<u8>)], what: &str) {
-    let names = |v: &[(String, Vec<u8>)]| v.iter().map(|f| f.0.clone()).collect::<Vec<_>>();
-    assert_eq!(names(a), names(b), "{what}: the file lists differ");
-    let differ: Vec<&str> = a.iter().zip(b).filter(|(x, y)| x.1 != y.1).map(|(x, _)| x.0.as_str()).collect();
-    assert!(differ.is_empty(), "{what}: these files differ: {differ:?}");
 }
 
 #[test]
@@ -141,12 +115,12 @@ fn dataset_layout_resume_shards_and_eval() {
     assert!(report["table_i"]["matches"].as_u64().unwrap() > 0);
     let sheet = image::open(a.join("contact_sheet.png")).unwrap();
     assert!(sheet.width() >= 960);
-    let original = files(&a);
+    let original = dataset_files(&a);
 
     // Re-running renders nothing and changes nothing.
     let again = dataset::run(&cfg, &a, &ro).unwrap();
     assert_eq!((again.views_rendered, again.views_skipped), (0, n));
-    assert_same(&files(&a), &original, "a re-run");
+    assert_same_files(&dataset_files(&a), &original, "a re-run");
 
     // An interrupted run: view 3 lost its marker and has a truncated depth, a stray temporary file.
     std::fs::remove_file(a.join("meta/000003.json")).unwrap();
@@ -155,7 +129,7 @@ fn dataset_layout_resume_shards_and_eval() {
     let resumed = dataset::run(&cfg, &a, &ro).unwrap();
     assert_eq!(resumed.views_rendered, 1);
     assert!(!a.join("images/000004.png.tmp").exists(), "the stray temporary file is removed");
-    assert_same(&files(&a), &original, "the resumed dataset is identical");
+    assert_same_files(&dataset_files(&a), &original, "the resumed dataset is identical");
 
     // A different configuration into the same folder is refused.
     let mut other = cfg.clone();
@@ -170,7 +144,7 @@ fn dataset_layout_resume_shards_and_eval() {
     }
     let fin = dataset::run(&cfg, &b, &ro).unwrap();
     assert_eq!(fin.views_rendered, 0);
-    assert_same(&files(&b), &original, "sharded == single run, byte for byte");
+    assert_same_files(&dataset_files(&b), &original, "sharded == single run, byte for byte");
 
     // eval: Table I and the comparison with exact geometry.
     let rep =
@@ -333,14 +307,14 @@ fn appearance_changes_only_the_images_deterministically() {
     }
 
     // On: the geometry outputs are identical, the images differ, the draws are recorded.
-    let (fa, fb) = (files(&a), files(&b));
+    let (fa, fb) = (dataset_files(&a), dataset_files(&b));
     let geometric = |f: &[(String, Vec<u8>)]| -> Vec<(String, Vec<u8>)> {
         f.iter()
             .filter(|(p, _)| !p.starts_with("images") && !p.ends_with(".json") && !p.ends_with(".png"))
             .cloned()
             .collect()
     };
-    assert_same(&geometric(&fa), &geometric(&fb), "appearance on vs off: depths, visible, pairs, features");
+    assert_same_files(&geometric(&fa), &geometric(&fb), "appearance on vs off: depths, visible, pairs, features");
     let images = |f: &[(String, Vec<u8>)]| -> Vec<Vec<u8>> {
         f.iter().filter(|(p, _)| p.starts_with("images")).map(|x| x.1.clone()).collect()
     };
@@ -368,14 +342,14 @@ fn appearance_changes_only_the_images_deterministically() {
         dataset::run(&on, &c, &RunOptions { shard: Some((i, 2)), threads, ..Default::default() }).unwrap();
     }
     dataset::run(&on, &c, &RunOptions { threads: 2, ..Default::default() }).unwrap();
-    assert_same(&files(&c), &fb, "appearance: sharded == single run, threads 1 vs 2");
+    assert_same_files(&dataset_files(&c), &fb, "appearance: sharded == single run, threads 1 vs 2");
 
     // A resume after a lost view renders it again to the same bytes.
     std::fs::remove_file(b.join("meta/000002.json")).unwrap();
     std::fs::write(b.join("images/000002.png"), b"broken").unwrap();
     let resumed = dataset::run(&on, &b, &RunOptions { threads: 2, ..Default::default() }).unwrap();
     assert_eq!(resumed.views_rendered, 1);
-    assert_same(&files(&b), &fb, "appearance: the resumed dataset is identical");
+    assert_same_files(&dataset_files(&b), &fb, "appearance: the resumed dataset is identical");
     let m2 = std::fs::read_to_string(b.join("meta/000002.json")).unwrap();
     let m2c = std::fs::read_to_string(c.join("meta/000002.json")).unwrap();
     let draws = |m: &str| serde_json::from_str::<serde_json::Value>(m).unwrap()["appearance"].clone();

@@ -9,7 +9,7 @@ use std::ffi::OsStr;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
-use common::{bounded, command, finish, Run};
+use common::{bounded, command, dataset_files, finish, Run};
 
 fn tmp(name: &str) -> PathBuf {
     let d = Path::new(env!("CARGO_TARGET_TMPDIR")).join("reliability_concurrency").join(name);
@@ -68,29 +68,6 @@ fn verify(out: &Path) -> Run {
     bounded(&["datagen".as_ref(), "verify".as_ref(), "--dataset".as_ref(), out.as_os_str()], 60)
 }
 
-/// Files and bytes, except the ones holding timings (meta/, report.json), the manifest recording
-/// their checksums, and the lock file.
-fn files(dir: &Path) -> Vec<(String, Vec<u8>)> {
-    let mut out = Vec::new();
-    let mut stack = vec![dir.to_path_buf()];
-    while let Some(d) = stack.pop() {
-        for e in std::fs::read_dir(&d).unwrap() {
-            let p = e.unwrap().path();
-            if p.is_dir() {
-                stack.push(p);
-                continue;
-            }
-            let rel = p.strip_prefix(dir).unwrap().to_string_lossy().to_string();
-            if rel.starts_with("meta") || ["report.json", "manifest.json", ".lock"].contains(&rel.as_str()) {
-                continue;
-            }
-            out.push((rel, std::fs::read(&p).unwrap()));
-        }
-    }
-    out.sort();
-    out
-}
-
 fn differing(a: &[(String, Vec<u8>)], b: &[(String, Vec<u8>)]) -> Vec<String> {
     let mut d: Vec<String> = Vec::new();
     let names = |v: &[(String, Vec<u8>)]| v.iter().map(|f| f.0.clone()).collect::<std::collections::BTreeSet<_>>();
@@ -142,7 +119,7 @@ fn row01_second_writer_is_refused_naming_the_first() {
     assert_eq!(seed_of(&out), Some(0));
     let single = root.join("single");
     assert!(run(&s, &single, &["--novel-per-view", "2"]).ok);
-    assert!(differing(&files(&out), &files(&single)).is_empty(), "equals a single run");
+    assert!(differing(&dataset_files(&out), &dataset_files(&single)).is_empty(), "equals a single run");
     std::fs::remove_dir_all(&root).ok();
 }
 
@@ -158,7 +135,7 @@ fn two_writers_never_leave_an_accepted_mixed_dataset() {
         let d = root.join(format!("ref{seed}"));
         let r = run(&s, &d, &["--seed", seed]);
         assert!(r.ok, "{}", r.stderr);
-        reference.insert(seed.parse::<u64>().unwrap(), files(&d));
+        reference.insert(seed.parse::<u64>().unwrap(), dataset_files(&d));
     }
     let scenarios: &[(&[&str], &[&str], u64)] = &[
         (&["--seed", "0"], &["--seed", "5"], 0),
@@ -194,7 +171,7 @@ fn two_writers_never_leave_an_accepted_mixed_dataset() {
         let seed = seed_of(&out);
         if verify(&out).ok {
             let seed = seed.expect("a verified dataset has a config");
-            let d = differing(&files(&out), &reference[&seed]);
+            let d = differing(&dataset_files(&out), &reference[&seed]);
             assert!(d.is_empty(), "scenario {k}: verify accepted a dataset that is no single run's: {d:?}");
         }
         // Completing it with the configuration it records gives the single run's bytes.
@@ -202,7 +179,7 @@ fn two_writers_never_leave_an_accepted_mixed_dataset() {
             let r = run(&s, &out, &["--seed", &seed.to_string()]);
             assert!(r.ok, "scenario {k}: completing: {}", r.stderr);
             assert!(verify(&out).ok, "scenario {k}");
-            let d = differing(&files(&out), &reference[&seed]);
+            let d = differing(&dataset_files(&out), &reference[&seed]);
             assert!(d.is_empty(), "scenario {k}: completed dataset differs from a single run: {d:?}");
         }
     }
@@ -218,7 +195,7 @@ fn sigkill_at_any_moment_resumes_to_the_single_run() {
     let s = synth(&root, "6000", "4", "64", "48");
     let single = root.join("single");
     assert!(run(&s, &single, &[]).ok);
-    let reference = files(&single);
+    let reference = dataset_files(&single);
     for (k, ms) in [5u64, 20, 60, 120, 200, 320].iter().enumerate() {
         let out = root.join(format!("ds{k}"));
         let (mut c, _) = spawn(&run_args(&s, &out, &[]));
@@ -228,7 +205,7 @@ fn sigkill_at_any_moment_resumes_to_the_single_run() {
         let r = run(&s, &out, &[]);
         assert!(r.ok, "resume after a kill at {ms} ms: {}", r.stderr);
         assert!(verify(&out).ok, "kill at {ms} ms");
-        let d = differing(&files(&out), &reference);
+        let d = differing(&dataset_files(&out), &reference);
         assert!(d.is_empty(), "kill at {ms} ms: {d:?}");
     }
     std::fs::remove_dir_all(&root).ok();

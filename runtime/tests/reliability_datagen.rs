@@ -8,7 +8,7 @@ mod common;
 use std::ffi::OsStr;
 use std::path::{Path, PathBuf};
 
-use common::{assert_refused, bounded, bounded_in, Run};
+use common::{assert_refused, assert_same_files, bounded, bounded_in, dataset_files, Run};
 
 fn tmp(name: &str) -> PathBuf {
     let d = Path::new(env!("CARGO_TARGET_TMPDIR")).join("reliability_datagen").join(name);
@@ -76,37 +76,6 @@ fn run(s: &Path, out: &Path, extra: &[&str]) -> Run {
 
 fn verify(out: &Path) -> Run {
     dg(&["verify".as_ref(), "--dataset".as_ref(), out.as_os_str()])
-}
-
-/// The dataset's files and bytes, except those holding timings (meta/, report.json), the
-/// manifest that records their checksums, and the lock file.
-fn files(dir: &Path) -> Vec<(String, Vec<u8>)> {
-    let mut out = Vec::new();
-    let mut stack = vec![dir.to_path_buf()];
-    while let Some(d) = stack.pop() {
-        for e in std::fs::read_dir(&d).unwrap() {
-            let p = e.unwrap().path();
-            if p.is_dir() {
-                stack.push(p);
-                continue;
-            }
-            let rel = p.strip_prefix(dir).unwrap().to_string_lossy().to_string();
-            if rel.starts_with("meta") || ["report.json", "manifest.json", ".lock", "eval.json"].contains(&rel.as_str())
-            {
-                continue;
-            }
-            out.push((rel, std::fs::read(&p).unwrap()));
-        }
-    }
-    out.sort();
-    out
-}
-
-fn assert_same(a: &[(String, Vec<u8>)], b: &[(String, Vec<u8>)], what: &str) {
-    let names = |v: &[(String, Vec<u8>)]| v.iter().map(|f| f.0.clone()).collect::<Vec<_>>();
-    assert_eq!(names(a), names(b), "{what}: the file lists differ");
-    let differ: Vec<&str> = a.iter().zip(b).filter(|(x, y)| x.1 != y.1).map(|(x, _)| x.0.as_str()).collect();
-    assert!(differ.is_empty(), "{what}: these files differ: {differ:?}");
 }
 
 /// Refuses each case (the scene's own run options plus `extra`) with a message naming `needle`,
@@ -270,7 +239,7 @@ fn finished(name: &str) -> (PathBuf, PathBuf, PathBuf, Vec<(String, Vec<u8>)>) {
     let r = run(&s, &out, &[]);
     assert!(r.ok, "{}", r.stderr);
     assert!(verify(&out).ok, "a finished dataset verifies");
-    let original = files(&out);
+    let original = dataset_files(&out);
     (root, s, out, original)
 }
 
@@ -311,7 +280,7 @@ fn row09_damaged_files_are_found_and_repaired() {
     assert!(r.stderr.contains("view 000005") && r.stderr.contains("rendered again"), "{}", r.stderr);
     assert!(r.stdout.contains("1 rendered"), "{}", r.stdout);
     assert!(verify(&out).ok);
-    assert_same(&files(&out), &original, "repaired image");
+    assert_same_files(&dataset_files(&out), &original, "repaired image");
 
     // A truncated depth, and a bit flip (same size) in another: eval names them, the resume
     // repairs both.
@@ -333,7 +302,7 @@ fn row09_damaged_files_are_found_and_repaired() {
     let r = run(&s, &out, &[]);
     assert!(r.ok, "{}", r.stderr);
     assert!(r.stdout.contains("2 rendered"), "{}", r.stdout);
-    assert_same(&files(&out), &original, "repaired depths");
+    assert_same_files(&dataset_files(&out), &original, "repaired depths");
     assert!(verify(&out).ok);
 
     // A damaged feature export and plan array are repaired by the next full run too.
@@ -346,7 +315,7 @@ fn row09_damaged_files_are_found_and_repaired() {
     }
     assert_refused(&verify(&out), &["problems"]);
     assert!(run(&s, &out, &[]).ok);
-    assert_same(&files(&out), &original, "repaired export");
+    assert_same_files(&dataset_files(&out), &original, "repaired export");
     assert!(verify(&out).ok);
     std::fs::remove_dir_all(&root).ok();
 }

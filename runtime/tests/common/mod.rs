@@ -77,3 +77,42 @@ pub fn assert_refused(r: &Run, needles: &[&str]) {
 pub fn os<'a>(v: &[&'a str]) -> Vec<&'a OsStr> {
     v.iter().map(|x| OsStr::new(*x)).collect()
 }
+
+/// A dataset folder's files (relative path, bytes), sorted, except those that hold timings or
+/// depend on them: per-view `meta/`, `report.json`, `manifest.json` (their checksums), `eval.json`,
+/// and the `.lock`. In `config.json` files the folder's own path is replaced by `ROOT` (they record
+/// absolute input paths, which may lie below it).
+pub fn dataset_files(dir: &Path) -> Vec<(String, Vec<u8>)> {
+    let mut out = Vec::new();
+    let mut stack = vec![dir.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        for e in std::fs::read_dir(&d).unwrap() {
+            let p = e.unwrap().path();
+            if p.is_dir() {
+                stack.push(p);
+                continue;
+            }
+            let rel = p.strip_prefix(dir).unwrap().to_string_lossy().to_string();
+            let name = p.file_name().and_then(|n| n.to_str()).unwrap_or("");
+            let in_meta = rel.split('/').rev().skip(1).any(|c| c == "meta");
+            if in_meta || ["report.json", "manifest.json", ".lock", "eval.json"].contains(&name) {
+                continue;
+            }
+            let mut bytes = std::fs::read(&p).unwrap();
+            if name == "config.json" {
+                bytes = String::from_utf8(bytes).unwrap().replace(&dir.display().to_string(), "ROOT").into_bytes();
+            }
+            out.push((rel, bytes));
+        }
+    }
+    out.sort();
+    out
+}
+
+/// Asserts two [`dataset_files`] lists are equal, naming the files that differ (not their bytes).
+pub fn assert_same_files(a: &[(String, Vec<u8>)], b: &[(String, Vec<u8>)], what: &str) {
+    let names = |v: &[(String, Vec<u8>)]| v.iter().map(|f| f.0.clone()).collect::<Vec<_>>();
+    assert_eq!(names(a), names(b), "{what}: the file lists differ");
+    let differ: Vec<&str> = a.iter().zip(b).filter(|(x, y)| x.1 != y.1).map(|(x, _)| x.0.as_str()).collect();
+    assert!(differ.is_empty(), "{what}: these files differ: {differ:?}");
+}
