@@ -14,11 +14,19 @@ use crate::{serr, Result};
 /// fuzzing gltf 1.4): its validation indexes a primitive's attribute accessors before checking
 /// that they exist, and its typed readers assume the accessor shapes the specification
 /// prescribes (POSITION: float VEC3; TEXCOORD_0: VEC2 of float or normalised u8/u16; indices:
-/// unsigned SCALAR) and a stride at least the element size.
+/// unsigned SCALAR) and a stride at least the element size; its GLB reader subtracts the header
+/// size from the length the header claims.
 fn precheck(bytes: &[u8], what: &str) -> Result<()> {
     use gltf::json::accessor::{ComponentType as C, Type as T};
     use gltf::json::mesh::Semantic;
     use gltf::json::validation::Checked::Valid;
+    // A GLB header whose length is below the header's own 12 bytes underflows gltf's arithmetic.
+    if bytes.starts_with(b"glTF") {
+        let length = bytes.get(8..12).map_or(0, |b| u32::from_le_bytes([b[0], b[1], b[2], b[3]]) as usize);
+        if !(12..=bytes.len()).contains(&length) {
+            return Err(serr!("{what}: the GLB header says {length} bytes, the file has {}", bytes.len()));
+        }
+    }
     let Ok(g) = gltf::Gltf::from_slice_without_validation(bytes) else { return Ok(()) }; // import reports it
     let root = g.document.as_json();
     let check = |m: usize, p: usize, role: &str, index: usize, shapes: &[(T, C)]| -> Result<()> {
