@@ -15,7 +15,7 @@ use crate::{serr, Result};
 /// that they exist, and its typed readers assume the accessor shapes the specification
 /// prescribes (POSITION: float VEC3; TEXCOORD_0: VEC2 of float or normalised u8/u16; indices:
 /// unsigned SCALAR) and a stride at least the element size; its GLB reader subtracts the header
-/// size from the length the header claims.
+/// size from the length the header claims; and it unwraps an image's URI or MIME type.
 fn precheck(bytes: &[u8], what: &str) -> Result<()> {
     use gltf::json::accessor::{ComponentType as C, Type as T};
     use gltf::json::mesh::Semantic;
@@ -49,6 +49,16 @@ fn precheck(bytes: &[u8], what: &str) -> Result<()> {
         }
         Ok(())
     };
+    // An image is a URI, or a buffer view with a MIME type (gltf unwraps both).
+    for (k, img) in root.images.iter().enumerate() {
+        let ok = match img.buffer_view {
+            Some(v) => v.value() < root.buffer_views.len() && img.mime_type.is_some(),
+            None => img.uri.is_some(),
+        };
+        if !ok {
+            return Err(serr!("{what}: image {k} has neither a URI nor a buffer view with a MIME type"));
+        }
+    }
     for (m, mesh) in root.meshes.iter().enumerate() {
         for (p, prim) in mesh.primitives.iter().enumerate() {
             for (semantic, accessor) in &prim.attributes {
