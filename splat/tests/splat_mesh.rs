@@ -258,6 +258,14 @@ fn broken_meshes_are_clear_errors() {
         let e = mesh::load(&p).unwrap_err().to_string();
         assert!(e.contains(want), "{name}: {e:?} does not mention {want:?}");
     }
+    // An MTL colour line with fewer than three values made tobj panic (fuzzing): it is left out.
+    let m = mesh::parse(
+        mesh::MeshFormat::Obj,
+        b"mtllib m.mtl\nv 0 0 0\nv 1 0 0\nv 0 1 0\nusemtl a\nf 1 2 3\n",
+        b"newmtl a\nKs 1\nKd 0.5 0.25 0.125\n",
+    )
+    .unwrap();
+    assert_eq!(m.materials[0].base_color, [0.5, 0.25, 0.125]);
     for (name, text, want) in cases {
         let format = if name.ends_with(".obj") { mesh::MeshFormat::Obj } else { mesh::MeshFormat::Gltf };
         let e = mesh::parse(format, text.as_bytes(), b"").unwrap_err().to_string();

@@ -11,10 +11,34 @@ use crate::{serr, Result};
 const OPTIONS: tobj::LoadOptions =
     tobj::LoadOptions { triangulate: true, ignore_points: true, ignore_lines: true, single_index: false };
 
+/// The MTL text with the colour lines tobj 4 would panic on (`Ka`/`Kd`/`Ks`/`Ke` with fewer
+/// than three values; found by fuzzing) left out.
+fn sanitize_mtl(mtl: &[u8]) -> Vec<u8> {
+    let text = String::from_utf8_lossy(mtl);
+    let mut out = String::with_capacity(text.len());
+    for line in text.lines() {
+        let mut words = line.split_whitespace();
+        let colour = matches!(words.next(), Some("Ka" | "Kd" | "Ks" | "Ke"));
+        if colour && words.count() < 3 {
+            continue;
+        }
+        out.push_str(line);
+        out.push('\n');
+    }
+    out.into_bytes()
+}
+
+fn load_mtl(mtl: &[u8]) -> tobj::MTLLoadResult {
+    tobj::load_mtl_buf(&mut std::io::BufReader::new(&sanitize_mtl(mtl)[..]))
+}
+
 pub(super) fn load(path: &Path) -> Result<TriMesh> {
-    let (models, materials) =
-        tobj::load_obj(path, &OPTIONS).map_err(|e| serr!("{}: cannot read the OBJ file: {e}", path.display()))?;
+    let bytes = std::fs::read(path).map_err(|e| serr!("{}: {e}", path.display()))?;
     let dir = path.parent().unwrap_or(Path::new("."));
+    let (models, materials) = tobj::load_obj_buf(&mut std::io::BufReader::new(&bytes[..]), &OPTIONS, |mtl| {
+        std::fs::read(dir.join(mtl)).map_or(Err(tobj::LoadError::OpenFileFailed), |b| load_mtl(&b))
+    })
+    .map_err(|e| serr!("{}: cannot read the OBJ file: {e}", path.display()))?;
     // A missing or unreadable MTL file leaves the default material (OBJ viewers do the same).
     let materials = materials.unwrap_or_else(|e| {
         eprintln!("{}: materials not read ({e}); using a grey default", path.display());
@@ -26,10 +50,8 @@ pub(super) fn load(path: &Path) -> Result<TriMesh> {
 /// An OBJ file and its MTL file from memory; texture files are not read (their materials keep
 /// their base colour).
 pub(super) fn parse(obj: &[u8], mtl: &[u8]) -> Result<TriMesh> {
-    let (models, materials) = tobj::load_obj_buf(&mut std::io::BufReader::new(obj), &OPTIONS, |_| {
-        tobj::load_mtl_buf(&mut std::io::BufReader::new(mtl))
-    })
-    .map_err(|e| serr!("cannot read the OBJ data: {e}"))?;
+    let (models, materials) = tobj::load_obj_buf(&mut std::io::BufReader::new(obj), &OPTIONS, |_| load_mtl(mtl))
+        .map_err(|e| serr!("cannot read the OBJ data: {e}"))?;
     build(&models, &materials.unwrap_or_default(), |_| Ok(None))
 }
 
