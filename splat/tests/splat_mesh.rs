@@ -242,7 +242,13 @@ fn broken_meshes_are_clear_errors() {
         "buffers": [{"byteLength": 48, "uri": "data:application/octet-stream;base64,AAAAAAAAAAAAAAAAAAAAAAAAgD8AAAAAAAAAAAAAAAAAAAAAAACAPwAAAAAAAAAA"}],
         "bufferViews": [{"buffer": 0, "byteLength": 48}],
         "accessors": [{"bufferView": 0, "componentType": 5126, "count": 3, "type": "VEC4", "min": [0, 0, 0, 0], "max": [1, 1, 0, 0]}]}"#;
-    let cases: [(&str, &str, &str); 8] = [
+    let empty_indices = vec4_positions
+        .replace(
+            r#""type": "VEC4", "min": [0, 0, 0, 0], "max": [1, 1, 0, 0]"#,
+            r#""type": "VEC3", "min": [0, 0, 0], "max": [1, 1, 0]"#,
+        )
+        .replace(r#""count": 3"#, r#""count": 0"#);
+    let cases: [(&str, &str, &str); 9] = [
         ("bad.obj", "v 0 0 0\nv 1 0 0\nf 1 2 3\n", "vertex"),
         ("nan.obj", "v 0 0 0\nv 1 0 0\nv nan 1 0\nf 1 2 3\n", "not finite"),
         ("empty.obj", "# nothing\n", "no triangles"),
@@ -251,6 +257,7 @@ fn broken_meshes_are_clear_errors() {
         ("vec4.gltf", vec4_positions, "POSITION (accessor 0) is Vec4"),
         ("short.glb", "glTF\u{2}\0\0\0\u{4}\0\0\0JSON", "GLB header says 4 bytes"),
         ("image.gltf", r#"{"asset": {"version": "2.0"}, "images": [{"name": "x"}]}"#, "neither a URI"),
+        ("empty.gltf", &empty_indices, "has no elements"),
     ];
     for (name, text, want) in cases {
         let p = d.join(name);

@@ -14,7 +14,8 @@ use crate::{serr, Result};
 /// fuzzing gltf 1.4): its validation indexes a primitive's attribute accessors before checking
 /// that they exist, and its typed readers assume the accessor shapes the specification
 /// prescribes (POSITION: float VEC3; TEXCOORD_0: VEC2 of float or normalised u8/u16; indices:
-/// unsigned SCALAR) and a stride at least the element size; its GLB reader subtracts the header
+/// unsigned SCALAR), at least one element, a stride at least the element size and elements that
+/// end inside their buffer view; its GLB reader subtracts the header
 /// size from the length the header claims; and it unwraps an image's URI or MIME type.
 fn precheck(bytes: &[u8], what: &str) -> Result<()> {
     use gltf::json::accessor::{ComponentType as C, Type as T};
@@ -41,10 +42,23 @@ fn precheck(bytes: &[u8], what: &str) -> Result<()> {
         if !shapes.iter().any(|(st, sc)| st == t && *sc == c.0) {
             return Err(serr!("{} (accessor {index}) is {t:?} of {:?}, expected one of {shapes:?}", here(), c.0));
         }
+        let count = a.count.0;
+        if count == 0 || a.sparse.as_ref().is_some_and(|sp| sp.count.0 == 0) {
+            return Err(serr!("{} (accessor {index}) has no elements", here()));
+        }
         if let Some(v) = a.buffer_view.and_then(|v| root.buffer_views.get(v.value())) {
-            let size = t.multiplicity() * c.0.size();
-            if v.byte_stride.is_some_and(|st| st.0 < size) {
+            let size = (t.multiplicity() * c.0.size()) as u64;
+            let stride = v.byte_stride.map_or(size, |st| st.0 as u64);
+            if stride < size {
                 return Err(serr!("{} (accessor {index}): stride below its element size {size}", here()));
+            }
+            // the last element must end inside the view (gltf computes this without overflow checks)
+            let end = (count - 1)
+                .checked_mul(stride)
+                .and_then(|x| x.checked_add(size))
+                .and_then(|x| x.checked_add(a.byte_offset.map_or(0, |o| o.0)));
+            if end.is_none_or(|e| e > v.byte_length.0) {
+                return Err(serr!("{} (accessor {index}): {count} elements do not fit its buffer view", here()));
             }
         }
         Ok(())
