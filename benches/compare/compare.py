@@ -343,9 +343,12 @@ def worker_prepare(args):
         p = os.path.join(args.workdir, f"image{k}.png")
         Image.fromarray(im, mode="L").save(p)
         assert np.array_equal(np.asarray(Image.open(p)), im), "PNG round trip failed"
-    import onnxruntime
     v = versions()
-    v["onnxruntime"] = onnxruntime.__version__
+    try:
+        import onnxruntime
+        v["onnxruntime"] = onnxruntime.__version__
+    except ImportError:  # only needed without --skip-onnx (the ONNX workers fail clearly then)
+        v["onnxruntime"] = None
     write_json(args.out, {"image_info": info, "versions": v, "seed": args.seed})
 
 
@@ -398,7 +401,10 @@ class Failure(Exception):
 
 
 def worker_cmd(args, name, out, repeats=None):
-    cmd = [sys.executable, os.path.abspath(__file__), "--worker", name, "--workdir", args.workdir, "--out", out,
+    """The command line of worker ``name``: this script, or ``args.script`` (compare_loftr.py runs
+    its own workers through this machinery)."""
+    script = getattr(args, "script", None) or os.path.abspath(__file__)
+    cmd = [sys.executable, script, "--worker", name, "--workdir", args.workdir, "--out", out,
            "--size", args.size_str, "--threads", str(args.threads), "--repeats", str(repeats or args.repeats),
            "--warmup", str(args.warmup), "--seed", str(args.seed)]
     return cmd
@@ -419,14 +425,15 @@ def run_worker(args, name, log, timeout=3600):
 
 
 class Served:
-    """An engine worker kept alive across the interleaved rounds (see `serve`)."""
+    """An engine worker kept alive across the interleaved rounds (see `serve`). ``name`` names the
+    engine (and its output file); ``worker`` the worker it runs (default: ``name``)."""
 
-    def __init__(self, args, name, log):
+    def __init__(self, args, name, log, worker=None):
         self.name, self.log = name, log
         self.out = os.path.join(args.workdir, f"{name}.json")
         if os.path.exists(self.out):
             os.remove(self.out)
-        cmd = worker_cmd(args, name, self.out)
+        cmd = worker_cmd(args, worker or name, self.out)
         self.logf = open(log, "ab")
         self.logf.write(("$ " + " ".join(shlex.quote(c) for c in cmd) + "\n").encode())
         self.logf.flush()
@@ -480,13 +487,16 @@ def build_ours(args, log):
 
 
 class Ours:
-    """matchgs convert once, then one `matchgs match --json` process per run."""
+    """matchgs convert once, then one `matchgs match --json` process per run. ``tag`` tells the JSON
+    outputs of several instances of one precision apart (e.g. one per thread count);
+    ``convert_extra``: more `matchgs convert` arguments (e.g. ``--strict``)."""
 
-    def __init__(self, args, log, binary, dtype="f32"):
+    def __init__(self, args, log, binary, dtype="f32", tag=None, convert_extra=()):
         self.args, self.log, self.binary, self.dtype = args, log, binary, dtype
+        self.tag = tag or dtype
         weights = os.path.join(args.workdir, "weights.safetensors")
         self.mgw = os.path.join(args.workdir, "model.mgw" if dtype == "f32" else f"model_{dtype}.mgw")
-        conv = [binary, "convert", weights, self.mgw, "--dtype", dtype]
+        conv = [binary, "convert", weights, self.mgw, "--dtype", dtype, *convert_extra]
         print("[compare] " + " ".join(conv[:4]) + " ... convert", flush=True)
         rc, _, _ = run_measured(conv, log)
         if rc != 0:
@@ -505,7 +515,7 @@ class Ours:
         self.k = 0
 
     def run(self, timed=True):
-        js = os.path.join(self.args.workdir, f"ours_{self.dtype}_{self.k}.json")
+        js = os.path.join(self.args.workdir, f"ours_{self.tag}_{self.k}.json")
         self.k += 1
         rc, wall, rss = run_measured(self.base + ["--json", js], self.log)
         if rc != 0 or not os.path.exists(js):
@@ -612,12 +622,12 @@ def fmt_ms(s):
     return f"{s * 1e3:.0f}"
 
 
-def report(args, R, started, finished):
+def report_head(title, R, started, finished, script="benches/compare/compare.py"):
+    """Title, date, the exact command (``script`` and this process's arguments), machine and load
+    average: the first lines of a report."""
     m = R["machine"]
-    lines = []
-    cmd = "~/.venvs/ref/bin/python benches/compare/compare.py " + " ".join(shlex.quote(a) for a in sys.argv[1:])
-    lines.append("# MatchGS-rs vs PyTorch vs ONNX Runtime")
-    lines.append("")
+    cmd = f"~/.venvs/ref/bin/python {script} " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    lines = [title, ""]
     lines.append(f"- Date: {started} (finished {finished})")
     lines.append(f"- Command: `{cmd.strip()}`")
     lines.append(f"- Machine: {m['cpu']}, {m['cores']} cores, {m['mhz']:.0f} MHz, ISA {'/'.join(m['isa'])}, "
@@ -626,6 +636,17 @@ def report(args, R, started, finished):
     if la0 and la1:
         lines.append(f"- Load average (1/5/15 min) before: {la0[0]:.2f}/{la0[1]:.2f}/{la0[2]:.2f}, after: "
                      f"{la1[0]:.2f}/{la1[1]:.2f}/{la1[2]:.2f} (a shared machine: other jobs slow every engine)")
+    return lines
+
+
+def ratio_text(ref_s, t):
+    """``ref_s / t`` as "N.NNx faster", or "N.NNx slower" when ``t`` is the longer."""
+    return f"{ref_s / t:.2f}x faster" if t <= ref_s else f"{t / ref_s:.2f}x slower"
+
+
+def report(args, R, started, finished):
+    m = R["machine"]
+    lines = report_head("# MatchGS-rs vs PyTorch vs ONNX Runtime", R, started, finished)
     v = R["prepare"]["versions"]
     lines.append(f"- Software: torch {v.get('torch')}, efficientloftr-inference {v.get('efficientloftr_inference')}, "
                  f"onnxruntime {v.get('onnxruntime')}, numpy {v.get('numpy')}, Python {m['python']}")
@@ -666,8 +687,7 @@ def report(args, R, started, finished):
     for name, work, thr, times, t, rss in rows:
         ref = tf if work == "whole pipeline" else td
         if ref and not (name == "PyTorch"):
-            ratio = f"{med(ref['times_s']) / t:.2f}x faster" if t <= med(ref['times_s']) else \
-                f"{t / med(ref['times_s']):.2f}x slower"
+            ratio = ratio_text(med(ref["times_s"]), t)
         elif name == "PyTorch":
             ratio = "1 (reference)"
         else:
@@ -717,6 +737,29 @@ def report(args, R, started, finished):
     return "\n".join(lines) + "\n"
 
 
+def interleave(args, engines, skip_ours=False):
+    """``args.warmup`` untimed, then timed rounds: every engine of ``engines`` ((name, engine)
+    pairs; names starting with "ours" take ``args.ours_repeats`` timed runs, the others
+    ``args.repeats``) once per round, in an order that rotates each round."""
+    ours_n = args.ours_repeats if args.ours_repeats is not None else args.repeats
+    rounds = args.warmup + max(args.repeats, ours_n if not skip_ours else 0)
+    for r in range(rounds):
+        timed = r >= args.warmup
+        k = r % max(1, len(engines))
+        order = engines[k:] + engines[:k]
+        done = []
+        for name, e in order:
+            n_timed = r - args.warmup + 1
+            limit = ours_n if name.startswith("ours") else args.repeats
+            if timed and n_timed > limit:
+                continue
+            t = e.run(timed=timed)
+            done.append(f"{name} {t * 1e3:.0f} ms")
+            time.sleep(0.2)  # let thread pools that spin after a run go idle
+        tag = "warm-up" if not timed else f"round {r - args.warmup + 1}"
+        print(f"[compare] {tag}: " + ", ".join(done), flush=True)
+
+
 def parent(args):
     started = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
     if args.prepare_only and args.workdir is None:
@@ -754,23 +797,7 @@ def parent(args):
         if not args.skip_ours:
             for dt in args.ours_dtypes.split(","):
                 engines.append((f"ours-{dt}", Ours(args, log, binary, dt)))
-        ours_n = args.ours_repeats if args.ours_repeats is not None else args.repeats
-        rounds = args.warmup + max(args.repeats, ours_n if not args.skip_ours else 0)
-        for r in range(rounds):
-            timed = r >= args.warmup
-            k = r % max(1, len(engines))
-            order = engines[k:] + engines[:k]
-            done = []
-            for name, e in order:
-                n_timed = r - args.warmup + 1
-                limit = ours_n if name.startswith("ours") else args.repeats
-                if timed and n_timed > limit:
-                    continue
-                t = e.run(timed=timed)
-                done.append(f"{name} {t * 1e3:.0f} ms")
-                time.sleep(0.2)  # let thread pools that spin after a run go idle
-            tag = "warm-up" if not timed else f"round {r - args.warmup + 1}"
-            print(f"[compare] {tag}: " + ", ".join(done), flush=True)
+        interleave(args, engines, skip_ours=args.skip_ours)
         for name, e in engines:
             R[name] = e.finish()
     except Failure as e:
