@@ -491,16 +491,20 @@ class Ours:
     outputs of several instances of one precision apart (e.g. one per thread count);
     ``convert_extra``: more `matchgs convert` arguments (e.g. ``--strict``)."""
 
+    converted = set()  # convert command lines already run by this process
+
     def __init__(self, args, log, binary, dtype="f32", tag=None, convert_extra=()):
         self.args, self.log, self.binary, self.dtype = args, log, binary, dtype
         self.tag = tag or dtype
         weights = os.path.join(args.workdir, "weights.safetensors")
         self.mgw = os.path.join(args.workdir, "model.mgw" if dtype == "f32" else f"model_{dtype}.mgw")
         conv = [binary, "convert", weights, self.mgw, "--dtype", dtype, *convert_extra]
-        print("[compare] " + " ".join(conv[:4]) + " ... convert", flush=True)
-        rc, _, _ = run_measured(conv, log)
-        if rc != 0:
-            raise Failure(f"matchgs convert failed; log {log}:\n{tail(log)}")
+        if tuple(conv) not in Ours.converted:  # several instances of one precision convert once
+            print("[compare] " + " ".join(conv[:4]) + " ... convert", flush=True)
+            rc, _, _ = run_measured(conv, log)
+            if rc != 0:
+                raise Failure(f"matchgs convert failed; log {log}:\n{tail(log)}")
+            Ours.converted.add(tuple(conv))
         help_text = subprocess.run([binary, "match", "--help"], capture_output=True, text=True).stdout
         self.has_threads = "--threads" in help_text
         self.warmup = args.ours_warmup if "--warmup" in help_text else 0
