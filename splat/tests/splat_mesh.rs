@@ -248,7 +248,7 @@ fn broken_meshes_are_clear_errors() {
             r#""type": "VEC3", "min": [0, 0, 0], "max": [1, 1, 0]"#,
         )
         .replace(r#""count": 3"#, r#""count": 0"#);
-    let cases: [(&str, &str, &str); 9] = [
+    let cases: [(&str, &str, &str); 10] = [
         ("bad.obj", "v 0 0 0\nv 1 0 0\nf 1 2 3\n", "vertex"),
         ("nan.obj", "v 0 0 0\nv 1 0 0\nv nan 1 0\nf 1 2 3\n", "not finite"),
         ("empty.obj", "# nothing\n", "no triangles"),
@@ -258,6 +258,7 @@ fn broken_meshes_are_clear_errors() {
         ("short.glb", "glTF\u{2}\0\0\0\u{4}\0\0\0JSON", "GLB header says 4 bytes"),
         ("image.gltf", r#"{"asset": {"version": "2.0"}, "images": [{"name": "x"}]}"#, "neither a URI"),
         ("empty.gltf", &empty_indices, "has no elements"),
+        ("uri.gltf", r#"{"asset": {"version": "2.0"}, "buffers": [{"byteLength": 4, "uri": "a%FF.bin"}]}"#, "UTF-8"),
     ];
     for (name, text, want) in cases {
         let p = d.join(name);

@@ -15,7 +15,7 @@ use crate::{serr, Result};
 /// that they exist, and its typed readers assume the accessor shapes the specification
 /// prescribes (POSITION: float VEC3; TEXCOORD_0: VEC2 of float or normalised u8/u16; indices:
 /// unsigned SCALAR), at least one element, a stride at least the element size and elements that
-/// end inside their buffer view; its GLB reader subtracts the header
+/// end inside their buffer view, relative URIs that decode to UTF-8; its GLB reader subtracts the header
 /// size from the length the header claims; and it unwraps an image's URI or MIME type.
 fn precheck(bytes: &[u8], what: &str) -> Result<()> {
     use gltf::json::accessor::{ComponentType as C, Type as T};
@@ -63,6 +63,14 @@ fn precheck(bytes: &[u8], what: &str) -> Result<()> {
         }
         Ok(())
     };
+    // A relative URI must percent-decode to UTF-8 (gltf unwraps the decoding).
+    let uris =
+        root.buffers.iter().filter_map(|b| b.uri.as_deref()).chain(root.images.iter().filter_map(|i| i.uri.as_deref()));
+    for uri in uris {
+        if !uri.contains(':') && String::from_utf8(percent_decode(uri)).is_err() {
+            return Err(serr!("{what}: the URI {uri:?} does not decode to UTF-8"));
+        }
+    }
     // An image is a URI, or a buffer view with a MIME type (gltf unwraps both).
     for (k, img) in root.images.iter().enumerate() {
         let ok = match img.buffer_view {
@@ -97,6 +105,27 @@ fn precheck(bytes: &[u8], what: &str) -> Result<()> {
         }
     }
     Ok(())
+}
+
+/// `%XX` escapes to bytes (others kept as they are).
+fn percent_decode(s: &str) -> Vec<u8> {
+    let b = s.as_bytes();
+    let mut out = Vec::with_capacity(b.len());
+    let mut i = 0;
+    while i < b.len() {
+        let hex = |c: u8| (c as char).to_digit(16);
+        match (b[i], b.get(i + 1).and_then(|&c| hex(c)), b.get(i + 2).and_then(|&c| hex(c))) {
+            (b'%', Some(h), Some(l)) => {
+                out.push((h * 16 + l) as u8);
+                i += 3;
+            }
+            (c, _, _) => {
+                out.push(c);
+                i += 1;
+            }
+        }
+    }
+    out
 }
 
 pub(super) fn load(path: &Path) -> Result<TriMesh> {
