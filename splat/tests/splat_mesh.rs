@@ -248,8 +248,11 @@ fn broken_meshes_are_clear_errors() {
             r#""type": "VEC3", "min": [0, 0, 0], "max": [1, 1, 0]"#,
         )
         .replace(r#""count": 3"#, r#""count": 0"#);
-    let cases: [(&str, &str, &str); 10] = [
+    let cases: [(&str, &str, &str); 13] = [
         ("bad.obj", "v 0 0 0\nv 1 0 0\nf 1 2 3\n", "vertex"),
+        ("huge.obj", "v 0 0 0\nv 1 0 0\nf 1 2 9223372036854775807\n", "index 9223372036854775807"),
+        ("zero.obj", "v 0 0 0\nv 1 0 0\nv 0 1 0\nvt 0 0\nf 1/0 2/1 3/1\n", "index 0"),
+        ("relative.obj", "v 0 0 0\nv 1 0 0\nv 0 1 0\nf -1 -2 -4\n", "index -4 with 3"),
         ("nan.obj", "v 0 0 0\nv 1 0 0\nv nan 1 0\nf 1 2 3\n", "not finite"),
         ("empty.obj", "# nothing\n", "no triangles"),
         ("x.gltf", "{ not json", "glTF"),
@@ -274,6 +277,11 @@ fn broken_meshes_are_clear_errors() {
     )
     .unwrap();
     assert_eq!(m.materials[0].base_color, [0.5, 0.25, 0.125]);
+    // A face may use a vertex defined after it (as tobj reads OBJ files, and some models do).
+    assert_eq!(
+        mesh::parse(mesh::MeshFormat::Obj, b"v 0 0 0\nv 1 0 0\nf 1 2 3\nv 0 1 0\n", b"").unwrap().triangles.len(),
+        1
+    );
     for (name, text, want) in cases {
         let format = if name.ends_with(".obj") { mesh::MeshFormat::Obj } else { mesh::MeshFormat::Gltf };
         let e = mesh::parse(format, text.as_bytes(), b"").unwrap_err().to_string();

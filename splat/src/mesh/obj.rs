@@ -28,12 +28,42 @@ fn sanitize_mtl(mtl: &[u8]) -> Vec<u8> {
     out.into_bytes()
 }
 
+/// Checks the face, line and point indices tobj 4 would overflow its index arithmetic on (found
+/// by fuzzing): 0, a relative index past the elements defined before it (what tobj counts them
+/// from), an absolute one beyond 2^40. tobj itself refuses other absolute indices past the
+/// elements of their object (which may be defined after the face).
+fn check_indices(obj: &[u8], what: &str) -> Result<()> {
+    let (mut v, mut vt, mut vn) = (0i64, 0i64, 0i64);
+    for (n, line) in String::from_utf8_lossy(obj).lines().enumerate() {
+        let mut words = line.split_whitespace();
+        match words.next() {
+            Some("v") => v += 1,
+            Some("vt") => vt += 1,
+            Some("vn") => vn += 1,
+            Some("f" | "l" | "p") => {
+                for word in words {
+                    for (k, part) in word.split('/').enumerate() {
+                        let Ok(x) = part.parse::<i64>() else { continue }; // tobj reports malformed ones
+                        let count = [v, vt, vn].get(k).copied().unwrap_or(0);
+                        if x == 0 || x > 1 << 40 || x < -count {
+                            return Err(serr!("{what}: line {}: index {x} with {count} defined before it", n + 1));
+                        }
+                    }
+                }
+            }
+            _ => {}
+        }
+    }
+    Ok(())
+}
+
 fn load_mtl(mtl: &[u8]) -> tobj::MTLLoadResult {
     tobj::load_mtl_buf(&mut std::io::BufReader::new(&sanitize_mtl(mtl)[..]))
 }
 
 pub(super) fn load(path: &Path) -> Result<TriMesh> {
     let bytes = std::fs::read(path).map_err(|e| serr!("{}: {e}", path.display()))?;
+    check_indices(&bytes, &path.display().to_string())?;
     let dir = path.parent().unwrap_or(Path::new("."));
     let (models, materials) = tobj::load_obj_buf(&mut std::io::BufReader::new(&bytes[..]), &OPTIONS, |mtl| {
         std::fs::read(dir.join(mtl)).map_or(Err(tobj::LoadError::OpenFileFailed), |b| load_mtl(&b))
@@ -50,6 +80,7 @@ pub(super) fn load(path: &Path) -> Result<TriMesh> {
 /// An OBJ file and its MTL file from memory; texture files are not read (their materials keep
 /// their base colour).
 pub(super) fn parse(obj: &[u8], mtl: &[u8]) -> Result<TriMesh> {
+    check_indices(obj, "OBJ data")?;
     let (models, materials) = tobj::load_obj_buf(&mut std::io::BufReader::new(obj), &OPTIONS, |_| load_mtl(mtl))
         .map_err(|e| serr!("cannot read the OBJ data: {e}"))?;
     build(&models, &materials.unwrap_or_default(), |_| Ok(None))
