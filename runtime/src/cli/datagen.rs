@@ -172,7 +172,7 @@ pub struct RenderArgs {
     /// Resolution factor.
     #[arg(long, default_value_t = 1.0)]
     pub scale: f64,
-    /// Background colour r,g,b in [0, 1].
+    /// Background colour: three values R G B in [0, 1].
     #[arg(long, value_delimiter = ',', num_args = 3, default_values_t = [0.0, 0.0, 0.0])]
     pub background: Vec<f32>,
     /// Write the raw depth (no validity mask).
