@@ -27,8 +27,8 @@ M="${MATCHGS_BIN:-$here/target/release/matchgs}"
 [[ "$INDEX" =~ ^[0-9]+$ && "$COUNT" =~ ^[0-9]+$ && "$COUNT" -gt 0 && "$INDEX" -lt "$COUNT" ]] || {
   echo "shard.sh: INDEX COUNT must be integers with 0 <= INDEX < COUNT, got '$INDEX' '$COUNT'"; exit 1; }
 mkdir -p "$ROOT"
-features=(--no-features); [ "${FEATURES:-0}" = 1 ] && features=()
-[ "${APPEARANCE:-1}" = 1 ] && features+=(--appearance)
+run_flags=(--no-features); [ "${FEATURES:-0}" = 1 ] && run_flags=()
+[ "${APPEARANCE:-1}" = 1 ] && run_flags+=(--appearance)
 start=$(date +%s); done_here=0
 for ((s = INDEX; s < SCENES; s += COUNT)); do
   dir="$ROOT/$(printf 'scene_%04d' "$s")"
@@ -42,7 +42,7 @@ for ((s = INDEX; s < SCENES; s += COUNT)); do
       --width "$WIDTH" --height "$HEIGHT" --gaussians "$gaussians" --views "$VIEWS" 2>/dev/null
   fi
   "$M" datagen run --scene "$src/scene.ply" --cameras "$src/cameras.json" --out "$dir" \
-    --seed "$s" --overlap-max 0.7 --pairs-per-view 6 --threads "$THREADS" --quiet "${features[@]}"
+    --seed "$s" --overlap-max 0.7 --pairs-per-view 6 --threads "$THREADS" --quiet "${run_flags[@]}"
   done_here=$((done_here + 1))
 done
 echo "shard $INDEX/$COUNT: $done_here scenes in $(( $(date +%s) - start )) s"
