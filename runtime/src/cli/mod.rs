@@ -3,6 +3,7 @@
 pub mod compose;
 pub mod convert;
 pub mod datagen;
+pub mod dataset_report;
 pub mod inspect;
 pub mod limits;
 pub mod match_cmd;
