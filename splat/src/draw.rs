@@ -152,7 +152,7 @@ pub fn tick(v: f64) -> String {
     }
 }
 
-/// A histogram: `counts[k]` pairs with the bin [edges[k], edges[k + 1]), under `title`, with
+/// A histogram: `counts[k]` pairs with the bin `[edges[k], edges[k + 1])`, under `title`, with
 /// `xlabel` below the axis and the count scale on the left (640 x 320).
 pub fn histogram(title: &str, xlabel: &str, edges: &[f64], counts: &[u64]) -> Rgb8 {
     let (w, h) = (640usize, 320usize);
