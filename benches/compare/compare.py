@@ -823,19 +823,24 @@ def parent(args):
     if R.get("torch") and R.get("torch-dense"):
         R["dense_vs_torch"] = compare_sets(R["torch"], R["torch-dense"])
     finished = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
-    text = report(args, R, started, finished)
+    return finish_run(args, R, report(args, R, started, finished), own_dir, "compare")
+
+
+def finish_run(args, R, text, own_dir, tag):
+    """Prints the report, writes it to ``--results`` and ``results.json`` to the work folder, and
+    removes the work folder unless it was given or ``--keep``; returns the exit status."""
     print()
     print(text)
     if args.results:
         with open(args.results, "w") as fh:
             fh.write(text)
-        print(f"[compare] wrote {args.results}")
+        print(f"[{tag}] wrote {args.results}")
     with open(os.path.join(args.workdir, "results.json"), "w") as fh:
-        json.dump({k: v for k, v in R.items()}, fh, indent=1, default=str)
+        json.dump(R, fh, indent=1, default=str)
     if own_dir and not args.keep:
         shutil.rmtree(args.workdir, ignore_errors=True)
     else:
-        print(f"[compare] kept {args.workdir}")
+        print(f"[{tag}] kept {args.workdir}")
     return 0
 
 

@@ -33,9 +33,7 @@ from __future__ import annotations
 import argparse
 import copy
 import datetime
-import json
 import os
-import shutil
 import sys
 import tempfile
 import time
@@ -299,20 +297,7 @@ def parent(args):
             if R.get(f"ours-{dt}-t{first}") and R.get(f"ours-{dt}-t{last}"):
                 R[f"ours-{dt}_threads"] = C.compare_sets(R[f"ours-{dt}-t{first}"], R[f"ours-{dt}-t{last}"])
     finished = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
-    text = report(args, R, started, finished)
-    print()
-    print(text)
-    if args.results:
-        with open(args.results, "w") as fh:
-            fh.write(text)
-        print(f"[compare_loftr] wrote {args.results}")
-    with open(os.path.join(args.workdir, "results.json"), "w") as fh:
-        json.dump(R, fh, indent=1, default=str)
-    if own_dir and not args.keep:
-        shutil.rmtree(args.workdir, ignore_errors=True)
-    else:
-        print(f"[compare_loftr] kept {args.workdir}")
-    return 0
+    return C.finish_run(args, R, report(args, R, started, finished), own_dir, "compare_loftr")
 
 
 def main():

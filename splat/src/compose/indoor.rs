@@ -26,7 +26,7 @@ fn overlaps(a: &Rect, b: &Rect, margin: f64) -> bool {
     a[0] < b[2] + margin && b[0] < a[2] + margin && a[1] < b[3] + margin && b[1] < a[3] + margin
 }
 
-pub(super) fn room(assets: &mut AssetCache, rng: &mut Rng) -> Result<Composition> {
+pub(super) fn room(assets: &AssetCache, rng: &mut Rng) -> Result<Composition> {
     let (w, d, h) = (rng.range(3.5, 8.0), rng.range(3.0, 7.0), rng.range(2.4, 3.2));
     let mut b = Builder::default();
 

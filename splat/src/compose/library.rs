@@ -204,7 +204,7 @@ pub fn write_example(root: &Path) -> Result<()> {
 }
 
 fn index_collection(root: &Path, dir: &Path) -> Result<Vec<Asset>> {
-    let name = dir.file_name().and_then(|n| n.to_str()).unwrap_or("?").to_string();
+    let collection = dir.file_name().and_then(|n| n.to_str()).unwrap_or("?").to_string();
     let info_path = dir.join("collection.json");
     let info: CollectionInfo =
         serde_json::from_slice(&std::fs::read(&info_path).map_err(|e| serr!("{}: {e}", info_path.display()))?)
@@ -228,7 +228,7 @@ fn index_collection(root: &Path, dir: &Path) -> Result<Vec<Asset>> {
         rotation: None,
         top: None,
         door_or_window: false,
-        collection: dir.file_name().and_then(|n| n.to_str()).unwrap_or("?").to_string(),
+        collection: collection.clone(),
         package: info.package.clone(),
         version: info.version.clone(),
         licence: licence_of(file),
@@ -237,7 +237,7 @@ fn index_collection(root: &Path, dir: &Path) -> Result<Vec<Asset>> {
     match info.kind {
         AssetKind::Furniture => {
             let cat = files.join("PluginFurnitureCatalog.properties");
-            let text = std::fs::read(&cat).map_err(|e| serr!("collection {name}: {}: {e}", cat.display()))?;
+            let text = std::fs::read(&cat).map_err(|e| serr!("collection {collection}: {}: {e}", cat.display()))?;
             for item in parse_catalog(&String::from_utf8_lossy(&text)) {
                 let Some(model) = item.get("model") else { continue };
                 let path = files.join(model.trim_start_matches('/'));

@@ -142,10 +142,10 @@ pub struct ComposedScene {
 pub fn compose(lib: &Library, cfg: &ComposeConfig) -> Result<ComposedScene> {
     cfg.validate()?;
     let mut rng = Rng::derive(cfg.seed, 0xC0_3905E, 0);
-    let mut assets = AssetCache::new(lib, cfg.max_texture_side);
+    let assets = AssetCache::new(lib, cfg.max_texture_side);
     let comp = match cfg.kind {
-        SceneKind::Indoor => indoor::room(&mut assets, &mut rng)?,
-        SceneKind::Outdoor => outdoor::scene(&mut assets, &mut rng)?,
+        SceneKind::Indoor => indoor::room(&assets, &mut rng)?,
+        SceneKind::Outdoor => outdoor::scene(&assets, &mut rng)?,
     };
     // One spacing for the whole scene, the largest that meets the budget (bisection on the exact
     // count; every triangle gets at least one Gaussian, so dense models can exceed it).

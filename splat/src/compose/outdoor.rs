@@ -14,7 +14,7 @@ use super::{yaw, AssetCache, AssetKind, Builder, Composition};
 use crate::rng::Rng;
 use crate::Result;
 
-pub(super) fn scene(assets: &mut AssetCache, rng: &mut Rng) -> Result<Composition> {
+pub(super) fn scene(assets: &AssetCache, rng: &mut Rng) -> Result<Composition> {
     if rng.f64() < 0.55 {
         street(assets, rng)
     } else {
@@ -26,7 +26,7 @@ pub(super) fn scene(assets: &mut AssetCache, rng: &mut Rng) -> Result<Compositio
 /// `at`, skipping those larger than `max_size`; returns their centres.
 fn scatter(
     b: &mut Builder,
-    assets: &mut AssetCache,
+    assets: &AssetCache,
     rng: &mut Rng,
     n: usize,
     categories: &[&str],
@@ -52,7 +52,7 @@ fn scatter(
     centres
 }
 
-fn street(assets: &mut AssetCache, rng: &mut Rng) -> Result<Composition> {
+fn street(assets: &AssetCache, rng: &mut Rng) -> Result<Composition> {
     let len = rng.range(30.0, 50.0);
     let road = rng.range(6.0, 10.0); // road width
     let walk_w = rng.range(2.0, 4.0); // pavement width
@@ -184,7 +184,7 @@ impl Hills {
     }
 }
 
-fn park(assets: &mut AssetCache, rng: &mut Rng) -> Result<Composition> {
+fn park(assets: &AssetCache, rng: &mut Rng) -> Result<Composition> {
     let size = rng.range(40.0, 60.0);
     let amplitude = rng.range(0.5, 2.5);
     let hills = Hills::new(rng, amplitude);

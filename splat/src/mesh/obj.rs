@@ -113,13 +113,9 @@ fn build(
         for (k, f) in m.indices.chunks_exact(3).enumerate() {
             let uv = has_uv.then(|| {
                 let ti = &m.texcoord_indices[3 * k..3 * k + 3];
-                [t0.saturating_add(ti[0]), t0.saturating_add(ti[1]), t0.saturating_add(ti[2])]
+                [ti[0], ti[1], ti[2]].map(|i| t0.saturating_add(i))
             });
-            mesh.triangles.push(Triangle {
-                v: f.iter().map(|&i| v0.saturating_add(i)).collect::<Vec<_>>().try_into().unwrap_or([u32::MAX; 3]),
-                uv,
-                material,
-            });
+            mesh.triangles.push(Triangle { v: [f[0], f[1], f[2]].map(|i| v0.saturating_add(i)), uv, material });
         }
     }
     Ok(mesh)
