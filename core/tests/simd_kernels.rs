@@ -438,6 +438,29 @@ fn vector_exp_is_exp_poly_and_within_2_ulp_of_libm() {
 }
 
 #[test]
+fn elu_plus_one_simd_matches_the_scalar_twin() {
+    use matchgs_core::kernels::softmax::elu_plus_one;
+    let mut xs: Vec<f32> = (0..40_001).map(|i| -20.0 + i as f32 * 0.001).collect();
+    xs.extend([0.0, -0.0, 1e-8, -1e-8, -87.0, -90.0, -1e9, 1e9, f32::INFINITY, f32::NEG_INFINITY, f32::NAN]);
+    let mut want = xs.clone();
+    elu_plus_one(Kernels::SCALAR, &mut want);
+    for be in simd_paths() {
+        for len in [1usize, 7, 8, 16, 33, 256] {
+            for (chunk, w) in xs.chunks(len).zip(want.chunks(len)).step_by(3) {
+                let mut v = chunk.to_vec();
+                elu_plus_one(be, &mut v);
+                for ((&x, &got), &w) in chunk.iter().zip(&v).zip(w) {
+                    // The scalar `expm1(x) + 1` rounds at the scale of 1 (0 below x = -17), the
+                    // vector `e^x` does not: within 4 ulp, or one ulp of 1.0 apart.
+                    let ok = (got.is_nan() && w.is_nan()) || ulp_diff(got, w) <= 4 || (got - w).abs() <= f32::EPSILON;
+                    assert!(ok, "{} elu({x}) + 1 = {got}, scalar {w}", be.name());
+                }
+            }
+        }
+    }
+}
+
+#[test]
 fn softmax_rows_simd_equal_scalar() {
     use matchgs_core::kernels::softmax::{add_exp_cols, dual_softmax_row, max, max_into, sum_exp};
     let mut r = Rng(16);

@@ -175,12 +175,13 @@ pub fn refine(
         for i in 0..config.loftr.fine_layer_count as usize {
             let mut ld = Loader::new(file, &mut *dequant);
             let lw = load_layer(&mut ld, "loftr_fine", i, c)?;
+            let mats = lw.rows();
             let kind = config.loftr.fine_layer_kind(i);
             run_chunks(par, n, wins, batch.len(), pair_len, slots, slot, &|_, pairs, slot| {
                 let lscr = slot.get_mut(2 * ww * c..slot.len() - ww).ok_or(internal("fine layer scratch"))?;
                 for pair in pairs.chunks_exact_mut(pair_len) {
                     let (f0, f1) = pair.split_at_mut(ww * c);
-                    layer_pair(be, &Sequential, &lw, kind, f0, ww, f1, ww, c, nh, lscr)?;
+                    layer_pair(be, &Sequential, &mats, kind, f0, ww, f1, ww, c, nh, lscr)?;
                 }
                 Ok(())
             })?;

@@ -65,7 +65,7 @@ impl Plan {
             matches: dims[0].l,
             dequant,
             backbone: backbone::plan(config, &dims, tasks)?,
-            transformer: transformer::scratch_len(lmax, d, config.nhead as usize, tasks),
+            transformer: transformer::scratch_len(lmax, d, config.nhead as usize, tasks) + transformer::wpack_len(d),
             coarse: coarse_matching::plan(dims[0].l, dims[1].l, d, None, tasks)?,
             fine: fine::scratch_len(config, tasks),
         })
@@ -156,14 +156,16 @@ pub fn match_pair(
 
     {
         let s = Arena::new(&mut *scratch).f32s(plan.transformer)?;
+        let (wpack, s) = s.split_at_mut_checked(transformer::wpack_len(d)).ok_or(internal("loftr layer packing"))?;
         for i in 0..cfg.layer_count as usize {
-            let mut ld = Loader::new(file, &mut *dequant);
+            let mut ld = Loader::new(file, &mut *dequant).int8_kernels(crate::kernels::conv3x3_int8::supported(be));
             let lw = transformer::load_layer(&mut ld, "loftr_coarse", i, d)?;
+            let mats = transformer::pack_layer(be, &lw, d, &mut *wpack)?;
             let [t0, t1] = &mut tokens;
             transformer::layer_pair(
                 be,
                 par,
-                &lw,
+                &mats,
                 cfg.layer_kind(i),
                 t0,
                 dims[0].l,

@@ -18,8 +18,11 @@ use matchgs_weights::{LayerKind, ModelConfig};
 
 use crate::error::{internal, Error};
 use crate::kernels::activation::Act;
-use crate::kernels::gemm::linear;
+use crate::kernels::conv3x3_int8::supported;
+use crate::kernels::gemm::{self, linear, linear_prepacked, pack_weights, packed_weights_len};
 use crate::kernels::layernorm::layernorm;
+use crate::kernels::linear_int8::{self, PackedLinear, QuantLinear, Tokens};
+use crate::kernels::softmax::elu_plus_one;
 use crate::kernels::Kernels;
 use crate::parallel::{run_chunks, run_chunks2, task_count, Parallel};
 use crate::weights::{name, Loader};
@@ -33,10 +36,138 @@ pub struct LayerWeights<'a> {
     pub k: &'a [f32],
     pub v: &'a [f32],
     pub merge: &'a [f32],
+    /// Empty when `mlp0_q` and `mlp2_q` are both set and the loader had int8 kernels (the
+    /// integer kernel reads the stored bytes, nothing is widened).
     pub mlp0: &'a [f32],
     pub mlp2: &'a [f32],
+    /// The MLP matrices as stored when int8.
+    pub mlp0_q: Option<QuantLinear<'a>>,
+    pub mlp2_q: Option<QuantLinear<'a>>,
     pub norm1: (&'a [f32], &'a [f32]),
     pub norm2: (&'a [f32], &'a [f32]),
+}
+
+/// A weight matrix `[n][k]` as a layer product reads it.
+#[derive(Clone, Copy)]
+pub enum Mat<'a> {
+    /// The rows as stored: the dot-product kernel, no packing (the fine stage's 25-token windows,
+    /// where packing once per window pair would cost as much as the product).
+    Rows(&'a [f32]),
+    /// Column panels from [`gemm::pack_weights`] (the coarse layers: packed once per layer).
+    Packed(&'a [f32]),
+    /// int8 weights packed by [`linear_int8::pack`], activations quantized per token.
+    Int8(PackedLinear<'a>),
+}
+
+/// A layer's six products and its two norms, ready to run.
+pub struct LayerMats<'a> {
+    pub q: Mat<'a>,
+    pub k: Mat<'a>,
+    pub v: Mat<'a>,
+    pub merge: Mat<'a>,
+    pub mlp0: Mat<'a>,
+    pub mlp2: Mat<'a>,
+    pub norm1: (&'a [f32], &'a [f32]),
+    pub norm2: (&'a [f32], &'a [f32]),
+}
+
+impl<'a> LayerWeights<'a> {
+    /// The layer on its rows as stored (f32 only: for a loader without int8 kernels).
+    pub fn rows(&self) -> LayerMats<'a> {
+        LayerMats {
+            q: Mat::Rows(self.q),
+            k: Mat::Rows(self.k),
+            v: Mat::Rows(self.v),
+            merge: Mat::Rows(self.merge),
+            mlp0: Mat::Rows(self.mlp0),
+            mlp2: Mat::Rows(self.mlp2),
+            norm1: self.norm1,
+            norm2: self.norm2,
+        }
+    }
+}
+
+/// Whether the layer's MLP runs on the integer kernel: both matrices stored as int8 and `be` has
+/// one (the attention projections stay f32, as EfficientLoFTR's: the linear attention's sums
+/// over all tokens are where quantization errors would add up).
+fn int8_mlp(be: Kernels, lw: &LayerWeights) -> bool {
+    lw.mlp0_q.is_some() && lw.mlp2_q.is_some() && supported(be)
+}
+
+/// f32 words of a layer of width `d` packed by [`pack_layer`] (f32 or int8 MLP).
+pub fn wpack_len(d: usize) -> usize {
+    let f32_mlp = packed_weights_len(2 * d, 2 * d) + packed_weights_len(d, 2 * d);
+    let int8_mlp = linear_int8::packed_len(2 * d, 2 * d) + linear_int8::packed_len(d, 2 * d);
+    4 * packed_weights_len(d, d) + f32_mlp.max(int8_mlp)
+}
+
+/// Packs layer `lw` (width `d`) into `wpack` ([`wpack_len`] words) once, for all its row tiles.
+pub fn pack_layer<'p>(
+    be: Kernels,
+    lw: &LayerWeights<'p>,
+    d: usize,
+    wpack: &'p mut [f32],
+) -> Result<LayerMats<'p>, Error> {
+    let short = || internal("loftr layer packing smaller than wpack_len");
+    let mut rest = wpack.get_mut(..wpack_len(d)).ok_or_else(short)?;
+    let f32_mat = |w: &[f32], n: usize, k: usize, rest: &mut &'p mut [f32]| -> Result<&'p [f32], Error> {
+        let (dst, r) = core::mem::take(rest).split_at_mut_checked(packed_weights_len(n, k)).ok_or_else(short)?;
+        pack_weights(be, w, n, k, dst)?;
+        *rest = r;
+        Ok(&*dst)
+    };
+    let q = Mat::Packed(f32_mat(lw.q, d, d, &mut rest)?);
+    let k = Mat::Packed(f32_mat(lw.k, d, d, &mut rest)?);
+    let v = Mat::Packed(f32_mat(lw.v, d, d, &mut rest)?);
+    let merge = Mat::Packed(f32_mat(lw.merge, d, d, &mut rest)?);
+    let (mlp0, mlp2) = match (&lw.mlp0_q, &lw.mlp2_q, int8_mlp(be, lw)) {
+        (Some(q0), Some(q2), true) => {
+            let (w0, w2) = rest.split_at_mut_checked(linear_int8::packed_len(2 * d, 2 * d)).ok_or_else(short)?;
+            linear_int8::pack(q0, w0)?;
+            linear_int8::pack(q2, w2)?;
+            let (w0, w2) = (&*w0, &*w2);
+            (Mat::Int8(PackedLinear::view(w0, 2 * d, 2 * d)?), Mat::Int8(PackedLinear::view(w2, d, 2 * d)?))
+        }
+        _ => {
+            let m0 = f32_mat(lw.mlp0, 2 * d, 2 * d, &mut rest)?;
+            (Mat::Packed(m0), Mat::Packed(f32_mat(lw.mlp2, d, 2 * d, &mut rest)?))
+        }
+    };
+    Ok(LayerMats { q, k, v, merge, mlp0, mlp2, norm1: lw.norm1, norm2: lw.norm2 })
+}
+
+/// f32 words a task needs for one product of up to [`TILE`] rows (packing or int8 staging).
+fn product_len(d: usize) -> usize {
+    gemm::scratch_len(TILE, 2 * d).max(linear_int8::tile_len(2 * d, 2 * d, TILE))
+}
+
+/// `y[rows][n] = act(x[rows][k] W^T)` for up to [`TILE`] rows, `scratch` of [`product_len`].
+#[allow(clippy::too_many_arguments)]
+fn product(
+    be: Kernels,
+    w: Mat,
+    x: &[f32],
+    rows: usize,
+    k: usize,
+    n: usize,
+    act: Act,
+    y: &mut [f32],
+    scratch: &mut [f32],
+) -> Result<(), Error> {
+    match w {
+        Mat::Rows(w) => linear(be, x, rows, k, w, n, None, act, y, n),
+        Mat::Packed(w) => linear_prepacked(be, x, rows, k, w, n, None, act, y, n, scratch),
+        Mat::Int8(p) => {
+            let (out, owp) = linear_int8::tile(be, &p, Tokens::Rows(x), rows, None, act, scratch)?;
+            let y = y.get_mut(..rows * n).ok_or(internal("int8 product output"))?;
+            for (o, col) in out.chunks_exact(owp).take(n).enumerate() {
+                for (t, &v) in col.iter().take(rows).enumerate() {
+                    *y.get_mut(t * n + o).ok_or(internal("int8 product output"))? = v;
+                }
+            }
+            Ok(())
+        }
+    }
 }
 
 /// Floats of one layer's weights of width `d` (what a dequantisation region must hold).
@@ -45,15 +176,29 @@ pub fn layer_len(d: usize) -> usize {
 }
 
 /// Loads layer `i` of `loftr_coarse` or `loftr_fine` (`which`), width `d`.
+/// With a loader of [`Loader::int8_kernels`], int8 MLP matrices are not widened.
 pub(crate) fn load_layer<'s>(ld: &mut Loader<'s>, which: &str, i: usize, d: usize) -> Result<LayerWeights<'s>, Error> {
     let p = |m: &str| name!("{which}.layers.{i}.{m}");
+    let (n0, n2) = (p("mlp.0.weight"), p("mlp.2.weight"));
+    let (mlp0_q, mlp2_q) = (QuantLinear::of(ld.raw(&n0)?, 2 * d, 2 * d), QuantLinear::of(ld.raw(&n2)?, d, 2 * d));
+    let both_int8 = mlp0_q.is_some() && mlp2_q.is_some();
+    let mut mlp = |name: &crate::weights::Name, dims: &[usize]| {
+        if both_int8 {
+            ld.get_unless_int8(name, dims)
+        } else {
+            ld.get(name, dims)
+        }
+    };
+    let (mlp0, mlp2) = (mlp(&n0, &[2 * d, 2 * d])?, mlp(&n2, &[d, 2 * d])?);
     Ok(LayerWeights {
         q: ld.get(&p("q_proj.weight"), &[d, d])?,
         k: ld.get(&p("k_proj.weight"), &[d, d])?,
         v: ld.get(&p("v_proj.weight"), &[d, d])?,
         merge: ld.get(&p("merge.weight"), &[d, d])?,
-        mlp0: ld.get(&p("mlp.0.weight"), &[2 * d, 2 * d])?,
-        mlp2: ld.get(&p("mlp.2.weight"), &[d, 2 * d])?,
+        mlp0,
+        mlp2,
+        mlp0_q,
+        mlp2_q,
         norm1: (ld.get(&p("norm1.weight"), &[d])?, ld.get(&p("norm1.bias"), &[d])?),
         norm2: (ld.get(&p("norm2.weight"), &[d])?, ld.get(&p("norm2.bias"), &[d])?),
     })
@@ -63,9 +208,9 @@ pub(crate) fn load_layer<'s>(ld: &mut Loader<'s>, which: &str, i: usize, d: usiz
 pub const TILE: usize = 32;
 
 /// f32 elements of one task's slot: the attention output, the merged message, the
-/// concatenation and the hidden layer of [`TILE`] rows.
+/// concatenation and the hidden layer of [`TILE`] rows, then one product's scratch.
 fn slot_len(d: usize) -> usize {
-    6 * TILE * d
+    6 * TILE * d + product_len(d)
 }
 
 /// Element counts of a layer's scratch for up to `l` tokens of width `d`, `nh` heads, `tasks`
@@ -103,11 +248,27 @@ fn cut(s: &mut [f32], n: usize) -> Result<(&mut [f32], &mut [f32]), Error> {
     s.split_at_mut_checked(n).ok_or(internal("loftr layer scratch"))
 }
 
-/// `elu(x) + 1` in place.
-fn elu1(x: &mut [f32]) {
-    for v in x {
-        *v = if *v > 0.0 { *v } else { libm::expm1f(*v) } + 1.0;
-    }
+/// A task slot cut into the attention output, the merged message (`rows x d` each), the
+/// concatenation and the hidden layer (`rows x 2d` each) and the products' scratch.
+#[allow(clippy::type_complexity)]
+fn tile_slot(
+    slot: &mut [f32],
+    rows: usize,
+    d: usize,
+) -> Result<(&mut [f32], &mut [f32], &mut [f32], &mut [f32], &mut [f32]), Error> {
+    let bad = || internal("loftr tile scratch");
+    let (a, pk) = slot.split_at_mut_checked(6 * TILE * d).ok_or_else(bad)?;
+    let (out, a) = a.split_at_mut(TILE * d);
+    let (merged, a) = a.split_at_mut(TILE * d);
+    let (cat, hidden) = a.split_at_mut(2 * TILE * d);
+    let n = rows * d;
+    Ok((
+        out.get_mut(..n).ok_or_else(bad)?,
+        merged.get_mut(..n).ok_or_else(bad)?,
+        cat.get_mut(..2 * n).ok_or_else(bad)?,
+        hidden.get_mut(..2 * n).ok_or_else(bad)?,
+        pk,
+    ))
 }
 
 /// Head width `d / nh`, refusing widths the loops below cannot cut (zero, or not divisible).
@@ -120,9 +281,9 @@ fn head_dim(d: usize, nh: usize) -> Result<usize, Error> {
     Ok(d / nh)
 }
 
-/// `y = act(x w^T)` for the `rows` rows of `x` (`[rows, d]`), cut into tasks by rows (each output
-/// row is computed alone by the dot-product kernel, so the cut changes no bit), then `post` on
-/// each task's rows.
+/// `y = x w^T` for the `rows` rows of `x` (`[rows, d]`), cut into tasks by rows and computed in
+/// tiles of [`TILE`] rows (every kernel computes each output row alone, in an order fixed by `d`,
+/// so the cut changes no bit), then `post` on each tile.
 #[allow(clippy::too_many_arguments)]
 fn project(
     be: Kernels,
@@ -130,16 +291,20 @@ fn project(
     x: &[f32],
     rows: usize,
     d: usize,
-    w: &[f32],
+    w: Mat,
     y: &mut [f32],
+    slots: &mut [f32],
     post: &(dyn Fn(&mut [f32]) + Sync),
 ) -> Result<(), Error> {
     let n = task_count(par, rows.div_ceil(TILE));
-    run_chunks(par, n, y, rows, d, &mut [], 0, &|first, ys, _| {
-        let r = ys.len() / d.max(1);
-        let xr = x.get(first * d..(first + r) * d).ok_or(internal("loftr projection rows"))?;
-        linear(be, xr, r, d, w, d, None, Act::None, ys, d)?;
-        post(ys);
+    run_chunks(par, n, y, rows, d, slots, slot_len(d), &|first, ys, slot| {
+        let pk = slot.get_mut(6 * TILE * d..).ok_or(internal("loftr projection scratch"))?;
+        for (t, yt) in ys.chunks_mut(TILE * d.max(1)).enumerate() {
+            let (r0, r) = (first + t * TILE, yt.len() / d.max(1));
+            let xr = x.get(r0 * d..(r0 + r) * d).ok_or(internal("loftr projection rows"))?;
+            product(be, w, xr, r, d, d, Act::None, yt, pk)?;
+            post(yt);
+        }
         Ok(())
     })
 }
@@ -152,7 +317,7 @@ fn project(
 fn update(
     be: Kernels,
     par: &dyn Parallel,
-    w: &LayerWeights,
+    w: &LayerMats,
     x: &mut [f32],
     lx: usize,
     src: Option<&[f32]>,
@@ -174,9 +339,10 @@ fn update(
             Some(s) => s.get(..ls * d).ok_or(internal("loftr layer source"))?,
             None => &*x,
         };
-        project(be, par, x, lx, d, w.q, q, &|r| elu1(r))?;
-        project(be, par, src, ls, d, w.k, k, &|r| elu1(r))?;
-        project(be, par, src, ls, d, w.v, v, &|r| r.iter_mut().for_each(|x| *x /= sl))?;
+        let slots = &mut *b.slots;
+        project(be, par, x, lx, d, w.q, q, slots, &|r| elu_plus_one(be, r))?;
+        project(be, par, src, ls, d, w.k, k, slots, &|r| elu_plus_one(be, r))?;
+        project(be, par, src, ls, d, w.v, v, slots, &|r| r.iter_mut().for_each(|x| *x /= sl))?;
     }
     // KV[h][i][j] = sum_s K[s][h*D+i] * V[s][h*D+j]; ksum[h*D+i] = sum_s K[s][h*D+i], by heads.
     let (k, v) = (&*k, &*v);
@@ -206,10 +372,7 @@ fn update(
             let rows = xt.len() / d;
             let r0 = first + t * TILE;
             let qt = q.get(r0 * d..(r0 + rows) * d).ok_or(internal("loftr tile queries"))?;
-            let (out, s) = slot.split_at_mut_checked(rows * d).ok_or(internal("loftr tile scratch"))?;
-            let (merged, s) = s.split_at_mut_checked(rows * d).ok_or(internal("loftr tile scratch"))?;
-            let (cat, s) = s.split_at_mut_checked(2 * rows * d).ok_or(internal("loftr tile scratch"))?;
-            let hidden = s.get_mut(..2 * rows * d).ok_or(internal("loftr tile scratch"))?;
+            let (out, merged, cat, hidden, pk) = tile_slot(&mut *slot, rows, d)?;
             // out[l][h*D+j] = (sum_i Q[l][h*D+i] KV[h][i][j]) * Z[l][h] * S.
             for (qr, orow) in qt.chunks_exact(d).zip(out.chunks_exact_mut(d)) {
                 let heads = qr.chunks_exact(hd).zip(orow.chunks_exact_mut(hd)).zip(ksum.chunks_exact(hd));
@@ -228,15 +391,15 @@ fn update(
                     oh.iter_mut().for_each(|x| *x = *x * z * sl);
                 }
             }
-            linear(be, out, rows, d, w.merge, d, None, Act::None, merged, d)?;
+            product(be, w.merge, out, rows, d, d, Act::None, merged, pk)?;
             layernorm(be, merged, d, w.norm1.0, w.norm1.1)?;
             for ((c, xr), mr) in cat.chunks_exact_mut(2 * d).zip(xt.chunks_exact(d)).zip(merged.chunks_exact(d)) {
                 let (c0, c1) = c.split_at_mut(d);
                 c0.copy_from_slice(xr);
                 c1.copy_from_slice(mr);
             }
-            linear(be, cat, rows, 2 * d, w.mlp0, 2 * d, None, Act::Relu, hidden, 2 * d)?;
-            linear(be, hidden, rows, 2 * d, w.mlp2, d, None, Act::None, out, d)?;
+            product(be, w.mlp0, cat, rows, 2 * d, 2 * d, Act::Relu, hidden, pk)?;
+            product(be, w.mlp2, hidden, rows, 2 * d, d, Act::None, out, pk)?;
             layernorm(be, out, d, w.norm2.0, w.norm2.1)?;
             for (a, &m) in xt.iter_mut().zip(&*out) {
                 *a += m;
@@ -253,7 +416,7 @@ fn update(
 pub fn layer_pair(
     be: Kernels,
     par: &dyn Parallel,
-    w: &LayerWeights,
+    w: &LayerMats,
     kind: LayerKind,
     f0: &mut [f32],
     l0: usize,

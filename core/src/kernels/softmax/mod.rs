@@ -165,6 +165,15 @@ pub fn max_into(be: Kernels, acc: &mut [f32], x: &[f32]) -> Result<(), Error> {
     }
 }
 
+/// `x[j] = elu(x[j]) + 1` in place (LoFTR's linear-attention feature map). Scalar: PyTorch's
+/// `expm1(x) + 1` below 0; SIMD: the vector exponential ([`exp_poly`]), so within a few ulp.
+pub fn elu_plus_one(be: Kernels, x: &mut [f32]) {
+    match be.backend() {
+        Backend::Scalar => x.iter_mut().for_each(|v| *v = if *v > 0.0 { *v } else { libm::expm1f(*v) } + 1.0),
+        _ => rows::elu_plus_one_in_place(be, x),
+    }
+}
+
 /// `x[j] = exp(x[j])` in place.
 pub fn exp_inplace(be: Kernels, x: &mut [f32]) {
     match be.backend() {

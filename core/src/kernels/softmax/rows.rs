@@ -21,6 +21,9 @@ pub(crate) enum RowOp {
     MaxInto,
     /// `row[j] = e^row[j]`.
     Exp,
+    /// `row[j] = elu(row[j]) + 1`, as `max(x + 1, e^min(x, 0))`: `x + 1` above 0, `e^x` below
+    /// (LoFTR's linear-attention feature map).
+    EluPlusOne,
     /// `row[j] = e^(row[j] - m)`, returns their sum.
     ExpShiftSum { m: f32 },
     /// Returns the maximum, NaN never replacing (`-inf` for an empty row).
@@ -43,6 +46,13 @@ pub(crate) fn row_max(be: Kernels, x: &[f32], nan: bool) -> f32 {
 pub(crate) fn exp_in_place(be: Kernels, x: &mut [f32]) {
     if let Some(r) = Rows::in_place(x, &[], &[]) {
         dispatch_row(be, RowOp::Exp, &r);
+    }
+}
+
+/// `x[j] = elu(x[j]) + 1`.
+pub(crate) fn elu_plus_one_in_place(be: Kernels, x: &mut [f32]) {
+    if let Some(r) = Rows::in_place(x, &[], &[]) {
+        dispatch_row(be, RowOp::EluPlusOne, &r);
     }
 }
 
@@ -233,6 +243,12 @@ pub(crate) unsafe fn row_op_body<S: Simd>(op: RowOp, r: &Rows) -> f32 {
                 S::store_n(acc, S::max_keep(S::load_n(acc, k), v), k);
             }
             RowOp::Exp => S::store_n(r.out.add(j), S::exp(v), k),
+            RowOp::EluPlusOne => {
+                // e^min(x, 0) is 1 above 0, where x + 1 is larger; at or below 0, e^x >= x + 1.
+                // A NaN e^(inf - inf) keeps inf + 1; a NaN x keeps NaN.
+                let e = S::exp(S::sub(v, S::relu(v)));
+                S::store_n(r.out.add(j), S::max_keep(S::add(v, S::splat(1.0)), e), k);
+            }
             RowOp::ExpShiftSum { m } => {
                 let e = S::exp(S::sub(v, S::splat(m)));
                 S::store_n(r.out.add(j), e, k);
