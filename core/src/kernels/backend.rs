@@ -197,6 +197,15 @@ impl Kernels {
         self.int8 != Int8Path::None
     }
 
+    /// Whether the integer kernel multiplies with dot-product instructions (AVX-512 VNNI,
+    /// AVX-VNNI, NEON `sdot`), or is the scalar twin (so that the scalar backend tests it).
+    /// AVX2's split-weight `vpmaddubsw` does twice the multiplies: on LoFTR's wide 3x3 layers it
+    /// ran 2.7x slower than the f32 Winograd kernel (2-core AMD EPYC, 2026-12-22), so LoFTR
+    /// widens int8 weights there instead.
+    pub fn has_dot_int8(self) -> bool {
+        matches!(self.int8, Int8Path::Scalar | Int8Path::AvxVnni | Int8Path::Avx512Vnni | Int8Path::NeonDot)
+    }
+
     #[inline]
     pub(crate) fn int8(self) -> Int8Path {
         self.int8

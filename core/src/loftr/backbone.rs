@@ -10,23 +10,38 @@
 //!   outconv2 = conv3x3 (+ folded BN), LeakyReLU, conv3x3; up2 = bilinear, align_corners=True
 //! ```
 //!
-//! Whole maps are kept (no row streaming yet); the scratch is planned by [`plan`].
+//! Memory, per image: whole maps only where a later layer reads all of them: `x1` and `half` (the
+//! widest map) at 1/2, `quarter` at 1/4, and a band of [`BAND`] + 2 rows at 1/2. `half` holds
+//! layer1's temporary, then every 1/4 and 1/8 map of layer2 and layer3 ([`HalfParts`]: dead
+//! before the FPN needs it again), then the FPN's 1/2 sum. A block's second convolution is added
+//! to its skip band by band, and the FPN's last two convolutions run band by band (the middle
+//! map's two halo rows recomputed per band). The scratch is planned by [`plan`].
+//!
+//! In int8 files, on a backend with a dot-product integer kernel
+//! ([`int8_pays`](super::transformer::int8_pays)), the 3x3 convolutions run on the int8 weights
+//! with activations quantized per call (per band where banded), as EfficientLoFTR's; elsewhere
+//! the weights are widened to f32.
 
 use matchgs_weights::{ModelConfig, WeightsFile};
 
-use crate::arena::{mul, scratch_layout};
+use crate::arena::{mul, scratch_layout, sum};
 use crate::error::{internal, Error};
 use crate::geometry::ImageDims;
 use crate::interface::GrayImage;
 use crate::kernels::activation::{Act, LEAKY_SLOPE};
 use crate::kernels::conv1x1::conv1x1_rows;
-use crate::kernels::conv3x3::{conv3x3_rows_with, scratch_len, Conv3x3};
+use crate::kernels::conv3x3::{scratch_len, Conv3x3};
+use crate::kernels::conv3x3_int8::{self as int8, conv3x3_any_packed, pack_any, quant_of, QuantConv3x3};
 use crate::kernels::conv7x7::conv7x7_s2;
 use crate::kernels::resize::up2_align_corners;
 use crate::kernels::Kernels;
 use crate::parallel::Parallel;
 use crate::tensor::{Slab, SlabMut};
 use crate::weights::{name, Loader, Name};
+
+/// Output rows per band of the banded convolutions (even, so that Winograd tiles never straddle
+/// two bands).
+pub const BAND: usize = 32;
 
 scratch_layout! {
     /// Element counts of one image's backbone and FPN scratch.
@@ -35,24 +50,58 @@ scratch_layout! {
     struct Scratch {
         /// The image as f32 (`/255`).
         plane: f32,
-        /// 1/2 maps: x1, then two temporaries (width.2 channels, the widest at 1/2).
-        s0: f32,
-        t: f32,
-        u: f32,
-        /// 1/4 maps (max(width.2, width.3) channels).
-        a4: f32,
-        b4: f32,
-        c4: f32,
-        /// 1/8 maps.
-        a8: f32,
-        b8: f32,
-        c8: f32,
-        /// A strided 1x1 downsample's subsampled input.
-        sub: f32,
-        /// The 3x3 convolutions' packing and staging scratch.
+        /// `x0`, then `x1` (1/2), then the FPN's middle 1/2 map's source.
+        x1: f32,
+        /// 1/2: layer1's temporary, layer2 and layer3 ([`HalfParts`]), the FPN's 1/2 sum.
+        half: f32,
+        /// 1/4: layer2's first convolutions, then the FPN's 1/4 maps.
+        quarter: f32,
+        /// [`BAND`] + 2 rows at 1/2 of the widest map.
+        band: f32,
+        /// The 3x3 convolutions' packing and staging scratch (f32 or int8).
         conv: f32,
         /// Weights widened to f32 (f16, int8 files): one convolution at a time.
         dequant: f32,
+    }
+}
+
+/// The maps `half` holds while layer2 and layer3 run: `x2` (later the FPN's 1/4 temporary), the
+/// strided downsample's input, and the 1/8 temporary and `x3`.
+#[derive(Clone, Copy)]
+struct HalfParts {
+    x2: usize,
+    sub: usize,
+    a8: usize,
+    x3: usize,
+}
+
+impl HalfParts {
+    fn new(config: &ModelConfig, d: &ImageDims) -> Result<HalfParts, Error> {
+        let [_, w1, w2, w3] = widths(config);
+        let (p4, p8) = (mul(d.h4, d.w4)?, mul(d.hc, d.wc)?);
+        Ok(HalfParts {
+            x2: mul(w2.max(w3), p4)?,
+            sub: mul(w1, p4)?.max(mul(w2, p8)?),
+            a8: mul(w3, p8)?,
+            x3: mul(w3, p8)?,
+        })
+    }
+
+    fn total(&self) -> Result<usize, Error> {
+        sum(&[self.x2, self.sub, self.a8, self.x3])
+    }
+
+    /// `half` cut into the four maps.
+    #[allow(clippy::type_complexity)]
+    fn carve<'h>(
+        &self,
+        half: &'h mut [f32],
+    ) -> Result<(&'h mut [f32], &'h mut [f32], &'h mut [f32], &'h mut [f32]), Error> {
+        let bad = || internal("loftr backbone half-resolution scratch");
+        let (x2, r) = half.split_at_mut_checked(self.x2).ok_or_else(bad)?;
+        let (sub, r) = r.split_at_mut_checked(self.sub).ok_or_else(bad)?;
+        let (a8, r) = r.split_at_mut_checked(self.a8).ok_or_else(bad)?;
+        Ok((x2, sub, a8, r.get_mut(..self.x3).ok_or_else(bad)?))
     }
 }
 
@@ -89,24 +138,21 @@ pub fn plan(config: &ModelConfig, dims: &[ImageDims; 2], tasks: usize) -> Result
     let [w0, w1, w2, w3] = widths(config);
     let mut s = ScratchSizes::default();
     for d in dims {
-        let (p2, p4, p8) = (mul(d.h2, d.w2)?, mul(d.h4, d.w4)?, mul(d.hc, d.wc)?);
-        let wide2 = w1.max(w2).max(w0);
-        let wide4 = w2.max(w3);
-        let conv = convs(config, d).iter().map(|&(ci, co, iw, st)| scratch_len(ci, co, iw, st, tasks)).max();
+        let (p2, p4) = (mul(d.h2, d.w2)?, mul(d.h4, d.w4)?);
+        let one = convs(config, d)
+            .iter()
+            .map(|&(ci, co, iw, st)| scratch_len(ci, co, iw, st, tasks).max(int8::scratch_len(ci, co, iw, st, tasks)))
+            .max();
+        // The FPN tail packs its two convolutions together.
+        let tail = int8::scratch_len_packed_together(&[(w2, w2, d.w2, 1), (w2, w1, d.w2, 1)], tasks);
         let cand = ScratchSizes {
             plane: mul(d.h, d.w)?,
-            s0: mul(wide2, p2)?,
-            t: mul(wide2, p2)?,
-            u: mul(wide2, p2)?,
-            a4: mul(wide4, p4)?,
-            b4: mul(wide4, p4)?,
-            c4: mul(wide4, p4)?,
-            a8: mul(w3, p8)?,
-            b8: mul(w3, p8)?,
-            c8: mul(w3, p8)?,
-            sub: mul(w1, p4)?.max(mul(w2, p8)?),
-            conv: conv.unwrap_or(0),
-            dequant: dequant_len(config),
+            x1: mul(w0.max(w1), p2)?,
+            half: mul(w1.max(w2), p2)?.max(HalfParts::new(config, d)?.total()?),
+            quarter: mul(w2.max(w3), p4)?,
+            band: mul(mul(w0.max(w1).max(w2), BAND + 2)?, d.w2)?,
+            conv: one.unwrap_or(0).max(tail),
+            dequant: dequant_len(config).max(tail_dequant(config)),
         };
         s = max_sizes(s, cand);
     }
@@ -119,19 +165,19 @@ pub fn dequant_len(config: &ModelConfig) -> usize {
     [49 * w0, 9 * w1 * w1, 9 * w2 * w2, 9 * w3 * w3, 9 * w1 * w2, 9 * w2 * w3].into_iter().max().unwrap_or(0)
 }
 
+/// Floats of the FPN tail's two convolutions widened together.
+fn tail_dequant(config: &ModelConfig) -> usize {
+    let [_, w1, w2, _] = widths(config);
+    9 * w2 * w2 + 9 * w2 * w1
+}
+
 fn max_sizes(a: ScratchSizes, b: ScratchSizes) -> ScratchSizes {
     ScratchSizes {
         plane: a.plane.max(b.plane),
-        s0: a.s0.max(b.s0),
-        t: a.t.max(b.t),
-        u: a.u.max(b.u),
-        a4: a.a4.max(b.a4),
-        b4: a.b4.max(b.b4),
-        c4: a.c4.max(b.c4),
-        a8: a.a8.max(b.a8),
-        b8: a.b8.max(b.b8),
-        c8: a.c8.max(b.c8),
-        sub: a.sub.max(b.sub),
+        x1: a.x1.max(b.x1),
+        half: a.half.max(b.half),
+        quarter: a.quarter.max(b.quarter),
+        band: a.band.max(b.band),
         conv: a.conv.max(b.conv),
         dequant: a.dequant.max(b.dequant),
     }
@@ -180,7 +226,45 @@ struct Ctx<'c, 's> {
     file: &'c WeightsFile<'s>,
 }
 
-impl Ctx<'_, '_> {
+/// A 3x3 convolution's shape: `cin` channels of `h x w` in, `cout` out, `stride`.
+#[derive(Clone, Copy)]
+struct Shape {
+    cin: usize,
+    h: usize,
+    w: usize,
+    cout: usize,
+    stride: usize,
+}
+
+impl Shape {
+    fn out(&self) -> (usize, usize) {
+        (self.h.div_ceil(self.stride), self.w.div_ceil(self.stride))
+    }
+}
+
+/// A 3x3 convolution's weights: f32 (widened if need be) and, in int8 files with an integer
+/// kernel, the stored int8 weights.
+struct Loaded<'s> {
+    conv: Conv3x3<'s>,
+    q: Option<QuantConv3x3<'s>>,
+}
+
+impl<'s> Ctx<'_, 's> {
+    /// Loads convolution `wname` (with its `.bias` when `bias`) of shape `sh`.
+    fn load3(&self, wname: &Name, bias: bool, sh: Shape, dequant: &'s mut [f32]) -> Result<Loaded<'s>, Error> {
+        let mut ld = Loader::new(self.file, dequant).int8_kernels(super::transformer::int8_pays(self.be));
+        let (weight, diag) = ld.conv3x3(wname, &[sh.cout, sh.cin, 3, 3])?;
+        let b = if bias {
+            let bn = Name::new(format_args!("{}.bias", wname.as_str().trim_end_matches(".weight")));
+            Some(ld.get(&bn, &[sh.cout])?)
+        } else {
+            None
+        };
+        let conv = Conv3x3 { weight, bias: b, cin: sh.cin, cout: sh.cout, stride: sh.stride };
+        let q = if super::transformer::int8_pays(self.be) { quant_of(conv, ld.raw(wname)?, diag) } else { None };
+        Ok(Loaded { conv, q })
+    }
+
     /// `out = act(conv3x3(x) + b)` on whole maps.
     #[allow(clippy::too_many_arguments)]
     fn conv3(
@@ -188,27 +272,48 @@ impl Ctx<'_, '_> {
         wname: &Name,
         bias: bool,
         x: &[f32],
-        (cin, h, w): (usize, usize, usize),
-        cout: usize,
-        stride: usize,
+        sh: Shape,
         act: Act,
         out: &mut [f32],
         conv: &mut [f32],
         dequant: &mut [f32],
     ) -> Result<(), Error> {
-        let mut ld = Loader::new(self.file, dequant);
-        let (weight, _) = ld.conv3x3(wname, &[cout, cin, 3, 3])?;
-        let b = if bias {
-            let bn = Name::new(format_args!("{}.bias", wname.as_str().trim_end_matches(".weight")));
-            Some(ld.get(&bn, &[cout])?)
-        } else {
-            None
-        };
-        let c = Conv3x3 { weight, bias: b, cin, cout, stride };
-        let (oh, ow) = (c.out_size(h), c.out_size(w));
-        let input = Slab::full(x, cin, h, w)?;
-        let mut o = SlabMut::full(out, cout, oh, ow)?;
-        conv3x3_rows_with(self.be, self.par, &c, &input, &mut o, act, 0, oh, conv)
+        let l = self.load3(wname, bias, sh, dequant)?;
+        let (oh, ow) = sh.out();
+        let input = Slab::full(x, sh.cin, sh.h, sh.w)?;
+        let mut o = SlabMut::full(out, sh.cout, oh, ow)?;
+        let (packed, rest) = pack_any(self.be, &l.conv, l.q.as_ref(), conv)?;
+        conv3x3_any_packed(self.be, self.par, &l.conv, l.q.as_ref(), &packed, &input, &mut o, act, 0, oh, rest)
+    }
+
+    /// `x = relu(x + conv3x3(t) + b)` (a BasicBlock's second convolution and its skip, stride 1),
+    /// [`BAND`] rows at a time through `band`.
+    #[allow(clippy::too_many_arguments)]
+    fn conv3_residual(
+        &self,
+        wname: &Name,
+        t: &[f32],
+        sh: Shape,
+        x: &mut [f32],
+        band: &mut [f32],
+        conv: &mut [f32],
+        dequant: &mut [f32],
+    ) -> Result<(), Error> {
+        let l = self.load3(wname, true, sh, dequant)?;
+        let (h, w) = (sh.h, sh.w);
+        let input = Slab::full(t, sh.cin, h, w)?;
+        let (packed, rest) = pack_any(self.be, &l.conv, l.q.as_ref(), conv)?;
+        let x = x.get_mut(..sh.cout * h * w).ok_or(internal("loftr residual map"))?;
+        for r0 in (0..h).step_by(BAND) {
+            let rows = BAND.min(h - r0);
+            let mut o = SlabMut::rows(&mut *band, sh.cout, h, w, r0, rows)?;
+            let q = l.q.as_ref();
+            conv3x3_any_packed(self.be, self.par, &l.conv, q, &packed, &input, &mut o, Act::None, r0, r0 + rows, rest)?;
+            for (plane, ob) in x.chunks_exact_mut(h * w).zip(o.data.chunks_exact(rows * w)) {
+                residual(&mut plane[r0 * w..(r0 + rows) * w], ob);
+            }
+        }
+        Ok(())
     }
 
     /// `out = conv1x1(x) (+ out when accumulating) (+ bias)` on whole maps.
@@ -243,9 +348,9 @@ impl Ctx<'_, '_> {
     }
 }
 
-/// `x = relu(x + y)` over the first `n` elements.
-fn residual(x: &mut [f32], y: &[f32], n: usize) {
-    for (a, &b) in x.iter_mut().zip(y).take(n) {
+/// `x = relu(x + y)`.
+fn residual(x: &mut [f32], y: &[f32]) {
+    for (a, &b) in x.iter_mut().zip(y) {
         let s = *a + b;
         *a = if s > 0.0 { s } else { 0.0 };
     }
@@ -268,158 +373,119 @@ pub fn run(
     let cx = Ctx { be, par, file };
     let [w0, w1, w2, w3] = widths(config);
     let d = dims;
-    let p2 = d.h2 * d.w2;
+    let (h2, wd2, h4, wd4, h8, wd8) = (d.h2, d.w2, d.h4, d.w4, d.hc, d.wc);
+    let sh = |cin, (h, w): (usize, usize), cout, stride| Shape { cin, h, w, cout, stride };
     image.write_plane(s.plane)?;
     {
         let mut ld = Loader::new(file, &mut *s.dequant);
         let w = ld.get(&name!("backbone.conv1.weight"), &[w0, 1, 7, 7])?;
         let b = ld.get(&name!("backbone.conv1.bias"), &[w0])?;
-        conv7x7_s2(be, w, b, w0, s.plane, d.h, d.w, Act::Relu, s.s0)?;
+        conv7x7_s2(be, w, b, w0, s.plane, d.h, d.w, Act::Relu, s.x1)?;
     }
-    // layer1 (stride 1, identity skips) on s0.
+    // layer1 (stride 1, identity skips) on x1.
     for b in 0..2 {
-        let (ci, sz) = (if b == 0 { w0 } else { w1 }, (d.h2, d.w2));
-        cx.conv3(
-            &name!("backbone.layer1.{b}.conv1.weight"),
-            true,
-            s.s0,
-            (ci, sz.0, sz.1),
-            w1,
-            1,
-            Act::Relu,
-            s.t,
-            s.conv,
-            s.dequant,
-        )?;
-        cx.conv3(
-            &name!("backbone.layer1.{b}.conv2.weight"),
-            true,
-            s.t,
-            (w1, sz.0, sz.1),
-            w1,
-            1,
-            Act::None,
-            s.u,
-            s.conv,
-            s.dequant,
-        )?;
-        residual(s.s0, s.u, w1 * p2);
+        let ci = if b == 0 { w0 } else { w1 };
+        let c1 = name!("backbone.layer1.{b}.conv1.weight");
+        cx.conv3(&c1, true, s.x1, sh(ci, (h2, wd2), w1, 1), Act::Relu, s.half, s.conv, s.dequant)?;
+        let c2 = name!("backbone.layer1.{b}.conv2.weight");
+        cx.conv3_residual(&c2, s.half, sh(w1, (h2, wd2), w1, 1), s.x1, s.band, s.conv, s.dequant)?;
     }
-    // layer2 (1/4) into c4, layer3 (1/8) into c8.
-    down_stage(&cx, 2, s.s0, w1, (d.h2, d.w2), w2, s.a4, s.b4, s.c4, s.sub, s.conv, s.dequant)?;
-    down_stage(&cx, 3, s.c4, w2, (d.h4, d.w4), w3, s.a8, s.b8, s.c8, s.sub, s.conv, s.dequant)?;
-    // FPN.
-    let full = |c: usize, (h, w): (usize, usize)| (c, h, w);
-    cx.conv1(
-        &name!("backbone.layer3_outconv.weight"),
-        false,
-        s.c8,
-        full(w3, (d.hc, d.wc)),
-        w3,
-        false,
-        s.a8,
-        s.dequant,
-    )?;
-    super::transformer::tokens_with_pe(config, s.a8, d.hc, d.wc, out.tokens)?;
-    up2_align_corners(be, s.a8, w3, d.hc, d.wc, s.a4)?;
-    cx.conv1(&name!("backbone.layer2_outconv.weight"), false, s.c4, full(w2, (d.h4, d.w4)), w3, true, s.a4, s.dequant)?;
+    // layer2 (1/4) into x2, layer3 (1/8) into x3, all inside `half`.
+    let parts = HalfParts::new(config, d)?;
+    let (x2, sub, a8, x3) = parts.carve(s.half)?;
+    let st = Stage { x: &*s.x1, cin: w1, hw: (h2, wd2), cout: w2 };
+    down_stage(&cx, 2, st, s.quarter, x2, sub, s.band, s.conv, s.dequant)?;
+    let st = Stage { x: &*x2, cin: w2, hw: (h4, wd4), cout: w3 };
+    down_stage(&cx, 3, st, a8, x3, sub, s.band, s.conv, s.dequant)?;
+    // FPN at 1/8 and 1/4.
+    let c1x1 = name!("backbone.layer3_outconv.weight");
+    cx.conv1(&c1x1, false, x3, (w3, h8, wd8), w3, false, a8, s.dequant)?;
+    super::transformer::tokens_with_pe(config, a8, h8, wd8, out.tokens)?;
+    up2_align_corners(be, a8, w3, h8, wd8, s.quarter)?;
+    let c1x1 = name!("backbone.layer2_outconv.weight");
+    cx.conv1(&c1x1, false, x2, (w2, h4, wd4), w3, true, s.quarter, s.dequant)?;
     let leaky = Act::LeakyRelu(LEAKY_SLOPE);
-    cx.conv3(
-        &name!("backbone.layer2_outconv2.0.weight"),
-        true,
-        s.a4,
-        full(w3, (d.h4, d.w4)),
-        w3,
-        1,
-        leaky,
-        s.b4,
-        s.conv,
-        s.dequant,
-    )?;
-    cx.conv3(
-        &name!("backbone.layer2_outconv2.3.weight"),
-        false,
-        s.b4,
-        full(w3, (d.h4, d.w4)),
-        w2,
-        1,
-        Act::None,
-        s.a4,
-        s.conv,
-        s.dequant,
-    )?;
-    up2_align_corners(be, s.a4, w2, d.h4, d.w4, s.t)?;
-    cx.conv1(&name!("backbone.layer1_outconv.weight"), false, s.s0, full(w1, (d.h2, d.w2)), w2, true, s.t, s.dequant)?;
-    cx.conv3(
-        &name!("backbone.layer1_outconv2.0.weight"),
-        true,
-        s.t,
-        full(w2, (d.h2, d.w2)),
-        w2,
-        1,
-        leaky,
-        s.u,
-        s.conv,
-        s.dequant,
-    )?;
-    cx.conv3(
-        &name!("backbone.layer1_outconv2.3.weight"),
-        false,
-        s.u,
-        full(w2, (d.h2, d.w2)),
-        w1,
-        1,
-        Act::None,
-        out.fine,
-        s.conv,
-        s.dequant,
-    )?;
+    let (n0, n3) = (name!("backbone.layer2_outconv2.0.weight"), name!("backbone.layer2_outconv2.3.weight"));
+    cx.conv3(&n0, true, s.quarter, sh(w3, (h4, wd4), w3, 1), leaky, x2, s.conv, s.dequant)?;
+    cx.conv3(&n3, false, x2, sh(w3, (h4, wd4), w2, 1), Act::None, s.quarter, s.conv, s.dequant)?;
+    // FPN at 1/2: the sum into `half` (x2 and the 1/8 maps are dead), then the two convolutions
+    // band by band.
+    up2_align_corners(be, s.quarter, w2, h4, wd4, s.half)?;
+    let c1x1 = name!("backbone.layer1_outconv.weight");
+    cx.conv1(&c1x1, false, s.x1, (w1, h2, wd2), w2, true, s.half, s.dequant)?;
+    let (n0, n3) = (name!("backbone.layer1_outconv2.0.weight"), name!("backbone.layer1_outconv2.3.weight"));
+    let tail = FpnTail { sum: &*s.half, c: w2, hw: (h2, wd2), cout: w1 };
+    fpn_tail(&cx, &n0, &n3, &tail, out.fine, s.band, s.conv, s.dequant)
+}
+
+/// The FPN's last step at 1/2: `fine = conv3x3(leaky(conv3x3(sum) + b))`, [`BAND`] output rows
+/// at a time, the middle map's band (with one halo row each side) in `band`.
+struct FpnTail<'a> {
+    sum: &'a [f32],
+    c: usize,
+    hw: (usize, usize),
+    cout: usize,
+}
+
+#[allow(clippy::too_many_arguments)]
+fn fpn_tail(
+    cx: &Ctx,
+    n0: &Name,
+    n3: &Name,
+    t: &FpnTail,
+    fine: &mut [f32],
+    band: &mut [f32],
+    conv: &mut [f32],
+    dequant: &mut [f32],
+) -> Result<(), Error> {
+    let (h, w) = t.hw;
+    let input = Slab::full(t.sum, t.c, h, w)?;
+    let (d0, d3) = dequant.split_at_mut_checked(9 * t.c * t.c).ok_or(internal("loftr fpn dequantisation"))?;
+    let l0 = cx.load3(n0, true, Shape { cin: t.c, h, w, cout: t.c, stride: 1 }, d0)?;
+    let l3 = cx.load3(n3, false, Shape { cin: t.c, h, w, cout: t.cout, stride: 1 }, d3)?;
+    let (p0, rest) = pack_any(cx.be, &l0.conv, l0.q.as_ref(), conv)?;
+    let (p3, rest) = pack_any(cx.be, &l3.conv, l3.q.as_ref(), rest)?;
+    let mut out = SlabMut::full(fine, t.cout, h, w)?;
+    let leaky = Act::LeakyRelu(LEAKY_SLOPE);
+    for r0 in (0..h).step_by(BAND) {
+        let r1 = (r0 + BAND).min(h);
+        let (m0, m1) = (r0.saturating_sub(1), (r1 + 1).min(h));
+        let mut mid = SlabMut::rows(&mut *band, t.c, h, w, m0, m1 - m0)?;
+        conv3x3_any_packed(cx.be, cx.par, &l0.conv, l0.q.as_ref(), &p0, &input, &mut mid, leaky, m0, m1, &mut *rest)?;
+        let mid = mid.as_slab();
+        conv3x3_any_packed(cx.be, cx.par, &l3.conv, l3.q.as_ref(), &p3, &mid, &mut out, Act::None, r0, r1, &mut *rest)?;
+    }
     Ok(())
 }
 
-/// A strided stage of two BasicBlocks: `x` (`cin` x `hw`) to `out` (`cout` at half the size),
-/// with `a`, `b` temporaries and `sub` for the subsampled downsample input.
+/// A strided stage's input: `x` (`cin` x `hw`), `cout` channels out at half the size.
+struct Stage<'a> {
+    x: &'a [f32],
+    cin: usize,
+    hw: (usize, usize),
+    cout: usize,
+}
+
+/// A strided stage of two BasicBlocks into `out`, with `a` for the first convolutions, `sub` for
+/// the subsampled downsample input and `band` for the banded second convolutions.
 #[allow(clippy::too_many_arguments)]
 fn down_stage(
     cx: &Ctx,
     layer: usize,
-    x: &[f32],
-    cin: usize,
-    (h, w): (usize, usize),
-    cout: usize,
+    st: Stage,
     a: &mut [f32],
-    b: &mut [f32],
     out: &mut [f32],
     sub: &mut [f32],
+    band: &mut [f32],
     conv: &mut [f32],
     dequant: &mut [f32],
 ) -> Result<(), Error> {
-    let (oh, ow) = (h / 2, w / 2);
-    let n = cout * oh * ow;
-    cx.conv3(
-        &name!("backbone.layer{layer}.0.conv1.weight"),
-        true,
-        x,
-        (cin, h, w),
-        cout,
-        2,
-        Act::Relu,
-        a,
-        conv,
-        dequant,
-    )?;
-    cx.conv3(
-        &name!("backbone.layer{layer}.0.conv2.weight"),
-        true,
-        a,
-        (cout, oh, ow),
-        cout,
-        1,
-        Act::None,
-        b,
-        conv,
-        dequant,
-    )?;
+    let (x, cin, cout) = (st.x, st.cin, st.cout);
+    let (h, w) = st.hw;
+    let (oh, ow) = (h.div_ceil(2), w.div_ceil(2));
+    let half = Shape { cin: cout, h: oh, w: ow, cout, stride: 1 };
+    let c1 = name!("backbone.layer{layer}.0.conv1.weight");
+    cx.conv3(&c1, true, x, Shape { cin, h, w, cout, stride: 2 }, Act::Relu, a, conv, dequant)?;
     // The 1x1 stride-2 downsample reads the even rows and columns.
     for c in 0..cin {
         for y in 0..oh {
@@ -430,41 +496,9 @@ fn down_stage(
             }
         }
     }
-    cx.conv1(
-        &name!("backbone.layer{layer}.0.downsample.0.weight"),
-        true,
-        sub,
-        (cin, oh, ow),
-        cout,
-        false,
-        out,
-        dequant,
-    )?;
-    residual(out, b, n);
-    cx.conv3(
-        &name!("backbone.layer{layer}.1.conv1.weight"),
-        true,
-        out,
-        (cout, oh, ow),
-        cout,
-        1,
-        Act::Relu,
-        a,
-        conv,
-        dequant,
-    )?;
-    cx.conv3(
-        &name!("backbone.layer{layer}.1.conv2.weight"),
-        true,
-        a,
-        (cout, oh, ow),
-        cout,
-        1,
-        Act::None,
-        b,
-        conv,
-        dequant,
-    )?;
-    residual(out, b, n);
-    Ok(())
+    let ds = name!("backbone.layer{layer}.0.downsample.0.weight");
+    cx.conv1(&ds, true, sub, (cin, oh, ow), cout, false, out, dequant)?;
+    cx.conv3_residual(&name!("backbone.layer{layer}.0.conv2.weight"), a, half, out, band, conv, dequant)?;
+    cx.conv3(&name!("backbone.layer{layer}.1.conv1.weight"), true, out, half, Act::Relu, a, conv, dequant)?;
+    cx.conv3_residual(&name!("backbone.layer{layer}.1.conv2.weight"), a, half, out, band, conv, dequant)
 }

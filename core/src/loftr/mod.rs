@@ -158,7 +158,7 @@ pub fn match_pair(
         let s = Arena::new(&mut *scratch).f32s(plan.transformer)?;
         let (wpack, s) = s.split_at_mut_checked(transformer::wpack_len(d)).ok_or(internal("loftr layer packing"))?;
         for i in 0..cfg.layer_count as usize {
-            let mut ld = Loader::new(file, &mut *dequant).int8_kernels(crate::kernels::conv3x3_int8::supported(be));
+            let mut ld = Loader::new(file, &mut *dequant).int8_kernels(transformer::int8_pays(be));
             let lw = transformer::load_layer(&mut ld, "loftr_coarse", i, d)?;
             let mats = transformer::pack_layer(be, &lw, d, &mut *wpack)?;
             let [t0, t1] = &mut tokens;

@@ -18,7 +18,6 @@ use matchgs_weights::{LayerKind, ModelConfig};
 
 use crate::error::{internal, Error};
 use crate::kernels::activation::Act;
-use crate::kernels::conv3x3_int8::supported;
 use crate::kernels::gemm::{self, linear, linear_prepacked, pack_weights, packed_weights_len};
 use crate::kernels::layernorm::layernorm;
 use crate::kernels::linear_int8::{self, PackedLinear, QuantLinear, Tokens};
@@ -88,10 +87,16 @@ impl<'a> LayerWeights<'a> {
 }
 
 /// Whether the layer's MLP runs on the integer kernel: both matrices stored as int8 and `be` has
-/// one (the attention projections stay f32, as EfficientLoFTR's: the linear attention's sums
-/// over all tokens are where quantization errors would add up).
+/// a dot-product one ([`int8_pays`]; the attention projections stay f32, as EfficientLoFTR's: the
+/// linear attention's sums over all tokens are where quantization errors would add up).
 fn int8_mlp(be: Kernels, lw: &LayerWeights) -> bool {
-    lw.mlp0_q.is_some() && lw.mlp2_q.is_some() && supported(be)
+    lw.mlp0_q.is_some() && lw.mlp2_q.is_some() && int8_pays(be)
+}
+
+/// Whether LoFTR runs int8 weights on the integer kernels of `be` (else it widens them to f32):
+/// only where those multiply with dot-product instructions ([`Kernels::has_dot_int8`]).
+pub fn int8_pays(be: Kernels) -> bool {
+    be.has_dot_int8()
 }
 
 /// f32 words of a layer of width `d` packed by [`pack_layer`] (f32 or int8 MLP).
