@@ -76,3 +76,41 @@ fn random_loftr_matches_in_its_exact_workspace_on_every_path() {
         assert!(model.match_pair(&i0, &i1, &opts, &mut short, &mut out).is_err());
     }
 }
+
+/// int8 and f16 files run on every path within the same exact workspace (int8: on the integer
+/// kernels where they have dot products, the scalar twin included, else widened to f32), and
+/// stay close to the f32 file's matches.
+#[test]
+fn reduced_precision_loftr_runs_in_the_same_workspace_on_every_path() {
+    let cfg = small();
+    let conv = convert_loftr(&loftr_training_form(&cfg, 11, "matcher."), &loftr_options_for(&cfg)).unwrap();
+    let (w0, h0, w1, h1) = (128, 96, 160, 96);
+    let (a, b) = (image(w0, h0, 0), image(w1, h1, 3));
+    let (i0, i1) = (GrayImage::new(&a, w0, h0), GrayImage::new(&b, w1, h1));
+    let n = workspace_len_pair(&cfg, (h0, w0), (h1, w1)).unwrap();
+    let opts = MatchOptions::from_config(&cfg, MatchMode::Full);
+    let run = |dtype: TargetDtype, be: Backend| {
+        let buf = AlignedVec::from_bytes(&to_mgw(&conv, dtype).unwrap());
+        let file = WeightsFile::parse(&buf).unwrap();
+        let mut model = Model::from_weights(&file).unwrap();
+        model.set_backend(be);
+        let mut ws = vec![0u8; n];
+        let mut out = vec![Match { x0: 0.0, y0: 0.0, x1: 0.0, y1: 0.0, confidence: 0.0, i: 0, j: 0 }; 512];
+        let stats = model.match_pair(&i0, &i1, &opts, &mut ws, &mut out).unwrap();
+        out.truncate(stats.written);
+        out
+    };
+    let reference = run(TargetDtype::F32, Backend::Scalar);
+    let want: std::collections::HashSet<(u32, u32)> = reference.iter().map(|m| (m.i, m.j)).collect();
+    assert!(want.len() >= 10, "too few reference matches: {}", want.len());
+    for dtype in [TargetDtype::F16, TargetDtype::Int8] {
+        for be in [Backend::Scalar, Backend::Avx2Fma, Backend::Avx512, Backend::Neon] {
+            let got = run(dtype, be);
+            let set: std::collections::HashSet<(u32, u32)> = got.iter().map(|m| (m.i, m.j)).collect();
+            let jaccard = set.intersection(&want).count() as f64 / set.union(&want).count() as f64;
+            eprintln!("{dtype:?} {be:?}: {} matches, Jaccard {jaccard:.3} against f32", got.len());
+            assert!(got.iter().all(|m| m.x1.is_finite() && m.y1.is_finite() && m.confidence > 0.0));
+            assert!(jaccard >= 0.5, "{dtype:?} {be:?}: Jaccard {jaccard}");
+        }
+    }
+}
