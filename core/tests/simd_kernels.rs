@@ -280,6 +280,54 @@ fn conv1x1_simd_equals_scalar() {
     }
 }
 
+/// `tasks` tasks run last to first on the calling thread.
+struct Reversed(usize);
+// SAFETY: each index of 0..n once, before returning.
+unsafe impl matchgs_core::Parallel for Reversed {
+    fn tasks(&self) -> usize {
+        self.0
+    }
+    fn run(&self, n: usize, task: &(dyn Fn(usize) + Sync)) {
+        (0..n).rev().for_each(task);
+    }
+}
+
+#[test]
+fn conv1x1_packed_product_gives_the_row_kernels_bits_for_any_task_count() {
+    use matchgs_core::kernels::conv1x1::{conv1x1_rows_with, scratch_len, PIXELS};
+    let mut r = Rng(41);
+    for &(cin, cout, h, w) in &[(5, 6, 3, 70), (1, 1, 1, 1), (7, 13, 2, 33), (33, 8, 5, PIXELS + 17), (64, 40, 2, 300)]
+    {
+        let x = r.vec(cin * h * w);
+        let wt = r.vec(cout * cin);
+        let base = r.vec(cout * h * w);
+        let input = Slab::full(&x, cin, h, w).unwrap();
+        for accumulate in [false, true] {
+            for be in simd_paths().into_iter().chain([Kernels::SCALAR]) {
+                let mut want = base.clone();
+                conv1x1_rows(be, &wt, &input, &mut SlabMut::full(&mut want, cout, h, w).unwrap(), 0, h, accumulate)
+                    .unwrap();
+                for tasks in [1usize, 2, 3] {
+                    let mut got = base.clone();
+                    let mut scratch = vec![0.0; scratch_len(cin, cout, tasks)];
+                    let mut out = SlabMut::full(&mut got, cout, h, w).unwrap();
+                    let par = Reversed(tasks);
+                    conv1x1_rows_with(be, &par, &wt, &input, &mut out, 0, h, accumulate, &mut scratch).unwrap();
+                    let same = got.iter().zip(&want).all(|(a, b)| a.to_bits() == b.to_bits());
+                    assert!(same, "{} {cin}->{cout} {h}x{w} acc {accumulate} tasks {tasks}", be.name());
+                }
+            }
+        }
+        // Too little scratch is an error on the SIMD paths.
+        for be in simd_paths() {
+            let mut got = base.clone();
+            let mut short = vec![0.0; scratch_len(cin, cout, 1) - 1];
+            let mut out = SlabMut::full(&mut got, cout, h, w).unwrap();
+            assert!(conv1x1_rows_with(be, &Reversed(1), &wt, &input, &mut out, 0, h, false, &mut short).is_err());
+        }
+    }
+}
+
 #[test]
 fn linear_simd_equals_scalar_and_rows_are_independent() {
     let mut r = Rng(15);

@@ -29,7 +29,7 @@ use crate::error::{internal, Error};
 use crate::geometry::ImageDims;
 use crate::interface::GrayImage;
 use crate::kernels::activation::{Act, LEAKY_SLOPE};
-use crate::kernels::conv1x1::conv1x1_rows;
+use crate::kernels::conv1x1::{self as conv1x1, conv1x1_rows_with};
 use crate::kernels::conv3x3::{scratch_len, Conv3x3};
 use crate::kernels::conv3x3_int8::{self as int8, conv3x3_any_packed, pack_any, quant_of, QuantConv3x3};
 use crate::kernels::conv7x7::conv7x7_s2;
@@ -145,13 +145,15 @@ pub fn plan(config: &ModelConfig, dims: &[ImageDims; 2], tasks: usize) -> Result
             .max();
         // The FPN tail packs its two convolutions together.
         let tail = int8::scratch_len_packed_together(&[(w2, w2, d.w2, 1), (w2, w1, d.w2, 1)], tasks);
+        let ones = [(w3, w3), (w2, w3), (w1, w2), (w1, w2), (w2, w3)];
+        let ones = ones.iter().map(|&(ci, co)| conv1x1::scratch_len(ci, co, tasks)).max().unwrap_or(0);
         let cand = ScratchSizes {
             plane: mul(d.h, d.w)?,
             x1: mul(w0.max(w1), p2)?,
             half: mul(w1.max(w2), p2)?.max(HalfParts::new(config, d)?.total()?),
             quarter: mul(w2.max(w3), p4)?,
             band: mul(mul(w0.max(w1).max(w2), BAND + 2)?, d.w2)?,
-            conv: one.unwrap_or(0).max(tail),
+            conv: one.unwrap_or(0).max(tail).max(ones),
             dequant: dequant_len(config).max(tail_dequant(config)),
         };
         s = max_sizes(s, cand);
@@ -327,13 +329,14 @@ impl<'s> Ctx<'_, 's> {
         cout: usize,
         accumulate: bool,
         out: &mut [f32],
+        conv: &mut [f32],
         dequant: &mut [f32],
     ) -> Result<(), Error> {
         let mut ld = Loader::new(self.file, dequant);
         let weight = ld.get(wname, &[cout, cin, 1, 1])?;
         let input = Slab::full(x, cin, h, w)?;
         let mut o = SlabMut::full(out, cout, h, w)?;
-        conv1x1_rows(self.be, weight, &input, &mut o, 0, h, accumulate)?;
+        conv1x1_rows_with(self.be, self.par, weight, &input, &mut o, 0, h, accumulate, conv)?;
         if bias {
             let bn = Name::new(format_args!("{}.bias", wname.as_str().trim_end_matches(".weight")));
             let b = ld.get(&bn, &[cout])?;
@@ -399,11 +402,11 @@ pub fn run(
     down_stage(&cx, 3, st, a8, x3, sub, s.band, s.conv, s.dequant)?;
     // FPN at 1/8 and 1/4.
     let c1x1 = name!("backbone.layer3_outconv.weight");
-    cx.conv1(&c1x1, false, x3, (w3, h8, wd8), w3, false, a8, s.dequant)?;
+    cx.conv1(&c1x1, false, x3, (w3, h8, wd8), w3, false, a8, s.conv, s.dequant)?;
     super::transformer::tokens_with_pe(config, a8, h8, wd8, out.tokens)?;
     up2_align_corners(be, a8, w3, h8, wd8, s.quarter)?;
     let c1x1 = name!("backbone.layer2_outconv.weight");
-    cx.conv1(&c1x1, false, x2, (w2, h4, wd4), w3, true, s.quarter, s.dequant)?;
+    cx.conv1(&c1x1, false, x2, (w2, h4, wd4), w3, true, s.quarter, s.conv, s.dequant)?;
     let leaky = Act::LeakyRelu(LEAKY_SLOPE);
     let (n0, n3) = (name!("backbone.layer2_outconv2.0.weight"), name!("backbone.layer2_outconv2.3.weight"));
     cx.conv3(&n0, true, s.quarter, sh(w3, (h4, wd4), w3, 1), leaky, x2, s.conv, s.dequant)?;
@@ -412,7 +415,7 @@ pub fn run(
     // band by band.
     up2_align_corners(be, s.quarter, w2, h4, wd4, s.half)?;
     let c1x1 = name!("backbone.layer1_outconv.weight");
-    cx.conv1(&c1x1, false, s.x1, (w1, h2, wd2), w2, true, s.half, s.dequant)?;
+    cx.conv1(&c1x1, false, s.x1, (w1, h2, wd2), w2, true, s.half, s.conv, s.dequant)?;
     let (n0, n3) = (name!("backbone.layer1_outconv2.0.weight"), name!("backbone.layer1_outconv2.3.weight"));
     let tail = FpnTail { sum: &*s.half, c: w2, hw: (h2, wd2), cout: w1 };
     fpn_tail(&cx, &n0, &n3, &tail, out.fine, s.band, s.conv, s.dequant)
@@ -497,7 +500,7 @@ fn down_stage(
         }
     }
     let ds = name!("backbone.layer{layer}.0.downsample.0.weight");
-    cx.conv1(&ds, true, sub, (cin, oh, ow), cout, false, out, dequant)?;
+    cx.conv1(&ds, true, sub, (cin, oh, ow), cout, false, out, conv, dequant)?;
     cx.conv3_residual(&name!("backbone.layer{layer}.0.conv2.weight"), a, half, out, band, conv, dequant)?;
     cx.conv3(&name!("backbone.layer{layer}.1.conv1.weight"), true, out, half, Act::Relu, a, conv, dequant)?;
     cx.conv3_residual(&name!("backbone.layer{layer}.1.conv2.weight"), a, half, out, band, conv, dequant)
