@@ -329,6 +329,36 @@ fn conv1x1_packed_product_gives_the_row_kernels_bits_for_any_task_count() {
 }
 
 #[test]
+fn conv7x7_stem_simd_equals_scalar_for_any_task_count() {
+    use matchgs_core::kernels::activation::Act;
+    use matchgs_core::kernels::conv7x7::conv7x7_s2;
+    let mut r = Rng(42);
+    for &(cout, h, w) in &[(1usize, 2usize, 2usize), (5, 8, 10), (8, 9, 131), (6, 16, 200), (3, 6, 258)] {
+        let x: Vec<f32> = r.vec(h * w).iter().map(|v| v.abs()).collect();
+        let wt = r.vec(cout * 49);
+        let b = r.vec(cout);
+        let n = cout * (h / 2) * (w / 2);
+        for act in [Act::Relu, Act::None] {
+            let mut want = vec![0.0; n];
+            conv7x7_s2(Kernels::SCALAR, &Sequential, &wt, &b, cout, &x, h, w, act, &mut want).unwrap();
+            for be in simd_paths() {
+                let mut first: Option<Vec<f32>> = None;
+                for tasks in [1usize, 2, 3] {
+                    let mut got = vec![f32::NAN; n];
+                    conv7x7_s2(be, &Reversed(tasks), &wt, &b, cout, &x, h, w, act, &mut got).unwrap();
+                    let e = rel_err(&got, &want);
+                    assert!(e <= TOL, "{} {cout} {h}x{w}: {e:e}", be.name());
+                    match &first {
+                        None => first = Some(got),
+                        Some(f) => assert!(f.iter().zip(&got).all(|(a, b)| a.to_bits() == b.to_bits())),
+                    }
+                }
+            }
+        }
+    }
+}
+
+#[test]
 fn linear_simd_equals_scalar_and_rows_are_independent() {
     let mut r = Rng(15);
     for (t, &(m, k, n)) in

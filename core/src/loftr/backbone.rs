@@ -383,7 +383,7 @@ pub fn run(
         let mut ld = Loader::new(file, &mut *s.dequant);
         let w = ld.get(&name!("backbone.conv1.weight"), &[w0, 1, 7, 7])?;
         let b = ld.get(&name!("backbone.conv1.bias"), &[w0])?;
-        conv7x7_s2(be, w, b, w0, s.plane, d.h, d.w, Act::Relu, s.x1)?;
+        conv7x7_s2(be, par, w, b, w0, s.plane, d.h, d.w, Act::Relu, s.x1)?;
     }
     // layer1 (stride 1, identity skips) on x1.
     for b in 0..2 {

@@ -2,17 +2,25 @@
 //! (`backbone.conv1`, its BatchNorm folded into weights and bias). Output `(h/2, w/2)` for even
 //! sides; every value is `act((sum over ky, then kx, in order of w[co][ky][kx] * x[2y+ky-3][2x+kx-3]) + b[co])`.
 //!
-//! Only the portable kernel exists so far: every backend runs it (the token is taken so that a
-//! SIMD body can be added without changing callers).
+//!
+//! The scalar backend runs that order; the SIMD ones ([`simd`]) one FMA chain over the same taps
+//! in the same order, vectors along output columns, output rows split into tasks (the split does
+//! not change any bit: every output is computed alone).
+
+#[allow(unsafe_code)]
+mod simd;
 
 use crate::error::{internal, Error};
 use crate::kernels::activation::Act;
 use crate::kernels::backend::{Backend, Kernels};
+use crate::parallel::{run_row_bands, task_count, Parallel, SharedRows};
+use crate::tensor::SlabMut;
 
 /// `out[co][y][x]` for the `h x w` plane `input` (`out` holds `cout * (h/2) * (w/2)`).
 #[allow(clippy::too_many_arguments)]
 pub fn conv7x7_s2(
     be: Kernels,
+    par: &dyn Parallel,
     weight: &[f32],
     bias: &[f32],
     cout: usize,
@@ -29,11 +37,26 @@ pub fn conv7x7_s2(
     if oh == 0 || ow == 0 {
         return Err(internal("conv7x7 input under 2x2"));
     }
-    match be.backend() {
-        Backend::Scalar | Backend::Avx2Fma | Backend::Avx512 | Backend::Neon => {
-            scalar(weight, bias, input, h, w, act, out)
-        }
+    if be.backend() == Backend::Scalar {
+        return scalar(weight, bias, input, h, w, act, out);
     }
+    let mut o = SlabMut::full(out, cout, oh, ow)?;
+    let shared = SharedRows::new(&mut o);
+    run_row_bands(par, task_count(par, oh), &shared, 0, oh, &mut [], 0, &|_, band| {
+        let mut staged = [0.0f32; 14 * simd::STAGED];
+        let (y0, y1) = band.range();
+        for y in y0..y1 {
+            for x0 in (0..ow).step_by(simd::CHUNK) {
+                let n = simd::CHUNK.min(ow - x0);
+                simd::stage(input, h, w, y, x0, &mut staged);
+                let c = simd::Chunk { stage: &staged, n, weight, bias, act };
+                simd::chunk(be, &c, &mut |co| {
+                    band.row_mut(co, y).and_then(|r| r.get_mut(x0..x0 + n)).map(|r| r.as_mut_ptr())
+                })?;
+            }
+        }
+        Ok(())
+    })
 }
 
 fn scalar(
@@ -58,7 +81,7 @@ fn scalar(
                 for (kx, &wv) in krow.iter().enumerate() {
                     // Columns whose tap 2x + kx - 3 is inside the row.
                     let x_lo = (3usize.saturating_sub(kx)).div_ceil(2);
-                    let x_hi = ((w + 3 - kx).div_ceil(2)).min(ow);
+                    let x_hi = ((w + 3).saturating_sub(kx).div_ceil(2)).min(ow);
                     if x_lo >= x_hi {
                         continue;
                     }
