@@ -294,3 +294,49 @@ fn rope_frequencies_follow_the_reference_rounding() {
     assert_eq!(rope::frequency(21, 256), (arg as f64).exp() as f32);
     assert!(rope::EXP_EXCEPTIONS.windows(2).all(|w| w[0] < w[1]));
 }
+
+/// x2 bilinear upsampling with `align_corners=True` against the formula in f64: corners copied,
+/// every value within f32 rounding of the exact lerp; the same bits for any channel split.
+#[test]
+fn up2_align_corners_matches_the_formula_and_any_task_split() {
+    use matchgs_core::kernels::resize::up2_align_corners;
+    struct Reversed(usize);
+    // SAFETY: each index of 0..n once, before returning.
+    unsafe impl matchgs_core::Parallel for Reversed {
+        fn tasks(&self) -> usize {
+            self.0
+        }
+        fn run(&self, n: usize, task: &(dyn Fn(usize) + Sync)) {
+            (0..n).rev().for_each(task);
+        }
+    }
+    let mut r = Rng(77);
+    for &(c, h, w) in &[(1usize, 1usize, 1usize), (3, 2, 5), (2, 7, 70), (5, 4, 33)] {
+        let src = r.vec(c * h * w);
+        let mut first = vec![0.0f32; c * 4 * h * w];
+        up2_align_corners(BE, &matchgs_core::Sequential, &src, c, h, w, &mut first).unwrap();
+        let (oh, ow) = (2 * h, 2 * w);
+        let coord = |o: usize, n: usize| if n > 1 { o as f64 * (n - 1) as f64 / (2 * n - 1) as f64 } else { 0.0 };
+        for ch in 0..c {
+            for oy in 0..oh {
+                for ox in 0..ow {
+                    let (sy, sx) = (coord(oy, h), coord(ox, w));
+                    let (y0, x0) = (sy.floor() as usize, sx.floor() as usize);
+                    let (y1, x1) = ((y0 + 1).min(h - 1), (x0 + 1).min(w - 1));
+                    let (fy, fx) = (sy - y0 as f64, sx - x0 as f64);
+                    let v = |y: usize, x: usize| src[(ch * h + y) * w + x] as f64;
+                    let want = (1.0 - fy) * ((1.0 - fx) * v(y0, x0) + fx * v(y0, x1))
+                        + fy * ((1.0 - fx) * v(y1, x0) + fx * v(y1, x1));
+                    let got = first[(ch * oh + oy) * ow + ox] as f64;
+                    assert!((got - want).abs() <= 1e-5, "{c}x{h}x{w} at {ch},{oy},{ox}: {got} vs {want}");
+                }
+            }
+            assert_eq!(first[ch * oh * ow], src[ch * h * w], "top-left corner");
+        }
+        for tasks in [2usize, 3] {
+            let mut got = vec![0.0f32; c * 4 * h * w];
+            up2_align_corners(BE, &Reversed(tasks), &src, c, h, w, &mut got).unwrap();
+            assert!(got.iter().zip(&first).all(|(a, b)| a.to_bits() == b.to_bits()));
+        }
+    }
+}

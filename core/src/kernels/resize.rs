@@ -5,6 +5,7 @@
 
 use crate::error::{internal, Error};
 use crate::kernels::backend::{Backend, Kernels};
+use crate::parallel::{run_chunks, task_count, Parallel};
 
 /// One output coordinate's taps.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -26,8 +27,17 @@ pub fn tap_align_corners(o: usize, n: usize) -> Tap {
     Tap { i0, i1, l0: 1.0 - l1, l1 }
 }
 
-/// `dst[c][2h][2w]` = `src[c][h][w]` upsampled x2 (overwritten).
-pub fn up2_align_corners(be: Kernels, src: &[f32], c: usize, h: usize, w: usize, dst: &mut [f32]) -> Result<(), Error> {
+/// `dst[c][2h][2w]` = `src[c][h][w]` upsampled x2 (overwritten), channels split into tasks of
+/// `par` (every output is computed alone, so the split changes no bit).
+pub fn up2_align_corners(
+    be: Kernels,
+    par: &dyn Parallel,
+    src: &[f32],
+    c: usize,
+    h: usize,
+    w: usize,
+    dst: &mut [f32],
+) -> Result<(), Error> {
     let (oh, ow) = (2 * h, 2 * w);
     if src.len() < c * h * w || dst.len() < c * oh * ow {
         return Err(internal("upsample shapes"));
@@ -38,21 +48,42 @@ pub fn up2_align_corners(be: Kernels, src: &[f32], c: usize, h: usize, w: usize,
     match be.backend() {
         // No SIMD variant of this kernel: every backend runs the portable one.
         Backend::Scalar | Backend::Avx2Fma | Backend::Avx512 | Backend::Neon => {
-            for (sp, dp) in src.chunks_exact(h * w).zip(dst.chunks_exact_mut(oh * ow)).take(c) {
-                for (oy, drow) in dp.chunks_exact_mut(ow).enumerate() {
-                    let ty = tap_align_corners(oy, h);
-                    let r0 = sp.get(ty.i0 * w..(ty.i0 + 1) * w).ok_or(internal("upsample row"))?;
-                    let r1 = sp.get(ty.i1 * w..(ty.i1 + 1) * w).ok_or(internal("upsample row"))?;
-                    for (ox, d) in drow.iter_mut().enumerate() {
-                        let tx = tap_align_corners(ox, w);
-                        let at = |r: &[f32], i: usize| r.get(i).copied().ok_or(internal("upsample column"));
-                        let top = tx.l0 * at(r0, tx.i0)? + tx.l1 * at(r0, tx.i1)?;
-                        let bottom = tx.l0 * at(r1, tx.i0)? + tx.l1 * at(r1, tx.i1)?;
-                        *d = ty.l0 * top + ty.l1 * bottom;
-                    }
+            run_chunks(par, task_count(par, c), dst, c, oh * ow, &mut [], 0, &|c0, planes, _| {
+                for (k, dp) in planes.chunks_exact_mut(oh * ow).enumerate() {
+                    let sp = src.get((c0 + k) * h * w..(c0 + k + 1) * h * w).ok_or(internal("upsample plane"))?;
+                    up2_plane(sp, h, w, dp)?;
                 }
-            }
-            Ok(())
+                Ok(())
+            })
         }
     }
+}
+
+/// Output columns whose horizontal taps are computed together.
+const TAP_CHUNK: usize = 64;
+
+/// One plane of [`up2_align_corners`], the column taps computed once per chunk of columns.
+fn up2_plane(sp: &[f32], h: usize, w: usize, dp: &mut [f32]) -> Result<(), Error> {
+    let ow = 2 * w;
+    let mut taps = [Tap { i0: 0, i1: 0, l0: 0.0, l1: 0.0 }; TAP_CHUNK];
+    for x0 in (0..ow).step_by(TAP_CHUNK) {
+        let n = TAP_CHUNK.min(ow - x0);
+        for (k, t) in taps.iter_mut().enumerate().take(n) {
+            *t = tap_align_corners(x0 + k, w);
+        }
+        let taps = taps.get(..n).ok_or(internal("upsample taps"))?;
+        for (oy, drow) in dp.chunks_exact_mut(ow).enumerate() {
+            let ty = tap_align_corners(oy, h);
+            let r0 = sp.get(ty.i0 * w..(ty.i0 + 1) * w).ok_or(internal("upsample row"))?;
+            let r1 = sp.get(ty.i1 * w..(ty.i1 + 1) * w).ok_or(internal("upsample row"))?;
+            let d = drow.get_mut(x0..x0 + n).ok_or(internal("upsample output"))?;
+            for (d, tx) in d.iter_mut().zip(taps) {
+                let at = |r: &[f32], i: usize| r.get(i).copied().ok_or(internal("upsample column"));
+                let top = tx.l0 * at(r0, tx.i0)? + tx.l1 * at(r0, tx.i1)?;
+                let bottom = tx.l0 * at(r1, tx.i0)? + tx.l1 * at(r1, tx.i1)?;
+                *d = ty.l0 * top + ty.l1 * bottom;
+            }
+        }
+    }
+    Ok(())
 }

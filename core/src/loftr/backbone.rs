@@ -404,7 +404,7 @@ pub fn run(
     let c1x1 = name!("backbone.layer3_outconv.weight");
     cx.conv1(&c1x1, false, x3, (w3, h8, wd8), w3, false, a8, s.conv, s.dequant)?;
     super::transformer::tokens_with_pe(config, a8, h8, wd8, out.tokens)?;
-    up2_align_corners(be, a8, w3, h8, wd8, s.quarter)?;
+    up2_align_corners(be, par, a8, w3, h8, wd8, s.quarter)?;
     let c1x1 = name!("backbone.layer2_outconv.weight");
     cx.conv1(&c1x1, false, x2, (w2, h4, wd4), w3, true, s.quarter, s.conv, s.dequant)?;
     let leaky = Act::LeakyRelu(LEAKY_SLOPE);
@@ -413,7 +413,7 @@ pub fn run(
     cx.conv3(&n3, false, x2, sh(w3, (h4, wd4), w2, 1), Act::None, s.quarter, s.conv, s.dequant)?;
     // FPN at 1/2: the sum into `half` (x2 and the 1/8 maps are dead), then the two convolutions
     // band by band.
-    up2_align_corners(be, s.quarter, w2, h4, wd4, s.half)?;
+    up2_align_corners(be, par, s.quarter, w2, h4, wd4, s.half)?;
     let c1x1 = name!("backbone.layer1_outconv.weight");
     cx.conv1(&c1x1, false, s.x1, (w1, h2, wd2), w2, true, s.half, s.conv, s.dequant)?;
     let (n0, n3) = (name!("backbone.layer1_outconv2.0.weight"), name!("backbone.layer1_outconv2.3.weight"));
