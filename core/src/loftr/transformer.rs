@@ -466,19 +466,43 @@ pub fn tokens_with_pe(
         return Err(internal("pe shapes"));
     }
     let f = if config.loftr.pe_temp_bug_fix { (-libm::log(10000.0) / (d / 2) as f64) as f32 } else { -1.0 };
-    let wc1 = wc.max(1);
+    let pe = |c: usize, pos: usize| {
+        let a = (pos + 1) as f32 * libm::expf((2 * (c / 4)) as f32 * f);
+        if c % 2 == 0 {
+            libm::sinf(a)
+        } else {
+            libm::cosf(a)
+        }
+    };
+    // Each channel's encoding depends on the column (c % 4 < 2) or the row alone: computed once
+    // per column (in chunks) or row, not per token.
+    let mut cols = [0.0f32; 64];
     for c in 0..d {
-        let k = c / 4;
-        let div = libm::expf((2 * k) as f32 * f);
         let plane = map.get(c * l..(c + 1) * l).ok_or(internal("pe map"))?;
-        // Token `at` of channel c is tokens[at * d + c].
-        let column = tokens.get_mut(c..).ok_or(internal("pe tokens"))?.iter_mut().step_by(d);
-        for (at, (t, &m)) in column.zip(plane).enumerate() {
-            let (y, x) = (at / wc1, at % wc1);
-            let pos = if c % 4 < 2 { (x + 1) as f32 } else { (y + 1) as f32 };
-            let a = pos * div;
-            let pe = if c % 2 == 0 { libm::sinf(a) } else { libm::cosf(a) };
-            *t = m + pe;
+        let mut put = |at: usize, v: f32| -> Result<(), Error> {
+            let m = plane.get(at).ok_or(internal("pe map"))?;
+            *tokens.get_mut(at * d + c).ok_or(internal("pe tokens"))? = m + v;
+            Ok(())
+        };
+        if c % 4 < 2 {
+            for x0 in (0..wc).step_by(cols.len()) {
+                let n = cols.len().min(wc - x0);
+                for (k, v) in cols.iter_mut().enumerate().take(n) {
+                    *v = pe(c, x0 + k);
+                }
+                for y in 0..hc {
+                    for (k, &v) in cols.iter().enumerate().take(n) {
+                        put(y * wc + x0 + k, v)?;
+                    }
+                }
+            }
+        } else {
+            for y in 0..hc {
+                let v = pe(c, y);
+                for x in 0..wc {
+                    put(y * wc + x, v)?;
+                }
+            }
         }
     }
     Ok(())
