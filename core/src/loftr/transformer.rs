@@ -468,7 +468,7 @@ pub fn tokens_with_pe(
     let f = if config.loftr.pe_temp_bug_fix { (-libm::log(10000.0) / (d / 2) as f64) as f32 } else { -1.0 };
     let pe = |c: usize, pos: usize| {
         let a = (pos + 1) as f32 * libm::expf((2 * (c / 4)) as f32 * f);
-        if c % 2 == 0 {
+        if c.is_multiple_of(2) {
             libm::sinf(a)
         } else {
             libm::cosf(a)
