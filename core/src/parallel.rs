@@ -215,6 +215,29 @@ impl<'s, 'a> Band<'s, 'a> {
         // the `&mut self` borrow keeps them the only rows of this band alive.
         [at(y), at(y + 1)].map(|s| s.and_then(|s| unsafe { r.data.part(s, s + r.w) }))
     }
+
+    /// Rows `y .. y + N` of channel `ch` at once, each when in the band and the map.
+    pub(crate) fn row_group_mut<const N: usize>(&mut self, ch: usize, y: usize) -> [Option<&mut [f32]>; N] {
+        let r = self.rows;
+        let (y0, y1) = (self.y0, self.y1);
+        core::array::from_fn(|k| {
+            let y = y + k;
+            let start = (ch < r.c && y >= y0 && y < y1 && y >= r.row0 && y < r.row0 + r.rows)
+                .then(|| (ch * r.rows + (y - r.row0)) * r.w);
+            // SAFETY: as in `row_mut`; the N rows are distinct, so the slices do not overlap, and
+            // the `&mut self` borrow keeps them the only rows of this band alive.
+            start.and_then(|s| unsafe { r.data.part(s, s + r.w) })
+        })
+    }
+
+    /// The part `[y0, y1)` of this band (clipped to it), borrowing the band meanwhile.
+    pub(crate) fn sub(&mut self, y0: usize, y1: usize) -> Band<'_, 'a> {
+        let y0 = y0.clamp(self.y0, self.y1);
+        let y1 = y1.clamp(y0, self.y1);
+        // SAFETY: the rows are this band's, and the `&mut self` borrow keeps the band (and any
+        // other part of it) unused while the part lives.
+        unsafe { Band::new(self.rows, y0, y1) }
+    }
 }
 
 /// Runs `f(i, slot_i, band_i)` for `n` tasks, task `i` owning rows `split(b - a, n, i)` (offset by

@@ -18,12 +18,17 @@
 //!
 //! Stride-1 convolutions with enough channels ([`uses_winograd`]) run by Winograd F(2x2, 3x3)
 //! instead (`conv3x3::winograd`; [`Algo`] forces either), with its own packing and scratch
-//! (both within [`scratch_len`]).
+//! (both within [`scratch_len`]). Winograd F(4x4, 3x3) (`conv3x3::winograd4`, 2.25x fewer
+//! multiplications again) runs only when asked for ([`Algo::Winograd4`]; scratch:
+//! [`scratch_len_algo`]).
 
 #[allow(unsafe_code)]
 mod direct;
 pub(crate) mod layer;
 mod winograd;
+mod winograd4;
+#[allow(unsafe_code)]
+mod winograd4_simd;
 #[allow(unsafe_code)]
 mod winograd_simd;
 
@@ -52,7 +57,34 @@ pub fn scratch_len(cin: usize, cout: usize, in_w: usize, stride: usize, tasks: u
     packed_len_any(cin, cout, stride) + tasks.clamp(1, MAX_TASKS) * task_len_any(cin, cout, in_w, stride)
 }
 
-/// Floats [`pack`] takes off the front of the scratch, for either algorithm.
+/// f32 elements of scratch [`conv3x3_rows_algo`] needs with `algo` (else as [`scratch_len`]):
+/// [`scratch_len`] for [`Algo::Auto`], [`Algo::Direct`] and [`Algo::Winograd`], and at least
+/// that for [`Algo::Winograd4`] (whose transformed weights and tiles take more room).
+pub fn scratch_len_algo(algo: Algo, cin: usize, cout: usize, in_w: usize, stride: usize, tasks: usize) -> usize {
+    packed_len_algo(algo, cin, cout, stride) + tasks.clamp(1, MAX_TASKS) * task_len_algo(algo, cin, cout, in_w, stride)
+}
+
+/// Floats [`pack`] takes off the front of the scratch for `algo` (any backend).
+pub(crate) fn packed_len_algo(algo: Algo, cin: usize, cout: usize, stride: usize) -> usize {
+    let any = packed_len_any(cin, cout, stride);
+    if algo == Algo::Winograd4 && stride == 1 {
+        any.max(winograd4::packed_len(cin, cout))
+    } else {
+        any
+    }
+}
+
+/// Floats of one task's scratch for `algo` (any backend).
+pub(crate) fn task_len_algo(algo: Algo, cin: usize, cout: usize, in_w: usize, stride: usize) -> usize {
+    let any = task_len_any(cin, cout, in_w, stride);
+    if algo == Algo::Winograd4 && stride == 1 {
+        any.max(winograd4::task_len(cin, cout, in_w))
+    } else {
+        any
+    }
+}
+
+/// Floats [`pack`] takes off the front of the scratch, for the algorithms of [`scratch_len`].
 pub(crate) fn packed_len_any(cin: usize, cout: usize, stride: usize) -> usize {
     let direct = packed_len(cin, cout);
     if stride == 1 {
@@ -83,24 +115,43 @@ pub enum Algo {
     Direct,
     /// Winograd for every stride-1 convolution (tests), the direct kernel for stride 2.
     Winograd,
+    /// Winograd F(4x4, 3x3) (`conv3x3::winograd4`) for every stride-1 convolution, the direct
+    /// kernel for stride 2. Never chosen by [`Algo::Auto`]; its scratch is
+    /// [`scratch_len_algo`], more than [`scratch_len`].
+    Winograd4,
+}
+
+/// The kernel a SIMD backend runs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Kind {
+    Direct,
+    Winograd2,
+    Winograd4,
 }
 
 /// Whether [`Algo::Auto`] runs `conv` by Winograd on backend `be`: stride 1, a SIMD backend, and
 /// `cin * cout / (cin + cout) >= 40`, where the 16 products outweigh the per-tile transforms
 /// (measured here: 64->64 is 25 % slower than direct, 128->64 13 % faster, 256->256 1.9x).
 pub fn uses_winograd(be: Kernels, conv: &Conv3x3) -> bool {
-    winograd_for(be, Algo::Auto, conv)
+    kind_for(be, Algo::Auto, conv) == Kind::Winograd2
 }
 
-fn winograd_for(be: Kernels, algo: Algo, conv: &Conv3x3) -> bool {
-    let pays = conv.cin * conv.cout >= 40 * (conv.cin + conv.cout);
-    conv.stride == 1 && be.backend() != Backend::Scalar && (algo == Algo::Winograd || algo == Algo::Auto && pays)
+fn kind_for(be: Kernels, algo: Algo, conv: &Conv3x3) -> Kind {
+    if conv.stride != 1 || be.backend() == Backend::Scalar {
+        return Kind::Direct;
+    }
+    match algo {
+        Algo::Auto if conv.cin * conv.cout >= 40 * (conv.cin + conv.cout) => Kind::Winograd2,
+        Algo::Auto | Algo::Direct => Kind::Direct,
+        Algo::Winograd => Kind::Winograd2,
+        Algo::Winograd4 => Kind::Winograd4,
+    }
 }
 
 /// Weights packed by [`pack`] for one backend and algorithm.
 pub(crate) struct Packed<'s> {
     w: &'s [f32],
-    winograd: bool,
+    kind: Kind,
 }
 
 fn packed_len(cin: usize, cout: usize) -> usize {
@@ -171,19 +222,26 @@ pub(crate) fn pack<'s>(
     scratch: &'s mut [f32],
 ) -> Result<(Packed<'s>, &'s mut [f32]), Error> {
     if be.backend() == Backend::Scalar {
-        return Ok((Packed { w: &[], winograd: false }, scratch));
+        return Ok((Packed { w: &[], kind: Kind::Direct }, scratch));
     }
     if conv.weight.len() != conv.cout * conv.cin * 9 {
         return Err(internal("conv3x3 weight length"));
     }
-    if winograd_for(be, algo, conv) {
-        let plen = winograd::packed_len(conv.cin, conv.cout);
+    let kind = kind_for(be, algo, conv);
+    if kind != Kind::Direct {
+        let plen = match kind {
+            Kind::Winograd4 => winograd4::packed_len(conv.cin, conv.cout),
+            _ => winograd::packed_len(conv.cin, conv.cout),
+        };
         if scratch.len() < plen {
-            return Err(internal("conv3x3 scratch smaller than scratch_len"));
+            return Err(internal("conv3x3 scratch smaller than scratch_len_algo"));
         }
         let (packed, rest) = scratch.split_at_mut(plen);
-        winograd::pack(be, conv, packed)?;
-        return Ok((Packed { w: packed, winograd: true }, rest));
+        match kind {
+            Kind::Winograd4 => winograd4::pack(be, conv, packed)?,
+            _ => winograd::pack(be, conv, packed)?,
+        }
+        return Ok((Packed { w: packed, kind }, rest));
     }
     let plen = packed_len(conv.cin, conv.cout);
     if scratch.len() < plen {
@@ -201,7 +259,7 @@ pub(crate) fn pack<'s>(
             }
         }
     }
-    Ok((Packed { w: packed, winograd: false }, rest))
+    Ok((Packed { w: packed, kind: Kind::Direct }, rest))
 }
 
 /// [`conv3x3_rows_with`] with the weights already packed by [`pack`] and `scratch` its rest.
@@ -224,8 +282,10 @@ pub(crate) fn conv3x3_rows_packed(
     if !check_rows(conv, input, out, a, b)? {
         return Ok(());
     }
-    if packed.winograd {
-        return winograd::rows_packed(be, par, conv, packed.w, input, out, act, a, b, scratch);
+    match packed.kind {
+        Kind::Winograd2 => return winograd::rows_packed(be, par, conv, packed.w, input, out, act, a, b, scratch),
+        Kind::Winograd4 => return winograd4::rows_packed(be, par, conv, packed.w, input, out, act, a, b, scratch),
+        Kind::Direct => {}
     }
     let packed = packed.w;
     let n = task_count(par, b - a);
