@@ -51,7 +51,9 @@ use matchgs_core::coarse_matching::{self, find_matches, MatchSetup, Scratch, Sim
 use matchgs_core::kernels::activation::{self, Act, LEAKY_SLOPE};
 use matchgs_core::kernels::batchnorm::{batchnorm_rows, BatchNorm};
 use matchgs_core::kernels::conv1x1::conv1x1_rows;
-use matchgs_core::kernels::conv3x3::{conv3x3_rows_algo, conv3x3_rows_with, scratch_len, Algo, Conv3x3};
+use matchgs_core::kernels::conv3x3::{
+    conv3x3_rows_algo, conv3x3_rows_with, scratch_len, scratch_len_algo, Algo, Conv3x3,
+};
 use matchgs_core::kernels::conv3x3_int8::{
     conv3x3_int8_rows, scratch_len as int8_scratch_len, supported as int8_supported, QuantConv3x3,
 };
@@ -64,7 +66,7 @@ use matchgs_core::kernels::linear_int8::{self, QuantLinear, Tokens};
 use matchgs_core::kernels::maxpool::maxpool;
 use matchgs_core::kernels::softmax::softmax_inplace;
 use matchgs_core::kernels::upsample::{row_nested, taps, token_channels_last};
-use matchgs_core::kernels::Kernels;
+use matchgs_core::kernels::{Backend, Kernels};
 use matchgs_core::tensor::{Slab, SlabMut};
 use matchgs_core::workspace::{MLP_TILE, SIM_ROWS};
 use matchgs_core::Sequential;
@@ -277,6 +279,42 @@ fn conv3x3_cases(b: &mut Bench) {
             );
             ok(r);
         });
+    }
+}
+
+/// The LoFTR backbone's wide stride-1 layers (whole maps in the model; here a band of whole tile
+/// rows, `MATCHGS_BENCH_FULL_MAPS=1` for the map) by the direct kernel, Winograd F(2x2, 3x3) and
+/// F(4x4, 3x3), SIMD backends only (the scalar one runs the same reference for every algorithm).
+/// GFLOP/s counted as the direct convolution's, so an effective rate for Winograd.
+fn conv3x3_loftr_cases(b: &mut Bench) {
+    let cases: &[(&str, usize, usize, usize, usize)] =
+        &[("loftr.layer3", 196, 196, 240, 320), ("loftr.layer2", 128, 128, 240, 320)];
+    for (k, &(name, cin, cout, ih, iw)) in cases.iter().enumerate() {
+        let x = rand_vec(500 + k as u64, cin * ih * iw, 1.0);
+        let wt = rand_vec(600 + k as u64, cout * cin * 9, (3.0 / (cin * 9) as f32).sqrt());
+        let bias = rand_vec(700 + k as u64, cout, 0.1);
+        let conv = Conv3x3 { weight: &wt, bias: Some(&bias), cin, cout, stride: 1 };
+        let row_flops = 2.0 * (cin * cout * 9 * iw) as f64;
+        // Whole tile rows of both Winograd variants (multiples of 4).
+        let (a, e) = band(ih, row_flops);
+        let (a, e) = (a / 4 * 4, (e.div_ceil(4) * 4).min(ih));
+        let rows = e - a;
+        let mut y = vec![0.0f32; cout * rows * iw];
+        let flops = row_flops * rows as f64;
+        let (lo, hi) = conv.input_rows(a, e, ih);
+        let bytes = 4.0 * ((hi - lo) * iw * cin + rows * iw * cout + wt.len()) as f64;
+        let input = Slab::full(&x, cin, ih, iw).expect("input slab");
+        let mut scratch = vec![0.0f32; scratch_len_algo(Algo::Winograd4, cin, cout, iw, 1, 1)];
+        for (tag, algo) in [("direct", Algo::Direct), ("F(2x2)", Algo::Winograd), ("F(4x4)", Algo::Winograd4)] {
+            let label = format!("{name} {tag} {cin}->{cout} {ih}x{iw} rows{rows}/{ih}");
+            let simd = |be: Kernels| be.backend() != Backend::Scalar;
+            b.case_on("conv3x3_loftr", &label, flops, bytes, Bound::Compute, simd, |be| {
+                let mut out = SlabMut::rows(&mut y, cout, ih, iw, a, rows).expect("output slab");
+                let r =
+                    conv3x3_rows_algo(be, algo, &Sequential, &conv, &input, &mut out, Act::Relu, a, e, &mut scratch);
+                ok(r);
+            });
+        }
     }
 }
 
@@ -546,6 +584,7 @@ fn main() {
     eprintln!("backends: {}", bes.iter().map(|&b| backend_name(b)).collect::<Vec<_>>().join(", "));
     let mut b = Bench { c: &mut c, rows: Vec::new(), backends: bes, time: env_secs("MATCHGS_BENCH_TIME", 3.0) };
     conv3x3_cases(&mut b);
+    conv3x3_loftr_cases(&mut b);
     gemm_cases(&mut b);
     conv1x1_cases(&mut b);
     coarse_matching_cases(&mut b);

@@ -147,8 +147,15 @@ pub(crate) fn pack(be: Kernels, conv: &Conv3x3, out: &mut [f32]) -> Result<(), E
 
 /// `G v` for one column `v` of three, `G = [1/4 0 0; -1/6 -1/6 -1/6; -1/6 1/6 -1/6;
 /// 1/24 1/12 1/6; 1/24 -1/12 1/6; 0 0 1]`.
+/// (Multiplications by the f64 reciprocals: within an f64 ulp or two of the exact quotients, far
+/// below the single f32 rounding of the result.)
+#[inline(always)]
 fn g6(a: f64, b: f64, c: f64) -> [f64; 6] {
-    [a / 4.0, -(a + b + c) / 6.0, -(a - b + c) / 6.0, a / 24.0 + b / 12.0 + c / 6.0, a / 24.0 - b / 12.0 + c / 6.0, c]
+    const SIXTH: f64 = 1.0 / 6.0;
+    const TWELFTH: f64 = 1.0 / 12.0;
+    const TWENTY_FOURTH: f64 = 1.0 / 24.0;
+    let (ac, ac24) = (a + c, a * TWENTY_FOURTH + c * SIXTH);
+    [a * 0.25, -(ac + b) * SIXTH, -(ac - b) * SIXTH, ac24 + b * TWELFTH, ac24 - b * TWELFTH, c]
 }
 
 /// `G g G^T`, row-major 6x6, computed in f64 and rounded once.
@@ -304,13 +311,13 @@ fn input_row<'a>(input: &Slab<'a>, ci: usize, y: isize) -> Option<&'a [f32]> {
 /// Stages `src` (zeros for a missing row) zero padded by one column on the left and split by
 /// padded column modulo 4: padded column `p` (input column `p - 1`) at `(p % 4) * phase + p / 4`.
 fn stage_row(src: Option<&[f32]>, dst: &mut [f32], phase: usize) {
-    dst.iter_mut().for_each(|v| *v = 0.0);
-    for (x, &v) in src.unwrap_or(&[]).iter().enumerate() {
-        let p = x + 1;
-        if p / 4 < phase {
-            if let Some(d) = dst.get_mut((p % 4) * phase + p / 4) {
-                *d = v;
-            }
+    let src = src.unwrap_or(&[]);
+    for (k, ph) in dst.chunks_exact_mut(phase.max(1)).take(4).enumerate() {
+        ph.iter_mut().for_each(|v| *v = 0.0);
+        // Phase k, index j: input column 4j + k - 1 (phase 0 starts with the padding).
+        let (skip, from) = if k == 0 { (3, 1) } else { (k - 1, 0) };
+        for (d, &v) in ph.iter_mut().skip(from).zip(src.iter().skip(skip).step_by(4)) {
+            *d = v;
         }
     }
 }
