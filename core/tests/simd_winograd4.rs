@@ -3,6 +3,7 @@
 //! 1-row and tiny maps, bias and every activation), bit-identical for any task count, task order
 //! and row ranges, row windows of the input (tile rows the slab lacks fall back, never read
 //! outside it), scratch errors, and the scalar backend / stride 2 falling back as documented.
+//! Tolerance: max |simd - scalar| / max |scalar| <= 2e-5 ([`TOL`]).
 
 use matchgs_core::kernels::activation::Act;
 use matchgs_core::kernels::conv3x3::{conv3x3_rows, conv3x3_rows_algo, scratch_len, scratch_len_algo, Algo, Conv3x3};
@@ -10,7 +11,9 @@ use matchgs_core::kernels::{Backend, Kernels};
 use matchgs_core::tensor::{Slab, SlabMut};
 use matchgs_core::{Parallel, Sequential};
 
-const TOL: f64 = 1e-5;
+/// F(4x4) rounds worse than the other kernels (about 8e-6 at 196-256 channels, against 2e-6
+/// for the direct kernel): twice that leaves a margin for other backends and data.
+const TOL: f64 = 2e-5;
 
 struct Rng(u64);
 impl Rng {
@@ -266,33 +269,37 @@ fn winograd4_scalar_backend_and_stride_2_fall_back() {
     }
 }
 
-/// The error of F(4x4) on the LoFTR-sized layer, next to F(2x2) and the direct kernel.
+/// The error of F(4x4) on LoFTR-sized layers (196 channels as asked for; 128 and 256 too), next
+/// to F(2x2) and the direct kernel, against the scalar kernel and an f64 reference.
 #[test]
 fn winograd4_error_report_196_channels() {
     let mut r = Rng(45);
-    let (cin, cout, h, w) = (196, 196, 16, 40);
-    let case = Case::new(&mut r, cin, cout, h, w);
-    let conv = case.conv(true, 1);
-    let want = case.scalar(&conv, Act::None);
-    let exact = reference_f64(&case, &conv);
-    let max_ref = want.iter().fold(0.0f32, |m, &v| m.max(v.abs()));
-    let (abs, rel) = errs_f64(&want, &exact);
-    eprintln!("scalar f32 {cin}->{cout} {h}x{w} vs f64: max abs err {abs:.3e}, rel {rel:.3e} (max |ref| {max_ref:.2})");
-    for be in simd_paths() {
-        let mut bits = Vec::new();
-        for algo in [Algo::Direct, Algo::Winograd, Algo::Winograd4] {
-            let got = case.run(be, algo, &Sequential, &conv, Act::None, &[(0, h)]);
-            let (abs, rel) = errs(&got, &want);
-            let (abs64, rel64) = errs_f64(&got, &exact);
-            eprintln!(
-                "{} {algo:?} {cin}->{cout} {h}x{w}: vs scalar max abs err {abs:.3e}, rel {rel:.3e}; \
-                 vs f64 max abs err {abs64:.3e}, rel {rel64:.3e}",
-                be.name()
-            );
-            assert!(rel <= TOL, "{} {algo:?}: rel err {rel:e}", be.name());
-            bits.push(got);
+    for &(cin, cout, h, w) in &[(196, 196, 16, 40), (128, 128, 16, 40), (256, 256, 12, 40)] {
+        let case = Case::new(&mut r, cin, cout, h, w);
+        let conv = case.conv(true, 1);
+        let want = case.scalar(&conv, Act::None);
+        let exact = reference_f64(&case, &conv);
+        let max_ref = want.iter().fold(0.0f32, |m, &v| m.max(v.abs()));
+        let (abs, rel) = errs_f64(&want, &exact);
+        eprintln!(
+            "scalar f32 {cin}->{cout} {h}x{w} vs f64: max abs err {abs:.3e}, rel {rel:.3e} (max |ref| {max_ref:.2})"
+        );
+        for be in simd_paths() {
+            let mut bits = Vec::new();
+            for algo in [Algo::Direct, Algo::Winograd, Algo::Winograd4] {
+                let got = case.run(be, algo, &Sequential, &conv, Act::None, &[(0, h)]);
+                let (abs, rel) = errs(&got, &want);
+                let (abs64, rel64) = errs_f64(&got, &exact);
+                eprintln!(
+                    "{} {algo:?} {cin}->{cout} {h}x{w}: vs scalar max abs err {abs:.3e}, rel {rel:.3e}; \
+                     vs f64 max abs err {abs64:.3e}, rel {rel64:.3e}",
+                    be.name()
+                );
+                assert!(rel <= TOL, "{} {algo:?}: rel err {rel:e}", be.name());
+                bits.push(got);
+            }
+            assert_ne!(bits[1], bits[2], "{}: Winograd4 gave F(2x2)'s bits", be.name());
         }
-        assert_ne!(bits[1], bits[2], "{}: Winograd4 gave F(2x2)'s bits", be.name());
     }
 }
 

@@ -18,7 +18,7 @@
 //!
 //! Stride-1 convolutions with enough channels ([`uses_winograd`]) run by Winograd F(2x2, 3x3)
 //! instead (`conv3x3::winograd`; [`Algo`] forces either), with its own packing and scratch
-//! (both within [`scratch_len`]). Winograd F(4x4, 3x3) (`conv3x3::winograd4`, 2.25x fewer
+//! (both within [`scratch_len`]). Winograd F(4x4, 3x3) (`conv3x3::winograd4`, 1.78x fewer
 //! multiplications again) runs only when asked for ([`Algo::Winograd4`]; scratch:
 //! [`scratch_len_algo`]).
 

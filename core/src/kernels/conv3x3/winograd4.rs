@@ -1,8 +1,13 @@
 //! Stride-1 3x3 convolution by Winograd's minimal filtering F(4x4, 3x3) (Lavin and Gray 2016,
 //! interpolation points 0, ±1, ±2, ∞): each 4x4 block of output pixels comes from its 6x6 input
 //! tile (tiles at stride 4) with 36 multiplications per (input, output) channel pair instead of
-//! 144, 2.25x fewer than F(2x2, 3x3) (`conv3x3::winograd`). Only run when asked for
-//! ([`super::Algo::Winograd4`]); [`super::Algo::Auto`] never picks it.
+//! 144 directly and 64 by F(2x2, 3x3) (`conv3x3::winograd`): 2.25 per output pixel against 4,
+//! 1.78x fewer (measured on AVX2, whole 240x320 maps, one thread: 1.5x faster than F(2x2) at 128
+//! and 196 channels, the transforms taking the rest). Only run when asked for
+//! ([`super::Algo::Winograd4`]); [`super::Algo::Auto`] never picks it. Its rounding error is
+//! larger (the transforms' coefficients up to 5 and 8 amplify it): against an f64 reference
+//! about 7e-6 of the largest output at 128-256 channels, 3x the direct kernel's and 20x
+//! F(2x2)'s (`core/tests/simd_winograd4.rs` prints it).
 //!
 //! The pipeline is F(2x2)'s: per convolution the filters are transformed once, `U = G g G^T` (in
 //! f64, rounded once), into 36 matrices in the column panels of the packed product; per chunk of
@@ -312,11 +317,22 @@ fn input_row<'a>(input: &Slab<'a>, ci: usize, y: isize) -> Option<&'a [f32]> {
 /// padded column modulo 4: padded column `p` (input column `p - 1`) at `(p % 4) * phase + p / 4`.
 fn stage_row(src: Option<&[f32]>, dst: &mut [f32], phase: usize) {
     let src = src.unwrap_or(&[]);
-    for (k, ph) in dst.chunks_exact_mut(phase.max(1)).take(4).enumerate() {
-        ph.iter_mut().for_each(|v| *v = 0.0);
-        // Phase k, index j: input column 4j + k - 1 (phase 0 starts with the padding).
-        let (skip, from) = if k == 0 { (3, 1) } else { (k - 1, 0) };
-        for (d, &v) in ph.iter_mut().skip(from).zip(src.iter().skip(skip).step_by(4)) {
+    let dst = dst.get_mut(..4 * phase).unwrap_or(&mut []);
+    dst.iter_mut().for_each(|v| *v = 0.0);
+    let (p0, rest) = dst.split_at_mut(phase.min(dst.len()));
+    let (p1, rest) = rest.split_at_mut(phase.min(rest.len()));
+    let (p2, p3) = rest.split_at_mut(phase.min(rest.len()));
+    // Input columns 4j .. 4j + 4 are padded columns 4j + 1 .. 4j + 5: phases 1, 2, 3 at j and
+    // phase 0 at j + 1.
+    let p0 = p0.get_mut(1..).unwrap_or(&mut []);
+    let quads = src.chunks_exact(4);
+    let tail = quads.remainder();
+    let n = quads.len();
+    for ((((q, a), b), c), d) in quads.zip(p1.iter_mut()).zip(p2.iter_mut()).zip(p3.iter_mut()).zip(p0.iter_mut()) {
+        (*a, *b, *c, *d) = (q[0], q[1], q[2], q[3]);
+    }
+    for (&v, ph) in tail.iter().zip([p1, p2, p3]) {
+        if let Some(d) = ph.get_mut(n) {
             *d = v;
         }
     }
