@@ -39,6 +39,31 @@ fn simd_paths() -> Vec<Kernels> {
     v
 }
 
+/// Real threads claiming tasks from a counter.
+struct Threads(usize);
+// SAFETY: every index is claimed once from the counter; the scope joins all threads.
+unsafe impl Parallel for Threads {
+    fn tasks(&self) -> usize {
+        self.0
+    }
+    fn run(&self, n: usize, task: &(dyn Fn(usize) + Sync)) {
+        let next = std::sync::atomic::AtomicUsize::new(0);
+        let work = || loop {
+            let i = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+            if i >= n {
+                break;
+            }
+            task(i);
+        };
+        std::thread::scope(|s| {
+            for _ in 1..self.0 {
+                s.spawn(work);
+            }
+            work();
+        });
+    }
+}
+
 /// `tasks` tasks run last to first on the calling thread.
 struct Reversed(usize);
 // SAFETY: each index of 0..n once, before returning.
@@ -159,6 +184,10 @@ fn winograd4_bits_do_not_depend_on_tasks_or_row_ranges() {
             for tasks in [2, 3, 5, 64] {
                 let got = case.run(be, Algo::Winograd4, &Reversed(tasks), &conv, act, &[(0, h)]);
                 assert_eq!(got, whole, "{} {cin}->{cout} {h}x{w}: {tasks} tasks", be.name());
+            }
+            for threads in [2, 3] {
+                let got = case.run(be, Algo::Winograd4, &Threads(threads), &conv, act, &[(0, h)]);
+                assert_eq!(got, whole, "{} {cin}->{cout} {h}x{w}: {threads} threads", be.name());
             }
             for step in [1, 2, 3, 5, 7] {
                 let ranges: Vec<_> = (0..h).step_by(step).map(|a| (a, (a + step).min(h))).collect();

@@ -117,7 +117,11 @@ pub enum Algo {
     Winograd,
     /// Winograd F(4x4, 3x3) (`conv3x3::winograd4`) for every stride-1 convolution, the direct
     /// kernel for stride 2. Never chosen by [`Algo::Auto`]; its scratch is
-    /// [`scratch_len_algo`], more than [`scratch_len`].
+    /// [`scratch_len_algo`], more than [`scratch_len`]. Output rows `4t .. 4t + 4` (tile row
+    /// `t`) all read input rows `4t - 1 ..= 4t + 4`: the bits do not depend on bands, tasks or
+    /// the rows `[a, b)` asked for when the input slab holds those rows for every tile row
+    /// touched; rows of tile rows it does not hold come from the scalar kernel (the slab must
+    /// still hold the rows `[a, b)` read, [`Conv3x3::input_rows`]).
     Winograd4,
 }
 

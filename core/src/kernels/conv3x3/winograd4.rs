@@ -257,9 +257,12 @@ fn task(
         super::scalar(conv, input, &mut band.sub(fb.max(y0), y1), act)?;
     }
     let (cin, cout) = (conv.cin, conv.cout);
-    let (stage, rest) = slot.split_at_mut(STAGED_MAX * geo.staged);
-    let (v, rest) = rest.split_at_mut(NC * geo.m_pad * cin);
-    let m = rest.get_mut(..NC * geo.m_pad * cout).ok_or(internal("winograd4 scratch"))?;
+    let (n_stage, n_v) = (STAGED_MAX * geo.staged, NC * geo.m_pad * cin);
+    if slot.len() < n_stage + n_v + NC * geo.m_pad * cout {
+        return Err(internal("winograd4 scratch"));
+    }
+    let (stage, rest) = slot.split_at_mut(n_stage);
+    let (v, m) = rest.split_at_mut(n_v);
     let mb = pack_rows(be);
     let wcomp = cout.div_ceil(panel_cols(be)) * panel_cols(be) * cin;
     let mut ty = wa;
