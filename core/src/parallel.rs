@@ -262,6 +262,36 @@ pub(crate) fn run_row_bands(
     })
 }
 
+/// [`run_row_bands`] with every boundary between two tasks' bands on a multiple of `align`
+/// (absolute rows): task `i` owns the rows `[a, b)` of the groups of `align` rows
+/// `split(groups, n, i)` (the Winograd drivers compute whole tiles, so a boundary inside a tile
+/// would compute it twice).
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn run_row_bands_aligned(
+    par: &dyn Parallel,
+    n: usize,
+    out: &SharedRows,
+    a: usize,
+    b: usize,
+    align: usize,
+    slots: &mut [f32],
+    slot_len: usize,
+    f: &(dyn Fn(&mut [f32], &mut Band) -> Result<(), Error> + Sync),
+) -> Result<(), Error> {
+    let align = align.max(1);
+    let g0 = a / align;
+    let groups = b.div_ceil(align).saturating_sub(g0);
+    run_tasks(par, n, slots, slot_len, &|i, slot| {
+        let (lo, hi) = split(groups, n, i);
+        let y0 = ((g0 + lo) * align).clamp(a, b.max(a));
+        let y1 = ((g0 + hi) * align).clamp(y0, b.max(a));
+        // SAFETY: `split` gives the n tasks disjoint group ranges, hence disjoint row ranges, and
+        // each task index runs once.
+        let mut band = unsafe { Band::new(out, y0, y1) };
+        f(slot, &mut band)
+    })
+}
+
 /// Runs `f(first, chunk_i, slot_i)` for `n` tasks, task `i` owning items `split(items, n, i)`
 /// (`first` is the first of them) of `data`, item `j` being elements `[j * item_len, (j + 1) *
 /// item_len)`, and scratch chunk `i` of `slots` (see [`run_tasks`]).

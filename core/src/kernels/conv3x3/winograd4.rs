@@ -34,7 +34,7 @@ use crate::kernels::activation::Act;
 use crate::kernels::backend::{Backend, Kernels};
 use crate::kernels::gemm::packed::{gemm_packed_x, pack_rows, panel_cols, PACK_M, PANEL_N};
 use crate::kernels::simd::lanes;
-use crate::parallel::{run_row_bands, task_count, Band, Parallel, SharedRows};
+use crate::parallel::{run_row_bands_aligned, task_count, Band, Parallel, SharedRows};
 use crate::tensor::{Slab, SlabMut};
 
 /// Transformed components per filter (6x6).
@@ -208,12 +208,13 @@ pub(crate) fn rows_packed(
     }
     let geo = Geometry::new(out.w, conv.cin, conv.cout, lanes(be), pack_rows(be));
     let slot = task_len(conv.cin, conv.cout, out.w);
-    let n = task_count(par, b - a);
+    // Tasks own whole tile rows (each computed once).
+    let n = task_count(par, b.div_ceil(4) - a / 4);
     if scratch.len() < n * slot {
         return Err(internal("winograd4 scratch smaller than scratch_len_algo"));
     }
     let shared = SharedRows::new(out);
-    run_row_bands(par, n, &shared, a, b, scratch, slot, &|slot, band| {
+    run_row_bands_aligned(par, n, &shared, a, b, 4, scratch, slot, &|slot, band| {
         task(be, conv, packed, input, band, act, &geo, slot)
     })
 }
