@@ -215,6 +215,29 @@ impl<'s, 'a> Band<'s, 'a> {
         // the `&mut self` borrow keeps them the only rows of this band alive.
         [at(y), at(y + 1)].map(|s| s.and_then(|s| unsafe { r.data.part(s, s + r.w) }))
     }
+
+    /// Rows `y .. y + N` of channel `ch` at once, each when in the band and the map.
+    pub(crate) fn row_group_mut<const N: usize>(&mut self, ch: usize, y: usize) -> [Option<&mut [f32]>; N] {
+        let r = self.rows;
+        let (y0, y1) = (self.y0, self.y1);
+        core::array::from_fn(|k| {
+            let y = y + k;
+            let start = (ch < r.c && y >= y0 && y < y1 && y >= r.row0 && y < r.row0 + r.rows)
+                .then(|| (ch * r.rows + (y - r.row0)) * r.w);
+            // SAFETY: as in `row_mut`; the N rows are distinct, so the slices do not overlap, and
+            // the `&mut self` borrow keeps them the only rows of this band alive.
+            start.and_then(|s| unsafe { r.data.part(s, s + r.w) })
+        })
+    }
+
+    /// The part `[y0, y1)` of this band (clipped to it), borrowing the band meanwhile.
+    pub(crate) fn sub(&mut self, y0: usize, y1: usize) -> Band<'_, 'a> {
+        let y0 = y0.clamp(self.y0, self.y1);
+        let y1 = y1.clamp(y0, self.y1);
+        // SAFETY: the rows are this band's, and the `&mut self` borrow keeps the band (and any
+        // other part of it) unused while the part lives.
+        unsafe { Band::new(self.rows, y0, y1) }
+    }
 }
 
 /// Runs `f(i, slot_i, band_i)` for `n` tasks, task `i` owning rows `split(b - a, n, i)` (offset by
@@ -235,6 +258,36 @@ pub(crate) fn run_row_bands(
         let (lo, hi) = split(rows, n, i);
         // SAFETY: `split` gives the n tasks disjoint ranges, and each task index runs once.
         let mut band = unsafe { Band::new(out, a + lo, a + hi) };
+        f(slot, &mut band)
+    })
+}
+
+/// [`run_row_bands`] with every boundary between two tasks' bands on a multiple of `align`
+/// (absolute rows): task `i` owns the rows `[a, b)` of the groups of `align` rows
+/// `split(groups, n, i)` (the Winograd drivers compute whole tiles, so a boundary inside a tile
+/// would compute it twice).
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn run_row_bands_aligned(
+    par: &dyn Parallel,
+    n: usize,
+    out: &SharedRows,
+    a: usize,
+    b: usize,
+    align: usize,
+    slots: &mut [f32],
+    slot_len: usize,
+    f: &(dyn Fn(&mut [f32], &mut Band) -> Result<(), Error> + Sync),
+) -> Result<(), Error> {
+    let align = align.max(1);
+    let g0 = a / align;
+    let groups = b.div_ceil(align).saturating_sub(g0);
+    run_tasks(par, n, slots, slot_len, &|i, slot| {
+        let (lo, hi) = split(groups, n, i);
+        let y0 = ((g0 + lo) * align).clamp(a, b.max(a));
+        let y1 = ((g0 + hi) * align).clamp(y0, b.max(a));
+        // SAFETY: `split` gives the n tasks disjoint group ranges, hence disjoint row ranges, and
+        // each task index runs once.
+        let mut band = unsafe { Band::new(out, y0, y1) };
         f(slot, &mut band)
     })
 }
