@@ -30,8 +30,8 @@ use crate::geometry::ImageDims;
 use crate::interface::GrayImage;
 use crate::kernels::activation::{Act, LEAKY_SLOPE};
 use crate::kernels::conv1x1::{self as conv1x1, conv1x1_rows_with};
-use crate::kernels::conv3x3::{scratch_len, Conv3x3};
-use crate::kernels::conv3x3_int8::{self as int8, conv3x3_any_packed, pack_any, quant_of, QuantConv3x3};
+use crate::kernels::conv3x3::{scratch_len_algo, uses_winograd, Algo, Conv3x3};
+use crate::kernels::conv3x3_int8::{self as int8, conv3x3_any_packed, pack_any_algo, quant_of, QuantConv3x3};
 use crate::kernels::conv7x7::conv7x7_s2;
 use crate::kernels::resize::up2_align_corners;
 use crate::kernels::Kernels;
@@ -141,10 +141,13 @@ pub fn plan(config: &ModelConfig, dims: &[ImageDims; 2], tasks: usize) -> Result
         let (p2, p4) = (mul(d.h2, d.w2)?, mul(d.h4, d.w4)?);
         let one = convs(config, d)
             .iter()
-            .map(|&(ci, co, iw, st)| scratch_len(ci, co, iw, st, tasks).max(int8::scratch_len(ci, co, iw, st, tasks)))
+            .map(|&(ci, co, iw, st)| {
+                scratch_len_algo(Algo::Winograd4, ci, co, iw, st, tasks).max(int8::scratch_len(ci, co, iw, st, tasks))
+            })
             .max();
         // The FPN tail packs its two convolutions together.
-        let tail = int8::scratch_len_packed_together(&[(w2, w2, d.w2, 1), (w2, w1, d.w2, 1)], tasks);
+        let tail_convs = [(w2, w2, d.w2, 1), (w2, w1, d.w2, 1)];
+        let tail = int8::scratch_len_packed_together_algo(Algo::Winograd4, &tail_convs, tasks);
         let ones = [(w3, w3), (w2, w3), (w1, w2), (w1, w2), (w2, w3)];
         let ones = ones.iter().map(|&(ci, co)| conv1x1::scratch_len(ci, co, tasks)).max().unwrap_or(0);
         let cand = ScratchSizes {
@@ -251,6 +254,23 @@ struct Loaded<'s> {
     q: Option<QuantConv3x3<'s>>,
 }
 
+impl Loaded<'_> {
+    /// The f32 algorithm: Winograd F(4x4) where F(2x2) would pay off (LoFTR's layers are wide;
+    /// every map and band here holds the rows its tiles read), else the direct kernel.
+    fn algo(&self, be: Kernels) -> Algo {
+        if uses_winograd(be, &self.conv) {
+            Algo::Winograd4
+        } else {
+            Algo::Auto
+        }
+    }
+
+    /// Packs into the front of `scratch` for `be`.
+    fn pack<'p>(&self, be: Kernels, scratch: &'p mut [f32]) -> Result<(int8::PackedAny<'p>, &'p mut [f32]), Error> {
+        pack_any_algo(be, self.algo(be), &self.conv, self.q.as_ref(), scratch)
+    }
+}
+
 impl<'s> Ctx<'_, 's> {
     /// Loads convolution `wname` (with its `.bias` when `bias`) of shape `sh`.
     fn load3(&self, wname: &Name, bias: bool, sh: Shape, dequant: &'s mut [f32]) -> Result<Loaded<'s>, Error> {
@@ -284,7 +304,7 @@ impl<'s> Ctx<'_, 's> {
         let (oh, ow) = sh.out();
         let input = Slab::full(x, sh.cin, sh.h, sh.w)?;
         let mut o = SlabMut::full(out, sh.cout, oh, ow)?;
-        let (packed, rest) = pack_any(self.be, &l.conv, l.q.as_ref(), conv)?;
+        let (packed, rest) = l.pack(self.be, conv)?;
         conv3x3_any_packed(self.be, self.par, &l.conv, l.q.as_ref(), &packed, &input, &mut o, act, 0, oh, rest)
     }
 
@@ -304,7 +324,7 @@ impl<'s> Ctx<'_, 's> {
         let l = self.load3(wname, true, sh, dequant)?;
         let (h, w) = (sh.h, sh.w);
         let input = Slab::full(t, sh.cin, h, w)?;
-        let (packed, rest) = pack_any(self.be, &l.conv, l.q.as_ref(), conv)?;
+        let (packed, rest) = l.pack(self.be, conv)?;
         let x = x.get_mut(..sh.cout * h * w).ok_or(internal("loftr residual map"))?;
         for r0 in (0..h).step_by(BAND) {
             let rows = BAND.min(h - r0);
@@ -446,8 +466,8 @@ fn fpn_tail(
     let (d0, d3) = dequant.split_at_mut_checked(9 * t.c * t.c).ok_or(internal("loftr fpn dequantisation"))?;
     let l0 = cx.load3(n0, true, Shape { cin: t.c, h, w, cout: t.c, stride: 1 }, d0)?;
     let l3 = cx.load3(n3, false, Shape { cin: t.c, h, w, cout: t.cout, stride: 1 }, d3)?;
-    let (p0, rest) = pack_any(cx.be, &l0.conv, l0.q.as_ref(), conv)?;
-    let (p3, rest) = pack_any(cx.be, &l3.conv, l3.q.as_ref(), rest)?;
+    let (p0, rest) = l0.pack(cx.be, conv)?;
+    let (p3, rest) = l3.pack(cx.be, rest)?;
     let mut out = SlabMut::full(fine, t.cout, h, w)?;
     let leaky = Act::LeakyRelu(LEAKY_SLOPE);
     for r0 in (0..h).step_by(BAND) {

@@ -150,11 +150,20 @@ pub(crate) unsafe fn output_body<S: Simd>(p: &Wino4Out) {
         if x0 >= p.ow {
             break;
         }
-        let m = |c: usize| S::load(p.m.add(c * p.comp_stride + t));
-        // A^T over rows (per column j of M).
+        // A^T over rows (per column j of M). (No closures or array `map` here: they are compiled
+        // outside the caller's target features, and their intrinsics are then not inlined.)
+        let base = p.m.add(t);
+        let cs = p.comp_stride;
         let mut s = [[S::zero(); 6]; 4];
         for j in 0..6 {
-            let col = [m(j), m(6 + j), m(12 + j), m(18 + j), m(24 + j), m(30 + j)];
+            let col = [
+                S::load(base.add(j * cs)),
+                S::load(base.add((6 + j) * cs)),
+                S::load(base.add((12 + j) * cs)),
+                S::load(base.add((18 + j) * cs)),
+                S::load(base.add((24 + j) * cs)),
+                S::load(base.add((30 + j) * cs)),
+            ];
             let r = at6::<S>(&k, &col);
             for i in 0..4 {
                 s[i][j] = r[i];
@@ -165,7 +174,13 @@ pub(crate) unsafe fn output_body<S: Simd>(p: &Wino4Out) {
             if out.is_null() {
                 continue;
             }
-            let y = at6::<S>(&k, si).map(|v| S::act(S::add(v, bias), p.act));
+            let r = at6::<S>(&k, si);
+            let y = [
+                S::act(S::add(r[0], bias), p.act),
+                S::act(S::add(r[1], bias), p.act),
+                S::act(S::add(r[2], bias), p.act),
+                S::act(S::add(r[3], bias), p.act),
+            ];
             // Columns 4t' + c of the lanes' tiles t' = t .. t + LANES, interleaved.
             let (p0, p1) = S::zip(y[0], y[2]);
             let (q0, q1) = S::zip(y[1], y[3]);

@@ -90,9 +90,20 @@ pub(crate) fn pack_any<'s>(
     q: Option<&QuantConv3x3>,
     scratch: &'s mut [f32],
 ) -> Result<(PackedAny<'s>, &'s mut [f32]), Error> {
+    pack_any_algo(be, conv_f32::Algo::Auto, conv, q, scratch)
+}
+
+/// [`pack_any`] with the f32 algorithm `algo` (its scratch: `conv3x3::scratch_len_algo`).
+pub(crate) fn pack_any_algo<'s>(
+    be: Kernels,
+    algo: conv_f32::Algo,
+    conv: &Conv3x3,
+    q: Option<&QuantConv3x3>,
+    scratch: &'s mut [f32],
+) -> Result<(PackedAny<'s>, &'s mut [f32]), Error> {
     match q {
         Some(q) if supported(be) => pack(q, scratch).map(|(p, rest)| (PackedAny::Int8(p), rest)),
-        _ => conv_f32::pack(be, conv_f32::Algo::Auto, conv, scratch).map(|(p, rest)| (PackedAny::F32(p), rest)),
+        _ => conv_f32::pack(be, algo, conv, scratch).map(|(p, rest)| (PackedAny::F32(p), rest)),
     }
 }
 
@@ -100,9 +111,19 @@ pub(crate) fn pack_any<'s>(
 /// buffer and then running them one at a time with up to `tasks` tasks: every packing (for
 /// either kernel) plus the largest task scratch.
 pub(crate) fn scratch_len_packed_together(convs: &[(usize, usize, usize, usize)], tasks: usize) -> usize {
-    use conv_f32::{packed_len_any, task_len_any};
-    let packs: usize = convs.iter().map(|&(ci, co, _, s)| packed_len_any(ci, co, s).max(shared_len(ci, co))).sum();
-    let task = convs.iter().map(|&(ci, co, w, s)| task_len_any(ci, co, w, s).max(task_len(ci, co, w, s))).max();
+    scratch_len_packed_together_algo(conv_f32::Algo::Auto, convs, tasks)
+}
+
+/// [`scratch_len_packed_together`] for [`pack_any_algo`] with `algo`.
+pub(crate) fn scratch_len_packed_together_algo(
+    algo: conv_f32::Algo,
+    convs: &[(usize, usize, usize, usize)],
+    tasks: usize,
+) -> usize {
+    use conv_f32::{packed_len_algo, task_len_algo};
+    let packs: usize =
+        convs.iter().map(|&(ci, co, _, s)| packed_len_algo(algo, ci, co, s).max(shared_len(ci, co))).sum();
+    let task = convs.iter().map(|&(ci, co, w, s)| task_len_algo(algo, ci, co, w, s).max(task_len(ci, co, w, s))).max();
     packs + tasks.clamp(1, MAX_TASKS) * task.unwrap_or(0)
 }
 
