@@ -338,5 +338,21 @@ fn up2_align_corners_matches_the_formula_and_any_task_split() {
             up2_align_corners(BE, &Reversed(tasks), &src, c, h, w, &mut got).unwrap();
             assert!(got.iter().zip(&first).all(|(a, b)| a.to_bits() == b.to_bits()));
         }
+        // A window of output rows gives the whole map's values; rows outside the slab are refused.
+        let (a, b) = (oh / 3, oh - oh / 4);
+        let mut band = vec![0.0f32; c * (b - a) * ow];
+        let mut slab = SlabMut::rows(&mut band, c, oh, ow, a, b - a).unwrap();
+        matchgs_core::kernels::resize::up2_align_corners_rows(BE, &Reversed(2), &src, c, h, w, &mut slab, a, b)
+            .unwrap();
+        for ch in 0..c {
+            for y in a..b {
+                let want = &first[(ch * oh + y) * ow..(ch * oh + y + 1) * ow];
+                assert_eq!(&band[(ch * (b - a) + y - a) * ow..(ch * (b - a) + y - a + 1) * ow], want);
+            }
+        }
+        let mut slab = SlabMut::rows(&mut band, c, oh, ow, a, b - a).unwrap();
+        let outside =
+            matchgs_core::kernels::resize::up2_align_corners_rows(BE, &Reversed(1), &src, c, h, w, &mut slab, a, b + 1);
+        assert!(b == oh || outside.is_err());
     }
 }

@@ -10,12 +10,11 @@
 //!   outconv2 = conv3x3 (+ folded BN), LeakyReLU, conv3x3; up2 = bilinear, align_corners=True
 //! ```
 //!
-//! Memory, per image: whole maps only where a later layer reads all of them: `x1` and `half` (the
-//! widest map) at 1/2, `quarter` at 1/4, and a band of [`BAND`] + 2 rows at 1/2. `half` holds
-//! layer1's temporary, then every 1/4 and 1/8 map of layer2 and layer3 ([`HalfParts`]: dead
-//! before the FPN needs it again), then the FPN's 1/2 sum. A block's second convolution is added
-//! to its skip band by band, and the FPN's last two convolutions run band by band (the middle
-//! map's two halo rows recomputed per band). The scratch is planned by [`plan`].
+//! Memory, per image: whole maps only where a later layer reads all of them: `x1` and `half` at 1/2
+//! and `quarter` at 1/4, plus two bands at 1/2. `half` holds layer1's temporary, then every 1/4
+//! and 1/8 map of layer2 and layer3 ([`HalfParts`]). A block's second convolution is added to its
+//! skip band by band, and the FPN at 1/2 (the sum and its two convolutions) runs band by band, the
+//! halo rows recomputed per band ([`FpnTail`]). The scratch is planned by [`plan`].
 //!
 //! In int8 files, on a backend with a dot-product integer kernel
 //! ([`int8_pays`](super::transformer::int8_pays)), the 3x3 convolutions run on the int8 weights
@@ -33,15 +32,19 @@ use crate::kernels::conv1x1::{self as conv1x1, conv1x1_rows_with};
 use crate::kernels::conv3x3::{scratch_len_algo, uses_winograd, Algo, Conv3x3};
 use crate::kernels::conv3x3_int8::{self as int8, conv3x3_any_packed, pack_any_algo, quant_of, QuantConv3x3};
 use crate::kernels::conv7x7::conv7x7_s2;
-use crate::kernels::resize::up2_align_corners;
+use crate::kernels::resize::{up2_align_corners, up2_align_corners_rows};
 use crate::kernels::Kernels;
 use crate::parallel::Parallel;
 use crate::tensor::{Slab, SlabMut};
 use crate::weights::{name, Loader, Name};
 
-/// Output rows per band of the banded convolutions (even, so that Winograd tiles never straddle
-/// two bands).
+/// Output rows per band of the banded convolutions (a multiple of 4, so that Winograd tiles never
+/// straddle two bands).
 pub const BAND: usize = 32;
+
+/// Rows of the FPN's 1/2 sum beyond each side of a band: the middle map's halo row, rounded out
+/// to whole F(4x4) tiles (3 rows), plus the tiles' own halo row.
+const SUM_HALO: usize = 5;
 
 scratch_layout! {
     /// Element counts of one image's backbone and FPN scratch.
@@ -52,12 +55,15 @@ scratch_layout! {
         plane: f32,
         /// `x0`, then `x1` (1/2), then the FPN's middle 1/2 map's source.
         x1: f32,
-        /// 1/2: layer1's temporary, layer2 and layer3 ([`HalfParts`]), the FPN's 1/2 sum.
+        /// 1/2: layer1's temporary, then layer2 and layer3 ([`HalfParts`]).
         half: f32,
         /// 1/4: layer2's first convolutions, then the FPN's 1/4 maps.
         quarter: f32,
-        /// [`BAND`] + 2 rows at 1/2 of the widest map.
+        /// [`BAND`] + 2 rows at 1/2 of the widest map (a block's second convolution, the FPN's
+        /// middle map).
         band: f32,
+        /// [`BAND`] + 2 [`SUM_HALO`] rows of the FPN's 1/2 sum.
+        sum_band: f32,
         /// The 3x3 convolutions' packing and staging scratch (f32 or int8).
         conv: f32,
         /// Weights widened to f32 (f16, int8 files): one convolution at a time.
@@ -147,15 +153,17 @@ pub fn plan(config: &ModelConfig, dims: &[ImageDims; 2], tasks: usize) -> Result
             .max();
         // The FPN tail packs its two convolutions together.
         let tail_convs = [(w2, w2, d.w2, 1), (w2, w1, d.w2, 1)];
-        let tail = int8::scratch_len_packed_together_algo(Algo::Winograd4, &tail_convs, tasks);
+        let tail = int8::scratch_len_packed_together_algo(Algo::Winograd4, &tail_convs, tasks)
+            + conv1x1::scratch_len(w1, w2, tasks);
         let ones = [(w3, w3), (w2, w3), (w1, w2), (w1, w2), (w2, w3)];
         let ones = ones.iter().map(|&(ci, co)| conv1x1::scratch_len(ci, co, tasks)).max().unwrap_or(0);
         let cand = ScratchSizes {
             plane: mul(d.h, d.w)?,
             x1: mul(w0.max(w1), p2)?,
-            half: mul(w1.max(w2), p2)?.max(HalfParts::new(config, d)?.total()?),
+            half: mul(w1, p2)?.max(HalfParts::new(config, d)?.total()?),
             quarter: mul(w2.max(w3), p4)?,
             band: mul(mul(w0.max(w1).max(w2), BAND + 2)?, d.w2)?,
+            sum_band: mul(mul(w2, BAND + 2 * SUM_HALO)?, d.w2)?,
             conv: one.unwrap_or(0).max(tail).max(ones),
             dequant: dequant_len(config).max(tail_dequant(config)),
         };
@@ -170,10 +178,10 @@ pub fn dequant_len(config: &ModelConfig) -> usize {
     [49 * w0, 9 * w1 * w1, 9 * w2 * w2, 9 * w3 * w3, 9 * w1 * w2, 9 * w2 * w3].into_iter().max().unwrap_or(0)
 }
 
-/// Floats of the FPN tail's two convolutions widened together.
+/// Floats of the FPN tail's weights widened together (its lateral 1x1 and two 3x3 convolutions).
 fn tail_dequant(config: &ModelConfig) -> usize {
     let [_, w1, w2, _] = widths(config);
-    9 * w2 * w2 + 9 * w2 * w1
+    w2 * w1 + 9 * w2 * w2 + 9 * w2 * w1
 }
 
 fn max_sizes(a: ScratchSizes, b: ScratchSizes) -> ScratchSizes {
@@ -183,6 +191,7 @@ fn max_sizes(a: ScratchSizes, b: ScratchSizes) -> ScratchSizes {
         half: a.half.max(b.half),
         quarter: a.quarter.max(b.quarter),
         band: a.band.max(b.band),
+        sum_band: a.sum_band.max(b.sum_band),
         conv: a.conv.max(b.conv),
         dequant: a.dequant.max(b.dequant),
     }
@@ -431,21 +440,22 @@ pub fn run(
     let (n0, n3) = (name!("backbone.layer2_outconv2.0.weight"), name!("backbone.layer2_outconv2.3.weight"));
     cx.conv3(&n0, true, s.quarter, sh(w3, (h4, wd4), w3, 1), leaky, x2, s.conv, s.dequant)?;
     cx.conv3(&n3, false, x2, sh(w3, (h4, wd4), w2, 1), Act::None, s.quarter, s.conv, s.dequant)?;
-    // FPN at 1/2: the sum into `half` (x2 and the 1/8 maps are dead), then the two convolutions
-    // band by band.
-    up2_align_corners(be, par, s.quarter, w2, h4, wd4, s.half)?;
-    let c1x1 = name!("backbone.layer1_outconv.weight");
-    cx.conv1(&c1x1, false, s.x1, (w1, h2, wd2), w2, true, s.half, s.conv, s.dequant)?;
-    let (n0, n3) = (name!("backbone.layer1_outconv2.0.weight"), name!("backbone.layer1_outconv2.3.weight"));
-    let tail = FpnTail { sum: &*s.half, c: w2, hw: (h2, wd2), cout: w1 };
-    fpn_tail(&cx, &n0, &n3, &tail, out.fine, s.band, s.conv, s.dequant)
+    // FPN at 1/2, band by band (x2 and the 1/8 maps are dead).
+    let tail = FpnTail { up: &*s.quarter, x1: &*s.x1, c: w2, cin: w1, hw: (h2, wd2), cout: w1 };
+    fpn_tail(&cx, &tail, out.fine, s.sum_band, s.band, s.conv, s.dequant)
 }
 
-/// The FPN's last step at 1/2: `fine = conv3x3(leaky(conv3x3(sum) + b))`, [`BAND`] output rows
-/// at a time, the middle map's band (with one halo row each side) in `band`.
+/// The FPN at 1/2: `sum = layer1_outconv(x1) + up2(m2)`, `fine = conv3x3(leaky(conv3x3(sum) +
+/// b))`, [`BAND`] output rows at a time: the sum's band (with [`SUM_HALO`] rows each side) in
+/// `sum_band`, the middle map's (one halo row each side) in `band`. Every value is the one the
+/// whole maps would give (each is computed alone, from inputs the bands hold).
 struct FpnTail<'a> {
-    sum: &'a [f32],
+    /// `m2` (`c` x `hw / 2`), upsampled.
+    up: &'a [f32],
+    /// `x1` (`cin` x `hw`), through the lateral 1x1 convolution.
+    x1: &'a [f32],
     c: usize,
+    cin: usize,
     hw: (usize, usize),
     cout: usize,
 }
@@ -453,28 +463,36 @@ struct FpnTail<'a> {
 #[allow(clippy::too_many_arguments)]
 fn fpn_tail(
     cx: &Ctx,
-    n0: &Name,
-    n3: &Name,
     t: &FpnTail,
     fine: &mut [f32],
+    sum_band: &mut [f32],
     band: &mut [f32],
     conv: &mut [f32],
     dequant: &mut [f32],
 ) -> Result<(), Error> {
     let (h, w) = t.hw;
-    let input = Slab::full(t.sum, t.c, h, w)?;
-    let (d0, d3) = dequant.split_at_mut_checked(9 * t.c * t.c).ok_or(internal("loftr fpn dequantisation"))?;
-    let l0 = cx.load3(n0, true, Shape { cin: t.c, h, w, cout: t.c, stride: 1 }, d0)?;
-    let l3 = cx.load3(n3, false, Shape { cin: t.c, h, w, cout: t.cout, stride: 1 }, d3)?;
+    let bad = || internal("loftr fpn dequantisation");
+    let (d1, rest) = dequant.split_at_mut_checked(t.c * t.cin).ok_or_else(bad)?;
+    let (d0, d3) = rest.split_at_mut_checked(9 * t.c * t.c).ok_or_else(bad)?;
+    let lateral = Loader::new(cx.file, d1).get(&name!("backbone.layer1_outconv.weight"), &[t.c, t.cin, 1, 1])?;
+    let (n0, n3) = (name!("backbone.layer1_outconv2.0.weight"), name!("backbone.layer1_outconv2.3.weight"));
+    let l0 = cx.load3(&n0, true, Shape { cin: t.c, h, w, cout: t.c, stride: 1 }, d0)?;
+    let l3 = cx.load3(&n3, false, Shape { cin: t.c, h, w, cout: t.cout, stride: 1 }, d3)?;
     let (p0, rest) = l0.pack(cx.be, conv)?;
     let (p3, rest) = l3.pack(cx.be, rest)?;
+    let x1 = Slab::full(t.x1, t.cin, h, w)?;
     let mut out = SlabMut::full(fine, t.cout, h, w)?;
     let leaky = Act::LeakyRelu(LEAKY_SLOPE);
     for r0 in (0..h).step_by(BAND) {
         let r1 = (r0 + BAND).min(h);
         let (m0, m1) = (r0.saturating_sub(1), (r1 + 1).min(h));
+        let (s0, s1) = (r0.saturating_sub(SUM_HALO), (r1 + SUM_HALO).min(h));
+        let mut sum = SlabMut::rows(&mut *sum_band, t.c, h, w, s0, s1 - s0)?;
+        up2_align_corners_rows(cx.be, cx.par, t.up, t.c, h / 2, w / 2, &mut sum, s0, s1)?;
+        conv1x1_rows_with(cx.be, cx.par, lateral, &x1, &mut sum, s0, s1, true, &mut *rest)?;
+        let sum = sum.as_slab();
         let mut mid = SlabMut::rows(&mut *band, t.c, h, w, m0, m1 - m0)?;
-        conv3x3_any_packed(cx.be, cx.par, &l0.conv, l0.q.as_ref(), &p0, &input, &mut mid, leaky, m0, m1, &mut *rest)?;
+        conv3x3_any_packed(cx.be, cx.par, &l0.conv, l0.q.as_ref(), &p0, &sum, &mut mid, leaky, m0, m1, &mut *rest)?;
         let mid = mid.as_slab();
         conv3x3_any_packed(cx.be, cx.par, &l3.conv, l3.q.as_ref(), &p3, &mid, &mut out, Act::None, r0, r1, &mut *rest)?;
     }
