@@ -42,9 +42,10 @@ use crate::weights::{name, Loader, Name};
 /// straddle two bands).
 pub const BAND: usize = 32;
 
-/// Rows of the FPN's 1/2 sum beyond each side of a band: the middle map's halo row, rounded out
-/// to whole F(4x4) tiles (3 rows), plus the tiles' own halo row.
-const SUM_HALO: usize = 5;
+/// Rows beyond [`BAND`] of the FPN tail's two bands: the middle map holds a band's rows, its
+/// halo row above and up to 4 rows below (whole tiles); the sum, the rows of the middle map's new
+/// tiles and one beyond each side.
+const TAIL_EXTRA: usize = 5;
 
 scratch_layout! {
     /// Element counts of one image's backbone and FPN scratch.
@@ -59,10 +60,10 @@ scratch_layout! {
         half: f32,
         /// 1/4: layer2's first convolutions, then the FPN's 1/4 maps.
         quarter: f32,
-        /// [`BAND`] + 2 rows at 1/2 of the widest map (a block's second convolution, the FPN's
-        /// middle map).
+        /// [`BAND`] + [`TAIL_EXTRA`] rows at 1/2 of the widest map (a block's second convolution,
+        /// the FPN's middle map).
         band: f32,
-        /// [`BAND`] + 2 [`SUM_HALO`] rows of the FPN's 1/2 sum.
+        /// [`BAND`] + [`TAIL_EXTRA`] rows of the FPN's 1/2 sum.
         sum_band: f32,
         /// The 3x3 convolutions' packing and staging scratch (f32 or int8).
         conv: f32,
@@ -162,8 +163,8 @@ pub fn plan(config: &ModelConfig, dims: &[ImageDims; 2], tasks: usize) -> Result
             x1: mul(w0.max(w1), p2)?,
             half: mul(w1, p2)?.max(HalfParts::new(config, d)?.total()?),
             quarter: mul(w2.max(w3), p4)?,
-            band: mul(mul(w0.max(w1).max(w2), BAND + 2)?, d.w2)?,
-            sum_band: mul(mul(w2, BAND + 2 * SUM_HALO)?, d.w2)?,
+            band: mul(mul(w0.max(w1).max(w2), BAND + TAIL_EXTRA)?, d.w2)?,
+            sum_band: mul(mul(w2, BAND + TAIL_EXTRA)?, d.w2)?,
             conv: one.unwrap_or(0).max(tail).max(ones),
             dequant: dequant_len(config).max(tail_dequant(config)),
         };
@@ -446,9 +447,9 @@ pub fn run(
 }
 
 /// The FPN at 1/2: `sum = layer1_outconv(x1) + up2(m2)`, `fine = conv3x3(leaky(conv3x3(sum) +
-/// b))`, [`BAND`] output rows at a time: the sum's band (with [`SUM_HALO`] rows each side) in
-/// `sum_band`, the middle map's (one halo row each side) in `band`. Every value is the one the
-/// whole maps would give (each is computed alone, from inputs the bands hold).
+/// b))`, [`BAND`] output rows at a time, the sum and the middle map in bands (`sum_band`, `band`).
+/// Every value is the one whole maps would give (each is computed alone, from inputs the bands
+/// hold).
 struct FpnTail<'a> {
     /// `m2` (`c` x `hw / 2`), upsampled.
     up: &'a [f32],
@@ -483,17 +484,36 @@ fn fpn_tail(
     let x1 = Slab::full(t.x1, t.cin, h, w)?;
     let mut out = SlabMut::full(fine, t.cout, h, w)?;
     let leaky = Act::LeakyRelu(LEAKY_SLOPE);
+    let rows = BAND + TAIL_EXTRA;
+    let plane = rows * w;
+    // The middle map's rows [lo, done) are in `band` (row y of channel ch at (ch * rows + y - lo)
+    // * w); each band computes the next rows in whole tiles of 4 (any algorithm's tiles divide 4),
+    // so every row is computed once.
+    let (mut lo, mut done) = (0usize, 0usize);
     for r0 in (0..h).step_by(BAND) {
         let r1 = (r0 + BAND).min(h);
-        let (m0, m1) = (r0.saturating_sub(1), (r1 + 1).min(h));
-        let (s0, s1) = (r0.saturating_sub(SUM_HALO), (r1 + SUM_HALO).min(h));
-        let mut sum = SlabMut::rows(&mut *sum_band, t.c, h, w, s0, s1 - s0)?;
-        up2_align_corners_rows(cx.be, cx.par, t.up, t.c, h / 2, w / 2, &mut sum, s0, s1)?;
-        conv1x1_rows_with(cx.be, cx.par, lateral, &x1, &mut sum, s0, s1, true, &mut *rest)?;
-        let sum = sum.as_slab();
-        let mut mid = SlabMut::rows(&mut *band, t.c, h, w, m0, m1 - m0)?;
-        conv3x3_any_packed(cx.be, cx.par, &l0.conv, l0.q.as_ref(), &p0, &sum, &mut mid, leaky, m0, m1, &mut *rest)?;
-        let mid = mid.as_slab();
+        let keep = r0.saturating_sub(1);
+        if keep > lo {
+            let (from, n) = ((keep - lo) * w, (done - keep) * w);
+            for ch in band.chunks_exact_mut(plane).take(t.c) {
+                ch.copy_within(from..from + n, 0);
+            }
+            lo = keep;
+        }
+        let hi = ((r1 + 1).div_ceil(4) * 4).min(h);
+        if hi > done {
+            // The sum rows those tiles read: one beyond each side.
+            let (s0, s1) = (done.saturating_sub(1), (hi + 1).min(h));
+            let mut sum = SlabMut::rows(&mut *sum_band, t.c, h, w, s0, s1 - s0)?;
+            up2_align_corners_rows(cx.be, cx.par, t.up, t.c, h / 2, w / 2, &mut sum, s0, s1)?;
+            conv1x1_rows_with(cx.be, cx.par, lateral, &x1, &mut sum, s0, s1, true, &mut *rest)?;
+            let sum = sum.as_slab();
+            let mut mid = SlabMut::rows(&mut *band, t.c, h, w, lo, rows)?;
+            let (p, q) = (&p0, l0.q.as_ref());
+            conv3x3_any_packed(cx.be, cx.par, &l0.conv, q, p, &sum, &mut mid, leaky, done, hi, &mut *rest)?;
+            done = hi;
+        }
+        let mid = Slab::rows(&*band, t.c, h, w, lo, rows)?;
         conv3x3_any_packed(cx.be, cx.par, &l3.conv, l3.q.as_ref(), &p3, &mid, &mut out, Act::None, r0, r1, &mut *rest)?;
     }
     Ok(())
