@@ -368,3 +368,74 @@ def test_mgw_matcher_reports_pixel_positions(matchgs_bin):
 def _astronaut():
     import skimage.data
     return cv2.cvtColor(skimage.data.astronaut(), cv2.COLOR_RGB2GRAY)
+
+
+def _write_strecha_camera(path, K, R, C, w, h):
+    rows = [K[0], K[1], K[2], [0.0, 0.0, 0.0], R[0], R[1], R[2], C, [w, h]]
+    with open(path, "w") as f:
+        f.write("\n".join(" ".join(repr(float(v)) for v in r) for r in rows) + "\n")
+
+
+def test_strecha_cameras_give_the_readme_relative_pose(tmp_path):
+    rng = np.random.default_rng(7)
+    w, h = 1536, 1024
+    K = np.array([[1300.0, 0, 767.5], [0, 1300.0, 511.5], [0, 0, 1]])
+    Rs, Cs = [], []
+    for k in range(3):
+        R, _ = cv2.Rodrigues(rng.normal(0, 0.3, 3))  # camera-to-world
+        Rs.append(R)
+        Cs.append(rng.normal(0, 2.0, 3))
+        cv2.imwrite(str(tmp_path / f"{k:04d}.jpg"), rng.integers(0, 256, (h, w, 3), dtype=np.uint8))
+        _write_strecha_camera(tmp_path / f"{k:04d}.jpg.camera", K, R, Cs[k], w, h)
+    (tmp_path / "notes.txt").write_text("not a view")
+    paths, Ks, Ts = E.load_strecha(str(tmp_path))
+    assert [os.path.basename(p) for p in paths] == ["0000.jpg", "0001.jpg", "0002.jpg"]
+    assert np.allclose(Ks[1], K)
+    X = rng.normal(0, 1, (5, 3))
+    for i, j in [(0, 1), (1, 2), (0, 2)]:
+        T = Ts[j] @ np.linalg.inv(Ts[i])
+        # The README: R_ij = R_j^T R_i, t_ij = R_j^T (C_i - C_j).
+        assert np.allclose(T[:3, :3], Rs[j].T @ Rs[i]) and np.allclose(T[:3, 3], Rs[j].T @ (Cs[i] - Cs[j]))
+        # And the projection x ~ K R^T (X - C).
+        xw = (X - Cs[j]) @ Rs[j] @ K.T
+        xt = (X @ Ts[j][:3, :3].T + Ts[j][:3, 3]) @ K.T
+        assert np.allclose(xw[:, :2] / xw[:, 2:], xt[:, :2] / xt[:, 2:])
+    (tmp_path / "0003.jpg.camera").write_text("1 0 0\n0 1 0\n")  # truncated
+    cv2.imwrite(str(tmp_path / "0003.jpg"), np.zeros((8, 8, 3), np.uint8))
+    with pytest.raises(ValueError, match="0003.jpg.camera"):
+        E.load_strecha(str(tmp_path))
+    os.makedirs(tmp_path / "empty")
+    with pytest.raises(FileNotFoundError, match="no NNNN.jpg"):
+        E.load_strecha(str(tmp_path / "empty"))
+
+
+def test_strecha_protocol_pairs_every_gap_and_scores_a_perfect_matcher(tmp_path):
+    rng = np.random.default_rng(8)
+    w, h = 1536, 1024
+    K = np.array([[1300.0, 0, 767.5], [0, 1300.0, 511.5], [0, 0, 1]])
+    images, Ts = [], []
+    for k in range(5):
+        R, _ = cv2.Rodrigues(np.array([0.01 * k, 0.05 * k, 0.0]))
+        C = np.array([1.0 * k, 0.1 * k, 0.0])
+        im = rng.integers(0, 256, (h, w, 3), dtype=np.uint8)
+        (tmp_path / f"{k:04d}.txt").write_text("ignored: not a view")
+        cv2.imwrite(str(tmp_path / f"{k:04d}.jpg"), im, [cv2.IMWRITE_JPEG_QUALITY, 100])
+        _write_strecha_camera(tmp_path / f"{k:04d}.jpg.camera", K, R, C, w, h)
+    paths, Ks, Ts = E.load_strecha(str(tmp_path))
+    size = E.STRECHA_SIZE
+    Kn = E.scale_intrinsics(K, size[0] / w, size[1] / h)
+    for p in paths:
+        g = E.to_gray_u8(cv2.cvtColor(cv2.imread(p, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB))
+        images.append(E.resize_u8(g, *size))
+    # A well-conditioned scene (a narrow baseline against the depth leaves a family of poses
+    # within the protocol's 0.5 px, as real pairs can).
+    X = np.concatenate([rng.uniform(-4, 6, (300, 1)), rng.uniform(-3, 3, (300, 1)), rng.uniform(4, 9, (300, 1))], 1)
+    res = E.eval_strecha([_ExactMatcher(images, [Kn] * 5, list(Ts), X)], str(tmp_path), verbose=False)
+    s = res["methods"]["exact"]
+    # (i, i+1..3) over 5 views: 4 + 3 + 2 pairs.
+    assert [(r["i"], r["j"]) for r in s["per_pair"]] == [(0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (1, 4),
+                                                         (2, 3), (2, 4), (3, 4)]
+    assert s["pairs"] == 9 and s["failures"] == 0 and s["auc@5"] > 0.99 and s["auc@5_orders_mean"] > 0.99
+    assert res["params"]["gaps"] == [1, 2, 3] and res["params"]["size"] == [640, 416]
+    md = E.to_markdown({"meta": {}, "sets": {f"strecha:{tmp_path}": res}})
+    assert "pairs (i, i+1/2/3)" in md and "| exact |" in md

@@ -11,6 +11,7 @@ import cv2
 
 from ..matchers import MgwMatcher, SiftMatcher, TorchMatcher
 from .homography import HOMOGRAPHY_PHOTOS, HOMOGRAPHY_SEED
+from .pose import STRECHA_SIZE
 from .report import SetSpec, evaluate_all, json_safe, to_markdown
 
 def _parse_size(s: str) -> Tuple[int, int]:
@@ -40,12 +41,15 @@ def _build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--threshold", type=float, default=None,
                     help="coarse threshold for the torch and Rust matchers (default: the model's)")
     ap.add_argument("--sets", default="motorcycle,homography",
-                    help="comma-separated: motorcycle, homography, dataset:DIR (default motorcycle,homography)")
+                    help="comma-separated: motorcycle, homography, dataset:DIR, strecha:SCENE_DIR "
+                         "(default motorcycle,homography)")
     ap.add_argument("--photos", default=",".join(HOMOGRAPHY_PHOTOS), help="homography: skimage.data photo names")
     ap.add_argument("--pairs-per-photo", type=int, default=10, help="homography: pairs per photo (default 10)")
     ap.add_argument("--seed", type=int, default=HOMOGRAPHY_SEED, help=f"homography seed (default {HOMOGRAPHY_SEED})")
     ap.add_argument("--max-pairs", type=int, default=100, help="dataset: at most this many pairs, evenly spaced (0 = all)")
     ap.add_argument("--size", type=_parse_size, default=(640, 480), help="dataset: network size WxH (default 640x480)")
+    ap.add_argument("--strecha-size", type=_parse_size, default=STRECHA_SIZE,
+                    help="strecha: network size WxH (default 640x416, the protocol's)")
     ap.add_argument("--out", default=None, help="JSON report (everything, per-pair numbers included)")
     ap.add_argument("--markdown", default=None, help="markdown report (one table per set)")
     ap.add_argument("--quiet", action="store_true", help="no per-pair progress lines")
@@ -98,10 +102,13 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                              "pairs_per_photo": args.pairs_per_photo, "seed": args.seed}))
         elif s.startswith("dataset:"):
             sets.append((s, {"max_pairs": args.max_pairs or None, "size": args.size}))
+        elif s.startswith("strecha:"):
+            sets.append((s, {"size": args.strecha_size}))
         elif s == "motorcycle":
             sets.append(s)
         else:
-            print(f"evaluate: error: unknown set {s!r} (motorcycle, homography, dataset:DIR)", file=sys.stderr)
+            print(f"evaluate: error: unknown set {s!r} (motorcycle, homography, dataset:DIR, strecha:DIR)",
+                  file=sys.stderr)
             return 2
     report = evaluate_all(matchers, sets, verbose=not args.quiet)
     report["meta"]["argv"] = list(sys.argv if argv is None else argv)

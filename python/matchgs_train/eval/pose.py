@@ -1,9 +1,9 @@
 """Protocol 3: relative pose AUC@5/10/20 (LoFTR protocol) on a ``matchgs datagen`` dataset folder
-(EVAL.md)."""
+or a Strecha scene with ground-truth cameras (EVAL.md)."""
 from __future__ import annotations
 
 import os
-from typing import Dict, Optional, Tuple
+from typing import Dict, Optional, Sequence, Tuple
 
 import cv2
 import numpy as np
@@ -50,19 +50,79 @@ def eval_dataset(matchers, dataset_dir: str, max_pairs: Optional[int] = 100, siz
     (squared symmetric epipolar distance < 5e-4, per-pair mean averaged over pairs); and the AUCs
     for each of :data:`RANSAC_ORDERS` shuffles of the same matches (``auc_orders``, their mean
     ``auc@T_orders_mean``), since OpenCV's RANSAC result depends on the input order."""
-    w, h = size
-    if w % 32 or h % 32:
-        raise ValueError(f"eval_dataset: size {w}x{h} must be a multiple of 32")
     Ks, Ts, pairs = load_dataset(dataset_dir)
     sel = _select(len(pairs), max_pairs)
+    paths = [os.path.join(dataset_dir, "images", f"{i:06d}.png") for i in range(len(Ks))]
+    label = f"dataset {os.path.basename(os.path.normpath(dataset_dir))}"
+    methods = _eval_pose_pairs(matchers, paths, Ks, Ts, [tuple(int(v) for v in pairs[p]) for p in sel],
+                               [int(p) for p in sel], size, label, verbose)
+    return {
+        "set": f"dataset:{dataset_dir}",
+        "params": {"dataset_dir": os.path.abspath(dataset_dir), "size": list(size), "max_pairs": max_pairs,
+                   "pairs_total": int(len(pairs)), "pairs_used": [int(v) for v in sel],
+                   "ransac": {"thr_px": 0.5, "conf": 0.99999}, "epi_thr": EPI_THR},
+        "methods": methods,
+    }
+
+
+STRECHA_GAPS = (1, 2, 3)
+STRECHA_SIZE = (640, 416)
+
+
+def load_strecha(scene_dir: str):
+    """``(image paths, intrinsics [N,3,3], poses [N,4,4] world->camera)`` of a Strecha scene folder
+    (``NNNN.jpg`` and ``NNNN.jpg.camera``: K, distortion, camera-to-world R, centre C, size; the
+    projection is ``x ~ K R^T (X - C)``, so world->camera is ``[R^T | -R^T C]``)."""
+    names = sorted(f for f in os.listdir(scene_dir) if f.endswith(".jpg") and os.path.exists(
+        os.path.join(scene_dir, f + ".camera")))
+    if not names:
+        raise FileNotFoundError(f"load_strecha: no NNNN.jpg with NNNN.jpg.camera in {scene_dir}")
+    Ks, Ts = [], []
+    for n in names:
+        cam = os.path.join(scene_dir, n + ".camera")
+        with open(cam) as f:
+            rows = [[float(v) for v in line.split()] for line in f if line.strip()]
+        if len(rows) < 8 or any(len(r) != 3 for r in rows[:3] + rows[4:8]):
+            raise ValueError(f"load_strecha: {cam}: expected K (3 rows), distortion, R (3 rows), C")
+        K, R, C = np.array(rows[0:3]), np.array(rows[4:7]), np.array(rows[7])
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = R.T, -R.T @ C
+        Ks.append(K)
+        Ts.append(T)
+    return [os.path.join(scene_dir, n) for n in names], np.stack(Ks), np.stack(Ts)
+
+
+def eval_strecha(matchers, scene_dir: str, size: Tuple[int, int] = STRECHA_SIZE,
+                 gaps: Sequence[int] = STRECHA_GAPS, verbose: bool = True) -> dict:
+    """The Strecha development protocol (``shared/data/strecha/README.md``): pairs ``(i, i + g)``
+    for every gap ``g`` of ``gaps``, images resized to ``size`` with K scaled, then the LoFTR pose
+    protocol of :func:`eval_dataset` (every pair; the same report)."""
+    paths, Ks, Ts = load_strecha(scene_dir)
+    pairs = [(i, i + g) for i in range(len(paths)) for g in gaps if i + g < len(paths)]
+    label = f"strecha {os.path.basename(os.path.normpath(scene_dir))}"
+    methods = _eval_pose_pairs(matchers, paths, Ks, Ts, pairs, list(range(len(pairs))), size, label, verbose)
+    return {
+        "set": f"strecha:{scene_dir}",
+        "params": {"dataset_dir": os.path.abspath(scene_dir), "size": list(size), "gaps": list(gaps),
+                   "pairs_total": len(pairs), "pairs_used": list(range(len(pairs))),
+                   "ransac": {"thr_px": 0.5, "conf": 0.99999}, "epi_thr": EPI_THR},
+        "methods": methods,
+    }
+
+
+def _eval_pose_pairs(matchers, paths, Ks, Ts, pairs, pair_ids, size, label, verbose) -> dict:
+    """The pose protocol's loop and summary: view ``i`` is image ``paths[i]`` with intrinsics
+    ``Ks[i]`` and world->camera pose ``Ts[i]``; ``pairs`` the ``(i, j)`` to match."""
+    w, h = size
+    if w % 32 or h % 32:
+        raise ValueError(f"pose protocol: size {w}x{h} must be a multiple of 32")
     cache: Dict[int, Tuple[np.ndarray, np.ndarray]] = {}
 
     def view(i: int):
         if i not in cache:
-            p = os.path.join(dataset_dir, "images", f"{i:06d}.png")
-            bgr = cv2.imread(p, cv2.IMREAD_COLOR)
+            bgr = cv2.imread(paths[i], cv2.IMREAD_COLOR)
             if bgr is None:
-                raise FileNotFoundError(f"eval_dataset: cannot read {p}")
+                raise FileNotFoundError(f"pose protocol: cannot read {paths[i]}")
             g = to_gray_u8(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
             H0, W0 = g.shape
             cache[i] = (resize_u8(g, w, h), scale_intrinsics(Ks[i], w / W0, h / H0))
@@ -72,9 +132,8 @@ def eval_dataset(matchers, dataset_dir: str, max_pairs: Optional[int] = 100, siz
 
     names = unique_names(matchers)
     per = {n: [] for n in names}
-    prog = Progress(f"dataset {os.path.basename(os.path.normpath(dataset_dir))}", len(sel), verbose)
-    for p in sel:
-        i, j = (int(v) for v in pairs[p])
+    prog = Progress(label, len(pairs), verbose)
+    for p, (i, j) in zip(pair_ids, pairs):
         img0, K0 = view(i)
         img1, K1 = view(j)
         T = Ts[j] @ np.linalg.inv(Ts[i])
@@ -111,10 +170,4 @@ def eval_dataset(matchers, dataset_dir: str, max_pairs: Optional[int] = 100, siz
         s["reported_ms"] = mean_skip_none([r["reported_ms"] for r in rows])
         s["per_pair"] = rows
         methods[name] = s
-    return {
-        "set": f"dataset:{dataset_dir}",
-        "params": {"dataset_dir": os.path.abspath(dataset_dir), "size": list(size), "max_pairs": max_pairs,
-                   "pairs_total": int(len(pairs)), "pairs_used": [int(v) for v in sel],
-                   "ransac": {"thr_px": 0.5, "conf": 0.99999}, "epi_thr": EPI_THR},
-        "methods": methods,
-    }
+    return methods

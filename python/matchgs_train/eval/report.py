@@ -14,7 +14,7 @@ import numpy as np
 
 from .common import RANSAC_ORDERS, unique_names
 from .homography import eval_homography
-from .pose import eval_dataset
+from .pose import eval_dataset, eval_strecha
 from .stereo import eval_motorcycle
 
 SetSpec = Union[str, Tuple[str, dict]]
@@ -43,7 +43,7 @@ def machine_info() -> dict:
 
 def evaluate_all(matchers, sets: Sequence[SetSpec] = ("motorcycle", "homography"), verbose: bool = True) -> dict:
     """Runs each set on all matchers. ``sets`` items: ``"motorcycle"``, ``"homography"``,
-    ``"dataset:DIR"``, or ``(name, kwargs)`` with the keyword arguments of the protocol function
+    ``"dataset:DIR"``, ``"strecha:DIR"``, or ``(name, kwargs)`` with the keyword arguments of the protocol function
     (e.g. ``("homography", {"pairs_per_photo": 3})``, ``("dataset:/data/ds", {"max_pairs": 50})``).
     Returns ``{"meta": {...}, "methods": [names], "sets": {key: result}}`` (plain Python types,
     floats may be inf/nan: see :func:`json_safe`)."""
@@ -59,8 +59,10 @@ def evaluate_all(matchers, sets: Sequence[SetSpec] = ("motorcycle", "homography"
             res = eval_homography(matchers, verbose=verbose, **kw)
         elif name.startswith("dataset:"):
             res = eval_dataset(matchers, name.split(":", 1)[1], verbose=verbose, **kw)
+        elif name.startswith("strecha:"):
+            res = eval_strecha(matchers, name.split(":", 1)[1], verbose=verbose, **kw)
         else:
-            raise ValueError(f"unknown set {name!r} (motorcycle, homography, dataset:DIR)")
+            raise ValueError(f"unknown set {name!r} (motorcycle, homography, dataset:DIR, strecha:DIR)")
         key = name
         while key in out["sets"]:
             key += "'"
@@ -136,7 +138,7 @@ def to_markdown(report: dict) -> str:
     if "torch_threads" in mach:
         lines.append(f"- torch {mach.get('torch')} with {mach['torch_threads']} threads, OpenCV {mach.get('opencv')}")
     for key, res in report.get("sets", {}).items():
-        kind = "dataset" if key.startswith("dataset") else key.rstrip("'")
+        kind = "dataset" if key.startswith(("dataset", "strecha")) else key.rstrip("'")
         cols = _COLUMNS[kind]
         lines += ["", f"## {key}", ""]
         p = res.get("params", {})
@@ -147,7 +149,8 @@ def to_markdown(report: dict) -> str:
             lines.append(f"Middlebury Motorcycle at {p.get('size')} (scored at {p.get('original_size')}); "
                          "PCK over matches with valid GT; pose: LoFTR RANSAC 0.5 px vs R=I, t=-x.")
         else:
-            lines.append(f"{p.get('dataset_dir')}: {len(p.get('pairs_used', []))} of {p.get('pairs_total')} pairs at "
+            gaps = f", pairs (i, i+{'/'.join(str(g) for g in p['gaps'])})" if "gaps" in p else ""
+            lines.append(f"{p.get('dataset_dir')}{gaps}: {len(p.get('pairs_used', []))} of {p.get('pairs_total')} pairs at "
                          f"{p.get('size')}; LoFTR RANSAC 0.5 px; AUC in %; epi prec: sq. sym. epipolar dist < 5e-4.")
         lines += ["", "| method | " + " | ".join(c[0] for c in cols) + " |",
                   "|---|" + "---|" * len(cols)]
