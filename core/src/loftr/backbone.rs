@@ -12,9 +12,9 @@
 //!
 //! Memory, per image: whole maps only where a later layer reads all of them: `x1` and `half` at 1/2
 //! and `quarter` at 1/4, plus two bands at 1/2. `half` holds layer1's temporary, then every 1/4
-//! and 1/8 map of layer2 and layer3 ([`HalfParts`]). A block's second convolution is added to its
+//! and 1/8 map of layer2 and layer3 (`HalfParts`). A block's second convolution is added to its
 //! skip band by band, and the FPN at 1/2 (the sum and its two convolutions) runs band by band, the
-//! halo rows recomputed per band ([`FpnTail`]). The scratch is planned by [`plan`].
+//! halo rows recomputed per band (`FpnTail`). The scratch is planned by [`plan`].
 //!
 //! In int8 files, on a backend with a dot-product integer kernel
 //! ([`int8_pays`](super::transformer::int8_pays)), the 3x3 convolutions run on the int8 weights
@@ -56,14 +56,14 @@ scratch_layout! {
         plane: f32,
         /// `x0`, then `x1` (1/2), then the FPN's middle 1/2 map's source.
         x1: f32,
-        /// 1/2: layer1's temporary, then layer2 and layer3 ([`HalfParts`]).
+        /// 1/2: layer1's temporary, then layer2 and layer3 (`HalfParts`).
         half: f32,
         /// 1/4: layer2's first convolutions, then the FPN's 1/4 maps.
         quarter: f32,
-        /// [`BAND`] + [`TAIL_EXTRA`] rows at 1/2 of the widest map (a block's second convolution,
+        /// [`BAND`] + `TAIL_EXTRA` rows at 1/2 of the widest map (a block's second convolution,
         /// the FPN's middle map).
         band: f32,
-        /// [`BAND`] + [`TAIL_EXTRA`] rows of the FPN's 1/2 sum.
+        /// [`BAND`] + `TAIL_EXTRA` rows of the FPN's 1/2 sum.
         sum_band: f32,
         /// The 3x3 convolutions' packing and staging scratch (f32 or int8).
         conv: f32,

@@ -3,7 +3,7 @@
 //! sides; every value is `act((sum over ky, then kx, in order of w[co][ky][kx] * x[2y+ky-3][2x+kx-3]) + b[co])`.
 //!
 //!
-//! The scalar backend runs that order; the SIMD ones ([`simd`]) one FMA chain over the same taps
+//! The scalar backend runs that order; the SIMD ones (`simd.rs`) one FMA chain over the same taps
 //! in the same order, vectors along output columns, output rows split into tasks (the split does
 //! not change any bit: every output is computed alone).
 
