@@ -219,6 +219,23 @@ def symmetric_epipolar_distance(k0, k1, T_0to1, K0, K1) -> np.ndarray:
     return d
 
 
+def epipolar_distance_px(k0, k1, T_0to1, K0, K1) -> np.ndarray:
+    """Mean of the two point-to-epipolar-line distances in pixels: with ``F = K1^-T E K0^-1``,
+    ``(|x1^T F x0| / |(F x0)_12| + |x1^T F x0| / |(F^T x1)_12|) / 2`` for pixel points x0, x1 (the
+    precision of correct matches, where the pose protocol's 0.5 px RANSAC threshold bites)."""
+    k0 = _as_points(k0)
+    k1 = _as_points(k1)
+    E = essential_from_pose(T_0to1)
+    F = np.linalg.inv(np.asarray(K1, np.float64)).T @ E @ np.linalg.inv(np.asarray(K0, np.float64))
+    p0 = np.concatenate([k0, np.ones((len(k0), 1))], 1)
+    p1 = np.concatenate([k1, np.ones((len(k1), 1))], 1)
+    Fp0 = p0 @ F.T
+    Ftp1 = p1 @ F
+    r = np.abs(np.sum(p1 * Fp0, -1))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return 0.5 * (r / np.hypot(Fp0[:, 0], Fp0[:, 1]) + r / np.hypot(Ftp1[:, 0], Ftp1[:, 1]))
+
+
 def epipolar_precision(k0, k1, T_0to1, K0, K1, thr: float = 5e-4) -> float:
     """Fraction of matches with squared symmetric epipolar distance ``< thr`` (5e-4: LoFTR's
     ScanNet ``EPI_ERR_THR``); 0 matches give 0 (as upstream ``epidist_prec``)."""

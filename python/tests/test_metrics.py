@@ -436,6 +436,20 @@ def test_strecha_protocol_pairs_every_gap_and_scores_a_perfect_matcher(tmp_path)
     assert [(r["i"], r["j"]) for r in s["per_pair"]] == [(0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (1, 4),
                                                          (2, 3), (2, 4), (3, 4)]
     assert s["pairs"] == 9 and s["failures"] == 0 and s["auc@5"] > 0.99 and s["auc@5_orders_mean"] > 0.99
+    assert s["epi@0.5px"] == 1.0 and s["epi@1.0px"] == 1.0 and s["median_epi_px"] < 1e-6
     assert res["params"]["gaps"] == [1, 2, 3] and res["params"]["size"] == [640, 416]
     md = E.to_markdown({"meta": {}, "sets": {f"strecha:{tmp_path}": res}})
     assert "pairs (i, i+1/2/3)" in md and "| exact |" in md
+
+
+def test_pixel_epipolar_distance_on_a_rectified_pair():
+    K = np.array([[500.0, 0, 319.5], [0, 500.0, 239.5], [0, 0, 1]])
+    T = np.eye(4)
+    T[:3, 3] = [-1.0, 0.0, 0.0]  # rectified: epipolar lines are the image rows
+    rng = np.random.default_rng(9)
+    k0 = rng.uniform([0, 0], [640, 480], (50, 2))
+    dy = rng.uniform(-3, 3, 50)
+    k1 = k0 + np.stack([rng.uniform(-40, 0, 50), dy], 1)
+    d = M.epipolar_distance_px(k0, k1, T, K, K)
+    assert np.allclose(d, np.abs(dy), atol=1e-9)
+    assert M.epipolar_distance_px(np.zeros((0, 2)), np.zeros((0, 2)), T, K, K).shape == (0,)

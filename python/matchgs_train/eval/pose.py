@@ -14,6 +14,8 @@ from .common import RANSAC_ORDERS, Progress, mean_skip_none, median_skip_none, r
 
 POSE_AUC_DEG = (5, 10, 20)
 EPI_THR = 5e-4
+# Pixel epipolar-distance thresholds of the per-pair precision columns (fine accuracy).
+EPI_PX = (0.5, 1.0)
 
 
 def scale_intrinsics(K: np.ndarray, sx: float, sy: float) -> np.ndarray:
@@ -144,6 +146,10 @@ def _eval_pose_pairs(matchers, paths, Ks, Ts, pairs, pair_ids, size, label, verb
             r.update(M.pose_error(k0, k1, K0, K1, T))
             r["order_errs"] = [M.pose_error(k0, k1, K0, K1, T, order_seed=k)["err"] for k in range(RANSAC_ORDERS)]
             r["epi_prec"] = M.epipolar_precision(k0, k1, T, K0, K1, EPI_THR)
+            d_px = M.epipolar_distance_px(k0, k1, T, K0, K1)
+            for t in EPI_PX:
+                r[f"epi@{t}px"] = float(np.mean(d_px < t)) if len(d_px) else 0.0
+            r["median_epi_px"] = float(np.median(d_px)) if len(d_px) else None
             r["wall_ms"] = wall
             r["reported_ms"] = rep
             per[name].append(r)
@@ -157,6 +163,9 @@ def _eval_pose_pairs(matchers, paths, Ks, Ts, pairs, pair_ids, size, label, verb
         s.update(M.error_auc(errs, POSE_AUC_DEG))
         s["matches"] = mean_skip_none([r["matches"] for r in rows])
         s["epi_prec"] = mean_skip_none([r["epi_prec"] for r in rows])
+        for t in EPI_PX:
+            s[f"epi@{t}px"] = mean_skip_none([r[f"epi@{t}px"] for r in rows])
+        s["median_epi_px"] = median_skip_none([r["median_epi_px"] for r in rows])
         s["median_err"] = median_skip_none(errs)
         by_order = [M.error_auc([r["order_errs"][k] for r in rows], POSE_AUC_DEG) for k in range(RANSAC_ORDERS)]
         s["auc_orders"] = by_order

@@ -123,6 +123,8 @@ _COLUMNS = {
                 ("AUC@20", "auc@20", "pct"),
                 (f"AUC@5/10/20, mean of {RANSAC_ORDERS} RANSAC input orders", "auc_orders_summary", "str"),
                 ("matches/pair", "matches", "f1"), ("epi prec", "epi_prec", "f3"),
+                ("epi <0.5 px", "epi@0.5px", "f3"), ("epi <1 px", "epi@1.0px", "f3"),
+                ("median epi px", "median_epi_px", "f2"),
                 ("median err deg", "median_err", "f2"), ("failures", "failures", "int"), ("ms/pair", "wall_ms", "f1"),
                 ("reported ms", "reported_ms", "f1")],
 }
