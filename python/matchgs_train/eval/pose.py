@@ -96,7 +96,7 @@ def load_strecha(scene_dir: str):
 
 def eval_strecha(matchers, scene_dir: str, size: Tuple[int, int] = STRECHA_SIZE,
                  gaps: Sequence[int] = STRECHA_GAPS, verbose: bool = True) -> dict:
-    """The Strecha development protocol (``shared/data/strecha/README.md``): pairs ``(i, i + g)``
+    """The Strecha development protocol (EVAL.md, ``strecha:SCENE_DIR``): pairs ``(i, i + g)``
     for every gap ``g`` of ``gaps``, images resized to ``size`` with K scaled, then the LoFTR pose
     protocol of :func:`eval_dataset` (every pair; the same report)."""
     paths, Ks, Ts = load_strecha(scene_dir)
