@@ -66,15 +66,7 @@ pub(crate) fn load_layer<'s>(ld: &mut Loader<'s>, config: &ModelConfig, i: usize
     let (mlp0_q, mlp2_q) =
         (QuantLinear::of(ld.raw(&mlp0_name)?, hd, 2 * d), QuantLinear::of(ld.raw(&mlp2_name)?, d, hd));
     // The f32 MLP matrices are needed unless both run on the integer kernel.
-    let both_int8 = mlp0_q.is_some() && mlp2_q.is_some();
-    let mut mlp = |name: &crate::weights::Name, dims: &[usize]| {
-        if both_int8 {
-            ld.get_unless_int8(name, dims)
-        } else {
-            ld.get(name, dims)
-        }
-    };
-    let (mlp0, mlp2) = (mlp(&mlp0_name, &[hd, 2 * d])?, mlp(&mlp2_name, &[d, hd])?);
+    let (mlp0, mlp2) = ld.get_pair_unless_int8((&mlp0_name, &[hd, 2 * d]), (&mlp2_name, &[d, hd]))?;
     Ok(LayerWeights {
         mlp0_q,
         mlp2_q,

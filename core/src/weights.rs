@@ -82,6 +82,22 @@ impl<'s> Loader<'s> {
         self.as_f32(t)
     }
 
+    /// Two matrices that run on the integer kernel only together (an MLP): both as
+    /// [`Loader::get_unless_int8`] when both are stored as int8, else both widened
+    /// ([`Loader::get`]).
+    pub(crate) fn get_pair_unless_int8(
+        &mut self,
+        (n0, d0): (&Name, &[usize]),
+        (n1, d1): (&Name, &[usize]),
+    ) -> Result<(&'s [f32], &'s [f32]), Error> {
+        let is_int8 = |d: TensorData| matches!(d, TensorData::I8 { .. });
+        if is_int8(self.raw(n0)?) && is_int8(self.raw(n1)?) {
+            Ok((self.get_unless_int8(n0, d0)?, self.get_unless_int8(n1, d1)?))
+        } else {
+            Ok((self.get(n0, d0)?, self.get(n1, d1)?))
+        }
+    }
+
     /// Whether `t` is int8 and the integer kernels will run it.
     fn runs_int8(&self, t: &matchgs_weights::Tensor) -> bool {
         self.int8_kernels && matches!(t.data, TensorData::I8 { .. })

@@ -15,6 +15,9 @@ use matchgs_core::kernels::Kernels;
 use matchgs_core::rope;
 use matchgs_core::tensor::{Slab, SlabMut};
 
+mod common;
+use common::Reversed;
+
 const BE: Kernels = Kernels::SCALAR;
 
 struct Rng(u64);
@@ -300,16 +303,6 @@ fn rope_frequencies_follow_the_reference_rounding() {
 #[test]
 fn up2_align_corners_matches_the_formula_and_any_task_split() {
     use matchgs_core::kernels::resize::up2_align_corners;
-    struct Reversed(usize);
-    // SAFETY: each index of 0..n once, before returning.
-    unsafe impl matchgs_core::Parallel for Reversed {
-        fn tasks(&self) -> usize {
-            self.0
-        }
-        fn run(&self, n: usize, task: &(dyn Fn(usize) + Sync)) {
-            (0..n).rev().for_each(task);
-        }
-    }
     let mut r = Rng(77);
     for &(c, h, w) in &[(1usize, 1usize, 1usize), (3, 2, 5), (2, 7, 70), (5, 4, 33)] {
         let src = r.vec(c * h * w);

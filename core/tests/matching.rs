@@ -14,6 +14,9 @@ use matchgs_core::workspace::ImageDims;
 use matchgs_core::{CoarseMatch, Inspector, MatchMode};
 use matchgs_core::{Parallel, Sequential};
 
+mod common;
+use common::Reversed;
+
 const BE: Kernels = Kernels::SCALAR;
 
 struct Rng(u64);
@@ -106,18 +109,6 @@ fn reference(s: &SimInputs, setup: &MatchSetup) -> (Vec<CoarseMatch>, Vec<f32>) 
         }
     }
     (matches, conf)
-}
-
-/// Runs the tasks in reverse order, as an executor may.
-struct Reversed(usize);
-// SAFETY: each index of 0..n is visited once before `run` returns.
-unsafe impl Parallel for Reversed {
-    fn tasks(&self) -> usize {
-        self.0
-    }
-    fn run(&self, n: usize, task: &(dyn Fn(usize) + Sync)) {
-        (0..n).rev().for_each(task);
-    }
 }
 
 fn run_tiled(s: &SimInputs, setup: &MatchSetup, par: &dyn Parallel) -> (Vec<CoarseMatch>, Vec<f32>) {

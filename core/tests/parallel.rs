@@ -2,8 +2,6 @@
 //! on every backend this CPU runs, for f32 and int8 weights, EfficientLoFTR and LoFTR, and the
 //! workspace for `tasks` tasks is exact.
 
-use std::sync::atomic::{AtomicUsize, Ordering};
-
 use matchgs_convert::random::{loftr_options_for, loftr_training_form, options_for, training_form};
 use matchgs_convert::{convert_eloftr, convert_loftr, to_mgw, TargetDtype};
 use matchgs_core::{
@@ -12,42 +10,8 @@ use matchgs_core::{
 };
 use matchgs_weights::{AlignedVec, HeadConfig, ModelConfig, WeightsFile};
 
-/// Real threads claiming tasks from a counter (the runtime's executor, in test form).
-struct Threads(usize);
-// SAFETY: every index is claimed once from the counter; the scope joins all threads.
-unsafe impl Parallel for Threads {
-    fn tasks(&self) -> usize {
-        self.0
-    }
-    fn run(&self, n: usize, task: &(dyn Fn(usize) + Sync)) {
-        let next = AtomicUsize::new(0);
-        let work = || loop {
-            let i = next.fetch_add(1, Ordering::Relaxed);
-            if i >= n {
-                break;
-            }
-            task(i);
-        };
-        std::thread::scope(|s| {
-            for _ in 1..self.0 {
-                s.spawn(work);
-            }
-            work();
-        });
-    }
-}
-
-/// `tasks` tasks run last to first on the calling thread (a different order than any pool).
-struct Reversed(usize);
-// SAFETY: each index of 0..n once, before returning.
-unsafe impl Parallel for Reversed {
-    fn tasks(&self) -> usize {
-        self.0
-    }
-    fn run(&self, n: usize, task: &(dyn Fn(usize) + Sync)) {
-        (0..n).rev().for_each(task);
-    }
-}
+mod common;
+use common::{Reversed, Threads};
 
 fn config(head: bool) -> ModelConfig {
     let mut c = ModelConfig::released_eloftr();

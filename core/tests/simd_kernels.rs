@@ -17,6 +17,9 @@ use matchgs_core::kernels::{Backend, Kernels};
 use matchgs_core::tensor::{Slab, SlabMut};
 use matchgs_core::Sequential;
 
+mod common;
+use common::Reversed;
+
 const TOL: f64 = 1e-5;
 
 struct Rng(u64);
@@ -277,18 +280,6 @@ fn conv1x1_simd_equals_scalar() {
         let mut got = vec![0.0; cout * 4 * w];
         conv1x1_rows(be, &wt, &input, &mut SlabMut::rows(&mut got, cout, h, w, 3, 4).unwrap(), 3, 7, false).unwrap();
         assert!(rel_err(&got, &want) <= TOL, "{} window", be.name());
-    }
-}
-
-/// `tasks` tasks run last to first on the calling thread.
-struct Reversed(usize);
-// SAFETY: each index of 0..n once, before returning.
-unsafe impl matchgs_core::Parallel for Reversed {
-    fn tasks(&self) -> usize {
-        self.0
-    }
-    fn run(&self, n: usize, task: &(dyn Fn(usize) + Sync)) {
-        (0..n).rev().for_each(task);
     }
 }
 

@@ -11,6 +11,9 @@ use matchgs_core::kernels::{Backend, Kernels};
 use matchgs_core::tensor::{Slab, SlabMut};
 use matchgs_core::{Parallel, Sequential};
 
+mod common;
+use common::{Reversed, Threads};
+
 /// F(4x4) rounds worse than the other kernels (about 8e-6 at 196-256 channels, against 2e-6
 /// for the direct kernel): twice that leaves a margin for other backends and data.
 const TOL: f64 = 2e-5;
@@ -37,43 +40,6 @@ fn simd_paths() -> Vec<Kernels> {
         }
     }
     v
-}
-
-/// Real threads claiming tasks from a counter.
-struct Threads(usize);
-// SAFETY: every index is claimed once from the counter; the scope joins all threads.
-unsafe impl Parallel for Threads {
-    fn tasks(&self) -> usize {
-        self.0
-    }
-    fn run(&self, n: usize, task: &(dyn Fn(usize) + Sync)) {
-        let next = std::sync::atomic::AtomicUsize::new(0);
-        let work = || loop {
-            let i = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-            if i >= n {
-                break;
-            }
-            task(i);
-        };
-        std::thread::scope(|s| {
-            for _ in 1..self.0 {
-                s.spawn(work);
-            }
-            work();
-        });
-    }
-}
-
-/// `tasks` tasks run last to first on the calling thread.
-struct Reversed(usize);
-// SAFETY: each index of 0..n once, before returning.
-unsafe impl Parallel for Reversed {
-    fn tasks(&self) -> usize {
-        self.0
-    }
-    fn run(&self, n: usize, task: &(dyn Fn(usize) + Sync)) {
-        (0..n).rev().for_each(task);
-    }
 }
 
 /// (max |got - want|, that over max |want|).

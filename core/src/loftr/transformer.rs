@@ -186,15 +186,7 @@ pub(crate) fn load_layer<'s>(ld: &mut Loader<'s>, which: &str, i: usize, d: usiz
     let p = |m: &str| name!("{which}.layers.{i}.{m}");
     let (n0, n2) = (p("mlp.0.weight"), p("mlp.2.weight"));
     let (mlp0_q, mlp2_q) = (QuantLinear::of(ld.raw(&n0)?, 2 * d, 2 * d), QuantLinear::of(ld.raw(&n2)?, d, 2 * d));
-    let both_int8 = mlp0_q.is_some() && mlp2_q.is_some();
-    let mut mlp = |name: &crate::weights::Name, dims: &[usize]| {
-        if both_int8 {
-            ld.get_unless_int8(name, dims)
-        } else {
-            ld.get(name, dims)
-        }
-    };
-    let (mlp0, mlp2) = (mlp(&n0, &[2 * d, 2 * d])?, mlp(&n2, &[d, 2 * d])?);
+    let (mlp0, mlp2) = ld.get_pair_unless_int8((&n0, &[2 * d, 2 * d]), (&n2, &[d, 2 * d]))?;
     Ok(LayerWeights {
         q: ld.get(&p("q_proj.weight"), &[d, d])?,
         k: ld.get(&p("k_proj.weight"), &[d, d])?,

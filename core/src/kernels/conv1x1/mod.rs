@@ -44,12 +44,7 @@ pub fn conv1x1_rows_with(
     if be.backend() == Backend::Scalar || a >= b || cin == 0 || cout == 0 || w == 0 {
         return conv1x1_rows(be, weight, input, out, a, b, accumulate);
     }
-    if weight.len() != cin * cout || input.w != w {
-        return Err(internal("conv1x1 shapes"));
-    }
-    if a < input.row0 || b > input.row0 + input.rows || a < out.row0 || b > out.row0 + out.rows {
-        return Err(internal("conv1x1 rows outside slabs"));
-    }
+    check(weight, input, out, a, b)?;
     let tasks = task_count(par, b - a);
     let wlen = cout.div_ceil(PANEL_N) * PANEL_N * cin;
     let slot = PIXELS * (cin + cout);
@@ -108,15 +103,9 @@ pub fn conv1x1_rows(
     b: usize,
     accumulate: bool,
 ) -> Result<(), Error> {
-    let (cin, cout) = (input.c, out.c);
-    if weight.len() != cin * cout || input.w != out.w {
-        return Err(internal("conv1x1 shapes"));
-    }
+    check(weight, input, out, a, b)?;
     if a >= b {
         return Ok(());
-    }
-    if a < input.row0 || b > input.row0 + input.rows || a < out.row0 || b > out.row0 + out.rows {
-        return Err(internal("conv1x1 rows outside slabs"));
     }
     match be.backend() {
         Backend::Scalar => scalar(weight, input, out, a, b, accumulate),
@@ -138,6 +127,17 @@ pub fn conv1x1_rows(
             Ok(())
         }
     }
+}
+
+/// The shapes agree and both slabs hold rows `[a, b)` (no rows to hold when `a >= b`).
+fn check(weight: &[f32], input: &Slab, out: &SlabMut, a: usize, b: usize) -> Result<(), Error> {
+    if weight.len() != input.c * out.c || input.w != out.w {
+        return Err(internal("conv1x1 shapes"));
+    }
+    if a < b && (a < input.row0 || b > input.row0 + input.rows || a < out.row0 || b > out.row0 + out.rows) {
+        return Err(internal("conv1x1 rows outside slabs"));
+    }
+    Ok(())
 }
 
 fn scalar(weight: &[f32], input: &Slab, out: &mut SlabMut, a: usize, b: usize, accumulate: bool) -> Result<(), Error> {

@@ -92,7 +92,7 @@ fn task_len_upto(ow: usize, cin: usize, cout: usize, lanes: usize, mb: usize) ->
         .unwrap_or(0)
 }
 
-fn gcd(a: usize, b: usize) -> usize {
+pub(super) fn gcd(a: usize, b: usize) -> usize {
     if b == 0 {
         a
     } else {
@@ -101,7 +101,7 @@ fn gcd(a: usize, b: usize) -> usize {
 }
 
 /// The (lanes, packed block) pairs of the SIMD backends, for sizes that hold on every one.
-const SHAPES: [(usize, usize); 3] = [(16, PACK_M), (8, 16), (4, 16)];
+pub(super) const SHAPES: [(usize, usize); 3] = [(16, PACK_M), (8, 16), (4, 16)];
 
 /// Floats of one task's scratch for input width `w` (every backend).
 pub(crate) fn task_len(cin: usize, cout: usize, w: usize) -> usize {
@@ -113,28 +113,39 @@ pub(crate) fn task_len(cin: usize, cout: usize, w: usize) -> usize {
 /// `c * np * cin + (co / nr) * cin * nr + ci * nr + co % nr` (`nr` = panel width, `np` = `cout`
 /// rounded up to it; zero past `cout`).
 pub(crate) fn pack(be: Kernels, conv: &Conv3x3, out: &mut [f32]) -> Result<(), Error> {
+    pack_components(be, conv, out, transform_filter)
+}
+
+/// The packing of [`pack`] for `N` components per filter, `transform` giving a filter's
+/// components (F(2x2): 16, F(4x4): 36, `winograd4::pack`).
+pub(super) fn pack_components<const N: usize>(
+    be: Kernels,
+    conv: &Conv3x3,
+    out: &mut [f32],
+    transform: fn(&[f32]) -> [f32; N],
+) -> Result<(), Error> {
     let (cin, cout) = (conv.cin, conv.cout);
     let nr = panel_cols(be);
     let np = cout.div_ceil(nr) * nr;
     let comp = np * cin;
-    if conv.weight.len() != cout * cin * 9 || out.len() < 16 * comp {
+    if conv.weight.len() != cout * cin * 9 || out.len() < N * comp || nr > PANEL_N {
         return Err(internal("winograd pack bounds"));
     }
     // A panel of `nr` output channels at a time, so that each component's lanes are written
     // contiguously (channels past `cout` zero).
     for (pi, panel_base) in (0..np).step_by(nr).enumerate() {
         for ci in 0..cin {
-            let mut u = [[0.0f32; 16]; PANEL_N];
+            let mut u = [[0.0f32; N]; PANEL_N];
             for (j, uj) in u.iter_mut().enumerate().take(nr) {
-                if let Some(g) =
-                    conv.weight.get(((panel_base + j) * cin + ci) * 9..((panel_base + j) * cin + ci + 1) * 9)
-                {
-                    *uj = transform_filter(g);
+                let at = ((panel_base + j) * cin + ci) * 9;
+                if let Some(g) = conv.weight.get(at..at + 9) {
+                    *uj = transform(g);
                 }
             }
             let at = pi * cin * nr + ci * nr;
-            for c in 0..16 {
-                for (d, uj) in out[c * comp + at..c * comp + at + nr].iter_mut().zip(&u) {
+            for c in 0..N {
+                let dst = out.get_mut(c * comp + at..c * comp + at + nr).ok_or(internal("winograd pack"))?;
+                for (d, uj) in dst.iter_mut().zip(&u) {
                     *d = uj[c];
                 }
             }
@@ -264,7 +275,7 @@ fn task(
 }
 
 /// Input row `y` of channel `ci`: `None` (zeros) outside the map or the rows `input` holds.
-fn input_row<'a>(input: &Slab<'a>, ci: usize, y: isize) -> Option<&'a [f32]> {
+pub(super) fn input_row<'a>(input: &Slab<'a>, ci: usize, y: isize) -> Option<&'a [f32]> {
     if y < 0 || y as usize >= input.h {
         return None;
     }

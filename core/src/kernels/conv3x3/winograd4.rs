@@ -28,11 +28,12 @@
 //! reference kernel instead (correct, with the scalar rounding).
 
 use super::layer::Conv3x3;
+use super::winograd::{gcd, input_row, SHAPES};
 use super::winograd4_simd as wk;
 use crate::error::{internal, Error};
 use crate::kernels::activation::Act;
 use crate::kernels::backend::{Backend, Kernels};
-use crate::kernels::gemm::packed::{gemm_packed_x, pack_rows, panel_cols, PACK_M, PANEL_N};
+use crate::kernels::gemm::packed::{gemm_packed_x, pack_rows, panel_cols, PANEL_N};
 use crate::kernels::simd::lanes;
 use crate::parallel::{run_row_bands_aligned, task_count, Band, Parallel, SharedRows};
 use crate::tensor::{Slab, SlabMut};
@@ -101,17 +102,6 @@ fn task_len_upto(ow: usize, cin: usize, cout: usize, lanes: usize, mb: usize) ->
         .unwrap_or(0)
 }
 
-fn gcd(a: usize, b: usize) -> usize {
-    if b == 0 {
-        a
-    } else {
-        gcd(b, a % b)
-    }
-}
-
-/// The (lanes, packed block) pairs of the SIMD backends, for sizes that hold on every one.
-const SHAPES: [(usize, usize); 3] = [(16, PACK_M), (8, 16), (4, 16)];
-
 /// Floats of one task's scratch for input width `w` (every backend).
 pub(crate) fn task_len(cin: usize, cout: usize, w: usize) -> usize {
     SHAPES.iter().map(|&(l, mb)| task_len_upto(w, cin, cout, l, mb)).max().unwrap_or(0)
@@ -122,32 +112,7 @@ pub(crate) fn task_len(cin: usize, cout: usize, w: usize) -> usize {
 /// `c * np * cin + (co / nr) * cin * nr + ci * nr + co % nr` (`nr` = panel width, `np` = `cout`
 /// rounded up to it; zero past `cout`).
 pub(crate) fn pack(be: Kernels, conv: &Conv3x3, out: &mut [f32]) -> Result<(), Error> {
-    let (cin, cout) = (conv.cin, conv.cout);
-    let nr = panel_cols(be);
-    let np = cout.div_ceil(nr) * nr;
-    let comp = np * cin;
-    if conv.weight.len() != cout * cin * 9 || out.len() < NC * comp || nr > PANEL_N {
-        return Err(internal("winograd4 pack bounds"));
-    }
-    for (pi, panel_base) in (0..np).step_by(nr).enumerate() {
-        for ci in 0..cin {
-            let mut u = [[0.0f32; NC]; PANEL_N];
-            for (j, uj) in u.iter_mut().enumerate().take(nr) {
-                let at = ((panel_base + j) * cin + ci) * 9;
-                if let Some(g) = conv.weight.get(at..at + 9) {
-                    *uj = transform_filter(g);
-                }
-            }
-            let at = pi * cin * nr + ci * nr;
-            for c in 0..NC {
-                let dst = out.get_mut(c * comp + at..c * comp + at + nr).ok_or(internal("winograd4 pack"))?;
-                for (d, uj) in dst.iter_mut().zip(&u) {
-                    *d = uj[c];
-                }
-            }
-        }
-    }
-    Ok(())
+    super::winograd::pack_components(be, conv, out, transform_filter)
 }
 
 /// `G v` for one column `v` of three, `G = [1/4 0 0; -1/6 -1/6 -1/6; -1/6 1/6 -1/6;
@@ -306,15 +271,6 @@ fn task(
         ty += rows;
     }
     Ok(())
-}
-
-/// Input row `y` of channel `ci`: `None` (zeros) outside the map (the caller only asks for rows
-/// of the map that `input` holds).
-fn input_row<'a>(input: &Slab<'a>, ci: usize, y: isize) -> Option<&'a [f32]> {
-    if y < 0 || y as usize >= input.h {
-        return None;
-    }
-    input.row(ci, y as usize)
 }
 
 /// Stages `src` (zeros for a missing row) zero padded by one column on the left and split by
