@@ -16,20 +16,9 @@ use matchgs_core::rope;
 use matchgs_core::tensor::{Slab, SlabMut};
 
 mod common;
-use common::Reversed;
+use common::{Reversed, Rng};
 
 const BE: Kernels = Kernels::SCALAR;
-
-struct Rng(u64);
-impl Rng {
-    fn f(&mut self) -> f32 {
-        self.0 = self.0.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-        ((self.0 >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
-    }
-    fn vec(&mut self, n: usize) -> Vec<f32> {
-        (0..n).map(|_| self.f()).collect()
-    }
-}
 
 #[test]
 fn conv3x3_matches_reference_bit_for_bit() {

@@ -12,22 +12,11 @@ use matchgs_core::tensor::{Slab, SlabMut};
 use matchgs_core::{Parallel, Sequential};
 
 mod common;
-use common::{Reversed, Threads};
+use common::{Reversed, Rng, Threads};
 
 /// F(4x4) rounds worse than the other kernels (about 8e-6 at 196-256 channels, against 2e-6
 /// for the direct kernel): twice that leaves a margin for other backends and data.
 const TOL: f64 = 2e-5;
-
-struct Rng(u64);
-impl Rng {
-    fn f(&mut self) -> f32 {
-        self.0 = self.0.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-        ((self.0 >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
-    }
-    fn vec(&mut self, n: usize) -> Vec<f32> {
-        (0..n).map(|_| self.f()).collect()
-    }
-}
 
 /// The SIMD paths this CPU runs (each is tested), after reporting the others.
 fn simd_paths() -> Vec<Kernels> {

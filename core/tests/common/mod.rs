@@ -1,4 +1,4 @@
-//! Executors shared by the test crates (each test file uses what it needs).
+//! Executors and the seeded generator shared by the test crates (each file uses what it needs).
 #![allow(dead_code)]
 
 use std::sync::atomic::{AtomicUsize, Ordering};
@@ -39,5 +39,17 @@ unsafe impl Parallel for Reversed {
     }
     fn run(&self, n: usize, task: &(dyn Fn(usize) + Sync)) {
         (0..n).rev().for_each(task);
+    }
+}
+
+/// A seeded linear congruential generator of values in [-1, 1).
+pub struct Rng(pub u64);
+impl Rng {
+    pub fn f(&mut self) -> f32 {
+        self.0 = self.0.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        ((self.0 >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
+    }
+    pub fn vec(&mut self, n: usize) -> Vec<f32> {
+        (0..n).map(|_| self.f()).collect()
     }
 }
