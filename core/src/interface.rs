@@ -3,6 +3,8 @@
 
 use matchgs_weights::ModelConfig;
 
+use crate::refine::Refinement;
+
 /// A grayscale 8-bit image: row `y` is `pixels[y * stride .. y * stride + width]`.
 /// The network input is `pixel / 255` in f32, with no other normalisation.
 #[derive(Clone, Copy, Debug)]
@@ -71,16 +73,27 @@ pub struct MatchOptions {
     pub threshold: f32,
     /// Coarse cells removed at each border of both images before mutual-nearest matching.
     pub border_rm: u32,
+    /// The photometric sub-pixel refinement of the image-1 points after the network
+    /// ([`crate::refine`]); `None` returns the network's own positions, as the PyTorch
+    /// reference computes them.
+    pub refine: Option<Refinement>,
 }
 
 impl MatchOptions {
-    /// The defaults a weights file records for `mode`.
+    /// The defaults a weights file records for `mode`, with the default refinement
+    /// ([`Refinement::DEFAULT`]).
     pub fn from_config(config: &ModelConfig, mode: MatchMode) -> MatchOptions {
         let threshold = match mode {
             MatchMode::Full => config.threshold,
             MatchMode::Opt => config.opt_threshold,
         };
-        MatchOptions { mode, threshold, border_rm: config.border_rm }
+        MatchOptions { mode, threshold, border_rm: config.border_rm, refine: Some(Refinement::DEFAULT) }
+    }
+
+    /// The same options without the refinement: the network's output, for parity with the
+    /// reference.
+    pub fn unrefined(self) -> MatchOptions {
+        MatchOptions { refine: None, ..self }
     }
 }
 
@@ -148,6 +161,8 @@ pub enum Phase {
     CoarseMatching,
     FineFpn,
     FineMatching,
+    /// The photometric refinement ([`MatchOptions::refine`]), when on.
+    Refinement,
 }
 
 /// Observes intermediate results of [`Model::match_pair_inspect`](crate::Model::match_pair_inspect). Every method has a no-op

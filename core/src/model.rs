@@ -210,8 +210,13 @@ impl<'a> Model<'a> {
 
         let out = out.get_mut(..written).ok_or(internal("match output"))?;
         let (total, written) = self.fine_matching(&plan, &p, total, scratch, out, par, inspector)?;
-        to_pixel_frame(out.get_mut(..written).ok_or(internal("match output"))?, cfg.output_offset());
+        let out = out.get_mut(..written).ok_or(internal("match output"))?;
+        to_pixel_frame(out, cfg.output_offset());
         inspector.phase_done(Phase::FineMatching);
+        if let Some(how) = &opts.refine {
+            crate::refine::refine_matches(par, img0, img1, out, how)?;
+            inspector.phase_done(Phase::Refinement);
+        }
         Ok(MatchStats { total, written, ..stats })
     }
 

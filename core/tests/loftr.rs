@@ -46,7 +46,7 @@ fn random_loftr_matches_in_its_exact_workspace_on_every_path() {
     let (a, b) = (image(w0, h0, 0), image(w1, h1, 3));
     let (i0, i1) = (GrayImage::new(&a, w0, h0), GrayImage::new(&b, w1, h1));
     let n = workspace_len_pair(&cfg, (h0, w0), (h1, w1)).unwrap();
-    let opts = MatchOptions::from_config(&cfg, MatchMode::Full);
+    let opts = MatchOptions::from_config(&cfg, MatchMode::Full).unrefined();
     let mut reference: Option<Vec<Match>> = None;
     for be in [Backend::Scalar, Backend::Avx2Fma, Backend::Avx512, Backend::Neon] {
         let mut model = Model::from_weights(&file).unwrap();
@@ -88,7 +88,7 @@ fn reduced_precision_loftr_runs_in_the_same_workspace_on_every_path() {
     let (a, b) = (image(w0, h0, 0), image(w1, h1, 3));
     let (i0, i1) = (GrayImage::new(&a, w0, h0), GrayImage::new(&b, w1, h1));
     let n = workspace_len_pair(&cfg, (h0, w0), (h1, w1)).unwrap();
-    let opts = MatchOptions::from_config(&cfg, MatchMode::Full);
+    let opts = MatchOptions::from_config(&cfg, MatchMode::Full).unrefined();
     let run = |dtype: TargetDtype, be: Backend| {
         let buf = AlignedVec::from_bytes(&to_mgw(&conv, dtype).unwrap());
         let file = WeightsFile::parse(&buf).unwrap();

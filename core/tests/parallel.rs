@@ -52,7 +52,12 @@ fn run(model: &Model, cfg: &ModelConfig, par: &dyn Parallel, sizes: [(usize, usi
     let [(w0, h0), (w1, h1)] = sizes;
     let (a, b) = (image(w0, h0, 0), image(w1, h1, 4));
     let (g0, g1) = (GrayImage::new(&a, w0, h0), GrayImage::new(&b, w1, h1));
-    let opts = MatchOptions { mode: MatchMode::Full, threshold: 0.0, border_rm: 1 };
+    let opts = MatchOptions {
+        mode: MatchMode::Full,
+        threshold: 0.0,
+        border_rm: 1,
+        refine: Some(matchgs_core::Refinement::DEFAULT),
+    };
     let len = workspace_len_tasks(cfg, (h0, w0), (h1, w1), par.tasks()).unwrap();
     let mut out = vec![Match { x0: 0.0, y0: 0.0, x1: 0.0, y1: 0.0, confidence: 0.0, i: 0, j: 0 }; 4096];
     let mut short = vec![0u8; len - 1];

@@ -71,7 +71,7 @@ fn released_640x480_per_path() {
     let (w, h) = (640, 480);
     let (a, b) = (image(w, h, 0), image(w, h, 7));
     let (g0, g1) = (GrayImage::new(&a, w, h), GrayImage::new(&b, w, h));
-    let opts = MatchOptions::from_config(&cfg, MatchMode::Full);
+    let opts = MatchOptions::from_config(&cfg, MatchMode::Full).unrefined();
     let mut ws = vec![0u8; workspace_len(&cfg, h, w).unwrap()];
     let mut out = vec![Match { x0: 0.0, y0: 0.0, x1: 0.0, y1: 0.0, confidence: 0.0, i: 0, j: 0 }; 5000];
     let paths = std::env::var("MATCHGS_TIMING_PATHS").unwrap_or_else(|_| "scalar,avx2,avx512,neon".into());

@@ -153,7 +153,8 @@ class TorchMatcher:
 class MgwMatcher:
     """The Rust matcher through its CLI: writes both images as PNG into a temporary folder and
     runs ``BINARY match IMG0 IMG1 --weights W --resize none --json OUT [--threads N]
-    [--threshold T]`` (full mode, the border stored in the weights), then reads the JSON's
+    [--threshold T] [--refine R]`` (``refine``: the CLI's photometric refinement, a patch radius or
+    ``none``; the CLI's default when not given) (full mode, the border stored in the weights), then reads the JSON's
     ``matches`` (``x0 y0 x1 y1 confidence``: pixel positions of the network input, which is the
     image itself with ``--resize none``; the CLI applies the model's ``output.offset``).
 
@@ -164,7 +165,7 @@ class MgwMatcher:
 
     def __init__(self, weights: str, binary: str = "target/release/matchgs", threads: Optional[int] = None,
                  threshold: Optional[float] = None, name: Optional[str] = None,
-                 timeout_s: float = 600.0):
+                 timeout_s: float = 600.0, refine: Optional[str] = None):
         self.binary = self._resolve(binary)
         if not os.path.isfile(weights):
             alt = os.path.join(_REPO_ROOT, weights)
@@ -176,6 +177,7 @@ class MgwMatcher:
         self.threads = threads
         self.threshold = threshold
         self.timeout_s = timeout_s
+        self.refine = None if refine is None else str(refine)
         self.name = name or f"mgw:{os.path.basename(weights)}"
         self.last_reported_ms: Optional[float] = None
         self.last_timings_ms: dict = {}
@@ -207,6 +209,8 @@ class MgwMatcher:
                 cmd += ["--threads", str(int(self.threads))]
             if self.threshold is not None:
                 cmd += ["--threshold", repr(float(self.threshold))]
+            if self.refine is not None:
+                cmd += ["--refine", self.refine]
             r = subprocess.run(cmd, capture_output=True, text=True, timeout=self.timeout_s)
             if r.returncode != 0:
                 raise RuntimeError(f"MgwMatcher: `{' '.join(cmd)}` failed (exit {r.returncode}):\n"

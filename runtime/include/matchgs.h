@@ -55,6 +55,10 @@ typedef struct {
   float threshold;
   // Coarse cells removed at each image border.
   uint32_t border;
+  // Patch radius of the photometric sub-pixel refinement after the network (1 ..= 8; the
+  // default 7 is a 15 x 15 patch), or 0 for the network's own positions (as the PyTorch
+  // reference computes them).
+  uint32_t refine_radius;
 } MatchgsOptions;
 
 // An 8-bit grayscale image: row `y` starts at `data + y * stride`.

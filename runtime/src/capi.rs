@@ -9,7 +9,7 @@
 
 use core::ffi::{c_char, c_void};
 
-use matchgs_core::{GrayImage, Match, MatchMode, MatchOptions, Model, Parallel, Sequential};
+use matchgs_core::{refine, GrayImage, Match, MatchMode, MatchOptions, Model, Parallel, Refinement, Sequential};
 use matchgs_weights::WeightsFile;
 
 /// Result codes. Zero is success; every error is negative and has a static message
@@ -82,6 +82,10 @@ pub struct MatchgsOptions {
     pub threshold: f32,
     /// Coarse cells removed at each image border.
     pub border: u32,
+    /// Patch radius of the photometric sub-pixel refinement after the network (1 ..= 8; the
+    /// default 7 is a 15 x 15 patch), or 0 for the network's own positions (as the PyTorch
+    /// reference computes them).
+    pub refine_radius: u32,
 }
 
 /// One correspondence: `(x0, y0)` in image 0 and `(x1, y1)` in image 1 are pixel positions of
@@ -277,8 +281,9 @@ pub unsafe extern "C" fn matchgs_default_options(
         Ok(m) => MatchOptions::from_config(model.config(), m),
         Err(s) => return s,
     };
+    let refine_radius = o.refine.map_or(0, |r| u32::from(r.radius));
     // SAFETY: non-null; valid for a write by contract.
-    unsafe { put(out, MatchgsOptions { mode, threshold: o.threshold, border: o.border_rm }) };
+    unsafe { put(out, MatchgsOptions { mode, threshold: o.threshold, border: o.border_rm, refine_radius }) };
     MatchgsStatus::Ok
 }
 
@@ -505,10 +510,12 @@ unsafe fn match_with(
                 Ok(m) => m,
                 Err(s) => return s,
             };
-            if !o.threshold.is_finite() || o.border > 1024 {
+            if !o.threshold.is_finite() || o.border > 1024 || o.refine_radius > u32::from(refine::MAX_RADIUS) {
                 return MatchgsStatus::InvalidArgument;
             }
-            MatchOptions { mode, threshold: o.threshold, border_rm: o.border }
+            let refine =
+                (o.refine_radius > 0).then_some(Refinement { radius: o.refine_radius as u8, ..Refinement::DEFAULT });
+            MatchOptions { mode, threshold: o.threshold, border_rm: o.border, refine }
         }
     };
     // SAFETY: non-null, writable for `workspace_len` bytes by contract, no overlap with inputs.

@@ -107,8 +107,9 @@ fn matches_like_the_rust_api_and_respects_capacity() {
     assert_eq!((st, t3), (MatchgsStatus::Ok, total));
 
     // Options: opt mode with the model default, and a threshold that keeps fewer matches.
-    let mut o = MatchgsOptions { mode: 0, threshold: 0.0, border: 0 };
+    let mut o = MatchgsOptions { mode: 0, threshold: 0.0, border: 0, refine_radius: 0 };
     assert_eq!(unsafe { matchgs_default_options(&m, 0, &mut o) }, MatchgsStatus::Ok);
+    assert_eq!(o.refine_radius, 7, "the default refinement is a 15x15 patch");
     o.threshold = 0.9;
     let mut t4 = 0;
     assert_eq!(run(&m, &a, &b, &o, &mut ws, &mut out, &mut t4), MatchgsStatus::Ok);
@@ -118,6 +119,25 @@ fn matches_like_the_rust_api_and_respects_capacity() {
     o.mode = 0;
     o.threshold = f32::NAN;
     assert_eq!(run(&m, &a, &b, &o, &mut ws, &mut out, &mut t4), MatchgsStatus::InvalidArgument);
+    // The refinement radius: 9 is refused; 0 gives the network's own positions, as the Rust
+    // API's unrefined options do.
+    o.threshold = 0.0;
+    o.refine_radius = 9;
+    assert_eq!(run(&m, &a, &b, &o, &mut ws, &mut out, &mut t4), MatchgsStatus::InvalidArgument);
+    o.refine_radius = 0;
+    let mut t5 = 0;
+    assert_eq!(run(&m, &a, &b, &o, &mut ws, &mut out, &mut t5), MatchgsStatus::Ok);
+    let model = matchgs_core::Model::from_weights(&matchgs_weights::WeightsFile::parse(&s.weights).unwrap()).unwrap();
+    let opts = matchgs_core::MatchOptions {
+        threshold: 0.0,
+        ..matchgs_core::MatchOptions::from_config(model.config(), matchgs_core::MatchMode::Full).unrefined()
+    };
+    let mut raw = vec![matchgs_core::Match { x0: 0., y0: 0., x1: 0., y1: 0., confidence: 0., i: 0, j: 0 }; 4096];
+    let n = model.match_pair(&g(&s.img[0]), &g(&s.img[1]), &opts, &mut ws, &mut raw).unwrap().written;
+    assert_eq!(t5, n);
+    for (c, r) in out.iter().zip(&raw).take(n) {
+        assert_eq!((c.x0, c.y0, c.x1, c.y1, c.i, c.j), (r.x0, r.y0, r.x1, r.y1, r.i, r.j));
+    }
 }
 
 #[test]

@@ -110,6 +110,7 @@ fn default_model_matches_its_pytorch_reference() {
             mode: MatchMode::Full,
             threshold: meta["threshold"].as_f64().expect("threshold") as f32,
             border_rm: meta["border_rm"].as_u64().expect("border_rm") as u32,
+            refine: None,
         };
         let (ri, _) = npy::read::<i64>(&dir.join("full/i_ids.npy")).expect("i_ids");
         let (rj, _) = npy::read::<i64>(&dir.join("full/j_ids.npy")).expect("j_ids");

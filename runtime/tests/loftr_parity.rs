@@ -83,7 +83,7 @@ fn check_case(dir: &Path, dtype: TargetDtype) -> (f64, Vec<(String, f64, f64, us
     let mut frel = 0.0f64;
     let mut modes = Vec::new();
     for mode in ["full", "full_low"] {
-        let mut opts = MatchOptions::from_config(model.config(), MatchMode::Full);
+        let mut opts = MatchOptions::from_config(model.config(), MatchMode::Full).unrefined();
         opts.threshold = meta["thr"][mode].as_f64().unwrap() as f32;
         let mut out = vec![Match { x0: 0.0, y0: 0.0, x1: 0.0, y1: 0.0, confidence: 0.0, i: 0, j: 0 }; 10000];
         let mut cap = Capture::default();

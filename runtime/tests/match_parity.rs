@@ -173,6 +173,7 @@ fn check_case(dir: &Path, reports: &mut Vec<ModeReport>, feat_reports: &mut Vec<
             mode,
             threshold: m["thr"].as_f64().expect("thr") as f32,
             border_rm: m["border_rm"].as_u64().expect("border") as u32,
+            refine: None,
         };
         let conf_path = mdir.join("conf_matrix.npy");
         let mut cap = Capture { conf: conf_path.exists().then(Vec::new), ..Capture::default() };
@@ -346,6 +347,7 @@ fn reduced_precision_against_f32() {
             mode: MatchMode::Full,
             threshold: full["thr"].as_f64().expect("thr") as f32,
             border_rm: full["border_rm"].as_u64().expect("border") as u32,
+            refine: None,
         };
         let (p0, w0, h0) = load_gray(&dir.join("image0.png"));
         let (p1, w1, h1) = load_gray(&dir.join("image1.png"));

@@ -4,8 +4,10 @@
 //! offset. The ground truth is the warp itself, in the OpenCV convention (pixel centres at
 //! integer coordinates): a match is right when `H p0 = p1`.
 //!
-//! Bars: the median error under 0.5 px, and no bias: the mean error vector of the matches
-//! within 3 px (outliers would swamp a mean) under 0.15 px in x and in y. Dropping the model's
+//! Bars: the median error under 0.15 px with the default photometric refinement (0.06 px when
+//! written; the network's own positions, `--refine none`, are a median 0.36 px off), and no
+//! bias: the mean error vector of the matches within 3 px (outliers would swamp a mean) under
+//! 0.15 px in x and in y. Dropping the model's
 //! output offset (3.5 px) biases every match by `3.5 (I - A) (1, 1)` for the warp's linear part
 //! `A`, about 0.8 px here.
 
@@ -101,7 +103,7 @@ fn assert_pixel_positions(what: &str, h: &[f64; 6], points: &[[f32; 4]]) {
         bias[0], bias[1]
     );
     assert!(n >= 100, "{what}: only {n} matches");
-    assert!(median < 0.5, "{what}: median error {median:.3} px (bar: 0.5)");
+    assert!(median < 0.15, "{what}: median error {median:.3} px (bar: 0.15, with the default refinement)");
     assert!(
         bias[0].abs() < 0.15 && bias[1].abs() < 0.15,
         "{what}: biased by ({:.3}, {:.3}) px (bar: 0.15)",

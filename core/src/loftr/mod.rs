@@ -232,5 +232,10 @@ pub fn match_pair(
         }
     }
     inspector.phase_done(Phase::FineMatching);
+    if let Some(how) = &opts.refine {
+        let [img0, img1] = images;
+        crate::refine::refine_matches(par, img0, img1, out, how)?;
+        inspector.phase_done(Phase::Refinement);
+    }
     Ok(stats)
 }

@@ -35,6 +35,9 @@ def _build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--torch-ref", action="append", default=[], metavar="VARIANT",
                     help="development: a random matchgs_train.reference.build_model(VARIANT) model (results meaningless)")
     ap.add_argument("--mgw", action="append", default=[], metavar="FILE", help="a .mgw file run by the Rust CLI; repeatable")
+    ap.add_argument("--refine", default=None, metavar="R[,R...]",
+                    help="the Rust CLI's photometric refinement for every --mgw: a patch radius or none; "
+                         "a comma list runs each file once per value (default: the CLI's, radius 7)")
     ap.add_argument("--binary", default="target/release/matchgs", help="the matchgs binary (relative: cwd, then repo root)")
     ap.add_argument("--threads", type=int, default=None,
                     help="threads for torch, OpenCV and the Rust CLI (default: each library's own default)")
@@ -76,8 +79,12 @@ def build_matchers(args) -> list:
 
             matchers.append(TorchMatcher(build_model(v), offset=args.torch_offset,
                                          threshold=args.threshold, name=f"torch-ref:{v}"))
+    refines = [None] if args.refine is None else [v.strip() for v in args.refine.split(",") if v.strip()]
     for w in args.mgw:
-        matchers.append(MgwMatcher(w, binary=args.binary, threads=args.threads, threshold=args.threshold))
+        for r in refines:
+            name = f"mgw:{os.path.basename(w)}" + ("" if r is None else f" refine={r}")
+            matchers.append(MgwMatcher(w, binary=args.binary, threads=args.threads, threshold=args.threshold,
+                                       refine=r, name=name))
     return matchers
 
 

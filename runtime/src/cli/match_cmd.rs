@@ -10,7 +10,9 @@
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use matchgs_core::{CoarseMatch, GrayImage, Inspector, Match, MatchMode, MatchOptions, Model, Parallel, Phase};
+use matchgs_core::{
+    CoarseMatch, GrayImage, Inspector, Match, MatchMode, MatchOptions, Model, Parallel, Phase, Refinement,
+};
 use matchgs_weights::{AlignedVec, WeightsFile};
 
 use super::CliResult;
@@ -47,6 +49,11 @@ pub struct MatchArgs {
     /// Coarse border cells removed. Default: the one stored in the weights.
     #[arg(long)]
     pub border: Option<u32>,
+    /// Photometric sub-pixel refinement of the image-1 points after the network: the patch
+    /// radius, 1 to 8 (7: a 15x15 patch), or none for the network's own positions (what the
+    /// PyTorch reference computes).
+    #[arg(long, default_value = "7", value_name = "RADIUS|none")]
+    pub refine: String,
     /// Network input size: floor32 (default: floor each side to a multiple of 32), none (sides
     /// must be multiples of 32), WxH, or long=N (longer side N, then floor32).
     #[arg(long, default_value = "floor32")]
@@ -201,6 +208,7 @@ impl Inspector for Recorder {
             Phase::CoarseMatching => "coarse_matching",
             Phase::FineFpn => "fine_fpn",
             Phase::FineMatching => "fine_matching",
+            Phase::Refinement => "refinement",
         };
         self.phases.push((name, now.duration_since(self.last).as_secs_f64() * 1e3));
         if self.progress {
@@ -331,6 +339,7 @@ pub fn run(args: MatchArgs) -> CliResult {
     if let Some(b) = args.border {
         opts.border_rm = b;
     }
+    opts.refine = parse_refine(&args.refine)?;
     let (n0, n1) = (&p0.net, &p1.net);
     let mut workspace = vec![0u8; ws_len];
     let capacity = (n0.height / 8) * (n0.width / 8);
@@ -430,6 +439,7 @@ pub fn run(args: MatchArgs) -> CliResult {
             "mode": match mode { MatchMode::Full => "full", MatchMode::Opt => "opt" },
             "threshold": opts.threshold,
             "border": opts.border_rm,
+            "refine_radius": opts.refine.map_or(0, |r| r.radius),
             "coordinates": COORDINATES,
             "output_offset": cfg.output_offset(),
             "num_matches": out.len(),
@@ -550,4 +560,16 @@ fn dump(dir: &Path, rec: &Recorder, out: &[Match], offset: f32) -> CliResult {
         w("conf_matrix.npy", npy::write(&dir.join("conf_matrix.npy"), c, &[l0, l1]))?;
     }
     Ok(())
+}
+
+/// `--refine`: `none`, or a patch radius 1 ..= [`matchgs_core::refine::MAX_RADIUS`].
+fn parse_refine(s: &str) -> Result<Option<Refinement>, super::CliError> {
+    if s == "none" {
+        return Ok(None);
+    }
+    let max = matchgs_core::refine::MAX_RADIUS;
+    match s.parse::<u8>() {
+        Ok(r) if (1..=max).contains(&r) => Ok(Some(Refinement { radius: r, ..Refinement::DEFAULT })),
+        _ => Err(cli_err!("--refine {s}: must be none or a patch radius from 1 to {max}")),
+    }
 }
