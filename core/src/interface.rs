@@ -3,7 +3,7 @@
 
 use matchgs_weights::ModelConfig;
 
-use crate::refine::Refinement;
+use crate::error::Error;
 
 /// A grayscale 8-bit image: row `y` is `pixels[y * stride .. y * stride + width]`.
 /// The network input is `pixel / 255` in f32, with no other normalisation.
@@ -62,6 +62,41 @@ pub enum MatchMode {
     Full,
     /// Raw logit `S`, `S > threshold` (upstream "opt" model, default 25).
     Opt,
+}
+
+/// How the matches are refined after the network ([`crate::refine`] has the method).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Refinement {
+    /// Patch radius `r` (the patch is `(2r + 1)^2` pixels), 1 ..= [`Refinement::MAX_RADIUS`].
+    pub radius: u8,
+    /// Gauss-Newton iterations at most.
+    pub iterations: u8,
+    /// Largest accepted move of the image-1 point, in pixels.
+    pub max_shift: f32,
+}
+
+impl Refinement {
+    /// The largest patch radius (a 17 x 17 patch: the refinement's stack arrays are sized for it).
+    pub const MAX_RADIUS: u8 = 8;
+    /// The default: a 15 x 15 patch, 8 iterations, moves under 2 px.
+    pub const DEFAULT: Refinement = Refinement { radius: 7, iterations: 8, max_shift: 2.0 };
+
+    /// Checks the settings: `radius` in 1 ..= [`Refinement::MAX_RADIUS`], `max_shift` positive and finite.
+    pub fn check(&self) -> Result<(), Error> {
+        if self.radius == 0 || self.radius > Self::MAX_RADIUS {
+            return Err(Error::UnsupportedConfig { reason: "refinement radius must be 1 ..= 8" });
+        }
+        if !(self.max_shift.is_finite() && self.max_shift > 0.0) {
+            return Err(Error::UnsupportedConfig { reason: "refinement max_shift must be a positive number" });
+        }
+        Ok(())
+    }
+}
+
+impl Default for Refinement {
+    fn default() -> Refinement {
+        Refinement::DEFAULT
+    }
 }
 
 /// Matching settings.

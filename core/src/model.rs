@@ -11,7 +11,7 @@ use crate::fine_preprocess;
 use crate::geometry::check_size;
 use crate::head;
 pub use crate::interface::{
-    CoarseMatch, GrayImage, Inspector, Match, MatchMode, MatchOptions, MatchStats, NoInspector, Phase,
+    CoarseMatch, GrayImage, Inspector, Match, MatchMode, MatchOptions, MatchStats, NoInspector, Phase, Refinement,
 };
 use crate::kernels::{Backend, Kernels};
 use crate::parallel::{run_tasks, Parallel, Sequential};

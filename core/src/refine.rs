@@ -32,10 +32,13 @@
 
 use crate::error::Error;
 use crate::interface::{GrayImage, Match};
+
 use crate::parallel::{run_chunks2, task_count, Parallel, MAX_TASKS};
 
+pub use crate::interface::Refinement;
+
 /// The largest patch radius (a 17 x 17 patch).
-pub const MAX_RADIUS: u8 = 8;
+pub const MAX_RADIUS: u8 = Refinement::MAX_RADIUS;
 const MAX_SIDE: usize = 2 * MAX_RADIUS as usize + 1;
 const MAX_PIXELS: usize = MAX_SIDE * MAX_SIDE;
 /// Templates flatter than this (std of `pixel / 255`, about a third of a grey level) carry no
@@ -43,39 +46,6 @@ const MAX_PIXELS: usize = MAX_SIDE * MAX_SIDE;
 pub const MIN_TEXTURE: f32 = 1.5e-3;
 const DAMPING: f32 = 1e-6;
 const STEP_TOL: f32 = 1e-3;
-
-/// How the matches are refined after the network (see the module docs).
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct Refinement {
-    /// Patch radius `r` (the patch is `(2r + 1)^2` pixels), 1 ..= [`MAX_RADIUS`].
-    pub radius: u8,
-    /// Gauss-Newton iterations at most.
-    pub iterations: u8,
-    /// Largest accepted move of the image-1 point, in pixels.
-    pub max_shift: f32,
-}
-
-impl Refinement {
-    /// The default: a 15 x 15 patch, 8 iterations, moves under 2 px.
-    pub const DEFAULT: Refinement = Refinement { radius: 7, iterations: 8, max_shift: 2.0 };
-
-    /// Checks the settings: `radius` in 1 ..= [`MAX_RADIUS`], `max_shift` positive and finite.
-    pub fn check(&self) -> Result<(), Error> {
-        if self.radius == 0 || self.radius > MAX_RADIUS {
-            return Err(Error::UnsupportedConfig { reason: "refinement radius must be 1 ..= 8" });
-        }
-        if !(self.max_shift.is_finite() && self.max_shift > 0.0) {
-            return Err(Error::UnsupportedConfig { reason: "refinement max_shift must be a positive number" });
-        }
-        Ok(())
-    }
-}
-
-impl Default for Refinement {
-    fn default() -> Refinement {
-        Refinement::DEFAULT
-    }
-}
 
 /// Refines the image-1 point of every match in place (pixel positions of `img0` and `img1`, the
 /// OpenCV convention), in tasks on `par`. Returns how many moved. Results do not depend on the
