@@ -45,6 +45,8 @@ fuzz_target!(|data: &[u8]| {
         mode: data[28] as u32 % 3,
         threshold: (data[29] as f32 - 20.0) / 10.0,
         border: data[30] as u32 % 5,
+        // 0 (off), 1..=8, and the refused 9.
+        refine_radius: (data[30] as u32 / 5) % 10,
     };
     let ws_frac = data[31];
     // 1 task: `matchgs_match`; 2..=4: `matchgs_match_parallel` with a reversed-order executor.
