@@ -96,14 +96,22 @@ pub fn refine_one(
     let n = side * side;
     let inv_n = 1.0 / n as f32;
     let inv_r = 1.0 / r as f32;
-    let offset = |k: usize| ((k % side) as i32 - r, (k / side) as i32 - r);
+    // The patch offsets u, row-major.
+    let (mut uxs, mut uys) = ([0f32; MAX_PIXELS], [0f32; MAX_PIXELS]);
+    let mut k = 0;
+    for uy in -r..=r {
+        for ux in -r..=r {
+            uxs[k] = ux as f32;
+            uys[k] = uy as f32;
+            k += 1;
+        }
+    }
 
     // The normalised template.
     let mut tn = [0f32; MAX_PIXELS];
     let (mut sum, mut sum2) = (0f32, 0f32);
     for (k, t) in tn.iter_mut().enumerate().take(n) {
-        let (ux, uy) = offset(k);
-        *t = sample(img0, x0 + ux as f32, y0 + uy as f32).0;
+        *t = sample(img0, x0 + uxs[k], y0 + uys[k]).0;
         sum += *t;
     }
     let mean = sum * inv_n;
@@ -128,8 +136,7 @@ pub fn refine_one(
     let take = |tx: f32, ty: f32, a: &[f32; 4], s: &mut [f32], gx: &mut [f32], gy: &mut [f32]| {
         let mut sum = 0f32;
         for k in 0..n {
-            let (ux, uy) = offset(k);
-            let (ux, uy) = (ux as f32, uy as f32);
+            let (ux, uy) = (uxs[k], uys[k]);
             let (v, dx, dy) = sample(img1, tx + a[0] * ux + a[1] * uy, ty + a[2] * ux + a[3] * uy);
             s[k] = v;
             gx[k] = dx;
@@ -165,7 +172,7 @@ pub fn refine_one(
         // Column means of J.
         let mut mu = [0f32; 6];
         for k in 0..n {
-            let j = jacobian_row(gx[k], gy[k], offset(k), inv_r, inv_s);
+            let j = jacobian_row(gx[k], gy[k], uxs[k], uys[k], inv_r, inv_s);
             for (acc, v) in mu.iter_mut().zip(j) {
                 *acc += v;
             }
@@ -176,7 +183,7 @@ pub fn refine_one(
         let mut h = [[0f32; 6]; 6];
         let mut g = [0f32; 6];
         for k in 0..n {
-            let mut j = jacobian_row(gx[k], gy[k], offset(k), inv_r, inv_s);
+            let mut j = jacobian_row(gx[k], gy[k], uxs[k], uys[k], inv_r, inv_s);
             for (v, mu) in j.iter_mut().zip(mu) {
                 *v -= mu;
             }
@@ -214,8 +221,8 @@ pub fn refine_one(
 
 /// `J(u) = (gx, gy, gx u'x, gx u'y, gy u'x, gy u'y) / s` (before centring).
 #[inline]
-fn jacobian_row(gx: f32, gy: f32, (ux, uy): (i32, i32), inv_r: f32, inv_s: f32) -> [f32; 6] {
-    let (ux, uy) = (ux as f32 * inv_r, uy as f32 * inv_r);
+fn jacobian_row(gx: f32, gy: f32, ux: f32, uy: f32, inv_r: f32, inv_s: f32) -> [f32; 6] {
+    let (ux, uy) = (ux * inv_r, uy * inv_r);
     let (gx, gy) = (gx * inv_s, gy * inv_s);
     [gx, gy, gx * ux, gx * uy, gy * ux, gy * uy]
 }
@@ -267,6 +274,17 @@ fn solve6(h: &mut [[f32; 6]; 6], g: &[f32; 6]) -> Option<[f32; 6]> {
     d.iter().all(|v| v.is_finite()).then_some(d)
 }
 
+/// `floor(x)` for `|x| < 2^31` (beyond, a value whose pixel reads clamp anyway); NaN gives 0.
+#[inline]
+fn floor(x: f32) -> f32 {
+    let t = x as i32 as f32;
+    if t > x {
+        t - 1.0
+    } else {
+        t
+    }
+}
+
 /// Pixel `(x, y)` of `img` as `pixel / 255`, at clamped indices.
 #[inline]
 fn pixel(img: &GrayImage, x: isize, y: isize) -> f32 {
@@ -279,17 +297,31 @@ fn pixel(img: &GrayImage, x: isize, y: isize) -> f32 {
 /// the four pixels around it: `(value, d/dx, d/dy)`.
 #[inline]
 fn sample(img: &GrayImage, x: f32, y: f32) -> (f32, f32, f32) {
-    let (fx, fy) = (libm::floorf(x), libm::floorf(y));
+    let (fx, fy) = (floor(x), floor(y));
     let (ix, iy) = (fx as isize, fy as isize);
     let (wx, wy) = (x - fx, y - fy);
-    // p[r][c]: pixel (ix - 1 + c, iy - 1 + r).
+    // p[r][c]: pixel (ix - 1 + c, iy - 1 + r) (the corners are not needed).
     let mut p = [[0f32; 4]; 4];
-    for (r, row) in p.iter_mut().enumerate() {
-        for (c, v) in row.iter_mut().enumerate() {
-            if (r == 0 || r == 3) && (c == 0 || c == 3) {
-                continue; // the corners are not needed
+    let inside = ix >= 1 && iy >= 1 && ix + 2 < img.width as isize && iy + 2 < img.height as isize;
+    let block = if inside { Some(((iy - 1) as usize * img.stride + (ix - 1) as usize, img.stride)) } else { None };
+    match block.and_then(|(at, stride)| Some((img.pixels.get(at..at + 3 * stride + 4)?, stride))) {
+        // The common case, away from the borders: the same values without the clamping.
+        Some((b, stride)) => {
+            for (r, row) in p.iter_mut().enumerate() {
+                for (c, v) in row.iter_mut().enumerate() {
+                    *v = b.get(r * stride + c).map_or(0.0, |&q| q as f32 * (1.0 / 255.0));
+                }
             }
-            *v = pixel(img, ix.saturating_add(c as isize - 1), iy.saturating_add(r as isize - 1));
+        }
+        None => {
+            for (r, row) in p.iter_mut().enumerate() {
+                for (c, v) in row.iter_mut().enumerate() {
+                    if (r == 0 || r == 3) && (c == 0 || c == 3) {
+                        continue;
+                    }
+                    *v = pixel(img, ix.saturating_add(c as isize - 1), iy.saturating_add(r as isize - 1));
+                }
+            }
         }
     }
     let lerp2 = |v00: f32, v01: f32, v10: f32, v11: f32| {
