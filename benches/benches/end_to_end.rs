@@ -77,19 +77,22 @@ const VARIANTS: &[Variant] = &[
 /// Seed of the random weights (the same for every variant, so precisions compare like for like).
 const SEED: u64 = 7;
 
-const PHASES: [(Phase, &str); 6] = [
+/// The phases timed; the last, the photometric refinement after the network, runs because the
+/// bench uses the library's default options (`MatchOptions::from_config`), as users do.
+const PHASES: [(Phase, &str); 7] = [
     (Phase::Backbone, "backbone"),
     (Phase::Transformer, "transformer"),
     (Phase::Head, "head"),
     (Phase::CoarseMatching, "coarse_matching"),
     (Phase::FineFpn, "fine_fpn"),
     (Phase::FineMatching, "fine_matching"),
+    (Phase::Refinement, "refinement"),
 ];
 
 /// Seconds of each phase of one call.
 struct PhaseClock {
     last: Instant,
-    secs: [f64; 6],
+    secs: [f64; 7],
 }
 
 impl Inspector for PhaseClock {
@@ -112,12 +115,12 @@ struct Setup<'m> {
 }
 
 /// One timed pair on `v.threads` threads: `(wall seconds, per-phase seconds, stats)`.
-fn run_pair(s: &mut Setup, v: &Variant) -> (f64, [f64; 6], MatchStats) {
+fn run_pair(s: &mut Setup, v: &Variant) -> (f64, [f64; 7], MatchStats) {
     let par = ScopedThreads::new(v.threads);
     let g0 = GrayImage::new(&s.img[0].0, s.img[0].1, s.img[0].2);
     let g1 = GrayImage::new(&s.img[1].0, s.img[1].1, s.img[1].2);
     let t = Instant::now();
-    let mut clock = PhaseClock { last: t, secs: [0.0; 6] };
+    let mut clock = PhaseClock { last: t, secs: [0.0; 7] };
     let stats = s
         .model
         .match_pair_with(&g0, &g1, &s.opts, &mut s.workspace, &mut s.out, &mut clock, &par)
@@ -131,7 +134,7 @@ struct Record {
     backend: String,
     threads: usize,
     walls: Vec<f64>,
-    phases: Vec<[f64; 6]>,
+    phases: Vec<[f64; 7]>,
     matches: usize,
     workspace: usize,
     model_bytes: usize,
@@ -161,8 +164,16 @@ fn report(r: &Record, flops: &PairFlops, peak: &Peak, size: (usize, usize)) {
         r.workspace as f64 / 1e6,
         r.model_bytes as f64 / 1e6
     );
-    let per_phase =
-        [flops.backbone, flops.transformer, flops.head, flops.coarse_matching, flops.fine_fpn, flops.fine_matching];
+    // The refinement's work is not counted (its GFLOP column reads 0).
+    let per_phase = [
+        flops.backbone,
+        flops.transformer,
+        flops.head,
+        flops.coarse_matching,
+        flops.fine_fpn,
+        flops.fine_matching,
+        0.0,
+    ];
     println!("{:<16} {:>11} {:>7} {:>9} {:>9} {:>8}", "phase", "median ms", "share", "GFLOP", "GFLOP/s", "% peak");
     for (k, (_, name)) in PHASES.iter().enumerate() {
         let t = median(&r.phases.iter().map(|p| p[k]).collect::<Vec<_>>());

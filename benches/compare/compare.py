@@ -22,8 +22,10 @@ resized to ``--size``) for every engine:
   flags (done in numpy, untimed), the window unfold/gather and the two-stage fine matching
   (~1 GFLOP of ~436 at 640x480). ``intra_op_num_threads = N``, ``inter_op_num_threads = 1``.
 * **Ours**: the same training-form weights exported to safetensors, ``matchgs convert`` to .mgw,
-  then ``matchgs match IMG0 IMG1 --weights M.mgw --resize none --warmup 1 --json`` on the same
-  PNGs, one process per run (``--ours-repeats``, default ``--repeats``). The time is the JSON's
+  then ``matchgs match IMG0 IMG1 --weights M.mgw --resize none --refine none --warmup 1 --json``
+  on the same PNGs (``--refine none``: the network alone, like for like with the other engines;
+  the photometric refinement after it adds about 7 % at 640x480 and is timed by ``cargo bench``),
+  one process per run (``--ours-repeats``, default ``--repeats``). The time is the JSON's
   ``timings_ms.match`` (the ``match_pair`` call: no weight loading or image decoding), measured
   after ``--ours-warmup`` (default 1) untimed matches on the same workspace, as PyTorch and ONNX
   Runtime are measured after their warm-up round; ``--ours-warmup 0`` times a cold process
@@ -511,6 +513,8 @@ class Ours:
         self.base = [binary, "match", os.path.join(args.workdir, "image0.png"),
                      os.path.join(args.workdir, "image1.png"), "--weights", self.mgw, "--resize", "none",
                      "--mode", "full"]
+        if "--refine" in help_text:  # the network's work only, as PyTorch and ONNX Runtime do it
+            self.base += ["--refine", "none"]
         if self.has_threads:
             self.base += ["--threads", str(args.threads)]
         if self.warmup:
