@@ -78,8 +78,8 @@ def cli_matches(binary, mgw, im0, im1, threads=1, offset=OUTPUT_OFFSET, threshol
         p0, p1, js = (os.path.join(d, n) for n in ("a.png", "b.png", "m.json"))
         cv2.imwrite(p0, im0)
         cv2.imwrite(p1, im1)
-        subprocess.run([binary, "match", p0, p1, "--weights", mgw, "--resize", "none", "--json", js,
-                        "--threads", str(threads), *extra], check=True, stdout=subprocess.DEVNULL)
+        subprocess.run([binary, "match", p0, p1, "--weights", mgw, "--resize", "none", "--refine", "none",
+                        "--json", js, "--threads", str(threads), *extra], check=True, stdout=subprocess.DEVNULL)
         m = json.load(open(js))["matches"]
     # the CLI reports pixel positions; the reference's raw frame is `offset` below them
     k = np.array([[r["x0"], r["y0"], r["x1"], r["y1"]] for r in m], np.float64).reshape(-1, 4) - offset

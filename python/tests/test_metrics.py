@@ -304,7 +304,7 @@ def test_torch_and_mgw_agree(matchgs_bin):
     from matchgs_train.reference import build_model
 
     t = TorchMatcher(build_model("small_a"))  # = examples/data/small_random.mgw
-    g = MgwMatcher(_MGW, binary=matchgs_bin, threads=1)
+    g = MgwMatcher(_MGW, binary=matchgs_bin, threads=1, refine="none")  # the network, as PyTorch
     img0, img1, _ = E.homography_pair("rocket", E.pair_rng(0, "rocket", 0), (320, 256))
     a, b = t.match(img0, img1), g.match(img0, img1)
     assert len(a[0]) == len(b[0]) > 0
@@ -329,12 +329,19 @@ def test_default_model_torch_and_mgw_agree_with_the_mutual_pick(matchgs_bin):
     A.load_mgw_weights(model, _DEFAULT_MGW)
     inference = model.eval().inference_model()
     t = TorchMatcher(inference)
-    g = MgwMatcher(_DEFAULT_MGW, binary=matchgs_bin, threads=1)
+    g = MgwMatcher(_DEFAULT_MGW, binary=matchgs_bin, threads=1, refine="none")
     img0, img1, _ = E.homography_pair("rocket", E.pair_rng(0, "rocket", 0), (320, 256))
     a, b = t.match(img0, img1), g.match(img0, img1)
     assert len(a[0]) == len(b[0]) > 50
     for x, y in zip(a, b):  # the same matches in the same order (ascending coarse cell)
         assert np.allclose(x, y, atol=1e-3)
+    # With the CLI's default refinement, against PyTorch followed by the numpy twin.
+    from matchgs_train.refine import Refined
+
+    ra, rb = Refined(t, 7).match(img0, img1), MgwMatcher(_DEFAULT_MGW, binary=matchgs_bin, threads=1).match(img0, img1)
+    assert np.allclose(ra[0], rb[0], atol=1e-3)
+    assert np.mean(np.abs(ra[1] - rb[1]).max(1) < 1e-3) > 0.99
+    assert np.mean(np.abs(rb[1] - b[1]).max(1) > 1e-3) > 0.5  # and it did move most points
     # the pick dropped some of upstream's matches, and moved some of the rest
     inference.fine_matching = A.CentredFineMatching(A.FineMatching(inference.fine_matching.inner.config))
     up = t.match(img0, img1)
