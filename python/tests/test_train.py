@@ -267,3 +267,33 @@ def test_weighted_losses_are_weighted_means_of_the_positive_terms():
     second = fine_losses(logp[1:], ex[64:], row[1:], col[1:], resid[1:], valid[1:], m[:64], l[:64])[0]
     assert fine_losses(logp, ex, row, col, resid, valid, m, l, w)[0] == pytest.approx(second.item())
     assert second != pytest.approx(s1.item())
+
+
+def test_data_parallel_run_on_cpu_with_gloo(tmp_path):
+    """The GPU recipe's data-parallel path (``torchrun``, gradients averaged over ranks) on two
+    CPU processes with the gloo backend: it runs, rank 0 alone writes, and the weights moved."""
+    import os
+    import shutil
+    import subprocess
+    import sys
+
+    torchrun = shutil.which("torchrun") or os.path.join(os.path.dirname(sys.executable), "torchrun")
+    if not os.path.exists(torchrun):
+        pytest.skip("no torchrun")
+    arch = tmp_path / "tiny.json"
+    arch.write_text(json.dumps(TINY))
+    out = tmp_path / "ddp"
+    env = dict(os.environ, OMP_NUM_THREADS="1",
+               PYTHONPATH=os.path.join(os.path.dirname(__file__), "..") + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    cmd = [torchrun, "--standalone", "--nproc_per_node", "2", "-m", "matchgs_train.train", "--out", str(out),
+           "--arch", str(arch), "--size", "128x96", "--steps", "3", "--coarse-steps", "1", "--align", "none",
+           "--ckpt-every", "2", "--quiet", "--threads", "1", "--no-bf16", "--warmup", "1"]
+    r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    rows = (out / "log.csv").read_text().splitlines()
+    assert [x.split(",")[0] for x in rows[1:]] == ["0", "1", "2"], rows
+    final = torch.load(out / "final.pt", weights_only=False)
+    assert final["step"] == 3
+    _train(tmp_path / "single", 0, tmp_path)  # the same architecture's initial weights (seed 0)
+    start = torch.load(tmp_path / "single" / "final.pt", weights_only=False)["model"]
+    assert any(not torch.equal(start[k], final["model"][k]) for k in start if start[k].is_floating_point())
