@@ -114,3 +114,45 @@ fn reduced_precision_loftr_runs_in_the_same_workspace_on_every_path() {
         }
     }
 }
+
+/// With the default options, a LoFTR model's matches are its unrefined matches passed through
+/// `refine::refine_matches`: the same set, the same image-0 points, image-1 points moved by less
+/// than `max_shift`. Image 1 shows image 0's texture at the same positions (and more of it), so
+/// every point the refinement moves must land on the truth, `(x0, y0)`.
+#[test]
+fn loftr_refined_matches_are_the_network_matches_refined() {
+    use matchgs_core::refine::refine_matches;
+    use matchgs_core::{Refinement, Sequential};
+    let cfg = small();
+    let conv = convert_loftr(&loftr_training_form(&cfg, 11, "matcher."), &loftr_options_for(&cfg)).unwrap();
+    let buf = AlignedVec::from_bytes(&to_mgw(&conv, TargetDtype::F32).unwrap());
+    let model = Model::from_weights(&WeightsFile::parse(&buf).unwrap()).unwrap();
+    let (w0, h0, w1, h1) = (128, 96, 160, 96);
+    let (a, b) = (image(w0, h0, 0), image(w1, h1, 0));
+    let (i0, i1) = (GrayImage::new(&a, w0, h0), GrayImage::new(&b, w1, h1));
+    let mut ws = vec![0u8; workspace_len_pair(&cfg, (h0, w0), (h1, w1)).unwrap()];
+    let run = |opts: &MatchOptions, ws: &mut Vec<u8>| {
+        let mut out = vec![Match { x0: 0.0, y0: 0.0, x1: 0.0, y1: 0.0, confidence: 0.0, i: 0, j: 0 }; 512];
+        let n = model.match_pair(&i0, &i1, opts, ws, &mut out).unwrap().written;
+        out.truncate(n);
+        out
+    };
+    let opts = MatchOptions::from_config(&cfg, MatchMode::Full);
+    assert_eq!(opts.refine, Some(Refinement::DEFAULT), "refined by default");
+    let refined = run(&opts, &mut ws);
+    let mut raw = run(&opts.unrefined(), &mut ws);
+    assert!(!raw.is_empty());
+    let mut moved = 0;
+    for (r, f) in raw.iter().zip(&refined) {
+        assert_eq!((r.i, r.j, r.x0, r.y0, r.confidence), (f.i, f.j, f.x0, f.y0, f.confidence));
+        assert!((f.x1 - r.x1).hypot(f.y1 - r.y1) < Refinement::DEFAULT.max_shift);
+        if (r.x1, r.y1) != (f.x1, f.y1) {
+            moved += 1;
+            let err = (f.x1 - f.x0).hypot(f.y1 - f.y0);
+            assert!(err < 0.05, "a refined point {err} px from the truth: {f:?} (network: {r:?})");
+        }
+    }
+    assert!(moved * 2 > raw.len(), "{moved} of {} moved", raw.len());
+    refine_matches(&Sequential, &i0, &i1, &mut raw, &Refinement::DEFAULT).unwrap();
+    assert_eq!(raw, refined);
+}
