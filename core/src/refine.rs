@@ -27,8 +27,9 @@
 //!   `det A` is in `(0.25, 4)` and the final zero-mean normalised cross-correlation
 //!   `mean(Tn * (S - m) / s)` is at least the initial one; otherwise the match is unchanged.
 //!
-//! Nothing is allocated: a match's patch lives on the stack (`3 (2r+1)^2 + (2r+1)^2` floats,
-//! 4.6 KB at [`MAX_RADIUS`]), and matches are refined independently, in tasks.
+//! Nothing is allocated: a match's patch lives on the stack (six arrays of `(2r+1)^2` floats:
+//! template, samples, two gradients, the offsets; 6.9 KB, sized for [`MAX_RADIUS`]), and matches
+//! are refined independently, in tasks.
 
 use crate::error::Error;
 use crate::interface::{GrayImage, Match};
