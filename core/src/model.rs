@@ -211,12 +211,7 @@ impl<'a> Model<'a> {
         let out = out.get_mut(..written).ok_or(internal("match output"))?;
         let (total, written) = self.fine_matching(&plan, &p, total, scratch, out, par, inspector)?;
         let out = out.get_mut(..written).ok_or(internal("match output"))?;
-        to_pixel_frame(out, cfg.output_offset());
-        inspector.phase_done(Phase::FineMatching);
-        if let Some(how) = &opts.refine {
-            crate::refine::refine_matches(par, img0, img1, out, how)?;
-            inspector.phase_done(Phase::Refinement);
-        }
+        crate::refine::finish_matches(cfg, [img0, img1], opts, out, inspector, par)?;
         Ok(MatchStats { total, written, ..stats })
     }
 
@@ -376,19 +371,4 @@ fn image_jobs<'j>(
     let [x2_0, x2_1] = x2;
     let [f0, f1] = feat;
     [ImageJob { x1: x1_0, x2: x2_0, feat: f0 }, ImageJob { x1: x1_1, x2: x2_1, feat: f1 }]
-}
-
-/// Moves matches from the network's raw fine frame to pixel positions: `raw + offset`
-/// ([`ModelConfig::output_offset`]). Kept out of the fine stage so that its parity with the
-/// reference stays in the reference's frame.
-fn to_pixel_frame(out: &mut [Match], offset: f32) {
-    if offset == 0.0 {
-        return;
-    }
-    for m in out {
-        m.x0 += offset;
-        m.y0 += offset;
-        m.x1 += offset;
-        m.y1 += offset;
-    }
 }

@@ -31,8 +31,10 @@
 //! template, samples, two gradients, the offsets; 6.9 KB, sized for [`MAX_RADIUS`]), and matches
 //! are refined independently, in tasks.
 
+use matchgs_weights::ModelConfig;
+
 use crate::error::Error;
-use crate::interface::{GrayImage, Match};
+use crate::interface::{GrayImage, Inspector, Match, MatchOptions, Phase};
 
 use crate::parallel::{run_chunks2, task_count, Parallel, MAX_TASKS};
 
@@ -47,6 +49,36 @@ const MAX_PIXELS: usize = MAX_SIDE * MAX_SIDE;
 pub const MIN_TEXTURE: f32 = 1.5e-3;
 const DAMPING: f32 = 1e-6;
 const STEP_TOL: f32 = 1e-3;
+
+/// The last steps of both architectures, after fine matching: the matches move from the
+/// network's raw fine frame to pixel positions, `raw + offset` ([`ModelConfig::output_offset`];
+/// kept out of the fine stages so that their parity with the reference stays in the reference's
+/// frame), then the photometric refinement runs when `opts` asks for it.
+pub(crate) fn finish_matches(
+    cfg: &ModelConfig,
+    images: [&GrayImage; 2],
+    opts: &MatchOptions,
+    out: &mut [Match],
+    inspector: &mut dyn Inspector,
+    par: &dyn Parallel,
+) -> Result<(), Error> {
+    let offset = cfg.output_offset();
+    if offset != 0.0 {
+        for m in out.iter_mut() {
+            m.x0 += offset;
+            m.y0 += offset;
+            m.x1 += offset;
+            m.y1 += offset;
+        }
+    }
+    inspector.phase_done(Phase::FineMatching);
+    if let Some(how) = &opts.refine {
+        let [img0, img1] = images;
+        crate::refine::refine_matches(par, img0, img1, out, how)?;
+        inspector.phase_done(Phase::Refinement);
+    }
+    Ok(())
+}
 
 /// Refines the image-1 point of every match in place (pixel positions of `img0` and `img1`, the
 /// OpenCV convention), in tasks on `par`. Returns how many moved. Results do not depend on the
@@ -162,9 +194,8 @@ pub fn refine_one(
         c * inv_n / sd
     };
 
-    let (m, sd) = take(tx, ty, &a, &mut s, &mut gx, &mut gy);
+    let (mut m, mut sd) = take(tx, ty, &a, &mut s, &mut gx, &mut gy);
     let z_start = zncc(&s, m, sd);
-    let (mut m, mut sd) = (m, sd);
     for _ in 0..how.iterations {
         if sd.is_nan() || sd <= 0.0 {
             return None;
@@ -303,11 +334,15 @@ fn sample(img: &GrayImage, x: f32, y: f32) -> (f32, f32, f32) {
     let (wx, wy) = (x - fx, y - fy);
     // p[r][c]: pixel (ix - 1 + c, iy - 1 + r) (the corners are not needed).
     let mut p = [[0f32; 4]; 4];
+    let stride = img.stride;
     let inside = ix >= 1 && iy >= 1 && ix + 2 < img.width as isize && iy + 2 < img.height as isize;
-    let block = if inside { Some(((iy - 1) as usize * img.stride + (ix - 1) as usize, img.stride)) } else { None };
-    match block.and_then(|(at, stride)| Some((img.pixels.get(at..at + 3 * stride + 4)?, stride))) {
+    let block = || {
+        let at = (iy - 1) as usize * stride + (ix - 1) as usize; // only when `inside`: no overflow
+        img.pixels.get(at..at + 3 * stride + 4)
+    };
+    match inside.then(block).flatten() {
         // The common case, away from the borders: the same values without the clamping.
-        Some((b, stride)) => {
+        Some(b) => {
             for (r, row) in p.iter_mut().enumerate() {
                 for (c, v) in row.iter_mut().enumerate() {
                     *v = b.get(r * stride + c).map_or(0.0, |&q| q as f32 * (1.0 / 255.0));

@@ -222,20 +222,6 @@ pub fn match_pair(
     let out = out.get_mut(..written).ok_or(internal("match output"))?;
     let coarse = coarse.get(..written).ok_or(internal("coarse list"))?;
     fine::refine(be, par, file, cfg, &fi, coarse, s, dequant, out, inspector)?;
-    let offset = cfg.output_offset();
-    if offset != 0.0 {
-        for m in out.iter_mut() {
-            m.x0 += offset;
-            m.y0 += offset;
-            m.x1 += offset;
-            m.y1 += offset;
-        }
-    }
-    inspector.phase_done(Phase::FineMatching);
-    if let Some(how) = &opts.refine {
-        let [img0, img1] = images;
-        crate::refine::refine_matches(par, img0, img1, out, how)?;
-        inspector.phase_done(Phase::Refinement);
-    }
+    crate::refine::finish_matches(cfg, images, opts, out, inspector, par)?;
     Ok(stats)
 }
