@@ -27,6 +27,10 @@
 //!   weights are not trained, so few coarse matches pass 0.2 and the fine matching (~1 GFLOP at
 //!   M = 3000 of ~436) is nearly free; `0` keeps every mutual nearest neighbour for a heavier
 //!   fine stage.
+//! * `MATCHGS_BENCH_FINE=sparse|dense` (default sparse, the library's default): the fine FPN
+//!   computes only the row bands the matches' windows read, or every row. The fine_fpn row
+//!   counts the work the pass reported doing (`Inspector::fine_fpn_work`), and the header line
+//!   gives its share of the dense work.
 //! * `MATCHGS_BENCH_TIME` (seconds, default 1): criterion measurement time (kept short: with
 //!   flat sampling every sample is one pair anyway). `MATCHGS_BENCH_BACKENDS=scalar,...` filters
 //!   the backends.
@@ -53,7 +57,7 @@ use matchgs_benches::{
 };
 use matchgs_convert::TargetDtype;
 use matchgs_core::{
-    workspace_len_tasks, GrayImage, Inspector, Match, MatchMode, MatchOptions, MatchStats, Model, Phase,
+    workspace_len_tasks, FineStage, GrayImage, Inspector, Match, MatchMode, MatchOptions, MatchStats, Model, Phase,
 };
 use matchgs_weights::WeightsFile;
 
@@ -89,13 +93,17 @@ const PHASES: [(Phase, &str); 7] = [
     (Phase::Refinement, "refinement"),
 ];
 
-/// Seconds of each phase of one call.
+/// Seconds of each phase of one call, and the fine FPN's multiply-adds (computed, dense).
 struct PhaseClock {
     last: Instant,
     secs: [f64; 7],
+    fpn: (u64, u64),
 }
 
 impl Inspector for PhaseClock {
+    fn fine_fpn_work(&mut self, _image: usize, computed: u64, dense: u64) {
+        self.fpn = (self.fpn.0 + computed, self.fpn.1 + dense);
+    }
     fn phase_done(&mut self, phase: Phase) {
         let now = Instant::now();
         if let Some(k) = PHASES.iter().position(|(p, _)| *p == phase) {
@@ -114,18 +122,20 @@ struct Setup<'m> {
     out: Vec<Match>,
 }
 
-/// One timed pair on `v.threads` threads: `(wall seconds, per-phase seconds, stats)`.
-fn run_pair(s: &mut Setup, v: &Variant) -> (f64, [f64; 7], MatchStats) {
+/// One timed pair on `v.threads` threads: `(wall seconds, per-phase seconds, stats, share of the
+/// dense fine FPN work computed)`.
+fn run_pair(s: &mut Setup, v: &Variant) -> (f64, [f64; 7], MatchStats, f64) {
     let par = ScopedThreads::new(v.threads);
     let g0 = GrayImage::new(&s.img[0].0, s.img[0].1, s.img[0].2);
     let g1 = GrayImage::new(&s.img[1].0, s.img[1].1, s.img[1].2);
     let t = Instant::now();
-    let mut clock = PhaseClock { last: t, secs: [0.0; 7] };
+    let mut clock = PhaseClock { last: t, secs: [0.0; 7], fpn: (0, 0) };
     let stats = s
         .model
         .match_pair_with(&g0, &g1, &s.opts, &mut s.workspace, &mut s.out, &mut clock, &par)
         .unwrap_or_else(|e| panic!("match_pair failed: {e}"));
-    (t.elapsed().as_secs_f64(), clock.secs, stats)
+    let share = if clock.fpn.1 == 0 { 1.0 } else { clock.fpn.0 as f64 / clock.fpn.1 as f64 };
+    (t.elapsed().as_secs_f64(), clock.secs, stats, share)
 }
 
 struct Record {
@@ -136,6 +146,8 @@ struct Record {
     walls: Vec<f64>,
     phases: Vec<[f64; 7]>,
     matches: usize,
+    /// Share of the dense fine FPN work the pass computed.
+    fpn_share: f64,
     workspace: usize,
     model_bytes: usize,
 }
@@ -152,7 +164,7 @@ fn report(r: &Record, flops: &PairFlops, peak: &Peak, size: (usize, usize)) {
     let wall = median(&r.walls);
     println!();
     println!(
-        "== end to end {}x{} {} [{}], {} thread(s): median {:.3} s over {} runs; {} matches; workspace {:.1} MB; weights {:.1} MB ==",
+        "== end to end {}x{} {} [{}], {} thread(s): median {:.3} s over {} runs; {} matches; fine FPN {:.1} % of dense; workspace {:.1} MB; weights {:.1} MB ==",
         size.0,
         size.1,
         r.name,
@@ -161,6 +173,7 @@ fn report(r: &Record, flops: &PairFlops, peak: &Peak, size: (usize, usize)) {
         wall,
         r.walls.len(),
         r.matches,
+        100.0 * r.fpn_share,
         r.workspace as f64 / 1e6,
         r.model_bytes as f64 / 1e6
     );
@@ -170,7 +183,7 @@ fn report(r: &Record, flops: &PairFlops, peak: &Peak, size: (usize, usize)) {
         flops.transformer,
         flops.head,
         flops.coarse_matching,
-        flops.fine_fpn,
+        flops.fine_fpn * r.fpn_share,
         flops.fine_matching,
         0.0,
     ];
@@ -191,13 +204,14 @@ fn report(r: &Record, flops: &PairFlops, peak: &Peak, size: (usize, usize)) {
             100.0 * gf / cores_peak
         );
     }
-    let gf = flops.total() / wall / 1e9;
+    let computed: f64 = per_phase.iter().sum();
+    let gf = computed / wall / 1e9;
     println!(
         "{:<16} {:>11.1} {:>6.1}% {:>9.2} {:>9.2} {:>7.1}%",
         "total",
         wall * 1e3,
         100.0,
-        flops.total() / 1e9,
+        computed / 1e9,
         gf,
         100.0 * gf / cores_peak
     );
@@ -252,26 +266,30 @@ fn main() {
         eprintln!("{name}: coarse threshold {threshold} (MATCHGS_BENCH_THRESHOLD)");
         let ws_len = workspace_len_tasks(&cfg, (h, w), (h, w), v.threads).unwrap_or_else(|e| panic!("workspace: {e}"));
         let dense = pair_flops(&cfg, w, h, 0);
+        let fine = match std::env::var("MATCHGS_BENCH_FINE").as_deref() {
+            Ok("dense") => FineStage::Dense,
+            _ => FineStage::Sparse,
+        };
         for be in backends() {
             let mut m = model;
             m.set_kernels(be);
             let mut s = Setup {
                 model: m,
                 img: [(p0.clone(), w, h), (p1.clone(), w, h)],
-                opts: MatchOptions { threshold, ..MatchOptions::from_config(&cfg, MatchMode::Full) },
+                opts: MatchOptions { threshold, fine, ..MatchOptions::from_config(&cfg, MatchMode::Full) },
                 workspace: vec![0u8; ws_len],
                 out: vec![Match { x0: 0.0, y0: 0.0, x1: 0.0, y1: 0.0, confidence: 0.0, i: 0, j: 0 }; (h / 8) * (w / 8)],
             };
             let mut walls = Vec::new();
             let mut phases = Vec::new();
-            let mut matches = 0usize;
+            let (mut matches, mut fpn_share) = (0usize, 1.0);
             if quick > 0 {
                 let _ = run_pair(&mut s, v); // warm-up
                 for _ in 0..quick {
-                    let (t, p, st) = run_pair(&mut s, v);
+                    let (t, p, st, share) = run_pair(&mut s, v);
                     walls.push(t);
                     phases.push(p);
-                    matches = st.written;
+                    (matches, fpn_share) = (st.written, share);
                 }
             } else {
                 let mut g = c.benchmark_group("end_to_end");
@@ -284,10 +302,10 @@ fn main() {
                     b.iter_custom(|iters| {
                         let mut total = Duration::ZERO;
                         for _ in 0..iters {
-                            let (t, p, st) = run_pair(&mut s, v);
+                            let (t, p, st, share) = run_pair(&mut s, v);
                             walls.push(t);
                             phases.push(p);
-                            matches = st.written;
+                            (matches, fpn_share) = (st.written, share);
                             total += Duration::from_secs_f64(t);
                         }
                         total
@@ -309,6 +327,7 @@ fn main() {
                     walls,
                     phases,
                     matches,
+                    fpn_share,
                     workspace: ws_len,
                     model_bytes: bytes.as_slice().len(),
                 });

@@ -61,6 +61,21 @@ pub struct FineInputs<'a> {
     pub mutual: bool,
 }
 
+/// The full-resolution rows `[lo, hi)` (clipped to the image) that the window of match `m` in
+/// `image` (0 or 1, with `dims` its sizes) reads: the rows [`refine_all`] evaluates.
+pub fn window_rows(m: &CoarseMatch, image: usize, dims: &ImageDims, window: usize) -> (usize, usize) {
+    let (cell, pad) = match image {
+        0 => (m.i as usize, 0),
+        _ => (m.j as usize, 1),
+    };
+    let top = (STRIDE * (cell / dims.wc.max(1))).saturating_sub(pad);
+    let bottom = (STRIDE * (cell / dims.wc.max(1)) + window + pad).min(dims.h);
+    (top.min(bottom), bottom)
+}
+
+/// Full-resolution pixels per coarse cell.
+const STRIDE: usize = 8;
+
 /// Length of [`FineScratch::stats`] for an image-0 window side `window`: the image-1 window's
 /// column max, sum and log-denominator.
 pub fn stats_len(window: usize) -> usize {
@@ -241,7 +256,7 @@ pub fn refine(
     let wc1 = inp.dims1.wc.max(1);
     let (yc0, xc0) = (i / wc0, i % wc0);
     let (yc1, xc1) = (j / wc1, j % wc1);
-    let stride = 8usize;
+    let stride = STRIDE;
 
     // Windows.
     for (k, px) in win0.chunks_exact_mut(c).enumerate() {

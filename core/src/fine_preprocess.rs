@@ -14,6 +14,17 @@
 //! overwrites the backbone map in place (`x2`, then `x1`), which is safe because a band only reads
 //! rows the output has not reached. The final `up2` to full resolution is never materialised:
 //! [`fine_pixel`] evaluates it at the window pixels fine matching needs, with the same formula.
+//!
+//! **Sparse pass** ([`FineStage::Sparse`]): fine matching reads the 1/2 output only in the rows
+//! of its windows, which the caller marks in [`FpnScratch::need1`] ([`mark_rows`]). A band then
+//! runs its second convolution only when it holds a marked row, and its first convolution only
+//! when it or the next band does (the next band's second convolution reads its last rows); the
+//! 1/4 level's marked rows are those the 1/2 level's inputs read ([`mark_level_inputs`]). Every
+//! call the sparse pass makes covers exactly the rows the dense pass gives that call (the first
+//! convolution's call starts where the dense one does, even after a skipped band), and the level
+//! input is computed row by row, so each row that is computed has the dense bits; this matters
+//! for int8, whose activation scale is taken over the rows of a call. Rows that are skipped keep
+//! the backbone's values and are never read.
 
 use matchgs_weights::ModelConfig;
 
@@ -21,6 +32,7 @@ use crate::arena::{mul, scratch_layout};
 use crate::backbone::LineBuffer;
 use crate::error::{internal, Error};
 use crate::geometry::{max_of, ImageDims, BAND, MLP_TILE};
+use crate::interface::FineStage;
 use crate::kernels::activation::{Act, LEAKY_SLOPE};
 use crate::kernels::batchnorm::{batchnorm_rows, BatchNorm};
 use crate::kernels::conv1x1::conv1x1_rows;
@@ -109,6 +121,11 @@ scratch_layout! {
         pack: f32,
         /// The int8 lateral convolutions' packed weights and tile ([`int8_len`]).
         int8: f32,
+        /// A sparse pass's marks on the 1/2-resolution output rows (non-zero: computed), one
+        /// byte per row, filled by the caller ([`mark_rows`]).
+        need1: u8,
+        /// The same for the 1/4 level, derived from `need1` ([`mark_level_inputs`]).
+        need2: u8,
     }
 }
 
@@ -128,6 +145,8 @@ pub fn plan(config: &ModelConfig, dims: &[ImageDims; 2], tasks: usize) -> Result
         conv: level.into_iter().map(|convs| scratch_len_packed_together(convs, tasks)).max().unwrap_or(0),
         pack: gemm::scratch_len(d, d),
         int8: int8_len(config, w4, w2),
+        need1: max_of(dims, |x| x.h2),
+        need2: max_of(dims, |x| x.h4),
     })
 }
 
@@ -140,9 +159,75 @@ pub fn int8_len(config: &ModelConfig, w4: usize, w2: usize) -> usize {
     one(d, d, MLP_TILE).max(one(d, c2, w4)).max(one(c2, c1, w2))
 }
 
+/// Multiply-adds of one FPN pass: what it `computed`, and what the `dense` pass computes.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub struct Work {
+    pub computed: u64,
+    pub dense: u64,
+}
+
+impl Work {
+    fn add(&mut self, rows: usize, all_rows: usize, per_row: usize) {
+        self.computed += (rows * per_row) as u64;
+        self.dense += (all_rows * per_row) as u64;
+    }
+}
+
+/// Marks in `need1` (one byte per row of a 1/2-resolution map of `hh` rows) the rows that the
+/// full-resolution rows `[lo, hi)` read through the final x2 upsampling ([`fine_pixel`]): both
+/// taps of each row, even a tap of weight 0.
+pub fn mark_rows(need1: &mut [u8], lo: usize, hi: usize, hh: usize) {
+    for y in lo..hi {
+        let t = fine_taps(y, hh);
+        for i in [t.i0, t.i1] {
+            if let Some(v) = need1.get_mut(i) {
+                *v = 1;
+            }
+        }
+    }
+}
+
+/// Level input rows `[r0 - 2, r1 + 2)` (clipped) of the band of output rows `[r0, r1)` of a level
+/// of `h` rows.
+fn input_rows(r0: usize, r1: usize, h: usize) -> (usize, usize) {
+    (r0.saturating_sub(2), (r1 + 2).min(h))
+}
+
+/// What band `j` (output rows `[j * BAND, (j + 1) * BAND)`) of a level of `h` rows computes in a
+/// sparse pass with marks `need` (`None`: dense): `(its first convolution, its second)`.
+fn band_work(need: Option<&[u8]>, j: usize, h: usize) -> (bool, bool) {
+    let Some(need) = need else { return (true, true) };
+    let marked = |k: usize| {
+        let (r0, r1) = (k * BAND, ((k + 1) * BAND).min(h));
+        r0 < r1 && need.get(r0..r1).is_some_and(|rows| rows.iter().any(|&v| v != 0))
+    };
+    let out = marked(j);
+    (out || marked(j + 1), out)
+}
+
+/// Marks in `need2` (the 1/4 level, `h4` rows) the rows that a sparse pass of the 1/2 level with
+/// marks `need1` (`h2` rows) reads through the upsampling of its input.
+pub fn mark_level_inputs(need1: &[u8], h2: usize, need2: &mut [u8], h4: usize) {
+    need2.iter_mut().take(h4).for_each(|v| *v = 0);
+    for j in 0..h2.div_ceil(BAND) {
+        if band_work(Some(need1), j, h2).0 {
+            let (lo, hi) = input_rows(j * BAND, ((j + 1) * BAND).min(h2), h2);
+            for y in lo..hi {
+                let t = taps(y, h4, 2);
+                for i in [t.i0, t.i1] {
+                    if let Some(v) = need2.get_mut(i) {
+                        *v = 1;
+                    }
+                }
+            }
+        }
+    }
+}
+
 /// Runs the FPN of one image. `tokens` are the coarse tokens already divided by `sqrt(C)`;
 /// `x2` and `x1` (the backbone maps) are overwritten with the level outputs, `x1` ending as the
-/// 1/2-resolution map whose x2 upsampling is the fine feature map.
+/// 1/2-resolution map whose x2 upsampling is the fine feature map. With [`FineStage::Sparse`],
+/// only the rows that `s.need1` marks (and the rows they depend on) are computed (module docs).
 #[allow(clippy::too_many_arguments)]
 pub fn run(
     be: Kernels,
@@ -153,8 +238,9 @@ pub fn run(
     tokens: &[f32],
     x2: &mut [f32],
     x1: &mut [f32],
+    stage: FineStage,
     s: FpnScratch,
-) -> Result<(), Error> {
+) -> Result<Work, Error> {
     let wd = config.backbone_widths.map(|v| v as usize);
     let (c1, c2, d) = (wd[1], wd[2], wd[3]);
     let l = dims.l;
@@ -174,11 +260,25 @@ pub fn run(
         }
         None => linear_with(be, fw.layer3_outconv, d, d, tokens, l, None, Act::None, lat, l, &mut *s.pack)?,
     }
+    let mut work = Work::default();
+    work.add(l, l, d * d);
+    let (need1, need2) = match stage {
+        FineStage::Dense => (None, None),
+        FineStage::Sparse => {
+            let need1 = s.need1.get(..dims.h2).ok_or(internal("fpn row marks"))?;
+            let need2 = s.need2.get_mut(..dims.h4).ok_or(internal("fpn row marks"))?;
+            mark_level_inputs(need1, dims.h2, need2, dims.h4);
+            (Some(need1), Some(&*need2))
+        }
+    };
     let coarse = Slab::full(lat, d, dims.hc, dims.wc)?;
     let lines = (&mut *s.line_in, &mut *s.line_mid, &mut *s.conv);
-    level(be, par, &fw.level2, &coarse, x2, c2, dims.h4, dims.w4, d, lines, &mut *s.int8)?;
+    let shape = (c2, dims.h4, dims.w4, d);
+    level(be, par, &fw.level2, &coarse, x2, shape, need2, lines, &mut *s.int8, &mut work)?;
     let coarse = Slab::full(x2, c2, dims.h4, dims.w4)?;
-    level(be, par, &fw.level1, &coarse, x1, c1, dims.h2, dims.w2, c2, (s.line_in, s.line_mid, s.conv), s.int8)
+    let lines = (s.line_in, s.line_mid, s.conv);
+    level(be, par, &fw.level1, &coarse, x1, (c1, dims.h2, dims.w2, c2), need1, lines, s.int8, &mut work)?;
+    Ok(work)
 }
 
 /// Packs an int8 lateral into the front of `scratch`; returns it and the rest (the tile scratch).
@@ -192,8 +292,9 @@ fn pack_lateral<'s>(q: &QuantLinear, scratch: &'s mut [f32]) -> Result<(PackedLi
     Ok((PackedLinear::view(words, q.n, q.k)?, rest))
 }
 
-/// One streamed level: `skip` (`cskip x h x w`) becomes
-/// `conv_b(LReLU(BN(conv_a(lateral(skip) + up2(coarse)))))`.
+/// One streamed level: `skip` (`cskip x h x w`, `shape = (cskip, h, w, cmid)`) becomes
+/// `conv_b(LReLU(BN(conv_a(lateral(skip) + up2(coarse)))))`, in the bands [`band_work`] gives
+/// for the marks `need` (`None`: every band); the multiply-adds are added to `work`.
 #[allow(clippy::too_many_arguments)]
 fn level(
     be: Kernels,
@@ -201,12 +302,11 @@ fn level(
     lv: &Level,
     coarse: &Slab,
     skip: &mut [f32],
-    cskip: usize,
-    h: usize,
-    w: usize,
-    cmid: usize,
+    (cskip, h, w, cmid): (usize, usize, usize, usize),
+    need: Option<&[u8]>,
     (line_in, line_mid, scratch): (&mut [f32], &mut [f32], &mut [f32]),
     int8: &mut [f32],
+    work: &mut Work,
 ) -> Result<(), Error> {
     if coarse.c != cmid || coarse.h * 2 != h || coarse.w * 2 != w {
         return Err(internal("fpn level sizes"));
@@ -221,12 +321,17 @@ fn level(
     let (conv_a_q, conv_b_q) = (lv.conv_a_q.as_ref(), lv.conv_b_q.as_ref());
     let (packed_a, scratch) = pack_any(be, &lv.conv_a, conv_a_q, scratch)?;
     let (packed_b, scratch) = pack_any(be, &lv.conv_b, conv_b_q, scratch)?;
-    let mut r0 = 0;
-    while r0 < h {
-        let r1 = (r0 + BAND).min(h);
-        // Level input rows [r0 - 2, r1 + 2).
-        let (ilo, ihi) = (r0.saturating_sub(2), (r1 + 2).min(h));
+    // Rows computed by the level input, the first and the second convolution.
+    let mut rows = [0usize; 3];
+    for band in 0..h.div_ceil(BAND) {
+        let (r0, r1) = (band * BAND, ((band + 1) * BAND).min(h));
+        let (first, second) = band_work(need, band, h);
+        if !first {
+            continue;
+        }
+        let (ilo, ihi) = input_rows(r0, r1, h);
         let fresh = lin.advance(ilo, ihi)?;
+        rows[0] += ihi.saturating_sub(fresh);
         if fresh < ihi {
             let mut dst = lin.slab_mut();
             for ch in 0..cmid {
@@ -258,9 +363,12 @@ fn level(
                 None => conv1x1_rows(be, lv.lateral, &Slab::full(skip, cskip, h, w)?, &mut dst, fresh, ihi, true)?,
             }
         }
-        // First conv, BN, LeakyReLU: rows [r0 - 1, r1 + 1).
+        // First conv, BN, LeakyReLU: rows [r0 - 1, r1 + 1), in the call the dense pass makes,
+        // which starts after the previous band's rows (module docs).
         let (mlo, mhi) = (r0.saturating_sub(1), (r1 + 1).min(h));
-        let fresh = lmid.advance(mlo, mhi)?;
+        let dense_start = if r0 == 0 { 0 } else { (r0 + 1).min(h) };
+        let fresh = lmid.advance(mlo, mhi)?.max(dense_start);
+        rows[1] += mhi.saturating_sub(fresh);
         if fresh < mhi {
             let mut dst = lmid.slab_mut();
             conv3x3_any_packed(
@@ -278,7 +386,11 @@ fn level(
             )?;
             batchnorm_rows(be, &lv.bn, Act::LeakyRelu(LEAKY_SLOPE), &mut dst, fresh, mhi)?;
         }
+        if !second {
+            continue;
+        }
         // Second conv into the level output, in place over rows [r0, r1).
+        rows[2] += r1 - r0;
         let mut out = SlabMut::full(skip, cskip, h, w)?;
         conv3x3_any_packed(
             be,
@@ -293,8 +405,10 @@ fn level(
             r1,
             &mut *scratch,
         )?;
-        r0 = r1;
     }
+    work.add(rows[0], h, cskip * cmid * w);
+    work.add(rows[1], h, 9 * cmid * cmid * w);
+    work.add(rows[2], h, 9 * cmid * cskip * w);
     Ok(())
 }
 

@@ -99,6 +99,17 @@ impl Default for Refinement {
     }
 }
 
+/// Which pixels of the fine feature maps are computed ([`crate::fine_preprocess`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub enum FineStage {
+    /// Only the row bands that the fine windows of the matches read (and the bands they depend
+    /// on); the matches are bit-identical to [`FineStage::Dense`].
+    #[default]
+    Sparse,
+    /// Every row of both maps, as the reference computes them.
+    Dense,
+}
+
 /// Matching settings.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct MatchOptions {
@@ -112,6 +123,8 @@ pub struct MatchOptions {
     /// ([`crate::refine`]); `None` returns the network's own positions, as the PyTorch
     /// reference computes them.
     pub refine: Option<Refinement>,
+    /// How much of the fine feature maps to compute; the matches do not depend on it.
+    pub fine: FineStage,
 }
 
 impl MatchOptions {
@@ -122,7 +135,13 @@ impl MatchOptions {
             MatchMode::Full => config.threshold,
             MatchMode::Opt => config.opt_threshold,
         };
-        MatchOptions { mode, threshold, border_rm: config.border_rm, refine: Some(Refinement::DEFAULT) }
+        MatchOptions {
+            mode,
+            threshold,
+            border_rm: config.border_rm,
+            refine: Some(Refinement::DEFAULT),
+            fine: FineStage::Sparse,
+        }
     }
 
     /// The same options without the refinement: the network's output, for parity with the
@@ -223,6 +242,9 @@ pub trait Inspector {
     /// frame and its standard deviation (`sqrt(var_x) + sqrt(var_y)`, upstream's `expec_f`), a
     /// confidence of the sub-pixel offset (smaller is sharper).
     fn fine_expectation(&mut self, _k: usize, _coords: [f32; 2], _std: f32) {}
+    /// The fine FPN of `image` computed `computed` of the `dense` multiply-adds a dense pass
+    /// would ([`FineStage`]).
+    fn fine_fpn_work(&mut self, _image: usize, _computed: u64, _dense: u64) {}
     /// A phase finished.
     fn phase_done(&mut self, _phase: Phase) {}
 }

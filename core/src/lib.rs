@@ -47,8 +47,8 @@ pub mod workspace;
 pub use error::{Error, ShapeBuf};
 pub use kernels::{Backend, Kernels};
 pub use model::{
-    CoarseMatch, GrayImage, Inspector, Match, MatchMode, MatchOptions, MatchStats, Model, NoInspector, Phase,
-    Refinement,
+    CoarseMatch, FineStage, GrayImage, Inspector, Match, MatchMode, MatchOptions, MatchStats, Model, NoInspector,
+    Phase, Refinement,
 };
 pub use parallel::{Parallel, Sequential};
 pub use workspace::{workspace_len, workspace_len_pair, workspace_len_tasks, Plan};

@@ -11,7 +11,8 @@ use crate::fine_preprocess;
 use crate::geometry::check_size;
 use crate::head;
 pub use crate::interface::{
-    CoarseMatch, GrayImage, Inspector, Match, MatchMode, MatchOptions, MatchStats, NoInspector, Phase, Refinement,
+    CoarseMatch, FineStage, GrayImage, Inspector, Match, MatchMode, MatchOptions, MatchStats, NoInspector, Phase,
+    Refinement,
 };
 use crate::kernels::{Backend, Kernels};
 use crate::parallel::{run_tasks, Parallel, Sequential};
@@ -24,6 +25,8 @@ struct ImageJob<'j> {
     x1: &'j mut [f32],
     x2: &'j mut [f32],
     feat: &'j mut [f32],
+    /// The fine FPN's multiply-adds (set by that phase).
+    work: fine_preprocess::Work,
 }
 
 /// One image's part of a phase: `(image index, its buffers, scratch, executor)`.
@@ -205,7 +208,9 @@ impl<'a> Model<'a> {
             return Ok(stats);
         }
 
-        self.fine_fpn(&plan, &mut p, scratch, par)?;
+        // The matches whose windows fine matching reads (all of them with the mutual pick).
+        let refined = if cfg.fine_mutual_pick { total } else { written };
+        self.fine_fpn(&plan, &mut p, scratch, par, opts.fine, refined, inspector)?;
         inspector.phase_done(Phase::FineFpn);
 
         let out = out.get_mut(..written).ok_or(internal("match output"))?;
@@ -314,18 +319,47 @@ impl<'a> Model<'a> {
     }
 
     /// Phase 6, the fine FPN (x2 and x1 are overwritten in place), the images side by side or
-    /// one after the other as the backbone.
-    fn fine_fpn(&self, plan: &Plan, p: &mut Persistent, scratch: &mut [u8], par: &dyn Parallel) -> Result<(), Error> {
+    /// one after the other as the backbone; a sparse pass computes the rows that the windows of
+    /// the first `refined` coarse matches read.
+    #[allow(clippy::too_many_arguments)]
+    fn fine_fpn(
+        &self,
+        plan: &Plan,
+        p: &mut Persistent,
+        scratch: &mut [u8],
+        par: &dyn Parallel,
+        stage: FineStage,
+        refined: usize,
+        inspector: &mut dyn Inspector,
+    ) -> Result<(), Error> {
         let int8 = crate::kernels::conv3x3_int8::supported(self.kernels);
         let fpn_w =
             fine_preprocess::load(&mut Loader::new(&self.file, &mut *p.dequant).int8_kernels(int8), &self.config)?;
+        let coarse = p.matches.get(..refined).ok_or(internal("coarse list"))?;
+        let window = self.config.fine_window as usize;
         let one = |k: usize, job: &mut ImageJob, scratch: &mut [u8], par: &dyn Parallel| {
             let s = plan.fpn.carve(&mut Arena::new(scratch))?;
             let dk = plan.dims.get(k).ok_or(internal("dims"))?;
-            fine_preprocess::run(self.kernels, par, &fpn_w, &self.config, dk, job.feat, job.x2, job.x1, s)
+            if stage == FineStage::Sparse {
+                let need1 = s.need1.get_mut(..dk.h2).ok_or(internal("fpn row marks"))?;
+                need1.iter_mut().for_each(|v| *v = 0);
+                for m in coarse {
+                    let (lo, hi) = fine_matching::window_rows(m, k, dk, window);
+                    fine_preprocess::mark_rows(need1, lo, hi, dk.h2);
+                }
+            }
+            job.work =
+                fine_preprocess::run(self.kernels, par, &fpn_w, &self.config, dk, job.feat, job.x2, job.x1, stage, s)?;
+            Ok(())
         };
         let per_image = plan.side_by_side().then(|| plan.fpn.bytes()).transpose()?;
-        both_images(par, per_image, scratch, &mut image_jobs(&mut p.x1, &mut p.x2, &mut p.feat), &one)
+        let [x1, x2, feat] = [&mut p.x1, &mut p.x2, &mut p.feat];
+        let mut jobs = image_jobs(x1, x2, feat);
+        both_images(par, per_image, scratch, &mut jobs, &one)?;
+        for (k, job) in jobs.iter().enumerate() {
+            inspector.fine_fpn_work(k, job.work.computed, job.work.dense);
+        }
+        Ok(())
     }
 
     /// Phase 7, fine matching of the first `out.len()` of the `total` coarse matches. Returns
@@ -370,5 +404,6 @@ fn image_jobs<'j>(
     let [x1_0, x1_1] = x1;
     let [x2_0, x2_1] = x2;
     let [f0, f1] = feat;
-    [ImageJob { x1: x1_0, x2: x2_0, feat: f0 }, ImageJob { x1: x1_1, x2: x2_1, feat: f1 }]
+    let work = fine_preprocess::Work::default();
+    [ImageJob { x1: x1_0, x2: x2_0, feat: f0, work }, ImageJob { x1: x1_1, x2: x2_1, feat: f1, work }]
 }

@@ -97,7 +97,13 @@ fn capacity_reports_total_and_fills_the_first() {
     let (w0, h0, w1, h1) = (128, 64, 96, 96);
     let (a, b) = (image(w0, h0, 0), image(w1, h1, 3));
     let (g0, g1) = (GrayImage::new(&a, w0, h0), GrayImage::new(&b, w1, h1));
-    let opts = MatchOptions { mode: MatchMode::Full, threshold: 0.0, border_rm: 1, refine: None };
+    let opts = MatchOptions {
+        mode: MatchMode::Full,
+        threshold: 0.0,
+        border_rm: 1,
+        refine: None,
+        fine: matchgs_core::FineStage::Sparse,
+    };
     let mut ws = vec![0u8; workspace_len_pair(&cfg, (h0, w0), (h1, w1)).unwrap()];
     let mut all = empty_matches(200);
     let st = model.match_pair(&g0, &g1, &opts, &mut ws, &mut all).unwrap();
@@ -221,7 +227,13 @@ fn reduced_precision_runs_the_values_it_stores() {
     let (w, h) = (96, 64);
     let (a, b) = (image(w, h, 0), image(w, h, 5));
     let (g0, g1) = (GrayImage::new(&a, w, h), GrayImage::new(&b, w, h));
-    let opts = MatchOptions { mode: MatchMode::Full, threshold: 0.0, border_rm: 1, refine: None };
+    let opts = MatchOptions {
+        mode: MatchMode::Full,
+        threshold: 0.0,
+        border_rm: 1,
+        refine: None,
+        fine: matchgs_core::FineStage::Sparse,
+    };
     let mut ws = vec![0u8; workspace_len(&cfg, h, w).unwrap()];
     for dtype in [TargetDtype::F16, TargetDtype::Int8] {
         let bytes = model_bytes(&cfg, dtype);

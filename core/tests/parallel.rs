@@ -57,6 +57,7 @@ fn run(model: &Model, cfg: &ModelConfig, par: &dyn Parallel, sizes: [(usize, usi
         threshold: 0.0,
         border_rm: 1,
         refine: Some(matchgs_core::Refinement::DEFAULT),
+        fine: matchgs_core::FineStage::Sparse,
     };
     let len = workspace_len_tasks(cfg, (h0, w0), (h1, w1), par.tasks()).unwrap();
     let mut out = vec![Match { x0: 0.0, y0: 0.0, x1: 0.0, y1: 0.0, confidence: 0.0, i: 0, j: 0 }; 4096];

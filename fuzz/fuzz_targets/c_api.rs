@@ -47,6 +47,8 @@ fuzz_target!(|data: &[u8]| {
         border: data[30] as u32 % 5,
         // 0 (off), 1..=8, and the refused 9.
         refine_radius: (data[30] as u32 / 5) % 10,
+        // 0 (sparse), 1 (dense), and the refused 2.
+        fine_dense: (data[29] as u32 / 7) % 3,
     };
     let ws_frac = data[31];
     // 1 task: `matchgs_match`; 2..=4: `matchgs_match_parallel` with a reversed-order executor.

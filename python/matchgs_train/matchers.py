@@ -181,6 +181,9 @@ class MgwMatcher:
         self.name = name or f"mgw:{os.path.basename(weights)}"
         self.last_reported_ms: Optional[float] = None
         self.last_timings_ms: dict = {}
+        # Share of the dense fine FPN work the last call computed (both images; the CLI's
+        # `fine_fpn_work`, which the sparse fine stage keeps under 1).
+        self.last_fpn_work: Optional[float] = None
 
     @staticmethod
     def _resolve(binary: str) -> str:
@@ -223,11 +226,18 @@ class MgwMatcher:
                 raise RuntimeError(f"MgwMatcher: the CLI resized {key} ({meta}); expected --resize none")
         self.last_timings_ms = dict(doc.get("timings_ms", {}))
         self.last_reported_ms = self.last_timings_ms.get("match")
+        work = doc.get("fine_fpn_work")
+        self.last_fpn_work = float(np.mean(work)) if work else None
         ms = doc.get("matches", [])
         if not ms:
             return empty_matches()
         a = np.array([[m["x0"], m["y0"], m["x1"], m["y1"], m["confidence"]] for m in ms], dtype=np.float64)
         return a[:, 0:2], a[:, 2:4], a[:, 4].copy()
+
+
+def fpn_work(matcher) -> Optional[float]:
+    """The share of the dense fine FPN work `matcher`'s last call computed (None: not ours)."""
+    return getattr(matcher, "last_fpn_work", None)
 
 
 def timed_match(matcher, img0: np.ndarray, img1: np.ndarray):

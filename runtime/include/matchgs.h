@@ -59,6 +59,9 @@ typedef struct {
   // default 7 is a 15 x 15 patch), or 0 for the network's own positions (as the PyTorch
   // reference computes them).
   uint32_t refine_radius;
+  // 0 (the default): compute the fine feature maps only in the rows the matches' windows
+  // read; 1: every row, as the reference does. The matches are bit-identical either way.
+  uint32_t fine_dense;
 } MatchgsOptions;
 
 // An 8-bit grayscale image: row `y` starts at `data + y * stride`.

@@ -9,7 +9,9 @@
 
 use core::ffi::{c_char, c_void};
 
-use matchgs_core::{refine, GrayImage, Match, MatchMode, MatchOptions, Model, Parallel, Refinement, Sequential};
+use matchgs_core::{
+    refine, FineStage, GrayImage, Match, MatchMode, MatchOptions, Model, Parallel, Refinement, Sequential,
+};
 use matchgs_weights::WeightsFile;
 
 /// Result codes. Zero is success; every error is negative and has a static message
@@ -86,6 +88,9 @@ pub struct MatchgsOptions {
     /// default 7 is a 15 x 15 patch), or 0 for the network's own positions (as the PyTorch
     /// reference computes them).
     pub refine_radius: u32,
+    /// 0 (the default): compute the fine feature maps only in the rows the matches' windows
+    /// read; 1: every row, as the reference does. The matches are bit-identical either way.
+    pub fine_dense: u32,
 }
 
 /// One correspondence: `(x0, y0)` in image 0 and `(x1, y1)` in image 1 are pixel positions of
@@ -282,8 +287,10 @@ pub unsafe extern "C" fn matchgs_default_options(
         Err(s) => return s,
     };
     let refine_radius = o.refine.map_or(0, |r| u32::from(r.radius));
+    let fine_dense = u32::from(o.fine == FineStage::Dense);
+    let options = MatchgsOptions { mode, threshold: o.threshold, border: o.border_rm, refine_radius, fine_dense };
     // SAFETY: non-null; valid for a write by contract.
-    unsafe { put(out, MatchgsOptions { mode, threshold: o.threshold, border: o.border_rm, refine_radius }) };
+    unsafe { put(out, options) };
     MatchgsStatus::Ok
 }
 
@@ -510,12 +517,17 @@ unsafe fn match_with(
                 Ok(m) => m,
                 Err(s) => return s,
             };
-            if !o.threshold.is_finite() || o.border > 1024 || o.refine_radius > u32::from(refine::MAX_RADIUS) {
+            if !o.threshold.is_finite()
+                || o.border > 1024
+                || o.refine_radius > u32::from(refine::MAX_RADIUS)
+                || o.fine_dense > 1
+            {
                 return MatchgsStatus::InvalidArgument;
             }
             let refine =
                 (o.refine_radius > 0).then_some(Refinement { radius: o.refine_radius as u8, ..Refinement::DEFAULT });
-            MatchOptions { mode, threshold: o.threshold, border_rm: o.border, refine }
+            let fine = if o.fine_dense == 1 { FineStage::Dense } else { FineStage::Sparse };
+            MatchOptions { mode, threshold: o.threshold, border_rm: o.border, refine, fine }
         }
     };
     // SAFETY: non-null, writable for `workspace_len` bytes by contract, no overlap with inputs.

@@ -107,9 +107,10 @@ fn matches_like_the_rust_api_and_respects_capacity() {
     assert_eq!((st, t3), (MatchgsStatus::Ok, total));
 
     // Options: opt mode with the model default, and a threshold that keeps fewer matches.
-    let mut o = MatchgsOptions { mode: 0, threshold: 0.0, border: 0, refine_radius: 0 };
+    let mut o = MatchgsOptions { mode: 0, threshold: 0.0, border: 0, refine_radius: 0, fine_dense: 1 };
     assert_eq!(unsafe { matchgs_default_options(&m, 0, &mut o) }, MatchgsStatus::Ok);
     assert_eq!(o.refine_radius, 7, "the default refinement is a 15x15 patch");
+    assert_eq!(o.fine_dense, 0, "the default fine stage is sparse");
     o.threshold = 0.9;
     let mut t4 = 0;
     assert_eq!(run(&m, &a, &b, &o, &mut ws, &mut out, &mut t4), MatchgsStatus::Ok);
@@ -138,6 +139,14 @@ fn matches_like_the_rust_api_and_respects_capacity() {
     for (c, r) in out.iter().zip(&raw).take(n) {
         assert_eq!((c.x0, c.y0, c.x1, c.y1, c.i, c.j), (r.x0, r.y0, r.x1, r.y1, r.i, r.j));
     }
+    // The dense fine stage gives the same matches; 2 is refused.
+    o.fine_dense = 2;
+    assert_eq!(run(&m, &a, &b, &o, &mut ws, &mut out, &mut t5), MatchgsStatus::InvalidArgument);
+    o.fine_dense = 1;
+    let mut dense = out.clone();
+    let mut t6 = 0;
+    assert_eq!(run(&m, &a, &b, &o, &mut ws, &mut dense, &mut t6), MatchgsStatus::Ok);
+    assert_eq!((t6, &dense[..n]), (t5, &out[..n]));
 }
 
 #[test]

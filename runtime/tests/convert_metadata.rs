@@ -70,6 +70,7 @@ fn parity(mgw: &Path) -> (f64, f64) {
         threshold: full["thr"].as_f64().unwrap() as f32,
         border_rm: full["border_rm"].as_u64().unwrap() as u32,
         refine: None,
+        fine: matchgs_core::FineStage::Sparse,
     };
     let mut ws = vec![0u8; matchgs_core::workspace_len_pair(model.config(), (h0, w0), (h1, w1)).unwrap()];
     let mut out = vec![Match { x0: 0.0, y0: 0.0, x1: 0.0, y1: 0.0, confidence: 0.0, i: 0, j: 0 }; 4096];

@@ -111,6 +111,7 @@ fn default_model_matches_its_pytorch_reference() {
             threshold: meta["threshold"].as_f64().expect("threshold") as f32,
             border_rm: meta["border_rm"].as_u64().expect("border_rm") as u32,
             refine: None,
+            fine: matchgs_core::FineStage::Sparse,
         };
         let (ri, _) = npy::read::<i64>(&dir.join("full/i_ids.npy")).expect("i_ids");
         let (rj, _) = npy::read::<i64>(&dir.join("full/j_ids.npy")).expect("j_ids");
@@ -187,4 +188,41 @@ fn mutual_pick_counts_and_fills_like_any_other_call() {
         assert_eq!((t, &some[..]), (total, &all[..cap]), "capacity {cap}");
     }
     assert_eq!(run(0).0, total);
+}
+
+mod fine_stage;
+
+/// Issue 22, must show 3, on the shipped model: the sparse fine stage gives the dense stage's
+/// matches bit for bit, f32 and int8, on a fixture pair (CI runs this under every forced kernel);
+/// with the top 3 % of the matches it skips some of the dense work.
+#[test]
+fn sparse_fine_stage_is_bit_identical_to_dense() {
+    let mut failures = Vec::new();
+    let mut cases: Vec<PathBuf> = std::fs::read_dir(repo().join("fixtures/default_model"))
+        .expect("fixtures/default_model")
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.join("meta.json").exists())
+        .collect();
+    cases.sort();
+    // One pair: the scalar kernels take seconds per call.
+    cases.truncate(1);
+    for file in ["matchgs_default.mgw", "matchgs_default_int8.mgw"] {
+        let bytes = AlignedVec::from_bytes(&std::fs::read(repo().join("models").join(file)).expect("model"));
+        let model = Model::from_weights(&WeightsFile::parse(&bytes).expect("parse")).expect("model");
+        for dir in &cases {
+            let (p0, w0, h0) = load_gray(&dir.join("image0.png"));
+            let (p1, w1, h1) = load_gray(&dir.join("image1.png"));
+            let img = [&GrayImage::new(&p0, w0, h0), &GrayImage::new(&p1, w1, h1)];
+            let base = MatchOptions::from_config(model.config(), MatchMode::Full);
+            let report = fine_stage::compare(&model, img, base, false);
+            let name = format!("{file} {}", dir.file_name().and_then(|s| s.to_str()).unwrap_or("?"));
+            println!("{name}: sparse share of the dense FPN work {:?}", report.shares);
+            failures.extend(report.failures.iter().map(|f| format!("{name}: {f}")));
+            let top = report.shares.iter().find(|(n, _)| n == "two tasks, top 3 %").map_or(1.0, |s| s.1);
+            if top >= 1.0 {
+                failures.push(format!("{name}: with the top 3 % of the matches the sparse pass skipped nothing"));
+            }
+        }
+    }
+    assert!(failures.is_empty(), "sparse fine stage failures:\n{}", failures.join("\n"));
 }

@@ -174,6 +174,7 @@ fn check_case(dir: &Path, reports: &mut Vec<ModeReport>, feat_reports: &mut Vec<
             threshold: m["thr"].as_f64().expect("thr") as f32,
             border_rm: m["border_rm"].as_u64().expect("border") as u32,
             refine: None,
+            fine: matchgs_core::FineStage::Sparse,
         };
         let conf_path = mdir.join("conf_matrix.npy");
         let mut cap = Capture { conf: conf_path.exists().then(Vec::new), ..Capture::default() };
@@ -348,6 +349,7 @@ fn reduced_precision_against_f32() {
             threshold: full["thr"].as_f64().expect("thr") as f32,
             border_rm: full["border_rm"].as_u64().expect("border") as u32,
             refine: None,
+            fine: matchgs_core::FineStage::Sparse,
         };
         let (p0, w0, h0) = load_gray(&dir.join("image0.png"));
         let (p1, w1, h1) = load_gray(&dir.join("image1.png"));
@@ -392,4 +394,40 @@ fn reduced_precision_against_f32() {
         }
     }
     assert!(failures.is_empty(), "reduced precision failures:\n{}", failures.join("\n"));
+}
+
+mod fine_stage;
+
+/// Issue 22, must show 3: the sparse fine stage gives the dense stage's matches bit for bit, for
+/// every case in f32 and int8 (f16 runs the f32 kernels on widened weights), with the refinement
+/// on (CI runs this under every forced kernel); and with room for one match it skips some of the
+/// dense work.
+#[test]
+fn sparse_fine_stage_is_bit_identical_to_dense() {
+    let mut failures = Vec::new();
+    for dir in case_dirs() {
+        let case = dir.file_name().and_then(|s| s.to_str()).unwrap_or("?").to_string();
+        let meta: Value =
+            serde_json::from_str(&std::fs::read_to_string(dir.join("meta.json")).expect("meta")).expect("json");
+        let (p0, w0, h0) = load_gray(&dir.join("image0.png"));
+        let (p1, w1, h1) = load_gray(&dir.join("image1.png"));
+        let (img0, img1) = (GrayImage::new(&p0, w0, h0), GrayImage::new(&p1, w1, h1));
+        for dtype in [TargetDtype::F32, TargetDtype::Int8] {
+            let bytes = load_model_bytes(&dir, &meta, dtype);
+            let file = WeightsFile::parse(&bytes).expect("parse mgw");
+            let model = Model::from_weights(&file).expect("model");
+            let base = MatchOptions {
+                threshold: meta["modes"]["full"]["thr"].as_f64().expect("thr") as f32,
+                ..MatchOptions::from_config(model.config(), MatchMode::Full)
+            };
+            let report = fine_stage::compare(&model, [&img0, &img1], base, true);
+            println!("{case:45} {dtype:?}: sparse share of the dense FPN work {:?}", report.shares);
+            failures.extend(report.failures.iter().map(|f| format!("{case} {dtype:?}: {f}")));
+            let single = report.shares.iter().find(|(n, _)| n == "room for 1").map_or(1.0, |s| s.1);
+            if !(single < 1.0) {
+                failures.push(format!("{case} {dtype:?}: with room for 1 match the sparse pass skipped nothing"));
+            }
+        }
+    }
+    assert!(failures.is_empty(), "sparse fine stage failures:\n{}", failures.join("\n"));
 }

@@ -11,7 +11,7 @@ import cv2
 import numpy as np
 
 from .. import metrics as M
-from ..matchers import timed_match
+from ..matchers import fpn_work, timed_match
 from .common import RANSAC_ORDERS, Progress, mean_skip_none, median_skip_none, resize_u8, to_gray_u8, unique_names
 
 HOMOGRAPHY_SIZE = (640, 480)                 # (W, H) of both images
@@ -142,6 +142,7 @@ def eval_homography(matchers, photos: Sequence[str] = HOMOGRAPHY_PHOTOS, pairs_p
             r["failed"] = H_est is None
             r["wall_ms"] = wall
             r["reported_ms"] = rep
+            r["fine_fpn_work"] = fpn_work(m)
             per[name].append(r)
             bits.append(f"{name} {r['matches']} m, corner {r['corner_err']:.2f} px")
         prog(f"{label}: " + "; ".join(bits))
@@ -161,6 +162,7 @@ def eval_homography(matchers, photos: Sequence[str] = HOMOGRAPHY_PHOTOS, pairs_p
         s["failures"] = int(sum(r["failed"] for r in rows))
         s["wall_ms"] = mean_skip_none([r["wall_ms"] for r in rows])
         s["reported_ms"] = mean_skip_none([r["reported_ms"] for r in rows])
+        s["fine_fpn_work"] = median_skip_none([r["fine_fpn_work"] for r in rows])
         s["corner_errors"] = ce
         s["per_pair"] = rows
         methods[name] = s

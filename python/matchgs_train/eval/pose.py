@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 
 from .. import metrics as M
-from ..matchers import timed_match
+from ..matchers import fpn_work, timed_match
 from .common import RANSAC_ORDERS, Progress, mean_skip_none, median_skip_none, resize_u8, to_gray_u8, unique_names
 
 POSE_AUC_DEG = (5, 10, 20)
@@ -152,6 +152,7 @@ def _eval_pose_pairs(matchers, paths, Ks, Ts, pairs, pair_ids, size, label, verb
             r["median_epi_px"] = float(np.median(d_px)) if len(d_px) else None
             r["wall_ms"] = wall
             r["reported_ms"] = rep
+            r["fine_fpn_work"] = fpn_work(m)
             per[name].append(r)
             bits.append(f"{name} {r['matches']} m, err {r['err']:.2f} deg")
         prog(f"pair {p} ({i},{j}): " + "; ".join(bits))
@@ -177,6 +178,7 @@ def _eval_pose_pairs(matchers, paths, Ks, Ts, pairs, pair_ids, size, label, verb
         s["failures"] = int(sum(1 for e in errs if not np.isfinite(e)))
         s["wall_ms"] = mean_skip_none([r["wall_ms"] for r in rows])
         s["reported_ms"] = mean_skip_none([r["reported_ms"] for r in rows])
+        s["fine_fpn_work"] = median_skip_none([r["fine_fpn_work"] for r in rows])
         s["per_pair"] = rows
         methods[name] = s
     return methods

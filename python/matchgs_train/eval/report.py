@@ -113,12 +113,12 @@ _COLUMNS = {
                    ("PCK@3", "pck@3", "f3"), ("PCK@5", "pck@5", "f3"), ("correct@3", "correct@3", "int"),
                    ("median EPE px", "median_epe", "f2"), ("R err deg", "R_err", "f2"), ("t err deg", "t_err", "f2"),
                    ("pose err deg", "err", "f2"), ("pose inliers", "inliers", "int"), ("ms", "wall_ms", "f1"),
-                   ("reported ms", "reported_ms", "f1")],
+                   ("reported ms", "reported_ms", "f1"), ("fine FPN work", "fine_fpn_work", "f2")],
     "homography": [("pairs", "pairs", "int"), ("matches/pair", "matches", "f1"), ("prec@1", "prec@1", "f3"),
                    ("prec@3", "prec@3", "f3"), ("prec@5", "prec@5", "f3"), ("AUC@3", "auc@3", "pct"),
                    ("AUC@5", "auc@5", "pct"), ("AUC@10", "auc@10", "pct"), ("median corner err px", "median_corner_err", "f2"),
                    (f"median, {RANSAC_ORDERS} RANSAC input orders", "median_corner_err_orders_range", "str"),
-                   ("LS on GT inliers px", "median_oracle_corner_err", "f2"), ("failures", "failures", "int"), ("ms/pair", "wall_ms", "f1"), ("reported ms", "reported_ms", "f1")],
+                   ("LS on GT inliers px", "median_oracle_corner_err", "f2"), ("failures", "failures", "int"), ("ms/pair", "wall_ms", "f1"), ("reported ms", "reported_ms", "f1"), ("fine FPN work", "fine_fpn_work", "f2")],
     "dataset": [("pairs", "pairs", "int"), ("AUC@5", "auc@5", "pct"), ("AUC@10", "auc@10", "pct"),
                 ("AUC@20", "auc@20", "pct"),
                 (f"AUC@5/10/20, mean of {RANSAC_ORDERS} RANSAC input orders", "auc_orders_summary", "str"),
@@ -126,7 +126,7 @@ _COLUMNS = {
                 ("epi <0.5 px", "epi@0.5px", "f3"), ("epi <1 px", "epi@1.0px", "f3"),
                 ("median epi px", "median_epi_px", "f2"),
                 ("median err deg", "median_err", "f2"), ("failures", "failures", "int"), ("ms/pair", "wall_ms", "f1"),
-                ("reported ms", "reported_ms", "f1")],
+                ("reported ms", "reported_ms", "f1"), ("fine FPN work", "fine_fpn_work", "f2")],
 }
 
 

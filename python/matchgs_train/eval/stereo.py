@@ -7,7 +7,7 @@ from typing import Sequence, Tuple
 import numpy as np
 
 from .. import metrics as M
-from ..matchers import timed_match
+from ..matchers import fpn_work, timed_match
 from .common import Progress, resize_u8, to_gray_u8, to_original, unique_names
 
 MOTORCYCLE_SIZE = (704, 480)  # network (W, H); the original is 741 x 500
@@ -78,6 +78,7 @@ def eval_motorcycle(matchers, size: Tuple[int, int] = MOTORCYCLE_SIZE, pck_px: S
         r.update(M.pose_error(k0o, k1o, K0, K1, T))
         r["wall_ms"] = wall
         r["reported_ms"] = rep
+        r["fine_fpn_work"] = fpn_work(m)
         methods[name] = r
         prog(f"{name}: {r['matches']} matches, PCK@3 {r.get('pck@3', float('nan')):.3f}, "
              f"pose err {r['err']:.2f} deg, {wall:.0f} ms")

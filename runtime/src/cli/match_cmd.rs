@@ -11,7 +11,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use matchgs_core::{
-    CoarseMatch, GrayImage, Inspector, Match, MatchMode, MatchOptions, Model, Parallel, Phase, Refinement,
+    CoarseMatch, FineStage, GrayImage, Inspector, Match, MatchMode, MatchOptions, Model, Parallel, Phase, Refinement,
 };
 use matchgs_weights::{AlignedVec, WeightsFile};
 
@@ -28,6 +28,14 @@ pub enum ModeArg {
     Full,
     /// Raw similarity logit (upstream "opt" model).
     Opt,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum FineArg {
+    /// Only the rows of the fine feature maps that the matches' windows read.
+    Sparse,
+    /// Every row, as the reference computes them.
+    Dense,
 }
 
 #[derive(clap::Args)]
@@ -54,6 +62,10 @@ pub struct MatchArgs {
     /// PyTorch reference computes).
     #[arg(long, default_value = "7", value_name = "RADIUS|none")]
     pub refine: String,
+    /// How much of the fine feature maps to compute. The matches are bit-identical either way;
+    /// the JSON's fine_fpn_work says what share of the dense work was done.
+    #[arg(long, value_enum, default_value = "sparse")]
+    pub fine: FineArg,
     /// Network input size: floor32 (default: floor each side to a multiple of 32), none (sides
     /// must be multiples of 32), WxH, or long=N (longer side N, then floor32).
     #[arg(long, default_value = "floor32")]
@@ -176,6 +188,8 @@ struct Recorder {
     coarse: Vec<CoarseMatch>,
     w_c: (usize, usize),
     conf: Option<Vec<f32>>,
+    /// The fine FPN's multiply-adds per image, `(computed, dense)`.
+    fpn_work: [(u64, u64); 2],
     /// Print each finished phase on stderr.
     progress: bool,
 }
@@ -198,6 +212,11 @@ impl Inspector for Recorder {
     fn coarse_matches(&mut self, m: &[CoarseMatch], w0c: usize, w1c: usize) {
         self.coarse = m.to_vec();
         self.w_c = (w0c, w1c);
+    }
+    fn fine_fpn_work(&mut self, image: usize, computed: u64, dense: u64) {
+        if let Some(w) = self.fpn_work.get_mut(image) {
+            *w = (computed, dense);
+        }
     }
     fn phase_done(&mut self, phase: Phase) {
         let now = Instant::now();
@@ -340,6 +359,10 @@ pub fn run(args: MatchArgs) -> CliResult {
         opts.border_rm = b;
     }
     opts.refine = parse_refine(&args.refine)?;
+    opts.fine = match args.fine {
+        FineArg::Sparse => FineStage::Sparse,
+        FineArg::Dense => FineStage::Dense,
+    };
     let (n0, n1) = (&p0.net, &p1.net);
     let mut workspace = vec![0u8; ws_len];
     let capacity = (n0.height / 8) * (n0.width / 8);
@@ -361,6 +384,7 @@ pub fn run(args: MatchArgs) -> CliResult {
         coarse: Vec::new(),
         w_c: (0, 0),
         conf: if args.dump_conf { Some(Vec::new()) } else { None },
+        fpn_work: [(0, 0); 2],
         progress,
     };
     let stats = model
@@ -440,6 +464,8 @@ pub fn run(args: MatchArgs) -> CliResult {
             "threshold": opts.threshold,
             "border": opts.border_rm,
             "refine_radius": opts.refine.map_or(0, |r| r.radius),
+            "fine": match opts.fine { FineStage::Sparse => "sparse", FineStage::Dense => "dense" },
+            "fine_fpn_work": rec.fpn_work.map(|(c, d)| if d == 0 { 0.0 } else { c as f64 / d as f64 }),
             "coordinates": COORDINATES,
             "output_offset": cfg.output_offset(),
             "num_matches": out.len(),
