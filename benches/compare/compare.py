@@ -495,9 +495,10 @@ class Ours:
 
     converted = set()  # convert command lines already run by this process
 
-    def __init__(self, args, log, binary, dtype="f32", tag=None, convert_extra=()):
+    def __init__(self, args, log, binary, dtype="f32", tag=None, convert_extra=(), fine="sparse"):
         self.args, self.log, self.binary, self.dtype = args, log, binary, dtype
-        self.tag = tag or dtype
+        self.fine = fine
+        self.tag = tag or (dtype if fine == "sparse" else f"{dtype}-{fine}")
         weights = os.path.join(args.workdir, "weights.safetensors")
         self.mgw = os.path.join(args.workdir, "model.mgw" if dtype == "f32" else f"model_{dtype}.mgw")
         conv = [binary, "convert", weights, self.mgw, "--dtype", dtype, *convert_extra]
@@ -515,6 +516,8 @@ class Ours:
                      "--mode", "full"]
         if "--refine" in help_text:  # the network's work only, as PyTorch and ONNX Runtime do it
             self.base += ["--refine", "none"]
+        if "--fine" in help_text:  # sparse (the default) or dense fine FPN: the same matches
+            self.base += ["--fine", fine]
         if self.has_threads:
             self.base += ["--threads", str(args.threads)]
         if self.warmup:
@@ -545,7 +548,8 @@ class Ours:
             "threads": self.args.threads if self.has_threads else 1,
             "warmup": self.warmup,
             "threads_note": "" if self.has_threads else "no --threads in matchgs match yet: single-threaded",
-            "dtype": self.dtype,
+            "dtype": self.dtype if self.fine == "sparse" else f"{self.dtype}, {self.fine} fine FPN",
+            "fpn_work": last.get("fine_fpn_work"),
             "i": [m["i"] for m in last["matches"]],
             "j": [m["j"] for m in last["matches"]],
             "xy": [[m["x0"], m["y0"], m["x1"], m["y1"]] for m in last["matches"]],
@@ -721,6 +725,8 @@ def report(args, R, started, finished):
         ph = u["phases_ms"]
         order = [k for k in ("backbone", "transformer", "head", "coarse_matching", "fine_fpn", "fine_matching") if k in ph]
         lines.append(f"- Ours ({u['dtype']}) per phase (median ms): " + ", ".join(f"{k} {ph[k]:.0f}" for k in order)
+                     + (f"; fine FPN work {', '.join(f'{100 * v:.0f} %' for v in u['fpn_work'])} of dense"
+                        if u.get("fpn_work") and None not in u["fpn_work"] else "")
                      + f"; workspace {u['workspace_mb']:.0f} MB, weights file {u['mgw_mb']:.0f} MB; kernels: "
                      f"{u['kernels']}" + (f"; {u['threads_note']}" if u["threads_note"] else ""))
         lines.append(f"- Ours: `{u['command']}` (time = JSON `timings_ms.match`; dense part = backbone + transformer "
@@ -804,7 +810,9 @@ def parent(args):
             e.ready()
         if not args.skip_ours:
             for dt in args.ours_dtypes.split(","):
-                engines.append((f"ours-{dt}", Ours(args, log, binary, dt)))
+                for fine in args.ours_fine.split(","):
+                    e = Ours(args, log, binary, dt, fine=fine)
+                    engines.append((f"ours-{e.tag}", e))
         interleave(args, engines, skip_ours=args.skip_ours)
         for name, e in engines:
             R[name] = e.finish()
@@ -871,6 +879,8 @@ def main():
     ap.add_argument("--skip-torch", action="store_true")
     ap.add_argument("--skip-onnx", action="store_true")
     ap.add_argument("--skip-ours", action="store_true")
+    ap.add_argument("--ours-fine", default="sparse",
+                    help="fine FPN passes of ours, comma-separated: sparse, dense (default sparse)")
     ap.add_argument("--ours-dtypes", default="f32,f16,int8",
                     help="weight precisions of ours, each converted from the same weights (default f32,f16,int8)")
     ap.add_argument("--worker", choices=sorted(WORKERS), help=argparse.SUPPRESS)

@@ -99,7 +99,8 @@ impl Default for Refinement {
     }
 }
 
-/// Which pixels of the fine feature maps are computed ([`crate::fine_preprocess`]).
+/// Which pixels of the fine feature maps are computed ([`crate::fine_preprocess`]). LoFTR computes
+/// its fine maps in the backbone, before the matches are known, so there both are dense.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
 pub enum FineStage {
     /// Only the row bands that the fine windows of the matches read (and the bands they depend

@@ -163,11 +163,12 @@ fn sparse_rows_have_the_dense_bits() {
         0b111111,
     ];
     let mut failures = Vec::new();
-    for backend in [Backend::Scalar, Backend::Avx2Fma, Backend::Avx512, Backend::Neon] {
-        if !backend.is_supported() {
-            continue;
-        }
-        let be = Kernels::new(backend);
+    let mut kernels: Vec<Kernels> = Backend::ALL.into_iter().filter(|b| b.is_supported()).map(Kernels::new).collect();
+    let plain: Vec<Kernels> =
+        kernels.iter().map(|k| k.with_plain_avx2_int8()).filter(|k| !kernels.contains(k)).collect();
+    kernels.extend(plain);
+    for be in kernels {
+        let backend = be.backend();
         for int8 in [false, true] {
             for (par, tasks) in [(&Sequential as &dyn Parallel, 1), (&Threads(2), 2)] {
                 let (dense, full) = fpn(be, par, &inp, int8, None);
@@ -178,7 +179,7 @@ fn sparse_rows_have_the_dense_bits() {
                         need[(b * BAND + (3 * k + 5 * b) % BAND).min(h2 - 1)] = 1;
                     }
                     let (sparse, work) = fpn(be, par, &inp, int8, Some(&need));
-                    let label = format!("{} int8 {int8} tasks {tasks} pattern {p:06b}", backend.name());
+                    let label = format!("{} ({be:?}) int8 {int8} tasks {tasks} pattern {p:06b}", backend.name());
                     assert_eq!(work.dense, full.dense, "{label}");
                     if p != 0b111111 && work.computed >= work.dense {
                         failures.push(format!("{label}: computed {} of {}", work.computed, work.dense));

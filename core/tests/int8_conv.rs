@@ -17,12 +17,13 @@ impl Lcg {
     }
 }
 
-/// Every supported backend with an integer kernel, and AVX2's plain (no AVX-VNNI) kernel forced
-/// where AVX-VNNI would run.
+/// Every supported backend with an integer kernel, and AVX2's plain (no AVX-VNNI) kernel, which
+/// the AVX2 backend selects only when forced (`Kernels::with_plain_avx2_int8`).
 fn integer_kernels() -> Vec<Kernels> {
-    let mut v: Vec<Kernels> =
-        Backend::ALL.into_iter().filter(|b| b.is_supported()).map(Kernels::new).filter(|&k| supported(k)).collect();
-    v.extend(v.clone().into_iter().map(Kernels::with_plain_avx2_int8).filter(|k| !v.contains(k)).collect::<Vec<_>>());
+    let all: Vec<Kernels> = Backend::ALL.into_iter().filter(|b| b.is_supported()).map(Kernels::new).collect();
+    let mut v: Vec<Kernels> = all.iter().copied().filter(|&k| supported(k)).collect();
+    let plain = all.into_iter().map(Kernels::with_plain_avx2_int8).filter(|&k| supported(k) && !v.contains(&k));
+    v.extend(plain.collect::<Vec<_>>());
     v
 }
 

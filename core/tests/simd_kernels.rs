@@ -435,7 +435,7 @@ fn forcing_paths_never_faults() {
         assert_eq!(k.backend(), be.resolve());
         assert!(k.backend().is_supported());
         assert_eq!(k.with_plain_avx2_int8().backend(), k.backend());
-        assert_eq!(k.with_plain_avx2_int8().has_int8(), k.has_int8());
+        assert_eq!(k.with_plain_avx2_int8().has_int8(), k.has_int8() || k.backend() == Backend::Avx2Fma);
         let x = [1.0f32, 2.0, 3.0];
         let w = [0.5f32, 0.25, 0.125];
         let mut y = [0.0f32];

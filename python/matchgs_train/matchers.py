@@ -226,7 +226,7 @@ class MgwMatcher:
                 raise RuntimeError(f"MgwMatcher: the CLI resized {key} ({meta}); expected --resize none")
         self.last_timings_ms = dict(doc.get("timings_ms", {}))
         self.last_reported_ms = self.last_timings_ms.get("match")
-        work = doc.get("fine_fpn_work")
+        work = [w for w in doc.get("fine_fpn_work") or [] if w is not None]
         self.last_fpn_work = float(np.mean(work)) if work else None
         ms = doc.get("matches", [])
         if not ms:

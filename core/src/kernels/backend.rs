@@ -152,7 +152,9 @@ impl Kernels {
     pub const SCALAR: Kernels = Kernels { backend: Backend::Scalar, int8: Int8Path::Scalar };
 
     /// `requested` resolved against this CPU ([`Backend::resolve`]: an unsupported backend falls
-    /// back to the best supported one below it), with the best integer kernel of that backend.
+    /// back to the best supported one below it), with that backend's dot-product integer kernel
+    /// where the CPU has one (else int8 weights are widened to f32; the scalar backend runs the
+    /// integer twin).
     pub fn new(requested: Backend) -> Kernels {
         let backend = requested.resolve();
         let int8 = match backend {
@@ -160,7 +162,10 @@ impl Kernels {
             Backend::Avx512 if has_avx512_vnni() => Int8Path::Avx512Vnni,
             Backend::Avx512 => Int8Path::None,
             Backend::Avx2Fma if has_avx_vnni() => Int8Path::AvxVnni,
-            Backend::Avx2Fma => Int8Path::Avx2,
+            // Plain AVX2's split-weight kernel does twice the multiplies and ran slower than the
+            // f32 kernels (docs/decisions.md, int8 policy): int8 files run widened to f32 there;
+            // `with_plain_avx2_int8` still selects it.
+            Backend::Avx2Fma => Int8Path::None,
             Backend::Neon if has_neon_dotprod() => Int8Path::NeonDot,
             Backend::Neon => Int8Path::None,
         };
@@ -172,11 +177,12 @@ impl Kernels {
         Kernels::new(Backend::detect())
     }
 
-    /// The same kernels with the plain AVX2 integer kernel where AVX-VNNI would run (tests and
-    /// benches compare the two; they give the same bits). Any other token is returned as is.
+    /// The same kernels with the plain AVX2 integer kernel on the AVX2 backend, with or without
+    /// AVX-VNNI (tests and benches compare it with the other integer kernels: they give the same
+    /// bits). Any other token is returned as is.
     pub fn with_plain_avx2_int8(self) -> Kernels {
-        match self.int8 {
-            Int8Path::AvxVnni => Kernels { int8: Int8Path::Avx2, ..self },
+        match (self.backend, self.int8) {
+            (Backend::Avx2Fma, Int8Path::AvxVnni | Int8Path::None) => Kernels { int8: Int8Path::Avx2, ..self },
             _ => self,
         }
     }

@@ -465,7 +465,8 @@ pub fn run(args: MatchArgs) -> CliResult {
             "border": opts.border_rm,
             "refine_radius": opts.refine.map_or(0, |r| r.radius),
             "fine": match opts.fine { FineStage::Sparse => "sparse", FineStage::Dense => "dense" },
-            "fine_fpn_work": rec.fpn_work.map(|(c, d)| if d == 0 { 0.0 } else { c as f64 / d as f64 }),
+            // null where the model computes its fine maps in the backbone (LoFTR: always dense).
+            "fine_fpn_work": rec.fpn_work.map(|(c, d)| (d > 0).then(|| c as f64 / d as f64)),
             "coordinates": COORDINATES,
             "output_offset": cfg.output_offset(),
             "num_matches": out.len(),
