@@ -78,6 +78,9 @@ impl Plan {
     /// `tasks` parallel tasks per region (clamped to 1 ..= `MAX_TASKS`).
     pub fn new(config: &ModelConfig, sizes: [(usize, usize); 2], tasks: usize) -> Result<Plan, Error> {
         let tasks = tasks.clamp(1, crate::parallel::MAX_TASKS);
+        // With two tasks the images' backbones and FPNs run side by side, each image on one
+        // task ([`Plan::side_by_side`]): each image's scratch is one task's.
+        let image_tasks = if tasks == 2 { 1 } else { tasks };
         let wd = config.backbone_widths.map(|v| v as usize);
         let (c1, c2, d) = (wd[1], wd[2], wd[3]);
         let agg = config.agg_size0 as usize;
@@ -105,12 +108,12 @@ impl Plan {
             feat: per_image(&|x| mul(d, x.l))?,
             matches: dims[0].l,
             dequant,
-            backbone: backbone::plan(config, &dims, tasks)?,
+            backbone: backbone::plan(config, &dims, image_tasks)?,
             transformer: transformer::plan(config, &dims, tasks)?,
             q: config.head.map_or(Ok([0, 0]), |hc| head::embeddings_len(&hc, &dims))?,
             head: config.head.map_or(Ok(head::ScratchSizes::default()), |hc| head::plan(&hc, &dims, tasks))?,
             coarse: coarse_matching::plan(dims[0].l, dims[1].l, d, config.head.map(|h| h.embed_dim as usize), tasks)?,
-            fpn: fine_preprocess::plan(config, &dims, tasks)?,
+            fpn: fine_preprocess::plan(config, &dims, image_tasks)?,
             fine: fine_matching::plan(dims[0].l, config.fine_window as usize, c1, tasks)?,
         })
     }

@@ -176,3 +176,30 @@ fn convert_options_reach_the_config() {
         run(&["convert".as_ref(), st.as_os_str(), out.as_os_str(), "--regress-temperature".as_ref(), "0".as_ref()]);
     assert_one_line_error(ok, &err, "temperatures must be finite and positive");
 }
+
+#[test]
+fn inspect_reports_the_workspace_of_a_size() {
+    let dir = tmpdir("ws");
+    let st = write_state_dict(&dir);
+    let out = dir.join("m.mgw");
+    assert!(run(&["convert".as_ref(), st.as_os_str(), out.as_os_str()]).0);
+    for threads in [1usize, 2, 3] {
+        let t = threads.to_string();
+        let (ok, stdout, stderr) = run(&[
+            "inspect".as_ref(),
+            out.as_os_str(),
+            "--workspace".as_ref(),
+            "96x64".as_ref(),
+            "--threads".as_ref(),
+            t.as_ref(),
+        ]);
+        assert!(ok, "{stderr}");
+        let want = matchgs_core::workspace_len_tasks(&small_config(), (64, 96), (64, 96), threads).unwrap();
+        assert!(stdout.contains(&format!("workspace for a 96x64 pair, {threads} task(s): {want} bytes")), "{stdout}");
+        assert!(stdout.contains("fine FPN") && stdout.contains("coarse tokens"), "{stdout}");
+    }
+    let (ok, _, err) = run(&["inspect".as_ref(), out.as_os_str(), "--workspace".as_ref(), "96x60".as_ref()]);
+    assert_one_line_error(ok, &err, "--workspace 96x60");
+    let (ok, _, err) = run(&["inspect".as_ref(), out.as_os_str(), "--workspace".as_ref(), "big".as_ref()]);
+    assert_one_line_error(ok, &err, "expected WxH");
+}

@@ -1,4 +1,5 @@
-//! `matchgs inspect FILE`: header, config and tensor table of a `.mgw` file.
+//! `matchgs inspect FILE`: header, config and tensor table of a `.mgw` file; with `--workspace
+//! WxH`, the bytes `matchgs-core` needs to match pairs of that size, region by region.
 
 use std::path::PathBuf;
 
@@ -17,6 +18,13 @@ pub struct InspectArgs {
     /// Skip the per-tensor CRC32C verification.
     #[arg(long)]
     pub no_verify: bool,
+    /// Also print the workspace a pair of WxH images needs (sides multiples of 32), region by
+    /// region: the memory a firmware reserves for this model besides the weights.
+    #[arg(long, value_name = "WxH")]
+    pub workspace: Option<String>,
+    /// Tasks the workspace is sized for (`matchgs match --threads`).
+    #[arg(long, default_value_t = 1)]
+    pub threads: usize,
 }
 
 pub fn run(args: InspectArgs) -> CliResult {
@@ -138,6 +146,39 @@ fn report(args: &InspectArgs, out: &mut String) -> CliResult {
     println!("{} tensors, {total} bytes of data", file.tensor_count());
     if bad > 0 {
         return Err(cli_err!("{}: {bad} tensor(s) fail their CRC32C check", args.file.display()));
+    }
+    if let Some(size) = &args.workspace {
+        workspace_report(c, size, args.threads, out)?;
+    }
+    Ok(())
+}
+
+/// The workspace of a `size` pair on `tasks` tasks: the total, and for EfficientLoFTR files the
+/// persistent regions and each phase's scratch (the phases share one region, the largest).
+fn workspace_report(c: &matchgs_weights::ModelConfig, size: &str, tasks: usize, out: &mut String) -> CliResult {
+    use std::fmt::Write as _;
+    let (w, h) = size
+        .split_once('x')
+        .and_then(|(w, h)| Some((w.parse::<usize>().ok()?, h.parse::<usize>().ok()?)))
+        .ok_or_else(|| cli_err!("--workspace {size}: expected WxH, e.g. 640x480"))?;
+    let mb = |b: usize| b as f64 / 1e6;
+    let total =
+        matchgs_core::workspace_len_tasks(c, (h, w), (h, w), tasks).map_err(|e| cli_err!("--workspace {size}: {e}"))?;
+    let _ = writeln!(out, "\nworkspace for a {w}x{h} pair, {tasks} task(s): {total} bytes ({:.1} MB)", mb(total));
+    if c.arch == matchgs_weights::Arch::Loftr {
+        return Ok(());
+    }
+    let plan = matchgs_core::Plan::new(c, [(h, w), (h, w)], tasks).map_err(|e| cli_err!("--workspace {size}: {e}"))?;
+    let persistent = plan.persistent_split().map_err(|e| cli_err!("{e}"))?;
+    let scratch = plan.scratch_bytes().map_err(|e| cli_err!("{e}"))?;
+    let _ = writeln!(out, "  persistent, for the whole call:");
+    for (name, bytes) in persistent {
+        let _ = writeln!(out, "    {name:<44} {:>8.1} MB", mb(bytes));
+    }
+    let largest = scratch.iter().map(|p| p.1).max().unwrap_or(0);
+    let _ = writeln!(out, "  scratch, one region the phases use in turn ({:.1} MB, the largest):", mb(largest));
+    for (name, bytes) in scratch {
+        let _ = writeln!(out, "    {name:<44} {:>8.1} MB", mb(bytes));
     }
     Ok(())
 }
