@@ -18,7 +18,7 @@
 //! Module map: [`tensor`] (map views), [`kernels`] (one module per kernel family, dispatched on a
 //! [`Kernels`] token resolved once per model), the stages [`backbone`], [`transformer`] +
 //! [`rope`], [`head`], [`coarse_matching`], [`fine_preprocess`], [`fine_matching`] (each plans and
-//! declares its own scratch), [`refine`] (the photometric sub-pixel step after the network), [`model`] (the entry point, the phases in order), [`workspace`]
+//! declares its own scratch), [`refine`] (the photometric sub-pixel step after the network), [`model`] (the entry point, the phases in order), [`stream`] (frames stored once, pairs matched from their features), [`workspace`]
 //! (the stages' plans composed with the persistent regions), [`parallel`] (the seam to the
 //! caller's threads), [`interface`] and [`geometry`] (shared vocabulary), [`error`].
 #![cfg_attr(not(feature = "std"), no_std)]
@@ -39,6 +39,7 @@ pub mod model;
 pub mod parallel;
 pub mod refine;
 pub mod rope;
+pub mod stream;
 pub mod tensor;
 pub mod transformer;
 pub(crate) mod weights;
@@ -51,4 +52,5 @@ pub use model::{
     Phase, Refinement,
 };
 pub use parallel::{Parallel, Sequential};
+pub use stream::{stream_workspace_len, Stream};
 pub use workspace::{workspace_len, workspace_len_pair, workspace_len_tasks, Plan};

@@ -189,18 +189,33 @@ impl<'a> Model<'a> {
             return Err(Error::WorkspaceTooSmall { needed, found: workspace.len() });
         }
         let (mut p, scratch) = plan.carve(workspace)?;
-        let dims = plan.dims;
-
         self.backbone(&plan, [img0, img1], &mut p, scratch, par)?;
         inspector.phase_done(Phase::Backbone);
+        self.match_features(&plan, &mut p, scratch, [img0, img1], opts, out, inspector, par)
+    }
 
-        self.transformer(&plan, &mut p, scratch, par)?;
+    /// Phases 2 to 8 on the backbone outputs in `p` (the pairwise call's, or two stored frames'
+    /// copied there by [`crate::stream`]); `images` are the pair's pixels, for the refinement.
+    #[allow(clippy::too_many_arguments)]
+    pub(crate) fn match_features(
+        &self,
+        plan: &Plan,
+        p: &mut Persistent,
+        scratch: &mut [u8],
+        [img0, img1]: [&GrayImage; 2],
+        opts: &MatchOptions,
+        out: &mut [Match],
+        inspector: &mut dyn Inspector,
+        par: &dyn Parallel,
+    ) -> Result<MatchStats, Error> {
+        let (cfg, dims) = (&self.config, plan.dims);
+        self.transformer(plan, p, scratch, par)?;
         let d = cfg.backbone_widths[3] as usize;
         inspector.coarse_features(0, p.feat[0], dims[0].l, d);
         inspector.coarse_features(1, p.feat[1], dims[1].l, d);
         inspector.phase_done(Phase::Transformer);
 
-        let total = self.head_and_coarse_matching(&plan, &mut p, scratch, opts, par, inspector)?;
+        let total = self.head_and_coarse_matching(plan, p, scratch, opts, par, inspector)?;
         let written = total.min(out.len());
         let stats = MatchStats { total, written, grid0: (dims[0].hc, dims[0].wc), grid1: (dims[1].hc, dims[1].wc) };
         // (With the mutual pick, a call without room still refines every match to count them.)
@@ -210,14 +225,29 @@ impl<'a> Model<'a> {
 
         // The matches whose windows fine matching reads (all of them with the mutual pick).
         let refined = if cfg.fine_mutual_pick { total } else { written };
-        self.fine_fpn(&plan, &mut p, scratch, par, opts.fine, refined, inspector)?;
+        self.fine_fpn(plan, p, scratch, par, opts.fine, refined, inspector)?;
         inspector.phase_done(Phase::FineFpn);
 
         let out = out.get_mut(..written).ok_or(internal("match output"))?;
-        let (total, written) = self.fine_matching(&plan, &p, total, scratch, out, par, inspector)?;
+        let (total, written) = self.fine_matching(plan, p, total, scratch, out, par, inspector)?;
         let out = out.get_mut(..written).ok_or(internal("match output"))?;
         crate::refine::finish_matches(cfg, [img0, img1], opts, out, inspector, par)?;
         Ok(MatchStats { total, written, ..stats })
+    }
+
+    /// Phase 1 for one image (a stream's frame): its rows split into `par`'s tasks, with scratch
+    /// `sizes` (planned for `par.tasks()`) at the start of `scratch`.
+    pub(crate) fn frame_backbone(
+        &self,
+        dims: &crate::geometry::ImageDims,
+        image: &GrayImage,
+        out: backbone::Outputs,
+        sizes: &backbone::ScratchSizes,
+        scratch: &mut [u8],
+        par: &dyn Parallel,
+    ) -> Result<(), Error> {
+        let s = sizes.carve(&mut Arena::new(scratch))?;
+        backbone::run(self.kernels, par, &self.file, &self.config, dims, image, out, s)
     }
 
     /// Phase 1, the backbone: with exactly two tasks the two images run side by side, each on

@@ -226,3 +226,32 @@ fn sparse_fine_stage_is_bit_identical_to_dense() {
     }
     assert!(failures.is_empty(), "sparse fine stage failures:\n{}", failures.join("\n"));
 }
+
+/// Issue 26, must show 1, on the shipped model: a 10-frame sequence (192x160 crops of a fixture
+/// photograph, 8 px right and 4 px down a frame) through a stream on two tasks gives the pairwise
+/// matches bit for bit, each frame against the previous one and the last against the first, f32
+/// and int8 (CI runs this under every forced kernel).
+#[test]
+fn streamed_sequence_is_bit_identical_to_pairwise_calls() {
+    let (p, w, h) = load_gray(&repo().join("fixtures/default_model/motorcycle_352x256/image0.png"));
+    let (cw, ch) = (192, 160);
+    let crops: Vec<Vec<u8>> =
+        (0..10).map(|k| (0..ch).flat_map(|y| p[(y + 4 * k) * w + 8 * k..][..cw].to_vec()).collect()).collect();
+    assert!(8 * 9 + cw <= w && 4 * 9 + ch <= h);
+    let frames: Vec<GrayImage> = crops.iter().map(|c| GrayImage::new(c, cw, ch)).collect();
+    let mut failures = Vec::new();
+    for file in ["matchgs_default.mgw", "matchgs_default_int8.mgw"] {
+        let bytes = AlignedVec::from_bytes(&std::fs::read(repo().join("models").join(file)).expect("model"));
+        let model = Model::from_weights(&WeightsFile::parse(&bytes).expect("parse")).expect("model");
+        let (f, compared) = fine_stage::compare_stream(
+            &model,
+            &frames,
+            MatchOptions::from_config(model.config(), MatchMode::Full),
+            false,
+        );
+        println!("{file}: {compared} matches compared");
+        assert!(compared > 500, "{file}: too few matches to compare ({compared})");
+        failures.extend(f.into_iter().map(|f| format!("{file}: {f}")));
+    }
+    assert!(failures.is_empty(), "stream failures:\n{}", failures.join("\n"));
+}

@@ -431,3 +431,36 @@ fn sparse_fine_stage_is_bit_identical_to_dense() {
     }
     assert!(failures.is_empty(), "sparse fine stage failures:\n{}", failures.join("\n"));
 }
+
+/// Issue 26, must show 1: every same-size case matched through a stream (image 0 put into one
+/// slot, image 1 into another) gives the pairwise matches bit for bit, f32 and int8 (CI runs this
+/// under every forced kernel).
+#[test]
+fn streamed_pairs_are_bit_identical_to_pairwise_calls() {
+    let mut failures = Vec::new();
+    let mut cases = 0;
+    for dir in case_dirs() {
+        let case = dir.file_name().and_then(|s| s.to_str()).unwrap_or("?").to_string();
+        let meta: Value =
+            serde_json::from_str(&std::fs::read_to_string(dir.join("meta.json")).expect("meta")).expect("json");
+        let (p0, w0, h0) = load_gray(&dir.join("image0.png"));
+        let (p1, w1, h1) = load_gray(&dir.join("image1.png"));
+        if (w0, h0) != (w1, h1) {
+            continue; // a stream's frames share one size
+        }
+        cases += 1;
+        let frames = [GrayImage::new(&p0, w0, h0), GrayImage::new(&p1, w1, h1)];
+        for dtype in [TargetDtype::F32, TargetDtype::Int8] {
+            let bytes = load_model_bytes(&dir, &meta, dtype);
+            let model = Model::from_weights(&WeightsFile::parse(&bytes).expect("parse mgw")).expect("model");
+            let base = MatchOptions {
+                threshold: meta["modes"]["full"]["thr"].as_f64().expect("thr") as f32,
+                ..MatchOptions::from_config(model.config(), MatchMode::Full)
+            };
+            let (f, _) = fine_stage::compare_stream(&model, &frames, base, true);
+            failures.extend(f.into_iter().map(|f| format!("{case} {dtype:?}: {f}")));
+        }
+    }
+    assert!(cases >= 4, "too few same-size cases ({cases})");
+    assert!(failures.is_empty(), "stream failures:\n{}", failures.join("\n"));
+}

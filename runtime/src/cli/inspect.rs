@@ -168,6 +168,15 @@ fn workspace_report(c: &matchgs_weights::ModelConfig, size: &str, tasks: usize, 
     if c.arch == matchgs_weights::Arch::Loftr {
         return Ok(());
     }
+    let stream = |slots: usize| matchgs_core::stream_workspace_len(c, (h, w), slots, tasks);
+    if let (Ok(one), Ok(two)) = (stream(1), stream(2)) {
+        let _ = writeln!(
+            out,
+            "  a stream (matchgs_core::Stream) of K frames: {:.1} MB + K x {:.1} MB",
+            mb(one - (two - one)),
+            mb(two - one)
+        );
+    }
     let plan = matchgs_core::Plan::new(c, [(h, w), (h, w)], tasks).map_err(|e| cli_err!("--workspace {size}: {e}"))?;
     let persistent = plan.persistent_split().map_err(|e| cli_err!("{e}"))?;
     let scratch = plan.scratch_bytes().map_err(|e| cli_err!("{e}"))?;

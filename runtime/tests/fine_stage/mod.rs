@@ -98,3 +98,44 @@ pub fn compare(model: &Model, img: [&GrayImage; 2], base: MatchOptions, every_se
     }
     report
 }
+
+/// Matches each frame of `frames` (one size) against the previous one, and the last also against
+/// the first, through a [`matchgs_core::Stream`] of three slots, and the same pairs with the
+/// pairwise call, on two tasks (and one, with `one_task`); returns the failures and the matches
+/// compared.
+pub fn compare_stream(model: &Model, frames: &[GrayImage], opts: MatchOptions, one_task: bool) -> (Vec<String>, usize) {
+    let (h, w) = (frames[0].height, frames[0].width);
+    let two = ScopedThreads::new(2);
+    let mut failures = Vec::new();
+    let mut compared = 0;
+    let executors: &[&dyn Parallel] = if one_task { &[&Sequential, &two] } else { &[&two] };
+    for &par in executors {
+        let len = matchgs_core::stream_workspace_len(model.config(), (h, w), 3, par.tasks()).expect("stream workspace");
+        let mut ws = vec![0u8; len];
+        let mut stream = matchgs_core::Stream::new(model, (h, w), 3, par.tasks(), &mut ws).expect("stream");
+        stream.put(0, &frames[0], par).expect("put");
+        stream.put(1, &frames[0], par).expect("put");
+        for k in 1..frames.len() {
+            let (prev, cur) = (1 + (k - 1) % 2, 1 + k % 2);
+            stream.put(cur, &frames[k], par).expect("put");
+            let last = k + 1 == frames.len();
+            for (slot, first) in [(prev, k - 1), (0, 0)].into_iter().take(if last { 2 } else { 1 }) {
+                let mut out =
+                    vec![Match { x0: 0.0, y0: 0.0, x1: 0.0, y1: 0.0, confidence: 0.0, i: 0, j: 0 }; h * w / 64];
+                let st = stream
+                    .match_frames(slot, cur, &opts, &mut out, &mut matchgs_core::NoInspector, par)
+                    .expect("match");
+                out.truncate(st.written);
+                let (want_st, want, _) = run(model, [&frames[first], &frames[k]], &opts, h * w / 64, par);
+                let same =
+                    st == want_st && out.len() == want.len() && out.iter().zip(&want).all(|(a, b)| bits(a) == bits(b));
+                if !same {
+                    failures
+                        .push(format!("{} task(s), frame {k} against frame {first}: the stream differs", par.tasks()));
+                }
+                compared += want.len();
+            }
+        }
+    }
+    (failures, compared)
+}

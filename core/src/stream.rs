@@ -1,0 +1,226 @@
+//! Streaming: each frame's backbone runs once, and any two stored frames are matched from their
+//! features (a robot matching every new frame against the previous one and a few keyframes).
+//!
+//! A [`Stream`] holds `slots` frames of one size in the caller's workspace
+//! ([`stream_workspace_len`]). [`Stream::put`] runs a frame's backbone into a slot and keeps its
+//! pixels (the refinement reads them); [`Stream::match_frames`] copies two slots' 1/2 and 1/4
+//! maps and coarse tokens into the pair's regions (every later phase overwrites them in place)
+//! and runs the phases after the backbone exactly as [`Model::match_pair_with`] does, so the
+//! matches are bit-identical to the pairwise call on the same two images. Which slot holds the
+//! previous frame and which the keyframes is the caller's choice. EfficientLoFTR files only
+//! (LoFTR computes its fine maps inside the backbone and overwrites nothing, but is not wired here).
+
+use matchgs_weights::{Arch, ModelConfig};
+
+use crate::arena::{region_bytes, sum, Arena, ALIGN};
+use crate::backbone;
+use crate::error::{internal, Error};
+use crate::geometry::check_size;
+use crate::interface::{GrayImage, Inspector, Match, MatchOptions, MatchStats};
+use crate::model::Model;
+use crate::parallel::Parallel;
+use crate::workspace::Plan;
+
+/// Most slots of one stream.
+pub const MAX_SLOTS: usize = 16;
+
+/// One slot's regions: the backbone outputs of a frame and its pixels.
+struct Slot<'a> {
+    x1: &'a mut [f32],
+    x2: &'a mut [f32],
+    feat: &'a mut [f32],
+    pixels: &'a mut [u8],
+}
+
+/// Bytes of one slot (with its own alignment slack, so slots can be cut at fixed offsets).
+fn slot_bytes(plan: &Plan) -> Result<usize, Error> {
+    let f = region_bytes::<f32>;
+    let px = region_bytes::<u8>(plan.dims[0].h * plan.dims[0].w)?;
+    sum(&[ALIGN, f(plan.x1[0])?, f(plan.x2[0])?, f(plan.feat[0])?, px])
+}
+
+fn carve_slot<'a>(plan: &Plan, bytes: &'a mut [u8]) -> Result<Slot<'a>, Error> {
+    let mut a = Arena::new(bytes);
+    let d = &plan.dims[0];
+    Ok(Slot {
+        x1: a.f32s(plan.x1[0])?,
+        x2: a.f32s(plan.x2[0])?,
+        feat: a.f32s(plan.feat[0])?,
+        pixels: a.take(d.h * d.w)?,
+    })
+}
+
+/// Bytes of the pair part: a pairwise call's workspace, or one frame's backbone on `tasks`
+/// tasks, whichever is larger.
+fn pair_bytes(config: &ModelConfig, plan: &Plan, tasks: usize) -> Result<usize, Error> {
+    let frame = backbone::plan(config, &plan.dims, tasks)?.bytes()?;
+    Ok(plan.total_bytes()?.max(sum(&[ALIGN, frame])?))
+}
+
+fn stream_plan(config: &ModelConfig, size: (usize, usize), tasks: usize) -> Result<Plan, Error> {
+    if config.arch == Arch::Loftr {
+        return Err(Error::UnsupportedConfig { reason: "streaming runs EfficientLoFTR files only" });
+    }
+    check_size(config, 0, size.1, size.0)?;
+    Plan::new(config, [size, size], tasks)
+}
+
+/// Exact workspace bytes of a [`Stream`] of `slots` frames of `size = (h, w)` for an executor of
+/// `tasks` tasks: the pairwise workspace (or one frame's backbone, if larger) plus the slots.
+pub fn stream_workspace_len(
+    config: &ModelConfig,
+    size: (usize, usize),
+    slots: usize,
+    tasks: usize,
+) -> Result<usize, Error> {
+    if slots == 0 || slots > MAX_SLOTS {
+        return Err(Error::UnsupportedConfig { reason: "a stream holds 1 ..= 16 frames" });
+    }
+    let plan = stream_plan(config, size, tasks)?;
+    let slots_bytes = slot_bytes(&plan)?.checked_mul(slots).ok_or(Error::SizeOverflow)?;
+    sum(&[pair_bytes(config, &plan, tasks)?, slots_bytes])
+}
+
+/// A stream of frames of one size over the caller's workspace (module docs).
+pub struct Stream<'m, 'w> {
+    model: Model<'m>,
+    size: (usize, usize),
+    tasks: usize,
+    slots: usize,
+    pair: &'w mut [u8],
+    store: &'w mut [u8],
+    held: [bool; MAX_SLOTS],
+}
+
+impl<'m, 'w> Stream<'m, 'w> {
+    /// A stream of `slots` frames of `size = (h, w)` for executors of `tasks` tasks; `workspace`
+    /// must have [`stream_workspace_len`] bytes (any alignment).
+    pub fn new(
+        model: &Model<'m>,
+        size: (usize, usize),
+        slots: usize,
+        tasks: usize,
+        workspace: &'w mut [u8],
+    ) -> Result<Stream<'m, 'w>, Error> {
+        let needed = stream_workspace_len(model.config(), size, slots, tasks)?;
+        if workspace.len() < needed {
+            return Err(Error::WorkspaceTooSmall { needed, found: workspace.len() });
+        }
+        let plan = stream_plan(model.config(), size, tasks)?;
+        let (pair, store) = workspace.split_at_mut(pair_bytes(model.config(), &plan, tasks)?);
+        Ok(Stream { model: *model, size, tasks, slots, pair, store, held: [false; MAX_SLOTS] })
+    }
+
+    /// Frames the stream holds at most.
+    pub fn slots(&self) -> usize {
+        self.slots
+    }
+
+    /// Whether `slot` holds a frame.
+    pub fn holds(&self, slot: usize) -> bool {
+        self.held.get(slot).copied().unwrap_or(false)
+    }
+
+    fn plan(&self, par: &dyn Parallel) -> Result<Plan, Error> {
+        if par.tasks().clamp(1, crate::parallel::MAX_TASKS) > self.tasks.clamp(1, crate::parallel::MAX_TASKS) {
+            return Err(Error::UnsupportedConfig {
+                reason: "the executor has more tasks than the stream was sized for",
+            });
+        }
+        stream_plan(self.model.config(), self.size, par.tasks())
+    }
+
+    fn slot_range(&self, plan: &Plan, slot: usize) -> Result<core::ops::Range<usize>, Error> {
+        if slot >= self.slots {
+            return Err(Error::UnsupportedConfig { reason: "slot index outside the stream" });
+        }
+        let n = slot_bytes(plan)?;
+        Ok(slot * n..(slot + 1) * n)
+    }
+
+    /// Runs `image`'s backbone into `slot` (replacing what it held) and keeps its pixels.
+    pub fn put(&mut self, slot: usize, image: &GrayImage, par: &dyn Parallel) -> Result<(), Error> {
+        let plan = self.plan(par)?;
+        check_size(self.model.config(), 0, image.width, image.height)?;
+        if (image.height, image.width) != self.size {
+            return Err(Error::UnsupportedConfig { reason: "every frame of a stream has the stream's size" });
+        }
+        image.check_buffer(0)?;
+        let range = self.slot_range(&plan, slot)?;
+        self.mark(slot, false);
+        let s = carve_slot(&plan, self.store.get_mut(range).ok_or(internal("stream slot"))?)?;
+        let w = image.width;
+        for (y, dst) in s.pixels.chunks_exact_mut(w).enumerate() {
+            dst.copy_from_slice(image.row(y).ok_or(internal("stream frame row"))?);
+        }
+        let sizes = backbone::plan(self.model.config(), &plan.dims, par.tasks())?;
+        let out = backbone::Outputs { x1: s.x1, x2: s.x2, tokens: s.feat };
+        self.model.frame_backbone(&plan.dims[0], image, out, &sizes, &mut *self.pair, par)?;
+        self.mark(slot, true);
+        Ok(())
+    }
+
+    fn mark(&mut self, slot: usize, held: bool) {
+        if let Some(h) = self.held.get_mut(slot) {
+            *h = held;
+        }
+    }
+
+    /// Matches the frames in slots `a` (image 0) and `b` (image 1), as
+    /// [`Model::match_pair_with`] matches the two images (the same bits; no backbone phase is
+    /// reported to `inspector`). The slots keep their frames.
+    #[allow(clippy::too_many_arguments)]
+    pub fn match_frames(
+        &mut self,
+        a: usize,
+        b: usize,
+        opts: &MatchOptions,
+        out: &mut [Match],
+        inspector: &mut dyn Inspector,
+        par: &dyn Parallel,
+    ) -> Result<MatchStats, Error> {
+        let plan = self.plan(par)?;
+        if !self.holds(a) || !self.holds(b) {
+            return Err(Error::UnsupportedConfig { reason: "matching a slot that holds no frame" });
+        }
+        let (ra, rb) = (self.slot_range(&plan, a)?, self.slot_range(&plan, b)?);
+        let (mut p, scratch) = plan.carve(&mut *self.pair)?;
+        let store: &[u8] = self.store;
+        let frames = [
+            view_slot(&plan, store.get(ra).ok_or(internal("stream slot"))?)?,
+            view_slot(&plan, store.get(rb).ok_or(internal("stream slot"))?)?,
+        ];
+        for (k, f) in frames.iter().enumerate() {
+            p.x1[k].copy_from_slice(f.x1);
+            p.x2[k].copy_from_slice(f.x2);
+            p.feat[k].copy_from_slice(f.feat);
+        }
+        let (h, w) = self.size;
+        let images = frames.map(|f| GrayImage::new(f.pixels, w, h));
+        self.model.match_features(&plan, &mut p, scratch, [&images[0], &images[1]], opts, out, inspector, par)
+    }
+}
+
+/// A slot read in place: the regions [`carve_slot`] cuts, at the same offsets.
+struct SlotView<'a> {
+    x1: &'a [f32],
+    x2: &'a [f32],
+    feat: &'a [f32],
+    pixels: &'a [u8],
+}
+
+fn view_slot<'a>(plan: &Plan, bytes: &'a [u8]) -> Result<SlotView<'a>, Error> {
+    let d = &plan.dims[0];
+    let mut at = bytes.as_ptr().align_offset(ALIGN).min(bytes.len());
+    let mut next = |len: usize, region: usize| -> Result<&'a [u8], Error> {
+        let r = bytes.get(at..at + len).ok_or(internal("stream slot view"))?;
+        at += region;
+        Ok(r)
+    };
+    let f32s = |b: &'a [u8]| bytemuck::try_cast_slice::<u8, f32>(b).map_err(|_| internal("stream slot alignment"));
+    let x1 = f32s(next(4 * plan.x1[0], region_bytes::<f32>(plan.x1[0])?)?)?;
+    let x2 = f32s(next(4 * plan.x2[0], region_bytes::<f32>(plan.x2[0])?)?)?;
+    let feat = f32s(next(4 * plan.feat[0], region_bytes::<f32>(plan.feat[0])?)?)?;
+    let pixels = next(d.h * d.w, region_bytes::<u8>(d.h * d.w)?)?;
+    Ok(SlotView { x1, x2, feat, pixels })
+}
