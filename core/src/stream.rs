@@ -160,6 +160,22 @@ impl<'m, 'w> Stream<'m, 'w> {
         Ok(())
     }
 
+    /// Copies the frame in slot `from` into slot `to` (a frame kept as a keyframe without
+    /// running its backbone again).
+    pub fn copy_slot(&mut self, from: usize, to: usize, par: &dyn Parallel) -> Result<(), Error> {
+        let plan = self.plan(par)?;
+        if !self.holds(from) {
+            return Err(Error::UnsupportedConfig { reason: "copying a slot that holds no frame" });
+        }
+        let (src, dst) = (self.slot_range(&plan, from)?, self.slot_range(&plan, to)?);
+        if src.end > self.store.len() || dst.end > self.store.len() {
+            return Err(internal("stream slot"));
+        }
+        self.store.copy_within(src, dst.start);
+        self.mark(to, true);
+        Ok(())
+    }
+
     fn mark(&mut self, slot: usize, held: bool) {
         if let Some(h) = self.held.get_mut(slot) {
             *h = held;

@@ -168,8 +168,8 @@ fn workspace_report(c: &matchgs_weights::ModelConfig, size: &str, tasks: usize, 
     if c.arch == matchgs_weights::Arch::Loftr {
         return Ok(());
     }
-    let stream = |slots: usize| matchgs_core::stream_workspace_len(c, (h, w), slots, tasks);
-    if let (Ok(one), Ok(two)) = (stream(1), stream(2)) {
+    let stream = |slots: usize| matchgs_core::stream_workspace_len(c, (h, w), slots, tasks).ok();
+    if let (Some(one), Some(two)) = (stream(1), stream(2)) {
         let _ = writeln!(
             out,
             "  a stream (matchgs_core::Stream) of K frames: {:.1} MB + K x {:.1} MB",

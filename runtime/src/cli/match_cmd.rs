@@ -175,7 +175,7 @@ pub fn check_args(args: &MatchArgs) -> Result<Resize, super::CliError> {
 }
 
 /// What the reported coordinates are (printed, and recorded in `--json`).
-const COORDINATES: &str =
+pub(super) const COORDINATES: &str =
     "pixel positions in the original images, OpenCV convention: x right, y down, pixel centres at integer coordinates";
 
 /// Records what `--dump`, `--json` and the summary need, and phase times.
@@ -241,21 +241,21 @@ impl Inspector for Recorder {
     }
 }
 
-struct Prepared {
-    path: PathBuf,
-    original: Gray,
-    net: Gray,
+pub(super) struct Prepared {
+    pub(super) path: PathBuf,
+    pub(super) original: Gray,
+    pub(super) net: Gray,
 }
 
 /// An image's bytes and sizes, read before any pixel is decoded.
-struct Sized {
-    path: PathBuf,
+pub(super) struct Sized {
+    pub(super) path: PathBuf,
     bytes: Vec<u8>,
     size: (usize, usize),
-    net: (usize, usize),
+    pub(super) net: (usize, usize),
 }
 
-fn read_sized(path: &Path, resize: Resize) -> Result<Sized, super::CliError> {
+pub(super) fn read_sized(path: &Path, resize: Resize) -> Result<Sized, super::CliError> {
     let bytes = std::fs::read(path).map_err(|e| cli_err!("cannot open image {}: {e}", path.display()))?;
     let (w, h) = image_io::dimensions(&bytes).map_err(|e| cli_err!("{}: {e}", path.display()))?;
     let max = image_io::MAX_DECODE_SIDE as usize;
@@ -270,7 +270,7 @@ fn read_sized(path: &Path, resize: Resize) -> Result<Sized, super::CliError> {
     Ok(Sized { path: path.to_path_buf(), bytes, size: (w, h), net })
 }
 
-fn prepare(s: Sized) -> Result<Prepared, super::CliError> {
+pub(super) fn prepare(s: Sized) -> Result<Prepared, super::CliError> {
     let original = image_io::decode_gray(&s.bytes).map_err(|e| cli_err!("{}: {e}", s.path.display()))?;
     if (original.width, original.height) != s.size {
         return Err(cli_err!("{}: the decoded size differs from the header's", s.path.display()));
@@ -546,7 +546,7 @@ fn peak_memory(args: &MatchArgs, ws_len: usize, s0: &Sized, s1: &Sized) -> u64 {
 }
 
 /// Creates the parent directory of an output file (so `--viz out/matches.png` works on a fresh tree).
-fn ensure_parent(path: &Path) -> CliResult {
+pub(super) fn ensure_parent(path: &Path) -> CliResult {
     match path.parent() {
         Some(p) if !p.as_os_str().is_empty() => {
             std::fs::create_dir_all(p).map_err(|e| cli_err!("cannot create {}: {e}", p.display()))
@@ -590,7 +590,7 @@ fn dump(dir: &Path, rec: &Recorder, out: &[Match], offset: f32) -> CliResult {
 }
 
 /// `--refine`: `none`, or a patch radius 1 ..= [`matchgs_core::refine::MAX_RADIUS`].
-fn parse_refine(s: &str) -> Result<Option<Refinement>, super::CliError> {
+pub(super) fn parse_refine(s: &str) -> Result<Option<Refinement>, super::CliError> {
     if s == "none" {
         return Ok(None);
     }

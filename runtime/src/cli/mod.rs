@@ -8,6 +8,7 @@ pub mod inspect;
 pub mod limits;
 pub mod match_cmd;
 pub mod mesh2splat;
+pub mod track;
 
 /// A one-line, user-facing error.
 #[derive(Debug)]
@@ -51,6 +52,9 @@ pub enum Command {
     Inspect(inspect::InspectArgs),
     /// Match two images.
     Match(match_cmd::MatchArgs),
+    /// Match a frame sequence: each frame against the previous one and the keyframes, every
+    /// frame's backbone computed once.
+    Track(track::TrackArgs),
     /// Generate training data from 3D Gaussian Splatting scenes.
     #[command(subcommand)]
     Datagen(datagen::DatagenCommand),
@@ -70,6 +74,7 @@ pub fn check(cmd: &Command) -> CliResult {
         Command::Convert(a) => convert::check_args(a),
         Command::Inspect(_) => Ok(()),
         Command::Match(a) => match_cmd::check_args(a).map(|_| ()),
+        Command::Track(a) => track::check_args(a),
         Command::Datagen(d) => datagen::check(d),
     }
 }
@@ -80,6 +85,7 @@ pub fn run(cmd: Command) -> CliResult {
         Command::Convert(a) => convert::run(a),
         Command::Inspect(a) => inspect::run(a),
         Command::Match(a) => match_cmd::run(a),
+        Command::Track(a) => track::run(a),
         Command::Datagen(a) => datagen::run(a),
     }
 }
