@@ -69,6 +69,9 @@ pub enum Error {
     WrongShape { name: NameBuf, expected: ShapeBuf, found: ShapeBuf },
     /// A configuration this implementation does not run (with the reason).
     UnsupportedConfig { reason: &'static str },
+    /// A [`Stream`](crate::Stream) call it cannot serve: an empty or missing slot, a frame of
+    /// another size, a workspace that holds another stream (with the reason).
+    Stream { reason: &'static str },
     /// The weights file itself is invalid.
     Weights(matchgs_weights::Error),
     /// An internal consistency check failed (a bug; please report it). Never a panic.
@@ -112,6 +115,7 @@ impl fmt::Display for Error {
                 name.as_str()
             ),
             Error::UnsupportedConfig { reason } => write!(f, "unsupported model configuration: {reason}"),
+            Error::Stream { reason } => write!(f, "stream: {reason}"),
             Error::Weights(e) => write!(f, "{e}"),
             Error::Internal { what } => write!(f, "internal error ({what}); please report this"),
         }

@@ -7,8 +7,10 @@
 //! maps and coarse tokens into the pair's regions (every later phase overwrites them in place)
 //! and runs the phases after the backbone exactly as [`Model::match_pair_with`] does, so the
 //! matches are bit-identical to the pairwise call on the same two images. Which slot holds the
-//! previous frame and which the keyframes is the caller's choice. EfficientLoFTR files only
-//! (LoFTR computes its fine maps inside the backbone and overwrites nothing, but is not wired here).
+//! previous frame and which the keyframes is the caller's choice. Which slots hold a frame is
+//! kept in the workspace itself, so [`Stream::open`] takes a stream up again between calls (as
+//! the C ABI does). EfficientLoFTR files only (LoFTR computes its fine maps inside the backbone
+//! and overwrites nothing, but is not wired here).
 
 use matchgs_weights::{Arch, ModelConfig};
 
@@ -23,6 +25,27 @@ use crate::workspace::Plan;
 
 /// Most slots of one stream.
 pub const MAX_SLOTS: usize = 16;
+
+/// Bytes of the header at the start of a stream's workspace: a magic, the stream's shape, the
+/// workspace's alignment and which slots hold a frame, so that [`Stream::open`] can take up a
+/// stream between calls (the C ABI does, on every call).
+const HEADER: usize = 64;
+const MAGIC: [u8; 4] = *b"MGS1";
+
+/// The header of a stream of `size`, `slots`, `tasks` over a workspace whose store starts at
+/// `align` modulo [`ALIGN`] (flags cleared).
+fn header(size: (usize, usize), slots: usize, tasks: usize, align: usize) -> [u8; HEADER] {
+    let mut h = [0u8; HEADER];
+    let fields = [size.0, size.1, slots, tasks, align].map(|v| u32::try_from(v).unwrap_or(u32::MAX));
+    h[..4].copy_from_slice(&MAGIC);
+    for (k, v) in fields.iter().enumerate() {
+        h[4 + 4 * k..8 + 4 * k].copy_from_slice(&v.to_le_bytes());
+    }
+    h
+}
+
+/// Where the slot flags start in the header.
+const FLAGS: usize = 32;
 
 /// One slot's regions: the backbone outputs of a frame and its pixels.
 struct Slot<'a> {
@@ -74,11 +97,11 @@ pub fn stream_workspace_len(
     tasks: usize,
 ) -> Result<usize, Error> {
     if slots == 0 || slots > MAX_SLOTS {
-        return Err(Error::UnsupportedConfig { reason: "a stream holds 1 ..= 16 frames" });
+        return Err(Error::Stream { reason: "a stream holds 1 ..= 16 frames" });
     }
     let plan = stream_plan(config, size, tasks)?;
     let slots_bytes = slot_bytes(&plan)?.checked_mul(slots).ok_or(Error::SizeOverflow)?;
-    sum(&[pair_bytes(config, &plan, tasks)?, slots_bytes])
+    sum(&[HEADER, pair_bytes(config, &plan, tasks)?, slots_bytes])
 }
 
 /// A stream of frames of one size over the caller's workspace (module docs).
@@ -87,9 +110,9 @@ pub struct Stream<'m, 'w> {
     size: (usize, usize),
     tasks: usize,
     slots: usize,
+    header: &'w mut [u8],
     pair: &'w mut [u8],
     store: &'w mut [u8],
-    held: [bool; MAX_SLOTS],
 }
 
 impl<'m, 'w> Stream<'m, 'w> {
@@ -102,13 +125,51 @@ impl<'m, 'w> Stream<'m, 'w> {
         tasks: usize,
         workspace: &'w mut [u8],
     ) -> Result<Stream<'m, 'w>, Error> {
+        let s = Self::cut(model, size, slots, tasks, workspace)?;
+        let align = s.store.as_ptr() as usize % ALIGN;
+        s.header.copy_from_slice(&header(size, slots, tasks, align));
+        Ok(s)
+    }
+
+    /// Takes up the stream that [`Stream::new`] made in `workspace` with the same `size`,
+    /// `slots` and `tasks`, its frames included. The workspace must not have moved (its slots'
+    /// layout depends on its alignment); an error says what differs.
+    pub fn open(
+        model: &Model<'m>,
+        size: (usize, usize),
+        slots: usize,
+        tasks: usize,
+        workspace: &'w mut [u8],
+    ) -> Result<Stream<'m, 'w>, Error> {
+        let s = Self::cut(model, size, slots, tasks, workspace)?;
+        let align = s.store.as_ptr() as usize % ALIGN;
+        if s.header.get(..4) != Some(&MAGIC[..]) {
+            return Err(Error::Stream { reason: "the workspace holds no stream (make one first)" });
+        }
+        if s.header.get(..FLAGS) != header(size, slots, tasks, align).get(..FLAGS) {
+            return Err(Error::Stream {
+                reason:
+                    "the stream in the workspace has another size, slot count or task count, or the workspace moved",
+            });
+        }
+        Ok(s)
+    }
+
+    fn cut(
+        model: &Model<'m>,
+        size: (usize, usize),
+        slots: usize,
+        tasks: usize,
+        workspace: &'w mut [u8],
+    ) -> Result<Stream<'m, 'w>, Error> {
         let needed = stream_workspace_len(model.config(), size, slots, tasks)?;
         if workspace.len() < needed {
             return Err(Error::WorkspaceTooSmall { needed, found: workspace.len() });
         }
         let plan = stream_plan(model.config(), size, tasks)?;
-        let (pair, store) = workspace.split_at_mut(pair_bytes(model.config(), &plan, tasks)?);
-        Ok(Stream { model: *model, size, tasks, slots, pair, store, held: [false; MAX_SLOTS] })
+        let (header, rest) = workspace.split_at_mut(HEADER);
+        let (pair, store) = rest.split_at_mut(pair_bytes(model.config(), &plan, tasks)?);
+        Ok(Stream { model: *model, size, tasks, slots, header, pair, store })
     }
 
     /// Frames the stream holds at most.
@@ -118,21 +179,19 @@ impl<'m, 'w> Stream<'m, 'w> {
 
     /// Whether `slot` holds a frame.
     pub fn holds(&self, slot: usize) -> bool {
-        self.held.get(slot).copied().unwrap_or(false)
+        slot < self.slots && self.header.get(FLAGS + slot).is_some_and(|&v| v == 1)
     }
 
     fn plan(&self, par: &dyn Parallel) -> Result<Plan, Error> {
         if par.tasks().clamp(1, crate::parallel::MAX_TASKS) > self.tasks.clamp(1, crate::parallel::MAX_TASKS) {
-            return Err(Error::UnsupportedConfig {
-                reason: "the executor has more tasks than the stream was sized for",
-            });
+            return Err(Error::Stream { reason: "the executor has more tasks than the stream was sized for" });
         }
         stream_plan(self.model.config(), self.size, par.tasks())
     }
 
     fn slot_range(&self, plan: &Plan, slot: usize) -> Result<core::ops::Range<usize>, Error> {
         if slot >= self.slots {
-            return Err(Error::UnsupportedConfig { reason: "slot index outside the stream" });
+            return Err(Error::Stream { reason: "slot index outside the stream" });
         }
         let n = slot_bytes(plan)?;
         Ok(slot * n..(slot + 1) * n)
@@ -143,7 +202,7 @@ impl<'m, 'w> Stream<'m, 'w> {
         let plan = self.plan(par)?;
         check_size(self.model.config(), 0, image.width, image.height)?;
         if (image.height, image.width) != self.size {
-            return Err(Error::UnsupportedConfig { reason: "every frame of a stream has the stream's size" });
+            return Err(Error::Stream { reason: "every frame of a stream has the stream's size" });
         }
         image.check_buffer(0)?;
         let range = self.slot_range(&plan, slot)?;
@@ -165,7 +224,7 @@ impl<'m, 'w> Stream<'m, 'w> {
     pub fn copy_slot(&mut self, from: usize, to: usize, par: &dyn Parallel) -> Result<(), Error> {
         let plan = self.plan(par)?;
         if !self.holds(from) {
-            return Err(Error::UnsupportedConfig { reason: "copying a slot that holds no frame" });
+            return Err(Error::Stream { reason: "copying a slot that holds no frame" });
         }
         let (src, dst) = (self.slot_range(&plan, from)?, self.slot_range(&plan, to)?);
         if src.end > self.store.len() || dst.end > self.store.len() {
@@ -177,8 +236,8 @@ impl<'m, 'w> Stream<'m, 'w> {
     }
 
     fn mark(&mut self, slot: usize, held: bool) {
-        if let Some(h) = self.held.get_mut(slot) {
-            *h = held;
+        if let Some(h) = self.header.get_mut(FLAGS + slot).filter(|_| slot < MAX_SLOTS) {
+            *h = u8::from(held);
         }
     }
 
@@ -197,7 +256,7 @@ impl<'m, 'w> Stream<'m, 'w> {
     ) -> Result<MatchStats, Error> {
         let plan = self.plan(par)?;
         if !self.holds(a) || !self.holds(b) {
-            return Err(Error::UnsupportedConfig { reason: "matching a slot that holds no frame" });
+            return Err(Error::Stream { reason: "matching a slot that holds no frame" });
         }
         let (ra, rb) = (self.slot_range(&plan, a)?, self.slot_range(&plan, b)?);
         let (mut p, scratch) = plan.carve(&mut *self.pair)?;

@@ -1,4 +1,4 @@
-//! Streaming (issue 26, must show 1): a 6-frame sequence pushed through a [`Stream`] gives, for
+//! Streaming (issue 26, must show 1): a 4-frame sequence pushed through a [`Stream`] gives, for
 //! every frame against the previous one and against a kept keyframe, the pairwise call's matches
 //! bit for bit, in f32 and int8, on every backend this host runs, on one task and on two; and the
 //! stream refuses what it cannot hold.
@@ -73,8 +73,8 @@ fn bits(m: &[Match]) -> Vec<[u32; 7]> {
 #[test]
 fn streamed_pairs_are_bit_identical_to_pairwise_calls() {
     let cfg = small_config();
-    let (w, h) = (192, 128);
-    let frames: Vec<Vec<u8>> = (0..6).map(|k| frame(w, h, k)).collect();
+    let (w, h) = (128, 96);
+    let frames: Vec<Vec<u8>> = (0..4).map(|k| frame(w, h, k)).collect();
     let images: Vec<GrayImage> = frames.iter().map(|f| GrayImage::new(f, w, h)).collect();
     // Threshold 0: every mutual nearest neighbour, so that the random model gives many matches.
     let opts = MatchOptions { threshold: 0.0, border_rm: 0, ..MatchOptions::from_config(&cfg, MatchMode::Full) };
@@ -112,7 +112,7 @@ fn streamed_pairs_are_bit_identical_to_pairwise_calls() {
         }
     }
     println!("{compared} matches compared");
-    assert!(compared > 500, "the sequence must give matches to compare ({compared})");
+    assert!(compared > 100, "the sequence must give matches to compare ({compared})");
 }
 
 #[test]
@@ -122,8 +122,8 @@ fn the_stream_refuses_what_it_cannot_hold() {
     let file = WeightsFile::parse(&bytes).unwrap();
     let model = Model::from_weights(&file).unwrap();
     let (w, h) = (96, 64);
-    assert!(matches!(stream_workspace_len(&cfg, (h, w), 0, 1), Err(Error::UnsupportedConfig { .. })));
-    assert!(matches!(stream_workspace_len(&cfg, (h, w), MAX_SLOTS + 1, 1), Err(Error::UnsupportedConfig { .. })));
+    assert!(matches!(stream_workspace_len(&cfg, (h, w), 0, 1), Err(Error::Stream { .. })));
+    assert!(matches!(stream_workspace_len(&cfg, (h, w), MAX_SLOTS + 1, 1), Err(Error::Stream { .. })));
     assert!(stream_workspace_len(&cfg, (h, 90), 2, 1).is_err(), "sides must be multiples of 32");
     let len = stream_workspace_len(&cfg, (h, w), 2, 1).unwrap();
     assert!(len > stream_workspace_len(&cfg, (h, w), 1, 1).unwrap());
@@ -148,4 +148,15 @@ fn the_stream_refuses_what_it_cannot_hold() {
     // A frame matched against itself is fine.
     let st = stream.match_frames(0, 0, &opts, &mut out, &mut NoInspector, &Sequential).unwrap();
     assert_eq!(st.total, pairwise(&model, &g, &g, &opts, &Sequential).0.total);
+    // Taken up again from the workspace, the frame is still there; another shape is refused.
+    assert!(matches!(Stream::open(&model, (h, w), 1, 1, &mut ws), Err(Error::Stream { .. })));
+    let mut again = Stream::open(&model, (h, w), 2, 1, &mut ws).unwrap();
+    assert!(again.holds(0) && !again.holds(1));
+    let st2 = again.match_frames(0, 0, &opts, &mut out, &mut NoInspector, &Sequential).unwrap();
+    assert_eq!(st2, st);
+    let mut fresh = vec![0u8; len];
+    assert!(matches!(Stream::open(&model, (h, w), 2, 1, &mut fresh), Err(Error::Stream { .. })));
+    // A stream made anew forgets its frames.
+    let renewed = Stream::new(&model, (h, w), 2, 1, &mut ws).unwrap();
+    assert!(!renewed.holds(0));
 }

@@ -90,4 +90,28 @@ fuzz_target!(|data: &[u8]| {
     } else {
         assert_eq!(total, usize::MAX, "no output on error");
     }
+    // The stream calls with the same inputs: a shape from the first image (slots 0..=3, one of
+    // them refused), both images put into slots the input picks, then matched.
+    let shape = MatchgsStreamShape { width: w0, height: h0, slots: u32::from(data[31] % 4), tasks: tasks as u32 };
+    let mut sneed = 0usize;
+    // SAFETY: valid handle and out-pointer.
+    let ssized = unsafe { matchgs_stream_workspace_size(&model, shape, &mut sneed) };
+    let slen = if ssized == MatchgsStatus::Ok { sneed * ws_frac as usize / 200 } else { 4096 };
+    let mut sws = vec![0u8; slen.max(1)];
+    let (sp, sl) = (sws.as_mut_ptr(), slen.max(1).min(sws.len()));
+    let slot = |k: usize| u32::from(data[(24 + k) % 32] % 4);
+    // SAFETY: every pointer covers exactly the length passed with it.
+    unsafe {
+        let init = matchgs_stream_init(&model, shape, sp, sl);
+        let p0 = matchgs_stream_put(&model, shape, sp, sl, slot(0), &img0, &exec);
+        let p1 = matchgs_stream_put(&model, shape, sp, sl, slot(1), &img1, &exec);
+        let mut stotal = usize::MAX;
+        let sm = matchgs_stream_match(&model, shape, sp, sl, slot(2), slot(3), &opts, op, capacity, &mut stotal, &exec);
+        if sm == MatchgsStatus::Ok {
+            assert!(init == MatchgsStatus::Ok && (p0 == MatchgsStatus::Ok || p1 == MatchgsStatus::Ok));
+            assert!(stotal != usize::MAX);
+        } else {
+            assert_eq!(stotal, usize::MAX, "no output on error");
+        }
+    }
 });

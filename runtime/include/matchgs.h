@@ -107,6 +107,16 @@ typedef struct {
               void *task_context);
 } MatchgsExecutor;
 
+// A stream of frames (`matchgs_stream_*`): their size, the frames it holds (1 ..= 16) and the
+// executor's task count (1 for the calling thread alone). Every call on one stream passes the
+// same shape and the same workspace, which must not move between calls.
+typedef struct {
+  uint32_t width;
+  uint32_t height;
+  uint32_t slots;
+  uint32_t tasks;
+} MatchgsStreamShape;
+
 #ifdef __cplusplus
 extern "C" {
 #endif // __cplusplus
@@ -198,6 +208,56 @@ MatchgsStatus matchgs_match_parallel(const MatchgsModel *model,
                                      size_t capacity,
                                      size_t *total,
                                      const MatchgsExecutor *executor);
+
+// Workspace bytes of a stream of `shape` (any alignment): each frame's backbone runs once, in
+// [`matchgs_stream_put`], and [`matchgs_stream_match`] matches any two stored frames with the
+// matches `matchgs_match` gives them. EfficientLoFTR files only.
+//
+// # Safety
+// `model` null or a handle from `matchgs_open`; `out` null or valid for a write.
+MatchgsStatus matchgs_stream_workspace_size(const MatchgsModel *model,
+                                            MatchgsStreamShape shape,
+                                            size_t *out);
+
+// Makes an empty stream of `shape` in `workspace` ([`matchgs_stream_workspace_size`] bytes).
+//
+// # Safety
+// `model` null or from `matchgs_open`; `workspace` null or writable for `workspace_len` bytes.
+MatchgsStatus matchgs_stream_init(const MatchgsModel *model,
+                                  MatchgsStreamShape shape,
+                                  uint8_t *workspace,
+                                  size_t workspace_len);
+
+// Runs `image`'s backbone into `slot` (0 .. slots) of the stream in `workspace`, keeping its
+// pixels; `executor` null runs it on the calling thread (its `tasks` at most the shape's).
+//
+// # Safety
+// As [`matchgs_stream_init`]; `image` as in [`MatchgsImage`]; `executor` null or valid.
+MatchgsStatus matchgs_stream_put(const MatchgsModel *model,
+                                 MatchgsStreamShape shape,
+                                 uint8_t *workspace,
+                                 size_t workspace_len,
+                                 uint32_t slot,
+                                 const MatchgsImage *image_ptr,
+                                 const MatchgsExecutor *executor);
+
+// Matches the frames in `slot0` (image 0) and `slot1` (image 1) of the stream in `workspace`,
+// as [`matchgs_match`] matches the two images (the same matches, bit for bit); the other
+// arguments as there.
+//
+// # Safety
+// As [`matchgs_match_parallel`], with `workspace` holding a stream of `shape`.
+MatchgsStatus matchgs_stream_match(const MatchgsModel *model,
+                                   MatchgsStreamShape shape,
+                                   uint8_t *workspace,
+                                   size_t workspace_len,
+                                   uint32_t slot0,
+                                   uint32_t slot1,
+                                   const MatchgsOptions *options,
+                                   MatchgsMatch *out,
+                                   size_t capacity,
+                                   size_t *total,
+                                   const MatchgsExecutor *executor);
 
 #ifdef __cplusplus
 }  // extern "C"

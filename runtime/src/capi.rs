@@ -142,7 +142,7 @@ fn status_of(e: &matchgs_core::Error) -> MatchgsStatus {
         E::ImageTooSmall { .. } | E::SizeNotMultipleOf32 { .. } | E::ImageTooLarge { .. } => {
             MatchgsStatus::BadImageSize
         }
-        E::BadImageBuffer { .. } | E::SizeOverflow => MatchgsStatus::InvalidArgument,
+        E::BadImageBuffer { .. } | E::SizeOverflow | E::Stream { .. } => MatchgsStatus::InvalidArgument,
         E::WorkspaceTooSmall { .. } => MatchgsStatus::WorkspaceTooSmall,
         E::MissingTensor { .. } | E::WrongShape { .. } | E::UnsupportedConfig { .. } => {
             MatchgsStatus::UnsupportedWeights
@@ -468,8 +468,7 @@ pub unsafe extern "C" fn matchgs_match_parallel(
     executor: *const MatchgsExecutor,
 ) -> MatchgsStatus {
     // SAFETY: null-checked by `as_ref`; valid for reads by contract.
-    let exec = unsafe { executor.as_ref() };
-    let c = exec.and_then(|e| e.run.map(|run| CExecutor { exec: e, run }));
+    let c = executor_of(unsafe { executor.as_ref() });
     let par: &dyn Parallel = match &c {
         Some(c) => c,
         None => &Sequential,
@@ -500,47 +499,269 @@ unsafe fn match_with(
         (Ok(m), Ok(a), Ok(c)) => (m, a, c),
         (Err(s), _, _) | (_, Err(s), _) | (_, _, Err(s)) => return s,
     };
-    if workspace.is_null() || (out.is_null() && capacity > 0) {
-        return MatchgsStatus::NullPointer;
+    if let Err(s) = check_buffers(workspace, workspace_len, out, capacity) {
+        return s;
     }
-    if workspace_len > isize::MAX as usize || capacity > isize::MAX as usize / core::mem::size_of::<MatchgsMatch>() {
-        return MatchgsStatus::InvalidArgument;
-    }
-    if !out.is_null() && out.align_offset(core::mem::align_of::<MatchgsMatch>()) != 0 {
-        return MatchgsStatus::Misaligned;
-    }
-    // SAFETY: null-checked by `as_ref`; valid for reads by contract.
-    let opts = match unsafe { options.as_ref() } {
-        None => MatchOptions::from_config(model.config(), MatchMode::Full),
-        Some(o) => {
-            let mode = match mode_of(o.mode) {
-                Ok(m) => m,
-                Err(s) => return s,
-            };
-            if !o.threshold.is_finite()
-                || o.border > 1024
-                || o.refine_radius > u32::from(refine::MAX_RADIUS)
-                || o.fine_dense > 1
-            {
-                return MatchgsStatus::InvalidArgument;
-            }
-            let refine =
-                (o.refine_radius > 0).then_some(Refinement { radius: o.refine_radius as u8, ..Refinement::DEFAULT });
-            let fine = if o.fine_dense == 1 { FineStage::Dense } else { FineStage::Sparse };
-            MatchOptions { mode, threshold: o.threshold, border_rm: o.border, refine, fine }
-        }
+    // SAFETY: forwarded contract on `options`.
+    let opts = match unsafe { options_of(&model, options) } {
+        Ok(o) => o,
+        Err(s) => return s,
     };
     // SAFETY: non-null, writable for `workspace_len` bytes by contract, no overlap with inputs.
     let ws = unsafe { core::slice::from_raw_parts_mut(workspace, workspace_len) };
-    let matches: &mut [Match] = if capacity == 0 {
-        &mut []
-    } else {
-        // SAFETY: non-null, aligned (checked), writable for `capacity` elements by contract;
-        // `MatchgsMatch` and `Match` have identical layout (asserted at compile time) and every
-        // bit pattern is valid for both (f32 and u32 fields only).
-        unsafe { core::slice::from_raw_parts_mut(out.cast::<Match>(), capacity) }
-    };
+    // SAFETY: forwarded contract on `out` (checked above: non-null when `capacity > 0`, aligned).
+    let matches = unsafe { out_slice(out, capacity) };
     match model.match_pair_with(&img0, &img1, &opts, ws, matches, &mut matchgs_core::NoInspector, par) {
+        Ok(stats) => {
+            // SAFETY: null or valid for a write by contract.
+            unsafe { put(total, stats.total) };
+            MatchgsStatus::Ok
+        }
+        Err(e) => status_of(&e),
+    }
+}
+
+/// The options `options` points to (null: the model's "full" defaults), checked.
+///
+/// # Safety
+/// `options` null or valid for reads.
+unsafe fn options_of(model: &Model, options: *const MatchgsOptions) -> Result<MatchOptions, MatchgsStatus> {
+    // SAFETY: null-checked by `as_ref`; valid for reads by contract.
+    let Some(o) = (unsafe { options.as_ref() }) else {
+        return Ok(MatchOptions::from_config(model.config(), MatchMode::Full));
+    };
+    let mode = mode_of(o.mode)?;
+    if !o.threshold.is_finite()
+        || o.border > 1024
+        || o.refine_radius > u32::from(refine::MAX_RADIUS)
+        || o.fine_dense > 1
+    {
+        return Err(MatchgsStatus::InvalidArgument);
+    }
+    let refine = (o.refine_radius > 0).then_some(Refinement { radius: o.refine_radius as u8, ..Refinement::DEFAULT });
+    let fine = if o.fine_dense == 1 { FineStage::Dense } else { FineStage::Sparse };
+    Ok(MatchOptions { mode, threshold: o.threshold, border_rm: o.border, refine, fine })
+}
+
+/// The caller's match array as `core`'s matches (empty when `capacity` is 0).
+///
+/// # Safety
+/// `out` non-null and aligned when `capacity > 0`, writable for `capacity` matches, overlapping
+/// nothing else the call uses.
+unsafe fn out_slice<'a>(out: *mut MatchgsMatch, capacity: usize) -> &'a mut [Match] {
+    if capacity == 0 {
+        return &mut [];
+    }
+    // SAFETY: non-null, aligned, writable for `capacity` elements by contract; `MatchgsMatch` and
+    // `Match` have identical layout (asserted at compile time) and every bit pattern is valid for
+    // both (f32 and u32 fields only).
+    unsafe { core::slice::from_raw_parts_mut(out.cast::<Match>(), capacity) }
+}
+
+/// Checks the pointers and lengths every matching call shares.
+fn check_buffers(
+    workspace: *mut u8,
+    workspace_len: usize,
+    out: *mut MatchgsMatch,
+    capacity: usize,
+) -> Result<(), MatchgsStatus> {
+    if workspace.is_null() || (out.is_null() && capacity > 0) {
+        return Err(MatchgsStatus::NullPointer);
+    }
+    if workspace_len > isize::MAX as usize || capacity > isize::MAX as usize / core::mem::size_of::<MatchgsMatch>() {
+        return Err(MatchgsStatus::InvalidArgument);
+    }
+    if !out.is_null() && out.align_offset(core::mem::align_of::<MatchgsMatch>()) != 0 {
+        return Err(MatchgsStatus::Misaligned);
+    }
+    Ok(())
+}
+
+/// The executor as `core`'s [`Parallel`], or `None` for the calling thread.
+fn executor_of(exec: Option<&MatchgsExecutor>) -> Option<CExecutor<'_>> {
+    exec.and_then(|e| e.run.map(|run| CExecutor { exec: e, run }))
+}
+
+/// A stream of frames (`matchgs_stream_*`): their size, the frames it holds (1 ..= 16) and the
+/// executor's task count (1 for the calling thread alone). Every call on one stream passes the
+/// same shape and the same workspace, which must not move between calls.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct MatchgsStreamShape {
+    pub width: u32,
+    pub height: u32,
+    pub slots: u32,
+    pub tasks: u32,
+}
+
+impl MatchgsStreamShape {
+    fn size(&self) -> (usize, usize) {
+        (self.height as usize, self.width as usize)
+    }
+    fn tasks(&self) -> usize {
+        (self.tasks as usize).max(1)
+    }
+}
+
+/// Workspace bytes of a stream of `shape` (any alignment): each frame's backbone runs once, in
+/// [`matchgs_stream_put`], and [`matchgs_stream_match`] matches any two stored frames with the
+/// matches `matchgs_match` gives them. EfficientLoFTR files only.
+///
+/// # Safety
+/// `model` null or a handle from `matchgs_open`; `out` null or valid for a write.
+#[no_mangle]
+pub unsafe extern "C" fn matchgs_stream_workspace_size(
+    model: *const MatchgsModel,
+    shape: MatchgsStreamShape,
+    out: *mut usize,
+) -> MatchgsStatus {
+    if out.is_null() {
+        return MatchgsStatus::NullPointer;
+    }
+    // SAFETY: forwarded contract on `model`.
+    let model = match unsafe { opened(model) } {
+        Ok(m) => m,
+        Err(s) => return s,
+    };
+    match matchgs_core::stream_workspace_len(model.config(), shape.size(), shape.slots as usize, shape.tasks()) {
+        Ok(n) => {
+            // SAFETY: non-null; valid for a write by contract.
+            unsafe { put(out, n) };
+            MatchgsStatus::Ok
+        }
+        Err(e) => status_of(&e),
+    }
+}
+
+/// The stream in `workspace`: made anew (`init`) or taken up.
+///
+/// # Safety
+/// `model` from `matchgs_open`; `workspace` non-null, writable for `workspace_len` bytes.
+unsafe fn stream_in<'m, 'w>(
+    model: &Model<'m>,
+    shape: &MatchgsStreamShape,
+    workspace: *mut u8,
+    workspace_len: usize,
+    init: bool,
+) -> Result<matchgs_core::Stream<'m, 'w>, MatchgsStatus> {
+    if workspace.is_null() {
+        return Err(MatchgsStatus::NullPointer);
+    }
+    if workspace_len > isize::MAX as usize {
+        return Err(MatchgsStatus::InvalidArgument);
+    }
+    // SAFETY: non-null, writable for `workspace_len` bytes by contract.
+    let ws = unsafe { core::slice::from_raw_parts_mut(workspace, workspace_len) };
+    let (size, slots, tasks) = (shape.size(), shape.slots as usize, shape.tasks());
+    let s = if init {
+        matchgs_core::Stream::new(model, size, slots, tasks, ws)
+    } else {
+        matchgs_core::Stream::open(model, size, slots, tasks, ws)
+    };
+    s.map_err(|e| status_of(&e))
+}
+
+/// Makes an empty stream of `shape` in `workspace` ([`matchgs_stream_workspace_size`] bytes).
+///
+/// # Safety
+/// `model` null or from `matchgs_open`; `workspace` null or writable for `workspace_len` bytes.
+#[no_mangle]
+pub unsafe extern "C" fn matchgs_stream_init(
+    model: *const MatchgsModel,
+    shape: MatchgsStreamShape,
+    workspace: *mut u8,
+    workspace_len: usize,
+) -> MatchgsStatus {
+    // SAFETY: forwarded contracts.
+    let r = unsafe { opened(model) }
+        .and_then(|m| unsafe { stream_in(&m, &shape, workspace, workspace_len, true) }.map(|_| ()));
+    r.err().unwrap_or(MatchgsStatus::Ok)
+}
+
+/// Runs `image`'s backbone into `slot` (0 .. slots) of the stream in `workspace`, keeping its
+/// pixels; `executor` null runs it on the calling thread (its `tasks` at most the shape's).
+///
+/// # Safety
+/// As [`matchgs_stream_init`]; `image` as in [`MatchgsImage`]; `executor` null or valid.
+#[no_mangle]
+pub unsafe extern "C" fn matchgs_stream_put(
+    model: *const MatchgsModel,
+    shape: MatchgsStreamShape,
+    workspace: *mut u8,
+    workspace_len: usize,
+    slot: u32,
+    image_ptr: *const MatchgsImage,
+    executor: *const MatchgsExecutor,
+) -> MatchgsStatus {
+    // SAFETY: forwarded contracts.
+    let (model, img) = match unsafe { (opened(model), image(image_ptr)) } {
+        (Ok(m), Ok(i)) => (m, i),
+        (Err(s), _) | (_, Err(s)) => return s,
+    };
+    // SAFETY: forwarded contracts.
+    let mut stream = match unsafe { stream_in(&model, &shape, workspace, workspace_len, false) } {
+        Ok(s) => s,
+        Err(s) => return s,
+    };
+    // SAFETY: null-checked by `as_ref`; valid for reads by contract.
+    let c = executor_of(unsafe { executor.as_ref() });
+    let par: &dyn Parallel = match &c {
+        Some(c) => c,
+        None => &Sequential,
+    };
+    match stream.put(slot as usize, &img, par) {
+        Ok(()) => MatchgsStatus::Ok,
+        Err(e) => status_of(&e),
+    }
+}
+
+/// Matches the frames in `slot0` (image 0) and `slot1` (image 1) of the stream in `workspace`,
+/// as [`matchgs_match`] matches the two images (the same matches, bit for bit); the other
+/// arguments as there.
+///
+/// # Safety
+/// As [`matchgs_match_parallel`], with `workspace` holding a stream of `shape`.
+#[no_mangle]
+pub unsafe extern "C" fn matchgs_stream_match(
+    model: *const MatchgsModel,
+    shape: MatchgsStreamShape,
+    workspace: *mut u8,
+    workspace_len: usize,
+    slot0: u32,
+    slot1: u32,
+    options: *const MatchgsOptions,
+    out: *mut MatchgsMatch,
+    capacity: usize,
+    total: *mut usize,
+    executor: *const MatchgsExecutor,
+) -> MatchgsStatus {
+    // SAFETY: forwarded contract on `model`.
+    let model = match unsafe { opened(model) } {
+        Ok(m) => m,
+        Err(s) => return s,
+    };
+    if let Err(s) = check_buffers(workspace, workspace_len, out, capacity) {
+        return s;
+    }
+    // SAFETY: forwarded contract on `options`.
+    let opts = match unsafe { options_of(&model, options) } {
+        Ok(o) => o,
+        Err(s) => return s,
+    };
+    // SAFETY: forwarded contracts.
+    let mut stream = match unsafe { stream_in(&model, &shape, workspace, workspace_len, false) } {
+        Ok(s) => s,
+        Err(s) => return s,
+    };
+    // SAFETY: forwarded contract on `out` (checked: non-null when `capacity > 0`, aligned).
+    let matches = unsafe { out_slice(out, capacity) };
+    // SAFETY: null-checked by `as_ref`; valid for reads by contract.
+    let c = executor_of(unsafe { executor.as_ref() });
+    let par: &dyn Parallel = match &c {
+        Some(c) => c,
+        None => &Sequential,
+    };
+    match stream.match_frames(slot0 as usize, slot1 as usize, &opts, matches, &mut matchgs_core::NoInspector, par) {
         Ok(stats) => {
             // SAFETY: null or valid for a write by contract.
             unsafe { put(total, stats.total) };

@@ -327,3 +327,69 @@ fn a_c_executor_gives_the_same_matches() {
     };
     assert_eq!((st, t3), (MatchgsStatus::Ok, total));
 }
+
+#[test]
+fn streams_give_the_pairwise_matches_and_refuse_misuse() {
+    let s = setup();
+    let m = open(&s);
+    let (a, b) = (image(&s.img[0]), image(&s.img[1]));
+    let shape = MatchgsStreamShape { width: a.width, height: a.height, slots: 2, tasks: 1 };
+    let mut len = 0;
+    assert_eq!(unsafe { matchgs_stream_workspace_size(&m, shape, &mut len) }, MatchgsStatus::Ok);
+    assert_eq!(unsafe { matchgs_stream_workspace_size(&m, shape, null_mut()) }, MatchgsStatus::NullPointer);
+    let bad = MatchgsStreamShape { slots: 0, ..shape };
+    assert_eq!(unsafe { matchgs_stream_workspace_size(&m, bad, &mut 0) }, MatchgsStatus::InvalidArgument);
+    let mut ws = vec![0u8; len];
+    // Not made yet, then made; too short.
+    assert_eq!(
+        unsafe { matchgs_stream_put(&m, shape, ws.as_mut_ptr(), len, 0, &a, null()) },
+        MatchgsStatus::InvalidArgument
+    );
+    assert_eq!(unsafe { matchgs_stream_init(&m, shape, ws.as_mut_ptr(), len - 1) }, MatchgsStatus::WorkspaceTooSmall);
+    assert_eq!(unsafe { matchgs_stream_init(&m, shape, ws.as_mut_ptr(), len) }, MatchgsStatus::Ok);
+    assert_eq!(unsafe { matchgs_stream_put(&m, shape, ws.as_mut_ptr(), len, 0, &a, null()) }, MatchgsStatus::Ok);
+    assert_eq!(
+        unsafe { matchgs_stream_put(&m, shape, ws.as_mut_ptr(), len, 2, &b, null()) },
+        MatchgsStatus::InvalidArgument
+    );
+    let mut out = vec![MatchgsMatch::default(); 4096];
+    let mut total = 0;
+    let st = |ws: &mut [u8], out: &mut [MatchgsMatch], total: &mut usize, s0: u32, s1: u32| unsafe {
+        matchgs_stream_match(
+            &m,
+            shape,
+            ws.as_mut_ptr(),
+            ws.len(),
+            s0,
+            s1,
+            null(),
+            out.as_mut_ptr(),
+            out.len(),
+            total,
+            null(),
+        )
+    };
+    // Slot 1 holds nothing yet.
+    assert_eq!(st(&mut ws, &mut out, &mut total, 0, 1), MatchgsStatus::InvalidArgument);
+    assert_eq!(unsafe { matchgs_stream_put(&m, shape, ws.as_mut_ptr(), len, 1, &b, null()) }, MatchgsStatus::Ok);
+    assert_eq!(st(&mut ws, &mut out, &mut total, 0, 1), MatchgsStatus::Ok);
+    let mut pws = vec![0u8; ws_len(&m, &a, &b)];
+    let mut want = vec![MatchgsMatch::default(); 4096];
+    let mut want_total = 0;
+    assert_eq!(run(&m, &a, &b, null(), &mut pws, &mut want, &mut want_total), MatchgsStatus::Ok);
+    assert!(want_total > 0);
+    assert_eq!(total, want_total);
+    assert_eq!(&out[..total.min(4096)], &want[..want_total.min(4096)]);
+    // Another shape over the same workspace is refused; null pointers are reported.
+    let other = MatchgsStreamShape { slots: 1, ..shape };
+    assert_eq!(
+        unsafe { matchgs_stream_put(&m, other, ws.as_mut_ptr(), len, 0, &a, null()) },
+        MatchgsStatus::InvalidArgument
+    );
+    assert_eq!(unsafe { matchgs_stream_put(&m, shape, null_mut(), len, 0, &a, null()) }, MatchgsStatus::NullPointer);
+    assert_eq!(
+        unsafe { matchgs_stream_put(&m, shape, ws.as_mut_ptr(), len, 0, null(), null()) },
+        MatchgsStatus::NullPointer
+    );
+    assert_eq!(unsafe { matchgs_stream_init(null(), shape, ws.as_mut_ptr(), len) }, MatchgsStatus::NullPointer);
+}
