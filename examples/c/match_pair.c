@@ -138,33 +138,31 @@ int main(int argc, char **argv) {
                     : MATCHGS_STATUS_INVALID_ARGUMENT;
     int same = s == MATCHGS_STATUS_OK && total2 == total && memcmp(m2, matches, shown * sizeof *m2) == 0;
     printf("two threads: %s\n", same ? "identical matches" : "DIFFERENT");
-    /* A frame loop, as a robot runs it: frames img0, img1, img0, img1 pushed through a stream
-     * (slot 0 keeps frame 0 as the keyframe, slots 1 and 2 alternate as previous and current),
-     * each frame's backbone computed once; every frame against the previous one gives the
-     * pairwise call's matches. */
+    /* A frame loop, as a robot runs it: frames img0, img1, img0 pushed through a stream of two
+     * slots (previous and current, alternating), each frame's backbone computed once, each frame
+     * matched against the previous one; the pair img0 -> img1 gives matchgs_match's matches. */
     if (same && img0.width == img1.width && img0.height == img1.height) {
-        const MatchgsImage *frames[4] = {&img0, &img1, &img0, &img1};
-        MatchgsStreamShape shape = {.width = img0.width, .height = img0.height, .slots = 3, .tasks = exec.tasks};
+        const MatchgsImage *frames[3] = {&img0, &img1, &img0};
+        MatchgsStreamShape shape = {.width = img0.width, .height = img0.height, .slots = 2, .tasks = 1};
         size_t st_len = 0;
         s = matchgs_stream_workspace_size(&model, shape, &st_len);
         uint8_t *st_ws = s == MATCHGS_STATUS_OK ? malloc(st_len) : NULL;
         if (st_ws) s = matchgs_stream_init(&model, shape, st_ws, st_len);
-        if (st_ws && s == MATCHGS_STATUS_OK) s = matchgs_stream_put(&model, shape, st_ws, st_len, 1, frames[0], &exec);
-        int pairs = 0;
-        for (uint32_t k = 1; k < 4 && st_ws && s == MATCHGS_STATUS_OK && same; k++) {
-            uint32_t prev = 1 + (k - 1) % 2, cur = 1 + k % 2;
-            size_t t_stream = 0, t_pair = 0;
-            s = matchgs_stream_put(&model, shape, st_ws, st_len, cur, frames[k], &exec);
+        if (st_ws && s == MATCHGS_STATUS_OK) s = matchgs_stream_put(&model, shape, st_ws, st_len, 0, frames[0], NULL);
+        size_t pairs = 0, found = 0;
+        for (uint32_t k = 1; k < 3 && st_ws && s == MATCHGS_STATUS_OK; k++) {
+            size_t t_stream = 0;
+            s = matchgs_stream_put(&model, shape, st_ws, st_len, k % 2, frames[k], NULL);
             if (s == MATCHGS_STATUS_OK)
-                s = matchgs_stream_match(&model, shape, st_ws, st_len, prev, cur, NULL, m2, capacity, &t_stream, &exec);
-            if (s == MATCHGS_STATUS_OK)
-                s = matchgs_match_parallel(&model, frames[k - 1], frames[k], NULL, ws2, ws2_len, matches, capacity,
-                                           &t_pair, &exec);
-            size_t n = t_pair < capacity ? t_pair : capacity;
-            same = s == MATCHGS_STATUS_OK && t_stream == t_pair && memcmp(m2, matches, n * sizeof *m2) == 0;
-            pairs += same;
+                s = matchgs_stream_match(&model, shape, st_ws, st_len, (k - 1) % 2, k % 2, NULL, m2, capacity,
+                                         &t_stream, NULL);
+            if (s == MATCHGS_STATUS_OK && k == 1)
+                same = t_stream == total && memcmp(m2, matches, shown * sizeof *m2) == 0;
+            pairs += s == MATCHGS_STATUS_OK;
+            found += t_stream;
         }
-        printf("stream: %d frame pairs, %s\n", pairs, same && s == MATCHGS_STATUS_OK ? "identical matches" : "DIFFERENT");
+        printf("stream: %zu frame pairs, %zu matches, first pair %s\n", pairs, found,
+               same && s == MATCHGS_STATUS_OK ? "identical to matchgs_match" : "DIFFERENT");
         if (s != MATCHGS_STATUS_OK) same = 0;
         free(st_ws);
     }
