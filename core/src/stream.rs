@@ -73,11 +73,17 @@ fn carve_slot<'a>(plan: &Plan, bytes: &'a mut [u8]) -> Result<Slot<'a>, Error> {
     })
 }
 
-/// Bytes of the pair part: a pairwise call's workspace, or one frame's backbone on `tasks`
-/// tasks, whichever is larger.
-fn pair_bytes(config: &ModelConfig, plan: &Plan, tasks: usize) -> Result<usize, Error> {
-    let frame = backbone::plan(config, &plan.dims, tasks)?.bytes()?;
-    Ok(plan.total_bytes()?.max(sum(&[ALIGN, frame])?))
+/// Bytes of the pair part for executors of 1 ..= `tasks` tasks: the largest of a pairwise call's
+/// workspace and one frame's backbone (not monotone in the task count: two tasks run the images
+/// side by side, each with one task's scratch).
+fn pair_bytes(config: &ModelConfig, size: (usize, usize), tasks: usize) -> Result<usize, Error> {
+    let mut most = 0;
+    for t in 1..=tasks.clamp(1, crate::parallel::MAX_TASKS) {
+        let plan = stream_plan(config, size, t)?;
+        let frame = backbone::plan(config, &plan.dims, t)?.bytes()?;
+        most = most.max(plan.total_bytes()?).max(sum(&[ALIGN, frame])?);
+    }
+    Ok(most)
 }
 
 fn stream_plan(config: &ModelConfig, size: (usize, usize), tasks: usize) -> Result<Plan, Error> {
@@ -88,8 +94,9 @@ fn stream_plan(config: &ModelConfig, size: (usize, usize), tasks: usize) -> Resu
     Plan::new(config, [size, size], tasks)
 }
 
-/// Exact workspace bytes of a [`Stream`] of `slots` frames of `size = (h, w)` for an executor of
-/// `tasks` tasks: the pairwise workspace (or one frame's backbone, if larger) plus the slots.
+/// Exact workspace bytes of a [`Stream`] of `slots` frames of `size = (h, w)` for executors of up
+/// to `tasks` tasks: a header, the largest pairwise workspace (or one frame's backbone) of those
+/// task counts, and the slots.
 pub fn stream_workspace_len(
     config: &ModelConfig,
     size: (usize, usize),
@@ -101,7 +108,7 @@ pub fn stream_workspace_len(
     }
     let plan = stream_plan(config, size, tasks)?;
     let slots_bytes = slot_bytes(&plan)?.checked_mul(slots).ok_or(Error::SizeOverflow)?;
-    sum(&[HEADER, pair_bytes(config, &plan, tasks)?, slots_bytes])
+    sum(&[HEADER, pair_bytes(config, size, tasks)?, slots_bytes])
 }
 
 /// A stream of frames of one size over the caller's workspace (module docs).
@@ -116,8 +123,8 @@ pub struct Stream<'m, 'w> {
 }
 
 impl<'m, 'w> Stream<'m, 'w> {
-    /// A stream of `slots` frames of `size = (h, w)` for executors of `tasks` tasks; `workspace`
-    /// must have [`stream_workspace_len`] bytes (any alignment).
+    /// A stream of `slots` frames of `size = (h, w)` for executors of 1 ..= `tasks` tasks;
+    /// `workspace` must have [`stream_workspace_len`] bytes (any alignment).
     pub fn new(
         model: &Model<'m>,
         size: (usize, usize),
@@ -166,9 +173,10 @@ impl<'m, 'w> Stream<'m, 'w> {
         if workspace.len() < needed {
             return Err(Error::WorkspaceTooSmall { needed, found: workspace.len() });
         }
-        let plan = stream_plan(model.config(), size, tasks)?;
-        let (header, rest) = workspace.split_at_mut(HEADER);
-        let (pair, store) = rest.split_at_mut(pair_bytes(model.config(), &plan, tasks)?);
+        let (header, rest) = workspace.split_at_mut_checked(HEADER).ok_or(internal("stream header"))?;
+        let (pair, store) = rest
+            .split_at_mut_checked(pair_bytes(model.config(), size, tasks)?)
+            .ok_or(internal("stream pair region"))?;
         Ok(Stream { model: *model, size, tasks, slots, header, pair, store })
     }
 

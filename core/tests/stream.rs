@@ -159,4 +159,12 @@ fn the_stream_refuses_what_it_cannot_hold() {
     // A stream made anew forgets its frames.
     let renewed = Stream::new(&model, (h, w), 2, 1, &mut ws).unwrap();
     assert!(!renewed.holds(0));
+    // Sized for three tasks, it runs executors of one, two (the side-by-side plan) and three.
+    let mut ws3 = vec![0u8; stream_workspace_len(&cfg, (h, w), 2, 3).unwrap()];
+    let mut s3 = Stream::new(&model, (h, w), 2, 3, &mut ws3).unwrap();
+    for par in [&Sequential as &dyn Parallel, &Threads(2), &Threads(3)] {
+        s3.put(0, &g, par).unwrap();
+        s3.put(1, &g, par).unwrap();
+        assert_eq!(s3.match_frames(0, 1, &opts, &mut out, &mut NoInspector, par).unwrap(), st);
+    }
 }
