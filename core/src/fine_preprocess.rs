@@ -178,11 +178,15 @@ impl Work {
 /// taps of each row, even a tap of weight 0.
 pub fn mark_rows(need1: &mut [u8], lo: usize, hi: usize, hh: usize) {
     for y in lo..hi {
-        let t = fine_taps(y, hh);
-        for i in [t.i0, t.i1] {
-            if let Some(v) = need1.get_mut(i) {
-                *v = 1;
-            }
+        mark_taps(need1, fine_taps(y, hh));
+    }
+}
+
+/// Marks both rows an upsampled row reads.
+fn mark_taps(need: &mut [u8], t: Taps) {
+    for i in [t.i0, t.i1] {
+        if let Some(v) = need.get_mut(i) {
+            *v = 1;
         }
     }
 }
@@ -213,12 +217,7 @@ pub fn mark_level_inputs(need1: &[u8], h2: usize, need2: &mut [u8], h4: usize) {
         if band_work(Some(need1), j, h2).0 {
             let (lo, hi) = input_rows(j * BAND, ((j + 1) * BAND).min(h2), h2);
             for y in lo..hi {
-                let t = taps(y, h4, 2);
-                for i in [t.i0, t.i1] {
-                    if let Some(v) = need2.get_mut(i) {
-                        *v = 1;
-                    }
-                }
+                mark_taps(need2, taps(y, h4, 2));
             }
         }
     }

@@ -38,6 +38,15 @@ pub enum FineArg {
     Dense,
 }
 
+impl From<FineArg> for FineStage {
+    fn from(a: FineArg) -> FineStage {
+        match a {
+            FineArg::Sparse => FineStage::Sparse,
+            FineArg::Dense => FineStage::Dense,
+        }
+    }
+}
+
 #[derive(clap::Args)]
 pub struct MatchArgs {
     /// First image (PNG or JPEG, any colour type; converted to grayscale).
@@ -359,10 +368,7 @@ pub fn run(args: MatchArgs) -> CliResult {
         opts.border_rm = b;
     }
     opts.refine = parse_refine(&args.refine)?;
-    opts.fine = match args.fine {
-        FineArg::Sparse => FineStage::Sparse,
-        FineArg::Dense => FineStage::Dense,
-    };
+    opts.fine = args.fine.into();
     let (n0, n1) = (&p0.net, &p1.net);
     let mut workspace = vec![0u8; ws_len];
     let capacity = (n0.height / 8) * (n0.width / 8);

@@ -12,7 +12,7 @@ use std::io::Write as _;
 use std::path::PathBuf;
 use std::time::Instant;
 
-use matchgs_core::{FineStage, GrayImage, Match, MatchMode, MatchOptions, Model, NoInspector, Parallel, Stream};
+use matchgs_core::{GrayImage, Match, MatchMode, MatchOptions, Model, NoInspector, Parallel, Stream};
 use matchgs_weights::{AlignedVec, WeightsFile};
 
 use super::match_cmd::{ensure_parent, parse_refine, prepare, read_sized, FineArg, Prepared, COORDINATES, MAX_THREADS};
@@ -126,10 +126,7 @@ pub fn run(args: TrackArgs) -> CliResult {
         opts.threshold = t;
     }
     opts.refine = parse_refine(&args.refine)?;
-    opts.fine = match args.fine {
-        FineArg::Sparse => FineStage::Sparse,
-        FineArg::Dense => FineStage::Dense,
-    };
+    opts.fine = args.fine.into();
     let mut first_sized = Some(read_sized(&paths[0], resize)?);
     let (w, h) = first_sized.as_ref().map_or((0, 0), |s| s.net);
     let threads = args.threads.unwrap_or_else(ScopedThreads::available);
