@@ -282,13 +282,25 @@ fn conv3x3_cases(b: &mut Bench) {
     }
 }
 
-/// The LoFTR backbone's wide stride-1 layers (whole maps in the model; here a band of whole tile
-/// rows, `MATCHGS_BENCH_FULL_MAPS=1` for the map) by the direct kernel, Winograd F(2x2, 3x3) and
-/// F(4x4, 3x3), SIMD backends only (the scalar one runs the same reference for every algorithm).
-/// GFLOP/s counted as the direct convolution's, so an effective rate for Winograd.
+/// The wide stride-1 layers of the LoFTR backbone and of EfficientLoFTR's fine FPN (the default
+/// model's 32/64/128 and the released 64/128/256 widths; whole maps in the model, here a band of
+/// whole tile rows, `MATCHGS_BENCH_FULL_MAPS=1` for the map) by the direct kernel, Winograd
+/// F(2x2, 3x3) and F(4x4, 3x3), SIMD backends only (the scalar one runs the same reference for
+/// every algorithm). GFLOP/s counted as the direct convolution's, so an effective rate for
+/// Winograd.
 fn conv3x3_loftr_cases(b: &mut Bench) {
-    let cases: &[(&str, usize, usize, usize, usize)] =
-        &[("loftr.layer3", 196, 196, 240, 320), ("loftr.layer2", 128, 128, 240, 320)];
+    let cases: &[(&str, usize, usize, usize, usize)] = &[
+        ("loftr.layer3", 196, 196, 240, 320),
+        ("loftr.layer2", 128, 128, 240, 320),
+        ("eloftr.fpn_1/4", 128, 128, 120, 160),
+        ("eloftr.fpn_1/4", 128, 64, 120, 160),
+        ("eloftr.fpn_1/2", 64, 64, 240, 320),
+        ("eloftr.fpn_1/2", 64, 32, 240, 320),
+        ("eloftr.fpn_1/4", 256, 256, 120, 160),
+        ("eloftr.fpn_1/4", 256, 128, 120, 160),
+        ("eloftr.fpn_1/2", 128, 128, 240, 320),
+        ("eloftr.fpn_1/2", 128, 64, 240, 320),
+    ];
     for (k, &(name, cin, cout, ih, iw)) in cases.iter().enumerate() {
         let x = rand_vec(500 + k as u64, cin * ih * iw, 1.0);
         let wt = rand_vec(600 + k as u64, cout * cin * 9, (3.0 / (cin * 9) as f32).sqrt());

@@ -282,6 +282,79 @@ pub fn bench_pair(w: usize, h: usize) -> Result<(Vec<u8>, Vec<u8>, String), Stri
     }
 }
 
+/// The photograph the stream bench's trajectory moves over (skimage's astronaut, 640x480 gray,
+/// one of the LoFTR parity fixtures).
+pub const TRAJECTORY_PHOTO: &str = "fixtures/loftr/loftr_small_a_astronaut_640x480/image0.png";
+
+/// The camera of frame `k` of `n` in [`trajectory_frames`]: `(zoom, roll in radians, x and y
+/// shift in source pixels)`. A slow loop (one period over the sequence, the roll at 1.5
+/// periods), about 2.5 px of shift a frame at 100 frames; at zoom >= 1.25 every frame stays
+/// inside the 640x480 photo.
+pub fn trajectory_camera(k: usize, n: usize) -> (f32, f32, f32, f32) {
+    let t = core::f32::consts::TAU * k as f32 / n.max(1) as f32;
+    (1.3 + 0.05 * t.sin(), 0.035 * (1.5 * t).sin(), 40.0 * t.sin(), 25.0 * (1.0 - t.cos()) - 12.5)
+}
+
+/// A real-photo frame sequence of `n` frames of `w x h`: [`TRAJECTORY_PHOTO`] seen through the
+/// moving camera of [`trajectory_camera`] (bilinear, half-pixel centres), so consecutive frames
+/// differ by a small similarity, as a slowly panning, rolling and zooming robot camera's do.
+/// `MATCHGS_BENCH_FRAMES=DIR` takes the images of DIR instead (sorted by name, decoded to gray
+/// and resized like `matchgs track` does, the first `n` of them). Also returns a description.
+pub fn trajectory_frames(w: usize, h: usize, n: usize) -> Result<(Vec<Vec<u8>>, String), String> {
+    if let Ok(dir) = std::env::var("MATCHGS_BENCH_FRAMES") {
+        let mut paths: Vec<_> = std::fs::read_dir(&dir)
+            .map_err(|e| format!("MATCHGS_BENCH_FRAMES={dir}: {e}"))?
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| {
+                let ext = p.extension().and_then(|e| e.to_str()).unwrap_or("").to_ascii_lowercase();
+                matches!(ext.as_str(), "png" | "jpg" | "jpeg" | "pgm")
+            })
+            .collect();
+        paths.sort();
+        paths.truncate(n);
+        if paths.len() < 2 {
+            return Err(format!("MATCHGS_BENCH_FRAMES={dir}: fewer than two images"));
+        }
+        let frames = paths
+            .iter()
+            .map(|p| Ok(matchgs::image_io::resize(&matchgs::image_io::load_gray(p)?, w, h).pixels))
+            .collect::<Result<Vec<_>, String>>()?;
+        return Ok((frames, format!("{} images of {dir}", paths.len())));
+    }
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..").join(TRAJECTORY_PHOTO);
+    let src = matchgs::image_io::load_gray(&path)?;
+    let (sw, sh) = (src.width as f32, src.height as f32);
+    let at = |x: isize, y: isize| -> f32 {
+        let x = x.clamp(0, src.width as isize - 1) as usize;
+        let y = y.clamp(0, src.height as isize - 1) as usize;
+        f32::from(src.pixels[y * src.width + x])
+    };
+    let frames = (0..n)
+        .map(|k| {
+            let (zoom, roll, dx, dy) = trajectory_camera(k, n);
+            let (c, s) = (roll.cos() / zoom, roll.sin() / zoom);
+            let mut v = vec![0u8; w * h];
+            for y in 0..h {
+                for x in 0..w {
+                    // Frame pixel centre -> the 640x480 canvas -> about the photo's centre.
+                    let u = (x as f32 + 0.5) * sw / w as f32 - 0.5 * sw;
+                    let q = (y as f32 + 0.5) * sh / h as f32 - 0.5 * sh;
+                    let px = c * u - s * q + 0.5 * sw + dx - 0.5;
+                    let py = s * u + c * q + 0.5 * sh + dy - 0.5;
+                    let (fx, fy) = (px.floor(), py.floor());
+                    let (ax, ay) = (px - fx, py - fy);
+                    let (ix, iy) = (fx as isize, fy as isize);
+                    let top = at(ix, iy) * (1.0 - ax) + at(ix + 1, iy) * ax;
+                    let bottom = at(ix, iy + 1) * (1.0 - ax) + at(ix + 1, iy + 1) * ax;
+                    v[y * w + x] = (top * (1.0 - ay) + bottom * ay).round().clamp(0.0, 255.0) as u8;
+                }
+            }
+            v
+        })
+        .collect();
+    Ok((frames, format!("{n} frames of a camera loop over {TRAJECTORY_PHOTO}")))
+}
+
 // ---------------------------------------------------------------------------------------------
 // Analytic work of a pair (docs/research/eloftr-reference.md §4; MACs, FLOPs = 2 x MAC)
 // ---------------------------------------------------------------------------------------------

@@ -36,7 +36,9 @@ use crate::error::{internal, Error};
 use crate::fine_preprocess::fine_pixel;
 use crate::geometry::ImageDims;
 use crate::interface::{CoarseMatch, Inspector, Match};
+use crate::kernels::activation::Act;
 use crate::kernels::dot::dot;
+use crate::kernels::gemm;
 use crate::kernels::softmax::{self, exp, max};
 use crate::kernels::Kernels;
 use crate::parallel::{run_chunks2, task_count, Parallel};
@@ -82,12 +84,16 @@ pub fn stats_len(window: usize) -> usize {
     3 * (window + 2) * (window + 2)
 }
 
-/// Scratch of one match (one [`SlotSizes`] slot).
+/// Scratch of one match (one [`SlotSizes`] slot). Each window is planar: its pixels' matching
+/// features (`C - s` each, contiguous, the operands of one matrix product), then their
+/// regression slices (`s` each).
 pub struct FineScratch<'b> {
     pub win0: &'b mut [f32],
     pub win1: &'b mut [f32],
     pub sim: &'b mut [f32],
     pub stats: &'b mut [f32],
+    /// One pixel's `C` channels, as [`fine_pixel`] evaluates them.
+    pub pixel: &'b mut [f32],
 }
 
 /// f32 elements of one task's [`FineScratch`]: the windows, similarities and statistics of one
@@ -98,18 +104,19 @@ pub struct SlotSizes {
     pub win1: usize,
     pub sim: usize,
     pub stats: usize,
+    pub pixel: usize,
 }
 
 impl SlotSizes {
     /// For an image-0 window side `window` and `c` fine channels.
     pub fn new(window: usize, c: usize) -> Result<SlotSizes, Error> {
         let (n0, n1) = (mul(window, window)?, mul(window + 2, window + 2)?);
-        Ok(SlotSizes { win0: mul(n0, c)?, win1: mul(n1, c)?, sim: mul(n0, n1)?, stats: stats_len(window) })
+        Ok(SlotSizes { win0: mul(n0, c)?, win1: mul(n1, c)?, sim: mul(n0, n1)?, stats: stats_len(window), pixel: c })
     }
 
     /// f32 elements of one slot.
     pub fn elements(&self) -> usize {
-        self.win0 + self.win1 + self.sim + self.stats
+        self.win0 + self.win1 + self.sim + self.stats + self.pixel
     }
 
     /// Splits one slot (at least [`SlotSizes::elements`] elements) into its regions.
@@ -117,8 +124,9 @@ impl SlotSizes {
         let slot = slot.get_mut(..self.elements()).ok_or(internal("fine slot"))?;
         let (win0, rest) = slot.split_at_mut(self.win0);
         let (win1, rest) = rest.split_at_mut(self.win1);
-        let (sim, stats) = rest.split_at_mut(self.sim);
-        Ok(FineScratch { win0, win1, sim, stats })
+        let (sim, rest) = rest.split_at_mut(self.sim);
+        let (stats, pixel) = rest.split_at_mut(self.stats);
+        Ok(FineScratch { win0, win1, sim, stats, pixel })
     }
 }
 
@@ -258,36 +266,39 @@ pub fn refine(
     let (yc1, xc1) = (j / wc1, j % wc1);
     let stride = STRIDE;
 
-    // Windows.
-    for (k, px) in win0.chunks_exact_mut(c).enumerate() {
+    // Windows, planar: the matching features of every pixel, then the regression slices.
+    let pixel = s.pixel.get_mut(..c).ok_or(internal("fine pixel"))?;
+    let (feat0, slice0) = win0.split_at_mut(n0 * cf);
+    let (feat1, slice1) = win1.split_at_mut(n1 * cf);
+    for (k, (f, r)) in feat0.chunks_exact_mut(cf).zip(slice0.chunks_exact_mut(inp.slice)).enumerate() {
         let (y, x) = (stride * yc0 + k / ww, stride * xc0 + k % ww);
         if y >= inp.dims0.h || x >= inp.dims0.w {
             return Err(internal("fine window 0 outside the image"));
         }
-        fine_pixel(inp.half0, c, inp.dims0.h2, inp.dims0.w2, y, x, px)?;
+        fine_pixel(inp.half0, c, inp.dims0.h2, inp.dims0.w2, y, x, pixel)?;
+        let (pf, pr) = pixel.split_at(cf);
+        f.copy_from_slice(pf);
+        r.copy_from_slice(pr);
     }
-    for (k, px) in win1.chunks_exact_mut(c).enumerate() {
+    for (k, (f, r)) in feat1.chunks_exact_mut(cf).zip(slice1.chunks_exact_mut(inp.slice)).enumerate() {
         let y = (stride * yc1 + k / w1) as isize - 1;
         let x = (stride * xc1 + k % w1) as isize - 1;
         if y < 0 || x < 0 || y as usize >= inp.dims1.h || x as usize >= inp.dims1.w {
-            px.iter_mut().for_each(|v| *v = 0.0);
+            f.iter_mut().chain(r.iter_mut()).for_each(|v| *v = 0.0);
         } else {
-            fine_pixel(inp.half1, c, inp.dims1.h2, inp.dims1.w2, y as usize, x as usize, px)?;
+            fine_pixel(inp.half1, c, inp.dims1.h2, inp.dims1.w2, y as usize, x as usize, pixel)?;
+            let (pf, pr) = pixel.split_at(cf);
+            f.copy_from_slice(pf);
+            r.copy_from_slice(pr);
         }
     }
 
-    // Stage 1.
+    // Stage 1: the similarities as one product on the backend's kernel (the scalar twin's dot
+    // products are the ones the per-pair loop made before).
     let sqrt_c = libm::sqrt(c as f64) as f32;
-    for px in win0.chunks_exact_mut(c).chain(win1.chunks_exact_mut(c)) {
-        px.iter_mut().take(cf).for_each(|v| *v /= sqrt_c);
-    }
+    feat0.iter_mut().chain(feat1.iter_mut()).for_each(|v| *v /= sqrt_c);
     let sim = s.sim.get_mut(..n0 * n1).ok_or(internal("fine sim"))?;
-    for (row, p0) in sim.chunks_exact_mut(n1).zip(win0.chunks_exact(c)) {
-        let a = p0.get(..cf).unwrap_or(&[]);
-        for (v, p1) in row.iter_mut().zip(win1.chunks_exact(c)) {
-            *v = dot(a, p1.get(..cf).unwrap_or(&[]));
-        }
-    }
+    gemm::linear(be, feat0, n0, cf, feat1, n1, None, Act::None, sim, n1)?;
     let (cmax, rest) = s.stats.get_mut(..3 * n1).ok_or(internal("fine stats"))?.split_at_mut(n1);
     let (csum, clog) = rest.split_at_mut(n1);
     cmax.iter_mut().for_each(|v| *v = f32::NEG_INFINITY);
@@ -352,10 +363,9 @@ pub fn refine(
 
     // Stage 2: scale the regression channels of window 1, then the 3x3 logits.
     let sqrt_s = libm::sqrt(inp.slice as f64) as f32;
-    for px in win1.chunks_exact_mut(c) {
-        px.iter_mut().skip(cf).for_each(|v| *v /= sqrt_s);
-    }
-    let ff0 = win0.get(arg.l * c + cf..(arg.l + 1) * c).ok_or(internal("fine ff0"))?;
+    slice1.iter_mut().for_each(|v| *v /= sqrt_s);
+    let s_len = inp.slice;
+    let ff0 = slice0.get(arg.l * s_len..(arg.l + 1) * s_len).ok_or(internal("fine ff0"))?;
     let centre = inp.centred as isize;
     let (r, cc) = ((arg.q / ww) as isize + centre, (arg.q % ww) as isize + centre);
     let wrap = |v: isize| if v < 0 { (v + w1 as isize) as usize } else { v as usize };
@@ -363,7 +373,7 @@ pub fn refine(
     for (k, lg) in logits.iter_mut().enumerate() {
         let (dy, dx) = (k as isize / 3 - 1, k as isize % 3 - 1);
         let p = wrap(r + dy) * w1 + wrap(cc + dx);
-        let ff1 = win1.get(p * c + cf..(p + 1) * c).ok_or(internal("fine ff1"))?;
+        let ff1 = slice1.get(p * s_len..(p + 1) * s_len).ok_or(internal("fine ff1"))?;
         *lg = dot(ff0, ff1) / inp.temperature;
     }
     let mx = max(&logits);

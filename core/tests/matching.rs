@@ -415,11 +415,13 @@ fn fine_matching_equals_naive_unfold_with_wrap() {
     let mut win1 = vec![0.0; 100 * c];
     let mut sim = vec![0.0; 64 * 100];
     let mut stats = vec![0.0; stats_len(8)];
+    let mut pixel = vec![0.0; c];
     let inputs = upstream_fine(&half, dims);
     let (mut wraps, mut wrap_differs) = (0, 0);
     for k in 0..60u32 {
         let m = CoarseMatch { i: (k * 7) % dims[0].l as u32, j: (k * 13 + 3) % dims[1].l as u32, conf: 0.5 };
-        let mut sc = FineScratch { win0: &mut win0, win1: &mut win1, sim: &mut sim, stats: &mut stats };
+        let mut sc =
+            FineScratch { win0: &mut win0, win1: &mut win1, sim: &mut sim, stats: &mut stats, pixel: &mut pixel };
         let (got, st) = refine(BE, &inputs, &m, &mut sc).unwrap().unwrap();
         let want = naive_fine([&half[0], &half[1]], dims, c, s, &m, Stage2::Upstream);
         assert_eq!([got.x0, got.y0, got.x1, got.y1], want, "match {k}");
@@ -440,16 +442,19 @@ fn centred_stage2_window_equals_naive_and_differs_from_upstream() {
     let (c, s) = (16usize, 8usize);
     let (mut win0, mut win1, mut sim, mut stats) =
         (vec![0.0; 64 * c], vec![0.0; 100 * c], vec![0.0; 6400], vec![0.0; stats_len(8)]);
+    let mut pixel = vec![0.0; c];
     let upstream = upstream_fine(&half, dims);
     let centred = FineInputs { centred: true, ..upstream };
     let mut differs = 0;
     for k in 0..60u32 {
         let m = CoarseMatch { i: (k * 7) % dims[0].l as u32, j: (k * 13 + 3) % dims[1].l as u32, conf: 0.5 };
-        let mut sc = FineScratch { win0: &mut win0, win1: &mut win1, sim: &mut sim, stats: &mut stats };
+        let mut sc =
+            FineScratch { win0: &mut win0, win1: &mut win1, sim: &mut sim, stats: &mut stats, pixel: &mut pixel };
         let (got, st) = refine(BE, &centred, &m, &mut sc).unwrap().unwrap();
         let want = naive_fine([&half[0], &half[1]], dims, c, s, &m, Stage2::Centred);
         assert_eq!([got.x0, got.y0, got.x1, got.y1], want, "match {k}");
-        let mut sc = FineScratch { win0: &mut win0, win1: &mut win1, sim: &mut sim, stats: &mut stats };
+        let mut sc =
+            FineScratch { win0: &mut win0, win1: &mut win1, sim: &mut sim, stats: &mut stats, pixel: &mut pixel };
         let (up, up_st) = refine(BE, &upstream, &m, &mut sc).unwrap().unwrap();
         assert_eq!(st, up_st, "stage 1 does not depend on the stage-2 window");
         assert_eq!([got.x0, got.y0], [up.x0, up.y0]);
@@ -464,16 +469,19 @@ fn mutual_pick_equals_naive_and_drops_or_moves_some_matches() {
     let (c, s) = (16usize, 8usize);
     let (mut win0, mut win1, mut sim, mut stats) =
         (vec![0.0; 64 * c], vec![0.0; 100 * c], vec![0.0; 6400], vec![0.0; stats_len(8)]);
+    let mut pixel = vec![0.0; c];
     let upstream = FineInputs { centred: true, ..upstream_fine(&half, dims) };
     let mutual = FineInputs { mutual: true, ..upstream };
     let (mut dropped, mut moved, mut same) = (0, 0, 0);
     for k in 0..80u32 {
         let m = CoarseMatch { i: (k * 7) % dims[0].l as u32, j: (k * 13 + 3) % dims[1].l as u32, conf: 0.5 };
-        let mut sc = FineScratch { win0: &mut win0, win1: &mut win1, sim: &mut sim, stats: &mut stats };
+        let mut sc =
+            FineScratch { win0: &mut win0, win1: &mut win1, sim: &mut sim, stats: &mut stats, pixel: &mut pixel };
         let got = refine(BE, &mutual, &m, &mut sc).unwrap().map(|(g, _)| [g.x0, g.y0, g.x1, g.y1]);
         let want = naive_fine_pick([&half[0], &half[1]], dims, c, s, &m, Stage2::Centred, true);
         assert_eq!(got, want, "match {k}");
-        let mut sc = FineScratch { win0: &mut win0, win1: &mut win1, sim: &mut sim, stats: &mut stats };
+        let mut sc =
+            FineScratch { win0: &mut win0, win1: &mut win1, sim: &mut sim, stats: &mut stats, pixel: &mut pixel };
         let (up, _) = refine(BE, &upstream, &m, &mut sc).unwrap().unwrap();
         match got {
             None => dropped += 1,
@@ -482,4 +490,41 @@ fn mutual_pick_equals_naive_and_drops_or_moves_some_matches() {
         }
     }
     assert!(dropped > 0 && moved > 0 && same > 0, "dropped {dropped}, moved {moved}, same {same} of 80");
+}
+
+/// The stage-1 similarities run on the backend's matrix product: every SIMD backend lands on the
+/// scalar twin's points (up to the products' rounding), and the scalar twin on the naive ones.
+#[test]
+fn fine_matching_on_every_backend_matches_the_scalar_twin() {
+    let (dims, half) = random_fine_maps(24);
+    let c = 16usize;
+    let (mut win0, mut win1, mut sim, mut stats) =
+        (vec![0.0; 64 * c], vec![0.0; 100 * c], vec![0.0; 6400], vec![0.0; stats_len(8)]);
+    let mut pixel = vec![0.0; c];
+    let inputs = FineInputs { centred: true, mutual: true, ..upstream_fine(&half, dims) };
+    let mut run = |be: Kernels, m: &CoarseMatch| {
+        let mut sc =
+            FineScratch { win0: &mut win0, win1: &mut win1, sim: &mut sim, stats: &mut stats, pixel: &mut pixel };
+        refine(be, &inputs, m, &mut sc).unwrap().map(|(g, st)| ([g.x0, g.y0, g.x1, g.y1], st))
+    };
+    let backends: Vec<Kernels> =
+        matchgs_core::Backend::ALL.into_iter().filter(|b| b.is_supported()).map(Kernels::new).collect();
+    for be in backends {
+        let (mut same_pick, mut total, mut worst) = (0, 0, 0.0f32);
+        for k in 0..120u32 {
+            let m = CoarseMatch { i: (k * 7) % dims[0].l as u32, j: (k * 13 + 3) % dims[1].l as u32, conf: 0.5 };
+            let (want, got) = (run(Kernels::SCALAR, &m), run(be, &m));
+            total += 1;
+            if let (Some((w, ws)), Some((g, gs))) = (want, got) {
+                if ws == gs {
+                    same_pick += 1;
+                    worst = w.iter().zip(&g).map(|(a, b)| (a - b).abs()).fold(worst, f32::max);
+                }
+            } else if want.is_none() && got.is_none() {
+                same_pick += 1;
+            }
+        }
+        assert!(same_pick * 100 >= total * 97, "{be:?}: {same_pick} of {total} stage-1 picks as the scalar twin's");
+        assert!(worst < 1e-4, "{be:?}: points {worst} px from the scalar twin's");
+    }
 }
