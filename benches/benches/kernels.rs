@@ -243,7 +243,7 @@ fn conv3x3_cases(b: &mut Bench) {
             ok(conv3x3_rows_with(be, &Sequential, &conv, &input, &mut out, act, a, e, &mut scratch));
         });
         // `conv3x3` runs `Algo::Auto`: Winograd F(2x2, 3x3) for the stride-1 layers where it pays
-        // off (`uses_winograd`; GFLOP/s counted as the direct convolution's 2 * cin * cout * 9 per
+        // off (`auto_algo`; GFLOP/s counted as the direct convolution's 2 * cin * cout * 9 per
         // pixel, so an effective rate), and here the direct kernel for every stride-1 layer.
         if stride == 1 {
             b.case("conv3x3_direct", &label, flops, bytes, Bound::Compute, |be| {
@@ -292,6 +292,10 @@ fn conv3x3_loftr_cases(b: &mut Bench) {
     let cases: &[(&str, usize, usize, usize, usize)] = &[
         ("loftr.layer3", 196, 196, 240, 320),
         ("loftr.layer2", 128, 128, 240, 320),
+        ("eloftr.backbone_1/2", 32, 32, 240, 320),
+        ("eloftr.backbone_1/4", 64, 64, 120, 160),
+        ("eloftr.backbone_1/8", 128, 128, 60, 80),
+        ("eloftr.backbone_1/8", 256, 256, 60, 80),
         ("eloftr.fpn_1/4", 128, 128, 120, 160),
         ("eloftr.fpn_1/4", 128, 64, 120, 160),
         ("eloftr.fpn_1/2", 64, 64, 240, 320),

@@ -140,8 +140,8 @@ pub fn plan(config: &ModelConfig, dims: &[ImageDims; 2], tasks: usize) -> Result
     let level = [(&[(d, d, w4, 1), (d, c2, w4, 1)]), (&[(c2, c2, w2, 1), (c2, c1, w2, 1)])];
     Ok(ScratchSizes {
         lateral: mul(d, max_of(dims, |x| x.l))?,
-        line_in: mul(mid_row, BAND + 4)?,
-        line_mid: mul(mid_row, BAND + 2)?,
+        line_in: mul(mid_row, BAND + AHEAD + 1)?,
+        line_mid: mul(mid_row, BAND + AHEAD + 1)?,
         conv: level.into_iter().map(|convs| scratch_len_packed_together(convs, tasks)).max().unwrap_or(0),
         pack: gemm::scratch_len(d, d),
         int8: int8_len(config, w4, w2),
@@ -191,10 +191,26 @@ fn mark_taps(need: &mut [u8], t: Taps) {
     }
 }
 
-/// Level input rows `[r0 - 2, r1 + 2)` (clipped) of the band of output rows `[r0, r1)` of a level
-/// of `h` rows.
+/// Rows past its band that a band's first convolution computes: band `[r0, r1)` computes the
+/// first convolution's rows `[r0 + AHEAD, r1 + AHEAD)` (the first band from row 0), so that with
+/// `BAND` a multiple of 4 every call covers whole tile rows of Winograd F(4x4) (whose partial
+/// tile rows at a slab's edge would fall back to the scalar kernel); the second convolution of
+/// the band reads rows `[r0 - 1, r1 + 1)`, which this band and the one before computed.
+const AHEAD: usize = 4;
+const _: () = assert!(BAND % AHEAD == 0);
+
+/// The first convolution's rows that band `[r0, r1)` of a level of `h` rows computes in the
+/// dense pass ([`AHEAD`]).
+fn mid_rows(r0: usize, r1: usize, h: usize) -> (usize, usize) {
+    let start = if r0 == 0 { 0 } else { (r0 + AHEAD).min(h) };
+    (start, (r1 + AHEAD).min(h))
+}
+
+/// Level input rows (clipped) that the first convolution of band `[r0, r1)` reads: one row
+/// beyond [`mid_rows`] on each side.
 fn input_rows(r0: usize, r1: usize, h: usize) -> (usize, usize) {
-    (r0.saturating_sub(2), (r1 + 2).min(h))
+    let (a, b) = mid_rows(r0, r1, h);
+    (a.saturating_sub(1), (b + 1).min(h))
 }
 
 /// What band `j` (output rows `[j * BAND, (j + 1) * BAND)`) of a level of `h` rows computes in a
@@ -314,8 +330,8 @@ fn level(
         Some(q) => Some(pack_lateral(&q, int8)?),
         None => None,
     };
-    let mut lin = LineBuffer::new(line_in, cmid, BAND + 4, h, w)?;
-    let mut lmid = LineBuffer::new(line_mid, cmid, BAND + 2, h, w)?;
+    let mut lin = LineBuffer::new(line_in, cmid, BAND + AHEAD + 1, h, w)?;
+    let mut lmid = LineBuffer::new(line_mid, cmid, BAND + AHEAD + 1, h, w)?;
     // Both convolutions packed once for the whole level (not once per band).
     let (conv_a_q, conv_b_q) = (lv.conv_a_q.as_ref(), lv.conv_b_q.as_ref());
     let (packed_a, scratch) = pack_any(be, &lv.conv_a, conv_a_q, scratch)?;
@@ -362,11 +378,10 @@ fn level(
                 None => conv1x1_rows(be, lv.lateral, &Slab::full(skip, cskip, h, w)?, &mut dst, fresh, ihi, true)?,
             }
         }
-        // First conv, BN, LeakyReLU: rows [r0 - 1, r1 + 1), in the call the dense pass makes,
-        // which starts after the previous band's rows (module docs).
-        let (mlo, mhi) = (r0.saturating_sub(1), (r1 + 1).min(h));
-        let dense_start = if r0 == 0 { 0 } else { (r0 + 1).min(h) };
-        let fresh = lmid.advance(mlo, mhi)?.max(dense_start);
+        // First conv, BN, LeakyReLU: rows `mid_rows` (the second conv reads [r0 - 1, r1 + 1)),
+        // in the call the dense pass makes, even after a skipped band (module docs).
+        let (dense_start, mhi) = mid_rows(r0, r1, h);
+        let fresh = lmid.advance(r0.saturating_sub(1), mhi)?.max(dense_start);
         rows[1] += mhi.saturating_sub(fresh);
         if fresh < mhi {
             let mut dst = lmid.slab_mut();

@@ -211,8 +211,9 @@ fn marks_cover_both_taps_and_the_level_inputs() {
     fine_preprocess::mark_rows(&mut last, 63, 64, 32);
     assert_eq!(last.iter().filter(|&&v| v == 1).count(), 1);
     assert_eq!(last[31], 1);
-    // A mark in the 1/2 level's first band reaches the 1/4 rows its input (rows 0 .. BAND + 2)
-    // reads: rows 0 ..= (BAND + 2) / 2, and not the 1/4 level's far rows.
+    // A mark in the 1/2 level's first band reaches the 1/4 rows its input reads: the first
+    // convolution computes rows 0 .. BAND + 4 (whole 4-row Winograd tiles), so the input is rows
+    // 0 .. BAND + 5, which read 1/4 rows 0 ..= (BAND + 4) / 2, and not the 1/4 level's far rows.
     let (h2, h4) = (4 * BAND, 2 * BAND);
     let mut need1 = vec![0u8; h2];
     need1[3] = 1;
@@ -220,6 +221,6 @@ fn marks_cover_both_taps_and_the_level_inputs() {
     fine_preprocess::mark_level_inputs(&need1, h2, &mut need2, h4);
     let marked: Vec<usize> = (0..h4).filter(|&y| need2[y] == 1).collect();
     assert_eq!(marked.first(), Some(&0));
-    assert_eq!(marked.last(), Some(&((BAND + 2) / 2)));
-    assert_eq!(marked.len(), (BAND + 2) / 2 + 1);
+    assert_eq!(marked.last(), Some(&((BAND + 4) / 2)));
+    assert_eq!(marked.len(), (BAND + 4) / 2 + 1);
 }

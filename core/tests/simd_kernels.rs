@@ -8,7 +8,7 @@ use matchgs_core::backbone::conv3x3_in_place_with;
 use matchgs_core::kernels::activation::Act;
 use matchgs_core::kernels::conv1x1::conv1x1_rows;
 use matchgs_core::kernels::conv3x3::{
-    conv3x3_rows, conv3x3_rows_algo, conv3x3_rows_with, reference, scratch_len, uses_winograd, Algo, Conv3x3,
+    auto_algo, conv3x3_rows, conv3x3_rows_algo, conv3x3_rows_with, reference, scratch_len, Algo, Conv3x3,
 };
 use matchgs_core::kernels::gemm::{
     linear, linear_prepacked, linear_with, pack_weights, packed_weights_len, scratch_len as gemm_scratch_len,
@@ -128,8 +128,9 @@ fn conv3x3_winograd_and_direct_both_match_scalar() {
         conv3x3_rows(&conv, &input, &mut SlabMut::full(&mut want, cout, h, w).unwrap(), act, 0, h).unwrap();
         let mut scratch = vec![f32::NAN; scratch_len(cin, cout, w, 1, 1)];
         for be in simd_paths() {
-            let mut got = [vec![f32::NAN; cout * h * w], vec![f32::NAN; cout * h * w], vec![f32::NAN; cout * h * w]];
-            for (algo, g) in [Algo::Winograd, Algo::Direct, Algo::Auto].into_iter().zip(got.iter_mut()) {
+            let mut got = [(); 4].map(|_| vec![f32::NAN; cout * h * w]);
+            for (algo, g) in [Algo::Winograd, Algo::Direct, Algo::Auto, Algo::Winograd4].into_iter().zip(got.iter_mut())
+            {
                 let mut out = SlabMut::full(g, cout, h, w).unwrap();
                 conv3x3_rows_algo(be, algo, &Sequential, &conv, &input, &mut out, act, 0, h, &mut scratch).unwrap();
                 let e = rel_err(g, &want);
@@ -156,7 +157,11 @@ fn conv3x3_winograd_and_direct_both_match_scalar() {
             if cin > 8 {
                 assert_ne!(got[0], got[1], "{} {cin}->{cout}: Winograd gave the direct kernel's bits", be.name());
             }
-            let auto_is = if uses_winograd(be, &conv) { &got[0] } else { &got[1] };
+            let auto_is = match auto_algo(be, &conv) {
+                Algo::Winograd => &got[0],
+                Algo::Winograd4 => &got[3],
+                _ => &got[1],
+            };
             assert_eq!(&got[2], auto_is, "{} {cin}->{cout}: Auto is neither", be.name());
         }
     }

@@ -29,7 +29,7 @@ use crate::geometry::ImageDims;
 use crate::interface::GrayImage;
 use crate::kernels::activation::{Act, LEAKY_SLOPE};
 use crate::kernels::conv1x1::{self as conv1x1, conv1x1_rows_with};
-use crate::kernels::conv3x3::{scratch_len_algo, uses_winograd, Algo, Conv3x3};
+use crate::kernels::conv3x3::{auto_algo, scratch_len_algo, Algo, Conv3x3};
 use crate::kernels::conv3x3_int8::{self as int8, conv3x3_any_packed, pack_any_algo, quant_of, QuantConv3x3};
 use crate::kernels::conv7x7::conv7x7_s2;
 use crate::kernels::resize::{up2_align_corners, up2_align_corners_rows};
@@ -265,13 +265,13 @@ struct Loaded<'s> {
 }
 
 impl Loaded<'_> {
-    /// The f32 algorithm: Winograd F(4x4) where F(2x2) would pay off (LoFTR's layers are wide;
-    /// every map and band here holds the rows its tiles read), else the direct kernel.
+    /// The f32 algorithm: Winograd F(4x4) wherever [`Algo::Auto`] would run a Winograd
+    /// (LoFTR's layers are wide; every map and band here holds the rows its tiles read), else
+    /// the direct kernel.
     fn algo(&self, be: Kernels) -> Algo {
-        if uses_winograd(be, &self.conv) {
-            Algo::Winograd4
-        } else {
-            Algo::Auto
+        match auto_algo(be, &self.conv) {
+            Algo::Winograd => Algo::Winograd4,
+            other => other,
         }
     }
 

@@ -16,11 +16,12 @@
 //! rows alone, so results do not depend on how rows are banded or split into tasks
 //! ([`crate::parallel`]). `kernels::int8::conv3x3` is the int8 variant.
 //!
-//! Stride-1 convolutions with enough channels ([`uses_winograd`]) run by Winograd F(2x2, 3x3)
-//! instead (`conv3x3::winograd`; [`Algo`] forces either), with its own packing and scratch
-//! (both within [`scratch_len`]). Winograd F(4x4, 3x3) (`conv3x3::winograd4`, 1.78x fewer
-//! multiplications again) runs only when asked for ([`Algo::Winograd4`]; scratch:
-//! [`scratch_len_algo`]).
+//! Stride-1 convolutions run by Winograd F(2x2, 3x3) (`conv3x3::winograd`) or F(4x4, 3x3)
+//! (`conv3x3::winograd4`, 1.78x fewer multiplications again) where that is faster on the
+//! backend ([`auto_algo`]; [`Algo`] forces any), each with its own packing and scratch (all
+//! within [`scratch_len`]). F(4x4)'s output rows `4t .. 4t + 4` read input rows `4t - 1 ..=
+//! 4t + 4`: callers that stream a map in bands cut them at multiples of 4 rows, else the partial
+//! tile rows at a slab's edge fall back to the scalar kernel.
 
 #[allow(unsafe_code)]
 mod direct;
@@ -88,7 +89,7 @@ pub(crate) fn task_len_algo(algo: Algo, cin: usize, cout: usize, in_w: usize, st
 pub(crate) fn packed_len_any(cin: usize, cout: usize, stride: usize) -> usize {
     let direct = packed_len(cin, cout);
     if stride == 1 {
-        direct.max(winograd::packed_len(cin, cout))
+        direct.max(winograd::packed_len(cin, cout)).max(winograd4::packed_len(cin, cout))
     } else {
         direct
     }
@@ -98,7 +99,7 @@ pub(crate) fn packed_len_any(cin: usize, cout: usize, stride: usize) -> usize {
 pub(crate) fn task_len_any(cin: usize, cout: usize, in_w: usize, stride: usize) -> usize {
     let direct = task_len(cin, cout, in_w, stride);
     if stride == 1 {
-        direct.max(winograd::task_len(cin, cout, in_w))
+        direct.max(winograd::task_len(cin, cout, in_w)).max(winograd4::task_len(cin, cout, in_w))
     } else {
         direct
     }
@@ -108,16 +109,15 @@ pub(crate) fn task_len_any(cin: usize, cout: usize, in_w: usize, stride: usize) 
 /// order of [`reference()`]).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Algo {
-    /// Winograd F(2x2, 3x3) (`conv3x3::winograd`) for the stride-1 convolutions where it pays
-    /// off ([`uses_winograd`]), the direct kernel otherwise.
+    /// The fastest measured algorithm for the backend and shape ([`auto_algo`]).
     Auto,
     /// The direct kernel for both strides (to compare the two; benches and tests).
     Direct,
     /// Winograd for every stride-1 convolution (tests), the direct kernel for stride 2.
     Winograd,
     /// Winograd F(4x4, 3x3) (`conv3x3::winograd4`) for every stride-1 convolution, the direct
-    /// kernel for stride 2. Never chosen by [`Algo::Auto`]; its scratch is
-    /// [`scratch_len_algo`], more than [`scratch_len`]. Output rows `4t .. 4t + 4` (tile row
+    /// kernel for stride 2. [`Algo::Auto`]'s choice on AVX2+FMA; its scratch is within
+    /// [`scratch_len`]. Output rows `4t .. 4t + 4` (tile row
     /// `t`) all read input rows `4t - 1 ..= 4t + 4`: the bits do not depend on bands, tasks or
     /// the rows `[a, b)` asked for when the input slab holds those rows for every tile row
     /// touched; rows of tile rows it does not hold come from the scalar kernel (the slab must
@@ -133,11 +133,19 @@ enum Kind {
     Winograd4,
 }
 
-/// Whether [`Algo::Auto`] runs `conv` by Winograd on backend `be`: stride 1, a SIMD backend, and
-/// `cin * cout / (cin + cout) >= 40`, where the 16 products outweigh the per-tile transforms
-/// (measured here: 64->64 is 25 % slower than direct, 128->64 13 % faster, 256->256 1.9x).
-pub fn uses_winograd(be: Kernels, conv: &Conv3x3) -> bool {
-    kind_for(be, Algo::Auto, conv) == Kind::Winograd2
+/// The algorithm [`Algo::Auto`] runs `conv` with on backend `be` ([`Algo::Direct`],
+/// [`Algo::Winograd`] or [`Algo::Winograd4`]): the direct kernel for stride 2 and on the scalar
+/// backend; on AVX2+FMA, Winograd F(4x4) for every stride-1 convolution (its direct kernel reaches
+/// 63-80 % of the FMA peak, F(4x4) an effective 1.6-2.6x the peak down to 32->32; `docs/decisions.md`);
+/// elsewhere F(2x2) where `cin * cout / (cin + cout) >= 40`, where the 16 products outweigh the
+/// per-tile transforms (measured on AVX-512: 64->64 is 25 % slower than direct, 128->64 13 %
+/// faster, 256->256 1.9x), else the direct kernel.
+pub fn auto_algo(be: Kernels, conv: &Conv3x3) -> Algo {
+    match kind_for(be, Algo::Auto, conv) {
+        Kind::Direct => Algo::Direct,
+        Kind::Winograd2 => Algo::Winograd,
+        Kind::Winograd4 => Algo::Winograd4,
+    }
 }
 
 fn kind_for(be: Kernels, algo: Algo, conv: &Conv3x3) -> Kind {
@@ -145,6 +153,7 @@ fn kind_for(be: Kernels, algo: Algo, conv: &Conv3x3) -> Kind {
         return Kind::Direct;
     }
     match algo {
+        Algo::Auto if be.backend() == Backend::Avx2Fma => Kind::Winograd4,
         Algo::Auto if conv.cin * conv.cout >= 40 * (conv.cin + conv.cout) => Kind::Winograd2,
         Algo::Auto | Algo::Direct => Kind::Direct,
         Algo::Winograd => Kind::Winograd2,
