@@ -197,7 +197,7 @@ fn mark_taps(need: &mut [u8], t: Taps) {
 /// tile rows at a slab's edge would fall back to the scalar kernel); the second convolution of
 /// the band reads rows `[r0 - 1, r1 + 1)`, which this band and the one before computed.
 const AHEAD: usize = 4;
-const _: () = assert!(BAND % AHEAD == 0);
+const _: () = assert!(BAND.is_multiple_of(AHEAD));
 
 /// The first convolution's rows that band `[r0, r1)` of a level of `h` rows computes in the
 /// dense pass ([`AHEAD`]).
