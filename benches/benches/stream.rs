@@ -140,8 +140,7 @@ fn main() {
                 let len = stream_workspace_len(model.config(), (h, w), 2, par.tasks())
                     .unwrap_or_else(|e| panic!("{name}: {e}"));
                 let mut ws = vec![0u8; len];
-                let mut out =
-                    vec![Match { x0: 0.0, y0: 0.0, x1: 0.0, y1: 0.0, confidence: 0.0, i: 0, j: 0 }; (h / 8) * (w / 8)];
+                let mut out = vec![Match::default(); (h / 8) * (w / 8)];
                 let mut stream =
                     Stream::new(&model, (h, w), 2, par.tasks(), &mut ws).unwrap_or_else(|e| panic!("{name}: {e}"));
                 // The sequence, once: frame k goes to slot k % 2, its predecessor is in the other.

@@ -161,7 +161,8 @@ impl MatchOptions {
 /// y): the inverse of a resize with half-pixel centres such as OpenCV's `INTER_LINEAR` and
 /// `INTER_AREA` (`matchgs::image_io::to_original` does this).
 /// `repr(C)`: the C ABI hands caller arrays of its identical `MatchgsMatch` to the core.
-#[derive(Clone, Copy, Debug, PartialEq)]
+/// `Match::default()` is all zeros (to size output arrays).
+#[derive(Clone, Copy, Debug, PartialEq, Default)]
 #[repr(C)]
 pub struct Match {
     pub x0: f32,

@@ -11,6 +11,28 @@
 //! kept in the workspace itself, so [`Stream::open`] takes a stream up again between calls (as
 //! the C ABI does). EfficientLoFTR files only (LoFTR computes its fine maps inside the backbone
 //! and overwrites nothing, but is not wired here).
+//!
+//! Visual odometry, each frame against the one before (two slots, used in turn):
+//!
+//! ```no_run
+//! use matchgs_core::{stream_workspace_len, Error, GrayImage, Match, MatchMode, MatchOptions};
+//! use matchgs_core::{Model, NoInspector, Parallel, Stream};
+//!
+//! fn track(model: &Model, frames: &[&[u8]], (w, h): (usize, usize), par: &dyn Parallel) -> Result<(), Error> {
+//!     let opts = MatchOptions::from_config(model.config(), MatchMode::Full);
+//!     let mut workspace = vec![0u8; stream_workspace_len(model.config(), (h, w), 2, par.tasks())?];
+//!     let mut stream = Stream::new(model, (h, w), 2, par.tasks(), &mut workspace)?;
+//!     let mut out = vec![Match::default(); (h / 8) * (w / 8)];
+//!     for (k, pixels) in frames.iter().enumerate() {
+//!         stream.put(k % 2, &GrayImage::new(pixels, w, h), par)?; // the frame's backbone, once
+//!         if k > 0 {
+//!             let st = stream.match_frames((k + 1) % 2, k % 2, &opts, &mut out, &mut NoInspector, par)?;
+//!             let _matches = &out[..st.written]; // frame k - 1 (x0, y0) to frame k (x1, y1)
+//!         }
+//!     }
+//!     Ok(())
+//! }
+//! ```
 
 use matchgs_weights::{Arch, ModelConfig};
 

@@ -8,7 +8,8 @@ use matchgs_core::backbone::conv3x3_in_place_with;
 use matchgs_core::kernels::activation::Act;
 use matchgs_core::kernels::conv1x1::conv1x1_rows;
 use matchgs_core::kernels::conv3x3::{
-    auto_algo, conv3x3_rows, conv3x3_rows_algo, conv3x3_rows_with, reference, scratch_len, Algo, Conv3x3,
+    auto_algo, conv3x3_rows, conv3x3_rows_algo, conv3x3_rows_with, reference, scratch_len, scratch_len_algo, Algo,
+    Conv3x3,
 };
 use matchgs_core::kernels::gemm::{
     linear, linear_prepacked, linear_with, pack_weights, packed_weights_len, scratch_len as gemm_scratch_len,
@@ -126,7 +127,7 @@ fn conv3x3_winograd_and_direct_both_match_scalar() {
         let input = Slab::full(&x, cin, h, w).unwrap();
         let mut want = vec![0.0; cout * h * w];
         conv3x3_rows(&conv, &input, &mut SlabMut::full(&mut want, cout, h, w).unwrap(), act, 0, h).unwrap();
-        let mut scratch = vec![f32::NAN; scratch_len(cin, cout, w, 1, 1)];
+        let mut scratch = vec![f32::NAN; scratch_len_algo(Algo::Winograd4, cin, cout, w, 1, 1)];
         for be in simd_paths() {
             let mut got = [(); 4].map(|_| vec![f32::NAN; cout * h * w]);
             for (algo, g) in [Algo::Winograd, Algo::Direct, Algo::Auto, Algo::Winograd4].into_iter().zip(got.iter_mut())
@@ -157,6 +158,13 @@ fn conv3x3_winograd_and_direct_both_match_scalar() {
             if cin > 8 {
                 assert_ne!(got[0], got[1], "{} {cin}->{cout}: Winograd gave the direct kernel's bits", be.name());
             }
+            // Auto fits in `scratch_len` on every backend (the workspace size does not depend on
+            // the host).
+            let mut exact = vec![f32::NAN; scratch_len(cin, cout, w, 1, 1)];
+            let mut auto = vec![f32::NAN; cout * h * w];
+            let mut out = SlabMut::full(&mut auto, cout, h, w).unwrap();
+            conv3x3_rows_algo(be, Algo::Auto, &Sequential, &conv, &input, &mut out, act, 0, h, &mut exact).unwrap();
+            assert_eq!(auto, got[2], "{} {cin}->{cout}: Auto in scratch_len", be.name());
             let auto_is = match auto_algo(be, &conv) {
                 Algo::Winograd => &got[0],
                 Algo::Winograd4 => &got[3],

@@ -18,8 +18,8 @@
 //!
 //! Stride-1 convolutions run by Winograd F(2x2, 3x3) (`conv3x3::winograd`) or F(4x4, 3x3)
 //! (`conv3x3::winograd4`, 1.78x fewer multiplications again) where that is faster on the
-//! backend ([`auto_algo`]; [`Algo`] forces any), each with its own packing and scratch (all
-//! within [`scratch_len`]). F(4x4)'s output rows `4t .. 4t + 4` read input rows `4t - 1 ..=
+//! backend ([`auto_algo`]; [`Algo`] forces any), each with its own packing and scratch (within
+//! [`scratch_len`] for what `Auto` may choose, else [`scratch_len_algo`]). F(4x4)'s output rows `4t .. 4t + 4` read input rows `4t - 1 ..=
 //! 4t + 4`: callers that stream a map in bands cut them at multiples of 4 rows, else the partial
 //! tile rows at a slab's edge fall back to the scalar kernel.
 
@@ -85,11 +85,19 @@ pub(crate) fn task_len_algo(algo: Algo, cin: usize, cout: usize, in_w: usize, st
     }
 }
 
+/// Whether [`Algo::Auto`] may run a stride-1 `cin -> cout` convolution by F(4x4) on some backend
+/// ([`auto_algo`]): [`scratch_len`] makes room for it only then, the same on every host.
+fn auto_may_run_winograd4(cin: usize, cout: usize) -> bool {
+    cin.saturating_mul(cout) < cin.saturating_add(cout).saturating_mul(80)
+}
+
 /// Floats [`pack`] takes off the front of the scratch, for the algorithms of [`scratch_len`].
 pub(crate) fn packed_len_any(cin: usize, cout: usize, stride: usize) -> usize {
     let direct = packed_len(cin, cout);
-    if stride == 1 {
+    if stride == 1 && auto_may_run_winograd4(cin, cout) {
         direct.max(winograd::packed_len(cin, cout)).max(winograd4::packed_len(cin, cout))
+    } else if stride == 1 {
+        direct.max(winograd::packed_len(cin, cout))
     } else {
         direct
     }
@@ -98,8 +106,10 @@ pub(crate) fn packed_len_any(cin: usize, cout: usize, stride: usize) -> usize {
 /// Floats of one task's scratch, for either algorithm.
 pub(crate) fn task_len_any(cin: usize, cout: usize, in_w: usize, stride: usize) -> usize {
     let direct = task_len(cin, cout, in_w, stride);
-    if stride == 1 {
+    if stride == 1 && auto_may_run_winograd4(cin, cout) {
         direct.max(winograd::task_len(cin, cout, in_w)).max(winograd4::task_len(cin, cout, in_w))
+    } else if stride == 1 {
+        direct.max(winograd::task_len(cin, cout, in_w))
     } else {
         direct
     }
@@ -116,8 +126,8 @@ pub enum Algo {
     /// Winograd for every stride-1 convolution (tests), the direct kernel for stride 2.
     Winograd,
     /// Winograd F(4x4, 3x3) (`conv3x3::winograd4`) for every stride-1 convolution, the direct
-    /// kernel for stride 2. [`Algo::Auto`]'s choice on AVX2+FMA; its scratch is within
-    /// [`scratch_len`]. Output rows `4t .. 4t + 4` (tile row
+    /// kernel for stride 2. [`Algo::Auto`]'s choice on AVX2+FMA below a width ([`auto_algo`]);
+    /// its scratch is [`scratch_len_algo`] (within [`scratch_len`] where `Auto` may choose it). Output rows `4t .. 4t + 4` (tile row
     /// `t`) all read input rows `4t - 1 ..= 4t + 4`: the bits do not depend on bands, tasks or
     /// the rows `[a, b)` asked for when the input slab holds those rows for every tile row
     /// touched; rows of tile rows it does not hold come from the scalar kernel (the slab must
@@ -135,8 +145,10 @@ enum Kind {
 
 /// The algorithm [`Algo::Auto`] runs `conv` with on backend `be` ([`Algo::Direct`],
 /// [`Algo::Winograd`] or [`Algo::Winograd4`]): the direct kernel for stride 2 and on the scalar
-/// backend; on AVX2+FMA, Winograd F(4x4) for every stride-1 convolution (its direct kernel reaches
-/// 63-80 % of the FMA peak, F(4x4) an effective 1.6-2.6x the peak down to 32->32; `docs/decisions.md`);
+/// backend; on AVX2+FMA, Winograd F(4x4) for the stride-1 convolutions with `cin * cout / (cin +
+/// cout) < 80` (its direct kernel reaches 63-80 % of the FMA peak, F(4x4) an effective 1.6-2.6x
+/// the peak down to 32->32) and F(2x2) for wider ones (within 10-30 % of F(4x4)'s speed there,
+/// with 16 transformed filters per pair of channels instead of 36; `docs/decisions.md`);
 /// elsewhere F(2x2) where `cin * cout / (cin + cout) >= 40`, where the 16 products outweigh the
 /// per-tile transforms (measured on AVX-512: 64->64 is 25 % slower than direct, 128->64 13 %
 /// faster, 256->256 1.9x), else the direct kernel.
@@ -153,7 +165,9 @@ fn kind_for(be: Kernels, algo: Algo, conv: &Conv3x3) -> Kind {
         return Kind::Direct;
     }
     match algo {
-        Algo::Auto if be.backend() == Backend::Avx2Fma => Kind::Winograd4,
+        Algo::Auto if be.backend() == Backend::Avx2Fma && auto_may_run_winograd4(conv.cin, conv.cout) => {
+            Kind::Winograd4
+        }
         Algo::Auto if conv.cin * conv.cout >= 40 * (conv.cin + conv.cout) => Kind::Winograd2,
         Algo::Auto | Algo::Direct => Kind::Direct,
         Algo::Winograd => Kind::Winograd2,
