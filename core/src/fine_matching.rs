@@ -319,15 +319,21 @@ pub fn refine(
     let mut log_best = f32::NEG_INFINITY;
     let mut arg = Stage1 { l: 0, q: 0 };
     for (l, row) in sim.chunks_exact(n1).enumerate() {
-        let rm = max(row);
+        let rm = softmax::row_max(be, row, true);
         let rs = softmax::sum_exp(be, row, rm);
         let rinv = 1.0 / rs;
         let lr = rm + libm::logf(rs);
         if inp.mutual && peaks_on_ring(be, row, cmax, csum, clog, rm, rinv, lr, w1) {
             continue;
         }
+        // `q = qy * ww + qx` and its image-1 index `r = inner(q)`, stepped without a division.
+        let (mut qy, mut qx) = (0usize, 0usize);
         for q in 0..n0 {
-            let r = inner(q);
+            let r = (qy + 1) * w1 + qx + 1;
+            qx += 1;
+            if qx == ww {
+                (qx, qy) = (0, qy + 1);
+            }
             let v = row.get(r).copied().unwrap_or(f32::NEG_INFINITY);
             // Skip the exponentials where the confidence is certainly below the best so far
             // (its logarithm, 2v - lc - lr, is more than a rounding margin below log(best)):
@@ -428,12 +434,17 @@ fn peaks_on_ring(
         y == 0 || x == 0 || y + 1 == w1 || x + 1 == w1
     };
     let (mut ring, mut inner) = (f32::NEG_INFINITY, f32::NEG_INFINITY);
-    for (r, (&v, &lc)) in row.iter().zip(clog.iter()).enumerate() {
-        let lp = 2.0 * v - lc - lr;
-        if on_ring(r) {
-            ring = ring.max(lp);
-        } else {
-            inner = inner.max(lp);
+    // Row by row (no division per pixel): the first and last rows are ring, and the first and
+    // last pixel of every other row.
+    for (y, (vs, lcs)) in row.chunks_exact(w1).zip(clog.chunks_exact(w1)).enumerate() {
+        let edge = y == 0 || y + 1 == w1;
+        for (x, (&v, &lc)) in vs.iter().zip(lcs).enumerate() {
+            let lp = 2.0 * v - lc - lr;
+            if edge || x == 0 || x + 1 == w1 {
+                ring = ring.max(lp);
+            } else {
+                inner = inner.max(lp);
+            }
         }
     }
     let margin = 1e-2 + 1e-5 * (ring.abs() + inner.abs());
