@@ -1,7 +1,7 @@
-//! Streaming (issue 26, must show 1): a 4-frame sequence pushed through a [`Stream`] gives, for
-//! every frame against the previous one and against a kept keyframe, the pairwise call's matches
-//! bit for bit, in f32 and int8, on every backend this host runs, on one task and on two; and the
-//! stream refuses what it cannot hold.
+//! Streaming (issue 26, must show 1): a 3-frame 96x64 sequence (small: CI also runs it under
+//! qemu) pushed through a [`Stream`] gives, for every frame against the previous one and against
+//! a kept keyframe, the pairwise call's matches bit for bit, in f32 and int8, on every backend
+//! this host runs, on one task and on two; and the stream refuses what it cannot hold.
 
 mod common;
 
@@ -58,7 +58,7 @@ fn pairwise(
 ) -> (MatchStats, Vec<Match>) {
     let len = workspace_len_tasks(model.config(), (a.height, a.width), (b.height, b.width), par.tasks()).unwrap();
     let mut ws = vec![0u8; len];
-    let mut out = vec![Match { x0: 0.0, y0: 0.0, x1: 0.0, y1: 0.0, confidence: 0.0, i: 0, j: 0 }; 4096];
+    let mut out = vec![Match::default(); 4096];
     let st = model.match_pair_with(a, b, opts, &mut ws, &mut out, &mut NoInspector, par).unwrap();
     out.truncate(st.written);
     (st, out)
@@ -73,8 +73,8 @@ fn bits(m: &[Match]) -> Vec<[u32; 7]> {
 #[test]
 fn streamed_pairs_are_bit_identical_to_pairwise_calls() {
     let cfg = small_config();
-    let (w, h) = (128, 96);
-    let frames: Vec<Vec<u8>> = (0..4).map(|k| frame(w, h, k)).collect();
+    let (w, h) = (96, 64);
+    let frames: Vec<Vec<u8>> = (0..3).map(|k| frame(w, h, k)).collect();
     let images: Vec<GrayImage> = frames.iter().map(|f| GrayImage::new(f, w, h)).collect();
     // Threshold 0: every mutual nearest neighbour, so that the random model gives many matches.
     let opts = MatchOptions { threshold: 0.0, border_rm: 0, ..MatchOptions::from_config(&cfg, MatchMode::Full) };
@@ -98,7 +98,7 @@ fn streamed_pairs_are_bit_identical_to_pairwise_calls() {
                 for k in 1..images.len() {
                     let (prev, cur) = (1 + (k - 1) % 2, 1 + k % 2);
                     stream.put(cur, &images[k], par).unwrap();
-                    let mut out = vec![Match { x0: 0.0, y0: 0.0, x1: 0.0, y1: 0.0, confidence: 0.0, i: 0, j: 0 }; 4096];
+                    let mut out = vec![Match::default(); 4096];
                     for (slot0, img0) in [(prev, &images[k - 1]), (0, &images[0])] {
                         let st = stream.match_frames(slot0, cur, &opts, &mut out, &mut NoInspector, par).unwrap();
                         let (want_st, want) = pairwise(&model, img0, &images[k], &opts, par);
