@@ -53,11 +53,11 @@ use criterion::{BenchmarkId, Criterion, SamplingMode, Throughput};
 use matchgs::threads::ScopedThreads;
 use matchgs_benches::{
     backend_name, backends, bench_model, bench_pair, bench_size, core_peak, cores, dtype_name, env_or, env_secs,
-    load_average, median, pair_flops, PairFlops, Peak,
+    load_average, median, pair_flops, PairFlops, Peak, PhaseClock,
 };
 use matchgs_convert::TargetDtype;
 use matchgs_core::{
-    workspace_len_tasks, FineStage, GrayImage, Inspector, Match, MatchMode, MatchOptions, MatchStats, Model, Phase,
+    workspace_len_tasks, FineStage, GrayImage, Match, MatchMode, MatchOptions, MatchStats, Model, Phase,
 };
 use matchgs_weights::WeightsFile;
 
@@ -93,26 +93,6 @@ const PHASES: [(Phase, &str); 7] = [
     (Phase::Refinement, "refinement"),
 ];
 
-/// Seconds of each phase of one call, and the fine FPN's multiply-adds (computed, dense).
-struct PhaseClock {
-    last: Instant,
-    secs: [f64; 7],
-    fpn: (u64, u64),
-}
-
-impl Inspector for PhaseClock {
-    fn fine_fpn_work(&mut self, _image: usize, computed: u64, dense: u64) {
-        self.fpn = (self.fpn.0 + computed, self.fpn.1 + dense);
-    }
-    fn phase_done(&mut self, phase: Phase) {
-        let now = Instant::now();
-        if let Some(k) = PHASES.iter().position(|(p, _)| *p == phase) {
-            self.secs[k] += now.duration_since(self.last).as_secs_f64();
-        }
-        self.last = now;
-    }
-}
-
 /// Everything one variant needs, allocated once.
 struct Setup<'m> {
     model: Model<'m>,
@@ -129,7 +109,7 @@ fn run_pair(s: &mut Setup, v: &Variant) -> (f64, [f64; 7], MatchStats, f64) {
     let g0 = GrayImage::new(&s.img[0].0, s.img[0].1, s.img[0].2);
     let g1 = GrayImage::new(&s.img[1].0, s.img[1].1, s.img[1].2);
     let t = Instant::now();
-    let mut clock = PhaseClock { last: t, secs: [0.0; 7], fpn: (0, 0) };
+    let mut clock = PhaseClock::start(PHASES.map(|(p, _)| p));
     let stats = s
         .model
         .match_pair_with(&g0, &g1, &s.opts, &mut s.workspace, &mut s.out, &mut clock, &par)

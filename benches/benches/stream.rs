@@ -27,10 +27,10 @@ use std::time::Instant;
 
 use criterion::{BenchmarkId, Criterion, SamplingMode, Throughput};
 use matchgs::threads::ScopedThreads;
-use matchgs_benches::{cores, cpu_model, env_or, env_secs, load_average, median, parse_size, trajectory_frames};
-use matchgs_core::{
-    stream_workspace_len, GrayImage, Inspector, Match, MatchMode, MatchOptions, Model, Parallel, Phase, Stream,
+use matchgs_benches::{
+    cores, cpu_model, env_or, env_secs, load_average, median, parse_size, trajectory_frames, PhaseClock,
 };
+use matchgs_core::{stream_workspace_len, GrayImage, Match, MatchMode, MatchOptions, Model, Parallel, Phase, Stream};
 use matchgs_weights::{AlignedVec, WeightsFile};
 
 /// The phases of a pair after the backbone, as the table names them.
@@ -42,22 +42,6 @@ const PHASES: [(Phase, &str); 6] = [
     (Phase::FineMatching, "fine"),
     (Phase::Refinement, "refine"),
 ];
-
-/// Seconds of each phase of one pair.
-struct PhaseClock {
-    last: Instant,
-    secs: [f64; 6],
-}
-
-impl Inspector for PhaseClock {
-    fn phase_done(&mut self, phase: Phase) {
-        let now = Instant::now();
-        if let Some(k) = PHASES.iter().position(|(p, _)| *p == phase) {
-            self.secs[k] += now.duration_since(self.last).as_secs_f64();
-        }
-        self.last = now;
-    }
-}
 
 /// One frame step: the new frame's backbone into `cur`, then its pair with `prev`.
 /// Returns (backbone seconds, pair seconds, the pair's phase seconds, matches).
@@ -78,7 +62,7 @@ fn step(
     let backbone = t.elapsed().as_secs_f64();
     let Some(prev) = prev else { return (backbone, 0.0, [0.0; 6], 0) };
     let t = Instant::now();
-    let mut clock = PhaseClock { last: t, secs: [0.0; 6] };
+    let mut clock = PhaseClock::start(PHASES.map(|(p, _)| p));
     let st = stream
         .match_frames(prev, cur, opts, out, &mut clock, par)
         .unwrap_or_else(|e| panic!("Stream::match_frames: {e}"));

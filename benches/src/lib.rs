@@ -6,11 +6,11 @@
 //! weight precisions and thread counts the model runs) is confined here and at the top of each
 //! bench file, so that new variants are added by listing them.
 
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use matchgs_convert::random::{options_for, training_form};
 use matchgs_convert::{convert_eloftr, to_mgw, ConvertOptions, TargetDtype};
-use matchgs_core::{Backend, Kernels};
+use matchgs_core::{Backend, Inspector, Kernels, Phase};
 use matchgs_weights::{AlignedVec, ModelConfig};
 
 // ---------------------------------------------------------------------------------------------
@@ -282,6 +282,35 @@ pub fn bench_pair(w: usize, h: usize) -> Result<(Vec<u8>, Vec<u8>, String), Stri
     }
 }
 
+/// An [`Inspector`] that adds up, for one call, the seconds of each of its `phases` (from the
+/// previous `phase_done`, or its start) and the fine FPN's multiply-adds (computed, dense).
+pub struct PhaseClock<const N: usize> {
+    phases: [Phase; N],
+    last: Instant,
+    pub secs: [f64; N],
+    pub fpn: (u64, u64),
+}
+
+impl<const N: usize> PhaseClock<N> {
+    /// A clock started now.
+    pub fn start(phases: [Phase; N]) -> PhaseClock<N> {
+        PhaseClock { phases, last: Instant::now(), secs: [0.0; N], fpn: (0, 0) }
+    }
+}
+
+impl<const N: usize> Inspector for PhaseClock<N> {
+    fn fine_fpn_work(&mut self, _image: usize, computed: u64, dense: u64) {
+        self.fpn = (self.fpn.0 + computed, self.fpn.1 + dense);
+    }
+    fn phase_done(&mut self, phase: Phase) {
+        let now = Instant::now();
+        if let Some(k) = self.phases.iter().position(|p| *p == phase) {
+            self.secs[k] += now.duration_since(self.last).as_secs_f64();
+        }
+        self.last = now;
+    }
+}
+
 /// The photograph the stream bench's trajectory moves over (skimage's astronaut, 640x480 gray,
 /// one of the LoFTR parity fixtures).
 pub const TRAJECTORY_PHOTO: &str = "fixtures/loftr/loftr_small_a_astronaut_640x480/image0.png";
@@ -302,15 +331,8 @@ pub fn trajectory_camera(k: usize, n: usize) -> (f32, f32, f32, f32) {
 /// and resized like `matchgs track` does, the first `n` of them). Also returns a description.
 pub fn trajectory_frames(w: usize, h: usize, n: usize) -> Result<(Vec<Vec<u8>>, String), String> {
     if let Ok(dir) = std::env::var("MATCHGS_BENCH_FRAMES") {
-        let mut paths: Vec<_> = std::fs::read_dir(&dir)
-            .map_err(|e| format!("MATCHGS_BENCH_FRAMES={dir}: {e}"))?
-            .filter_map(|e| e.ok().map(|e| e.path()))
-            .filter(|p| {
-                let ext = p.extension().and_then(|e| e.to_str()).unwrap_or("").to_ascii_lowercase();
-                matches!(ext.as_str(), "png" | "jpg" | "jpeg" | "pgm")
-            })
-            .collect();
-        paths.sort();
+        let mut paths = matchgs::image_io::images_in(std::path::Path::new(&dir))
+            .map_err(|e| format!("MATCHGS_BENCH_FRAMES: {e}"))?;
         paths.truncate(n);
         if paths.len() < 2 {
             return Err(format!("MATCHGS_BENCH_FRAMES={dir}: fewer than two images"));

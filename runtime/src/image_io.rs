@@ -33,6 +33,20 @@ pub fn load_gray(path: &Path) -> Result<Gray, String> {
     decode_gray(&bytes).map_err(|e| format!("{}: {e}", path.display()))
 }
 
+/// The images directly in `dir` (`.png`, `.jpg`, `.jpeg`, `.pgm`, any case), sorted by path.
+pub fn images_in(dir: &Path) -> Result<Vec<std::path::PathBuf>, String> {
+    let rd = std::fs::read_dir(dir).map_err(|e| format!("cannot list {}: {e}", dir.display()))?;
+    let mut v: Vec<std::path::PathBuf> = rd
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| {
+            let ext = p.extension().and_then(|e| e.to_str()).unwrap_or("").to_ascii_lowercase();
+            matches!(ext.as_str(), "png" | "jpg" | "jpeg" | "pgm")
+        })
+        .collect();
+    v.sort();
+    Ok(v)
+}
+
 /// Decodes PNG or JPEG bytes to 8-bit grayscale, refusing images over [`MAX_DECODE_SIDE`] or
 /// needing more than [`MAX_DECODE_BYTES`], and truncated or structurally corrupt files (a JPEG
 /// decoder returns a partial image for a truncated file: see

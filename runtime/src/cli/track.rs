@@ -85,15 +85,7 @@ pub fn check_args(args: &TrackArgs) -> CliResult {
 fn frame_paths(args: &TrackArgs) -> Result<Vec<PathBuf>, super::CliError> {
     if let [dir] = &args.frames[..] {
         if dir.is_dir() {
-            let rd = std::fs::read_dir(dir).map_err(|e| cli_err!("cannot list {}: {e}", dir.display()))?;
-            let mut v: Vec<PathBuf> = rd
-                .filter_map(|e| e.ok().map(|e| e.path()))
-                .filter(|p| {
-                    let ext = p.extension().and_then(|e| e.to_str()).unwrap_or("").to_ascii_lowercase();
-                    matches!(ext.as_str(), "png" | "jpg" | "jpeg" | "pgm")
-                })
-                .collect();
-            v.sort();
+            let v = image_io::images_in(dir).map_err(|e| cli_err!("{e}"))?;
             if v.len() < 2 {
                 return Err(cli_err!("{}: needs at least two images", dir.display()));
             }
