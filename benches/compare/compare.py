@@ -114,14 +114,32 @@ def silence_warnings():
 # ------------------------------------------------------------------------------------------------
 
 
-def torch_model(workdir, threads):
+def torch_model(workdir, threads, mgw=None):
     """The upstream model of the released architecture, strictly loaded from the training-form
-    weights.safetensors, in deploy form (reparameter)."""
+    weights.safetensors, in deploy form (reparameter); with ``mgw``, the trained EfficientLoFTR of
+    that file rebuilt in PyTorch (``matchgs_train.arch``: deploy form, head and fine-stage options
+    of the file), its ``output_offset`` the file's."""
     import torch
     sys.path.insert(0, PY_DIR)
     from safetensors.torch import load_file
     from matchgs_train.reference import build_model, deploy_form
     torch.set_num_threads(threads)
+    if mgw:
+        from matchgs_train.arch import build_matcher, load_mgw_weights
+        from matchgs_train.mgw import arch_of, read_mgw
+        config, _ = read_mgw(mgw)
+        arch = arch_of(config)
+        h = arch.get("head")
+        if h:  # the file knows d2 + d3 and d2 (head.d2); lambda is a parameter the load fills
+            if not h.get("d2"):
+                raise SystemExit(f"{mgw}: the patch head's d2 is not recorded (head.d2)")
+            arch["head"] = dict(d2=h["d2"], d3=h["transformed"] - h["d2"], embed_dim=h["embed_dim"],
+                                out_dim=h["out_dim"], lam=0.0)
+        matcher = build_matcher(arch)
+        load_mgw_weights(matcher, mgw)
+        model = matcher.inference_model()
+        model.output_offset = float(config.get("output.offset", 0.0))
+        return model.eval()
     shell = build_model("released", 0, calibrate=False, conditioning=None)
     shell.load_state_dict(load_file(os.path.join(workdir, "weights.safetensors")), strict=True)
     model = deploy_form(shell)
@@ -186,7 +204,8 @@ def setup_torch(args, dense: bool):
     sys.path.insert(0, PY_DIR)
     from matchgs_train.reference import to_tensor
     t0 = time.perf_counter()
-    model = torch_model(args.workdir, args.threads)
+    model = torch_model(args.workdir, args.threads, args.mgw)
+    offset = getattr(model, "output_offset", 0.0) if args.mgw else 0.0  # ours reports pixel positions
     x0 = to_tensor(load_png(os.path.join(args.workdir, "image0.png")))
     x1 = to_tensor(load_png(os.path.join(args.workdir, "image1.png")))
     h, w = x0.shape[-2:]
@@ -207,7 +226,7 @@ def setup_torch(args, dense: bool):
             res = {"i": i, "j": j, "conf": c}
         else:
             res = {"i": out["i_ids"].tolist(), "j": out["j_ids"].tolist(), "conf": out["mconf"].tolist(),
-                   "mkpts0_f": out["mkpts0_f"].tolist(), "mkpts1_f": out["mkpts1_f"].tolist()}
+                   "mkpts0_f": (out["mkpts0_f"] + offset).tolist(), "mkpts1_f": (out["mkpts1_f"] + offset).tolist()}
         res.update({"load_s": load_s, "threads": torch.get_num_threads(), "torch": torch.__version__})
         return res
 
@@ -221,7 +240,8 @@ def worker_export(args):
     import torch.nn as nn
     sys.path.insert(0, PY_DIR)
     from matchgs_train.reference import to_tensor
-    model = torch_model(args.workdir, args.threads)
+    model = torch_model(args.workdir, args.threads, args.mgw)
+    offset = getattr(model, "output_offset", 0.0) if args.mgw else 0.0  # ours reports pixel positions
     x0 = to_tensor(load_png(os.path.join(args.workdir, "image0.png")))
     x1 = to_tensor(load_png(os.path.join(args.workdir, "image1.png")))
     h, w = x0.shape[-2:]
@@ -337,9 +357,10 @@ def worker_prepare(args):
     from matchgs_train.reference import build_model, motorcycle_pair, state_dict_training_form, versions
     torch.set_num_threads(args.threads)
     h, w = parse_size(args.size)
-    model = build_model("released", args.seed)
-    save_file(state_dict_training_form(model), os.path.join(args.workdir, "weights.safetensors"),
-              metadata={"format": "pt"})
+    if not args.mgw:  # with --mgw both engines read that file
+        model = build_model("released", args.seed)
+        save_file(state_dict_training_form(model), os.path.join(args.workdir, "weights.safetensors"),
+                  metadata={"format": "pt"})
     img0, img1, info = motorcycle_pair((h, w))
     for k, im in enumerate((img0, img1)):
         p = os.path.join(args.workdir, f"image{k}.png")
@@ -409,6 +430,8 @@ def worker_cmd(args, name, out, repeats=None):
     cmd = [sys.executable, script, "--worker", name, "--workdir", args.workdir, "--out", out,
            "--size", args.size_str, "--threads", str(args.threads), "--repeats", str(repeats or args.repeats),
            "--warmup", str(args.warmup), "--seed", str(args.seed)]
+    if getattr(args, "mgw", None):
+        cmd += ["--mgw", args.mgw]
     return cmd
 
 
@@ -501,8 +524,15 @@ class Ours:
         self.tag = tag or (dtype if fine == "sparse" else f"{dtype}-{fine}")
         weights = os.path.join(args.workdir, "weights.safetensors")
         self.mgw = os.path.join(args.workdir, "model.mgw" if dtype == "f32" else f"model_{dtype}.mgw")
+        given = {"f32": getattr(args, "mgw", None), "int8": getattr(args, "mgw_int8", None)}
+        if getattr(args, "mgw", None):  # a trained model's files, run as they are
+            if not given.get(dtype):
+                raise Failure(f"--mgw runs ours in f32 (and int8 with --mgw-int8), not {dtype}")
+            self.mgw = given[dtype]
         conv = [binary, "convert", weights, self.mgw, "--dtype", dtype, *convert_extra]
-        if tuple(conv) not in Ours.converted:  # several instances of one precision convert once
+        if getattr(args, "mgw", None):
+            pass
+        elif tuple(conv) not in Ours.converted:  # several instances of one precision convert once
             print("[compare] " + " ".join(conv[:4]) + " ... convert", flush=True)
             rc, _, _ = run_measured(conv, log)
             if rc != 0:
@@ -666,9 +696,12 @@ def report(args, R, started, finished):
     if g:
         lines.append(f"- Ours from: {g}")
     h, w = parse_size(args.size_str)
+    model_text = (f"the trained model `{args.mgw}` (PyTorch: rebuilt from the file by `matchgs_train.arch`; "
+                  f"ours: the file" + (f", and `{args.mgw_int8}` for int8" if args.mgw_int8 else "") + ")"
+                  if args.mgw else
+                  f"released architecture, seeded random weights (seed {args.seed}, BN calibrated, conditioned)")
     lines.append(f"- Input: {w}x{h} (WxH), scikit-image Motorcycle stereo pair (grayscale, centre crop, resize); "
-                 f"released architecture, seeded random weights (seed {args.seed}, BN calibrated, conditioned), "
-                 f"full mode, threshold 0.2, border 2")
+                 f"{model_text}, full mode, the file's threshold, border 2")
     ours_w = R["ours-f32"].get("warmup", 0) if R.get("ours-f32") else 0
     lines.append(f"- Runs: {args.warmup} warm-up + {args.repeats} timed rounds, every engine once per round in a "
                  f"rotating order (PyTorch and ONNX Runtime in long-lived processes; ours "
@@ -802,7 +835,9 @@ def parent(args):
         # Interleaved rounds: every engine once per round, in a rotating order, so that a change
         # of load on a shared machine hits all engines alike.
         if not args.skip_torch:
-            engines += [("torch", Served(args, "torch", log)), ("torch-dense", Served(args, "torch-dense", log))]
+            engines.append(("torch", Served(args, "torch", log)))
+            if not args.mgw:  # the dense module is the released architecture's (no patch head)
+                engines.append(("torch-dense", Served(args, "torch-dense", log)))
         if not args.skip_onnx:
             engines.append(("ort", Served(args, "ort", log)))
         for name, e in engines:
@@ -876,6 +911,11 @@ def main():
     ap.add_argument("--matchgs", default=None, help="use this matchgs binary instead of cargo build/run")
     ap.add_argument("--prepare-only", action="store_true",
                     help="only write weights.safetensors and the PNG pair to --workdir (inputs for the Rust benches)")
+    ap.add_argument("--mgw", default=None, metavar="FILE",
+                    help="a trained EfficientLoFTR .mgw (f32) instead of the seeded released architecture: "
+                         "PyTorch runs it rebuilt from the file, ours runs the file (needs --skip-onnx; no "
+                         "dense-part rows)")
+    ap.add_argument("--mgw-int8", default=None, metavar="FILE", help="with --mgw: ours' int8 file of that model")
     ap.add_argument("--skip-torch", action="store_true")
     ap.add_argument("--skip-onnx", action="store_true")
     ap.add_argument("--skip-ours", action="store_true")
@@ -893,6 +933,16 @@ def main():
         ap.error(str(e))
     if args.threads < 1 or args.repeats < 1:
         ap.error("--threads and --repeats must be at least 1")
+    if args.mgw_int8 and not args.mgw:
+        ap.error("--mgw-int8 goes with --mgw")
+    if args.mgw and not args.skip_onnx and not args.worker:
+        ap.error("--mgw needs --skip-onnx (the ONNX export is the released architecture's)")
+    for name in ("mgw", "mgw_int8"):
+        path = getattr(args, name)
+        if path:
+            if not os.path.isfile(path):
+                ap.error(f"--{name.replace('_', '-')} {path}: no such file")
+            setattr(args, name, os.path.abspath(path))
     if args.worker:
         WORKERS[args.worker](args)
         return 0
