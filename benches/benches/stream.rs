@@ -28,7 +28,7 @@ use std::time::Instant;
 use criterion::{BenchmarkId, Criterion, SamplingMode, Throughput};
 use matchgs::threads::ScopedThreads;
 use matchgs_benches::{
-    cores, cpu_model, env_or, env_secs, load_average, median, parse_size, trajectory_frames, PhaseClock,
+    cores, cpu_model, env_or, env_secs, load_average, median, parse_model_size, trajectory_frames, PhaseClock,
 };
 use matchgs_core::{stream_workspace_len, GrayImage, Match, MatchMode, MatchOptions, Model, Parallel, Phase, Stream};
 use matchgs_weights::{AlignedVec, WeightsFile};
@@ -98,9 +98,7 @@ fn main() {
     let mut c = Criterion::default().configure_from_args();
     let quick = env_or("MATCHGS_BENCH_QUICK", 0usize) > 0;
     let n = env_or("MATCHGS_BENCH_FRAMES_N", 100usize).max(2);
-    let sizes = list("MATCHGS_BENCH_SIZES", "640x480,320x224", |s| {
-        parse_size(s).filter(|&(w, h)| w >= 32 && h >= 32 && w % 32 == 0 && h % 32 == 0)
-    });
+    let sizes = list("MATCHGS_BENCH_SIZES", "640x480,320x224", parse_model_size);
     let threads = list("MATCHGS_BENCH_THREADS", "1,2", |s| s.parse::<usize>().ok().filter(|&t| t >= 1));
     let files = weights_files();
     println!(

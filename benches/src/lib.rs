@@ -28,13 +28,19 @@ pub fn parse_size(s: &str) -> Option<(usize, usize)> {
     Some((w.trim().parse().ok()?, h.trim().parse().ok()?))
 }
 
+/// [`parse_size`], kept only when both sides are multiples of 32 (at least 32): the sizes the
+/// models take.
+pub fn parse_model_size(s: &str) -> Option<(usize, usize)> {
+    parse_size(s).filter(|&(w, h)| w >= 32 && h >= 32 && w % 32 == 0 && h % 32 == 0)
+}
+
 /// The end-to-end image size: `MATCHGS_BENCH_SIZE=WxH` (default 640x480, the size).
 /// Sides must be multiples of 32.
 pub fn bench_size() -> (usize, usize) {
     let s = std::env::var("MATCHGS_BENCH_SIZE").unwrap_or_else(|_| "640x480".into());
-    match parse_size(&s) {
-        Some((w, h)) if w >= 32 && h >= 32 && w % 32 == 0 && h % 32 == 0 => (w, h),
-        _ => panic!("MATCHGS_BENCH_SIZE={s:?}: expected WxH with sides multiples of 32 (e.g. 320x240)"),
+    match parse_model_size(&s) {
+        Some(size) => size,
+        None => panic!("MATCHGS_BENCH_SIZE={s:?}: expected WxH with sides multiples of 32 (e.g. 320x224)"),
     }
 }
 

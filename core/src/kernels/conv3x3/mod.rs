@@ -19,9 +19,10 @@
 //! Stride-1 convolutions run by Winograd F(2x2, 3x3) (`conv3x3::winograd`) or F(4x4, 3x3)
 //! (`conv3x3::winograd4`, 1.78x fewer multiplications again) where that is faster on the
 //! backend ([`auto_algo`]; [`Algo`] forces any), each with its own packing and scratch (within
-//! [`scratch_len`] for what `Auto` may choose, else [`scratch_len_algo`]). F(4x4)'s output rows `4t .. 4t + 4` read input rows `4t - 1 ..=
-//! 4t + 4`: callers that stream a map in bands cut them at multiples of 4 rows, else the partial
-//! tile rows at a slab's edge fall back to the scalar kernel.
+//! [`scratch_len`] for what `Auto` may choose, else [`scratch_len_algo`]). F(4x4)'s output rows
+//! `4t .. 4t + 4` read input rows `4t - 1 ..= 4t + 4`: callers that stream a map in bands cut
+//! them at multiples of 4 rows, else the partial tile rows at a slab's edge fall back to the
+//! scalar kernel.
 
 #[allow(unsafe_code)]
 mod direct;
@@ -94,24 +95,20 @@ fn auto_may_run_winograd4(cin: usize, cout: usize) -> bool {
 /// Floats [`pack`] takes off the front of the scratch, for the algorithms of [`scratch_len`].
 pub(crate) fn packed_len_any(cin: usize, cout: usize, stride: usize) -> usize {
     let direct = packed_len(cin, cout);
-    if stride == 1 && auto_may_run_winograd4(cin, cout) {
-        direct.max(winograd::packed_len(cin, cout)).max(winograd4::packed_len(cin, cout))
-    } else if stride == 1 {
-        direct.max(winograd::packed_len(cin, cout))
-    } else {
-        direct
+    match (stride == 1, auto_may_run_winograd4(cin, cout)) {
+        (true, true) => direct.max(winograd::packed_len(cin, cout)).max(winograd4::packed_len(cin, cout)),
+        (true, false) => direct.max(winograd::packed_len(cin, cout)),
+        _ => direct,
     }
 }
 
 /// Floats of one task's scratch, for either algorithm.
 pub(crate) fn task_len_any(cin: usize, cout: usize, in_w: usize, stride: usize) -> usize {
     let direct = task_len(cin, cout, in_w, stride);
-    if stride == 1 && auto_may_run_winograd4(cin, cout) {
-        direct.max(winograd::task_len(cin, cout, in_w)).max(winograd4::task_len(cin, cout, in_w))
-    } else if stride == 1 {
-        direct.max(winograd::task_len(cin, cout, in_w))
-    } else {
-        direct
+    match (stride == 1, auto_may_run_winograd4(cin, cout)) {
+        (true, true) => direct.max(winograd::task_len(cin, cout, in_w)).max(winograd4::task_len(cin, cout, in_w)),
+        (true, false) => direct.max(winograd::task_len(cin, cout, in_w)),
+        _ => direct,
     }
 }
 
@@ -127,8 +124,8 @@ pub enum Algo {
     Winograd,
     /// Winograd F(4x4, 3x3) (`conv3x3::winograd4`) for every stride-1 convolution, the direct
     /// kernel for stride 2. [`Algo::Auto`]'s choice on AVX2+FMA below a width ([`auto_algo`]);
-    /// its scratch is [`scratch_len_algo`] (within [`scratch_len`] where `Auto` may choose it). Output rows `4t .. 4t + 4` (tile row
-    /// `t`) all read input rows `4t - 1 ..= 4t + 4`: the bits do not depend on bands, tasks or
+    /// its scratch is [`scratch_len_algo`] (within [`scratch_len`] where `Auto` may choose it).
+    /// Output rows `4t .. 4t + 4` (tile row `t`) all read input rows `4t - 1 ..= 4t + 4`: the bits do not depend on bands, tasks or
     /// the rows `[a, b)` asked for when the input slab holds those rows for every tile row
     /// touched; rows of tile rows it does not hold come from the scalar kernel (the slab must
     /// still hold the rows `[a, b)` read, [`Conv3x3::input_rows`]).
